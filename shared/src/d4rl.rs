@@ -1,0 +1,574 @@
+//! Offline datasets in the D4RL HDF5 layout.
+//!
+//! The layout (D4RL `maze2d-*-v1` files, reference/maze2d.md §5.2): float32 `observations` (N, S),
+//! `actions` (N, A), `rewards` (N,), bool `terminals` (N,) and `timeouts` (N,), and for Maze2D float32
+//! `infos/goal` (N, 2), `infos/qpos` (N, nq), `infos/qvel` (N, nv). Everything gzip-compressed.
+//!
+//! [`D4rlDataset::read_hdf5`] loads any file in that layout (the user's own D4RL downloads too):
+//! `observations`, `actions`, `rewards` and `terminals` are required; `timeouts` (absent from old v0
+//! files) and the `infos/*` keys are optional but checked when present. Float keys may be stored as
+//! float32 or float64 (converted to f32); flag keys as bool or integers. Any problem is an [`Error`]
+//! that names the file and the key.
+//!
+//! [`D4rlDataset::write_hdf5`] writes atomically (temporary file in the same folder, then rename), so
+//! an interrupted write never leaves a half-written dataset under the final name.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use hdf5::types::TypeDescriptor;
+
+use crate::error::{Error, Result};
+
+/// The keys every D4RL-layout file must have, as said in error messages.
+const REQUIRED_KEYS: &str = "observations, actions, rewards, terminals";
+
+/// The first bytes of every HDF5 file without a user block.
+const HDF5_SIGNATURE: [u8; 8] = [0x89, b'H', b'D', b'F', b'\r', b'\n', 0x1a, b'\n'];
+
+/// A row-major 2-D float array: `len()` rows of `width` values each.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Rows {
+    /// Row-major values, `len() * width` of them.
+    pub data: Vec<f32>,
+    /// Values per row.
+    pub width: usize,
+}
+
+impl Rows {
+    /// An empty array whose rows will have `width` values.
+    pub fn new(width: usize) -> Self {
+        Self { data: Vec::new(), width }
+    }
+
+    /// An empty array with room for `rows` rows.
+    pub fn with_capacity(width: usize, rows: usize) -> Self {
+        Self { data: Vec::with_capacity(width * rows), width }
+    }
+
+    /// Wraps row-major `data`; fails unless its length is a multiple of `width`.
+    pub fn from_vec(data: Vec<f32>, width: usize) -> Result<Self> {
+        if width == 0 || data.len() % width != 0 {
+            return Err(Error::Inconsistent(format!(
+                "{} values cannot be split into rows of {width}",
+                data.len()
+            )));
+        }
+        Ok(Self { data, width })
+    }
+
+    /// Number of rows.
+    pub fn len(&self) -> usize {
+        self.data.len().checked_div(self.width).unwrap_or(0)
+    }
+
+    /// True when there are no rows.
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+
+    /// Row `i`.
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.data[i * self.width..(i + 1) * self.width]
+    }
+
+    /// Appends one row; `row.len()` must equal `width`.
+    pub fn push(&mut self, row: &[f32]) {
+        debug_assert_eq!(row.len(), self.width);
+        self.data.extend_from_slice(row);
+    }
+}
+
+/// One D4RL-layout dataset held in memory: one row per transition.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct D4rlDataset {
+    /// `observations` (N, S).
+    pub observations: Rows,
+    /// `actions` (N, A).
+    pub actions: Rows,
+    /// `rewards` (N,).
+    pub rewards: Vec<f32>,
+    /// `terminals` (N,): the MDP ended at this row.
+    pub terminals: Vec<bool>,
+    /// `timeouts` (N,): the episode was cut at this row (time limit or, in Maze2D, target reached).
+    /// `None` when the file has no such key (old D4RL v0 files).
+    pub timeouts: Option<Vec<bool>>,
+    /// `infos/goal` (N, G): the goal the data-collecting controller was steering to at this row.
+    pub goals: Option<Rows>,
+    /// `infos/qpos` (N, nq): the simulator's generalized positions at this row.
+    pub qpos: Option<Rows>,
+    /// `infos/qvel` (N, nv): the simulator's generalized velocities at this row.
+    pub qvel: Option<Rows>,
+}
+
+/// How a dataset's stream of rows is cut into episodes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Segmentation {
+    /// An episode ends at every row whose `terminals` or `timeouts` flag is set (D4RL's
+    /// `sequence_dataset`, and what the Maze2D generator's flags mean).
+    Flags,
+    /// Diffuser's `maze2d_set_terminals` (reference/maze2d.md §6.1): ignore the stored flags; an
+    /// episode ends where the agent leaves the disc of radius `threshold` (strictly inside) around
+    /// the fixed `goal`, and each episode drops its last row, as Diffuser's replay buffer does.
+    Diffuser {
+        /// The map's fixed goal (x, y).
+        goal: [f32; 2],
+        /// Disc radius; Diffuser uses 0.5.
+        threshold: f32,
+    },
+}
+
+/// Why an episode ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EpisodeEnd {
+    /// `terminals` was set on its last row.
+    Terminal,
+    /// `timeouts` was set on its last row (or Diffuser's rule cut it there).
+    Timeout,
+    /// The data ran out first: the last, unfinished episode of the stream.
+    EndOfData,
+}
+
+/// A run of consecutive rows `start..end` forming one episode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Episode {
+    /// First row.
+    pub start: usize,
+    /// One past the last row.
+    pub end: usize,
+    /// Why it ended.
+    pub ended_by: EpisodeEnd,
+}
+
+impl Episode {
+    /// Number of rows.
+    pub fn len(&self) -> usize {
+        self.end - self.start
+    }
+
+    /// True for an episode with no rows.
+    pub fn is_empty(&self) -> bool {
+        self.end == self.start
+    }
+}
+
+impl D4rlDataset {
+    /// Number of rows (transitions).
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    /// True when the dataset has no rows.
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+
+    /// Checks that every array has one row per transition.
+    pub fn check_consistent(&self) -> Result<()> {
+        let n = self.len();
+        let mut lens = vec![
+            ("observations", self.observations.len()),
+            ("actions", self.actions.len()),
+            ("terminals", self.terminals.len()),
+        ];
+        if let Some(t) = &self.timeouts {
+            lens.push(("timeouts", t.len()));
+        }
+        for (key, rows) in [("infos/goal", &self.goals), ("infos/qpos", &self.qpos), ("infos/qvel", &self.qvel)] {
+            if let Some(r) = rows {
+                lens.push((key, r.len()));
+            }
+        }
+        for (key, len) in lens {
+            if len != n {
+                return Err(Error::Inconsistent(format!("`{key}` has {len} rows, `rewards` has {n}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// The episode-end flag of row `t`: `terminals[t] || timeouts[t]`.
+    pub fn episode_ends_at(&self, t: usize) -> bool {
+        self.terminals[t] || self.timeouts.as_ref().is_some_and(|to| to[t])
+    }
+
+    /// Cuts the rows into episodes. Episodes are in order, disjoint, and (for [`Segmentation::Flags`])
+    /// cover every row; a trailing run without an end flag is returned as [`EpisodeEnd::EndOfData`].
+    pub fn episodes(&self, segmentation: Segmentation) -> Vec<Episode> {
+        match segmentation {
+            Segmentation::Flags => {
+                let mut episodes = Vec::new();
+                let mut start = 0;
+                for t in 0..self.len() {
+                    if self.episode_ends_at(t) {
+                        let ended_by =
+                            if self.terminals[t] { EpisodeEnd::Terminal } else { EpisodeEnd::Timeout };
+                        episodes.push(Episode { start, end: t + 1, ended_by });
+                        start = t + 1;
+                    }
+                }
+                if start < self.len() {
+                    episodes.push(Episode { start, end: self.len(), ended_by: EpisodeEnd::EndOfData });
+                }
+                episodes
+            }
+            Segmentation::Diffuser { goal, threshold } => {
+                let at_goal = |t: usize| {
+                    let o = self.observations.row(t);
+                    ((o[0] - goal[0]).powi(2) + (o[1] - goal[1]).powi(2)).sqrt() < threshold
+                };
+                let mut episodes = Vec::new();
+                let mut start = 0;
+                let n = self.len();
+                for t in 0..n {
+                    // Diffuser: timeout[t] = at_goal[t] and not at_goal[t + 1]; terminals still count.
+                    let leaves_goal = t + 1 < n && at_goal(t) && !at_goal(t + 1);
+                    if leaves_goal || self.terminals[t] {
+                        let ended_by =
+                            if self.terminals[t] { EpisodeEnd::Terminal } else { EpisodeEnd::Timeout };
+                        // Diffuser's buffer drops each episode's last row.
+                        if t > start {
+                            episodes.push(Episode { start, end: t, ended_by });
+                        }
+                        start = t + 1;
+                    }
+                }
+                if n > start + 1 {
+                    episodes.push(Episode { start, end: n - 1, ended_by: EpisodeEnd::EndOfData });
+                }
+                episodes
+            }
+        }
+    }
+
+    /// Writes the dataset to `path` in the D4RL layout, gzip-compressed, atomically.
+    pub fn write_hdf5(&self, path: &Path) -> Result<()> {
+        self.check_consistent()?;
+        let tmp = temporary_sibling(path);
+        let result = self.write_hdf5_at(&tmp, path);
+        if result.is_err() {
+            let _ = std::fs::remove_file(&tmp);
+            return result;
+        }
+        std::fs::rename(&tmp, path).map_err(|source| Error::Io { path: path.to_owned(), source })
+    }
+
+    fn write_hdf5_at(&self, tmp: &Path, path: &Path) -> Result<()> {
+        let h5 = |key: Option<&str>| {
+            let path = path.to_owned();
+            let key = key.map(str::to_owned);
+            move |e: hdf5::Error| Error::Hdf5 { path, key, message: e.to_string() }
+        };
+        let file = hdf5::File::create(tmp).map_err(h5(None))?;
+        let infos = if self.goals.is_some() || self.qpos.is_some() || self.qvel.is_some() {
+            Some(file.create_group("infos").map_err(h5(Some("infos")))?)
+        } else {
+            None
+        };
+        let write_rows = |key: &str, rows: &Rows| -> Result<()> {
+            let (group, name) = match key.strip_prefix("infos/") {
+                Some(name) => (infos.as_ref().expect("infos group exists when an infos key is set"), name),
+                None => (&*file, key),
+            };
+            let ds = group
+                .new_dataset::<f32>()
+                .shape([rows.len(), rows.width])
+                .deflate(4)
+                .create(name)
+                .map_err(h5(Some(key)))?;
+            ds.write_raw(rows.data.as_slice()).map_err(h5(Some(key)))
+        };
+        let write_vec = |key: &str, values: &[f32]| -> Result<()> {
+            let ds = file
+                .new_dataset::<f32>()
+                .shape([values.len()])
+                .deflate(4)
+                .create(key)
+                .map_err(h5(Some(key)))?;
+            ds.write_raw(values).map_err(h5(Some(key)))
+        };
+        let write_flags = |key: &str, values: &[bool]| -> Result<()> {
+            let ds = file
+                .new_dataset::<bool>()
+                .shape([values.len()])
+                .deflate(4)
+                .create(key)
+                .map_err(h5(Some(key)))?;
+            ds.write_raw(values).map_err(h5(Some(key)))
+        };
+        write_rows("observations", &self.observations)?;
+        write_rows("actions", &self.actions)?;
+        write_vec("rewards", &self.rewards)?;
+        write_flags("terminals", &self.terminals)?;
+        if let Some(t) = &self.timeouts {
+            write_flags("timeouts", t)?;
+        }
+        for (key, rows) in [("infos/goal", &self.goals), ("infos/qpos", &self.qpos), ("infos/qvel", &self.qvel)] {
+            if let Some(r) = rows {
+                write_rows(key, r)?;
+            }
+        }
+        file.close().map_err(h5(None))
+    }
+
+    /// Reads a D4RL-layout file, checking every key's presence, shape and dtype.
+    pub fn read_hdf5(path: &Path) -> Result<Self> {
+        check_signature(path)?;
+        let file = hdf5::File::open(path).map_err(|e| Error::Hdf5 {
+            path: path.to_owned(),
+            key: None,
+            message: e.to_string(),
+        })?;
+        let reader = Reader { file: &file, path };
+
+        let observations = reader.rows("observations", None)?;
+        let n = observations.len();
+        if n == 0 {
+            return Err(reader.bad_value("observations", "the dataset has no rows"));
+        }
+        let actions = reader.rows("actions", Some(n))?;
+        let rewards = reader.column("rewards", n)?;
+        let terminals = reader.flags("terminals", n)?;
+        let timeouts = reader.optional("timeouts", |key| reader.flags(key, n))?;
+        let goals = reader.optional("infos/goal", |key| reader.rows(key, Some(n)))?;
+        let qpos = reader.optional("infos/qpos", |key| reader.rows(key, Some(n)))?;
+        let qvel = reader.optional("infos/qvel", |key| reader.rows(key, Some(n)))?;
+
+        for (key, values) in [("observations", &observations.data), ("actions", &actions.data)] {
+            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                let row = i / observations.width.max(1);
+                return Err(reader.bad_value(key, &format!("non-finite value at row {row}")));
+            }
+        }
+        let dataset =
+            Self { observations, actions, rewards, terminals, timeouts, goals, qpos, qvel };
+        dataset.check_consistent()?;
+        Ok(dataset)
+    }
+
+    /// The HDF5 keys this dataset has, in D4RL order.
+    pub fn keys(&self) -> Vec<&'static str> {
+        let mut keys = vec!["observations", "actions", "rewards", "terminals"];
+        if self.timeouts.is_some() {
+            keys.push("timeouts");
+        }
+        for (key, present) in [
+            ("infos/goal", self.goals.is_some()),
+            ("infos/qpos", self.qpos.is_some()),
+            ("infos/qvel", self.qvel.is_some()),
+        ] {
+            if present {
+                keys.push(key);
+            }
+        }
+        keys
+    }
+}
+
+/// `dir/.name.tmp-PID`: a temporary file beside `path`, so the final rename stays on one filesystem.
+fn temporary_sibling(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+/// Fails with [`Error::NotHdf5`] unless the file starts with the HDF5 signature, so a wrong file gets
+/// a plain answer instead of the HDF5 library's error stack.
+fn check_signature(path: &Path) -> Result<()> {
+    let io = |source| Error::Io { path: path.to_owned(), source };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let mut head = [0u8; 8];
+    let mut read = 0;
+    while read < head.len() {
+        match file.read(&mut head[read..]).map_err(io)? {
+            0 => break,
+            k => read += k,
+        }
+    }
+    if read < head.len() || head != HDF5_SIGNATURE {
+        return Err(Error::NotHdf5 { path: path.to_owned() });
+    }
+    Ok(())
+}
+
+/// Reads and checks keys of one open file.
+struct Reader<'a> {
+    file: &'a hdf5::File,
+    path: &'a Path,
+}
+
+impl Reader<'_> {
+    fn h5(&self, key: &str) -> impl Fn(hdf5::Error) -> Error + '_ {
+        let key = key.to_owned();
+        move |e| Error::Hdf5 { path: self.path.to_owned(), key: Some(key.clone()), message: e.to_string() }
+    }
+
+    fn bad_value(&self, key: &str, problem: &str) -> Error {
+        Error::BadValue { path: self.path.to_owned(), key: key.to_owned(), problem: problem.to_owned() }
+    }
+
+    fn exists(&self, key: &str) -> bool {
+        // `link_exists` on "infos/goal" is false, not an error, when "infos" itself is missing.
+        match key.split_once('/') {
+            Some((group, _)) => self.file.link_exists(group) && self.file.link_exists(key),
+            None => self.file.link_exists(key),
+        }
+    }
+
+    fn dataset(&self, key: &str) -> Result<hdf5::Dataset> {
+        if !self.exists(key) {
+            return Err(Error::MissingKey {
+                path: self.path.to_owned(),
+                key: key.to_owned(),
+                required: REQUIRED_KEYS,
+            });
+        }
+        self.file.dataset(key).map_err(self.h5(key))
+    }
+
+    fn optional<T>(&self, key: &str, read: impl FnOnce(&str) -> Result<T>) -> Result<Option<T>> {
+        if self.exists(key) { read(key).map(Some) } else { Ok(None) }
+    }
+
+    fn descriptor(&self, key: &str, ds: &hdf5::Dataset) -> Result<TypeDescriptor> {
+        ds.dtype().and_then(|t| t.to_descriptor()).map_err(self.h5(key))
+    }
+
+    fn bad_shape(&self, key: &str, expected: String, found: Vec<usize>) -> Error {
+        Error::BadShape { path: self.path.to_owned(), key: key.to_owned(), expected, found }
+    }
+
+    fn read_floats(&self, key: &str, ds: &hdf5::Dataset) -> Result<Vec<f32>> {
+        match self.descriptor(key, ds)? {
+            TypeDescriptor::Float(_) => ds.read_raw::<f32>().map_err(self.h5(key)),
+            other => Err(Error::BadDtype {
+                path: self.path.to_owned(),
+                key: key.to_owned(),
+                expected: "float32 (or float64)",
+                found: other.to_string(),
+            }),
+        }
+    }
+
+    /// A 2-D float key (N, D); `rows` is the required N, `None` to take it from the file.
+    fn rows(&self, key: &str, rows: Option<usize>) -> Result<Rows> {
+        let ds = self.dataset(key)?;
+        let shape = ds.shape();
+        let expected = || match rows {
+            Some(n) => format!("({n}, D)"),
+            None => "(N, D)".to_owned(),
+        };
+        let [n, width] = shape[..] else { return Err(self.bad_shape(key, expected(), shape)) };
+        if rows.is_some_and(|r| r != n) || width == 0 {
+            return Err(self.bad_shape(key, expected(), shape));
+        }
+        Ok(Rows { data: self.read_floats(key, &ds)?, width })
+    }
+
+    /// A 1-D float key of `n` values; (n, 1) is accepted too, as some D4RL writers store it.
+    fn column(&self, key: &str, n: usize) -> Result<Vec<f32>> {
+        let ds = self.dataset(key)?;
+        let shape = ds.shape();
+        if shape != [n] && shape != [n, 1] {
+            return Err(self.bad_shape(key, format!("({n},)"), shape));
+        }
+        self.read_floats(key, &ds)
+    }
+
+    /// A 1-D flag key of `n` values, stored as bool or as integers (non-zero = set).
+    fn flags(&self, key: &str, n: usize) -> Result<Vec<bool>> {
+        let ds = self.dataset(key)?;
+        let shape = ds.shape();
+        if shape != [n] && shape != [n, 1] {
+            return Err(self.bad_shape(key, format!("({n},)"), shape));
+        }
+        match self.descriptor(key, &ds)? {
+            TypeDescriptor::Boolean => ds.read_raw::<bool>().map_err(self.h5(key)),
+            TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => {
+                let raw = ds.read_raw::<i64>().map_err(self.h5(key))?;
+                Ok(raw.into_iter().map(|v| v != 0).collect())
+            }
+            other => Err(Error::BadDtype {
+                path: self.path.to_owned(),
+                key: key.to_owned(),
+                expected: "bool",
+                found: other.to_string(),
+            }),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny(n: usize) -> D4rlDataset {
+        let mut d = D4rlDataset {
+            observations: Rows::new(4),
+            actions: Rows::new(2),
+            goals: Some(Rows::new(2)),
+            qpos: Some(Rows::new(2)),
+            qvel: Some(Rows::new(2)),
+            timeouts: Some(Vec::new()),
+            ..Default::default()
+        };
+        for t in 0..n {
+            let x = t as f32;
+            d.observations.push(&[x, -x, 0.5 * x, 1.0]);
+            d.actions.push(&[0.1 * x, -0.1]);
+            d.rewards.push(if t % 3 == 0 { 1.0 } else { 0.0 });
+            d.terminals.push(false);
+            d.timeouts.as_mut().unwrap().push(t % 4 == 3);
+            d.goals.as_mut().unwrap().push(&[1.0, 2.0]);
+            d.qpos.as_mut().unwrap().push(&[x, -x]);
+            d.qvel.as_mut().unwrap().push(&[0.5 * x, 1.0]);
+        }
+        d
+    }
+
+    #[test]
+    fn round_trip_preserves_every_array() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("d.hdf5");
+        let d = tiny(10);
+        d.write_hdf5(&path).unwrap();
+        let back = D4rlDataset::read_hdf5(&path).unwrap();
+        assert_eq!(back, d);
+        assert_eq!(back.keys().len(), 8);
+        // No temporary file is left beside the result.
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn flags_segmentation_covers_all_rows() {
+        let d = tiny(10);
+        let eps = d.episodes(Segmentation::Flags);
+        let lens: Vec<_> = eps.iter().map(Episode::len).collect();
+        assert_eq!(lens, [4, 4, 2]);
+        assert_eq!(eps[2].ended_by, EpisodeEnd::EndOfData);
+        assert_eq!(eps.iter().map(Episode::len).sum::<usize>(), 10);
+    }
+
+    #[test]
+    fn diffuser_segmentation_cuts_where_the_agent_leaves_the_goal() {
+        // x walks 0..10 along the first axis; the goal disc (radius 0.5) holds only x = 3.
+        let mut d = tiny(10);
+        for t in 0..10 {
+            d.observations.data[t * 4 + 1] = 0.0;
+        }
+        let eps = d.episodes(Segmentation::Diffuser { goal: [3.0, 0.0], threshold: 0.5 });
+        // Leaves the goal after row 3: first episode rows 0..=3 minus its last row; then 4..=9 minus last.
+        assert_eq!(eps[0], Episode { start: 0, end: 3, ended_by: EpisodeEnd::Timeout });
+        assert_eq!(eps[1], Episode { start: 4, end: 9, ended_by: EpisodeEnd::EndOfData });
+        assert_eq!(eps.len(), 2);
+    }
+
+    #[test]
+    fn inconsistent_lengths_are_refused_before_writing() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut d = tiny(5);
+        d.actions.data.truncate(4);
+        let err = d.write_hdf5(&dir.path().join("x.hdf5")).unwrap_err();
+        assert!(err.to_string().contains("`actions` has 2 rows"), "{err}");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    }
+}

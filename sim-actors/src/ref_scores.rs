@@ -1,0 +1,146 @@
+//! Reference scores: REF_MIN and REF_MAX with D4RL's recipe (reference/maze2d.md §3.2), the
+//! re-planning expert beside them, D4RL's published values, and ours as measured.
+//!
+//! - REF_MIN: a uniform-random policy, `episodes` episodes of the full time limit, target = goal.
+//! - REF_MAX: the noise-free waypoint controller over the same episodes, **one controller reused for
+//!   every episode** (D4RL's quirk: it plans only in the first episode, then drives straight at the
+//!   goal from wherever the next episode starts).
+//! - Re-planning expert: the same controller, fresh for each episode (the practical ceiling).
+//!
+//! A return is the undiscounted sum of the env's rewards over the full time limit.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::controller::WaypointController;
+use crate::env::{CompiledMaze, Maze2dEnv};
+
+/// The two scores that normalize a return.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct RefScores {
+    /// REF_MIN: mean return of the random policy.
+    pub min: f64,
+    /// REF_MAX: mean return of D4RL's controller recipe.
+    pub max: f64,
+}
+
+/// D4RL's published values (`d4rl/pointmaze/__init__.py`; v1 ids, `maze2d-open` is v0).
+pub fn published(name: &str) -> Option<RefScores> {
+    let (min, max) = match name {
+        "maze2d-open" => (0.01, 20.66),
+        "maze2d-umaze" => (23.85, 161.86),
+        "maze2d-medium" => (13.13, 277.39),
+        "maze2d-large" => (6.7, 273.99),
+        "maze2d-eval-umaze" => (36.63, 141.4),
+        "maze2d-eval-medium" => (13.07, 204.93),
+        "maze2d-eval-large" => (16.4, 302.22),
+        "maze2d-open-dense" => (11.17817, 27.166538620695782),
+        "maze2d-umaze-dense" => (68.537689, 193.66285642381482),
+        "maze2d-medium-dense" => (44.264742, 297.4552547777125),
+        "maze2d-large-dense" => (30.569041, 303.4857382709002),
+        "maze2d-eval-umaze-dense" => (56.95455, 178.21373133248397),
+        "maze2d-eval-medium-dense" => (42.28578, 235.5658957482388),
+        "maze2d-eval-large-dense" => (56.95455, 326.09647655082637),
+        _ => return None,
+    };
+    Some(RefScores { min, max })
+}
+
+/// Our values, measured on this env by `hdmi env ref-scores all --episodes 100 --seed 0 --json`
+/// (REF_MIN, REF_MAX, re-planning expert). They normalize the long-horizon maps.
+pub const MEASURED: &[(&str, f64, f64, f64)] = &[];
+
+/// Our measured REF_MIN / REF_MAX.
+pub fn measured(name: &str) -> Option<RefScores> {
+    MEASURED.iter().find(|m| m.0 == name).map(|&(_, min, max, _)| RefScores { min, max })
+}
+
+/// Our measured mean return of the re-planning expert.
+pub fn measured_expert(name: &str) -> Option<f64> {
+    MEASURED.iter().find(|m| m.0 == name).map(|m| m.3)
+}
+
+/// Mean and standard error of a set of episode returns.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ReturnStats {
+    /// Mean return.
+    pub mean: f64,
+    /// Standard error of the mean (std / √n).
+    pub stderr: f64,
+    /// Episodes.
+    pub episodes: usize,
+}
+
+impl ReturnStats {
+    /// Statistics of `returns`.
+    pub fn of(returns: &[f64]) -> Self {
+        let n = returns.len() as f64;
+        let mean = returns.iter().sum::<f64>() / n;
+        let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+        Self { mean, stderr: (var / n).sqrt(), episodes: returns.len() }
+    }
+}
+
+/// The three measured policies on one map.
+#[derive(Clone, Debug, Serialize)]
+pub struct Measurement {
+    /// The map.
+    pub map: String,
+    /// Uniform-random policy (REF_MIN).
+    pub random: ReturnStats,
+    /// D4RL's controller recipe with the reused controller (REF_MAX).
+    pub controller_recipe: ReturnStats,
+    /// A controller that plans afresh each episode.
+    pub replanning_expert: ReturnStats,
+}
+
+/// Measures the three policies over `episodes` episodes each, env seeded with `seed`.
+pub fn measure(compiled: &CompiledMaze, episodes: usize, seed: u64) -> Measurement {
+    let maze = &compiled.maze;
+    let goal = maze.goal_xy();
+    let horizon = maze.time_limit;
+
+    let mut env = Maze2dEnv::new(compiled, seed);
+    let mut action_rng = ChaCha8Rng::seed_from_u64(seed);
+    action_rng.set_stream(1);
+    let random: Vec<f64> = (0..episodes)
+        .map(|_| {
+            env.reset();
+            (0..horizon)
+                .map(|_| {
+                    let a = [action_rng.random_range(-1.0..=1.0), action_rng.random_range(-1.0..=1.0)];
+                    env.step(a).reward
+                })
+                .sum()
+        })
+        .collect();
+
+    let controller_returns = |reuse: bool| -> Vec<f64> {
+        let mut env = Maze2dEnv::new(compiled, seed);
+        let mut jitter = ChaCha8Rng::seed_from_u64(seed);
+        jitter.set_stream(2);
+        let mut shared = WaypointController::new(&maze.grid);
+        (0..episodes)
+            .map(|_| {
+                let mut obs = env.reset();
+                let mut fresh = WaypointController::new(&maze.grid);
+                let ctrl = if reuse { &mut shared } else { &mut fresh };
+                (0..horizon)
+                    .map(|_| {
+                        let (a, _) = ctrl.action([obs[0], obs[1]], [obs[2], obs[3]], goal, &mut jitter);
+                        let s = env.step(a);
+                        obs = s.obs;
+                        s.reward
+                    })
+                    .sum()
+            })
+            .collect()
+    };
+    Measurement {
+        map: maze.name.clone(),
+        random: ReturnStats::of(&random),
+        controller_recipe: ReturnStats::of(&controller_returns(true)),
+        replanning_expert: ReturnStats::of(&controller_returns(false)),
+    }
+}
