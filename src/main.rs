@@ -1,1 +1,49 @@
-fn main(){}
+//! `hdmi`: the one binary of the project. A thin command line over the workspace crates; every
+//! role and user command lives here (DESIGN.md §5).
+//!
+//! - `cli::env`: `hdmi env list | xml | ref-scores`;
+//! - `cli::dataset`: `hdmi dataset generate | info`;
+//! - `progress`: progress reporting for long commands (a bar on a terminal, periodic lines otherwise).
+
+mod cli;
+mod progress;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Hierarchical Diffusion for Offline Decision Making: training, evaluation and sweeps.
+#[derive(Parser)]
+#[command(name = "hdmi", version, about, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Maze2D environments: list them, print their MJCF, measure reference scores.
+    #[command(subcommand)]
+    Env(cli::env::EnvCommand),
+    /// Offline datasets in the D4RL HDF5 layout: generate and inspect.
+    #[command(subcommand)]
+    Dataset(cli::dataset::DatasetCommand),
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => return cli::report_usage_error(e),
+    };
+    let result = match cli.command {
+        Command::Env(cmd) => cli::env::run(cmd),
+        Command::Dataset(cmd) => cli::dataset::run(cmd),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -48,7 +48,7 @@ impl Rows {
 
     /// Wraps row-major `data`; fails unless its length is a multiple of `width`.
     pub fn from_vec(data: Vec<f32>, width: usize) -> Result<Self> {
-        if width == 0 || data.len() % width != 0 {
+        if width == 0 || !data.len().is_multiple_of(width) {
             return Err(Error::Inconsistent(format!(
                 "{} values cannot be split into rows of {width}",
                 data.len()
@@ -174,14 +174,18 @@ impl D4rlDataset {
         if let Some(t) = &self.timeouts {
             lens.push(("timeouts", t.len()));
         }
-        for (key, rows) in [("infos/goal", &self.goals), ("infos/qpos", &self.qpos), ("infos/qvel", &self.qvel)] {
+        for (key, rows) in
+            [("infos/goal", &self.goals), ("infos/qpos", &self.qpos), ("infos/qvel", &self.qvel)]
+        {
             if let Some(r) = rows {
                 lens.push((key, r.len()));
             }
         }
         for (key, len) in lens {
             if len != n {
-                return Err(Error::Inconsistent(format!("`{key}` has {len} rows, `rewards` has {n}")));
+                return Err(Error::Inconsistent(format!(
+                    "`{key}` has {len} rows, `rewards` has {n}"
+                )));
             }
         }
         Ok(())
@@ -201,14 +205,21 @@ impl D4rlDataset {
                 let mut start = 0;
                 for t in 0..self.len() {
                     if self.episode_ends_at(t) {
-                        let ended_by =
-                            if self.terminals[t] { EpisodeEnd::Terminal } else { EpisodeEnd::Timeout };
+                        let ended_by = if self.terminals[t] {
+                            EpisodeEnd::Terminal
+                        } else {
+                            EpisodeEnd::Timeout
+                        };
                         episodes.push(Episode { start, end: t + 1, ended_by });
                         start = t + 1;
                     }
                 }
                 if start < self.len() {
-                    episodes.push(Episode { start, end: self.len(), ended_by: EpisodeEnd::EndOfData });
+                    episodes.push(Episode {
+                        start,
+                        end: self.len(),
+                        ended_by: EpisodeEnd::EndOfData,
+                    });
                 }
                 episodes
             }
@@ -224,8 +235,11 @@ impl D4rlDataset {
                     // Diffuser: timeout[t] = at_goal[t] and not at_goal[t + 1]; terminals still count.
                     let leaves_goal = t + 1 < n && at_goal(t) && !at_goal(t + 1);
                     if leaves_goal || self.terminals[t] {
-                        let ended_by =
-                            if self.terminals[t] { EpisodeEnd::Terminal } else { EpisodeEnd::Timeout };
+                        let ended_by = if self.terminals[t] {
+                            EpisodeEnd::Terminal
+                        } else {
+                            EpisodeEnd::Timeout
+                        };
                         // Diffuser's buffer drops each episode's last row.
                         if t > start {
                             episodes.push(Episode { start, end: t, ended_by });
@@ -267,7 +281,9 @@ impl D4rlDataset {
         };
         let write_rows = |key: &str, rows: &Rows| -> Result<()> {
             let (group, name) = match key.strip_prefix("infos/") {
-                Some(name) => (infos.as_ref().expect("infos group exists when an infos key is set"), name),
+                Some(name) => {
+                    (infos.as_ref().expect("infos group exists when an infos key is set"), name)
+                }
                 None => (&*file, key),
             };
             let ds = group
@@ -303,7 +319,9 @@ impl D4rlDataset {
         if let Some(t) = &self.timeouts {
             write_flags("timeouts", t)?;
         }
-        for (key, rows) in [("infos/goal", &self.goals), ("infos/qpos", &self.qpos), ("infos/qvel", &self.qvel)] {
+        for (key, rows) in
+            [("infos/goal", &self.goals), ("infos/qpos", &self.qpos), ("infos/qvel", &self.qvel)]
+        {
             if let Some(r) = rows {
                 write_rows(key, r)?;
             }
@@ -365,6 +383,79 @@ impl D4rlDataset {
     }
 }
 
+/// What `hdmi dataset info` reports about a dataset.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Summary {
+    /// Rows (transitions).
+    pub rows: usize,
+    /// Each key with its shape.
+    pub keys: Vec<(String, Vec<usize>)>,
+    /// Episodes under the chosen segmentation.
+    pub episodes: usize,
+    /// Mean, shortest and longest episode length.
+    pub mean_episode_len: f64,
+    /// Shortest episode.
+    pub min_episode_len: usize,
+    /// Longest episode.
+    pub max_episode_len: usize,
+    /// Fraction of flag-ended episodes whose last row is within `reach_radius` of its `infos/goal`
+    /// (`None` without `infos/goal`).
+    pub goal_reach_rate: Option<f64>,
+    /// The radius used for `goal_reach_rate`.
+    pub reach_radius: f32,
+    /// Sum and mean of `rewards`.
+    pub reward_sum: f64,
+}
+
+impl D4rlDataset {
+    /// Summarizes the dataset under `segmentation`; an episode "reaches its goal" when its last row
+    /// lies within `reach_radius` of that row's `infos/goal` (Maze2D: 0.5, the sparse-reward radius).
+    pub fn summary(&self, segmentation: Segmentation, reach_radius: f32) -> Summary {
+        let episodes = self.episodes(segmentation);
+        let lens: Vec<usize> = episodes.iter().map(Episode::len).collect();
+        let mut keys = vec![
+            ("observations".to_owned(), vec![self.len(), self.observations.width]),
+            ("actions".to_owned(), vec![self.len(), self.actions.width]),
+            ("rewards".to_owned(), vec![self.len()]),
+            ("terminals".to_owned(), vec![self.len()]),
+        ];
+        if self.timeouts.is_some() {
+            keys.push(("timeouts".to_owned(), vec![self.len()]));
+        }
+        for (key, rows) in
+            [("infos/goal", &self.goals), ("infos/qpos", &self.qpos), ("infos/qvel", &self.qvel)]
+        {
+            if let Some(r) = rows {
+                keys.push((key.to_owned(), vec![r.len(), r.width]));
+            }
+        }
+        let goal_reach_rate = self.goals.as_ref().map(|goals| {
+            let ended: Vec<_> =
+                episodes.iter().filter(|e| e.ended_by != EpisodeEnd::EndOfData).collect();
+            let reached = ended
+                .iter()
+                .filter(|e| {
+                    let (o, g) = (self.observations.row(e.end - 1), goals.row(e.end - 1));
+                    let d2: f32 = o.iter().zip(g).map(|(a, b)| (a - b).powi(2)).sum();
+                    d2.sqrt() <= reach_radius
+                })
+                .count();
+            reached as f64 / ended.len().max(1) as f64
+        });
+        Summary {
+            rows: self.len(),
+            keys,
+            episodes: episodes.len(),
+            mean_episode_len: lens.iter().sum::<usize>() as f64 / lens.len().max(1) as f64,
+            min_episode_len: lens.iter().copied().min().unwrap_or(0),
+            max_episode_len: lens.iter().copied().max().unwrap_or(0),
+            goal_reach_rate,
+            reach_radius,
+            reward_sum: self.rewards.iter().map(|&r| f64::from(r)).sum(),
+        }
+    }
+}
+
 /// `dir/.name.tmp-PID`: a temporary file beside `path`, so the final rename stays on one filesystem.
 fn temporary_sibling(path: &Path) -> PathBuf {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
@@ -399,11 +490,19 @@ struct Reader<'a> {
 impl Reader<'_> {
     fn h5(&self, key: &str) -> impl Fn(hdf5::Error) -> Error + '_ {
         let key = key.to_owned();
-        move |e| Error::Hdf5 { path: self.path.to_owned(), key: Some(key.clone()), message: e.to_string() }
+        move |e| Error::Hdf5 {
+            path: self.path.to_owned(),
+            key: Some(key.clone()),
+            message: e.to_string(),
+        }
     }
 
     fn bad_value(&self, key: &str, problem: &str) -> Error {
-        Error::BadValue { path: self.path.to_owned(), key: key.to_owned(), problem: problem.to_owned() }
+        Error::BadValue {
+            path: self.path.to_owned(),
+            key: key.to_owned(),
+            problem: problem.to_owned(),
+        }
     }
 
     fn exists(&self, key: &str) -> bool {

@@ -89,7 +89,11 @@ impl WaypointController {
         let to_aim = norm([pos[0] - aim[0], pos[1] - aim[1]]);
         // D4RL would index past the end if a rollout stopped short of the target; we stay on the
         // last waypoint instead.
-        if not_solved && to_aim < SOLVE_THRESH && disp < VEL_THRESH && self.waypoint_idx + 1 < self.waypoints.len() {
+        if not_solved
+            && to_aim < SOLVE_THRESH
+            && disp < VEL_THRESH
+            && self.waypoint_idx + 1 < self.waypoints.len()
+        {
             self.waypoint_idx += 1;
         }
         self.prev_location = pos;
@@ -167,7 +171,10 @@ impl WaypointController {
                 }
             }
             for s in 0..n {
-                v[s] = q[s * MOVES.len()..(s + 1) * MOVES.len()].iter().copied().fold(f64::MIN, f64::max);
+                v[s] = q[s * MOVES.len()..(s + 1) * MOVES.len()]
+                    .iter()
+                    .copied()
+                    .fold(f64::MIN, f64::max);
             }
         }
         q

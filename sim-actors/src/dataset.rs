@@ -70,7 +70,10 @@ pub fn generate(
     mut progress: impl FnMut(usize),
 ) -> Result<D4rlDataset> {
     if cfg.steps == 0 {
-        return Err(Error::InvalidArgument { field: "steps", problem: "must be at least 1".into() });
+        return Err(Error::InvalidArgument {
+            field: "steps",
+            problem: "must be at least 1".into(),
+        });
     }
     if !(cfg.action_noise >= 0.0 && cfg.action_noise.is_finite()) {
         return Err(Error::InvalidArgument {
@@ -212,7 +215,9 @@ mod tests {
             // cell), or after the time limit (limit + 1 rows).
             let last = d.observations.row(ep.end - 1);
             let dist = ((last[0] - g[0].round()).powi(2) + (last[1] - g[1].round()).powi(2)).sqrt();
-            if ep.ended_by == hdmi_shared::EpisodeEnd::Timeout && ep.len() <= compiled.maze.time_limit {
+            if ep.ended_by == hdmi_shared::EpisodeEnd::Timeout
+                && ep.len() <= compiled.maze.time_limit
+            {
                 assert!(dist < 0.1, "episode {ep:?} ended {dist} from its goal cell");
             }
             assert!(ep.len() <= compiled.maze.time_limit + 1);
@@ -241,7 +246,10 @@ mod tests {
         for ep in d.episodes(Segmentation::Flags) {
             let start_tile = maze.tile_of_col(d.observations.row(ep.start)[1].round() as usize);
             let goal_tile = maze.tile_of_col(goals.row(ep.start)[1].round() as usize);
-            assert!(start_tile.abs_diff(goal_tile) <= 1, "{ep:?}: tile {start_tile} -> {goal_tile}");
+            assert!(
+                start_tile.abs_diff(goal_tile) <= 1,
+                "{ep:?}: tile {start_tile} -> {goal_tile}"
+            );
             tiles_seen.insert(goal_tile);
         }
         assert_eq!(tiles_seen.len(), 3, "the data reaches every tile");
@@ -253,6 +261,8 @@ mod tests {
         let zero = GeneratorConfig { steps: 0, ..Default::default() };
         assert!(generate(&compiled, &zero, |_| {}).unwrap_err().to_string().contains("steps"));
         let nan = GeneratorConfig { steps: 10, action_noise: f64::NAN, ..Default::default() };
-        assert!(generate(&compiled, &nan, |_| {}).unwrap_err().to_string().contains("action_noise"));
+        assert!(
+            generate(&compiled, &nan, |_| {}).unwrap_err().to_string().contains("action_noise")
+        );
     }
 }

@@ -119,8 +119,12 @@ impl Maze2dEnv {
     pub fn reset(&mut self) -> [f64; OBS_DIM] {
         let cells = &self.maze.reset_cells;
         let (r, c) = cells[self.rng.random_range(0..cells.len())];
-        let qpos = [r as f64 + self.rng.random_range(-0.1..0.1), c as f64 + self.rng.random_range(-0.1..0.1)];
-        let qvel = [self.velocity_noise.sample(&mut self.rng), self.velocity_noise.sample(&mut self.rng)];
+        let qpos = [
+            r as f64 + self.rng.random_range(-0.1..0.1),
+            c as f64 + self.rng.random_range(-0.1..0.1),
+        ];
+        let qvel =
+            [self.velocity_noise.sample(&mut self.rng), self.velocity_noise.sample(&mut self.rng)];
         self.data.reset();
         self.set_state(qpos, qvel);
         self.elapsed = 0;

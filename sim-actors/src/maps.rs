@@ -48,7 +48,10 @@ impl Grid {
         let mut cells = Vec::with_capacity(rows * cols);
         for (r, line) in lines.iter().enumerate() {
             if line.chars().count() != cols {
-                return Err(Error::BadMaze(format!("row {r} has {} cells, row 0 has {cols}", line.len())));
+                return Err(Error::BadMaze(format!(
+                    "row {r} has {} cells, row 0 has {cols}",
+                    line.len()
+                )));
             }
             for (c, ch) in line.chars().enumerate() {
                 cells.push(match ch {
@@ -56,7 +59,9 @@ impl Grid {
                     'O' | ' ' | '0' => Cell::Empty,
                     'G' => Cell::Goal,
                     other => {
-                        return Err(Error::BadMaze(format!("unknown cell '{other}' at ({r}, {c})")));
+                        return Err(Error::BadMaze(format!(
+                            "unknown cell '{other}' at ({r}, {c})"
+                        )));
                     }
                 });
             }
@@ -149,7 +154,8 @@ impl Grid {
         for tile in 1..tiles {
             let wall = tile * stride;
             for r in 0..self.rows {
-                let (left, right) = (out.get(r as i64, wall as i64 - 1), out.get(r as i64, wall as i64 + 1));
+                let (left, right) =
+                    (out.get(r as i64, wall as i64 - 1), out.get(r as i64, wall as i64 + 1));
                 if left.is_free() && right.is_free() && r > 0 && r + 1 < self.rows {
                     out.set(r, wall, Cell::Empty);
                 }
@@ -260,20 +266,94 @@ pub struct MapSpec {
     pub tiles: usize,
     /// Episode length limit of the base layout (multiplied by `tiles`).
     pub base_time_limit: usize,
+    /// Whether D4RL's published reference scores normalize this map's returns. False for
+    /// `maze2d-open`: its published values come from D4RL's v0 env and cannot be reproduced by the
+    /// v1 semantics every map here follows (see `ref_scores`).
+    pub d4rl_normalizes: bool,
 }
 
 /// Every map, in the order `hdmi env list` shows them.
 pub const MAPS: &[MapSpec] = &[
-    MapSpec { name: "maze2d-open", d4rl_id: Some("maze2d-open-v0"), layout: Layout::Open, tiles: 1, base_time_limit: 150 },
-    MapSpec { name: "maze2d-umaze", d4rl_id: Some("maze2d-umaze-v1"), layout: Layout::UMaze, tiles: 1, base_time_limit: 300 },
-    MapSpec { name: "maze2d-medium", d4rl_id: Some("maze2d-medium-v1"), layout: Layout::Medium, tiles: 1, base_time_limit: 600 },
-    MapSpec { name: "maze2d-large", d4rl_id: Some("maze2d-large-v1"), layout: Layout::Large, tiles: 1, base_time_limit: 800 },
-    MapSpec { name: "maze2d-eval-umaze", d4rl_id: Some("maze2d-eval-umaze-v1"), layout: Layout::UMazeEval, tiles: 1, base_time_limit: 300 },
-    MapSpec { name: "maze2d-eval-medium", d4rl_id: Some("maze2d-eval-medium-v1"), layout: Layout::MediumEval, tiles: 1, base_time_limit: 600 },
-    MapSpec { name: "maze2d-eval-large", d4rl_id: Some("maze2d-eval-large-v1"), layout: Layout::LargeEval, tiles: 1, base_time_limit: 800 },
-    MapSpec { name: "maze2d-umaze-3", d4rl_id: None, layout: Layout::UMaze, tiles: 3, base_time_limit: 300 },
-    MapSpec { name: "maze2d-medium-2", d4rl_id: None, layout: Layout::Medium, tiles: 2, base_time_limit: 600 },
-    MapSpec { name: "maze2d-large-2", d4rl_id: None, layout: Layout::Large, tiles: 2, base_time_limit: 800 },
+    MapSpec {
+        name: "maze2d-open",
+        d4rl_id: Some("maze2d-open-v0"),
+        layout: Layout::Open,
+        tiles: 1,
+        base_time_limit: 150,
+        d4rl_normalizes: false,
+    },
+    MapSpec {
+        name: "maze2d-umaze",
+        d4rl_id: Some("maze2d-umaze-v1"),
+        layout: Layout::UMaze,
+        tiles: 1,
+        base_time_limit: 300,
+        d4rl_normalizes: true,
+    },
+    MapSpec {
+        name: "maze2d-medium",
+        d4rl_id: Some("maze2d-medium-v1"),
+        layout: Layout::Medium,
+        tiles: 1,
+        base_time_limit: 600,
+        d4rl_normalizes: true,
+    },
+    MapSpec {
+        name: "maze2d-large",
+        d4rl_id: Some("maze2d-large-v1"),
+        layout: Layout::Large,
+        tiles: 1,
+        base_time_limit: 800,
+        d4rl_normalizes: true,
+    },
+    MapSpec {
+        name: "maze2d-eval-umaze",
+        d4rl_id: Some("maze2d-eval-umaze-v1"),
+        layout: Layout::UMazeEval,
+        tiles: 1,
+        base_time_limit: 300,
+        d4rl_normalizes: true,
+    },
+    MapSpec {
+        name: "maze2d-eval-medium",
+        d4rl_id: Some("maze2d-eval-medium-v1"),
+        layout: Layout::MediumEval,
+        tiles: 1,
+        base_time_limit: 600,
+        d4rl_normalizes: true,
+    },
+    MapSpec {
+        name: "maze2d-eval-large",
+        d4rl_id: Some("maze2d-eval-large-v1"),
+        layout: Layout::LargeEval,
+        tiles: 1,
+        base_time_limit: 800,
+        d4rl_normalizes: true,
+    },
+    MapSpec {
+        name: "maze2d-umaze-3",
+        d4rl_id: None,
+        layout: Layout::UMaze,
+        tiles: 3,
+        base_time_limit: 300,
+        d4rl_normalizes: false,
+    },
+    MapSpec {
+        name: "maze2d-medium-2",
+        d4rl_id: None,
+        layout: Layout::Medium,
+        tiles: 2,
+        base_time_limit: 600,
+        d4rl_normalizes: false,
+    },
+    MapSpec {
+        name: "maze2d-large-2",
+        d4rl_id: None,
+        layout: Layout::Large,
+        tiles: 2,
+        base_time_limit: 800,
+        d4rl_normalizes: false,
+    },
 ];
 
 /// A map ready to simulate: grid, goal, where resets start, reward and time limit.
@@ -346,7 +426,8 @@ impl Maze {
             target_cells: target_cells.clone(),
             time_limit: spec.base_time_limit * spec.tiles,
         };
-        maze.reset_cells = target_cells.into_iter().filter(|&(_, c)| maze.tile_of_col(c) == 0).collect();
+        maze.reset_cells =
+            target_cells.into_iter().filter(|&(_, c)| maze.tile_of_col(c) == 0).collect();
         maze
     }
 
@@ -382,10 +463,10 @@ impl Maze {
         ref_scores::measured(&self.name)
     }
 
-    /// The scores that normalize returns: D4RL's published values for D4RL's maps, ours otherwise
-    /// (DESIGN.md §4).
+    /// The scores that normalize returns: D4RL's published values for D4RL's v1 maps, ours
+    /// otherwise (DESIGN.md §4; `maze2d-open` uses ours, see [`MapSpec::d4rl_normalizes`]).
     pub fn normalizing_scores(&self) -> Option<RefScores> {
-        self.d4rl_scores().or_else(|| self.our_scores())
+        if self.spec.d4rl_normalizes { self.d4rl_scores() } else { self.our_scores() }
     }
 
     /// 100 × (return − min) / (max − min), or `None` when the map has no reference scores yet.
@@ -401,7 +482,9 @@ mod tests {
     #[test]
     fn free_cell_counts_match_d4rl() {
         // reference/maze2d.md §1.2: U-maze 7, Medium 26, Large 46 free cells.
-        for (name, free) in [("maze2d-umaze", 7), ("maze2d-medium", 26), ("maze2d-large", 46), ("maze2d-open", 15)] {
+        for (name, free) in
+            [("maze2d-umaze", 7), ("maze2d-medium", 26), ("maze2d-large", 46), ("maze2d-open", 15)]
+        {
             let m = Maze::by_name(name).unwrap();
             assert_eq!(m.target_cells.len(), free, "{name}");
             assert_eq!(m.reset_cells.len(), free, "{name}");

@@ -8,6 +8,17 @@
 //! - Re-planning expert: the same controller, fresh for each episode (the practical ceiling).
 //!
 //! A return is the undiscounted sum of the env's rewards over the full time limit.
+//!
+//! How ours compare (100 episodes, seed 0; table in [`MEASURED`]): on the v1 maps REF_MIN and
+//! REF_MAX land within about two standard errors of D4RL's (REF_MAX is bimodal because of the quirk,
+//! so its standard error is large, ±13 on U-maze to ±36 on Large), and the re-planning expert gives
+//! 223 / 425 / 541 on U-maze / Medium / Large (an independent Python re-implementation: about
+//! 221 / 422 / 557). D4RL's v0 values (150/250/600 steps) are matched too once resets exclude the
+//! goal cell, which is what v0 did: U-maze 2.2 / 56.9 (D4RL 0.94 / 62.6), Medium 3.5 / 78.3
+//! (5.77 / 85.14), Large 4.6 / 196.6 (4.83 / 191.99). `maze2d-open` (a v0 id) is the exception: its
+//! published 0.01 / 20.66 are not reproduced by either semantics (ours: 8.7 / 121.8 on v1, 5.1 / 121.6
+//! with v0 resets; an open room lets the controller reach the goal in ~30 of its 150 steps), so its
+//! returns are normalized with our values.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -49,7 +60,28 @@ pub fn published(name: &str) -> Option<RefScores> {
 
 /// Our values, measured on this env by `hdmi env ref-scores all --episodes 100 --seed 0 --json`
 /// (REF_MIN, REF_MAX, re-planning expert). They normalize the long-horizon maps.
-pub const MEASURED: &[(&str, f64, f64, f64)] = &[];
+pub const MEASURED: &[(&str, f64, f64, f64)] = &[
+    ("maze2d-open", 8.70, 121.81, 103.59),
+    ("maze2d-umaze", 23.20, 167.10, 222.94),
+    ("maze2d-medium", 15.68, 258.58, 424.76),
+    ("maze2d-large", 8.86, 307.61, 540.53),
+    ("maze2d-eval-umaze", 34.33, 153.55, 223.18),
+    ("maze2d-eval-medium", 13.02, 230.52, 433.52),
+    ("maze2d-eval-large", 8.94, 340.98, 571.36),
+    ("maze2d-umaze-3", 7.24, 767.51, 696.17),
+    ("maze2d-medium-2", 9.05, 552.61, 974.24),
+    ("maze2d-large-2", 7.66, 640.55, 1250.84),
+    ("maze2d-open-dense", 36.51, 127.42, 115.20),
+    ("maze2d-umaze-dense", 67.07, 197.79, 235.08),
+    ("maze2d-medium-dense", 37.53, 280.98, 439.75),
+    ("maze2d-large-dense", 32.13, 332.73, 561.13),
+    ("maze2d-eval-umaze-dense", 73.85, 187.37, 234.21),
+    ("maze2d-eval-medium-dense", 34.63, 260.39, 445.32),
+    ("maze2d-eval-large-dense", 42.41, 366.40, 592.00),
+    ("maze2d-umaze-3-dense", 37.44, 775.66, 707.65),
+    ("maze2d-medium-2-dense", 35.86, 563.81, 989.53),
+    ("maze2d-large-2-dense", 28.76, 705.07, 1265.26),
+];
 
 /// Our measured REF_MIN / REF_MAX.
 pub fn measured(name: &str) -> Option<RefScores> {
@@ -59,6 +91,52 @@ pub fn measured(name: &str) -> Option<RefScores> {
 /// Our measured mean return of the re-planning expert.
 pub fn measured_expert(name: &str) -> Option<f64> {
     MEASURED.iter().find(|m| m.0 == name).map(|m| m.3)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::maps::Maze;
+
+    fn measured_now(name: &str) -> Measurement {
+        measure(&CompiledMaze::by_name(name).unwrap(), 100, 0)
+    }
+
+    /// The faithfulness check of physics and controller: D4RL's recipe on our env lands within three
+    /// standard errors of D4RL's published REF_MIN and REF_MAX on every v1 map.
+    #[test]
+    fn recipe_lands_near_d4rl_published_values() {
+        for spec in crate::maps::MAPS.iter().filter(|s| s.d4rl_normalizes) {
+            let m = measured_now(spec.name);
+            let d4rl = published(spec.name).unwrap();
+            for (what, stats, target) in
+                [("REF_MIN", m.random, d4rl.min), ("REF_MAX", m.controller_recipe, d4rl.max)]
+            {
+                let z = (stats.mean - target).abs() / stats.stderr;
+                assert!(
+                    z < 3.0,
+                    "{}: {what} {:.2} ± {:.2} vs D4RL {target}",
+                    spec.name,
+                    stats.mean,
+                    stats.stderr
+                );
+            }
+        }
+    }
+
+    /// The table in code is what the measuring command gives (a changed env changes it).
+    #[test]
+    fn measured_table_is_reproducible() {
+        for name in ["maze2d-umaze", "maze2d-large-2", "maze2d-medium-dense"] {
+            let m = measured_now(name);
+            let row = MEASURED.iter().find(|r| r.0 == name).unwrap();
+            let now = [m.random.mean, m.controller_recipe.mean, m.replanning_expert.mean];
+            for (a, b) in now.iter().zip([row.1, row.2, row.3]) {
+                assert!((a - b).abs() < 0.006, "{name}: measured {now:?}, table {row:?}");
+            }
+        }
+        assert_eq!(MEASURED.len(), Maze::all().len());
+    }
 }
 
 /// Mean and standard error of a set of episode returns.
@@ -109,7 +187,8 @@ pub fn measure(compiled: &CompiledMaze, episodes: usize, seed: u64) -> Measureme
             env.reset();
             (0..horizon)
                 .map(|_| {
-                    let a = [action_rng.random_range(-1.0..=1.0), action_rng.random_range(-1.0..=1.0)];
+                    let a =
+                        [action_rng.random_range(-1.0..=1.0), action_rng.random_range(-1.0..=1.0)];
                     env.step(a).reward
                 })
                 .sum()
@@ -128,7 +207,8 @@ pub fn measure(compiled: &CompiledMaze, episodes: usize, seed: u64) -> Measureme
                 let ctrl = if reuse { &mut shared } else { &mut fresh };
                 (0..horizon)
                     .map(|_| {
-                        let (a, _) = ctrl.action([obs[0], obs[1]], [obs[2], obs[3]], goal, &mut jitter);
+                        let (a, _) =
+                            ctrl.action([obs[0], obs[1]], [obs[2], obs[3]], goal, &mut jitter);
                         let s = env.step(a);
                         obs = s.obs;
                         s.reward

@@ -150,7 +150,10 @@ mod tests {
             })
             .collect();
         for t in 0..20 {
-            v.actions.iter_mut().enumerate().for_each(|(k, a)| *a = ((t * 7 + k) % 5) as f32 * 0.4 - 1.0);
+            v.actions
+                .iter_mut()
+                .enumerate()
+                .for_each(|(k, a)| *a = ((t * 7 + k) % 5) as f32 * 0.4 - 1.0);
             v.step();
             for (i, env) in singles.iter_mut().enumerate() {
                 let a = [f64::from(v.actions[2 * i]), f64::from(v.actions[2 * i + 1])];

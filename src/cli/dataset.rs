@@ -1,0 +1,165 @@
+//! `hdmi dataset …`: D4RL-layout datasets.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::{Subcommand, ValueEnum};
+use hdmi_shared::{D4rlDataset, Segmentation};
+use hdmi_sim::{CompiledMaze, GeneratorConfig, Maze};
+use serde::Serialize;
+
+/// `hdmi dataset` subcommands.
+#[derive(Subcommand)]
+pub enum DatasetCommand {
+    /// Generate a Maze2D dataset with D4RL's noisy waypoint-controller recipe.
+    Generate {
+        /// Map name, e.g. maze2d-umaze.
+        #[arg(long)]
+        env: String,
+        /// Rows to generate (D4RL: 1000000).
+        #[arg(long, default_value_t = 1_000_000, value_parser = clap::value_parser!(u64).range(1..))]
+        steps: u64,
+        /// Seed of the env, the action noise and the controller's waypoint jitter.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Standard deviation of the Gaussian action noise (D4RL v1: 0.5).
+        #[arg(long, default_value_t = 0.5)]
+        noise: f64,
+        /// Reproduce D4RL's stale observation after each target switch.
+        #[arg(long)]
+        d4rl_stale_obs: bool,
+        /// Output file (.hdf5). Its resolved settings go to FILE.json first.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Keys, shapes, episodes, mean episode length and goal-reach rate of a D4RL-layout file.
+    Info {
+        /// The HDF5 file.
+        file: PathBuf,
+        /// How to cut episodes: by the stored flags, or by Diffuser's maze2d rule (needs --env).
+        #[arg(long, value_enum, default_value_t = SegmentationArg::Flags)]
+        segmentation: SegmentationArg,
+        /// The map whose fixed goal Diffuser's segmentation uses.
+        #[arg(long)]
+        env: Option<String>,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Episode segmentation, as a command-line choice.
+#[derive(Clone, Copy, ValueEnum)]
+pub enum SegmentationArg {
+    /// terminals | timeouts.
+    Flags,
+    /// Diffuser's `maze2d_set_terminals`.
+    Diffuser,
+}
+
+/// The settings a generated dataset was made with, written beside it before generation starts.
+#[derive(Serialize)]
+struct GenerateRecord<'a> {
+    hdmi_version: &'static str,
+    env: &'a str,
+    steps: usize,
+    seed: u64,
+    action_noise: f64,
+    stale_obs_quirk: bool,
+    out: &'a Path,
+}
+
+/// Runs an `hdmi dataset` subcommand.
+pub fn run(cmd: DatasetCommand) -> Result<()> {
+    match cmd {
+        DatasetCommand::Generate { env, steps, seed, noise, d4rl_stale_obs, out } => {
+            let compiled = CompiledMaze::by_name(&env)?;
+            let cfg = GeneratorConfig {
+                steps: steps as usize,
+                seed,
+                action_noise: noise,
+                stale_obs_quirk: d4rl_stale_obs,
+            };
+            let record = GenerateRecord {
+                hdmi_version: env!("CARGO_PKG_VERSION"),
+                env: &compiled.maze.name,
+                steps: cfg.steps,
+                seed,
+                action_noise: noise,
+                stale_obs_quirk: d4rl_stale_obs,
+                out: &out,
+            };
+            let record_path = sidecar(&out);
+            std::fs::write(&record_path, serde_json::to_string_pretty(&record)? + "\n")
+                .with_context(|| format!("cannot write {}", record_path.display()))?;
+
+            let mut progress = crate::progress::Progress::new(
+                &format!("generate {}", compiled.maze.name),
+                steps,
+                "steps",
+            );
+            let data = hdmi_sim::generate(&compiled, &cfg, |done| progress.set(done as u64))?;
+            progress.finish();
+            let started = std::time::Instant::now();
+            data.write_hdf5(&out)?;
+            eprintln!("wrote {} in {:.2} s", out.display(), started.elapsed().as_secs_f64());
+            print_summary(&out, &data, Segmentation::Flags)
+        }
+        DatasetCommand::Info { file, segmentation, env, json } => {
+            let data = D4rlDataset::read_hdf5(&file)?;
+            let segmentation = match (segmentation, env) {
+                (SegmentationArg::Flags, _) => Segmentation::Flags,
+                (SegmentationArg::Diffuser, Some(env)) => {
+                    let goal = Maze::by_name(&env)?.goal_xy();
+                    Segmentation::Diffuser {
+                        goal: [goal[0] as f32, goal[1] as f32],
+                        threshold: 0.5,
+                    }
+                }
+                (SegmentationArg::Diffuser, None) => {
+                    anyhow::bail!(
+                        "--segmentation diffuser needs --env NAME (the map whose fixed goal it cuts at)"
+                    )
+                }
+            };
+            if json {
+                println!("{}", serde_json::to_string_pretty(&data.summary(segmentation, 0.5))?);
+                Ok(())
+            } else {
+                print_summary(&file, &data, segmentation)
+            }
+        }
+    }
+}
+
+/// `FILE.json` beside `FILE`.
+fn sidecar(out: &Path) -> PathBuf {
+    let mut name = out.as_os_str().to_owned();
+    name.push(".json");
+    PathBuf::from(name)
+}
+
+fn print_summary(path: &Path, data: &D4rlDataset, segmentation: Segmentation) -> Result<()> {
+    let s = data.summary(segmentation, 0.5);
+    println!("{}: {} rows", path.display(), s.rows);
+    for (key, shape) in &s.keys {
+        println!("  {key:<14} {shape:?}");
+    }
+    println!(
+        "  episodes: {}  mean length {:.1} (min {}, max {})",
+        s.episodes, s.mean_episode_len, s.min_episode_len, s.max_episode_len
+    );
+    if let Some(rate) = s.goal_reach_rate {
+        println!(
+            "  goal-reach rate: {:.1}% of episodes end within {} of their goal",
+            100.0 * rate,
+            s.reach_radius
+        );
+    }
+    println!(
+        "  reward sum: {:.1} (mean {:.4} per row)",
+        s.reward_sum,
+        s.reward_sum / s.rows.max(1) as f64
+    );
+    Ok(())
+}

@@ -1,0 +1,193 @@
+//! `hdmi env …`: the Maze2D maps.
+
+use anyhow::Result;
+use clap::Subcommand;
+use hdmi_sim::ref_scores::{self, Measurement, RefScores};
+use hdmi_sim::{CompiledMaze, Maze};
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// `hdmi env` subcommands.
+#[derive(Subcommand)]
+pub enum EnvCommand {
+    /// List the maps with sizes, time limits and reference scores.
+    List {
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print the MJCF document a map loads.
+    Xml {
+        /// Map name, e.g. maze2d-umaze.
+        name: String,
+    },
+    /// Measure REF_MIN (random policy), REF_MAX (D4RL's controller recipe) and the re-planning
+    /// expert, beside D4RL's published values.
+    RefScores {
+        /// Map name, or `all` for every map.
+        name: String,
+        /// Episodes per policy (D4RL: 100).
+        #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
+        episodes: u64,
+        /// Env seed (D4RL: 0).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Runs an `hdmi env` subcommand.
+pub fn run(cmd: EnvCommand) -> Result<()> {
+    match cmd {
+        EnvCommand::List { json } => list(json),
+        EnvCommand::Xml { name } => {
+            let maze = Maze::by_name(&name)?;
+            print!("{}", hdmi_sim::mjcf::maze_xml(&maze.name, &maze.grid));
+            Ok(())
+        }
+        EnvCommand::RefScores { name, episodes, seed, json } => {
+            measure(&name, episodes as usize, seed, json)
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct MapRow {
+    name: String,
+    d4rl_id: Option<&'static str>,
+    rows: usize,
+    cols: usize,
+    tiles: usize,
+    free_cells: usize,
+    time_limit: usize,
+    reward: hdmi_sim::RewardKind,
+    goal: (usize, usize),
+    d4rl: Option<RefScores>,
+    ours: Option<RefScores>,
+    ours_expert: Option<f64>,
+}
+
+fn list(json: bool) -> Result<()> {
+    let rows: Vec<MapRow> = Maze::all()
+        .into_iter()
+        .map(|m| MapRow {
+            d4rl_id: m.spec.d4rl_id,
+            rows: m.grid.rows(),
+            cols: m.grid.cols(),
+            tiles: m.tiles(),
+            free_cells: m.target_cells.len(),
+            time_limit: m.time_limit,
+            reward: m.reward,
+            goal: m.goal,
+            d4rl: m.d4rl_scores(),
+            ours: m.our_scores(),
+            ours_expert: ref_scores::measured_expert(&m.name),
+            name: m.name,
+        })
+        .collect();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    let fmt = |s: Option<RefScores>| {
+        s.map_or("—".to_owned(), |s| format!("{:.2} / {:.2}", s.min, s.max))
+    };
+    println!(
+        "{:<26} {:>7} {:>5} {:>5} {:>6} {:>8} {:>17} {:>17} {:>8}",
+        "map",
+        "size",
+        "tiles",
+        "free",
+        "limit",
+        "goal",
+        "D4RL min / max",
+        "ours min / max",
+        "expert"
+    );
+    for r in rows {
+        println!(
+            "{:<26} {:>7} {:>5} {:>5} {:>6} {:>8} {:>17} {:>17} {:>8}",
+            r.name,
+            format!("{}x{}", r.rows, r.cols),
+            r.tiles,
+            r.free_cells,
+            r.time_limit,
+            format!("({},{})", r.goal.0, r.goal.1),
+            fmt(r.d4rl),
+            fmt(r.ours),
+            r.ours_expert.map_or("—".to_owned(), |e| format!("{e:.2}")),
+        );
+    }
+    println!(
+        "\nScores normalize as 100 × (return − min) / (max − min): D4RL's values where D4RL has the map, ours otherwise."
+    );
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct MeasuredRow {
+    #[serde(flatten)]
+    measurement: Measurement,
+    d4rl: Option<RefScores>,
+    /// The expert's mean return on the map's normalizing scale.
+    expert_normalized: Option<f64>,
+}
+
+fn measure(name: &str, episodes: usize, seed: u64, json: bool) -> Result<()> {
+    let mazes = if name == "all" { Maze::all() } else { vec![Maze::by_name(name)?] };
+    let mut progress = crate::progress::Progress::new("ref-scores", mazes.len() as u64, "maps");
+    let done = std::sync::atomic::AtomicU64::new(0);
+    let progress_lock = std::sync::Mutex::new(&mut progress);
+    let results: Vec<Result<MeasuredRow>> = mazes
+        .into_par_iter()
+        .map(|maze| {
+            let compiled = CompiledMaze::new(maze)?;
+            let measurement = ref_scores::measure(&compiled, episodes, seed);
+            let maze = &compiled.maze;
+            let d4rl = maze.d4rl_scores();
+            let scale = maze.normalizing_scores().unwrap_or(RefScores {
+                min: measurement.random.mean,
+                max: measurement.controller_recipe.mean,
+            });
+            let expert = measurement.replanning_expert.mean;
+            let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            if let Ok(mut p) = progress_lock.lock() {
+                p.set(n);
+            }
+            Ok(MeasuredRow {
+                measurement,
+                d4rl,
+                expert_normalized: Some(100.0 * (expert - scale.min) / (scale.max - scale.min)),
+            })
+        })
+        .collect();
+    progress.finish();
+    let rows: Vec<MeasuredRow> = results.into_iter().collect::<Result<_>>()?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    println!("{episodes} episodes per policy, env seed {seed}; mean return ± standard error");
+    println!(
+        "{:<26} {:>15} {:>9} {:>15} {:>9} {:>15} {:>10}",
+        "map", "REF_MIN ours", "D4RL", "REF_MAX ours", "D4RL", "expert ours", "expert norm."
+    );
+    for r in rows {
+        let m = &r.measurement;
+        let pm = |s: ref_scores::ReturnStats| format!("{:.2} ± {:.2}", s.mean, s.stderr);
+        let d = |v: Option<f64>| v.map_or("—".to_owned(), |v| format!("{v:.2}"));
+        println!(
+            "{:<26} {:>15} {:>9} {:>15} {:>9} {:>15} {:>10}",
+            m.map,
+            pm(m.random),
+            d(r.d4rl.map(|s| s.min)),
+            pm(m.controller_recipe),
+            d(r.d4rl.map(|s| s.max)),
+            pm(m.replanning_expert),
+            d(r.expert_normalized),
+        );
+    }
+    Ok(())
+}
