@@ -264,7 +264,7 @@ impl D4rlDataset {
             let _ = std::fs::remove_file(&tmp);
             return result;
         }
-        std::fs::rename(&tmp, path).map_err(|source| Error::Io { path: path.to_owned(), source })
+        std::fs::rename(&tmp, path).map_err(|reason| Error::Io { path: path.to_owned(), reason })
     }
 
     fn write_hdf5_at(&self, tmp: &Path, path: &Path) -> Result<()> {
@@ -352,9 +352,9 @@ impl D4rlDataset {
         let qpos = reader.optional("infos/qpos", |key| reader.rows(key, Some(n)))?;
         let qvel = reader.optional("infos/qvel", |key| reader.rows(key, Some(n)))?;
 
-        for (key, values) in [("observations", &observations.data), ("actions", &actions.data)] {
-            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-                let row = i / observations.width.max(1);
+        for (key, rows) in [("observations", &observations), ("actions", &actions)] {
+            if let Some(i) = rows.data.iter().position(|v| !v.is_finite()) {
+                let row = i / rows.width;
                 return Err(reader.bad_value(key, &format!("non-finite value at row {row}")));
             }
         }
@@ -465,7 +465,7 @@ fn temporary_sibling(path: &Path) -> PathBuf {
 /// Fails with [`Error::NotHdf5`] unless the file starts with the HDF5 signature, so a wrong file gets
 /// a plain answer instead of the HDF5 library's error stack.
 fn check_signature(path: &Path) -> Result<()> {
-    let io = |source| Error::Io { path: path.to_owned(), source };
+    let io = |reason| Error::Io { path: path.to_owned(), reason };
     let mut file = std::fs::File::open(path).map_err(io)?;
     let mut head = [0u8; 8];
     let mut read = 0;

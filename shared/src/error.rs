@@ -6,12 +6,12 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// The file does not exist or cannot be opened at all.
-    #[error("cannot open {path}: {source}")]
+    #[error("cannot open {path}: {reason}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// What the OS said.
-        source: std::io::Error,
+        /// What the OS said (not a `source`, so that chained printing does not say it twice).
+        reason: std::io::Error,
     },
     /// The file exists but does not start with the HDF5 signature.
     #[error("{path} is not an HDF5 file (no HDF5 signature at its start)")]

@@ -43,6 +43,22 @@ impl Default for GeneratorConfig {
     }
 }
 
+impl GeneratorConfig {
+    /// Checks every field's range.
+    pub fn validate(&self) -> Result<()> {
+        if self.steps == 0 {
+            return Err(Error::InvalidArgument { field: "steps", problem: "must be at least 1".into() });
+        }
+        if !(self.action_noise >= 0.0 && self.action_noise.is_finite()) {
+            return Err(Error::InvalidArgument {
+                field: "action_noise",
+                problem: format!("{} is not a finite standard deviation ≥ 0", self.action_noise),
+            });
+        }
+        Ok(())
+    }
+}
+
 /// How often [`generate`] calls its progress callback, in rows.
 pub const PROGRESS_EVERY: usize = 10_000;
 
@@ -69,18 +85,7 @@ pub fn generate(
     cfg: &GeneratorConfig,
     mut progress: impl FnMut(usize),
 ) -> Result<D4rlDataset> {
-    if cfg.steps == 0 {
-        return Err(Error::InvalidArgument {
-            field: "steps",
-            problem: "must be at least 1".into(),
-        });
-    }
-    if !(cfg.action_noise >= 0.0 && cfg.action_noise.is_finite()) {
-        return Err(Error::InvalidArgument {
-            field: "action_noise",
-            problem: format!("{} is not a finite standard deviation ≥ 0", cfg.action_noise),
-        });
-    }
+    cfg.validate()?;
     let maze = compiled.maze.clone();
     let n = cfg.steps;
     let mut env = Maze2dEnv::new(compiled, cfg.seed);
@@ -150,6 +155,27 @@ pub fn generate(
         })
         .collect();
     Ok(data)
+}
+
+/// Replays the first `rows` rows of `data`: each row's stored state (`infos/qpos`, `infos/qvel`) and
+/// action through one env step. Returns the `rows − 1` next states `[x, y, vx, vy]`, which for a
+/// dataset of one continuous stream (ours, D4RL's) should equal the stored states of the next rows.
+pub fn replay(compiled: &CompiledMaze, data: &D4rlDataset, rows: usize) -> Result<Vec<[f64; OBS_DIM]>> {
+    let missing = |key: &str| hdmi_shared::Error::Inconsistent(format!("replay needs `{key}` (N, 2) in the dataset"));
+    let qpos = data.qpos.as_ref().filter(|r| r.width == 2).ok_or_else(|| missing("infos/qpos"))?;
+    let qvel = data.qvel.as_ref().filter(|r| r.width == 2).ok_or_else(|| missing("infos/qvel"))?;
+    if data.actions.width != ACT_DIM {
+        return Err(missing("actions").into());
+    }
+    let rows = rows.min(data.len());
+    let mut env = Maze2dEnv::new(compiled, 0);
+    let f = |r: &[f32]| [f64::from(r[0]), f64::from(r[1])];
+    Ok((0..rows.saturating_sub(1))
+        .map(|t| {
+            env.set_state(f(qpos.row(t)), f(qvel.row(t)));
+            env.step(f(data.actions.row(t))).obs
+        })
+        .collect())
 }
 
 /// `ChaCha8Rng` on a given stream, so one seed feeds several independent generators.

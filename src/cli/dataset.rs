@@ -17,13 +17,13 @@ pub enum DatasetCommand {
         #[arg(long)]
         env: String,
         /// Rows to generate (D4RL: 1000000).
-        #[arg(long, default_value_t = 1_000_000, value_parser = clap::value_parser!(u64).range(1..))]
+        #[arg(long, default_value_t = 1_000_000, value_parser = super::at_least_one)]
         steps: u64,
         /// Seed of the env, the action noise and the controller's waypoint jitter.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Standard deviation of the Gaussian action noise (D4RL v1: 0.5).
-        #[arg(long, default_value_t = 0.5)]
+        #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
         noise: f64,
         /// Reproduce D4RL's stale observation after each target switch.
         #[arg(long)]
@@ -31,6 +31,21 @@ pub enum DatasetCommand {
         /// Output file (.hdf5). Its resolved settings go to FILE.json first.
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Replay each row's stored state and action through the env and compare with the next row's
+    /// stored state (checks a dataset against this simulator: ours, or a D4RL download).
+    Replay {
+        /// The HDF5 file (needs infos/qpos and infos/qvel).
+        file: PathBuf,
+        /// The map the data was collected on.
+        #[arg(long)]
+        env: String,
+        /// Rows to replay from the start.
+        #[arg(long, default_value_t = 100_000, value_parser = super::at_least_one)]
+        rows: u64,
+        /// Also write the replayed next states as little-endian f64, (rows − 1) × 4.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Keys, shapes, episodes, mean episode length and goal-reach rate of a D4RL-layout file.
     Info {
@@ -80,6 +95,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                 action_noise: noise,
                 stale_obs_quirk: d4rl_stale_obs,
             };
+            cfg.validate()?;
             let record = GenerateRecord {
                 hdmi_version: env!("CARGO_PKG_VERSION"),
                 env: &compiled.maze.name,
@@ -105,23 +121,19 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             eprintln!("wrote {} in {:.2} s", out.display(), started.elapsed().as_secs_f64());
             print_summary(&out, &data, Segmentation::Flags)
         }
+        DatasetCommand::Replay { file, env, rows, out } => replay(&file, &env, rows as usize, out.as_deref()),
         DatasetCommand::Info { file, segmentation, env, json } => {
-            let data = D4rlDataset::read_hdf5(&file)?;
             let segmentation = match (segmentation, env) {
                 (SegmentationArg::Flags, _) => Segmentation::Flags,
                 (SegmentationArg::Diffuser, Some(env)) => {
                     let goal = Maze::by_name(&env)?.goal_xy();
-                    Segmentation::Diffuser {
-                        goal: [goal[0] as f32, goal[1] as f32],
-                        threshold: 0.5,
-                    }
+                    Segmentation::Diffuser { goal: [goal[0] as f32, goal[1] as f32], threshold: 0.5 }
                 }
-                (SegmentationArg::Diffuser, None) => {
-                    anyhow::bail!(
-                        "--segmentation diffuser needs --env NAME (the map whose fixed goal it cuts at)"
-                    )
-                }
+                (SegmentationArg::Diffuser, None) => anyhow::bail!(
+                    "--segmentation diffuser needs --env NAME (the map whose fixed goal it cuts at)"
+                ),
             };
+            let data = D4rlDataset::read_hdf5(&file)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&data.summary(segmentation, 0.5))?);
                 Ok(())
@@ -130,6 +142,32 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             }
         }
     }
+}
+
+/// `hdmi dataset replay`: prints the largest deviation of the replayed next states from the stored
+/// ones, and writes the replayed states when asked.
+fn replay(file: &Path, env: &str, rows: usize, out: Option<&Path>) -> Result<()> {
+    let compiled = CompiledMaze::by_name(env)?;
+    let data = D4rlDataset::read_hdf5(file)?;
+    let next = hdmi_sim::dataset::replay(&compiled, &data, rows)?;
+    let (qpos, qvel) = (data.qpos.as_ref(), data.qvel.as_ref());
+    let (Some(qpos), Some(qvel)) = (qpos, qvel) else { unreachable!("replay checked both keys") };
+    let (mut dq, mut dv) = (0.0f64, 0.0f64);
+    for (t, s) in next.iter().enumerate() {
+        let (q, v) = (qpos.row(t + 1), qvel.row(t + 1));
+        dq = dq.max((s[0] - f64::from(q[0])).abs()).max((s[1] - f64::from(q[1])).abs());
+        dv = dv.max((s[2] - f64::from(v[0])).abs()).max((s[3] - f64::from(v[1])).abs());
+    }
+    println!(
+        "replayed {} transitions of {}: max deviation from the stored next state {dq:.3e} (qpos), {dv:.3e} (qvel)",
+        next.len(),
+        file.display()
+    );
+    if let Some(out) = out {
+        let bytes: Vec<u8> = next.iter().flatten().flat_map(|x| x.to_le_bytes()).collect();
+        std::fs::write(out, bytes).with_context(|| format!("cannot write {}", out.display()))?;
+    }
+    Ok(())
 }
 
 /// `FILE.json` beside `FILE`.

@@ -27,7 +27,7 @@ pub enum EnvCommand {
         /// Map name, or `all` for every map.
         name: String,
         /// Episodes per policy (D4RL: 100).
-        #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
+        #[arg(long, default_value_t = 100, value_parser = super::at_least_one)]
         episodes: u64,
         /// Env seed (D4RL: 0).
         #[arg(long, default_value_t = 0)]

@@ -28,3 +28,12 @@ pub fn report_usage_error(e: clap::Error) -> ExitCode {
     eprintln!("{} (see --help)", message.join(" "));
     ExitCode::from(2)
 }
+
+/// Parses a whole number ≥ 1 (for counts such as steps, rows and episodes).
+pub fn at_least_one(s: &str) -> Result<u64, String> {
+    match s.parse::<u64>() {
+        Ok(0) => Err("must be at least 1".to_owned()),
+        Ok(n) => Ok(n),
+        Err(_) => Err(format!("`{s}` is not a whole number")),
+    }
+}
