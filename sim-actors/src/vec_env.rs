@@ -69,25 +69,30 @@ impl VecEnv {
         &mut self.envs
     }
 
-    /// Steps every env with its row of `actions`, in parallel.
+    /// Steps every env with its row of `actions`, in parallel: one contiguous block of envs per
+    /// rayon thread, so a call costs one wake-up per thread rather than one task per env.
     pub fn step(&mut self) {
+        let per_thread = self.envs.len().div_ceil(rayon::current_num_threads()).max(1);
         self.envs
-            .par_iter_mut()
-            .zip(self.observations.par_chunks_exact_mut(OBS_DIM))
-            .zip(self.final_observations.par_chunks_exact_mut(OBS_DIM))
-            .zip(self.actions.par_chunks_exact(ACT_DIM))
-            .zip(self.rewards.par_iter_mut())
-            .zip(self.dones.par_iter_mut())
-            .with_min_len(8)
-            .for_each(|(((((env, obs), fin), act), rew), done)| {
-                let s = env.step([f64::from(act[0]), f64::from(act[1])]);
-                *rew = s.reward as f32;
-                *done = u8::from(s.truncated);
-                if s.truncated {
-                    write_obs(fin, s.obs);
-                    write_obs(obs, env.reset());
-                } else {
-                    write_obs(obs, s.obs);
+            .par_chunks_mut(per_thread)
+            .zip(self.observations.par_chunks_mut(per_thread * OBS_DIM))
+            .zip(self.final_observations.par_chunks_mut(per_thread * OBS_DIM))
+            .zip(self.actions.par_chunks(per_thread * ACT_DIM))
+            .zip(self.rewards.par_chunks_mut(per_thread))
+            .zip(self.dones.par_chunks_mut(per_thread))
+            .for_each(|(((((envs, obs), fin), act), rew), done)| {
+                for (i, env) in envs.iter_mut().enumerate() {
+                    let a = &act[i * ACT_DIM..(i + 1) * ACT_DIM];
+                    let s = env.step([f64::from(a[0]), f64::from(a[1])]);
+                    rew[i] = s.reward as f32;
+                    done[i] = u8::from(s.truncated);
+                    let row = &mut obs[i * OBS_DIM..(i + 1) * OBS_DIM];
+                    if s.truncated {
+                        write_obs(&mut fin[i * OBS_DIM..(i + 1) * OBS_DIM], s.obs);
+                        write_obs(row, env.reset());
+                    } else {
+                        write_obs(row, s.obs);
+                    }
                 }
             });
     }
