@@ -24,7 +24,8 @@ fn fails(args: &[&str]) -> String {
 }
 
 fn python() -> PathBuf {
-    let py = std::env::var_os("HDMI_PYTHON").expect("HDMI_PYTHON is set (run ops/setup.sh; .cargo/config.toml points at its venv)");
+    let py = std::env::var_os("HDMI_PYTHON")
+        .expect("HDMI_PYTHON is set (run ops/setup.sh; .cargo/config.toml points at its venv)");
     let py = PathBuf::from(py);
     assert!(py.exists(), "{} does not exist: run ops/setup.sh", py.display());
     py
@@ -32,7 +33,18 @@ fn python() -> PathBuf {
 
 fn generate(dir: &Path, env: &str, steps: usize) -> PathBuf {
     let out = dir.join(format!("{env}.hdf5"));
-    ok(&["dataset", "generate", "--env", env, "--steps", &steps.to_string(), "--seed", "5", "--out", out.to_str().unwrap()]);
+    ok(&[
+        "dataset",
+        "generate",
+        "--env",
+        env,
+        "--steps",
+        &steps.to_string(),
+        "--seed",
+        "5",
+        "--out",
+        out.to_str().expect("a UTF-8 temporary path"),
+    ]);
     out
 }
 
@@ -48,14 +60,32 @@ fn generated_datasets_replay_in_mujoco_python() {
         let data = generate(dir.path(), env, 20_000);
         let xml = dir.path().join(format!("{env}.xml"));
         std::fs::write(&xml, ok(&["env", "xml", env])).unwrap();
-        let list: serde_json::Value = serde_json::from_str(&ok(&["env", "list", "--json"])).unwrap();
+        let list: serde_json::Value =
+            serde_json::from_str(&ok(&["env", "list", "--json"])).unwrap();
         let goal = &list.as_array().unwrap().iter().find(|m| m["name"] == env).unwrap()["goal"];
         let rust = dir.path().join(format!("{env}.replay"));
-        let replayed = ok(&["dataset", "replay", data.to_str().unwrap(), "--env", env, "--rows", "20000", "--out", rust.to_str().unwrap()]);
+        let replayed = ok(&[
+            "dataset",
+            "replay",
+            data.to_str().unwrap(),
+            "--env",
+            env,
+            "--rows",
+            "20000",
+            "--out",
+            rust.to_str().unwrap(),
+        ]);
         assert!(replayed.contains("replayed 19999 transitions"), "{replayed}");
         let out = Command::new(python())
             .arg(&script)
-            .args(["--hdf5", data.to_str().unwrap(), "--xml", xml.to_str().unwrap(), "--rows", "20000"])
+            .args([
+                "--hdf5",
+                data.to_str().unwrap(),
+                "--xml",
+                xml.to_str().unwrap(),
+                "--rows",
+                "20000",
+            ])
             .args(["--rust-replay", rust.to_str().unwrap()])
             .args(["--goal", &goal[0].to_string(), &goal[1].to_string()])
             .output()
@@ -71,16 +101,30 @@ fn generate_then_info() {
     let dir = tempfile::tempdir().unwrap();
     let data = generate(dir.path(), "maze2d-medium", 8_000);
     // The resolved settings were written beside the dataset.
-    let record: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("maze2d-medium.hdf5.json")).unwrap()).unwrap();
-    assert_eq!((record["env"].as_str(), record["steps"].as_u64(), record["action_noise"].as_f64()), (Some("maze2d-medium"), Some(8000), Some(0.5)));
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("maze2d-medium.hdf5.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        (record["env"].as_str(), record["steps"].as_u64(), record["action_noise"].as_f64()),
+        (Some("maze2d-medium"), Some(8000), Some(0.5))
+    );
 
-    let info: serde_json::Value = serde_json::from_str(&ok(&["dataset", "info", data.to_str().unwrap(), "--json"])).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&ok(&["dataset", "info", data.to_str().unwrap(), "--json"])).unwrap();
     assert_eq!(info["rows"], 8000);
     assert_eq!(info["keys"].as_array().unwrap().len(), 8);
     let episodes = info["episodes"].as_u64().unwrap();
     assert!(episodes > 20, "{info}");
     assert!(info["goal_reach_rate"].as_f64().unwrap() > 0.9, "{info}");
-    let text = ok(&["dataset", "info", data.to_str().unwrap(), "--segmentation", "diffuser", "--env", "maze2d-medium"]);
+    let text = ok(&[
+        "dataset",
+        "info",
+        data.to_str().unwrap(),
+        "--segmentation",
+        "diffuser",
+        "--env",
+        "maze2d-medium",
+    ]);
     assert!(text.contains("episodes:") && text.contains("infos/qvel"), "{text}");
 }
 
@@ -89,11 +133,26 @@ fn env_commands() {
     let list: serde_json::Value = serde_json::from_str(&ok(&["env", "list", "--json"])).unwrap();
     assert_eq!(list.as_array().unwrap().len(), 20);
     let xml = ok(&["env", "xml", "maze2d-umaze"]);
-    assert!(xml.contains(r#"timestep="0.01""#) && xml.contains(r#"gear="100""#) && xml.contains("wall_0_0"));
-    let scores: serde_json::Value = serde_json::from_str(&ok(&["env", "ref-scores", "maze2d-umaze", "--episodes", "5", "--json"])).unwrap();
+    assert!(
+        xml.contains(r#"timestep="0.01""#)
+            && xml.contains(r#"gear="100""#)
+            && xml.contains("wall_0_0")
+    );
+    let scores: serde_json::Value = serde_json::from_str(&ok(&[
+        "env",
+        "ref-scores",
+        "maze2d-umaze",
+        "--episodes",
+        "5",
+        "--json",
+    ]))
+    .unwrap();
     let row = &scores[0];
     assert_eq!(row["random"]["episodes"], 5);
-    assert!(row["replanning_expert"]["mean"].as_f64().unwrap() > row["random"]["mean"].as_f64().unwrap());
+    assert!(
+        row["replanning_expert"]["mean"].as_f64().unwrap()
+            > row["random"]["mean"].as_f64().unwrap()
+    );
     assert_eq!(row["d4rl"]["max"], 161.86);
 }
 
@@ -103,16 +162,53 @@ fn user_errors_are_one_clear_line() {
     let out = dir.path().join("x.hdf5");
     let out = out.to_str().unwrap();
     assert!(fails(&["env", "xml", "maze2d-huge"]).contains("unknown map `maze2d-huge`"));
-    assert!(fails(&["dataset", "generate", "--env", "maze2d-hug", "--out", out]).contains("unknown map"));
-    assert!(fails(&["dataset", "generate", "--env", "maze2d-umaze", "--steps", "12x", "--out", out]).contains("12x"));
-    assert!(fails(&["dataset", "generate", "--env", "maze2d-umaze", "--steps", "0", "--out", out]).contains("0"));
-    assert!(fails(&["dataset", "generate", "--env", "maze2d-umaze", "--steps", "10", "--noise", "-1", "--out", out]).contains("action_noise"));
+    assert!(
+        fails(&["dataset", "generate", "--env", "maze2d-hug", "--out", out])
+            .contains("unknown map")
+    );
+    assert!(
+        fails(&["dataset", "generate", "--env", "maze2d-umaze", "--steps", "12x", "--out", out])
+            .contains("12x")
+    );
+    assert!(
+        fails(&["dataset", "generate", "--env", "maze2d-umaze", "--steps", "0", "--out", out])
+            .contains("0")
+    );
+    assert!(
+        fails(&[
+            "dataset",
+            "generate",
+            "--env",
+            "maze2d-umaze",
+            "--steps",
+            "10",
+            "--noise",
+            "-1",
+            "--out",
+            out
+        ])
+        .contains("action_noise")
+    );
     assert!(fails(&["env", "ref-scores", "maze2d-umaze", "--episodes", "many"]).contains("many"));
-    let unwritable = fails(&["dataset", "generate", "--env", "maze2d-umaze", "--steps", "10", "--out", "/nonexistent-dir/x.hdf5"]);
+    let unwritable = fails(&[
+        "dataset",
+        "generate",
+        "--env",
+        "maze2d-umaze",
+        "--steps",
+        "10",
+        "--out",
+        "/nonexistent-dir/x.hdf5",
+    ]);
     assert!(unwritable.contains("cannot write /nonexistent-dir/x.hdf5"), "{unwritable}");
     let text = dir.path().join("notes.txt");
     std::fs::write(&text, "not a dataset").unwrap();
     assert!(fails(&["dataset", "info", text.to_str().unwrap()]).contains("is not an HDF5 file"));
-    assert!(fails(&["dataset", "info", "/nonexistent.hdf5"]).contains("cannot open /nonexistent.hdf5"));
-    assert!(fails(&["dataset", "info", text.to_str().unwrap(), "--segmentation", "diffuser"]).contains("--env"));
+    assert!(
+        fails(&["dataset", "info", "/nonexistent.hdf5"]).contains("cannot open /nonexistent.hdf5")
+    );
+    assert!(
+        fails(&["dataset", "info", text.to_str().unwrap(), "--segmentation", "diffuser"])
+            .contains("--env")
+    );
 }

@@ -2,6 +2,8 @@
 //! names the file and the offending key, and good variants (float64, integer flags, no timeouts)
 //! are accepted.
 
+#![allow(clippy::unwrap_used)] // fixture helpers: a failed unwrap is a failed test
+
 use std::path::{Path, PathBuf};
 
 use hdmi_shared::{D4rlDataset, Error};
@@ -25,12 +27,22 @@ fn write(dir: &Path, name: &str, keys: &[Key]) -> PathBuf {
             Key::F32(k, shape) => {
                 let n: usize = shape.iter().product();
                 let data: Vec<f32> = (0..n).map(|i| i as f32 * 0.01).collect();
-                file.new_dataset::<f32>().shape(shape.clone()).create(*k).unwrap().write_raw(&data).unwrap();
+                file.new_dataset::<f32>()
+                    .shape(shape.clone())
+                    .create(*k)
+                    .unwrap()
+                    .write_raw(&data)
+                    .unwrap();
             }
             Key::F64(k, shape) => {
                 let n: usize = shape.iter().product();
                 let data: Vec<f64> = (0..n).map(|i| i as f64 * 0.01).collect();
-                file.new_dataset::<f64>().shape(shape.clone()).create(*k).unwrap().write_raw(&data).unwrap();
+                file.new_dataset::<f64>()
+                    .shape(shape.clone())
+                    .create(*k)
+                    .unwrap()
+                    .write_raw(&data)
+                    .unwrap();
             }
             Key::Bool(k) => {
                 let data: Vec<bool> = (0..N).map(|i| i % 5 == 4).collect();
@@ -87,7 +99,9 @@ fn a_good_file_reads_with_all_eight_keys() {
 fn each_missing_required_key_is_named() {
     let dir = tempfile::tempdir().unwrap();
     for key in ["observations", "actions", "rewards", "terminals"] {
-        let err = D4rlDataset::read_hdf5(&write(dir.path(), &format!("no-{key}.hdf5"), &without(key))).unwrap_err();
+        let err =
+            D4rlDataset::read_hdf5(&write(dir.path(), &format!("no-{key}.hdf5"), &without(key)))
+                .unwrap_err();
         assert!(matches!(&err, Error::MissingKey { key: k, .. } if k == key), "{key}: {err}");
         assert!(err.to_string().contains(&format!("missing key `{key}`")), "{err}");
         assert!(err.to_string().contains(&format!("no-{key}.hdf5")), "{err}");
@@ -97,7 +111,10 @@ fn each_missing_required_key_is_named() {
 #[test]
 fn optional_keys_may_be_absent() {
     let dir = tempfile::tempdir().unwrap();
-    let keys: Vec<Key> = good_keys().into_iter().filter(|k| !key_name(k).starts_with("infos") && key_name(k) != "timeouts").collect();
+    let keys: Vec<Key> = good_keys()
+        .into_iter()
+        .filter(|k| !key_name(k).starts_with("infos") && key_name(k) != "timeouts")
+        .collect();
     let d = D4rlDataset::read_hdf5(&write(dir.path(), "v0.hdf5", &keys)).unwrap();
     assert!(d.timeouts.is_none() && d.goals.is_none() && d.qpos.is_none());
 }
@@ -114,14 +131,18 @@ fn wrong_shapes_are_named() {
     ] {
         let path = write(dir.path(), "shape.hdf5", &replace(key, Key::F32(key, shape.clone())));
         let err = D4rlDataset::read_hdf5(&path).unwrap_err();
-        assert!(matches!(&err, Error::BadShape { key: k, found, .. } if k == key && *found == shape), "{key}: {err}");
+        assert!(
+            matches!(&err, Error::BadShape { key: k, found, .. } if k == key && *found == shape),
+            "{key}: {err}"
+        );
     }
 }
 
 #[test]
 fn wrong_dtypes_are_named() {
     let dir = tempfile::tempdir().unwrap();
-    let path = write(dir.path(), "dtype.hdf5", &replace("terminals", Key::F32("terminals", vec![N])));
+    let path =
+        write(dir.path(), "dtype.hdf5", &replace("terminals", Key::F32("terminals", vec![N])));
     let err = D4rlDataset::read_hdf5(&path).unwrap_err();
     assert!(matches!(&err, Error::BadDtype { key, .. } if key == "terminals"), "{err}");
     let path = write(dir.path(), "dtype2.hdf5", &replace("actions", Key::Bool("actions")));

@@ -38,7 +38,10 @@ fn action(t: usize) -> [f64; 2] {
 }
 
 fn main() {
-    let map = std::env::args().nth(1).filter(|a| !a.starts_with('-')).unwrap_or_else(|| "maze2d-umaze".into());
+    let map = std::env::args()
+        .nth(1)
+        .filter(|a| !a.starts_with('-'))
+        .unwrap_or_else(|| "maze2d-umaze".into());
     let compiled = CompiledMaze::by_name(&map).expect("known map");
     let steps = 400_000;
 
@@ -66,7 +69,8 @@ fn main() {
         })
     };
     let vec_rate = |threads: usize, n_envs: usize| {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("thread pool");
+        let pool =
+            rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("thread pool");
         pool.install(|| {
             let mut v = VecEnv::new(&compiled, n_envs, 0);
             rate(steps * threads, |n| {
@@ -109,9 +113,23 @@ fn main() {
     println!("map {map}, median of {REPEATS} runs, steps/s");
     println!("raw mj_step, 1 thread          {raw:>12.0}");
     println!("Maze2dEnv::step, 1 thread      {env:>12.0}   ratio to raw mj_step {:.2}", env / raw);
-    println!("2 threads, own env each        {two_alone:>12.0}   ratio to raw mj_step {:.2} (the machine's 2-core ceiling)", two_alone / raw);
-    println!("VecEnv 64 envs, 1 thread       {vec1:>12.0}   ratio to raw mj_step {:.2}", vec1 / raw);
-    println!("VecEnv 64 envs, 2 threads      {vec2:>12.0}   ratio to raw mj_step {:.2}", vec2 / raw);
-    println!("VecEnv 256 envs, 2 threads     {vec2_256:>12.0}   ratio to raw mj_step {:.2}", vec2_256 / raw);
-    println!("BENCH_JSON {{\"raw\":{raw:.0},\"env\":{env:.0},\"vec1\":{vec1:.0},\"vec2\":{vec2:.0},\"vec2_256\":{vec2_256:.0},\"two_alone\":{two_alone:.0}}}");
+    println!(
+        "2 threads, own env each        {two_alone:>12.0}   ratio to raw mj_step {:.2} (the machine's 2-core ceiling)",
+        two_alone / raw
+    );
+    println!(
+        "VecEnv 64 envs, 1 thread       {vec1:>12.0}   ratio to raw mj_step {:.2}",
+        vec1 / raw
+    );
+    println!(
+        "VecEnv 64 envs, 2 threads      {vec2:>12.0}   ratio to raw mj_step {:.2}",
+        vec2 / raw
+    );
+    println!(
+        "VecEnv 256 envs, 2 threads     {vec2_256:>12.0}   ratio to raw mj_step {:.2}",
+        vec2_256 / raw
+    );
+    println!(
+        "BENCH_JSON {{\"raw\":{raw:.0},\"env\":{env:.0},\"vec1\":{vec1:.0},\"vec2\":{vec2:.0},\"vec2_256\":{vec2_256:.0},\"two_alone\":{two_alone:.0}}}"
+    );
 }

@@ -47,7 +47,10 @@ impl GeneratorConfig {
     /// Checks every field's range.
     pub fn validate(&self) -> Result<()> {
         if self.steps == 0 {
-            return Err(Error::InvalidArgument { field: "steps", problem: "must be at least 1".into() });
+            return Err(Error::InvalidArgument {
+                field: "steps",
+                problem: "must be at least 1".into(),
+            });
         }
         if !(self.action_noise >= 0.0 && self.action_noise.is_finite()) {
             return Err(Error::InvalidArgument {
@@ -160,8 +163,14 @@ pub fn generate(
 /// Replays the first `rows` rows of `data`: each row's stored state (`infos/qpos`, `infos/qvel`) and
 /// action through one env step. Returns the `rows − 1` next states `[x, y, vx, vy]`, which for a
 /// dataset of one continuous stream (ours, D4RL's) should equal the stored states of the next rows.
-pub fn replay(compiled: &CompiledMaze, data: &D4rlDataset, rows: usize) -> Result<Vec<[f64; OBS_DIM]>> {
-    let missing = |key: &str| hdmi_shared::Error::Inconsistent(format!("replay needs `{key}` (N, 2) in the dataset"));
+pub fn replay(
+    compiled: &CompiledMaze,
+    data: &D4rlDataset,
+    rows: usize,
+) -> Result<Vec<[f64; OBS_DIM]>> {
+    let missing = |key: &str| {
+        hdmi_shared::Error::Inconsistent(format!("replay needs `{key}` (N, 2) in the dataset"))
+    };
     let qpos = data.qpos.as_ref().filter(|r| r.width == 2).ok_or_else(|| missing("infos/qpos"))?;
     let qvel = data.qvel.as_ref().filter(|r| r.width == 2).ok_or_else(|| missing("infos/qvel"))?;
     if data.actions.width != ACT_DIM {
@@ -226,7 +235,7 @@ mod tests {
             let expected = RewardKind::Sparse.reward([f64::from(o[0]), f64::from(o[1])], goal);
             assert_eq!(d.rewards[t], expected as f32, "row {t}");
         }
-        assert!(d.rewards.iter().any(|&r| r == 1.0));
+        assert!(d.rewards.contains(&1.0));
     }
 
     #[test]

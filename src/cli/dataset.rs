@@ -121,13 +121,18 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             eprintln!("wrote {} in {:.2} s", out.display(), started.elapsed().as_secs_f64());
             print_summary(&out, &data, Segmentation::Flags)
         }
-        DatasetCommand::Replay { file, env, rows, out } => replay(&file, &env, rows as usize, out.as_deref()),
+        DatasetCommand::Replay { file, env, rows, out } => {
+            replay(&file, &env, rows as usize, out.as_deref())
+        }
         DatasetCommand::Info { file, segmentation, env, json } => {
             let segmentation = match (segmentation, env) {
                 (SegmentationArg::Flags, _) => Segmentation::Flags,
                 (SegmentationArg::Diffuser, Some(env)) => {
                     let goal = Maze::by_name(&env)?.goal_xy();
-                    Segmentation::Diffuser { goal: [goal[0] as f32, goal[1] as f32], threshold: 0.5 }
+                    Segmentation::Diffuser {
+                        goal: [goal[0] as f32, goal[1] as f32],
+                        threshold: 0.5,
+                    }
                 }
                 (SegmentationArg::Diffuser, None) => anyhow::bail!(
                     "--segmentation diffuser needs --env NAME (the map whose fixed goal it cuts at)"
