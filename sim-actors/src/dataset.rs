@@ -92,7 +92,7 @@ pub fn generate(
     let maze = compiled.maze.clone();
     let n = cfg.steps;
     let mut env = Maze2dEnv::new(compiled, cfg.seed);
-    let mut jitter_rng = rand_chacha::ChaCha8Rng::seed_from_u64_stream(cfg.seed, 1);
+    let mut jitter_rng = crate::env::seeded_rng(cfg.seed, 1);
     let noise = Normal::new(0.0, cfg.action_noise).expect("checked above");
     let mut controller = WaypointController::new(&maze.grid);
 
@@ -185,19 +185,6 @@ pub fn replay(
             env.step(f(data.actions.row(t))).obs
         })
         .collect())
-}
-
-/// `ChaCha8Rng` on a given stream, so one seed feeds several independent generators.
-trait SeedStream {
-    fn seed_from_u64_stream(seed: u64, stream: u64) -> Self;
-}
-
-impl SeedStream for rand_chacha::ChaCha8Rng {
-    fn seed_from_u64_stream(seed: u64, stream: u64) -> Self {
-        let mut rng = <Self as rand::SeedableRng>::seed_from_u64(seed);
-        rng.set_stream(stream);
-        rng
-    }
 }
 
 #[cfg(test)]

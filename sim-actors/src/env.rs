@@ -54,6 +54,14 @@ impl CompiledMaze {
     }
 }
 
+/// ChaCha8 seeded with `seed` on stream `stream`: one seed feeds several independent generators
+/// (env `i` of a vector env, a policy's action noise, the controller's jitter).
+pub fn seeded_rng(seed: u64, stream: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(stream);
+    rng
+}
+
 /// What one step returns.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Step {

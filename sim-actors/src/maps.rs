@@ -50,7 +50,7 @@ impl Grid {
             if line.chars().count() != cols {
                 return Err(Error::BadMaze(format!(
                     "row {r} has {} cells, row 0 has {cols}",
-                    line.len()
+                    line.chars().count()
                 )));
             }
             for (c, ch) in line.chars().enumerate() {

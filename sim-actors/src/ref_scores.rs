@@ -20,12 +20,11 @@
 //! with v0 resets; an open room lets the controller reach the goal in ~30 of its 150 steps), so its
 //! returns are normalized with our values.
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use rand::Rng;
 use serde::Serialize;
 
 use crate::controller::WaypointController;
-use crate::env::{CompiledMaze, Maze2dEnv};
+use crate::env::{CompiledMaze, Maze2dEnv, seeded_rng};
 
 /// The two scores that normalize a return.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -180,8 +179,7 @@ pub fn measure(compiled: &CompiledMaze, episodes: usize, seed: u64) -> Measureme
     let horizon = maze.time_limit;
 
     let mut env = Maze2dEnv::new(compiled, seed);
-    let mut action_rng = ChaCha8Rng::seed_from_u64(seed);
-    action_rng.set_stream(1);
+    let mut action_rng = seeded_rng(seed, 1);
     let random: Vec<f64> = (0..episodes)
         .map(|_| {
             env.reset();
@@ -197,8 +195,7 @@ pub fn measure(compiled: &CompiledMaze, episodes: usize, seed: u64) -> Measureme
 
     let controller_returns = |reuse: bool| -> Vec<f64> {
         let mut env = Maze2dEnv::new(compiled, seed);
-        let mut jitter = ChaCha8Rng::seed_from_u64(seed);
-        jitter.set_stream(2);
+        let mut jitter = seeded_rng(seed, 2);
         let mut shared = WaypointController::new(&maze.grid);
         (0..episodes)
             .map(|_| {

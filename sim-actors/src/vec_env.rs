@@ -9,11 +9,9 @@
 //! Env `i` draws from ChaCha8 seeded with `seed` on stream `i`, so a run is a function of the seed
 //! and the number of envs, not of the thread count.
 
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::env::{ACT_DIM, CompiledMaze, Maze2dEnv, OBS_DIM};
+use crate::env::{ACT_DIM, CompiledMaze, Maze2dEnv, OBS_DIM, seeded_rng};
 
 /// N envs of one map and their step buffers.
 pub struct VecEnv {
@@ -33,13 +31,8 @@ pub struct VecEnv {
 impl VecEnv {
     /// `n` envs of `compiled`, seeded from `seed`, reset.
     pub fn new(compiled: &CompiledMaze, n: usize, seed: u64) -> Self {
-        let envs: Vec<_> = (0..n)
-            .map(|i| {
-                let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                rng.set_stream(i as u64);
-                Maze2dEnv::with_rng(compiled, rng)
-            })
-            .collect();
+        let envs: Vec<_> =
+            (0..n).map(|i| Maze2dEnv::with_rng(compiled, seeded_rng(seed, i as u64))).collect();
         let mut observations = vec![0.0; n * OBS_DIM];
         for (env, row) in envs.iter().zip(observations.chunks_exact_mut(OBS_DIM)) {
             write_obs(row, env.obs());
@@ -147,13 +140,8 @@ mod tests {
     fn matches_single_envs_stepped_alone() {
         let compiled = CompiledMaze::by_name("maze2d-medium").unwrap();
         let mut v = VecEnv::new(&compiled, 3, 9);
-        let mut singles: Vec<_> = (0..3)
-            .map(|i| {
-                let mut rng = ChaCha8Rng::seed_from_u64(9);
-                rng.set_stream(i);
-                Maze2dEnv::with_rng(&compiled, rng)
-            })
-            .collect();
+        let mut singles: Vec<_> =
+            (0..3).map(|i| Maze2dEnv::with_rng(&compiled, seeded_rng(9, i))).collect();
         for t in 0..20 {
             v.actions
                 .iter_mut()
