@@ -69,21 +69,17 @@ fn main() {
         })
     };
     let vec_rate = |threads: usize, n_envs: usize| {
-        let pool =
-            rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("thread pool");
-        pool.install(|| {
-            let mut v = VecEnv::new(&compiled, n_envs, 0);
-            rate(steps * threads, |n| {
-                for t in 0..n / n_envs {
-                    for (i, a) in v.actions.chunks_exact_mut(2).enumerate() {
-                        let [x, y] = action(t + i);
-                        a[0] = x as f32;
-                        a[1] = y as f32;
-                    }
-                    v.step();
+        let mut v = VecEnv::with_threads(&compiled, n_envs, 0, threads);
+        rate(steps * threads, |n| {
+            for t in 0..n / n_envs {
+                for (i, a) in v.actions.chunks_exact_mut(2).enumerate() {
+                    let [x, y] = action(t + i);
+                    a[0] = x as f32;
+                    a[1] = y as f32;
                 }
-                black_box(v.rewards[0]);
-            })
+                v.step();
+            }
+            black_box(v.rewards[0]);
         })
     };
     // The machine's own two-core ceiling: two threads each stepping their own env, no coordination.

@@ -5,7 +5,7 @@
 //!   reset cells, time limits and reward kinds;
 //! - [`mjcf`]: the MJCF document a map compiles to (D4RL's `point_maze`);
 //! - [`env`]: one Maze2D env with D4RL's step, reward and reset semantics;
-//! - [`vec_env`]: N envs stepped together over rayon into flat buffers, with auto-reset;
+//! - [`vec_env`]: N envs stepped together on persistent threads into flat buffers, with auto-reset;
 //! - [`controller`]: D4RL's waypoint controller (Q-iteration + PD);
 //! - [`dataset`]: D4RL-style dataset generation;
 //! - [`ref_scores`]: REF_MIN / REF_MAX / re-planning expert, published and measured.

@@ -1,4 +1,4 @@
-//! N Maze2D envs stepped in one call over rayon, with auto-reset and flat buffers.
+//! N Maze2D envs stepped in one call on several cores, with auto-reset and flat buffers.
 //!
 //! The buffers are contiguous `f32` (and `u8` for flags), row-major with one row per env, allocated
 //! once: a later issue hands them to iceoryx2 as they are. [`VecEnv::step`] reads `actions`, writes
@@ -8,14 +8,31 @@
 //!
 //! Env `i` draws from ChaCha8 seeded with `seed` on stream `i`, so a run is a function of the seed
 //! and the number of envs, not of the thread count.
+//!
+//! **Why not rayon** (the issue asked for it, and the first version used it): one step of 64 envs
+//! is ~80 µs of work per core, and waking rayon's idle worker for every call cost 25–40 % of the
+//! second core (measured: 0.59–0.74 of two free-running threads; BENCHMARKS.md). The envs are
+//! therefore split into one contiguous block per thread, and each extra block is stepped by a
+//! persistent helper thread that spins briefly between calls (≤ 200 µs, then parks), so a caller
+//! stepping in a loop never pays a wake-up.
 
-use rayon::prelude::*;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use crate::env::{ACT_DIM, CompiledMaze, Maze2dEnv, OBS_DIM, seeded_rng};
+
+/// How long an idle helper spins for the next call before it parks.
+const HELPER_SPIN: Duration = Duration::from_micros(200);
 
 /// N envs of one map and their step buffers.
 pub struct VecEnv {
     envs: Vec<Maze2dEnv>,
+    /// Env index where each block starts; block 0 is stepped by the caller, block `k` by helper
+    /// `k − 1`; the last entry is `envs.len()`.
+    block_starts: Vec<usize>,
+    helpers: Vec<Helper>,
     /// (N, 4) observations after the last call.
     pub observations: Vec<f32>,
     /// (N, 4) last observation of each episode that ended in the last step (valid where `dones`).
@@ -29,16 +46,27 @@ pub struct VecEnv {
 }
 
 impl VecEnv {
-    /// `n` envs of `compiled`, seeded from `seed`, reset.
+    /// `n` envs of `compiled`, seeded from `seed`, reset, stepped on as many threads as the
+    /// machine has cores (at most one per env).
     pub fn new(compiled: &CompiledMaze, n: usize, seed: u64) -> Self {
+        let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+        Self::with_threads(compiled, n, seed, cores)
+    }
+
+    /// As [`VecEnv::new`], stepped on `threads` threads (the caller's included).
+    pub fn with_threads(compiled: &CompiledMaze, n: usize, seed: u64, threads: usize) -> Self {
         let envs: Vec<_> =
             (0..n).map(|i| Maze2dEnv::with_rng(compiled, seeded_rng(seed, i as u64))).collect();
         let mut observations = vec![0.0; n * OBS_DIM];
         for (env, row) in envs.iter().zip(observations.chunks_exact_mut(OBS_DIM)) {
             write_obs(row, env.obs());
         }
+        let blocks = threads.clamp(1, n.max(1));
+        let block_starts: Vec<usize> = (0..=blocks).map(|k| k * n / blocks).collect();
         Self {
             envs,
+            helpers: (1..blocks).map(|_| Helper::spawn()).collect(),
+            block_starts,
             final_observations: vec![0.0; n * OBS_DIM],
             observations,
             actions: vec![0.0; n * ACT_DIM],
@@ -57,37 +85,63 @@ impl VecEnv {
         self.envs.is_empty()
     }
 
+    /// Threads that step the envs (the caller's included).
+    pub fn threads(&self) -> usize {
+        self.helpers.len() + 1
+    }
+
     /// The envs (for targets, tiles, direct inspection).
     pub fn envs_mut(&mut self) -> &mut [Maze2dEnv] {
         &mut self.envs
     }
 
-    /// Steps every env with its row of `actions`, in parallel: one contiguous block of envs per
-    /// rayon thread, so a call costs one wake-up per thread rather than one task per env.
+    /// Steps every env with its row of `actions`: block 0 on the calling thread, the others on
+    /// the helpers, all at once.
     pub fn step(&mut self) {
-        let per_thread = self.envs.len().div_ceil(rayon::current_num_threads()).max(1);
-        self.envs
-            .par_chunks_mut(per_thread)
-            .zip(self.observations.par_chunks_mut(per_thread * OBS_DIM))
-            .zip(self.final_observations.par_chunks_mut(per_thread * OBS_DIM))
-            .zip(self.actions.par_chunks(per_thread * ACT_DIM))
-            .zip(self.rewards.par_chunks_mut(per_thread))
-            .zip(self.dones.par_chunks_mut(per_thread))
-            .for_each(|(((((envs, obs), fin), act), rew), done)| {
-                for (i, env) in envs.iter_mut().enumerate() {
-                    let a = &act[i * ACT_DIM..(i + 1) * ACT_DIM];
-                    let s = env.step([f64::from(a[0]), f64::from(a[1])]);
-                    rew[i] = s.reward as f32;
-                    done[i] = u8::from(s.truncated);
-                    let row = &mut obs[i * OBS_DIM..(i + 1) * OBS_DIM];
-                    if s.truncated {
-                        write_obs(&mut fin[i * OBS_DIM..(i + 1) * OBS_DIM], s.obs);
-                        write_obs(row, env.reset());
-                    } else {
-                        write_obs(row, s.obs);
-                    }
-                }
-            });
+        // Every view below derives from these base pointers (`Vec::as_mut_ptr` creates no
+        // reference to the whole buffer), so the blocks stay disjoint borrows.
+        let base = Block {
+            envs: self.envs.as_mut_ptr(),
+            obs: self.observations.as_mut_ptr(),
+            fin: self.final_observations.as_mut_ptr(),
+            act: self.actions.as_ptr(),
+            rew: self.rewards.as_mut_ptr(),
+            done: self.dones.as_mut_ptr(),
+            len: self.envs.len(),
+        };
+        for (k, helper) in self.helpers.iter().enumerate() {
+            helper.post(base.sub_block(self.block_starts[k + 1], self.block_starts[k + 2]));
+        }
+        // Waits for every helper even if the caller's own block panics, so no helper is left
+        // writing into buffers that unwinding frees.
+        let _wait = WaitForHelpers(&self.helpers);
+        // SAFETY: block 0 is disjoint from the posted blocks, and `&mut self` keeps all of them
+        // alive and otherwise untouched until `_wait` has seen every helper finish.
+        unsafe { base.sub_block(0, self.block_starts[1]).step() };
+    }
+}
+
+/// Steps one contiguous block of envs with their rows of the buffers.
+fn step_block(
+    envs: &mut [Maze2dEnv],
+    obs: &mut [f32],
+    fin: &mut [f32],
+    act: &[f32],
+    rew: &mut [f32],
+    done: &mut [u8],
+) {
+    for (i, env) in envs.iter_mut().enumerate() {
+        let a = &act[i * ACT_DIM..(i + 1) * ACT_DIM];
+        let s = env.step([f64::from(a[0]), f64::from(a[1])]);
+        rew[i] = s.reward as f32;
+        done[i] = u8::from(s.truncated);
+        let row = &mut obs[i * OBS_DIM..(i + 1) * OBS_DIM];
+        if s.truncated {
+            write_obs(&mut fin[i * OBS_DIM..(i + 1) * OBS_DIM], s.obs);
+            write_obs(row, env.reset());
+        } else {
+            write_obs(row, s.obs);
+        }
     }
 }
 
@@ -98,34 +152,193 @@ fn write_obs(row: &mut [f32], obs: [f64; OBS_DIM]) {
     }
 }
 
+/// Raw views of one block of a [`VecEnv`]'s envs and buffers, handed to a helper for one call.
+struct Block {
+    envs: *mut Maze2dEnv,
+    obs: *mut f32,
+    fin: *mut f32,
+    act: *const f32,
+    rew: *mut f32,
+    done: *mut u8,
+    len: usize,
+}
+
+// SAFETY: a `Block` is only sent to a helper by `VecEnv::step`, which holds `&mut VecEnv` until
+// the helper reports the block done; the block's ranges are disjoint from every other block's.
+// `Maze2dEnv` itself is `Send` (its MuJoCo data is owned, its model behind an `Arc`).
+unsafe impl Send for Block {}
+
+impl Block {
+    /// Envs `start..end` of this block (`start ≤ end ≤ len`).
+    fn sub_block(&self, start: usize, end: usize) -> Block {
+        debug_assert!(start <= end && end <= self.len);
+        // `wrapping_add` keeps this safe to call; the offsets stay inside the allocations.
+        Block {
+            envs: self.envs.wrapping_add(start),
+            obs: self.obs.wrapping_add(start * OBS_DIM),
+            fin: self.fin.wrapping_add(start * OBS_DIM),
+            act: self.act.wrapping_add(start * ACT_DIM),
+            rew: self.rew.wrapping_add(start),
+            done: self.done.wrapping_add(start),
+            len: end - start,
+        }
+    }
+
+    /// Steps the block's envs.
+    ///
+    /// # Safety
+    /// The block must come from [`Block::sub_block`] of a live `VecEnv`'s base block, and no other
+    /// thread may touch its ranges until this returns.
+    unsafe fn step(self) {
+        // SAFETY: the caller's contract; each range holds `len` rows of its buffer.
+        let (envs, obs, fin, act, rew, done) = unsafe {
+            (
+                std::slice::from_raw_parts_mut(self.envs, self.len),
+                std::slice::from_raw_parts_mut(self.obs, self.len * OBS_DIM),
+                std::slice::from_raw_parts_mut(self.fin, self.len * OBS_DIM),
+                std::slice::from_raw_parts(self.act, self.len * ACT_DIM),
+                std::slice::from_raw_parts_mut(self.rew, self.len),
+                std::slice::from_raw_parts_mut(self.done, self.len),
+            )
+        };
+        step_block(envs, obs, fin, act, rew, done);
+    }
+}
+
+/// What the caller and one helper share.
+struct Mailbox {
+    /// The block of the current call; written before `posted` is bumped.
+    block: std::sync::Mutex<Option<Block>>,
+    /// Calls posted so far.
+    posted: AtomicU64,
+    /// Calls the helper has finished.
+    finished: AtomicU64,
+    /// Set when the `VecEnv` is dropped.
+    stop: AtomicBool,
+}
+
+/// A persistent thread that steps one block per call.
+struct Helper {
+    mailbox: Arc<Mailbox>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Helper {
+    fn spawn() -> Self {
+        let mailbox = Arc::new(Mailbox {
+            block: std::sync::Mutex::new(None),
+            posted: AtomicU64::new(0),
+            finished: AtomicU64::new(0),
+            stop: AtomicBool::new(false),
+        });
+        let theirs = mailbox.clone();
+        let thread = std::thread::Builder::new()
+            .name("vec-env-step".into())
+            .spawn(move || helper_loop(&theirs))
+            .expect("spawning a VecEnv stepping thread");
+        Self { mailbox, thread: Some(thread) }
+    }
+
+    fn post(&self, block: Block) {
+        *self.mailbox.block.lock().unwrap_or_else(|e| e.into_inner()) = Some(block);
+        self.mailbox.posted.fetch_add(1, Ordering::Release);
+        if let Some(t) = &self.thread {
+            t.thread().unpark();
+        }
+    }
+
+    /// Spins until the helper has finished every posted call.
+    fn wait(&self) {
+        let target = self.mailbox.posted.load(Ordering::Relaxed);
+        let mut spins = 0u32;
+        while self.mailbox.finished.load(Ordering::Acquire) < target {
+            spins = spins.wrapping_add(1);
+            if spins.is_multiple_of(4096) {
+                let dead = self.thread.as_ref().is_none_or(|t| t.is_finished());
+                assert!(!dead, "a VecEnv stepping thread died");
+                std::thread::yield_now();
+            } else {
+                std::hint::spin_loop();
+            }
+        }
+    }
+}
+
+impl Drop for Helper {
+    fn drop(&mut self) {
+        self.mailbox.stop.store(true, Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            t.thread().unpark();
+            let _ = t.join();
+        }
+    }
+}
+
+/// Waits for every helper when dropped.
+struct WaitForHelpers<'a>(&'a [Helper]);
+
+impl Drop for WaitForHelpers<'_> {
+    fn drop(&mut self) {
+        for h in self.0 {
+            h.wait();
+        }
+    }
+}
+
+fn helper_loop(mailbox: &Mailbox) {
+    let mut done = 0u64;
+    loop {
+        // Spin briefly for the next call (a stepping loop posts again within microseconds), then
+        // park until `post` unparks us.
+        let idle_since = Instant::now();
+        while mailbox.posted.load(Ordering::Acquire) == done {
+            if mailbox.stop.load(Ordering::Acquire) {
+                return;
+            }
+            if idle_since.elapsed() < HELPER_SPIN {
+                std::hint::spin_loop();
+            } else {
+                std::thread::park_timeout(Duration::from_millis(50));
+            }
+        }
+        done += 1;
+        let block = mailbox.block.lock().unwrap_or_else(|e| e.into_inner()).take();
+        if let Some(b) = block {
+            // SAFETY: `VecEnv::step` posted this block and waits for `finished` before it
+            // touches the block's ranges again or frees them.
+            unsafe { b.step() };
+        }
+        mailbox.finished.store(done, Ordering::Release);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn rollout(threads: usize, seed: u64) -> (Vec<f32>, Vec<f32>, usize) {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-        pool.install(|| {
-            let compiled = CompiledMaze::by_name("maze2d-umaze").unwrap();
-            let mut v = VecEnv::new(&compiled, 16, seed);
-            let mut rewards = Vec::new();
-            let mut resets = 0;
-            for t in 0..700 {
-                for (i, a) in v.actions.chunks_exact_mut(2).enumerate() {
-                    a[0] = ((t + i) as f32 * 0.05).sin();
-                    a[1] = ((t * 3 + i) as f32 * 0.02).cos();
-                }
-                v.step();
-                rewards.extend_from_slice(&v.rewards);
-                resets += v.dones.iter().filter(|&&d| d == 1).count();
+        let compiled = CompiledMaze::by_name("maze2d-umaze").unwrap();
+        let mut v = VecEnv::with_threads(&compiled, 16, seed, threads);
+        assert_eq!(v.threads(), threads);
+        let mut rewards = Vec::new();
+        let mut resets = 0;
+        for t in 0..700 {
+            for (i, a) in v.actions.chunks_exact_mut(2).enumerate() {
+                a[0] = ((t + i) as f32 * 0.05).sin();
+                a[1] = ((t * 3 + i) as f32 * 0.02).cos();
             }
-            (v.observations.clone(), rewards, resets)
-        })
+            v.step();
+            rewards.extend_from_slice(&v.rewards);
+            resets += v.dones.iter().filter(|&&d| d == 1).count();
+        }
+        (v.observations.clone(), rewards, resets)
     }
 
     #[test]
     fn deterministic_across_thread_counts() {
         let one = rollout(1, 5);
         assert_eq!(one, rollout(2, 5));
+        assert_eq!(one, rollout(3, 5));
         assert_ne!(one.0, rollout(1, 6).0);
     }
 
@@ -139,7 +352,7 @@ mod tests {
     #[test]
     fn matches_single_envs_stepped_alone() {
         let compiled = CompiledMaze::by_name("maze2d-medium").unwrap();
-        let mut v = VecEnv::new(&compiled, 3, 9);
+        let mut v = VecEnv::with_threads(&compiled, 3, 9, 2);
         let mut singles: Vec<_> =
             (0..3).map(|i| Maze2dEnv::with_rng(&compiled, seeded_rng(9, i))).collect();
         for t in 0..20 {
@@ -155,5 +368,16 @@ mod tests {
                 assert_eq!(&v.observations[4 * i..4 * i + 4], &row[..]);
             }
         }
+    }
+
+    #[test]
+    fn more_threads_than_envs_and_no_envs() {
+        let compiled = CompiledMaze::by_name("maze2d-open").unwrap();
+        let mut v = VecEnv::with_threads(&compiled, 2, 0, 8);
+        assert_eq!(v.threads(), 2);
+        v.step();
+        let mut empty = VecEnv::with_threads(&compiled, 0, 0, 4);
+        empty.step();
+        assert!(empty.is_empty());
     }
 }

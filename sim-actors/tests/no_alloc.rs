@@ -1,5 +1,5 @@
 //! `VecEnv::step` allocates nothing: a counting global allocator sees no allocation across many
-//! steps on a 2-thread pool (auto-resets included). Its own test binary, because the allocator is
+//! steps on 2 threads (auto-resets included). Its own test binary, because the allocator is
 //! process-wide.
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -28,10 +28,9 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn stepping_allocates_nothing() {
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().expect("thread pool");
-    pool.install(|| {
+    {
         let compiled = CompiledMaze::by_name("maze2d-umaze").expect("known map");
-        let mut v = VecEnv::new(&compiled, 64, 0);
+        let mut v = VecEnv::with_threads(&compiled, 64, 0, 2);
         for a in v.actions.iter_mut() {
             *a = 0.7;
         }
@@ -48,5 +47,5 @@ fn stepping_allocates_nothing() {
         let allocated = ALLOCATIONS.load(Ordering::Relaxed) - before;
         assert_eq!(resets, 64 * 2, "the measured steps include auto-resets");
         assert_eq!(allocated, 0, "{allocated} allocations in 700 steps of 64 envs");
-    });
+    }
 }
