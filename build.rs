@@ -1,8 +1,13 @@
-//! Adds an rpath to MuJoCo's folder, so the `hdmi` binary and its tests find `libmujoco.so`
-//! without `LD_LIBRARY_PATH`. mujoco-rs itself only adds a link search path.
+//! Adds rpaths to MuJoCo's and libtorch's folders, so the `hdmi` binary and its tests find
+//! `libmujoco.so` and `libtorch_cpu.so` without `LD_LIBRARY_PATH`. mujoco-rs and torch-sys only
+//! add link search paths.
 fn main() {
     println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
+    println!("cargo::rerun-if-env-changed=LIBTORCH");
     if let Ok(dir) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
         println!("cargo::rustc-link-arg=-Wl,-rpath,{dir}");
+    }
+    if let Ok(dir) = std::env::var("LIBTORCH") {
+        println!("cargo::rustc-link-arg=-Wl,-rpath,{dir}/lib");
     }
 }

@@ -1,8 +1,23 @@
-//! `hdmi-workers`: the learning side of hdmi. It will own everything that links libtorch (tch):
-//! the DiT and temporal U-Net noise models, DDPM/DDIM diffusion with classifier-free guidance and
-//! inpainting, inverse dynamics, the distance critic, k-means clustering, graph search and subgoal
-//! extraction, the trainer and its checkpoints, the hierarchical planners, and the worker role.
+//! `hdmi-workers`: the learning side of hdmi, and the only crate that links libtorch (tch).
 //!
-//! Nothing here yet: issue 3 brings the diffusion core, issue 4 subgoal extraction. Until then the
-//! crate has no dependencies, so the workspace builds without libtorch (which `ops/setup.sh`
-//! already installs).
+//! - [`diffusion`]: the cosine schedule, ε-prediction loss (hybrid when σ is learned), inpainting,
+//!   classifier-free guidance, low-temperature DDPM and DDIM samplers;
+//! - [`models`]: the 1-D DiT noise model and the inverse-dynamics MLP;
+//! - [`optim`]: Adam with its state exposed for exact checkpoint resume;
+//! - [`error`]: the crate's error type.
+//!
+//! Still to come (issues 3–6): the temporal U-Net backbone, normalizers, the trainer with EMA and checkpoints, k-means, the distance critic, graph search and
+//! subgoal extraction, the planners, and the worker role.
+
+pub mod diffusion;
+pub mod error;
+pub mod models;
+pub mod optim;
+
+pub use error::{Error, Result};
+
+/// Sets libtorch's intra-op and inter-op thread counts (a 2-core laptop wants 2 and 1).
+pub fn set_threads(intra_op: i32) {
+    tch::set_num_threads(intra_op);
+    tch::set_num_interop_threads(1);
+}

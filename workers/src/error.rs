@@ -1,0 +1,28 @@
+//! The error type of `hdmi-workers`.
+
+/// Errors from models, training and checkpoints.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// libtorch refused an operation (shape mismatch, bad device, out of memory…).
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    /// A setting out of its range.
+    #[error("invalid {field}: {problem}")]
+    InvalidConfig {
+        /// The setting, as its config path.
+        field: String,
+        /// What is wrong and what would be right.
+        problem: String,
+    },
+    /// Inputs whose shapes do not fit the model.
+    #[error("shape mismatch: {0}")]
+    Shape(String),
+}
+
+/// `Result` with [`Error`].
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// An [`Error::InvalidConfig`] for `field`.
+pub fn invalid(field: &str, problem: impl Into<String>) -> Error {
+    Error::InvalidConfig { field: field.to_owned(), problem: problem.into() }
+}
