@@ -217,8 +217,10 @@ fn guided_dit_prediction_matches_separate_passes() {
 /// Overwrites every variable with N(0, 0.3²), so that zero-initialized layers do something.
 fn randomize(vs: &nn::VarStore) {
     tch::no_grad(|| {
-        for (_, mut t) in vs.variables() {
-            let _ = t.copy_(&(t.randn_like() * 0.3));
+        let mut vars: Vec<_> = vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        for (_, mut t) in vars {
+            t.copy_(&(t.randn_like() * 0.3));
         }
     });
 }

@@ -144,7 +144,8 @@ pub fn ddpm_step(
     mean + (logvar * 0.5).exp() * noise * cfg.temperature
 }
 
-/// One DDIM step from `x` at step `k` to step `k_prev` (`None` = past the last step, ᾱ = 1).
+/// One DDIM step from `x` at step `k` to step `k_prev` (`None` = past the last step, ᾱ = 1), with
+/// the η of `cfg.method` (0 when the method is DDPM).
 pub fn ddim_step(
     schedule: &Schedule,
     x: &Tensor,
@@ -152,9 +153,12 @@ pub fn ddim_step(
     k_prev: Option<usize>,
     eps: &Tensor,
     noise: &Tensor,
-    eta: f64,
     cfg: &SamplerConfig,
 ) -> Tensor {
+    let eta = match cfg.method {
+        Method::Ddim { eta, .. } => eta,
+        Method::Ddpm => 0.0,
+    };
     let abar = schedule.alphas_cumprod[k];
     let abar_prev = k_prev.map_or(1.0, |p| schedule.alphas_cumprod[p]);
     let mut x0 = schedule.x0_from_eps(x, k, eps);
@@ -196,21 +200,12 @@ pub fn sample(
                     x = constrain(ddpm_step(schedule, &x, k, &pred, &randn(), cfg));
                 }
             }
-            Method::Ddim { steps, eta } => {
+            Method::Ddim { steps, .. } => {
                 let ks = respaced_steps(schedule.steps(), steps);
                 for i in (0..ks.len()).rev() {
                     let k_prev = i.checked_sub(1).map(|j| ks[j]);
                     let pred = predict(model, &x, ks[i], cond, cfg.guidance);
-                    x = constrain(ddim_step(
-                        schedule,
-                        &x,
-                        ks[i],
-                        k_prev,
-                        &pred.eps,
-                        &randn(),
-                        eta,
-                        cfg,
-                    ));
+                    x = constrain(ddim_step(schedule, &x, ks[i], k_prev, &pred.eps, &randn(), cfg));
                 }
             }
         }
