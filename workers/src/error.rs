@@ -14,6 +14,25 @@ pub enum Error {
         /// What is wrong and what would be right.
         problem: String,
     },
+    /// A file or folder could not be read or written.
+    #[error("{path}: {reason}")]
+    Io {
+        /// The file or folder.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
+    /// A checkpoint that is corrupt or does not belong to this run.
+    #[error("checkpoint {dir}: {problem}")]
+    Checkpoint {
+        /// The checkpoint folder.
+        dir: std::path::PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// The dataset could not be used.
+    #[error(transparent)]
+    Dataset(#[from] hdmi_shared::Error),
     /// Inputs whose shapes do not fit the model.
     #[error("shape mismatch: {0}")]
     Shape(String),

@@ -5,9 +5,10 @@
 //! - [`models`]: the 1-D DiT noise model and the inverse-dynamics MLP;
 //! - [`normalizer`]: limits ([−1, 1]) and z-score normalizers, fitted on data, serializable;
 //! - [`optim`]: Adam with its state exposed for exact checkpoint resume;
+//! - [`train`]: the training config, window dataset, trainer (EMA, metrics) and checkpoints;
 //! - [`error`]: the crate's error type.
 //!
-//! Still to come (issues 3–6): the temporal U-Net backbone, the trainer with EMA and checkpoints, k-means, the distance critic, graph search and
+//! Still to come (issues 3–6): the temporal U-Net backbone, k-means, the distance critic, graph search and
 //! subgoal extraction, the planners, and the worker role.
 
 pub mod diffusion;
@@ -15,11 +16,31 @@ pub mod error;
 pub mod models;
 pub mod normalizer;
 pub mod optim;
+pub mod train;
 
 pub use error::{Error, Result};
 
-/// Sets libtorch's intra-op and inter-op thread counts (a 2-core laptop wants 2 and 1).
+/// Sets libtorch's intra-op thread count (a 2-core laptop wants 2), and its inter-op count to 1
+/// the first time (libtorch allows that only once per process, before any parallel work).
 pub fn set_threads(intra_op: i32) {
+    static INTEROP: std::sync::Once = std::sync::Once::new();
+    INTEROP.call_once(|| {
+        let _ = std::panic::catch_unwind(|| tch::set_num_interop_threads(1));
+    });
     tch::set_num_threads(intra_op);
-    tch::set_num_interop_threads(1);
+}
+
+/// Parses `cpu`, `cuda` or `cuda:N`.
+pub fn parse_device(name: &str) -> Result<tch::Device> {
+    match name {
+        "cpu" => Ok(tch::Device::Cpu),
+        "cuda" => Ok(tch::Device::Cuda(0)),
+        other => other
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse().ok())
+            .map(tch::Device::Cuda)
+            .ok_or_else(|| {
+                error::invalid("device", format!("`{other}` is not cpu, cuda or cuda:N"))
+            }),
+    }
 }

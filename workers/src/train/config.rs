@@ -1,0 +1,247 @@
+//! The training config (`hdmi train --config FILE.toml`): parsed strictly (unknown fields are
+//! errors that name them), then validated field by field.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result, invalid};
+use crate::normalizer::NormalizerKind;
+use crate::optim::AdamConfig;
+
+/// A whole training run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Where the run lives and how it is seeded.
+    pub run: RunConfig,
+    /// The dataset and how it is cut into training windows.
+    pub data: DataConfig,
+    /// The noise model.
+    #[serde(default)]
+    pub model: ModelConfig,
+    /// The diffusion process.
+    #[serde(default)]
+    pub diffusion: DiffusionConfig,
+    /// The optimization loop.
+    #[serde(default)]
+    pub train: LoopConfig,
+}
+
+/// Run folder, seed and device.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// The run folder (resolved config, metrics, checkpoints).
+    pub out: PathBuf,
+    /// Seed of every random draw of the run.
+    #[serde(default)]
+    pub seed: u64,
+    /// `cpu`, `cuda` or `cuda:N`.
+    #[serde(default = "default_device")]
+    pub device: String,
+    /// libtorch intra-op threads (the laptop has 2 cores).
+    #[serde(default = "default_threads")]
+    pub threads: i32,
+}
+
+fn default_device() -> String {
+    "cpu".into()
+}
+
+fn default_threads() -> i32 {
+    2
+}
+
+/// The D4RL-layout dataset and the windows drawn from it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// The HDF5 file.
+    pub path: PathBuf,
+    /// States per training window (the planning horizon H; paper: 20 on Maze2D).
+    #[serde(default = "default_horizon")]
+    pub horizon: i64,
+    /// How states and actions are normalized.
+    #[serde(default = "default_normalizer")]
+    pub normalizer: NormalizerKind,
+    /// Inpaint (and exclude from the loss) each window's first state.
+    #[serde(default = "yes")]
+    pub inpaint_first: bool,
+    /// Inpaint (and exclude from the loss) each window's last state (the goal, in goal reaching).
+    #[serde(default = "yes")]
+    pub inpaint_last: bool,
+}
+
+fn default_horizon() -> i64 {
+    20
+}
+
+fn default_normalizer() -> NormalizerKind {
+    NormalizerKind::Limits
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// Which DiT, by preset with optional overrides.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// `paper` (width 128, 3 blocks, 1 head, MLP 512) or `laptop` (64, 2, 1, 256).
+    #[serde(default = "default_preset")]
+    pub preset: String,
+    /// Overrides the preset's width.
+    pub width: Option<i64>,
+    /// Overrides the preset's depth.
+    pub depth: Option<i64>,
+    /// Overrides the preset's heads.
+    pub heads: Option<i64>,
+    /// Overrides the preset's MLP size.
+    pub mlp_dim: Option<i64>,
+    /// Overrides the preset's dropout.
+    pub dropout: Option<f64>,
+    /// Hidden width of the inverse-dynamics MLP (paper: 512).
+    #[serde(default = "default_inv_hidden")]
+    pub inverse_dynamics_hidden: i64,
+}
+
+fn default_preset() -> String {
+    "laptop".into()
+}
+
+fn default_inv_hidden() -> i64 {
+    512
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            preset: default_preset(),
+            width: None,
+            depth: None,
+            heads: None,
+            mlp_dim: None,
+            dropout: None,
+            inverse_dynamics_hidden: default_inv_hidden(),
+        }
+    }
+}
+
+/// The diffusion process.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DiffusionConfig {
+    /// Diffusion steps K (paper: 100).
+    pub steps: usize,
+    /// Learn the variance (hybrid loss).
+    pub learn_sigma: bool,
+}
+
+impl Default for DiffusionConfig {
+    fn default() -> Self {
+        Self { steps: 100, learn_sigma: false }
+    }
+}
+
+/// The optimization loop.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoopConfig {
+    /// Optimizer updates (paper: 2e6).
+    pub steps: u64,
+    /// Windows per micro-batch (paper: 32).
+    pub batch_size: i64,
+    /// Micro-batches accumulated per update.
+    pub grad_accum: u32,
+    /// Adam.
+    pub adam: AdamConfig,
+    /// EMA decay (0.995).
+    pub ema_decay: f64,
+    /// Before this update the EMA is a copy of the model (2000).
+    pub ema_start: u64,
+    /// The EMA is updated every this many updates (10).
+    pub ema_every: u64,
+    /// Metrics go to `metrics.jsonl` every this many updates.
+    pub log_every: u64,
+    /// A checkpoint is written every this many updates (and at the end).
+    pub checkpoint_every: u64,
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        Self {
+            steps: 10_000,
+            batch_size: 32,
+            grad_accum: 1,
+            adam: AdamConfig::default(),
+            ema_decay: 0.995,
+            ema_start: 2000,
+            ema_every: 10,
+            log_every: 100,
+            checkpoint_every: 1000,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Parses TOML text; `origin` names the file in errors.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        let cfg: Self = toml::from_str(text).map_err(|e| Error::InvalidConfig {
+            field: origin.to_owned(),
+            problem: e.to_string().trim_end().replace('\n', " "),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every field's range; errors name the field path.
+    pub fn validate(&self) -> Result<()> {
+        if self.run.threads < 1 {
+            return Err(invalid("run.threads", "must be at least 1"));
+        }
+        crate::parse_device(&self.run.device).map_err(|_| {
+            invalid("run.device", format!("`{}` is not cpu, cuda or cuda:N", self.run.device))
+        })?;
+        if self.data.horizon < 2 {
+            return Err(invalid("data.horizon", "must be at least 2"));
+        }
+        if !["paper", "laptop"].contains(&self.model.preset.as_str()) {
+            return Err(invalid(
+                "model.preset",
+                format!("`{}` is not paper or laptop", self.model.preset),
+            ));
+        }
+        if self.diffusion.steps < 2 {
+            return Err(invalid("diffusion.steps", "must be at least 2"));
+        }
+        let t = &self.train;
+        for (field, v) in [
+            ("train.steps", t.steps),
+            ("train.ema_every", t.ema_every),
+            ("train.log_every", t.log_every),
+            ("train.checkpoint_every", t.checkpoint_every),
+        ] {
+            if v < 1 {
+                return Err(invalid(field, "must be at least 1"));
+            }
+        }
+        if t.batch_size < 1 {
+            return Err(invalid("train.batch_size", "must be at least 1"));
+        }
+        if t.grad_accum < 1 {
+            return Err(invalid("train.grad_accum", "must be at least 1"));
+        }
+        if !(t.adam.lr > 0.0 && t.adam.lr.is_finite()) {
+            return Err(invalid(
+                "train.adam.lr",
+                format!("{} is not a positive learning rate", t.adam.lr),
+            ));
+        }
+        if !(0.0..1.0).contains(&t.ema_decay) {
+            return Err(invalid("train.ema_decay", format!("{} is not in [0, 1)", t.ema_decay)));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,238 @@
+//! The trainer: exact resume, checkpoint verification, config errors, metrics.
+
+#![allow(clippy::unwrap_used)] // test helpers: a failed unwrap is a failed test
+
+use std::path::Path;
+
+use hdmi_shared::{D4rlDataset, Rows};
+use hdmi_workers::normalizer::NormalizerKind;
+use hdmi_workers::train::checkpoint::{self, MANIFEST_FILE, MODEL_FILE};
+use hdmi_workers::train::{StepLosses, TrainConfig, Trainer, WindowDataset};
+
+/// libtorch's random generator is global to the process, and a trainer reseeds it every update:
+/// tests that train hold this lock so that parallel tests do not interleave their draws.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn exclusive() -> std::sync::MutexGuard<'static, ()> {
+    TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A small synthetic dataset: a damped random walk with actions as its increments, episodes of 40.
+fn synthetic(n: usize) -> D4rlDataset {
+    let mut d = D4rlDataset {
+        observations: Rows::new(4),
+        actions: Rows::new(2),
+        timeouts: Some(Vec::new()),
+        ..Default::default()
+    };
+    let (mut x, mut y) = (0.0f32, 0.0f32);
+    for t in 0..n {
+        let a = [((t * 7919) % 13) as f32 / 6.5 - 1.0, ((t * 104_729) % 11) as f32 / 5.5 - 1.0];
+        d.observations.push(&[x, y, a[0], a[1]]);
+        d.actions.push(&a);
+        d.rewards.push(0.0);
+        d.terminals.push(false);
+        d.timeouts.as_mut().unwrap().push(t % 40 == 39);
+        x = 0.9 * x + 0.1 * a[0];
+        y = 0.9 * y + 0.1 * a[1];
+    }
+    d
+}
+
+fn config(out: &Path, steps: u64) -> TrainConfig {
+    let text = format!(
+        r#"
+[run]
+out = "{}"
+seed = 3
+threads = 1
+
+[data]
+path = "synthetic"
+horizon = 8
+
+[model]
+preset = "laptop"
+width = 32
+depth = 1
+mlp_dim = 64
+inverse_dynamics_hidden = 32
+
+[diffusion]
+steps = 20
+
+[train]
+steps = {steps}
+batch_size = 8
+grad_accum = 2
+ema_start = 4
+ema_every = 2
+log_every = 3
+checkpoint_every = 6
+"#,
+        out.display()
+    );
+    TrainConfig::from_toml(&text, "test.toml").unwrap()
+}
+
+fn data() -> WindowDataset {
+    WindowDataset::new(&synthetic(2000), 8, NormalizerKind::Limits, "sha-of-synthetic".into())
+        .unwrap()
+}
+
+fn losses(t: &mut Trainer, until: u64) -> Vec<StepLosses> {
+    (t.step()..until).map(|_| t.train_step()).collect()
+}
+
+#[test]
+fn a_resumed_run_computes_the_uninterrupted_losses_bit_for_bit() {
+    let _rng = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    let mut straight = Trainer::new(config(&dir.path().join("a"), 12), data()).unwrap();
+    let all = losses(&mut straight, 12);
+
+    let mut first = Trainer::new(config(&dir.path().join("b"), 6), data()).unwrap();
+    let ckpt = first.run(|_| {}).unwrap();
+    assert_eq!(first.step(), 6);
+    assert!(ckpt.ends_with("step-000000006"), "{}", ckpt.display());
+    let mut resumed = Trainer::resume(config(&dir.path().join("b"), 12), data(), &ckpt).unwrap();
+    assert_eq!(resumed.step(), 6);
+    let rest = losses(&mut resumed, 12);
+    assert_eq!(&all[6..], &rest[..], "losses after resume differ");
+    // And the weights and their EMA end equal too.
+    for (a, b) in [(straight.model(), resumed.model()), (straight.ema(), resumed.ema())] {
+        let (va, vb) = (a.vs.variables(), b.vs.variables());
+        for (name, t) in &va {
+            assert!(t.equal(&vb[name]), "{name} differs");
+        }
+    }
+    // The EMA is not the live model once the blend has started.
+    let (live, ema) = (straight.model().vs.variables(), straight.ema().vs.variables());
+    assert!(live.iter().any(|(n, t)| !t.equal(&ema[n])));
+}
+
+#[test]
+fn training_writes_metrics_and_checkpoints_and_the_loss_falls() {
+    let _rng = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let mut cfg = config(&out, 60);
+    cfg.train.adam.lr = 2e-3;
+    cfg.train.checkpoint_every = 30;
+    let mut t = Trainer::new(cfg, data()).unwrap();
+    let mut seen = Vec::new();
+    let last = t.run(|l| seen.push(l.loss)).unwrap();
+    assert_eq!(seen.len(), 60);
+    let head: f64 = seen[..10].iter().sum::<f64>() / 10.0;
+    let tail: f64 = seen[50..].iter().sum::<f64>() / 10.0;
+    assert!(tail < head, "loss {head} -> {tail}");
+    let metrics = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> =
+        metrics.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 20);
+    assert_eq!(lines[0]["step"], 3);
+    assert!(
+        lines[0]["steps_per_s"].as_f64().unwrap() > 0.0
+            && lines[0]["diffusion_mse"].as_f64().is_some()
+    );
+    assert_eq!(checkpoint::latest(&out).unwrap(), last);
+    assert!(out.join("checkpoints/step-000000030").is_dir());
+    let manifest = checkpoint::read_manifest(&last).unwrap();
+    assert_eq!((manifest.step, manifest.dataset_sha256.as_str()), (60, "sha-of-synthetic"));
+    assert_eq!(manifest.files.len(), 3);
+}
+
+/// Makes a 6-step checkpoint and returns its folder.
+fn checkpoint_in(dir: &Path) -> std::path::PathBuf {
+    Trainer::new(config(dir, 6), data()).unwrap().run(|_| {}).unwrap()
+}
+
+fn resume_error(cfg: TrainConfig, data: WindowDataset, ckpt: &Path) -> String {
+    match Trainer::resume(cfg, data, ckpt) {
+        Ok(_) => panic!("resuming from {} should fail", ckpt.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn corrupt_or_mismatched_checkpoints_say_what_is_wrong() {
+    let _rng = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = checkpoint_in(&dir.path().join("run"));
+    let cfg = || config(&dir.path().join("run"), 12);
+
+    // A flipped byte in the weights: sha256 mismatch naming the file.
+    let copy = dir.path().join("flipped");
+    copy_dir(&ckpt, &copy);
+    let mut bytes = std::fs::read(copy.join(MODEL_FILE)).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0xff;
+    std::fs::write(copy.join(MODEL_FILE), bytes).unwrap();
+    let err = resume_error(cfg(), data(), &copy);
+    assert!(err.contains("model.safetensors has sha256"), "{err}");
+
+    // Another model size.
+    let mut wide = cfg();
+    wide.model.width = Some(48);
+    let err = resume_error(wide, data(), &ckpt);
+    assert!(err.contains("different model"), "{err}");
+
+    // Another dataset.
+    let other =
+        WindowDataset::new(&synthetic(2000), 8, NormalizerKind::Limits, "another".into()).unwrap();
+    assert!(resume_error(cfg(), other, &ckpt).contains("dataset sha256"));
+
+    // A tensor of the wrong shape with a manifest that vouches for it.
+    let copy = dir.path().join("reshaped");
+    copy_dir(&ckpt, &copy);
+    let mut tensors = tch::Tensor::read_safetensors(copy.join(MODEL_FILE)).unwrap();
+    let i = tensors.iter().position(|(n, _)| n == "diffuser.x_embed.weight").unwrap();
+    tensors[i].1 = tch::Tensor::zeros([32, 5], (tch::Kind::Float, tch::Device::Cpu));
+    tch::Tensor::write_safetensors(&tensors, copy.join(MODEL_FILE)).unwrap();
+    let mut manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(copy.join(MANIFEST_FILE)).unwrap()).unwrap();
+    manifest["files"][MODEL_FILE] = serde_json::Value::String(
+        hdmi_workers::train::data::file_sha256(&copy.join(MODEL_FILE)).unwrap(),
+    );
+    std::fs::write(copy.join(MANIFEST_FILE), manifest.to_string()).unwrap();
+    let err = resume_error(cfg(), data(), &copy);
+    assert!(err.contains("`diffuser.x_embed.weight` has shape [32, 5]"), "{err}");
+
+    // No manifest, or not JSON.
+    let copy = dir.path().join("no-manifest");
+    copy_dir(&ckpt, &copy);
+    std::fs::remove_file(copy.join(MANIFEST_FILE)).unwrap();
+    assert!(resume_error(cfg(), data(), &copy).contains("cannot read manifest.json"));
+    std::fs::write(copy.join(MANIFEST_FILE), "{ not json").unwrap();
+    assert!(resume_error(cfg(), data(), &copy).contains("manifest.json:"));
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+    }
+}
+
+#[test]
+fn config_errors_name_the_field() {
+    let base = "[run]\nout = \"x\"\n[data]\npath = \"d.hdf5\"\n";
+    let err = TrainConfig::from_toml(&format!("{base}[train]\nstpes = 3\n"), "f.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("stpes") && err.contains("f.toml"), "{err}");
+    let err = TrainConfig::from_toml(&format!("{base}[train]\nbatch_size = 0\n"), "f.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("train.batch_size"), "{err}");
+    let err = TrainConfig::from_toml(&format!("{base}[model]\npreset = \"huge\"\n"), "f.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("model.preset"), "{err}");
+    let err = TrainConfig::from_toml("[run]\nout = \"x\"\n", "f.toml").unwrap_err().to_string();
+    assert!(err.contains("data"), "{err}");
+    let err =
+        TrainConfig::from_toml(&format!("{base}[run.x]\n"), "f.toml").unwrap_err().to_string();
+    assert!(err.contains("f.toml"), "{err}");
+}
