@@ -2,7 +2,8 @@
 //! role and user command lives here (DESIGN.md §5).
 //!
 //! - `cli::env`: `hdmi env list | xml | ref-scores`;
-//! - `cli::dataset`: `hdmi dataset generate | info`;
+//! - `cli::dataset`: `hdmi dataset generate | info | replay`;
+//! - `cli::train`: `hdmi train` and `hdmi sample` (the flat diffusion model);
 //! - `progress`: progress reporting for long commands (a bar on a terminal, periodic lines otherwise).
 
 mod cli;
@@ -28,6 +29,10 @@ enum Command {
     /// Offline datasets in the D4RL HDF5 layout: generate and inspect.
     #[command(subcommand)]
     Dataset(cli::dataset::DatasetCommand),
+    /// Train the flat diffusion model (DiT + inverse dynamics) on a D4RL-layout dataset.
+    Train(cli::train::TrainArgs),
+    /// Sample state sequences from a trained checkpoint, for inspection.
+    Sample(cli::train::SampleArgs),
 }
 
 fn main() -> ExitCode {
@@ -38,6 +43,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Env(cmd) => cli::env::run(cmd),
         Command::Dataset(cmd) => cli::dataset::run(cmd),
+        Command::Train(args) => cli::train::train(args),
+        Command::Sample(args) => cli::train::sample(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -212,3 +212,85 @@ fn user_errors_are_one_clear_line() {
             .contains("--env")
     );
 }
+
+/// `hdmi train` writes its resolved config, metrics and checkpoints; `--resume` continues from the
+/// newest checkpoint; `hdmi sample` returns plans that start and end where asked.
+#[test]
+fn train_resume_and_sample() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generate(dir.path(), "maze2d-umaze", 6_000);
+    let run = dir.path().join("run");
+    let config = |steps: u32| {
+        format!(
+            "[run]\nout = \"{}\"\nthreads = 1\n[data]\npath = \"{}\"\nhorizon = 8\n[model]\nwidth = 32\ndepth = 1\nmlp_dim = 64\ninverse_dynamics_hidden = 32\n[diffusion]\nsteps = 20\n[train]\nsteps = {steps}\nbatch_size = 4\nlog_every = 5\ncheckpoint_every = 10\n",
+            run.display(),
+            data.display()
+        )
+    };
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(&cfg, config(20)).unwrap();
+    let out = ok(&["train", "--config", cfg.to_str().unwrap()]);
+    assert!(out.contains("step-000000020"), "{out}");
+    let resolved: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(resolved["train"]["steps"], 20);
+    assert_eq!(std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().count(), 4);
+
+    std::fs::write(&cfg, config(30)).unwrap();
+    let out = ok(&["train", "--config", cfg.to_str().unwrap(), "--resume", run.to_str().unwrap()]);
+    assert!(out.contains("step-000000030"), "{out}");
+    assert_eq!(std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().count(), 6);
+
+    let plans: serde_json::Value = serde_json::from_str(&ok(&[
+        "sample",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--start",
+        "3,1,0,0",
+        "--goal",
+        "1,1",
+        "--samples",
+        "2",
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(plans["step"], 30);
+    let plans = plans["plans"].as_array().unwrap();
+    assert_eq!(plans.len(), 2);
+    for p in plans {
+        let p = p.as_array().unwrap();
+        assert_eq!(p.len(), 8);
+        let (first, last) = (&p[0], &p[7]);
+        let close =
+            |v: &serde_json::Value, i: usize, x: f64| (v[i].as_f64().unwrap() - x).abs() < 1e-3;
+        assert!(close(first, 0, 3.0) && close(first, 1, 1.0), "{first}");
+        assert!(close(last, 0, 1.0) && close(last, 1, 1.0) && close(last, 2, 0.0), "{last}");
+    }
+    // Bad input: a config field out of range, a start of the wrong size, a missing checkpoint.
+    std::fs::write(&cfg, config(30).replace("batch_size = 4", "batch_size = 0")).unwrap();
+    assert!(fails(&["train", "--config", cfg.to_str().unwrap()]).contains("train.batch_size"));
+    assert!(
+        fails(&[
+            "sample",
+            "--checkpoint",
+            run.to_str().unwrap(),
+            "--start",
+            "3,1",
+            "--goal",
+            "1,1"
+        ])
+        .contains("start")
+    );
+    assert!(
+        fails(&[
+            "sample",
+            "--checkpoint",
+            dir.path().to_str().unwrap(),
+            "--start",
+            "3,1,0,0",
+            "--goal",
+            "1,1"
+        ])
+        .contains("neither a checkpoint")
+    );
+}

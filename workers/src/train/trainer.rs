@@ -335,3 +335,59 @@ pub fn to_vec(t: &Tensor) -> Vec<f32> {
     let t = t.to_kind(Kind::Float).to_device(Device::Cpu).contiguous().view([-1]);
     Vec::<f32>::try_from(&t).unwrap_or_default()
 }
+
+/// Samples `count` state sequences from a flat model: the first state inpainted to `start` and
+/// the last to `goal` (as the training windows were, per `data.inpaint_first/last`), both in the
+/// dataset's units; a goal of fewer values than a state is padded with zeros (a Maze2D goal is a
+/// position with zero velocity, as in Diffuser). Returns (count, H, S) values in dataset units.
+pub fn sample_plans(
+    model: &FlatModel,
+    manifest: &Manifest,
+    start: &[f32],
+    goal: &[f32],
+    count: i64,
+    sampler: &crate::diffusion::SamplerConfig,
+    seed: u64,
+) -> Result<Vec<f32>> {
+    let s = manifest.dit.x_dim as usize;
+    let h = manifest.config.data.horizon;
+    if start.len() != s || goal.is_empty() || goal.len() > s {
+        return Err(crate::error::invalid(
+            "start/goal",
+            format!(
+                "a start needs {s} values and a goal 1 to {s} (got {} and {})",
+                start.len(),
+                goal.len()
+            ),
+        ));
+    }
+    let device = model.vs.device();
+    let norm = &manifest.state_normalizer;
+    let mut start_n = start.to_vec();
+    let mut goal_n: Vec<f32> = goal.iter().copied().chain(std::iter::repeat(0.0)).take(s).collect();
+    norm.normalize(&mut start_n);
+    norm.normalize(&mut goal_n);
+    let row =
+        |v: &[f32]| Tensor::from_slice(v).view([1, s as i64]).repeat([count, 1]).to_device(device);
+    let mut inpaint = Inpaint::none([count, h, s as i64]).to_device(device);
+    if manifest.config.data.inpaint_first {
+        inpaint = inpaint.fix_position(0, &row(&start_n));
+    }
+    if manifest.config.data.inpaint_last {
+        inpaint = inpaint.fix_position(h - 1, &row(&goal_n));
+    }
+    tch::manual_seed(step_seed(seed, u64::MAX));
+    let schedule = Schedule::cosine(manifest.config.diffusion.steps);
+    let x = crate::diffusion::sample(
+        &model.diffuser,
+        &schedule,
+        [count, h, s as i64],
+        None,
+        Some(&inpaint),
+        sampler,
+        device,
+    );
+    let mut values = to_vec(&x);
+    norm.unnormalize(&mut values);
+    Ok(values)
+}
