@@ -38,8 +38,9 @@ class Block(nn.Module):
         dh = self.d // self.heads
         qkv = self.qkv(x).view(b, t, 3, self.heads, dh).permute(2, 0, 3, 1, 4)
         q, k, v = qkv[0], qkv[1], qkv[2]
-        att = (q @ k.transpose(-2, -1) * dh**-0.5).softmax(-1)
-        return self.proj((att @ v).transpose(1, 2).reshape(b, t, self.d))
+        # As timm's Attention (DiT's) does with fused_attn on.
+        att = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(att.transpose(1, 2).reshape(b, t, self.d))
 
     def forward(self, x, c):
         sm, cm, gm, sl, cl, gl = self.adaln(F.silu(c)).chunk(6, -1)

@@ -18,12 +18,15 @@ fn median(mut xs: Vec<f64>) -> f64 {
 }
 
 fn main() {
-    let threads = std::env::var("HDMI_BENCH_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(2);
+    let threads =
+        std::env::var("HDMI_BENCH_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(2);
     hdmi_workers::set_threads(threads);
     tch::manual_seed(0);
     let schedule = Schedule::cosine(100);
     let mut json = Vec::new();
-    for (name, cfg) in [("paper", DitConfig::paper(4, 0, 20)), ("laptop", DitConfig::laptop(4, 0, 20))] {
+    for (name, cfg) in
+        [("paper", DitConfig::paper(4, 0, 20)), ("laptop", DitConfig::laptop(4, 0, 20))]
+    {
         let vs = nn::VarStore::new(Device::Cpu);
         let dit = Dit::new(&vs.root(), &cfg).expect("valid config");
         let mut opt = Adam::new(&vs, AdamConfig::default());
@@ -48,10 +51,15 @@ fn main() {
                 })
                 .collect(),
         );
-        println!("{name:<7} DiT ({} params): {rate:7.1} training steps/s (batch 32, 20 states, {threads} threads)", vs.trainable_variables().iter().map(|t| t.numel()).sum::<usize>());
+        println!(
+            "{name:<7} DiT ({} params): {rate:7.1} training steps/s (batch 32, 20 states, {threads} threads)",
+            vs.trainable_variables().iter().map(|t| t.numel()).sum::<usize>()
+        );
         json.push(format!("\"train_{name}\":{rate:.2}"));
 
-        for (label, method) in [("ddpm100", Method::Ddpm), ("ddim10", Method::Ddim { steps: 10, eta: 0.0 })] {
+        for (label, method) in
+            [("ddpm100", Method::Ddpm), ("ddim10", Method::Ddim { steps: 10, eta: 0.0 })]
+        {
             for batch in [1i64, 64] {
                 let cfg = SamplerConfig { method, ..Default::default() };
                 let _ = sample(&dit, &schedule, [batch, 20, 4], None, None, &cfg, Device::Cpu);
@@ -59,7 +67,15 @@ fn main() {
                     (0..5)
                         .map(|_| {
                             let t = Instant::now();
-                            let _ = sample(&dit, &schedule, [batch, 20, 4], None, None, &cfg, Device::Cpu);
+                            let _ = sample(
+                                &dit,
+                                &schedule,
+                                [batch, 20, 4],
+                                None,
+                                None,
+                                &cfg,
+                                Device::Cpu,
+                            );
                             t.elapsed().as_secs_f64() * 1e3
                         })
                         .collect(),

@@ -79,10 +79,12 @@ impl Adam {
                 if !g.defined() {
                     continue;
                 }
-                let _ = m.g_mul_scalar_(beta1).g_add_(&(&g * (1.0 - beta1)));
-                let _ = v.g_mul_scalar_(beta2).g_add_(&(g.square() * (1.0 - beta2)));
-                let denom = v.sqrt() / bc2.sqrt() + eps;
-                let _ = p.g_sub_(&(&*m / denom * (lr / bc1)));
+                // m ← β₁m + (1−β₁)g and v ← β₂v + (1−β₂)g², as lerps (one kernel each).
+                let _ = m.lerp_(&g, 1.0 - beta1);
+                let _ = v.lerp_(&g.square(), 1.0 - beta2);
+                let mut denom = v.sqrt();
+                let _ = denom.g_div_scalar_(bc2.sqrt()).g_add_scalar_(eps);
+                let _ = p.addcdiv_(&(&*m * (-lr / bc1)), &denom);
             }
         });
     }

@@ -372,3 +372,58 @@ fn inverse_dynamics_recovers_a_linear_map() {
     let var = a.var(true).double_value(&[]);
     assert!(err < 0.01 * var, "held-out MSE {err} vs action variance {var}");
 }
+
+#[test]
+fn temporal_unet_shapes_conditioning_and_learning() {
+    use hdmi_workers::models::{TemporalUnet, UnetConfig};
+    tch::manual_seed(8);
+    for (cond_dim, learn_sigma) in [(0, false), (1, true)] {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let cfg = UnetConfig { x_dim: 4, cond_dim, dim: 16, dim_mults: vec![1, 2, 4], learn_sigma };
+        let unet = TemporalUnet::new(&vs.root(), &cfg).unwrap();
+        assert!(unet.check_horizon(20).is_ok() && unet.check_horizon(18).is_err());
+        let x = Tensor::randn([3, 20, 4], CPU);
+        let k = Tensor::from_slice(&[0i64, 50, 99]);
+        let y = Tensor::rand([3, 1], CPU);
+        let keep = Tensor::from_slice(&[true, false, true]);
+        let out = unet.forward(
+            &x,
+            &k,
+            (cond_dim > 0).then_some(&y),
+            (cond_dim > 0).then_some(&keep),
+            false,
+        );
+        assert_eq!(out.size(), [3, 20, if learn_sigma { 8 } else { 4 }]);
+        if cond_dim > 0 {
+            // The null condition is the zero embedding: dropping y equals passing no y at all.
+            let none = unet.forward(&x, &k, None, None, false);
+            let dropped = unet.forward(
+                &x,
+                &k,
+                Some(&y),
+                Some(&Tensor::zeros([3], (Kind::Bool, Device::Cpu))),
+                false,
+            );
+            assert_eq!(max_abs(&(none - dropped)), 0.0);
+        }
+    }
+    // It learns: the loss on a fixed batch falls by half in 60 steps.
+    let vs = nn::VarStore::new(Device::Cpu);
+    let unet = TemporalUnet::new(
+        &vs.root(),
+        &UnetConfig { x_dim: 2, cond_dim: 0, dim: 16, dim_mults: vec![1, 2], learn_sigma: false },
+    )
+    .unwrap();
+    let schedule = Schedule::cosine(100);
+    let x0 = (Tensor::arange(16, CPU) / 8.0 - 1.0).view([1, 16, 1]).repeat([32, 1, 2]);
+    let eval = |m: &TemporalUnet| {
+        tch::manual_seed(99);
+        tch::no_grad(|| {
+            training_loss(m, &schedule, &x0, None, 1.0, None, None).total.double_value(&[])
+        })
+    };
+    let before = eval(&unet);
+    train(&vs, 60, 3e-3, || training_loss(&unet, &schedule, &x0, None, 1.0, None, None).total);
+    let after = eval(&unet);
+    assert!(after < 0.5 * before, "loss {before} -> {after}");
+}

@@ -56,7 +56,11 @@ pub fn training_loss(
         (out, None)
     };
     let denom = weight.sum(Kind::Float).clamp_min(1.0);
-    let mse = ((&noise - &eps_hat).square() * &weight).sum(Kind::Float) / &denom;
+    let mse = if loss_mask.is_none() && inpaint.is_none() {
+        (&noise - &eps_hat).square().mean(Kind::Float)
+    } else {
+        ((&noise - &eps_hat).square() * &weight).sum(Kind::Float) / &denom
+    };
     let vb = v.map(|v| {
         let per_elem = variational_bits(schedule, x0, &xk, &k, &eps_hat.detach(), &v);
         (per_elem * &weight).sum(Kind::Float) / &denom

@@ -225,10 +225,19 @@ impl Block {
         // (B, T, 3D) -> (3, B, heads, T, dh)
         let qkv = self.qkv.forward(x).view([b, t, 3, self.heads, dh]).permute([2, 0, 3, 1, 4]);
         let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
-        let att =
-            (q.matmul(&k.transpose(-2, -1)) * (dh as f64).powf(-0.5)).softmax(-1, Kind::Float);
+        // softmax(q kᵀ / √dh) v, fused (DiT's timm attention uses the same kernel).
+        let att = Tensor::scaled_dot_product_attention(
+            &q,
+            &k,
+            &v,
+            None::<Tensor>,
+            0.0,
+            false,
+            None,
+            false,
+        );
         // (B, heads, T, dh) -> (B, T, D)
-        let out = att.matmul(&v).transpose(1, 2).reshape([b, t, self.width]);
+        let out = att.transpose(1, 2).reshape([b, t, self.width]);
         self.proj.forward(&out)
     }
 
