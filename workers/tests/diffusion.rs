@@ -427,3 +427,27 @@ fn temporal_unet_shapes_conditioning_and_learning() {
     let after = eval(&unet);
     assert!(after < 0.5 * before, "loss {before} -> {after}");
 }
+
+#[test]
+fn discrete_inverse_dynamics_learns_the_move_between_states() {
+    tch::manual_seed(9);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let cfg = InverseDynamicsConfig { state_dim: 2, action_dim: 4, hidden: 64, discrete: true };
+    let inv = InverseDynamics::new(&vs.root(), &cfg).unwrap();
+    // Action a moves the state one unit along ±x or ±y.
+    let moves = Tensor::from_slice(&[1.0f32, 0.0, -1.0, 0.0, 0.0, 1.0, 0.0, -1.0]).view([4, 2]);
+    let data = |n| {
+        let s = Tensor::randn([n, 2], CPU);
+        let a = Tensor::randint(4, [n], (Kind::Int64, Device::Cpu));
+        let s2 = &s + moves.index_select(0, &a);
+        (s, s2, a)
+    };
+    train(&vs, 300, 3e-3, || {
+        let (s, s2, a) = data(128);
+        inv.loss(&s, &s2, &a)
+    });
+    let (s, s2, a) = data(1000);
+    let acc =
+        inv.act(&s, &s2).eq_tensor(&a).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+    assert!(acc > 0.98, "accuracy {acc}");
+}
