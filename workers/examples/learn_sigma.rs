@@ -2,7 +2,7 @@
 //! `cargo run --release -p hdmi-workers --example learn_sigma`. Prints, for each, the share of DDPM
 //! samples within 0.15 of a blob centre and the variational bound term on held-out data.
 
-use hdmi_workers::diffusion::{Method, SamplerConfig, Schedule, sample, training_loss};
+use hdmi_workers::diffusion::{SamplerConfig, Schedule, sample, training_loss};
 use hdmi_workers::models::{Dit, DitConfig};
 use hdmi_workers::optim::{Adam, AdamConfig};
 use tch::{Device, Kind, Tensor, nn};
