@@ -10,4 +10,9 @@ fn main() {
     if let Ok(dir) = std::env::var("LIBTORCH") {
         println!("cargo::rustc-link-arg=-Wl,-rpath,{dir}/lib");
     }
+    // A CUDA libtorch: keep libtorch_cuda.so linked (see workers/build.rs).
+    println!("cargo::rerun-if-env-changed=HDMI_CUDA");
+    if std::env::var("HDMI_CUDA").is_ok_and(|v| v == "1") {
+        println!("cargo::rustc-link-arg=-Wl,--no-as-needed,-ltorch_cuda,--as-needed");
+    }
 }

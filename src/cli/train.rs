@@ -119,7 +119,7 @@ pub struct SampleArgs {
 pub fn sample(args: SampleArgs) -> Result<()> {
     let ckpt = checkpoint_folder(&args.checkpoint)?;
     let (model, manifest) =
-        trainer::load_for_sampling(&ckpt, hdmi_workers::parse_device(&manifest_device(&ckpt)?)?)?;
+        trainer::load_for_sampling(&ckpt, hdmi_workers::open_device(&manifest_device(&ckpt)?)?)?;
     let method = match args.method {
         MethodArg::Ddpm => Method::Ddpm,
         MethodArg::Ddim => Method::Ddim { steps: args.ddim_steps as usize, eta: 0.0 },

@@ -30,7 +30,7 @@ pub fn set_threads(intra_op: i32) {
     tch::set_num_threads(intra_op);
 }
 
-/// Parses `cpu`, `cuda` or `cuda:N`.
+/// Parses `cpu`, `cuda` or `cuda:N` (syntax only; [`open_device`] also checks availability).
 pub fn parse_device(name: &str) -> Result<tch::Device> {
     match name {
         "cpu" => Ok(tch::Device::Cpu),
@@ -43,4 +43,23 @@ pub fn parse_device(name: &str) -> Result<tch::Device> {
                 error::invalid("device", format!("`{other}` is not cpu, cuda or cuda:N"))
             }),
     }
+}
+
+/// Parses a device and checks that libtorch can use it: a CUDA device needs a CUDA libtorch and a
+/// binary built with `HDMI_CUDA=1`, and its index must exist.
+pub fn open_device(name: &str) -> Result<tch::Device> {
+    let device = parse_device(name)?;
+    if let tch::Device::Cuda(i) = device {
+        let count = if tch::Cuda::is_available() { tch::Cuda::device_count() } else { 0 };
+        if i as i64 >= count {
+            return Err(error::invalid(
+                "device",
+                format!(
+                    "`{name}` is not available: libtorch sees {count} CUDA device(s) (a GPU needs \
+                     a CUDA libtorch and a build with HDMI_CUDA=1)"
+                ),
+            ));
+        }
+    }
+    Ok(device)
 }

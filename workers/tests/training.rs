@@ -216,6 +216,21 @@ fn copy_dir(from: &Path, to: &Path) {
 }
 
 #[test]
+fn an_unusable_device_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path(), 1);
+    cfg.run.device = if tch::Cuda::is_available() { "cuda:99".into() } else { "cuda".into() };
+    let err = match Trainer::new(cfg, data()) {
+        Ok(_) => panic!("a missing CUDA device must not train"),
+        Err(e) => e.to_string(),
+    };
+    assert!(err.contains("is not available") && err.contains("CUDA device"), "{err}");
+    cfg = config(dir.path(), 1);
+    cfg.run.device = "tpu".into();
+    assert!(cfg.validate().unwrap_err().to_string().contains("run.device"));
+}
+
+#[test]
 fn config_errors_name_the_field() {
     let base = "[run]\nout = \"x\"\n[data]\npath = \"d.hdf5\"\n";
     let err = TrainConfig::from_toml(&format!("{base}[train]\nstpes = 3\n"), "f.toml")

@@ -109,7 +109,7 @@ impl Trainer {
     /// A fresh run of `cfg` on `data`.
     pub fn new(cfg: TrainConfig, data: WindowDataset) -> Result<Self> {
         cfg.validate()?;
-        let device = crate::parse_device(&cfg.run.device)?;
+        let device = crate::open_device(&cfg.run.device)?;
         crate::set_threads(cfg.run.threads);
         tch::manual_seed(step_seed(cfg.run.seed, 0));
         let (dit_cfg, inv_cfg) = model_configs(&cfg, data.state_dim(), data.action_dim());
