@@ -1,0 +1,6 @@
+//! Graph search for subgoal extraction (paper §3.1, Alg. 1, eq. 3): all-pairs shortest paths over
+//! the dense distance matrix of a cluster's search buffer.
+
+pub mod floyd_warshall;
+
+pub use floyd_warshall::{DistanceMatrix, shortest_path};
