@@ -224,8 +224,8 @@ mod tests {
             d.floyd_warshall();
             for s in 0..n {
                 let reference = dijkstra(&w, s);
-                for t in 0..n {
-                    let (a, b) = (d.get(s, t), reference[t]);
+                for (t, &b) in reference.iter().enumerate() {
+                    let a = d.get(s, t);
                     assert!(
                         a == b || (a - b).abs() <= 1e-4 * b.max(1.0),
                         "n {n}: d({s},{t}) = {a}, Dijkstra {b}"
