@@ -276,6 +276,22 @@ mod tests {
     }
 
     #[test]
+    fn the_simd_and_portable_kernels_agree() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let row_k: Vec<f32> = (0..1003)
+            .map(|i| if i % 7 == 0 { f32::INFINITY } else { rng.random_range(0.0..2.0) })
+            .collect();
+        let row: Vec<f32> = (0..1003)
+            .map(|i| if i % 5 == 0 { f32::INFINITY } else { rng.random_range(0.0..3.0) })
+            .collect();
+        let (mut a, mut b) = (row.clone(), row);
+        relax(&mut a, 0.7, &row_k);
+        relax_portable(&mut b, 0.7, &row_k);
+        assert_eq!(a, b);
+        assert!(a.iter().zip(&row_k).all(|(x, y)| *x <= 0.7 + y));
+    }
+
+    #[test]
     fn bad_weights_are_refused() {
         assert!(DistanceMatrix::from_weights(2, vec![0.0; 3]).unwrap_err().contains("2 × 2"));
         assert!(
