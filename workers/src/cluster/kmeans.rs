@@ -82,7 +82,7 @@ fn nearest(centers: &[f32], dim: usize, x: &[f32]) -> (usize, f32) {
 impl KMeans {
     /// Clusters `data` (n rows of `dim` values). Fails if there are fewer rows than clusters.
     pub fn fit(data: &[f32], dim: usize, cfg: &KMeansConfig) -> Result<Self, String> {
-        if dim == 0 || data.len() % dim != 0 {
+        if dim == 0 || !data.len().is_multiple_of(dim) {
             return Err(format!("{} values do not make rows of {dim}", data.len()));
         }
         let n = data.len() / dim;
@@ -272,9 +272,9 @@ mod tests {
         for (&t, &f) in truth.iter().zip(&found) {
             table[t][f] += 1;
         }
-        for t in 0..6 {
-            let best = *table[t].iter().max().unwrap();
-            assert!(best as f64 >= 0.99 * 2000.0, "planted cluster {t} is split: {:?}", table[t]);
+        for (t, row) in table.iter().enumerate() {
+            let best = *row.iter().max().unwrap();
+            assert!(best as f64 >= 0.99 * 2000.0, "planted cluster {t} is split: {row:?}");
         }
         let mapped: std::collections::BTreeSet<usize> =
             (0..6).map(|t| (0..6).max_by_key(|&f| table[t][f]).unwrap()).collect();
