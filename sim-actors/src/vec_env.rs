@@ -168,6 +168,12 @@ struct Block {
 // `Maze2dEnv` itself is `Send` (its MuJoCo data is owned, its model behind an `Arc`).
 unsafe impl Send for Block {}
 
+// The claim above relies on this: a `Maze2dEnv` may move to another thread.
+const _: () = {
+    const fn assert_send<T: Send>() {}
+    assert_send::<Maze2dEnv>();
+};
+
 impl Block {
     /// Envs `start..end` of this block (`start ≤ end ≤ len`).
     fn sub_block(&self, start: usize, end: usize) -> Block {
