@@ -1,0 +1,122 @@
+//! From a cluster's shared subgoal sequence to training segments for the trajectory diffuser
+//! (paper §3.1 end, §3.2): in each trajectory of the cluster, the state nearest each subgoal is
+//! replaced by that subgoal, which cuts the trajectory into segments that end at subgoals; each
+//! segment is then brought to the diffuser's M states.
+//!
+//! Anchors: subgoal i is matched to the nearest state at or after the anchor of subgoal i − 1 (and
+//! strictly after it, when there is room), so the segments follow the subgoals' order in time.
+//!
+//! The M-state rule (the paper leaves it open): **resample in time** — state j of the M is the
+//! linear interpolation of the segment at fractional index j (L − 1) / (M − 1), so the first state is
+//! the segment's start and the last is exactly the subgoal, for short and long segments alike.
+//! Holding the subgoal to pad short segments would teach the diffuser stationary tails with non-zero
+//! recorded velocities; resampling keeps every state on the recorded path.
+
+/// Where each subgoal (rows of `subgoals`, `dim` values) lands in `traj` (rows of `dim`): one
+/// non-decreasing time index per subgoal.
+pub fn anchor_subgoals(traj: &[f32], subgoals: &[f32], dim: usize) -> Vec<usize> {
+    let t_len = traj.len() / dim;
+    let mut anchors = Vec::with_capacity(subgoals.len() / dim);
+    let mut from = 0usize;
+    for g in subgoals.chunks_exact(dim) {
+        let d2 = |t: usize| {
+            traj[t * dim..(t + 1) * dim].iter().zip(g).map(|(a, b)| (a - b).powi(2)).sum::<f32>()
+        };
+        let t = (from..t_len)
+            .min_by(|&a, &b| d2(a).total_cmp(&d2(b)))
+            .unwrap_or(t_len.saturating_sub(1));
+        anchors.push(t);
+        from = (t + 1).min(t_len.saturating_sub(1));
+    }
+    anchors
+}
+
+/// The trajectory with the anchored states replaced by their subgoals, cut into one segment per
+/// subgoal (from the previous anchor, or the start, to this anchor), each resampled to `m` states.
+/// Returns `subgoals.len() / dim` segments of `m × dim` values.
+pub fn segments(traj: &[f32], subgoals: &[f32], dim: usize, m: usize) -> Vec<Vec<f32>> {
+    let anchors = anchor_subgoals(traj, subgoals, dim);
+    let mut states = traj.to_vec();
+    for (g, &t) in subgoals.chunks_exact(dim).zip(&anchors) {
+        states[t * dim..(t + 1) * dim].copy_from_slice(g);
+    }
+    let mut start = 0;
+    anchors
+        .iter()
+        .map(|&end| {
+            let seg = resample(&states[start * dim..(end + 1) * dim], dim, m);
+            start = end;
+            seg
+        })
+        .collect()
+}
+
+/// `m` states linearly interpolated in time over the rows of `seg` (first and last kept exactly).
+pub fn resample(seg: &[f32], dim: usize, m: usize) -> Vec<f32> {
+    let len = seg.len() / dim;
+    let mut out = Vec::with_capacity(m * dim);
+    for j in 0..m {
+        let pos = if m == 1 || len == 1 {
+            (len - 1) as f64
+        } else {
+            j as f64 * (len - 1) as f64 / (m - 1) as f64
+        };
+        let (lo, frac) = (pos.floor() as usize, (pos - pos.floor()) as f32);
+        let hi = (lo + 1).min(len - 1);
+        for k in 0..dim {
+            let (a, b) = (seg[lo * dim + k], seg[hi * dim + k]);
+            out.push(if frac == 0.0 { a } else { a + frac * (b - a) });
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 2-D path walking along x: state t = (t, 0).
+    fn walk(t_len: usize) -> Vec<f32> {
+        (0..t_len).flat_map(|t| [t as f32, 0.0]).collect()
+    }
+
+    #[test]
+    fn subgoals_anchor_in_order_at_their_nearest_states() {
+        let traj = walk(30);
+        let anchors = anchor_subgoals(&traj, &[9.8, 0.3, 20.2, -0.1, 29.0, 0.0], 2);
+        assert_eq!(anchors, vec![10, 20, 29]);
+        // A subgoal nearest to an earlier state still anchors after the previous one.
+        assert_eq!(anchor_subgoals(&traj, &[15.0, 0.0, 3.0, 0.0], 2), vec![15, 16]);
+    }
+
+    #[test]
+    fn segments_end_exactly_at_their_subgoals_and_have_m_states() {
+        let traj = walk(31);
+        let subgoals = [10.2, 0.5, 30.0, 0.1];
+        let segs = segments(&traj, &subgoals, 2, 6);
+        assert_eq!(segs.len(), 2);
+        for (seg, g) in segs.iter().zip(subgoals.chunks_exact(2)) {
+            assert_eq!(seg.len(), 6 * 2);
+            assert_eq!(&seg[10..], g, "the last state is the subgoal itself");
+        }
+        // The first segment starts at the trajectory's start, the second at the first subgoal.
+        assert_eq!(&segs[0][..2], &[0.0, 0.0]);
+        assert_eq!(&segs[1][..2], &subgoals[..2]);
+        // Long segments are subsampled evenly in time: 0, 2, 4, 6, 8 then the subgoal.
+        let xs: Vec<f32> = segs[0].chunks_exact(2).map(|s| s[0]).collect();
+        assert_eq!(&xs[..5], &[0.0, 2.0, 4.0, 6.0, 8.0]);
+    }
+
+    #[test]
+    fn short_segments_are_interpolated_not_padded() {
+        let seg = [0.0, 0.0, 1.0, 10.0, 2.0, 20.0];
+        let out = resample(&seg, 2, 5);
+        let expected = [0.0, 0.0, 0.5, 5.0, 1.0, 10.0, 1.5, 15.0, 2.0, 20.0];
+        assert_eq!(out, expected);
+        assert_eq!(
+            resample(&[3.0, 4.0], 2, 3),
+            vec![3.0, 4.0, 3.0, 4.0, 3.0, 4.0],
+            "a one-state segment holds"
+        );
+    }
+}
