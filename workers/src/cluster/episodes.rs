@@ -1,0 +1,116 @@
+//! Clustering the dataset's trajectories by their (initial state, terminal state) pairs (paper
+//! §3.1, appendix H.2.1): k is chosen so that clusters hold about `target_size` trajectories
+//! (paper: about 1000), and mini-batch k-means groups the episodes.
+
+use hdmi_shared::{D4rlDataset, Episode, Segmentation};
+
+use super::kmeans::{KMeans, KMeansConfig};
+
+/// The clusters of a dataset's episodes.
+#[derive(Clone, Debug)]
+pub struct EpisodeClusters {
+    /// The episodes, as cut by the dataset's flags.
+    pub episodes: Vec<Episode>,
+    /// The cluster of each episode.
+    pub labels: Vec<usize>,
+    /// The fitted centres, over [initial state ‖ terminal state].
+    pub kmeans: KMeans,
+}
+
+impl EpisodeClusters {
+    /// Number of clusters.
+    pub fn k(&self) -> usize {
+        self.kmeans.k()
+    }
+
+    /// The episodes of cluster `c`.
+    pub fn members(&self, c: usize) -> impl Iterator<Item = &Episode> {
+        self.episodes.iter().zip(&self.labels).filter(move |(_, l)| **l == c).map(|(e, _)| e)
+    }
+}
+
+/// k for `episodes` trajectories and clusters of about `target_size`: ⌈episodes / target_size⌉.
+pub fn cluster_count(episodes: usize, target_size: usize) -> usize {
+    episodes.div_ceil(target_size.max(1)).max(1)
+}
+
+/// Clusters the episodes of `data` (at least `min_len` rows each) by [first observation ‖ last
+/// observation], with k from [`cluster_count`] and the paper's mini-batch settings.
+pub fn cluster_episodes(
+    data: &D4rlDataset,
+    target_size: usize,
+    min_len: usize,
+    seed: u64,
+) -> Result<EpisodeClusters, String> {
+    let episodes: Vec<Episode> = data
+        .episodes(Segmentation::Flags)
+        .into_iter()
+        .filter(|e| e.len() >= min_len.max(1))
+        .collect();
+    if episodes.is_empty() {
+        return Err(format!("the dataset has no episode of at least {min_len} rows to cluster"));
+    }
+    let s = data.observations.width;
+    let features: Vec<f32> = episodes
+        .iter()
+        .flat_map(|e| {
+            data.observations.row(e.start).iter().chain(data.observations.row(e.end - 1)).copied()
+        })
+        .collect();
+    let k = cluster_count(episodes.len(), target_size);
+    let kmeans = KMeans::fit(&features, 2 * s, &KMeansConfig::paper(k, seed))?;
+    let labels = kmeans.predict(&features);
+    Ok(EpisodeClusters { episodes, labels, kmeans })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hdmi_shared::Rows;
+
+    /// Episodes of 10 rows walking from one of four corners to the opposite one.
+    fn corner_walks(n: usize) -> D4rlDataset {
+        let corners = [(0.0, 0.0), (8.0, 0.0), (0.0, 8.0), (8.0, 8.0)];
+        let mut d = D4rlDataset {
+            observations: Rows::new(2),
+            actions: Rows::new(1),
+            timeouts: Some(Vec::new()),
+            ..Default::default()
+        };
+        for e in 0..n {
+            let (a, b) = (corners[e % 4], corners[3 - e % 4]);
+            for t in 0..10 {
+                let f = t as f32 / 9.0;
+                d.observations
+                    .push(&[a.0 + f * (b.0 - a.0) + 0.01 * (e % 7) as f32, a.1 + f * (b.1 - a.1)]);
+                d.actions.push(&[0.0]);
+                d.rewards.push(0.0);
+                d.terminals.push(false);
+                d.timeouts.as_mut().unwrap().push(t == 9);
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn episodes_with_the_same_endpoints_share_a_cluster() {
+        let data = corner_walks(400);
+        let c = cluster_episodes(&data, 100, 2, 0).unwrap();
+        assert_eq!(c.k(), 4);
+        assert_eq!(c.episodes.len(), 400);
+        for e in 0..400 {
+            assert_eq!(c.labels[e], c.labels[e % 4], "episode {e}");
+        }
+        let sizes: Vec<usize> = (0..4).map(|k| c.members(k).count()).collect();
+        assert_eq!(sizes, vec![100; 4]);
+    }
+
+    #[test]
+    fn k_follows_the_target_size() {
+        assert_eq!(cluster_count(12_459, 1000), 13);
+        assert_eq!(cluster_count(10, 1000), 1);
+        assert_eq!(cluster_count(0, 1000), 1);
+        let err = cluster_episodes(&corner_walks(4), 100, 50, 0).unwrap_err();
+        assert!(err.contains("at least 50 rows"), "{err}");
+    }
+}
