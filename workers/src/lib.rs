@@ -3,15 +3,17 @@
 //! - [`diffusion`]: the cosine schedule, ε-prediction loss (hybrid when σ is learned), inpainting,
 //!   classifier-free guidance, low-temperature DDPM and DDIM samplers;
 //! - [`models`]: the 1-D DiT and temporal U-Net noise models and the inverse-dynamics MLP;
-//! - [`cluster`]: mini-batch k-means with k-means++ seeding (scikit-learn's `MiniBatchKMeans`);
-//! - [`graph`]: blocked, parallel Floyd–Warshall and path reconstruction for subgoal search;
+//! - [`cluster`]: mini-batch k-means with k-means++ seeding (scikit-learn's `MiniBatchKMeans`), and
+//!   the clustering of episodes by their endpoints;
+//! - [`graph`]: blocked, parallel Floyd–Warshall, Alg. 1's subgoal sequence, and trajectory
+//!   segments ending at subgoals;
 //! - [`normalizer`]: limits ([−1, 1]) and z-score normalizers, fitted on data, serializable;
 //! - [`optim`]: Adam with its state exposed for exact checkpoint resume;
 //! - [`train`]: the training config, window dataset, trainer (EMA, metrics) and checkpoints;
 //! - [`error`]: the crate's error type.
 //!
-//! Still to come (issues 4–6): the distance critic, Alg. 1's subgoal search and
-//! the hierarchical dataset, the planners, and the worker role.
+//! Still to come (issues 4–6): the distributional distance critic, the hierarchical dataset and the
+//! TS/RS/VS extractors, the planners, and the worker role.
 
 pub mod cluster;
 pub mod diffusion;
