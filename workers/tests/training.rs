@@ -251,3 +251,20 @@ fn config_errors_name_the_field() {
         TrainConfig::from_toml(&format!("{base}[run.x]\n"), "f.toml").unwrap_err().to_string();
     assert!(err.contains("f.toml"), "{err}");
 }
+
+/// Every training config shipped in `configs/` parses and validates.
+#[test]
+fn shipped_configs_are_valid() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let mut checked = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        if name.starts_with("flat-") && name.ends_with(".toml") {
+            let text = std::fs::read_to_string(&path).unwrap();
+            TrainConfig::from_toml(&text, &name).unwrap_or_else(|e| panic!("{name}: {e}"));
+            checked += 1;
+        }
+    }
+    assert!(checked >= 2, "found {checked} training configs in {}", dir.display());
+}
