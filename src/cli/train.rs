@@ -7,7 +7,7 @@ use clap::{Args, ValueEnum};
 use hdmi_shared::D4rlDataset;
 use hdmi_workers::diffusion::{Method, SamplerConfig};
 use hdmi_workers::train::data::file_sha256;
-use hdmi_workers::train::{TrainConfig, Trainer, WindowDataset, checkpoint, trainer};
+use hdmi_workers::train::{Flat, TrainConfig, Trainer, WindowDataset, checkpoint, flat, load_ema};
 
 /// `hdmi train` arguments.
 #[derive(Args)]
@@ -45,11 +45,11 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let mut trainer = match &args.resume {
         Some(dir) => {
             let ckpt = checkpoint_folder(dir)?;
-            let t = Trainer::resume(cfg.clone(), windows, &ckpt)?;
+            let t = Trainer::resume(Flat::new(cfg.clone(), windows)?, &ckpt)?;
             eprintln!("resuming {} at step {}", ckpt.display(), t.step());
             t
         }
-        None => Trainer::new(cfg.clone(), windows)?,
+        None => Trainer::new(Flat::new(cfg.clone(), windows)?)?,
     };
     let mut progress = crate::progress::Progress::new("train", cfg.train.steps, "steps");
     progress.set(trainer.step());
@@ -118,8 +118,7 @@ pub struct SampleArgs {
 /// Runs `hdmi sample`.
 pub fn sample(args: SampleArgs) -> Result<()> {
     let ckpt = checkpoint_folder(&args.checkpoint)?;
-    let (model, manifest) =
-        trainer::load_for_sampling(&ckpt, hdmi_workers::open_device(&manifest_device(&ckpt)?)?)?;
+    let model = load_ema::<Flat>(&ckpt, None)?;
     let method = match args.method {
         MethodArg::Ddpm => Method::Ddpm,
         MethodArg::Ddim => Method::Ddim { steps: args.ddim_steps as usize, eta: 0.0 },
@@ -129,21 +128,20 @@ pub fn sample(args: SampleArgs) -> Result<()> {
     }
     let cfg = SamplerConfig { method, temperature: args.temperature, ..Default::default() };
     let n = args.samples as i64;
-    let values =
-        trainer::sample_plans(&model, &manifest, &args.start, &args.goal, n, &cfg, args.seed)?;
-    let (h, s) = (manifest.config.data.horizon as usize, manifest.dit.x_dim as usize);
+    let values = flat::sample_plans(&model, &args.start, &args.goal, n, &cfg, args.seed)?;
+    let (h, s) = (model.config.data.horizon as usize, model.meta.dit.x_dim as usize);
     let plans: Vec<Vec<Vec<f32>>> =
         values.chunks(h * s).map(|p| p.chunks(s).map(<[f32]>::to_vec).collect()).collect();
     if args.json {
         println!(
             "{}",
             serde_json::to_string(
-                &serde_json::json!({ "checkpoint": ckpt, "step": manifest.step, "plans": plans })
+                &serde_json::json!({ "checkpoint": ckpt, "step": model.manifest.step, "plans": plans })
             )?
         );
         return Ok(());
     }
-    println!("{} (step {}), {n} sample(s) of {h} states", ckpt.display(), manifest.step);
+    println!("{} (step {}), {n} sample(s) of {h} states", ckpt.display(), model.manifest.step);
     for (i, plan) in plans.iter().enumerate() {
         println!("sample {i}:");
         for (t, state) in plan.iter().enumerate() {
@@ -152,9 +150,4 @@ pub fn sample(args: SampleArgs) -> Result<()> {
         }
     }
     Ok(())
-}
-
-/// The device the checkpoint was trained on.
-fn manifest_device(ckpt: &Path) -> Result<String> {
-    Ok(checkpoint::read_manifest(ckpt)?.config.run.device)
 }

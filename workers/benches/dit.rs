@@ -29,7 +29,7 @@ fn main() {
     {
         let vs = nn::VarStore::new(Device::Cpu);
         let dit = Dit::new(&vs.root(), &cfg).expect("valid config");
-        let mut opt = Adam::new(&vs, AdamConfig::default());
+        let mut opt = Adam::new(&vs, AdamConfig::default(), |_| AdamConfig::default().lr);
         let x0 = Tensor::rand([32, 20, 4], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
         let mut step = || {
             opt.zero_grad();

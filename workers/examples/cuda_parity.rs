@@ -74,7 +74,7 @@ fn main() -> Result<(), String> {
     let vs = nn::VarStore::new(device);
     let dit = Dit::new(&vs.root(), &DitConfig::paper(4, 1, 20)).map_err(|e| e.to_string())?;
     let schedule = Schedule::cosine(100);
-    let mut opt = Adam::new(&vs, AdamConfig { lr: 1e-3, ..Default::default() });
+    let mut opt = Adam::new(&vs, AdamConfig { lr: 1e-3, ..Default::default() }, |_| 1e-3);
     let x0 = (Tensor::rand([64, 20, 4], (Kind::Float, device)) * 2.0 - 1.0)
         .cumsum(1, Kind::Float)
         .tanh();

@@ -31,7 +31,7 @@ fn main() {
                 ..DitConfig::paper(2, 0, 1)
             };
             let dit = Dit::new(&vs.root(), &cfg).expect("valid config");
-            let mut opt = Adam::new(&vs, AdamConfig { lr: 2e-3, ..Default::default() });
+            let mut opt = Adam::new(&vs, AdamConfig { lr: 2e-3, ..Default::default() }, |_| 2e-3);
             for _ in 0..1500 {
                 opt.zero_grad();
                 training_loss(&dit, &schedule, &two_blobs(256), None, 1.0, None, None)

@@ -25,24 +25,28 @@ impl Default for AdamConfig {
     }
 }
 
-/// Adam over the trainable variables of a [`VarStore`], in name order.
+/// Adam over the trainable variables of a [`VarStore`], in name order, each with its own learning
+/// rate (an actor and its critic learn at different rates).
 pub struct Adam {
     cfg: AdamConfig,
     params: Vec<(String, Tensor)>,
+    lrs: Vec<f64>,
     m: Vec<Tensor>,
     v: Vec<Tensor>,
     step: i64,
 }
 
 impl Adam {
-    /// An optimizer with zero moments for every trainable variable of `vs`.
-    pub fn new(vs: &VarStore, cfg: AdamConfig) -> Self {
+    /// An optimizer with zero moments for every trainable variable of `vs`; `learning_rate` gives
+    /// each variable's rate by name (`|_| cfg.lr` for one rate).
+    pub fn new(vs: &VarStore, cfg: AdamConfig, learning_rate: impl Fn(&str) -> f64) -> Self {
         let mut params: Vec<(String, Tensor)> =
             vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
         params.sort_by(|a, b| a.0.cmp(&b.0));
         let m = params.iter().map(|(_, p)| p.zeros_like()).collect();
         let v = params.iter().map(|(_, p)| p.zeros_like()).collect();
-        Self { cfg, params, m, v, step: 0 }
+        let lrs = params.iter().map(|(name, _)| learning_rate(name)).collect();
+        Self { cfg, params, lrs, m, v, step: 0 }
     }
 
     /// The settings.
@@ -68,12 +72,15 @@ impl Adam {
     /// One update from the accumulated gradients (parameters without a gradient are left alone).
     pub fn step(&mut self) {
         self.step += 1;
-        let AdamConfig { lr, beta1, beta2, eps } = self.cfg;
+        let AdamConfig { beta1, beta2, eps, .. } = self.cfg;
         let bc1 = 1.0 - beta1.powi(self.step as i32);
         let bc2 = 1.0 - beta2.powi(self.step as i32);
         tch::no_grad(|| {
-            for ((_, p), (m, v)) in
-                self.params.iter_mut().zip(self.m.iter_mut().zip(self.v.iter_mut()))
+            for (((_, p), &lr), (m, v)) in self
+                .params
+                .iter_mut()
+                .zip(&self.lrs)
+                .zip(self.m.iter_mut().zip(self.v.iter_mut()))
             {
                 let g = p.grad();
                 if !g.defined() {

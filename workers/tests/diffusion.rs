@@ -77,7 +77,7 @@ fn bad_configs_name_the_field() {
 
 /// Trains `model` on `batch()` for `steps` Adam steps and returns the last loss.
 fn train(vs: &nn::VarStore, steps: usize, lr: f64, mut loss: impl FnMut() -> Tensor) -> f64 {
-    let mut opt = Adam::new(vs, AdamConfig { lr, ..Default::default() });
+    let mut opt = Adam::new(vs, AdamConfig { lr, ..Default::default() }, |_| lr);
     let mut last = f64::NAN;
     for _ in 0..steps {
         opt.zero_grad();

@@ -7,7 +7,7 @@ use std::path::Path;
 use hdmi_shared::{D4rlDataset, Rows};
 use hdmi_workers::normalizer::NormalizerKind;
 use hdmi_workers::train::checkpoint::{self, MANIFEST_FILE, MODEL_FILE};
-use hdmi_workers::train::{StepLosses, TrainConfig, Trainer, WindowDataset};
+use hdmi_workers::train::{Flat, StepLosses, TrainConfig, Trainer, WindowDataset};
 
 /// libtorch's random generator is global to the process, and a trainer reseeds it every update:
 /// tests that train hold this lock so that parallel tests do not interleave their draws.
@@ -80,7 +80,11 @@ fn data() -> WindowDataset {
         .unwrap()
 }
 
-fn losses(t: &mut Trainer, until: u64) -> Vec<StepLosses> {
+fn trainer(cfg: TrainConfig, data: WindowDataset) -> hdmi_workers::Result<Trainer<Flat>> {
+    Trainer::new(Flat::new(cfg, data)?)
+}
+
+fn losses(t: &mut Trainer<Flat>, until: u64) -> Vec<StepLosses> {
     (t.step()..until).map(|_| t.train_step()).collect()
 }
 
@@ -88,26 +92,26 @@ fn losses(t: &mut Trainer, until: u64) -> Vec<StepLosses> {
 fn a_resumed_run_computes_the_uninterrupted_losses_bit_for_bit() {
     let _rng = exclusive();
     let dir = tempfile::tempdir().unwrap();
-    let mut straight = Trainer::new(config(&dir.path().join("a"), 12), data()).unwrap();
+    let mut straight = trainer(config(&dir.path().join("a"), 12), data()).unwrap();
     let all = losses(&mut straight, 12);
 
-    let mut first = Trainer::new(config(&dir.path().join("b"), 6), data()).unwrap();
+    let mut first = trainer(config(&dir.path().join("b"), 6), data()).unwrap();
     let ckpt = first.run(|_| {}).unwrap();
     assert_eq!(first.step(), 6);
     assert!(ckpt.ends_with("step-000000006"), "{}", ckpt.display());
-    let mut resumed = Trainer::resume(config(&dir.path().join("b"), 12), data(), &ckpt).unwrap();
+    let mut resumed = Trainer::resume(Flat::new(config(&dir.path().join("b"), 12), data()).unwrap(), &ckpt).unwrap();
     assert_eq!(resumed.step(), 6);
     let rest = losses(&mut resumed, 12);
     assert_eq!(&all[6..], &rest[..], "losses after resume differ");
     // And the weights and their EMA end equal too.
-    for (a, b) in [(straight.model(), resumed.model()), (straight.ema(), resumed.ema())] {
+    for (a, b) in [(straight.live(), resumed.live()), (straight.ema(), resumed.ema())] {
         let (va, vb) = (a.vs.variables(), b.vs.variables());
         for (name, t) in &va {
             assert!(t.equal(&vb[name]), "{name} differs");
         }
     }
     // The EMA is not the live model once the blend has started.
-    let (live, ema) = (straight.model().vs.variables(), straight.ema().vs.variables());
+    let (live, ema) = (straight.live().vs.variables(), straight.ema().vs.variables());
     assert!(live.iter().any(|(n, t)| !t.equal(&ema[n])));
 }
 
@@ -119,7 +123,7 @@ fn training_writes_metrics_and_checkpoints_and_the_loss_falls() {
     let mut cfg = config(&out, 60);
     cfg.train.adam.lr = 2e-3;
     cfg.train.checkpoint_every = 30;
-    let mut t = Trainer::new(cfg, data()).unwrap();
+    let mut t = trainer(cfg, data()).unwrap();
     let mut seen = Vec::new();
     let last = t.run(|l| seen.push(l.loss)).unwrap();
     assert_eq!(seen.len(), 60);
@@ -144,11 +148,11 @@ fn training_writes_metrics_and_checkpoints_and_the_loss_falls() {
 
 /// Makes a 6-step checkpoint and returns its folder.
 fn checkpoint_in(dir: &Path) -> std::path::PathBuf {
-    Trainer::new(config(dir, 6), data()).unwrap().run(|_| {}).unwrap()
+    trainer(config(dir, 6), data()).unwrap().run(|_| {}).unwrap()
 }
 
 fn resume_error(cfg: TrainConfig, data: WindowDataset, ckpt: &Path) -> String {
-    match Trainer::resume(cfg, data, ckpt) {
+    match Trainer::resume(Flat::new(cfg, data).unwrap(), ckpt) {
         Ok(_) => panic!("resuming from {} should fail", ckpt.display()),
         Err(e) => e.to_string(),
     }
@@ -220,7 +224,7 @@ fn an_unusable_device_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = config(dir.path(), 1);
     cfg.run.device = if tch::Cuda::is_available() { "cuda:99".into() } else { "cuda".into() };
-    let err = match Trainer::new(cfg, data()) {
+    let err = match trainer(cfg, data()) {
         Ok(_) => panic!("a missing CUDA device must not train"),
         Err(e) => e.to_string(),
     };

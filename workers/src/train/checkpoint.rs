@@ -10,13 +10,12 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+use serde_json::Value;
 use tch::{Tensor, nn};
 
-use super::config::TrainConfig;
 use super::data::file_sha256;
+use super::trainer::Learner;
 use crate::error::{Error, Result};
-use crate::models::{DitConfig, InverseDynamicsConfig};
-use crate::normalizer::Normalizer;
 
 /// The live weights.
 pub const MODEL_FILE: &str = "model.safetensors";
@@ -27,7 +26,17 @@ pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 /// The manifest.
 pub const MANIFEST_FILE: &str = "manifest.json";
 /// The manifest format this code writes and reads.
-pub const FORMAT: u32 = 1;
+pub const FORMAT: u32 = 2;
+
+/// Settings a resumed run may change: where it runs, how long, and how often it reports.
+const RESUMABLE_CHANGES: &[&str] = &[
+    "run.out",
+    "run.device",
+    "run.threads",
+    "train.steps",
+    "train.log_every",
+    "train.checkpoint_every",
+];
 
 /// What `manifest.json` holds.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -35,19 +44,15 @@ pub const FORMAT: u32 = 1;
 pub struct Manifest {
     /// [`FORMAT`].
     pub format: u32,
+    /// The learner's kind ([`Learner::KIND`]).
+    pub kind: String,
     /// Updates done.
     pub step: u64,
     /// The run's resolved config.
-    pub config: TrainConfig,
-    /// The noise model's sizes.
-    pub dit: DitConfig,
-    /// The inverse dynamics' sizes.
-    pub inverse_dynamics: InverseDynamicsConfig,
-    /// State normalizer fitted on the dataset.
-    pub state_normalizer: Normalizer,
-    /// Action normalizer fitted on the dataset.
-    pub action_normalizer: Normalizer,
-    /// sha256 of the dataset file.
+    pub config: Value,
+    /// The networks' record ([`Learner::Meta`]): sizes and normalizers.
+    pub model: Value,
+    /// sha256 of the training data.
     pub dataset_sha256: String,
     /// Adam's step count.
     pub optimizer_steps: i64,
@@ -56,20 +61,14 @@ pub struct Manifest {
 }
 
 /// Everything a checkpoint is made of.
-pub struct Contents<'a> {
+pub struct Contents<'a, L: Learner> {
     /// Updates done.
     pub step: u64,
     /// The run's config.
-    pub config: &'a TrainConfig,
-    /// The noise model's sizes.
-    pub dit: &'a DitConfig,
-    /// The inverse dynamics' sizes.
-    pub inverse_dynamics: &'a InverseDynamicsConfig,
-    /// State normalizer.
-    pub state_normalizer: &'a Normalizer,
-    /// Action normalizer.
-    pub action_normalizer: &'a Normalizer,
-    /// sha256 of the dataset file.
+    pub config: &'a L::Config,
+    /// The networks' record.
+    pub meta: &'a L::Meta,
+    /// sha256 of the training data.
     pub dataset_sha256: &'a str,
     /// Live weights.
     pub model: &'a nn::VarStore,
@@ -91,7 +90,7 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
 }
 
 /// Writes `c` as `root/step-NNNNNNNNN/` and returns that folder.
-pub fn write(root: &Path, c: Contents) -> Result<PathBuf> {
+pub fn write<L: Learner>(root: &Path, c: Contents<L>) -> Result<PathBuf> {
     std::fs::create_dir_all(root).map_err(io(root))?;
     let name = format!("step-{:09}", c.step);
     let dir = root.join(&name);
@@ -108,14 +107,13 @@ pub fn write(root: &Path, c: Contents) -> Result<PathBuf> {
         let path = tmp.join(f);
         files.insert(f.to_owned(), file_sha256(&path).map_err(io(&path))?);
     }
+    let to_json = |e: serde_json::Error| corrupt(&tmp, &e.to_string());
     let manifest = Manifest {
         format: FORMAT,
+        kind: L::KIND.to_owned(),
         step: c.step,
-        config: c.config.clone(),
-        dit: c.dit.clone(),
-        inverse_dynamics: c.inverse_dynamics.clone(),
-        state_normalizer: c.state_normalizer.clone(),
-        action_normalizer: c.action_normalizer.clone(),
+        config: serde_json::to_value(c.config).map_err(to_json)?,
+        model: serde_json::to_value(c.meta).map_err(to_json)?,
         dataset_sha256: c.dataset_sha256.to_owned(),
         optimizer_steps: c.optimizer_steps,
         files,
@@ -155,39 +153,43 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     Ok(m)
 }
 
-/// Fails unless the checkpoint was made by this config (the loop's length and logging may change),
-/// these model sizes and this dataset.
-pub fn check_compatible(
+/// The manifest's config and networks' record, typed; fails unless it is a checkpoint of `L`.
+pub fn typed<L: Learner>(m: &Manifest, dir: &Path) -> Result<(L::Config, L::Meta)> {
+    if m.kind != L::KIND {
+        return Err(corrupt(
+            dir,
+            &format!("it is a `{}` checkpoint, not a `{}` one", m.kind, L::KIND),
+        ));
+    }
+    let config = serde_json::from_value(m.config.clone())
+        .map_err(|e| corrupt(dir, &format!("{MANIFEST_FILE}: config: {e}")))?;
+    let meta = serde_json::from_value(m.model.clone())
+        .map_err(|e| corrupt(dir, &format!("{MANIFEST_FILE}: model: {e}")))?;
+    Ok((config, meta))
+}
+
+/// Fails unless the checkpoint was made by this kind of learner, with these networks, this config
+/// (except [`RESUMABLE_CHANGES`]) and this dataset; the error names the first difference.
+pub fn check_compatible<L: Learner>(
     m: &Manifest,
-    cfg: &TrainConfig,
-    dit: &DitConfig,
-    inv: &InverseDynamicsConfig,
+    config: &L::Config,
+    meta: &L::Meta,
     dataset_sha256: &str,
     dir: &Path,
 ) -> Result<()> {
-    let differs = |what: &str| {
-        Err(corrupt(dir, &format!("it was made with a different {what} than this run's config")))
-    };
-    if &m.dit != dit {
-        return differs(&format!("model ({:?} vs {:?})", m.dit, dit));
+    let (_, theirs) = typed::<L>(m, dir)?;
+    if &theirs != meta {
+        return Err(corrupt(
+            dir,
+            &format!("it was made with a different model ({theirs:?} vs {meta:?})"),
+        ));
     }
-    if &m.inverse_dynamics != inv {
-        return differs("inverse dynamics");
-    }
-    if m.config.run.seed != cfg.run.seed {
-        return differs("run.seed");
-    }
-    if m.config.data != cfg.data {
-        return differs("[data] section");
-    }
-    if m.config.diffusion != cfg.diffusion {
-        return differs("[diffusion] section");
-    }
-    let (a, b) = (&m.config.train, &cfg.train);
-    if (a.batch_size, a.grad_accum, a.adam, a.ema_decay, a.ema_start, a.ema_every)
-        != (b.batch_size, b.grad_accum, b.adam, b.ema_decay, b.ema_start, b.ema_every)
-    {
-        return differs("[train] optimization setting");
+    let ours = serde_json::to_value(config).map_err(|e| corrupt(dir, &e.to_string()))?;
+    if let Some(path) = first_difference(&m.config, &ours, "") {
+        return Err(corrupt(
+            dir,
+            &format!("it was made with a different `{path}` than this run's config"),
+        ));
     }
     if m.dataset_sha256 != dataset_sha256 {
         return Err(corrupt(
@@ -199,6 +201,24 @@ pub fn check_compatible(
         ));
     }
     Ok(())
+}
+
+/// The dotted path of the first field where two configs differ, ignoring [`RESUMABLE_CHANGES`].
+fn first_difference(a: &Value, b: &Value, path: &str) -> Option<String> {
+    if RESUMABLE_CHANGES.contains(&path) {
+        return None;
+    }
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+            keys.into_iter().find_map(|k| {
+                let sub = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                first_difference(x.get(k).unwrap_or(&Value::Null), y.get(k).unwrap_or(&Value::Null), &sub)
+            })
+        }
+        _ if a == b => None,
+        _ => Some(path.to_owned()),
+    }
 }
 
 /// Reads a tensor file after checking its sha256 against the manifest.

@@ -1,8 +1,11 @@
-//! The training config (`hdmi train --config FILE.toml`): parsed strictly (unknown fields are
-//! errors that name them), then validated field by field.
+//! Training configs: the `[run]` and `[train]` sections every learner shares ([`RunConfig`],
+//! [`LoopConfig`], behind [`TrainerConfig`]), and the flat model's whole config
+//! (`hdmi train --config FILE.toml`). Configs are parsed strictly (unknown fields are errors that
+//! name them), then validated field by field.
 
 use std::path::PathBuf;
 
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result, invalid};
@@ -185,25 +188,88 @@ impl Default for LoopConfig {
     }
 }
 
+/// The sections the [`Trainer`](super::Trainer) reads from any learner's config.
+pub trait TrainerConfig {
+    /// Run folder, seed, device and threads.
+    fn run(&self) -> &RunConfig;
+    /// The optimization loop.
+    fn train(&self) -> &LoopConfig;
+}
+
+impl TrainerConfig for TrainConfig {
+    fn run(&self) -> &RunConfig {
+        &self.run
+    }
+
+    fn train(&self) -> &LoopConfig {
+        &self.train
+    }
+}
+
+/// Parses a config from TOML text, strictly; `origin` names the file in errors.
+pub fn parse_toml<T: DeserializeOwned>(text: &str, origin: &str) -> Result<T> {
+    toml::from_str(text).map_err(|e| Error::InvalidConfig {
+        field: origin.to_owned(),
+        problem: e.to_string().trim_end().replace('\n', " "),
+    })
+}
+
+impl RunConfig {
+    /// Checks the section; errors name the field path.
+    pub fn validate(&self) -> Result<()> {
+        if self.threads < 1 {
+            return Err(invalid("run.threads", "must be at least 1"));
+        }
+        crate::parse_device(&self.device).map_err(|_| {
+            invalid("run.device", format!("`{}` is not cpu, cuda or cuda:N", self.device))
+        })?;
+        Ok(())
+    }
+}
+
+impl LoopConfig {
+    /// Checks the section; errors name the field path.
+    pub fn validate(&self) -> Result<()> {
+        for (field, v) in [
+            ("train.steps", self.steps),
+            ("train.ema_every", self.ema_every),
+            ("train.log_every", self.log_every),
+            ("train.checkpoint_every", self.checkpoint_every),
+        ] {
+            if v < 1 {
+                return Err(invalid(field, "must be at least 1"));
+            }
+        }
+        if self.batch_size < 1 {
+            return Err(invalid("train.batch_size", "must be at least 1"));
+        }
+        if self.grad_accum < 1 {
+            return Err(invalid("train.grad_accum", "must be at least 1"));
+        }
+        if !(self.adam.lr > 0.0 && self.adam.lr.is_finite()) {
+            return Err(invalid(
+                "train.adam.lr",
+                format!("{} is not a positive learning rate", self.adam.lr),
+            ));
+        }
+        if !(0.0..1.0).contains(&self.ema_decay) {
+            return Err(invalid("train.ema_decay", format!("{} is not in [0, 1)", self.ema_decay)));
+        }
+        Ok(())
+    }
+}
+
 impl TrainConfig {
     /// Parses TOML text; `origin` names the file in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let cfg: Self = toml::from_str(text).map_err(|e| Error::InvalidConfig {
-            field: origin.to_owned(),
-            problem: e.to_string().trim_end().replace('\n', " "),
-        })?;
+        let cfg: Self = parse_toml(text, origin)?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     /// Checks every field's range; errors name the field path.
     pub fn validate(&self) -> Result<()> {
-        if self.run.threads < 1 {
-            return Err(invalid("run.threads", "must be at least 1"));
-        }
-        crate::parse_device(&self.run.device).map_err(|_| {
-            invalid("run.device", format!("`{}` is not cpu, cuda or cuda:N", self.run.device))
-        })?;
+        self.run.validate()?;
         if self.data.horizon < 2 {
             return Err(invalid("data.horizon", "must be at least 2"));
         }
@@ -216,32 +282,6 @@ impl TrainConfig {
         if self.diffusion.steps < 2 {
             return Err(invalid("diffusion.steps", "must be at least 2"));
         }
-        let t = &self.train;
-        for (field, v) in [
-            ("train.steps", t.steps),
-            ("train.ema_every", t.ema_every),
-            ("train.log_every", t.log_every),
-            ("train.checkpoint_every", t.checkpoint_every),
-        ] {
-            if v < 1 {
-                return Err(invalid(field, "must be at least 1"));
-            }
-        }
-        if t.batch_size < 1 {
-            return Err(invalid("train.batch_size", "must be at least 1"));
-        }
-        if t.grad_accum < 1 {
-            return Err(invalid("train.grad_accum", "must be at least 1"));
-        }
-        if !(t.adam.lr > 0.0 && t.adam.lr.is_finite()) {
-            return Err(invalid(
-                "train.adam.lr",
-                format!("{} is not a positive learning rate", t.adam.lr),
-            ));
-        }
-        if !(0.0..1.0).contains(&t.ema_decay) {
-            return Err(invalid("train.ema_decay", format!("{} is not in [0, 1)", t.ema_decay)));
-        }
-        Ok(())
+        self.train.validate()
     }
 }

@@ -1,10 +1,13 @@
-//! Training: the config, the window dataset, the trainer with EMA and metrics, and checkpoints.
+//! Training: the shared trainer (EMA, metrics, checkpoints, exact resume) behind the [`Learner`]
+//! trait, the shared config sections, the window dataset, and the flat model's learner.
 
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod flat;
 pub mod trainer;
 
-pub use config::TrainConfig;
+pub use config::{LoopConfig, RunConfig, TrainConfig, TrainerConfig};
 pub use data::{Batch, Dataset, WindowDataset};
-pub use trainer::{FlatModel, StepLosses, Trainer};
+pub use flat::{Flat, FlatMeta, FlatNets};
+pub use trainer::{Learner, Loaded, Loss, StepLosses, Trainer, load_ema};
