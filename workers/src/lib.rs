@@ -16,6 +16,7 @@
 //! TS/RS/VS extractors, the planners, and the worker role.
 
 pub mod cluster;
+pub mod critic;
 pub mod diffusion;
 pub mod error;
 pub mod graph;

@@ -76,11 +76,8 @@ impl Adam {
         let bc1 = 1.0 - beta1.powi(self.step as i32);
         let bc2 = 1.0 - beta2.powi(self.step as i32);
         tch::no_grad(|| {
-            for (((_, p), &lr), (m, v)) in self
-                .params
-                .iter_mut()
-                .zip(&self.lrs)
-                .zip(self.m.iter_mut().zip(self.v.iter_mut()))
+            for (((_, p), &lr), (m, v)) in
+                self.params.iter_mut().zip(&self.lrs).zip(self.m.iter_mut().zip(self.v.iter_mut()))
             {
                 let g = p.grad();
                 if !g.defined() {

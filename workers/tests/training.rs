@@ -99,7 +99,9 @@ fn a_resumed_run_computes_the_uninterrupted_losses_bit_for_bit() {
     let ckpt = first.run(|_| {}).unwrap();
     assert_eq!(first.step(), 6);
     assert!(ckpt.ends_with("step-000000006"), "{}", ckpt.display());
-    let mut resumed = Trainer::resume(Flat::new(config(&dir.path().join("b"), 12), data()).unwrap(), &ckpt).unwrap();
+    let mut resumed =
+        Trainer::resume(Flat::new(config(&dir.path().join("b"), 12), data()).unwrap(), &ckpt)
+            .unwrap();
     assert_eq!(resumed.step(), 6);
     let rest = losses(&mut resumed, 12);
     assert_eq!(&all[6..], &rest[..], "losses after resume differ");

@@ -213,7 +213,11 @@ fn first_difference(a: &Value, b: &Value, path: &str) -> Option<String> {
             let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
             keys.into_iter().find_map(|k| {
                 let sub = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
-                first_difference(x.get(k).unwrap_or(&Value::Null), y.get(k).unwrap_or(&Value::Null), &sub)
+                first_difference(
+                    x.get(k).unwrap_or(&Value::Null),
+                    y.get(k).unwrap_or(&Value::Null),
+                    &sub,
+                )
             })
         }
         _ if a == b => None,

@@ -193,7 +193,7 @@ pub trait TrainerConfig {
     /// Run folder, seed, device and threads.
     fn run(&self) -> &RunConfig;
     /// The optimization loop.
-    fn train(&self) -> &LoopConfig;
+    fn train(&self) -> LoopConfig;
 }
 
 impl TrainerConfig for TrainConfig {
@@ -201,8 +201,8 @@ impl TrainerConfig for TrainConfig {
         &self.run
     }
 
-    fn train(&self) -> &LoopConfig {
-        &self.train
+    fn train(&self) -> LoopConfig {
+        self.train.clone()
     }
 }
 

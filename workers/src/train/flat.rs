@@ -150,7 +150,11 @@ impl Learner for Flat {
         let vb = diff.vb.unwrap_or_else(|| Tensor::zeros([], (Kind::Float, device)));
         Loss {
             total: &diff.total + &inv,
-            parts: vec![("diffusion_mse", diff.mse), ("diffusion_vb", vb), ("inverse_dynamics", inv)],
+            parts: vec![
+                ("diffusion_mse", diff.mse),
+                ("diffusion_vb", vb),
+                ("inverse_dynamics", inv),
+            ],
         }
     }
 }

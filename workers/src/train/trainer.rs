@@ -62,8 +62,13 @@ pub trait Learner {
         self.config().train().adam.lr
     }
     /// The loss of one micro-batch drawn with `rng`; `ema` is the EMA (target) copy.
-    fn loss(&self, live: &Self::Nets, ema: &Self::Nets, rng: &mut ChaCha8Rng, device: Device)
-    -> Loss;
+    fn loss(
+        &self,
+        live: &Self::Nets,
+        ema: &Self::Nets,
+        rng: &mut ChaCha8Rng,
+        device: Device,
+    ) -> Loss;
 }
 
 /// The metrics of one update.
@@ -232,7 +237,7 @@ impl<L: Learner> Trainer<L> {
             .append(true)
             .open(out.join("metrics.jsonl"))
             .map_err(io)?;
-        let t = self.learner.config().train().clone();
+        let t = self.learner.config().train();
         let mut window = Instant::now();
         let mut last = None;
         while self.step < t.steps {
@@ -302,8 +307,7 @@ pub struct Loaded<L: Learner> {
 
 /// Loads the EMA networks of a checkpoint of kind `L::KIND` onto `device` (`None`: the device
 /// the checkpoint was trained on).
-pub fn load_ema<L: Learner>(dir: &Path, device: Option<Device>) -> Result<Loaded<L>>
-{
+pub fn load_ema<L: Learner>(dir: &Path, device: Option<Device>) -> Result<Loaded<L>> {
     let manifest = checkpoint::read_manifest(dir)?;
     let (config, meta) = checkpoint::typed::<L>(&manifest, dir)?;
     let device = match device {
