@@ -7,6 +7,7 @@
 //! - `progress`: progress reporting for long commands (a bar on a terminal, periodic lines otherwise).
 
 mod cli;
+mod figures;
 mod progress;
 
 use std::process::ExitCode;
