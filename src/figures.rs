@@ -6,9 +6,6 @@
 //! - `render_png`: the one place that opens a bitmap, runs a drawing and writes the file, for every
 //!   figure kind (learning curves will be the next).
 
-// Until `hdmi subgoals show` uses the module.
-#![allow(dead_code)]
-
 use std::path::Path;
 
 use anyhow::{Context, bail};
@@ -137,7 +134,9 @@ impl MazeFigure {
         }
 
         for layer in &self.trajectories {
-            let points: Vec<_> = layer.xy.iter().copied().map(Self::pixel).collect();
+            // Repeated points would give the wide stroke's joints no direction (spikes).
+            let mut points: Vec<_> = layer.xy.iter().copied().map(Self::pixel).collect();
+            points.dedup();
             let style = palette(layer.colour).stroke_width((CELL_PX / 40).max(1));
             area.draw(&PathElement::new(points, style))?;
         }
@@ -146,10 +145,9 @@ impl MazeFigure {
         for layer in &self.subgoals {
             let colour = palette(layer.colour);
             let points: Vec<_> = layer.xy.iter().copied().map(Self::pixel).collect();
-            area.draw(&PathElement::new(
-                points.clone(),
-                colour.stroke_width((CELL_PX / 16).max(1)),
-            ))?;
+            let mut line = points.clone();
+            line.dedup();
+            area.draw(&PathElement::new(line, colour.stroke_width((CELL_PX / 16).max(1))))?;
             let outline = BLACK.stroke_width(2);
             for (i, &(u, v)) in points.iter().enumerate() {
                 if i == 0 {

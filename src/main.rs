@@ -4,6 +4,8 @@
 //! - `cli::env`: `hdmi env list | xml | ref-scores`;
 //! - `cli::dataset`: `hdmi dataset generate | info | replay`;
 //! - `cli::train`: `hdmi train` and `hdmi sample` (the flat diffusion model);
+//! - `cli::subgoals`: `hdmi subgoals extract | show` (the hierarchical dataset);
+//! - `figures`: PNG figures (Maze2D maps with trajectories and subgoals);
 //! - `progress`: progress reporting for long commands (a bar on a terminal, periodic lines otherwise).
 
 mod cli;
@@ -34,6 +36,9 @@ enum Command {
     Train(cli::train::TrainArgs),
     /// Sample state sequences from a trained checkpoint, for inspection.
     Sample(cli::train::SampleArgs),
+    /// Subgoal extraction: the hierarchical dataset, and pictures of it.
+    #[command(subcommand)]
+    Subgoals(cli::subgoals::SubgoalsCommand),
 }
 
 fn main() -> ExitCode {
@@ -46,6 +51,7 @@ fn main() -> ExitCode {
         Command::Dataset(cmd) => cli::dataset::run(cmd),
         Command::Train(args) => cli::train::train(args),
         Command::Sample(args) => cli::train::sample(args),
+        Command::Subgoals(cmd) => cli::subgoals::run(cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -294,3 +294,115 @@ fn train_resume_and_sample() {
         .contains("neither a checkpoint")
     );
 }
+
+/// BFS shortest path, in cells (4-connected, one unit per move), between the cells of two
+/// maze positions.
+fn bfs_cells(maze: &hdmi_sim::maps::Maze, a: [f32; 2], b: [f32; 2]) -> Option<u32> {
+    let cell = |p: [f32; 2]| (p[0].round() as i64, p[1].round() as i64);
+    let (from, to) = (cell(a), cell(b));
+    let mut dist = std::collections::HashMap::from([(from, 0u32)]);
+    let mut queue = std::collections::VecDeque::from([from]);
+    while let Some(c) = queue.pop_front() {
+        if c == to {
+            return Some(dist[&c]);
+        }
+        for (dr, dc) in [(-1, 0), (1, 0), (0, -1), (0, 1)] {
+            let n = (c.0 + dr, c.1 + dc);
+            if maze.grid.get(n.0, n.1).is_free() && !dist.contains_key(&n) {
+                dist.insert(n, dist[&c] + 1);
+                queue.push_back(n);
+            }
+        }
+    }
+    None
+}
+
+#[test]
+fn umaze_subgoals_stay_in_free_space_and_follow_short_paths() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let data = generate(dir.path(), "maze2d-umaze", 150_000);
+    let out = dir.path().join("hierarchy");
+    let config = dir.path().join("extract.toml");
+    std::fs::write(
+        &config,
+        format!(
+            r#"
+[run]
+out = "{}"
+seed = 0
+threads = 2
+[data]
+path = "{}"
+stride = 5
+goal_dims = 2
+[cluster]
+target_size = 400
+[critic]
+hidden = 128
+[critic_train]
+steps = 2500
+critic_lr = 1e-3
+actor_lr = 1e-3
+log_every = 500
+[search]
+buffer_size = 250
+"#,
+            out.display(),
+            data.display()
+        ),
+    )
+    .expect("config written");
+    let summary = ok(&["subgoals", "extract", "--config", config.to_str().expect("utf-8")]);
+    assert!(summary.contains("time per stage:") && summary.contains("clusters"), "{summary}");
+    assert!(out.join("config.json").exists() && out.join("critic/metrics.jsonl").exists());
+
+    let sha = hdmi_workers::train::data::file_sha256(&data).expect("dataset readable");
+    let (arrays, manifest) =
+        hdmi_workers::hierarchy::store::read(&out, Some(&sha)).expect("a valid dataset");
+    let maze = hdmi_sim::maps::Maze::by_name("maze2d-umaze").expect("umaze");
+    let s = arrays.state_dim;
+    let mut ratios = Vec::new();
+    for g in 0..arrays.goals() {
+        let len = arrays.goal_lengths[g] as usize;
+        let seq: Vec<[f32; 2]> =
+            arrays.goal_sequence(g)[..len * s].chunks(s).map(|r| [r[0], r[1]]).collect();
+        for p in &seq {
+            let cell = (p[0].round() as i64, p[1].round() as i64);
+            assert!(maze.grid.get(cell.0, cell.1).is_free(), "sequence {g}: {p:?} is in a wall");
+        }
+        let (first, last) = (seq[0], seq[len - 1]);
+        let shortest = bfs_cells(&maze, first, last).expect("free cells are connected") as f32;
+        if shortest < 1.0 {
+            continue; // both endpoints in one cell: nothing to plan
+        }
+        let path: f32 = seq.windows(2).map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1])).sum();
+        ratios.push(path / shortest);
+        assert!(
+            path <= 1.25 * shortest,
+            "sequence {g}: subgoal path {path:.2} vs shortest {shortest:.2} ({seq:?})"
+        );
+    }
+    assert!(!ratios.is_empty(), "no cluster had endpoints far enough apart to check");
+    ratios.sort_by(f32::total_cmp);
+    eprintln!("subgoal path / BFS path: {ratios:?}");
+    assert_eq!(manifest.clusters.len(), arrays.goals());
+    assert!(arrays.segment_count() > 0 && arrays.segment_len == 20);
+
+    // The PNG of a cluster.
+    let png = ok(&["subgoals", "show", out.to_str().expect("utf-8"), "--sequence", "0"]);
+    assert!(Path::new(png.trim()).exists(), "{png}");
+
+    // A dataset file that is not the one extracted from.
+    let other = generate(dir.path(), "maze2d-open", 2_000);
+    let other_sha = hdmi_workers::train::data::file_sha256(&other).expect("readable");
+    let err = hdmi_workers::hierarchy::store::read(&out, Some(&other_sha)).unwrap_err();
+    assert!(err.to_string().contains("extracted from a dataset with sha256"), "{err}");
+    // A corrupted arrays file.
+    let arrays_file = out.join(hdmi_workers::hierarchy::store::ARRAYS_FILE);
+    let mut bytes = std::fs::read(&arrays_file).expect("readable");
+    let n = bytes.len() - 1;
+    bytes[n] ^= 0xff;
+    std::fs::write(&arrays_file, bytes).expect("writable");
+    let err = fails(&["subgoals", "show", out.to_str().expect("utf-8")]);
+    assert!(err.contains("hierarchy.safetensors has sha256"), "{err}");
+}

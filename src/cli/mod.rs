@@ -2,6 +2,7 @@
 
 pub mod dataset;
 pub mod env;
+pub mod subgoals;
 pub mod train;
 
 use std::process::ExitCode;

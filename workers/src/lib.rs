@@ -20,6 +20,7 @@ pub mod critic;
 pub mod diffusion;
 pub mod error;
 pub mod graph;
+pub mod hierarchy;
 pub mod models;
 pub mod normalizer;
 pub mod optim;

@@ -1,0 +1,376 @@
+//! The extraction pipeline: dataset → clusters → critic → per-cluster graph search → segments →
+//! the hierarchical dataset (see the module above for the method and its choices).
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use hdmi_shared::{D4rlDataset, Episode};
+use petgraph::graph::DiGraph;
+use rand::SeedableRng;
+use rand::seq::index::sample;
+use rand_chacha::ChaCha8Rng;
+
+use super::store::{self, Arrays, ClusterStats, Manifest};
+use super::{ExtractConfig, Extractor, baselines};
+use crate::cluster::cluster_episodes;
+use crate::critic::{Critic, DistanceCritic, GoalSampling, GoalTransitions};
+use crate::error::{Result, invalid};
+use crate::graph::floyd_warshall::DistanceMatrix;
+use crate::graph::segments::{anchor_subgoals, segments};
+use crate::graph::subgoals::subgoal_sequence;
+use crate::train::{Trainer, checkpoint};
+
+/// Reports progress: a stage starts with a number of units, units get done.
+pub trait Progress {
+    /// Stage `name` begins, with `total` units of work.
+    fn stage(&mut self, name: &str, total: u64);
+    /// `done` units of the current stage are finished.
+    fn advance(&mut self, done: u64);
+}
+
+/// What [`extract`] did.
+#[derive(Clone, Debug)]
+pub struct Summary {
+    /// The manifest written.
+    pub manifest: Manifest,
+    /// Goal sequences written.
+    pub goal_sequences: usize,
+    /// Segments written.
+    pub segments: usize,
+    /// Time to write (and verify) the dataset, seconds.
+    pub write_seconds: f64,
+}
+
+/// One cluster's graph search result.
+pub struct ClusterPlan {
+    /// Subgoal states, rows of S values, between the initial and terminal states.
+    pub subgoals: Vec<f32>,
+    /// Search-buffer nodes.
+    pub nodes: usize,
+    /// Edges below MaxDist.
+    pub edges: usize,
+    /// Strongly connected components.
+    pub components: usize,
+}
+
+/// Runs the whole extraction of `cfg` on `data` (whose file has sha256 `sha256`), writing the
+/// hierarchical dataset into `cfg.run.out`.
+pub fn extract(
+    cfg: &ExtractConfig,
+    data: &D4rlDataset,
+    sha256: &str,
+    progress: &mut dyn Progress,
+) -> Result<Summary> {
+    cfg.validate()?;
+    crate::set_threads(cfg.run.threads);
+    let s = data.observations.width;
+    let mut times = BTreeMap::new();
+
+    let clock = Instant::now();
+    progress.stage("cluster", 1);
+    let clusters =
+        cluster_episodes(data, cfg.cluster.target_size, cfg.cluster.min_episode_len, cfg.run.seed)
+            .map_err(|e| invalid("cluster", e))?;
+    progress.advance(1);
+    times.insert("cluster".to_owned(), clock.elapsed().as_secs_f64());
+
+    let returns = normalized_returns(data, &clusters.episodes);
+    let critic = if cfg.extractor == Extractor::Sorb {
+        let clock = Instant::now();
+        let critic = train_critic(cfg, data, sha256, progress)?;
+        times.insert("critic".to_owned(), clock.elapsed().as_secs_f64());
+        Some(critic)
+    } else {
+        None
+    };
+
+    let clock = Instant::now();
+    let k = clusters.k();
+    progress.stage("subgoals", k as u64);
+    let mut arrays = Arrays {
+        state_dim: s,
+        action_dim: data.actions.width,
+        segment_len: cfg.segments.states,
+        ..Default::default()
+    };
+    let mut sequences: Vec<(Vec<f32>, f32, i64)> = Vec::new();
+    let mut stats = Vec::new();
+    for c in 0..k {
+        let members: Vec<usize> =
+            (0..clusters.episodes.len()).filter(|&e| clusters.labels[e] == c).collect();
+        progress.advance(c as u64);
+        if members.is_empty() {
+            continue;
+        }
+        let episodes: Vec<Episode> = members.iter().map(|&e| clusters.episodes[e]).collect();
+        let label = members.iter().map(|&e| returns[e]).fold(0.0f32, f32::max);
+        let mut seg_steps = Vec::new();
+        let subgoal_count;
+        let mut plan_stats = (0, 0, 0);
+        if let Some(critic) = &critic {
+            let rep = representative(data, &clusters, &members);
+            let (start, terminal) = (
+                data.observations.row(rep.start).to_vec(),
+                data.observations.row(rep.end - 1).to_vec(),
+            );
+            let mut rng = ChaCha8Rng::seed_from_u64(cfg.run.seed);
+            rng.set_stream(c as u64 + 1);
+            let plan = plan_cluster(critic, data, &episodes, &start, &terminal, cfg, &mut rng)
+                .map_err(|e| invalid(&format!("cluster {c}"), e))?;
+            plan_stats = (plan.nodes, plan.edges, plan.components);
+            subgoal_count = (plan.subgoals.len() / s) as f64;
+            let g = sequences.len() as i64;
+            let mut seq = start.clone();
+            seq.extend_from_slice(&plan.subgoals);
+            seq.extend_from_slice(&terminal);
+            sequences.push((seq, label, c as i64));
+            for e in &episodes {
+                add_segments(&mut arrays, data, e, &plan.subgoals, g, &mut seg_steps);
+            }
+        } else {
+            let interval = (cfg.search.max_dist * cfg.data.stride as f32).max(1.0) as usize;
+            let mut total = 0usize;
+            for (&m, e) in members.iter().zip(&episodes) {
+                let traj = &data.observations.data[e.start * s..e.end * s];
+                let k = e.len().div_ceil(interval).max(1);
+                let idx = match cfg.extractor {
+                    Extractor::Time => baselines::time_sample(e.len(), k),
+                    Extractor::Route => baselines::route_sample(traj, s, cfg.data.goal_dims, k),
+                    _ => baselines::value_sample(&data.rewards[e.start..e.end - 1], interval),
+                };
+                total += idx.len();
+                let subgoals: Vec<f32> =
+                    idx.iter().flat_map(|&t| traj[t * s..(t + 1) * s].to_vec()).collect();
+                let g = sequences.len() as i64;
+                let mut seq = traj[..s].to_vec();
+                seq.extend_from_slice(&subgoals);
+                seq.extend_from_slice(&traj[traj.len() - s..]);
+                sequences.push((seq, returns[m], m as i64));
+                add_segments(&mut arrays, data, e, &subgoals, g, &mut seg_steps);
+            }
+            subgoal_count = total as f64 / members.len() as f64;
+        }
+        let mean = seg_steps.iter().sum::<usize>() as f64 / seg_steps.len().max(1) as f64;
+        stats.push(ClusterStats {
+            cluster: c,
+            trajectories: members.len(),
+            subgoals: subgoal_count,
+            nodes: plan_stats.0,
+            edges: plan_stats.1,
+            components: plan_stats.2,
+            return_label: label,
+            segment_steps: [
+                seg_steps.iter().copied().min().unwrap_or(0) as f64,
+                mean,
+                seg_steps.iter().copied().max().unwrap_or(0) as f64,
+            ],
+        });
+    }
+    progress.advance(k as u64);
+    arrays.goal_len = sequences.iter().map(|(q, _, _)| q.len() / s).max().unwrap_or(2);
+    for (seq, label, source) in &sequences {
+        let len = seq.len() / s;
+        arrays.goal_sequences.extend_from_slice(seq);
+        for _ in len..arrays.goal_len {
+            arrays.goal_sequences.extend_from_slice(&seq[seq.len() - s..]);
+        }
+        arrays.goal_lengths.push(len as i64);
+        arrays.goal_returns.push(*label);
+        arrays.goal_sources.push(*source);
+    }
+    for e in &clusters.episodes {
+        for t in e.start..e.end - 1 {
+            arrays.transitions_states.extend_from_slice(data.observations.row(t));
+            arrays.transitions_actions.extend_from_slice(data.actions.row(t));
+            arrays.transitions_next_states.extend_from_slice(data.observations.row(t + 1));
+        }
+    }
+    times.insert("subgoals".to_owned(), clock.elapsed().as_secs_f64());
+
+    let clock = Instant::now();
+    progress.stage("write", 1);
+    let manifest = Manifest {
+        format: store::FORMAT,
+        source: cfg.data.path.clone(),
+        source_sha256: sha256.to_owned(),
+        config: serde_json::to_value(cfg).map_err(|e| invalid("config", e.to_string()))?,
+        seed: cfg.run.seed,
+        clusters: stats,
+        stage_seconds: times,
+        arrays_sha256: String::new(),
+    };
+    store::write(&cfg.run.out, &arrays, manifest)?;
+    progress.advance(1);
+    let (_, manifest) = store::read(&cfg.run.out, Some(sha256))?;
+    Ok(Summary {
+        goal_sequences: arrays.goals(),
+        segments: arrays.segment_count(),
+        manifest,
+        write_seconds: clock.elapsed().as_secs_f64(),
+    })
+}
+
+/// Episode returns, min-max normalized to [0, 1] over `episodes`.
+fn normalized_returns(data: &D4rlDataset, episodes: &[Episode]) -> Vec<f32> {
+    let raw: Vec<f64> = episodes
+        .iter()
+        .map(|e| data.rewards[e.start..e.end].iter().map(|&r| f64::from(r)).sum())
+        .collect();
+    let lo = raw.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = raw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    raw.iter().map(|r| if hi > lo { ((r - lo) / (hi - lo)) as f32 } else { 1.0 }).collect()
+}
+
+/// The member whose (first ‖ last) state is nearest the cluster's centroid.
+fn representative(
+    data: &D4rlDataset,
+    clusters: &crate::cluster::EpisodeClusters,
+    members: &[usize],
+) -> Episode {
+    let dim = clusters.kmeans.dim;
+    let c = clusters.labels[members[0]];
+    let centre = &clusters.kmeans.centers[c * dim..(c + 1) * dim];
+    let dist = |e: &Episode| {
+        let f = data.observations.row(e.start).iter().chain(data.observations.row(e.end - 1));
+        f.zip(centre).map(|(a, b)| (a - b).powi(2)).sum::<f32>()
+    };
+    members
+        .iter()
+        .map(|&m| clusters.episodes[m])
+        .min_by(|a, b| dist(a).total_cmp(&dist(b)))
+        .expect("members is not empty")
+}
+
+/// Trains the critic in `run.out/critic`, or resumes it there (a finished one is reused).
+fn train_critic(
+    cfg: &ExtractConfig,
+    data: &D4rlDataset,
+    sha256: &str,
+    progress: &mut dyn Progress,
+) -> Result<DistanceCritic> {
+    let ccfg = cfg.critic_config();
+    let sampling = GoalSampling {
+        stride: ccfg.data.stride,
+        bins: ccfg.critic.bins as usize,
+        future_goal_prob: ccfg.data.future_goal_prob,
+    };
+    let discrete = ccfg.critic.algorithm == crate::critic::Algorithm::Iqn;
+    let transitions = GoalTransitions::new(
+        data,
+        hdmi_shared::Segmentation::Flags,
+        ccfg.data.goal_dims,
+        discrete,
+        sampling,
+        sha256.to_owned(),
+    )?;
+    let out = ccfg.run.out.clone();
+    let steps = ccfg.train.steps;
+    let learner = Critic::new(ccfg, transitions)?;
+    let mut trainer = match checkpoint::latest(&out) {
+        Some(dir) => Trainer::resume(learner, &dir)?,
+        None => Trainer::new(learner)?,
+    };
+    progress.stage("critic", steps);
+    progress.advance(trainer.step());
+    let last = trainer.run(|l| progress.advance(l.step))?;
+    drop(trainer);
+    DistanceCritic::load(&last, None)
+}
+
+/// Alg. 1 on one cluster: the search buffer, its distance graph (legs ≥ MaxDist cut), all-pairs
+/// shortest paths, and the subgoal sequence from `start` to `terminal`.
+pub fn plan_cluster(
+    critic: &DistanceCritic,
+    data: &D4rlDataset,
+    episodes: &[Episode],
+    start: &[f32],
+    terminal: &[f32],
+    cfg: &ExtractConfig,
+    rng: &mut ChaCha8Rng,
+) -> std::result::Result<ClusterPlan, String> {
+    let s = data.observations.width;
+    let rows: Vec<usize> = episodes.iter().flat_map(|e| e.start..e.end).collect();
+    if rows.is_empty() {
+        return Err("the cluster is empty: it has no trajectory to search".into());
+    }
+    let n = cfg.search.buffer_size.min(rows.len());
+    let mut picked: Vec<usize> = sample(rng, rows.len(), n).into_iter().map(|i| rows[i]).collect();
+    picked.sort_unstable();
+    let buffer: Vec<f32> = picked.iter().flat_map(|&r| data.observations.row(r).to_vec()).collect();
+    let max_dist = cfg.search.max_dist;
+    let mut w = critic.pairwise(&buffer, &buffer);
+    for i in 0..n {
+        for j in 0..n {
+            let d = &mut w[i * n + j];
+            if i == j {
+                *d = 0.0;
+            } else if *d >= max_dist {
+                *d = f32::INFINITY;
+            }
+        }
+    }
+    let from_start = critic.pairwise(start, &buffer);
+    let to_terminal = critic.pairwise(&buffer, terminal);
+    let direct = critic.pairwise(start, terminal)[0];
+    let w = DistanceMatrix::from_weights(n, w)?;
+    let mut apsp = w.clone();
+    apsp.floyd_warshall();
+    let mut graph = DiGraph::<usize, f32>::with_capacity(n, 0);
+    let nodes: Vec<_> = (0..n).map(|i| graph.add_node(i)).collect();
+    for i in 0..n {
+        for (j, &d) in w.row(i).iter().enumerate() {
+            if i != j && d.is_finite() {
+                graph.add_edge(nodes[i], nodes[j], d);
+            }
+        }
+    }
+    let components = petgraph::algo::kosaraju_scc(&graph).len();
+    let sequence = subgoal_sequence(
+        &w,
+        &apsp,
+        &from_start,
+        &to_terminal,
+        direct,
+        max_dist,
+        cfg.search.max_subgoals,
+    )?;
+    let subgoals = sequence.iter().flat_map(|&u| buffer[u * s..(u + 1) * s].to_vec()).collect();
+    Ok(ClusterPlan { subgoals, nodes: n, edges: graph.edge_count(), components })
+}
+
+/// Adds episode `e`'s segments toward `subgoals` and then its own last state, for goal sequence
+/// `g`, recording each raw segment length in env steps. A segment of no steps (a subgoal that
+/// anchors where the previous one did, because the trajectory never passes near it) is left out:
+/// resampled, it would be M copies of one state.
+fn add_segments(
+    arrays: &mut Arrays,
+    data: &D4rlDataset,
+    e: &Episode,
+    subgoals: &[f32],
+    g: i64,
+    raw_steps: &mut Vec<usize>,
+) {
+    let s = data.observations.width;
+    let traj = &data.observations.data[e.start * s..e.end * s];
+    let mut targets = subgoals.to_vec();
+    targets.extend_from_slice(&traj[traj.len() - s..]);
+    let anchors = anchor_subgoals(traj, &targets, s);
+    let mut prev = 0;
+    let steps: Vec<usize> = anchors
+        .iter()
+        .map(|&a| {
+            let n = a.saturating_sub(prev);
+            prev = a;
+            n
+        })
+        .collect();
+    for (i, seg) in segments(traj, &targets, s, arrays.segment_len).into_iter().enumerate() {
+        if steps[i] == 0 {
+            continue;
+        }
+        raw_steps.push(steps[i]);
+        arrays.segments.extend_from_slice(&seg);
+        arrays.segment_goal.push(g);
+        arrays.segment_index.push(i as i64 + 1);
+    }
+}

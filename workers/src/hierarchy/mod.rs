@@ -1,0 +1,181 @@
+//! Planning-based subgoal extraction and the hierarchical dataset (paper §3.1, Fig. 3, Alg. 1,
+//! eq. 3, appendix H.2.1; baselines of appendix I.2), as stages that are pure functions of their
+//! inputs and a seed:
+//!
+//! 1. cluster the episodes by (initial, terminal) state ([`crate::cluster`]);
+//! 2. train the distance critic on the whole dataset ([`crate::critic`]);
+//! 3. per cluster: sample the search buffer, predict the pairwise distances, cut legs ≥ MaxDist,
+//!    Floyd–Warshall, Alg. 1 from the cluster's initial to its terminal state ([`crate::graph`]);
+//! 4. cut every trajectory of the cluster into segments ending at the subgoals, resampled to M
+//!    states, and write the dataset ([`store`]).
+//!
+//! The cluster's initial and terminal states are those of its member nearest the centroid (real
+//! states: a mean of positions could lie inside a wall). The return label y of a cluster is the
+//! largest normalized return of its trajectories, returns min-max normalized over all episodes.
+//!
+//! With a baseline extractor (TS, RS, VS) there is no critic and no graph: each trajectory gets its
+//! own subgoals, spaced like the planner's (every MaxDist strides of `stride` steps), and its own
+//! goal sequence.
+
+pub mod baselines;
+pub mod extract;
+pub mod store;
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::critic::{CriticConfig, CriticDataConfig, CriticLoopConfig, CriticModelConfig};
+use crate::error::{Result, invalid};
+use crate::train::RunConfig;
+use crate::train::config::parse_toml;
+
+/// Which extractor makes the subgoals.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Extractor {
+    /// Critic + graph search per cluster (the paper's method).
+    Sorb,
+    /// Time-sample.
+    Time,
+    /// Route-sample.
+    Route,
+    /// Value-sample.
+    Value,
+}
+
+/// `hdmi subgoals extract --config FILE.toml`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExtractConfig {
+    /// Output folder (`run.out`), seed, device, threads.
+    pub run: RunConfig,
+    /// The dataset, and the critic's distance unit and goal relabelling.
+    pub data: CriticDataConfig,
+    /// The extractor.
+    #[serde(default = "default_extractor")]
+    pub extractor: Extractor,
+    /// Clustering.
+    #[serde(default)]
+    pub cluster: ClusterConfig,
+    /// The critic's networks.
+    #[serde(default)]
+    pub critic: CriticModelConfig,
+    /// The critic's optimization loop.
+    #[serde(default)]
+    pub critic_train: CriticLoopConfig,
+    /// Graph search.
+    #[serde(default)]
+    pub search: SearchConfig,
+    /// Segments for the trajectory diffuser.
+    #[serde(default)]
+    pub segments: SegmentConfig,
+}
+
+fn default_extractor() -> Extractor {
+    Extractor::Sorb
+}
+
+/// Clustering settings (H.2.1).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClusterConfig {
+    /// Trajectories per cluster, about (paper: 1000); k = ⌈episodes / this⌉.
+    pub target_size: usize,
+    /// Episodes shorter than this are left out.
+    pub min_episode_len: usize,
+}
+
+impl Default for ClusterConfig {
+    fn default() -> Self {
+        Self { target_size: 1000, min_episode_len: 10 }
+    }
+}
+
+/// Graph-search settings (Table 7).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SearchConfig {
+    /// Nodes sampled from each cluster (1000).
+    pub buffer_size: usize,
+    /// Δ_g: legs at or above this many strides are cut (5).
+    pub max_dist: f32,
+    /// At most this many subgoals per sequence.
+    pub max_subgoals: usize,
+}
+
+impl Default for SearchConfig {
+    fn default() -> Self {
+        Self { buffer_size: 1000, max_dist: 5.0, max_subgoals: 32 }
+    }
+}
+
+/// Segment settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SegmentConfig {
+    /// States per segment M (the trajectory diffuser's horizon).
+    pub states: usize,
+}
+
+impl Default for SegmentConfig {
+    fn default() -> Self {
+        Self { states: 20 }
+    }
+}
+
+impl ExtractConfig {
+    /// Parses TOML text; `origin` names the file in errors.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        let cfg: Self = parse_toml(text, origin)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every field; errors name the field path.
+    pub fn validate(&self) -> Result<()> {
+        self.critic_config().validate().map_err(|e| match e {
+            crate::Error::InvalidConfig { field, problem } => {
+                let field = field
+                    .strip_prefix("train.")
+                    .map_or(field.clone(), |f| format!("critic_train.{f}"));
+                invalid(&field, problem)
+            }
+            other => other,
+        })?;
+        if self.cluster.target_size < 1 {
+            return Err(invalid("cluster.target_size", "must be at least 1"));
+        }
+        if self.search.buffer_size < 2 {
+            return Err(invalid("search.buffer_size", "must be at least 2"));
+        }
+        if !(self.search.max_dist > 0.0 && self.search.max_dist.is_finite()) {
+            return Err(invalid("search.max_dist", "must be a positive number of strides"));
+        }
+        if self.search.max_dist >= self.critic.bins as f32 {
+            return Err(invalid(
+                "search.max_dist",
+                format!("must be below the critic's cap critic.bins = {}", self.critic.bins),
+            ));
+        }
+        if self.segments.states < 2 {
+            return Err(invalid("segments.states", "must be at least 2"));
+        }
+        Ok(())
+    }
+
+    /// The critic's own run: in `run.out/critic`.
+    pub fn critic_config(&self) -> CriticConfig {
+        CriticConfig {
+            run: RunConfig { out: self.run.out.join("critic"), ..self.run.clone() },
+            data: self.data.clone(),
+            critic: self.critic.clone(),
+            train: self.critic_train.clone(),
+        }
+    }
+
+    /// Where the hierarchical dataset goes.
+    pub fn out(&self) -> &PathBuf {
+        &self.run.out
+    }
+}
