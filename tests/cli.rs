@@ -397,6 +397,13 @@ buffer_size = 250
     let other_sha = hdmi_workers::train::data::file_sha256(&other).expect("readable");
     let err = hdmi_workers::hierarchy::store::read(&out, Some(&other_sha)).unwrap_err();
     assert!(err.to_string().contains("extracted from a dataset with sha256"), "{err}");
+    // Nothing to cluster.
+    let empty = dir.path().join("empty.toml");
+    let text = std::fs::read_to_string(&config).expect("readable");
+    std::fs::write(&empty, text.replace("target_size = 400", "target_size = 400\nmin_episode_len = 100000"))
+        .expect("writable");
+    let err = fails(&["subgoals", "extract", "--config", empty.to_str().expect("utf-8")]);
+    assert!(err.contains("no episode of at least 100000 rows"), "{err}");
     // A corrupted arrays file.
     let arrays_file = out.join(hdmi_workers::hierarchy::store::ARRAYS_FILE);
     let mut bytes = std::fs::read(&arrays_file).expect("readable");

@@ -5,15 +5,18 @@
 //! - [`models`]: the 1-D DiT and temporal U-Net noise models and the inverse-dynamics MLP;
 //! - [`cluster`]: mini-batch k-means with k-means++ seeding (scikit-learn's `MiniBatchKMeans`), and
 //!   the clustering of episodes by their endpoints;
+//! - [`critic`]: the goal-conditioned distributional distance critic (D4PG / IQN ensembles);
 //! - [`graph`]: blocked, parallel Floyd–Warshall, Alg. 1's subgoal sequence, and trajectory
 //!   segments ending at subgoals;
+//! - [`hierarchy`]: the extraction pipeline, the TS/RS/VS baselines and the hierarchical dataset;
 //! - [`normalizer`]: limits ([−1, 1]) and z-score normalizers, fitted on data, serializable;
 //! - [`optim`]: Adam with its state exposed for exact checkpoint resume;
-//! - [`train`]: the training config, window dataset, trainer (EMA, metrics) and checkpoints;
+//! - [`train`]: the one trainer of every learner (EMA or target networks, metrics, checkpoints,
+//!   exact resume), the flat model's learner and its window dataset;
 //! - [`error`]: the crate's error type.
 //!
-//! Still to come (issues 4–6): the distributional distance critic, the hierarchical dataset and the
-//! TS/RS/VS extractors, the planners, and the worker role.
+//! Still to come (issues 5–6): the hierarchical diffusers' learners, the planners, and the worker
+//! role.
 
 pub mod cluster;
 pub mod critic;
