@@ -400,8 +400,11 @@ buffer_size = 250
     // Nothing to cluster.
     let empty = dir.path().join("empty.toml");
     let text = std::fs::read_to_string(&config).expect("readable");
-    std::fs::write(&empty, text.replace("target_size = 400", "target_size = 400\nmin_episode_len = 100000"))
-        .expect("writable");
+    std::fs::write(
+        &empty,
+        text.replace("target_size = 400", "target_size = 400\nmin_episode_len = 100000"),
+    )
+    .expect("writable");
     let err = fails(&["subgoals", "extract", "--config", empty.to_str().expect("utf-8")]);
     assert!(err.contains("no episode of at least 100000 rows"), "{err}");
     // A corrupted arrays file.
