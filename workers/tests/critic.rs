@@ -23,6 +23,7 @@ fn exclusive() -> std::sync::MutexGuard<'static, ()> {
 
 #[test]
 fn projection_of_one_plus_d_is_sorbs_shift_by_one_bin() {
+    let _rng = exclusive(); // draws from libtorch's global generator, which training reseeds
     let p = Tensor::rand([3, 7, 10], (Kind::Float, Device::Cpu)).softmax(-1, Kind::Float);
     let done = Tensor::from_slice(&[0.0f32, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0]);
     let got = project(&p, 1.0, &(-&done + 1.0), 1.0, 10.0);
@@ -288,7 +289,9 @@ fn trained_rank_correlation(
         predicted.push(f64::from(critic.pairwise(&from, &to)[0]));
         truth.push(f64::from(bfs(a)[&b]));
     }
-    spearman(&predicted, &truth)
+    let rho = spearman(&predicted, &truth);
+    eprintln!("Spearman ρ = {rho:.3} over {} held-out pairs", held.len());
+    rho
 }
 
 #[test]
@@ -314,7 +317,7 @@ fn iqn_distances_rank_like_bfs_on_held_out_pairs() {
     let data = discrete_data(&mut rng, &held);
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = config(dir.path(), "algorithm = \"iqn\"\nactions = 4");
-    cfg.train.critic_lr = 3e-4;
+    cfg.train.critic_lr = 1e-3; // Table 7's 3e-4 is for long runs, as above
     cfg.train.batch_size = 128;
     cfg.train.steps = 2000;
     cfg.train.checkpoint_every = 2000;
