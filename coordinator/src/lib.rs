@@ -1,6 +1,24 @@
-//! `hdmi-coordinator`: the control plane of hdmi. It will own job DAGs (petgraph), the scheduler
-//! and artifact cache, sweeps and their searchers/schedulers, the SQLite journal, the tonic gRPC
-//! API, the launchers (local, Slurm, Kubernetes) and the dashboard. It links neither libtorch nor
-//! MuJoCo, so it builds and tests quickly.
+//! `hdmi-coordinator`: schedules jobs (DAGs of tasks) onto agents, journals everything in SQLite,
+//! and serves the gRPC API. It links neither libtorch nor MuJoCo: what a task *does* is the
+//! agents' business, and what a job config *means* is the [`dag::Planner`]'s (the `hdmi` binary
+//! supplies the HDMI pipeline's planner).
 //!
-//! Nothing here yet: issue 5 brings the distributed runtime.
+//! - [`dag`]: plans, their checking and ordering (petgraph), content addresses;
+//! - [`journal`]: the SQLite (WAL) journal;
+//! - [`scheduler`]: the state machine of jobs, tasks, attempts and agents; retries; the cache;
+//! - [`api`]: the gRPC service (auth, validation, streaming);
+//! - [`server`]: the coordinator process (gRPC + zenoh control services);
+//! - [`launcher`]: starting agents: local child processes, Slurm batch scripts, Kubernetes Jobs.
+
+pub mod api;
+pub mod dag;
+pub mod error;
+pub mod journal;
+pub mod launcher;
+pub mod scheduler;
+pub mod server;
+
+pub use dag::{ConfigError, JobPlan, Planner, TaskSpec};
+pub use error::{Error, Result};
+pub use scheduler::RetryPolicy;
+pub use server::{CoordinatorOptions, serve};

@@ -5,11 +5,19 @@
 //!   `terminals`, `timeouts`, `infos/*`): validated reading, atomic writing, episode segmentation.
 //! - [`error`]: the crate's error type; every message names the file, key or field at fault.
 //!
-//! Later issues add here: the job/sweep config schema, ids and messages, the gRPC protos
-//! (`shared/proto/`), the transport API over iceoryx2 and zenoh, and checkpoint/artifact formats.
+//! - [`api`]: the coordinator's gRPC API, generated from `shared/proto/hdmi.proto`.
+//! - [`transport`]: the one transport API (zenoh [`transport::Bus`] for control and cross-host
+//!   bytes, iceoryx2 [`transport::shm`] for same-host bulk bytes), topics, bulk arrays.
+//! - [`runtime`]: the coordinator ↔ agent control protocol (registration, task pull, reports).
+//! - [`agent`]: the loop `hdmi worker` and `hdmi sim-actor` run around an executor.
 
+pub mod agent;
+pub mod api;
 pub mod d4rl;
 pub mod error;
+pub mod fs;
+pub mod runtime;
+pub mod transport;
 
 pub use d4rl::{D4rlDataset, Episode, EpisodeEnd, Rows, Segmentation};
 pub use error::{Error, Result};

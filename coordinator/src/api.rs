@@ -1,0 +1,340 @@
+//! The gRPC API (`hdmi.v1.Coordinator`, shared/proto/hdmi.proto) over the scheduler, with
+//! bearer-token auth ([`check_token`]). Malformed requests get INVALID_ARGUMENT naming the field;
+//! unknown ids get NOT_FOUND.
+
+use std::io::Read;
+use std::pin::Pin;
+use std::sync::Arc;
+
+use hdmi_shared::api::coordinator_server::Coordinator;
+use hdmi_shared::api::{self, JobState, TaskState, job_event};
+use sha2::{Digest, Sha256};
+use tokio_stream::Stream;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+
+use crate::scheduler::{Event, Scheduler, SubmitError};
+use crate::server::Shared;
+
+/// Checks `authorization: Bearer TOKEN` when a token is configured.
+#[allow(clippy::result_large_err)]
+pub fn check_token(token: &Option<String>, req: Request<()>) -> Result<Request<()>, Status> {
+    let Some(token) = token else { return Ok(req) };
+    let given = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+    match given.and_then(|v| v.strip_prefix("Bearer ")) {
+        Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => Ok(req),
+        Some(_) => Err(Status::unauthenticated("the bearer token is wrong")),
+        None => Err(Status::unauthenticated(
+            "this coordinator requires `authorization: Bearer TOKEN` (hdmi: --token or HDMI_TOKEN)",
+        )),
+    }
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// The service.
+pub struct Api {
+    pub(crate) shared: Arc<Shared>,
+}
+
+fn internal(e: impl std::fmt::Display) -> Status {
+    Status::internal(e.to_string())
+}
+
+fn require_id(id: u64, field: &str) -> Result<u64, Status> {
+    if id == 0 {
+        Err(Status::invalid_argument(format!("`{field}`: must be set (ids start at 1)")))
+    } else {
+        Ok(id)
+    }
+}
+
+/// A job as the API shows it.
+pub fn job_view(s: &Scheduler, id: u64) -> Option<api::Job> {
+    let job = s.jobs.get(&id)?;
+    let tasks = job
+        .tasks
+        .iter()
+        .filter_map(|t| s.tasks.get(t))
+        .map(|t| api::Task {
+            id: t.record.id,
+            name: t.record.name.clone(),
+            kind: t.record.kind.clone(),
+            state: t.record.state,
+            depends_on: t.record.deps.clone(),
+            key: t.record.key.clone(),
+            attempts: t.record.attempts,
+            worker: t.record.worker.clone(),
+            progress_done: t.progress.0,
+            progress_total: t.progress.1,
+            message: t.progress.2.clone(),
+            error: t.record.error.clone(),
+            cached: t.record.cached,
+            out: t.record.out.to_string_lossy().into_owned(),
+        })
+        .collect();
+    Some(api::Job {
+        id,
+        name: job.record.name.clone(),
+        state: job.record.state,
+        error: job.record.error.clone(),
+        out: job.record.out.to_string_lossy().into_owned(),
+        tasks,
+        created_unix: job.record.created,
+        finished_unix: job.record.finished,
+    })
+}
+
+/// A journaled event as the API shows it.
+pub fn event_view(seq: u64, unix: f64, task: &str, body: &serde_json::Value) -> api::JobEvent {
+    let event = if let Some(s) = body.get("job_state").and_then(|v| v.as_i64()) {
+        Some(job_event::Event::JobState(s as i32))
+    } else if let Some(s) = body.get("state").and_then(|v| v.as_i64()) {
+        Some(job_event::Event::State(s as i32))
+    } else if let Some(p) = body.get("progress") {
+        Some(job_event::Event::Progress(api::Progress {
+            done: p["done"].as_f64().unwrap_or(0.0),
+            total: p["total"].as_f64().unwrap_or(0.0),
+            message: p["message"].as_str().unwrap_or_default().to_owned(),
+        }))
+    } else if let Some(m) = body.get("metric") {
+        Some(job_event::Event::Metric(api::Metric {
+            step: m["step"].as_u64().unwrap_or(0),
+            name: m["name"].as_str().unwrap_or_default().to_owned(),
+            value: m["value"].as_f64().unwrap_or(f64::NAN),
+        }))
+    } else {
+        body.get("log").and_then(|l| l.as_str()).map(|l| job_event::Event::Log(l.to_owned()))
+    };
+    api::JobEvent { seq, unix, task: task.to_owned(), event }
+}
+
+fn is_final(body: &serde_json::Value) -> bool {
+    body.get("job_state").and_then(|v| v.as_i64()).is_some_and(|s| s != JobState::Running as i64)
+}
+
+type EventStream = Pin<Box<dyn Stream<Item = Result<api::JobEvent, Status>> + Send>>;
+type ChunkStream = Pin<Box<dyn Stream<Item = Result<api::ArtifactChunk, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Coordinator for Api {
+    async fn submit_job(
+        &self,
+        req: Request<api::SubmitJobRequest>,
+    ) -> Result<Response<api::Job>, Status> {
+        let req = req.into_inner();
+        if req.config_toml.trim().is_empty() {
+            return Err(Status::invalid_argument("`config_toml`: empty"));
+        }
+        let origin =
+            if req.origin.is_empty() { "the submitted config".to_owned() } else { req.origin };
+        let planner = self.shared.planner.clone();
+        let text = req.config_toml.clone();
+        let plan = tokio::task::spawn_blocking(move || planner.plan(&text, &origin))
+            .await
+            .map_err(internal)?
+            .map_err(|e| Status::invalid_argument(e.to_string()))?;
+        let mut s = self.shared.lock();
+        let id = s.submit(&req.config_toml, &plan).map_err(|e| match e {
+            SubmitError::Config(e) => Status::invalid_argument(e.to_string()),
+            SubmitError::Internal(e) => internal(e),
+        })?;
+        let view = job_view(&s, id);
+        drop(s);
+        self.shared.work.notify_waiters();
+        view.map(Response::new).ok_or_else(|| Status::internal("job vanished"))
+    }
+
+    async fn get_job(
+        &self,
+        req: Request<api::GetJobRequest>,
+    ) -> Result<Response<api::Job>, Status> {
+        let id = require_id(req.into_inner().job_id, "job_id")?;
+        job_view(&self.shared.lock(), id)
+            .map(Response::new)
+            .ok_or_else(|| Status::not_found(format!("no job {id}")))
+    }
+
+    async fn list_jobs(
+        &self,
+        _: Request<api::ListJobsRequest>,
+    ) -> Result<Response<api::ListJobsResponse>, Status> {
+        let s = self.shared.lock();
+        let jobs = s.jobs.keys().filter_map(|&id| job_view(&s, id)).collect();
+        Ok(Response::new(api::ListJobsResponse { jobs }))
+    }
+
+    async fn cancel_job(
+        &self,
+        req: Request<api::CancelJobRequest>,
+    ) -> Result<Response<api::Job>, Status> {
+        let id = require_id(req.into_inner().job_id, "job_id")?;
+        let mut s = self.shared.lock();
+        if !s.jobs.contains_key(&id) {
+            return Err(Status::not_found(format!("no job {id}")));
+        }
+        s.cancel(id).map_err(internal)?;
+        job_view(&s, id).map(Response::new).ok_or_else(|| Status::internal("job vanished"))
+    }
+
+    type WatchJobStream = EventStream;
+
+    async fn watch_job(
+        &self,
+        req: Request<api::WatchJobRequest>,
+    ) -> Result<Response<EventStream>, Status> {
+        let req = req.into_inner();
+        let id = require_id(req.job_id, "job_id")?;
+        let (mut live, backlog) = {
+            let s = self.shared.lock();
+            if !s.jobs.contains_key(&id) {
+                return Err(Status::not_found(format!("no job {id}")));
+            }
+            // Subscribe before reading the backlog, so that no event falls between the two.
+            let live = s.subscribe();
+            (live, s.journal().events(id, req.after_seq).map_err(internal)?)
+        };
+        let (tx, rx) = tokio::sync::mpsc::channel(256);
+        tokio::spawn(async move {
+            let mut last = req.after_seq;
+            for (seq, unix, task, body) in backlog {
+                last = seq;
+                if tx.send(Ok(event_view(seq, unix, &task, &body))).await.is_err() {
+                    return;
+                }
+                if is_final(&body) {
+                    return;
+                }
+            }
+            loop {
+                let Event { seq, job_id, unix, task, body } = match live.recv().await {
+                    Ok(e) => e,
+                    Err(tokio::sync::broadcast::error::RecvError::Lagged(n)) => {
+                        let _ = tx.send(Err(Status::data_loss(format!("watcher fell {n} events behind; watch again with after_seq = {last}")))).await;
+                        return;
+                    }
+                    Err(_) => return,
+                };
+                if job_id != id || seq <= last {
+                    continue;
+                }
+                last = seq;
+                if tx.send(Ok(event_view(seq, unix, &task, &body))).await.is_err()
+                    || is_final(&body)
+                {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn list_workers(
+        &self,
+        _: Request<api::ListWorkersRequest>,
+    ) -> Result<Response<api::ListWorkersResponse>, Status> {
+        let s = self.shared.lock();
+        let workers = s
+            .agents
+            .values()
+            .map(|a| api::Worker {
+                id: a.info.id.clone(),
+                role: a.info.role.as_str().to_owned(),
+                host: a.info.hostname.clone(),
+                cores: a.info.cores,
+                devices: a.info.devices.clone(),
+                free_memory_bytes: a.info.free_memory_bytes,
+                kinds: a.info.kinds.clone(),
+                alive: a.alive,
+                running: a
+                    .running
+                    .iter()
+                    .filter_map(|t| s.tasks.get(t))
+                    .map(|t| format!("{}/{}", t.record.job_id, t.record.name))
+                    .collect(),
+                last_seen_unix: a.last_seen,
+            })
+            .collect();
+        Ok(Response::new(api::ListWorkersResponse { workers }))
+    }
+
+    type GetArtifactStream = ChunkStream;
+
+    async fn get_artifact(
+        &self,
+        req: Request<api::GetArtifactRequest>,
+    ) -> Result<Response<ChunkStream>, Status> {
+        let req = req.into_inner();
+        let id = require_id(req.task_id, "task_id")?;
+        let rel = std::path::Path::new(&req.path);
+        if req.path.is_empty()
+            || rel.is_absolute()
+            || rel.components().any(|c| !matches!(c, std::path::Component::Normal(_)))
+        {
+            return Err(Status::invalid_argument(format!(
+                "`path`: `{}` must be a relative path inside the task's output folder",
+                req.path
+            )));
+        }
+        let out = {
+            let s = self.shared.lock();
+            let task =
+                s.tasks.get(&id).ok_or_else(|| Status::not_found(format!("no task {id}")))?;
+            if task.record.state != TaskState::Done as i32 {
+                return Err(Status::failed_precondition(format!("task {id} is not done")));
+            }
+            task.record.out.clone()
+        };
+        let file = out.join(rel);
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        let sha = tokio::task::spawn_blocking({
+            let file = file.clone();
+            move || -> std::io::Result<(String, u64)> {
+                let mut f = std::fs::File::open(&file)?;
+                let mut h = Sha256::new();
+                let n = std::io::copy(&mut f, &mut h)?;
+                Ok((h.finalize().iter().map(|b| format!("{b:02x}")).collect(), n))
+            }
+        })
+        .await
+        .map_err(internal)?
+        .map_err(|e| Status::not_found(format!("{}: {e}", file.display())))?;
+        tokio::task::spawn_blocking(move || {
+            let mut f = match std::fs::File::open(&file) {
+                Ok(f) => f,
+                Err(e) => {
+                    let _ = tx
+                        .blocking_send(Err(Status::not_found(format!("{}: {e}", file.display()))));
+                    return;
+                }
+            };
+            let mut first = true;
+            loop {
+                let mut buf = vec![0u8; 1 << 20];
+                let n = match f.read(&mut buf) {
+                    Ok(n) => n,
+                    Err(e) => {
+                        let _ = tx.blocking_send(Err(Status::internal(e.to_string())));
+                        return;
+                    }
+                };
+                if n == 0 && !first {
+                    return;
+                }
+                buf.truncate(n);
+                let chunk = api::ArtifactChunk {
+                    data: buf,
+                    sha256: if first { sha.0.clone() } else { String::new() },
+                    size: if first { sha.1 } else { 0 },
+                };
+                first = false;
+                if tx.blocking_send(Ok(chunk)).is_err() || n == 0 {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+}

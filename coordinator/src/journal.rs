@@ -1,0 +1,517 @@
+//! The coordinator's journal: jobs, tasks, attempts, agents, metrics, checkpoints, artifacts and
+//! events in SQLite (WAL). Every state change is written here before it is acknowledged to anyone;
+//! a restarted coordinator rebuilds its state from these tables alone.
+
+use std::path::{Path, PathBuf};
+
+use rusqlite::{Connection, OptionalExtension, params};
+
+use crate::error::{Error, Result};
+
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS jobs (
+    id INTEGER PRIMARY KEY, name TEXT NOT NULL, config TEXT NOT NULL, plan TEXT NOT NULL,
+    out TEXT NOT NULL, state INTEGER NOT NULL, error TEXT NOT NULL DEFAULT '',
+    created REAL NOT NULL, finished REAL NOT NULL DEFAULT 0);
+CREATE TABLE IF NOT EXISTS tasks (
+    id INTEGER PRIMARY KEY, job_id INTEGER NOT NULL REFERENCES jobs(id), name TEXT NOT NULL,
+    kind TEXT NOT NULL, spec TEXT NOT NULL, deps TEXT NOT NULL, key TEXT NOT NULL,
+    out TEXT NOT NULL, state INTEGER NOT NULL, attempts INTEGER NOT NULL DEFAULT 0,
+    worker TEXT NOT NULL DEFAULT '', cached INTEGER NOT NULL DEFAULT 0,
+    error TEXT NOT NULL DEFAULT '', not_before REAL NOT NULL DEFAULT 0,
+    summary TEXT NOT NULL DEFAULT 'null', UNIQUE (job_id, name));
+CREATE TABLE IF NOT EXISTS attempts (
+    task_id INTEGER NOT NULL REFERENCES tasks(id), attempt INTEGER NOT NULL,
+    worker TEXT NOT NULL, started REAL NOT NULL, ended REAL NOT NULL DEFAULT 0,
+    outcome TEXT NOT NULL DEFAULT 'running', error TEXT NOT NULL DEFAULT '',
+    PRIMARY KEY (task_id, attempt));
+CREATE TABLE IF NOT EXISTS agents (
+    id TEXT PRIMARY KEY, info TEXT NOT NULL, registered REAL NOT NULL, last_seen REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS metrics (
+    task_id INTEGER NOT NULL, step INTEGER NOT NULL, name TEXT NOT NULL, value REAL NOT NULL,
+    unix REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS checkpoints (
+    task_id INTEGER NOT NULL, attempt INTEGER NOT NULL, step INTEGER NOT NULL,
+    path TEXT NOT NULL, sha256 TEXT NOT NULL, unix REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS artifacts (
+    key TEXT PRIMARY KEY, task_id INTEGER NOT NULL, out TEXT NOT NULL, summary TEXT NOT NULL,
+    created REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS events (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT, job_id INTEGER NOT NULL, unix REAL NOT NULL,
+    task TEXT NOT NULL, body TEXT NOT NULL);
+CREATE INDEX IF NOT EXISTS events_by_job ON events (job_id, seq);
+CREATE INDEX IF NOT EXISTS metrics_by_task ON metrics (task_id, step);
+";
+
+/// A task row as stored.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TaskRecord {
+    /// Id.
+    pub id: u64,
+    /// Its job.
+    pub job_id: u64,
+    /// Name in the job.
+    pub name: String,
+    /// Kind.
+    pub kind: String,
+    /// Spec (JSON).
+    pub spec: serde_json::Value,
+    /// Names of the tasks it depends on.
+    pub deps: Vec<String>,
+    /// Content address.
+    pub key: String,
+    /// Output folder.
+    pub out: PathBuf,
+    /// `TaskState` as its proto number.
+    pub state: i32,
+    /// Attempts started.
+    pub attempts: u32,
+    /// The agent of the current attempt.
+    pub worker: String,
+    /// Done from the cache.
+    pub cached: bool,
+    /// Last error.
+    pub error: String,
+    /// Earliest time of the next attempt (unix seconds; retry backoff).
+    pub not_before: f64,
+    /// Result summary once done.
+    pub summary: serde_json::Value,
+}
+
+/// A job row as stored.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobRecord {
+    /// Id.
+    pub id: u64,
+    /// Name.
+    pub name: String,
+    /// The submitted config text.
+    pub config: String,
+    /// The resolved plan (JSON).
+    pub plan: serde_json::Value,
+    /// Run folder.
+    pub out: PathBuf,
+    /// `JobState` as its proto number.
+    pub state: i32,
+    /// Why it failed.
+    pub error: String,
+    /// Unix seconds.
+    pub created: f64,
+    /// Unix seconds (0 while running).
+    pub finished: f64,
+}
+
+/// One attempt of a task.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AttemptRecord {
+    /// Task.
+    pub task_id: u64,
+    /// Attempt number.
+    pub attempt: u32,
+    /// Agent.
+    pub worker: String,
+    /// Unix seconds.
+    pub started: f64,
+    /// Unix seconds (0 while running).
+    pub ended: f64,
+    /// `running`, `done`, `failed`, `lost`, `cancelled`.
+    pub outcome: String,
+    /// Error, if any.
+    pub error: String,
+}
+
+/// The SQLite journal.
+pub struct Journal {
+    conn: Connection,
+    path: PathBuf,
+}
+
+fn sql(path: &Path) -> impl Fn(rusqlite::Error) -> Error + '_ {
+    move |e| Error::Journal { path: path.to_owned(), reason: e.to_string() }
+}
+
+fn json<T: serde::Serialize>(v: &T) -> String {
+    serde_json::to_string(v).unwrap_or_else(|_| "null".into())
+}
+
+fn parse(text: &str) -> serde_json::Value {
+    serde_json::from_str(text).unwrap_or(serde_json::Value::Null)
+}
+
+impl Journal {
+    /// Opens (creating if needed) the journal at `path`, in WAL mode.
+    pub fn open(path: &Path) -> Result<Self> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| Error::Journal { path: path.to_owned(), reason: e.to_string() })?;
+        }
+        let conn = Connection::open(path).map_err(sql(path))?;
+        conn.pragma_update(None, "journal_mode", "WAL").map_err(sql(path))?;
+        conn.pragma_update(None, "synchronous", "NORMAL").map_err(sql(path))?;
+        conn.pragma_update(None, "foreign_keys", "ON").map_err(sql(path))?;
+        conn.busy_timeout(std::time::Duration::from_secs(5)).map_err(sql(path))?;
+        conn.execute_batch(SCHEMA).map_err(sql(path))?;
+        Ok(Self { conn, path: path.to_owned() })
+    }
+
+    /// The journal's file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Runs `f` in one transaction.
+    pub fn transaction<T>(&mut self, f: impl FnOnce(&Self) -> Result<T>) -> Result<T> {
+        self.conn.execute_batch("BEGIN IMMEDIATE").map_err(sql(&self.path))?;
+        match f(self) {
+            Ok(v) => {
+                self.conn.execute_batch("COMMIT").map_err(sql(&self.path))?;
+                Ok(v)
+            }
+            Err(e) => {
+                let _ = self.conn.execute_batch("ROLLBACK");
+                Err(e)
+            }
+        }
+    }
+
+    /// Inserts a job and returns its id.
+    pub fn insert_job(&self, job: &JobRecord) -> Result<u64> {
+        self.conn
+            .execute(
+                "INSERT INTO jobs (name, config, plan, out, state, error, created, finished)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+                params![
+                    job.name,
+                    job.config,
+                    json(&job.plan),
+                    job.out.to_string_lossy(),
+                    job.state,
+                    job.error,
+                    job.created,
+                    job.finished
+                ],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(self.conn.last_insert_rowid() as u64)
+    }
+
+    /// Updates a job's out folder, state, error and end time.
+    pub fn update_job(&self, job: &JobRecord) -> Result<()> {
+        self.conn
+            .execute(
+                "UPDATE jobs SET out = ?2, state = ?3, error = ?4, finished = ?5 WHERE id = ?1",
+                params![
+                    job.id as i64,
+                    job.out.to_string_lossy(),
+                    job.state,
+                    job.error,
+                    job.finished
+                ],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// Inserts a task and returns its id.
+    pub fn insert_task(&self, t: &TaskRecord) -> Result<u64> {
+        self.conn
+            .execute(
+                "INSERT INTO tasks (job_id, name, kind, spec, deps, key, out, state, attempts,
+                    worker, cached, error, not_before, summary)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)",
+                params![
+                    t.job_id as i64,
+                    t.name,
+                    t.kind,
+                    json(&t.spec),
+                    json(&t.deps),
+                    t.key,
+                    t.out.to_string_lossy(),
+                    t.state,
+                    t.attempts,
+                    t.worker,
+                    t.cached,
+                    t.error,
+                    t.not_before,
+                    json(&t.summary)
+                ],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(self.conn.last_insert_rowid() as u64)
+    }
+
+    /// Updates a task's mutable fields.
+    pub fn update_task(&self, t: &TaskRecord) -> Result<()> {
+        self.conn
+            .execute(
+                "UPDATE tasks SET state = ?2, attempts = ?3, worker = ?4, cached = ?5, error = ?6,
+                    not_before = ?7, summary = ?8 WHERE id = ?1",
+                params![
+                    t.id as i64,
+                    t.state,
+                    t.attempts,
+                    t.worker,
+                    t.cached,
+                    t.error,
+                    t.not_before,
+                    json(&t.summary)
+                ],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// Records the start of an attempt.
+    pub fn start_attempt(&self, task_id: u64, attempt: u32, worker: &str, now: f64) -> Result<()> {
+        self.conn
+            .execute(
+                "INSERT OR REPLACE INTO attempts (task_id, attempt, worker, started)
+                 VALUES (?1, ?2, ?3, ?4)",
+                params![task_id as i64, attempt, worker, now],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// Records the end of an attempt.
+    pub fn end_attempt(
+        &self,
+        task_id: u64,
+        attempt: u32,
+        outcome: &str,
+        error: &str,
+        now: f64,
+    ) -> Result<()> {
+        self.conn
+            .execute(
+                "UPDATE attempts SET ended = ?3, outcome = ?4, error = ?5
+                 WHERE task_id = ?1 AND attempt = ?2",
+                params![task_id as i64, attempt, now, outcome, error],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// Records (or refreshes) an agent.
+    pub fn upsert_agent(&self, id: &str, info: &serde_json::Value, now: f64) -> Result<()> {
+        self.conn
+            .execute(
+                "INSERT INTO agents (id, info, registered, last_seen) VALUES (?1, ?2, ?3, ?3)
+                 ON CONFLICT(id) DO UPDATE SET info = ?2, last_seen = ?3",
+                params![id, json(info), now],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// Records a metric.
+    pub fn insert_metric(
+        &self,
+        task_id: u64,
+        step: u64,
+        name: &str,
+        value: f64,
+        now: f64,
+    ) -> Result<()> {
+        self.conn
+            .execute(
+                "INSERT INTO metrics (task_id, step, name, value, unix) VALUES (?1, ?2, ?3, ?4, ?5)",
+                params![task_id as i64, step as i64, name, value, now],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// Records a checkpoint.
+    pub fn insert_checkpoint(
+        &self,
+        task_id: u64,
+        attempt: u32,
+        step: u64,
+        path: &str,
+        sha256: &str,
+        now: f64,
+    ) -> Result<()> {
+        self.conn
+            .execute(
+                "INSERT INTO checkpoints (task_id, attempt, step, path, sha256, unix)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                params![task_id as i64, attempt, step as i64, path, sha256, now],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// Records an artifact (a done task's output, by content address).
+    pub fn insert_artifact(
+        &self,
+        key: &str,
+        task_id: u64,
+        out: &Path,
+        summary: &serde_json::Value,
+        now: f64,
+    ) -> Result<()> {
+        self.conn
+            .execute(
+                "INSERT OR REPLACE INTO artifacts (key, task_id, out, summary, created)
+                 VALUES (?1, ?2, ?3, ?4, ?5)",
+                params![key, task_id as i64, out.to_string_lossy(), json(summary), now],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// The artifact with content address `key`: (producing task, out folder, summary).
+    pub fn artifact(&self, key: &str) -> Result<Option<(u64, PathBuf, serde_json::Value)>> {
+        self.conn
+            .query_row(
+                "SELECT task_id, out, summary FROM artifacts WHERE key = ?1",
+                params![key],
+                |r| {
+                    Ok((
+                        r.get::<_, i64>(0)? as u64,
+                        PathBuf::from(r.get::<_, String>(1)?),
+                        parse(&r.get::<_, String>(2)?),
+                    ))
+                },
+            )
+            .optional()
+            .map_err(sql(&self.path))
+    }
+
+    /// Appends an event; returns its sequence number.
+    pub fn insert_event(
+        &self,
+        job_id: u64,
+        task: &str,
+        body: &serde_json::Value,
+        now: f64,
+    ) -> Result<u64> {
+        self.conn
+            .execute(
+                "INSERT INTO events (job_id, unix, task, body) VALUES (?1, ?2, ?3, ?4)",
+                params![job_id as i64, now, task, json(body)],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(self.conn.last_insert_rowid() as u64)
+    }
+
+    /// A job's events after `after_seq`: (seq, unix, task, body).
+    pub fn events(
+        &self,
+        job_id: u64,
+        after_seq: u64,
+    ) -> Result<Vec<(u64, f64, String, serde_json::Value)>> {
+        let mut stmt = self
+            .conn
+            .prepare("SELECT seq, unix, task, body FROM events WHERE job_id = ?1 AND seq > ?2 ORDER BY seq")
+            .map_err(sql(&self.path))?;
+        let rows = stmt
+            .query_map(params![job_id as i64, after_seq as i64], |r| {
+                Ok((
+                    r.get::<_, i64>(0)? as u64,
+                    r.get::<_, f64>(1)?,
+                    r.get::<_, String>(2)?,
+                    parse(&r.get::<_, String>(3)?),
+                ))
+            })
+            .map_err(sql(&self.path))?;
+        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+    }
+
+    /// Every job.
+    pub fn jobs(&self) -> Result<Vec<JobRecord>> {
+        let mut stmt = self
+            .conn
+            .prepare("SELECT id, name, config, plan, out, state, error, created, finished FROM jobs ORDER BY id")
+            .map_err(sql(&self.path))?;
+        let rows = stmt
+            .query_map([], |r| {
+                Ok(JobRecord {
+                    id: r.get::<_, i64>(0)? as u64,
+                    name: r.get(1)?,
+                    config: r.get(2)?,
+                    plan: parse(&r.get::<_, String>(3)?),
+                    out: PathBuf::from(r.get::<_, String>(4)?),
+                    state: r.get(5)?,
+                    error: r.get(6)?,
+                    created: r.get(7)?,
+                    finished: r.get(8)?,
+                })
+            })
+            .map_err(sql(&self.path))?;
+        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+    }
+
+    /// Every task.
+    pub fn tasks(&self) -> Result<Vec<TaskRecord>> {
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT id, job_id, name, kind, spec, deps, key, out, state, attempts, worker,
+                    cached, error, not_before, summary FROM tasks ORDER BY id",
+            )
+            .map_err(sql(&self.path))?;
+        let rows = stmt
+            .query_map([], |r| {
+                Ok(TaskRecord {
+                    id: r.get::<_, i64>(0)? as u64,
+                    job_id: r.get::<_, i64>(1)? as u64,
+                    name: r.get(2)?,
+                    kind: r.get(3)?,
+                    spec: parse(&r.get::<_, String>(4)?),
+                    deps: serde_json::from_str(&r.get::<_, String>(5)?).unwrap_or_default(),
+                    key: r.get(6)?,
+                    out: PathBuf::from(r.get::<_, String>(7)?),
+                    state: r.get(8)?,
+                    attempts: r.get(9)?,
+                    worker: r.get(10)?,
+                    cached: r.get(11)?,
+                    error: r.get(12)?,
+                    not_before: r.get(13)?,
+                    summary: parse(&r.get::<_, String>(14)?),
+                })
+            })
+            .map_err(sql(&self.path))?;
+        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+    }
+
+    /// Every attempt of a task, in order.
+    pub fn attempts(&self, task_id: u64) -> Result<Vec<AttemptRecord>> {
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT task_id, attempt, worker, started, ended, outcome, error FROM attempts
+                 WHERE task_id = ?1 ORDER BY attempt",
+            )
+            .map_err(sql(&self.path))?;
+        let rows = stmt
+            .query_map(params![task_id as i64], |r| {
+                Ok(AttemptRecord {
+                    task_id: r.get::<_, i64>(0)? as u64,
+                    attempt: r.get(1)?,
+                    worker: r.get(2)?,
+                    started: r.get(3)?,
+                    ended: r.get(4)?,
+                    outcome: r.get(5)?,
+                    error: r.get(6)?,
+                })
+            })
+            .map_err(sql(&self.path))?;
+        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+    }
+
+    /// A task's metrics: (step, name, value).
+    pub fn metrics(&self, task_id: u64) -> Result<Vec<(u64, String, f64)>> {
+        let mut stmt = self
+            .conn
+            .prepare("SELECT step, name, value FROM metrics WHERE task_id = ?1 ORDER BY rowid")
+            .map_err(sql(&self.path))?;
+        let rows = stmt
+            .query_map(params![task_id as i64], |r| {
+                Ok((r.get::<_, i64>(0)? as u64, r.get(1)?, r.get(2)?))
+            })
+            .map_err(sql(&self.path))?;
+        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+    }
+}

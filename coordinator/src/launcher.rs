@@ -1,0 +1,356 @@
+//! Starting agents. The coordinator never logs into machines: agents are started by
+//!
+//! - [`LocalLauncher`]: child processes of this machine (the laptop default behind `hdmi run`),
+//!   supervised: one that dies is started again, up to a bound;
+//! - [`slurm_script`]: an `sbatch` script whose `srun` steps start workers and sim actors on the
+//!   allocation (`hdmi launch slurm` writes it, `--submit` hands it to `sbatch`);
+//! - [`kubernetes_manifests`]: Kubernetes Jobs for workers and sim actors (written as JSON, which
+//!   is also YAML, so `kubectl apply -f` takes the files as they are).
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+/// Which agents to start and how to reach the coordinator.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AgentFleet {
+    /// The coordinator's zenoh endpoint as the agents see it (`tcp/HOST:PORT`).
+    pub coordinator: String,
+    /// Worker processes.
+    pub workers: u32,
+    /// Sim-actor processes.
+    pub sim_actors: u32,
+    /// Tasks each worker runs at once.
+    pub worker_slots: u32,
+    /// Threads each agent uses (libtorch, rayon).
+    pub threads: u32,
+}
+
+/// Local child processes of `program` (the `hdmi` binary), restarted when they die.
+pub struct LocalLauncher {
+    program: PathBuf,
+    fleet: AgentFleet,
+    log_dir: PathBuf,
+    children: Vec<(String, Vec<String>, Child)>,
+    restarts: u32,
+    max_restarts: u32,
+}
+
+impl LocalLauncher {
+    /// Starts the fleet; agents' stderr goes to `log_dir/<agent>.log`.
+    pub fn start(program: PathBuf, fleet: AgentFleet, log_dir: PathBuf) -> std::io::Result<Self> {
+        std::fs::create_dir_all(&log_dir)?;
+        let mut l =
+            Self { program, fleet, log_dir, children: Vec::new(), restarts: 0, max_restarts: 10 };
+        let f = l.fleet.clone();
+        for i in 0..f.workers {
+            let id = format!("local-worker-{i}");
+            let args = vec![
+                "worker".into(),
+                "--coordinator".into(),
+                f.coordinator.clone(),
+                "--id".into(),
+                id.clone(),
+                "--slots".into(),
+                f.worker_slots.to_string(),
+                "--threads".into(),
+                f.threads.to_string(),
+            ];
+            l.spawn(id, args)?;
+        }
+        for i in 0..f.sim_actors {
+            let id = format!("local-sim-{i}");
+            let args = vec![
+                "sim-actor".into(),
+                "--coordinator".into(),
+                f.coordinator.clone(),
+                "--id".into(),
+                id.clone(),
+                "--threads".into(),
+                f.threads.to_string(),
+            ];
+            l.spawn(id, args)?;
+        }
+        Ok(l)
+    }
+
+    fn spawn(&mut self, id: String, args: Vec<String>) -> std::io::Result<()> {
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(self.log_dir.join(format!("{id}.log")))?;
+        let child = Command::new(&self.program)
+            .args(&args)
+            .stdin(Stdio::null())
+            .stdout(log.try_clone()?)
+            .stderr(log)
+            .spawn()?;
+        self.children.push((id, args, child));
+        Ok(())
+    }
+
+    /// Process ids of the agents, by agent id.
+    pub fn pids(&self) -> Vec<(String, u32)> {
+        self.children.iter().map(|(id, _, c)| (id.clone(), c.id())).collect()
+    }
+
+    /// Restarts agents that exited; returns the ids restarted.
+    pub fn supervise(&mut self) -> std::io::Result<Vec<String>> {
+        let mut dead = Vec::new();
+        for (i, (_, _, child)) in self.children.iter_mut().enumerate() {
+            if child.try_wait()?.is_some() {
+                dead.push(i);
+            }
+        }
+        let mut restarted = Vec::new();
+        for i in dead.into_iter().rev() {
+            let (id, args, _) = self.children.remove(i);
+            if self.restarts < self.max_restarts {
+                self.restarts += 1;
+                self.spawn(id.clone(), args)?;
+                restarted.push(id);
+            }
+        }
+        Ok(restarted)
+    }
+
+    /// Stops every agent: SIGTERM, then SIGKILL after `grace`.
+    pub fn stop(&mut self, grace: Duration) {
+        for (_, _, child) in &self.children {
+            // SAFETY: kill(2) on our own child's pid touches no memory.
+            unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+        }
+        let deadline = Instant::now() + grace;
+        for (_, _, child) in &mut self.children {
+            while Instant::now() < deadline {
+                if matches!(child.try_wait(), Ok(Some(_))) {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+        self.children.clear();
+    }
+}
+
+impl Drop for LocalLauncher {
+    fn drop(&mut self) {
+        self.stop(Duration::from_secs(2));
+    }
+}
+
+/// Slurm resources of a cluster launch.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SlurmOptions {
+    /// `--job-name`.
+    pub job_name: String,
+    /// `--partition`, if any.
+    pub partition: Option<String>,
+    /// `--time` (`HH:MM:SS`).
+    pub time: String,
+    /// GPUs per worker (`--gpus-per-task`), 0 for none.
+    pub gpus_per_worker: u32,
+    /// The `hdmi` binary on the cluster's nodes.
+    pub program: String,
+    /// Where Slurm writes the steps' output (`%x-%j`).
+    pub log_dir: String,
+}
+
+/// The `sbatch` script: one allocation, one `srun` step for the workers and one for the sim
+/// actors, each starting its agents with `--id` from the Slurm task id.
+pub fn slurm_script(fleet: &AgentFleet, o: &SlurmOptions) -> String {
+    let tasks = fleet.workers + fleet.sim_actors;
+    let mut s = String::from("#!/bin/bash\n");
+    s += &format!("#SBATCH --job-name={}\n", o.job_name);
+    if let Some(p) = &o.partition {
+        s += &format!("#SBATCH --partition={p}\n");
+    }
+    s += &format!("#SBATCH --ntasks={tasks}\n");
+    s += &format!("#SBATCH --cpus-per-task={}\n", fleet.threads);
+    s += &format!("#SBATCH --time={}\n", o.time);
+    s += &format!("#SBATCH --output={}/%x-%j.out\n", o.log_dir);
+    s += "# Generated by `hdmi launch slurm`: workers and sim actors dial the coordinator over zenoh.\n";
+    s += "set -euo pipefail\n";
+    s += &format!("export OMP_NUM_THREADS={}\n", fleet.threads);
+    let gpus = if o.gpus_per_worker > 0 {
+        format!(" --gpus-per-task={}", o.gpus_per_worker)
+    } else {
+        String::new()
+    };
+    s += &format!(
+        "srun --exclusive --ntasks={w} --cpus-per-task={t}{gpus} bash -c '{p} worker --coordinator {c} --id slurm-$SLURM_JOB_ID-worker-$SLURM_PROCID --slots {slots} --threads {t}' &\n",
+        w = fleet.workers,
+        t = fleet.threads,
+        p = o.program,
+        c = fleet.coordinator,
+        slots = fleet.worker_slots
+    );
+    if fleet.sim_actors > 0 {
+        s += &format!(
+            "srun --exclusive --ntasks={n} --cpus-per-task={t} bash -c '{p} sim-actor --coordinator {c} --id slurm-$SLURM_JOB_ID-sim-$SLURM_PROCID --threads {t}' &\n",
+            n = fleet.sim_actors,
+            t = fleet.threads,
+            p = o.program,
+            c = fleet.coordinator
+        );
+    }
+    s += "wait\n";
+    s
+}
+
+/// Kubernetes options.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct KubernetesOptions {
+    /// Name prefix of the Jobs.
+    pub name: String,
+    /// Namespace.
+    pub namespace: String,
+    /// Container image holding the `hdmi` binary.
+    pub image: String,
+    /// GPUs per worker pod (`nvidia.com/gpu`), 0 for none.
+    pub gpus_per_worker: u32,
+    /// Memory request per pod (`4Gi`).
+    pub memory: String,
+}
+
+/// Two Job manifests (workers, sim actors) as (file name, JSON text).
+pub fn kubernetes_manifests(fleet: &AgentFleet, o: &KubernetesOptions) -> Vec<(String, String)> {
+    let job = |role: &str, count: u32, gpus: u32| {
+        let mut limits = json!({ "cpu": fleet.threads.to_string(), "memory": o.memory });
+        if gpus > 0 {
+            limits["nvidia.com/gpu"] = json!(gpus.to_string());
+        }
+        let mut args = vec![role.to_owned(), "--coordinator".into(), fleet.coordinator.clone()];
+        args.extend(["--threads".to_owned(), fleet.threads.to_string()]);
+        if role == "worker" {
+            args.extend(["--slots".to_owned(), fleet.worker_slots.to_string()]);
+        }
+        json!({
+            "apiVersion": "batch/v1",
+            "kind": "Job",
+            "metadata": {
+                "name": format!("{}-{role}", o.name),
+                "namespace": o.namespace,
+                "labels": { "app.kubernetes.io/name": "hdmi", "app.kubernetes.io/component": role }
+            },
+            "spec": {
+                "parallelism": count,
+                "completions": count,
+                "completionMode": "Indexed",
+                "backoffLimit": 6,
+                "template": {
+                    "metadata": { "labels": { "app.kubernetes.io/name": "hdmi", "app.kubernetes.io/component": role } },
+                    "spec": {
+                        "restartPolicy": "OnFailure",
+                        "containers": [{
+                            "name": role,
+                            "image": o.image,
+                            "command": ["hdmi"],
+                            "args": args,
+                            "env": [
+                                { "name": "OMP_NUM_THREADS", "value": fleet.threads.to_string() },
+                                { "name": "POD_NAME", "valueFrom": { "fieldRef": { "fieldPath": "metadata.name" } } }
+                            ],
+                            "resources": { "requests": limits.clone(), "limits": limits },
+                            "volumeMounts": [{ "name": "dshm", "mountPath": "/dev/shm" }]
+                        }],
+                        "volumes": [{ "name": "dshm", "emptyDir": { "medium": "Memory" } }]
+                    }
+                }
+            }
+        })
+    };
+    let mut out = vec![(
+        format!("{}-workers.yaml", o.name),
+        serde_json::to_string_pretty(&job("worker", fleet.workers, o.gpus_per_worker))
+            .unwrap_or_default(),
+    )];
+    if fleet.sim_actors > 0 {
+        out.push((
+            format!("{}-sim-actors.yaml", o.name),
+            serde_json::to_string_pretty(&job("sim-actor", fleet.sim_actors, 0))
+                .unwrap_or_default(),
+        ));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fleet() -> AgentFleet {
+        AgentFleet {
+            coordinator: "tcp/10.0.0.5:7447".into(),
+            workers: 4,
+            sim_actors: 2,
+            worker_slots: 1,
+            threads: 8,
+        }
+    }
+
+    #[test]
+    fn the_slurm_script_starts_every_agent_and_parses_as_bash() {
+        let o = SlurmOptions {
+            job_name: "hdmi-umaze".into(),
+            partition: Some("gpu".into()),
+            time: "04:00:00".into(),
+            gpus_per_worker: 1,
+            program: "/opt/hdmi/bin/hdmi".into(),
+            log_dir: "/scratch/logs".into(),
+        };
+        let s = slurm_script(&fleet(), &o);
+        for want in [
+            "#SBATCH --job-name=hdmi-umaze",
+            "#SBATCH --partition=gpu",
+            "#SBATCH --ntasks=6",
+            "#SBATCH --cpus-per-task=8",
+            "#SBATCH --time=04:00:00",
+            "srun --exclusive --ntasks=4 --cpus-per-task=8 --gpus-per-task=1",
+            "/opt/hdmi/bin/hdmi worker --coordinator tcp/10.0.0.5:7447",
+            "srun --exclusive --ntasks=2 --cpus-per-task=8 bash -c '/opt/hdmi/bin/hdmi sim-actor",
+            "\nwait\n",
+        ] {
+            assert!(s.contains(want), "missing {want:?} in\n{s}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("job.sbatch");
+        std::fs::write(&p, &s).unwrap();
+        let ok = Command::new("bash").arg("-n").arg(&p).status().unwrap();
+        assert!(ok.success(), "bash -n rejects the script");
+    }
+
+    #[test]
+    fn kubernetes_jobs_name_the_coordinator_and_resources() {
+        let o = KubernetesOptions {
+            name: "hdmi-umaze".into(),
+            namespace: "research".into(),
+            image: "registry.example/hdmi:0.1".into(),
+            gpus_per_worker: 1,
+            memory: "8Gi".into(),
+        };
+        let files = kubernetes_manifests(&fleet(), &o);
+        assert_eq!(files.len(), 2);
+        let w: serde_json::Value = serde_json::from_str(&files[0].1).unwrap();
+        assert_eq!(w["kind"], "Job");
+        assert_eq!(w["metadata"]["namespace"], "research");
+        assert_eq!(w["spec"]["parallelism"], 4);
+        let c = &w["spec"]["template"]["spec"]["containers"][0];
+        assert_eq!(c["args"][0], "worker");
+        assert_eq!(c["args"][2], "tcp/10.0.0.5:7447");
+        assert_eq!(c["resources"]["limits"]["nvidia.com/gpu"], "1");
+        assert_eq!(c["resources"]["limits"]["cpu"], "8");
+        let s: serde_json::Value = serde_json::from_str(&files[1].1).unwrap();
+        assert_eq!(s["spec"]["completions"], 2);
+        assert!(
+            s["spec"]["template"]["spec"]["containers"][0]["resources"]["limits"]
+                .get("nvidia.com/gpu")
+                .is_none()
+        );
+    }
+}

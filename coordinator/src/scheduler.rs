@@ -1,0 +1,660 @@
+//! The scheduler: the coordinator's state (jobs, tasks, agents) over the [`Journal`], and every
+//! transition of it. Each method journals its change before returning, so whatever a caller
+//! acknowledges is on disk.
+//!
+//! Task life: `waiting` (inputs not done) → `ready` → `running` (an attempt on an agent) →
+//! `done` | `failed` | `cancelled`. A ready task whose content address already has an artifact
+//! is done at once (`cached`), and one whose address is being computed by another task waits for
+//! it. A lost or failed attempt is retried up to [`RetryPolicy::max_attempts`] with exponential
+//! backoff; the retry reuses the task's output folder, where its last checkpoint is.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use hdmi_shared::api::{JobState, TaskState};
+use hdmi_shared::runtime::{AgentInfo, Assignment, InputArtifact, Report, ReportAck, TaskEvent};
+use serde_json::json;
+use tokio::sync::broadcast;
+
+use crate::dag::{ConfigError, Dag, JobPlan};
+use crate::error::{Error, Result};
+use crate::journal::{JobRecord, Journal, TaskRecord};
+
+/// Seconds since the epoch.
+pub fn now() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
+
+/// How failed attempts are retried.
+#[derive(Clone, Copy, Debug)]
+pub struct RetryPolicy {
+    /// Attempts per task, the first included.
+    pub max_attempts: u32,
+    /// Backoff before the second attempt; doubles each time.
+    pub backoff: Duration,
+    /// Longest backoff.
+    pub max_backoff: Duration,
+    /// After a coordinator restart, how long a running task waits for its agent to come back
+    /// before it is re-queued.
+    pub reattach_grace: Duration,
+}
+
+impl Default for RetryPolicy {
+    fn default() -> Self {
+        Self {
+            max_attempts: 3,
+            backoff: Duration::from_secs(1),
+            max_backoff: Duration::from_secs(30),
+            reattach_grace: Duration::from_secs(8),
+        }
+    }
+}
+
+/// One journaled event, as broadcast to watchers.
+#[derive(Clone, Debug)]
+pub struct Event {
+    /// Sequence number (journal order).
+    pub seq: u64,
+    /// The job.
+    pub job_id: u64,
+    /// Unix seconds.
+    pub unix: f64,
+    /// Task name ("" for job-level events).
+    pub task: String,
+    /// `{"state": n}`, `{"job_state": n}`, `{"progress": {...}}`, `{"metric": {...}}`, `{"log": s}`.
+    pub body: serde_json::Value,
+}
+
+/// A known agent.
+#[derive(Clone, Debug)]
+pub struct Agent {
+    /// What it said about itself.
+    pub info: AgentInfo,
+    /// Its liveliness token is up (or it spoke since the coordinator started).
+    pub alive: bool,
+    /// Unix seconds.
+    pub last_seen: f64,
+    /// Tasks it runs.
+    pub running: BTreeSet<u64>,
+}
+
+/// A task in memory: its record plus live progress.
+#[derive(Clone, Debug)]
+pub struct Task {
+    /// As journaled.
+    pub record: TaskRecord,
+    /// Progress (done, total, message).
+    pub progress: (f64, f64, String),
+    /// After a restart: the time by which its agent must be back.
+    pub orphaned_until: Option<f64>,
+}
+
+/// A job in memory.
+#[derive(Clone, Debug)]
+pub struct Job {
+    /// As journaled.
+    pub record: JobRecord,
+    /// Its task ids, in topological order.
+    pub tasks: Vec<u64>,
+}
+
+/// The coordinator's state.
+pub struct Scheduler {
+    journal: Journal,
+    root: PathBuf,
+    policy: RetryPolicy,
+    /// Jobs by id.
+    pub jobs: BTreeMap<u64, Job>,
+    /// Tasks by id.
+    pub tasks: BTreeMap<u64, Task>,
+    /// Agents by id.
+    pub agents: BTreeMap<String, Agent>,
+    events: broadcast::Sender<Event>,
+}
+
+fn state_body(state: TaskState) -> serde_json::Value {
+    json!({ "state": state as i32 })
+}
+
+impl Scheduler {
+    /// Opens the journal under `root` (`journal.sqlite`) and rebuilds the state: finished tasks
+    /// stay finished; running ones wait [`RetryPolicy::reattach_grace`] for their agent, then are
+    /// re-queued.
+    pub fn open(root: &Path, policy: RetryPolicy) -> Result<Self> {
+        std::fs::create_dir_all(root.join("artifacts"))
+            .map_err(|e| Error::Io { path: root.join("artifacts"), reason: e.to_string() })?;
+        let journal = Journal::open(&root.join("journal.sqlite"))?;
+        let (events, _) = broadcast::channel(4096);
+        let mut s = Self {
+            journal,
+            root: root.to_owned(),
+            policy,
+            jobs: BTreeMap::new(),
+            tasks: BTreeMap::new(),
+            agents: BTreeMap::new(),
+            events,
+        };
+        for record in s.journal.jobs()? {
+            s.jobs.insert(record.id, Job { record, tasks: Vec::new() });
+        }
+        let grace = now() + policy.reattach_grace.as_secs_f64();
+        for record in s.journal.tasks()? {
+            let orphaned_until = (record.state == TaskState::Running as i32).then_some(grace);
+            if let Some(job) = s.jobs.get_mut(&record.job_id) {
+                job.tasks.push(record.id);
+            }
+            s.tasks.insert(
+                record.id,
+                Task { record, progress: (0.0, 0.0, String::new()), orphaned_until },
+            );
+        }
+        Ok(s)
+    }
+
+    /// The run root (journal, artifacts, job folders).
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The journal, for read-only queries.
+    pub fn journal(&self) -> &Journal {
+        &self.journal
+    }
+
+    /// Watches every event from now on.
+    pub fn subscribe(&self) -> broadcast::Receiver<Event> {
+        self.events.subscribe()
+    }
+
+    fn emit(&self, job_id: u64, task: &str, body: serde_json::Value) -> Result<()> {
+        let unix = now();
+        let seq = self.journal.insert_event(job_id, task, &body, unix)?;
+        let _ = self.events.send(Event { seq, job_id, unix, task: task.to_owned(), body });
+        Ok(())
+    }
+
+    /// Queues a planned job; returns its id. Writes the resolved config into the run folder first.
+    pub fn submit(
+        &mut self,
+        config_toml: &str,
+        plan: &JobPlan,
+    ) -> std::result::Result<u64, SubmitError> {
+        let dag = Dag::new(plan).map_err(SubmitError::Config)?;
+        let created = now();
+        let mut job = JobRecord {
+            id: 0,
+            name: plan.name.clone(),
+            config: config_toml.to_owned(),
+            plan: serde_json::to_value(plan).unwrap_or_default(),
+            out: PathBuf::new(),
+            state: JobState::Running as i32,
+            error: String::new(),
+            created,
+            finished: 0.0,
+        };
+        let root = self.root.clone();
+        let (job_id, task_ids) = self
+            .journal
+            .transaction(|j| {
+                let id = j.insert_job(&job)?;
+                job.id = id;
+                job.out = root.join("jobs").join(format!("{id:04}-{}", plan.name));
+                j.update_job(&job)?;
+                let mut ids = Vec::new();
+                for (t, key) in dag.tasks.iter().zip(&dag.keys) {
+                    let record = TaskRecord {
+                        id: 0,
+                        job_id: id,
+                        name: t.name.clone(),
+                        kind: t.kind.clone(),
+                        spec: t.spec.clone(),
+                        deps: t.deps.clone(),
+                        key: key.clone(),
+                        out: root.join("artifacts").join(format!("{}-{}", t.kind, &key[..16])),
+                        state: if t.deps.is_empty() { TaskState::Ready } else { TaskState::Waiting }
+                            as i32,
+                        attempts: 0,
+                        worker: String::new(),
+                        cached: false,
+                        error: String::new(),
+                        not_before: 0.0,
+                        summary: serde_json::Value::Null,
+                    };
+                    ids.push((j.insert_task(&record)?, record));
+                }
+                Ok((id, ids))
+            })
+            .map_err(SubmitError::Internal)?;
+        write_run_folder(&job.out, &plan.resolved, config_toml).map_err(SubmitError::Internal)?;
+        let mut ids = Vec::new();
+        for (id, mut record) in task_ids {
+            record.id = id;
+            ids.push(id);
+            self.tasks.insert(
+                id,
+                Task { record, progress: (0.0, 0.0, String::new()), orphaned_until: None },
+            );
+        }
+        self.jobs.insert(job_id, Job { record: job, tasks: ids });
+        self.emit(job_id, "", json!({ "job_state": JobState::Running as i32 }))
+            .map_err(SubmitError::Internal)?;
+        Ok(job_id)
+    }
+
+    /// An agent registered (again).
+    pub fn register(&mut self, info: AgentInfo) -> Result<()> {
+        let t = now();
+        self.journal.upsert_agent(&info.id, &serde_json::to_value(&info).unwrap_or_default(), t)?;
+        let running: BTreeSet<u64> = self
+            .tasks
+            .values()
+            .filter(|task| {
+                task.record.state == TaskState::Running as i32 && task.record.worker == info.id
+            })
+            .map(|task| task.record.id)
+            .collect();
+        self.agents.insert(info.id.clone(), Agent { info, alive: true, last_seen: t, running });
+        Ok(())
+    }
+
+    /// An agent's liveliness changed. A dead agent's tasks are lost: they are retried.
+    pub fn set_alive(&mut self, agent: &str, alive: bool) -> Result<()> {
+        let Some(a) = self.agents.get_mut(agent) else { return Ok(()) };
+        a.alive = alive;
+        a.last_seen = now();
+        if alive {
+            return Ok(());
+        }
+        let lost: Vec<u64> = std::mem::take(&mut a.running).into_iter().collect();
+        for id in lost {
+            self.attempt_ended(id, "lost", &format!("agent {agent} died"))?;
+        }
+        Ok(())
+    }
+
+    /// Hands a ready task to `agent`, or returns `None`. Also resolves cache hits on the way.
+    pub fn next(&mut self, agent: &str) -> Result<Option<Assignment>> {
+        let Some(a) = self.agents.get(agent) else {
+            return Err(Error::UnknownAgent(agent.to_owned()));
+        };
+        if a.running.len() as u32 >= a.info.slots {
+            return Ok(None);
+        }
+        let kinds: BTreeSet<String> = a.info.kinds.iter().cloned().collect();
+        self.expire_orphans()?;
+        let t = now();
+        let busy_keys: BTreeSet<String> = self
+            .tasks
+            .values()
+            .filter(|task| task.record.state == TaskState::Running as i32)
+            .map(|task| task.record.key.clone())
+            .collect();
+        let candidates: Vec<u64> = self
+            .tasks
+            .values()
+            .filter(|task| {
+                task.record.state == TaskState::Ready as i32 && task.record.not_before <= t
+            })
+            .map(|task| task.record.id)
+            .collect();
+        for id in candidates {
+            let record = self.tasks[&id].record.clone();
+            if let Some((_, out, summary)) = self.journal.artifact(&record.key)? {
+                if out.exists() {
+                    self.finish_cached(id, out, summary)?;
+                    continue;
+                }
+            }
+            if busy_keys.contains(&record.key) || !kinds.contains(&record.kind) {
+                continue;
+            }
+            return self.start(id, agent).map(Some);
+        }
+        Ok(None)
+    }
+
+    fn start(&mut self, id: u64, agent: &str) -> Result<Assignment> {
+        let t = now();
+        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
+        task.record.attempts += 1;
+        task.record.state = TaskState::Running as i32;
+        task.record.worker = agent.to_owned();
+        task.record.error.clear();
+        task.orphaned_until = None;
+        let record = task.record.clone();
+        self.journal.transaction(|j| {
+            j.update_task(&record)?;
+            j.start_attempt(id, record.attempts, agent, t)
+        })?;
+        if let Some(a) = self.agents.get_mut(agent) {
+            a.running.insert(id);
+        }
+        self.emit(record.job_id, &record.name, state_body(TaskState::Running))?;
+        let mut inputs = BTreeMap::new();
+        for dep in &record.deps {
+            let Some(d) = self.task_by_name(record.job_id, dep) else { continue };
+            inputs.insert(
+                dep.clone(),
+                InputArtifact {
+                    task_id: d.record.id,
+                    out: d.record.out.clone(),
+                    key: d.record.key.clone(),
+                    summary: d.record.summary.clone(),
+                },
+            );
+        }
+        Ok(Assignment {
+            task_id: id,
+            attempt: record.attempts,
+            job_id: record.job_id,
+            name: record.name.clone(),
+            kind: record.kind.clone(),
+            spec: record.spec.clone(),
+            inputs,
+            out: record.out.clone(),
+        })
+    }
+
+    fn task_by_name(&self, job_id: u64, name: &str) -> Option<&Task> {
+        self.jobs
+            .get(&job_id)?
+            .tasks
+            .iter()
+            .filter_map(|id| self.tasks.get(id))
+            .find(|t| t.record.name == name)
+    }
+
+    /// Applies one report. Stale attempts (an older attempt of a retried task) are told to stop.
+    pub fn report(&mut self, report: Report) -> Result<ReportAck> {
+        if !self.agents.contains_key(&report.agent) {
+            return Ok(ReportAck { cancel: false, unknown_agent: true });
+        }
+        if let Some(a) = self.agents.get_mut(&report.agent) {
+            a.last_seen = now();
+            a.alive = true;
+        }
+        let Some(task) = self.tasks.get(&report.task_id) else {
+            return Ok(ReportAck { cancel: true, unknown_agent: false });
+        };
+        let current = task.record.state == TaskState::Running as i32
+            && task.record.attempts == report.attempt
+            && task.record.worker == report.agent;
+        if !current {
+            return Ok(ReportAck { cancel: true, unknown_agent: false });
+        }
+        let (job_id, name) = (task.record.job_id, task.record.name.clone());
+        let t = now();
+        match report.event {
+            TaskEvent::Progress { done, total, message } => {
+                let body =
+                    json!({ "progress": { "done": done, "total": total, "message": message } });
+                if let Some(task) = self.tasks.get_mut(&report.task_id) {
+                    task.progress = (done, total, message);
+                    task.orphaned_until = None;
+                }
+                self.emit(job_id, &name, body)?;
+            }
+            TaskEvent::Metric { step, name: metric, value } => {
+                self.journal.insert_metric(report.task_id, step, &metric, value, t)?;
+                self.emit(
+                    job_id,
+                    &name,
+                    json!({ "metric": { "step": step, "name": metric, "value": value } }),
+                )?;
+            }
+            TaskEvent::Log(line) => self.emit(job_id, &name, json!({ "log": line }))?,
+            TaskEvent::Checkpoint { step, path, sha256 } => {
+                self.journal.insert_checkpoint(
+                    report.task_id,
+                    report.attempt,
+                    step,
+                    &path,
+                    &sha256,
+                    t,
+                )?;
+                self.emit(job_id, &name, json!({ "log": format!("checkpoint at step {step}: {path} (sha256 {sha256})") }))?;
+            }
+            TaskEvent::Done(summary) => self.finish(report.task_id, summary)?,
+            TaskEvent::Failed(error) => {
+                if let Some(a) = self.agents.get_mut(&report.agent) {
+                    a.running.remove(&report.task_id);
+                }
+                self.attempt_ended(report.task_id, "failed", &error)?;
+            }
+        }
+        let job_running =
+            self.jobs.get(&job_id).is_some_and(|j| j.record.state == JobState::Running as i32);
+        Ok(ReportAck { cancel: !job_running, unknown_agent: false })
+    }
+
+    fn finish(&mut self, id: u64, summary: serde_json::Value) -> Result<()> {
+        let t = now();
+        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
+        task.record.state = TaskState::Done as i32;
+        task.record.summary = summary.clone();
+        task.progress.0 = task.progress.1;
+        let record = task.record.clone();
+        self.journal.transaction(|j| {
+            j.update_task(&record)?;
+            j.end_attempt(id, record.attempts, "done", "", t)?;
+            j.insert_artifact(&record.key, id, &record.out, &summary, t)
+        })?;
+        if let Some(a) = self.agents.get_mut(&record.worker) {
+            a.running.remove(&id);
+        }
+        link_task(&self.jobs[&record.job_id].record.out, &record.name, &record.out);
+        self.emit(record.job_id, &record.name, state_body(TaskState::Done))?;
+        self.unblock(record.job_id)
+    }
+
+    fn finish_cached(&mut self, id: u64, out: PathBuf, summary: serde_json::Value) -> Result<()> {
+        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
+        task.record.state = TaskState::Done as i32;
+        task.record.cached = true;
+        task.record.out = out;
+        task.record.summary = summary;
+        let record = task.record.clone();
+        self.journal.update_task(&record)?;
+        link_task(&self.jobs[&record.job_id].record.out, &record.name, &record.out);
+        self.emit(
+            record.job_id,
+            &record.name,
+            json!({ "state": TaskState::Done as i32, "cached": true }),
+        )?;
+        self.unblock(record.job_id)
+    }
+
+    /// Waiting tasks whose inputs are all done become ready; a job whose tasks are all done is done.
+    fn unblock(&mut self, job_id: u64) -> Result<()> {
+        let Some(job) = self.jobs.get(&job_id) else { return Ok(()) };
+        if job.record.state != JobState::Running as i32 {
+            return Ok(());
+        }
+        let done: BTreeSet<String> = job
+            .tasks
+            .iter()
+            .filter_map(|id| self.tasks.get(id))
+            .filter(|t| t.record.state == TaskState::Done as i32)
+            .map(|t| t.record.name.clone())
+            .collect();
+        let ids = job.tasks.clone();
+        for id in &ids {
+            let task = &self.tasks[id];
+            if task.record.state == TaskState::Waiting as i32
+                && task.record.deps.iter().all(|d| done.contains(d))
+            {
+                let task = self.tasks.get_mut(id).ok_or(Error::UnknownTask(*id))?;
+                task.record.state = TaskState::Ready as i32;
+                let record = task.record.clone();
+                self.journal.update_task(&record)?;
+                self.emit(job_id, &record.name, state_body(TaskState::Ready))?;
+            }
+        }
+        if done.len() == ids.len() {
+            self.end_job(job_id, JobState::Done, "")?;
+        }
+        Ok(())
+    }
+
+    /// The current attempt of `id` ended without success: retry with backoff, or fail the job.
+    fn attempt_ended(&mut self, id: u64, outcome: &str, error: &str) -> Result<()> {
+        let t = now();
+        let policy = self.policy;
+        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
+        if task.record.state != TaskState::Running as i32 {
+            return Ok(());
+        }
+        let job_id = task.record.job_id;
+        let job_running =
+            self.jobs.get(&job_id).is_some_and(|j| j.record.state == JobState::Running as i32);
+        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
+        let attempt = task.record.attempts;
+        task.record.error = error.to_owned();
+        let retry = job_running && attempt < policy.max_attempts;
+        task.record.state = if !job_running {
+            TaskState::Cancelled
+        } else if retry {
+            TaskState::Ready
+        } else {
+            TaskState::Failed
+        } as i32;
+        if retry {
+            let backoff = policy.backoff.as_secs_f64() * 2f64.powi(attempt as i32 - 1);
+            task.record.not_before = t + backoff.min(policy.max_backoff.as_secs_f64());
+        }
+        task.record.worker.clear();
+        let record = task.record.clone();
+        self.journal.transaction(|j| {
+            j.update_task(&record)?;
+            j.end_attempt(id, attempt, outcome, error, t)
+        })?;
+        let state = TaskState::try_from(record.state).unwrap_or(TaskState::Failed);
+        self.emit(
+            job_id,
+            &record.name,
+            json!({ "state": state as i32, "error": error, "attempt": attempt }),
+        )?;
+        if state == TaskState::Failed {
+            let message =
+                format!("task `{}` failed after {attempt} attempt(s): {error}", record.name);
+            self.end_job(job_id, JobState::Failed, &message)?;
+        }
+        Ok(())
+    }
+
+    /// Ends a job: its unfinished tasks are cancelled (running ones learn it from their next ack).
+    fn end_job(&mut self, job_id: u64, state: JobState, error: &str) -> Result<()> {
+        let Some(job) = self.jobs.get_mut(&job_id) else { return Ok(()) };
+        if job.record.state != JobState::Running as i32 {
+            return Ok(());
+        }
+        job.record.state = state as i32;
+        job.record.error = error.to_owned();
+        job.record.finished = now();
+        let record = job.record.clone();
+        let ids = job.tasks.clone();
+        self.journal.transaction(|j| {
+            j.update_job(&record)?;
+            for id in &ids {
+                if let Some(t) = self.tasks.get(id) {
+                    let s = t.record.state;
+                    if s == TaskState::Waiting as i32 || s == TaskState::Ready as i32 {
+                        let mut r = t.record.clone();
+                        r.state = TaskState::Cancelled as i32;
+                        j.update_task(&r)?;
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        for id in &ids {
+            if let Some(t) = self.tasks.get_mut(id) {
+                let s = t.record.state;
+                if s == TaskState::Waiting as i32 || s == TaskState::Ready as i32 {
+                    t.record.state = TaskState::Cancelled as i32;
+                }
+            }
+        }
+        self.emit(job_id, "", json!({ "job_state": state as i32, "error": error }))
+    }
+
+    /// Cancels a running job.
+    pub fn cancel(&mut self, job_id: u64) -> Result<()> {
+        if !self.jobs.contains_key(&job_id) {
+            return Err(Error::UnknownJob(job_id));
+        }
+        self.end_job(job_id, JobState::Cancelled, "cancelled by the user")?;
+        let running: Vec<u64> = self.jobs[&job_id]
+            .tasks
+            .iter()
+            .copied()
+            .filter(|id| self.tasks[id].record.state == TaskState::Running as i32)
+            .collect();
+        for id in running {
+            let worker = self.tasks[&id].record.worker.clone();
+            if let Some(a) = self.agents.get_mut(&worker) {
+                a.running.remove(&id);
+            }
+            self.attempt_ended(id, "cancelled", "cancelled by the user")?;
+        }
+        Ok(())
+    }
+
+    /// Running tasks whose agent did not come back after a restart are re-queued.
+    pub fn expire_orphans(&mut self) -> Result<()> {
+        let t = now();
+        let expired: Vec<u64> = self
+            .tasks
+            .values()
+            .filter(|task| task.orphaned_until.is_some_and(|until| until <= t))
+            .filter(|task| !self.agents.get(&task.record.worker).is_some_and(|a| a.alive))
+            .map(|task| task.record.id)
+            .collect();
+        for id in expired {
+            if let Some(task) = self.tasks.get_mut(&id) {
+                task.orphaned_until = None;
+            }
+            self.attempt_ended(
+                id,
+                "lost",
+                "its agent did not come back after a coordinator restart",
+            )?;
+        }
+        Ok(())
+    }
+
+    /// True when some task is ready to hand out.
+    pub fn has_ready(&self) -> bool {
+        self.tasks.values().any(|t| t.record.state == TaskState::Ready as i32)
+    }
+}
+
+/// Why a submission was refused.
+#[derive(Debug)]
+pub enum SubmitError {
+    /// The config or its DAG is invalid.
+    Config(ConfigError),
+    /// The journal or the run folder could not be written.
+    Internal(Error),
+}
+
+fn write_run_folder(out: &Path, resolved: &serde_json::Value, config: &str) -> Result<()> {
+    let io = |e: std::io::Error| Error::Io { path: out.to_owned(), reason: e.to_string() };
+    std::fs::create_dir_all(out).map_err(io)?;
+    let text = serde_json::to_string_pretty(resolved).unwrap_or_default();
+    hdmi_shared::fs::write_atomic(&out.join("config.json"), text.as_bytes())
+        .map_err(|e| Error::Io { path: out.join("config.json"), reason: e.to_string() })?;
+    hdmi_shared::fs::write_atomic(&out.join("job.toml"), config.as_bytes())
+        .map_err(|e| Error::Io { path: out.join("job.toml"), reason: e.to_string() })
+}
+
+/// Links a finished task's output folder into its job's run folder as `tasks/<name>`.
+fn link_task(job_out: &Path, name: &str, out: &Path) {
+    let dir = job_out.join("tasks");
+    let _ = std::fs::create_dir_all(&dir);
+    let link = dir.join(name);
+    let _ = std::fs::remove_file(&link);
+    #[cfg(unix)]
+    let _ = std::os::unix::fs::symlink(out, &link);
+}

@@ -1,0 +1,174 @@
+//! The coordinator process: the gRPC API for users, the zenoh control services for agents
+//! (register, next, report, liveliness), over one [`Scheduler`].
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use hdmi_shared::api::coordinator_server::CoordinatorServer;
+use hdmi_shared::runtime::{
+    ALIVE, AgentInfo, NEXT, NextRequest, REGISTER, REPORT, Registered, Report, topic,
+};
+use hdmi_shared::transport::{Bus, BusOptions, Endpoint};
+use tokio::sync::Notify;
+
+use crate::api::{Api, check_token};
+use crate::dag::Planner;
+use crate::error::{Error, Result};
+use crate::scheduler::{RetryPolicy, Scheduler};
+
+/// How to run a coordinator.
+#[derive(Clone)]
+pub struct CoordinatorOptions {
+    /// Run root: `journal.sqlite`, `artifacts/`, `jobs/`.
+    pub root: PathBuf,
+    /// gRPC listen address.
+    pub grpc: SocketAddr,
+    /// zenoh listen endpoint for agents.
+    pub zenoh: Endpoint,
+    /// Bearer token required on every API call, if set.
+    pub token: Option<String>,
+    /// Retries.
+    pub policy: RetryPolicy,
+}
+
+/// State shared by the API and the control services.
+pub struct Shared {
+    scheduler: Mutex<Scheduler>,
+    pub(crate) planner: Arc<dyn Planner>,
+    /// Woken when tasks may have become ready.
+    pub(crate) work: Notify,
+    instance: String,
+}
+
+impl Shared {
+    /// Locks the scheduler (a panic elsewhere does not poison the coordinator).
+    pub fn lock(&self) -> MutexGuard<'_, Scheduler> {
+        self.scheduler.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// Runs a coordinator until `stop` resolves.
+pub async fn serve(
+    opts: CoordinatorOptions,
+    planner: Arc<dyn Planner>,
+    stop: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<()> {
+    let scheduler = Scheduler::open(&opts.root, opts.policy)?;
+    let shared = Arc::new(Shared {
+        scheduler: Mutex::new(scheduler),
+        planner,
+        work: Notify::new(),
+        instance: format!("{}-{}", std::process::id(), crate::scheduler::now()),
+    });
+    let bus =
+        Bus::open(&BusOptions { listen: vec![opts.zenoh.clone()], ..Default::default() }).await?;
+    let _services = control_services(&bus, shared.clone()).await?;
+
+    let token = opts.token.clone();
+    let api = CoordinatorServer::with_interceptor(Api { shared: shared.clone() }, move |req| {
+        check_token(&token, req)
+    });
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(hdmi_shared::api::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| Error::Serve(format!("reflection: {e}")))?;
+    let listener = tokio::net::TcpListener::bind(opts.grpc)
+        .await
+        .map_err(|e| Error::Serve(format!("cannot listen on {} for gRPC: {e}", opts.grpc)))?;
+    eprintln!(
+        "coordinator: gRPC on {}, agents on {}, journal {}",
+        listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
+        opts.zenoh,
+        opts.root.join("journal.sqlite").display()
+    );
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let result = tonic::transport::Server::builder()
+        .add_service(api)
+        .add_service(reflection)
+        .serve_with_incoming_shutdown(incoming, stop)
+        .await
+        .map_err(|e| Error::Serve(format!("gRPC server: {e}")));
+    bus.close().await.ok();
+    result
+}
+
+/// The agent-facing services; dropping the returned value stops them.
+async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
+    let s = shared.clone();
+    let register = bus
+        .create_service(&topic(REGISTER), move |info: AgentInfo| {
+            let s = s.clone();
+            async move {
+                let id = info.id.clone();
+                s.lock().register(info).map_err(|e| e.to_string())?;
+                eprintln!("coordinator: agent {id} registered");
+                s.work.notify_waiters();
+                Ok(Registered { coordinator: s.instance.clone() })
+            }
+        })
+        .await?;
+    let s = shared.clone();
+    let next = bus
+        .create_service(&topic(NEXT), move |req: NextRequest| {
+            let s = s.clone();
+            async move {
+                let deadline = Instant::now() + Duration::from_millis(req.wait_ms.min(5000));
+                loop {
+                    let notified = s.work.notified();
+                    if let Some(task) = s.lock().next(&req.agent).map_err(|e| e.to_string())? {
+                        return Ok(Some(task));
+                    }
+                    let left = deadline.saturating_duration_since(Instant::now());
+                    if left.is_zero() {
+                        return Ok(None);
+                    }
+                    let _ =
+                        tokio::time::timeout(left.min(Duration::from_millis(200)), notified).await;
+                }
+            }
+        })
+        .await?;
+    let s = shared.clone();
+    let report = bus
+        .create_service(&topic(REPORT), move |report: Report| {
+            let s = s.clone();
+            async move {
+                let ends = matches!(
+                    report.event,
+                    hdmi_shared::runtime::TaskEvent::Done(_)
+                        | hdmi_shared::runtime::TaskEvent::Failed(_)
+                );
+                let ack = s.lock().report(report).map_err(|e| e.to_string())?;
+                if ends {
+                    s.work.notify_waiters();
+                }
+                Ok(ack)
+            }
+        })
+        .await?;
+    let watch = bus.open_liveliness(&format!("{ALIVE}/*")).await?;
+    let s = shared;
+    let liveliness = tokio::spawn(async move {
+        while let Some((key, alive)) = watch.recv().await {
+            let agent = key.rsplit('/').next().unwrap_or_default().to_owned();
+            if !alive {
+                eprintln!("coordinator: agent {agent} is gone");
+            }
+            if let Err(e) = s.lock().set_alive(&agent, alive) {
+                eprintln!("coordinator: {e}");
+            }
+            s.work.notify_waiters();
+        }
+    });
+    Ok((register, next, report, AbortOnDrop(liveliness)))
+}
+
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}

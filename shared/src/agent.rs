@@ -1,0 +1,252 @@
+//! The loop every agent process runs (`hdmi worker`, `hdmi sim-actor`): connect to the
+//! coordinator over the [`Bus`], hold a liveliness token, register, pull tasks into free slots,
+//! run each on its own OS thread through an [`Executor`], and forward its events — each one
+//! retried until the coordinator acknowledges it, so a coordinator restart loses nothing.
+
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use tokio::sync::mpsc;
+
+use crate::runtime::{
+    ALIVE, AgentInfo, Assignment, NEXT, NextRequest, REGISTER, REPORT, Registered, Report,
+    ReportAck, TaskEvent, topic,
+};
+use crate::transport::{Bus, BusOptions, Endpoint, Result, Topic};
+
+/// Runs tasks of the kinds it names.
+pub trait Executor: Send + Sync + 'static {
+    /// Task kinds this executor runs.
+    fn kinds(&self) -> Vec<String>;
+    /// Runs one task to its end on the calling (dedicated) thread: `Ok(summary)` or
+    /// `Err(message)`. Long tasks call [`TaskContext::progress`] and stop when
+    /// [`TaskContext::cancelled`].
+    fn run(
+        &self,
+        task: &Assignment,
+        ctx: &TaskContext,
+    ) -> std::result::Result<serde_json::Value, String>;
+}
+
+/// A running task's line to the coordinator.
+pub struct TaskContext {
+    task_id: u64,
+    attempt: u32,
+    events: mpsc::UnboundedSender<Report>,
+    agent: String,
+    cancel: Arc<AtomicBool>,
+    last_progress: Mutex<Option<Instant>>,
+}
+
+impl TaskContext {
+    fn send(&self, event: TaskEvent) {
+        let _ = self.events.send(Report {
+            agent: self.agent.clone(),
+            task_id: self.task_id,
+            attempt: self.attempt,
+            event,
+        });
+    }
+
+    /// Reports progress; at most five times a second, and always the last unit.
+    pub fn progress(&self, done: f64, total: f64, message: &str) {
+        let mut last = self.last_progress.lock().unwrap_or_else(|p| p.into_inner());
+        let due = last.is_none_or(|t| t.elapsed() >= Duration::from_millis(200)) || done >= total;
+        if due {
+            *last = Some(Instant::now());
+            drop(last);
+            self.send(TaskEvent::Progress { done, total, message: message.to_owned() });
+        }
+    }
+
+    /// Reports a scalar.
+    pub fn metric(&self, step: u64, name: &str, value: f64) {
+        self.send(TaskEvent::Metric { step, name: name.to_owned(), value });
+    }
+
+    /// Reports a log line.
+    pub fn log(&self, line: impl Into<String>) {
+        self.send(TaskEvent::Log(line.into()));
+    }
+
+    /// Reports a written checkpoint.
+    pub fn checkpoint(&self, step: u64, path: &str, sha256: &str) {
+        self.send(TaskEvent::Checkpoint { step, path: path.to_owned(), sha256: sha256.to_owned() });
+    }
+
+    /// True once the coordinator asked this task to stop.
+    pub fn cancelled(&self) -> bool {
+        self.cancel.load(Ordering::Relaxed)
+    }
+
+    /// The cancellation flag, for code that polls it.
+    pub fn cancel_flag(&self) -> Arc<AtomicBool> {
+        self.cancel.clone()
+    }
+}
+
+/// How an agent connects and how much it runs at once.
+#[derive(Clone, Debug)]
+pub struct AgentOptions {
+    /// The coordinator's zenoh endpoint.
+    pub coordinator: Endpoint,
+    /// Who we are.
+    pub info: AgentInfo,
+}
+
+/// Runs the agent until `stop` resolves (Ctrl-C, SIGTERM). Running tasks are abandoned on stop:
+/// the coordinator retries them elsewhere from their last checkpoint.
+pub async fn run_agent(
+    opts: AgentOptions,
+    executor: Arc<dyn Executor>,
+    stop: impl std::future::Future<Output = ()>,
+) -> Result<()> {
+    let bus =
+        Bus::open(&BusOptions { connect: vec![opts.coordinator.clone()], ..Default::default() })
+            .await?;
+    let info = opts.info.clone();
+    let _alive = bus.create_liveliness(&topic(ALIVE).join(&info.id)?).await?;
+    register(&bus, &info).await;
+    eprintln!(
+        "{} {} connected to {} (kinds: {}; {} slot(s))",
+        info.role.as_str(),
+        info.id,
+        opts.coordinator,
+        info.kinds.join(", "),
+        info.slots
+    );
+
+    let (events_tx, events_rx) = mpsc::unbounded_channel::<Report>();
+    let cancels: Arc<Mutex<Vec<(u64, Arc<AtomicBool>)>>> = Arc::default();
+    let forwarder =
+        tokio::spawn(forward_reports(bus.clone(), info.clone(), events_rx, cancels.clone()));
+    let busy = Arc::new(AtomicU32::new(0));
+    let poll = async {
+        let next = topic(NEXT);
+        loop {
+            if busy.load(Ordering::SeqCst) >= info.slots {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+                continue;
+            }
+            let request = NextRequest { agent: info.id.clone(), wait_ms: 1000 };
+            match bus
+                .request::<_, Option<Assignment>>(&next, &request, Duration::from_secs(5))
+                .await
+            {
+                Ok(Some(task)) => {
+                    busy.fetch_add(1, Ordering::SeqCst);
+                    let cancel = Arc::new(AtomicBool::new(false));
+                    cancels
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .push((task.task_id, cancel.clone()));
+                    let ctx = TaskContext {
+                        task_id: task.task_id,
+                        attempt: task.attempt,
+                        events: events_tx.clone(),
+                        agent: info.id.clone(),
+                        cancel,
+                        last_progress: Mutex::new(None),
+                    };
+                    let executor = executor.clone();
+                    let busy = busy.clone();
+                    let cancels = cancels.clone();
+                    let spawned = std::thread::Builder::new()
+                        .name(format!("task-{}", task.task_id))
+                        .spawn(move || {
+                            let outcome =
+                                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                                    executor.run(&task, &ctx)
+                                }))
+                                .unwrap_or_else(|panic| {
+                                    let what = panic
+                                        .downcast_ref::<String>()
+                                        .cloned()
+                                        .or_else(|| {
+                                            panic.downcast_ref::<&str>().map(|s| (*s).to_owned())
+                                        })
+                                        .unwrap_or_else(|| "unknown panic".into());
+                                    Err(format!("the task panicked: {what}"))
+                                });
+                            ctx.send(match outcome {
+                                Ok(summary) => TaskEvent::Done(summary),
+                                Err(e) => TaskEvent::Failed(e),
+                            });
+                            cancels
+                                .lock()
+                                .unwrap_or_else(|p| p.into_inner())
+                                .retain(|(id, _)| *id != task.task_id);
+                            busy.fetch_sub(1, Ordering::SeqCst);
+                        });
+                    if let Err(e) = spawned {
+                        eprintln!("warning: cannot start a task thread: {e}");
+                    }
+                }
+                Ok(None) => {}
+                Err(crate::transport::TransportError::Remote { message, .. })
+                    if message.contains("unknown agent") =>
+                {
+                    register(&bus, &info).await;
+                }
+                Err(_) => tokio::time::sleep(Duration::from_millis(500)).await,
+            }
+        }
+    };
+    tokio::select! {
+        () = poll => {}
+        () = stop => {}
+    }
+    forwarder.abort();
+    bus.close().await.ok();
+    Ok(())
+}
+
+/// Registers, retrying until the coordinator answers.
+async fn register(bus: &Bus, info: &AgentInfo) {
+    let register = topic(REGISTER);
+    let mut warned = false;
+    loop {
+        match bus.request::<_, Registered>(&register, info, Duration::from_secs(3)).await {
+            Ok(_) => return,
+            Err(e) => {
+                if !warned {
+                    eprintln!("waiting for the coordinator: {e}");
+                    warned = true;
+                }
+                tokio::time::sleep(Duration::from_millis(300)).await;
+            }
+        }
+    }
+}
+
+/// Sends each report in order, retrying each until acknowledged; applies cancellations.
+async fn forward_reports(
+    bus: Bus,
+    info: AgentInfo,
+    mut events: mpsc::UnboundedReceiver<Report>,
+    cancels: Arc<Mutex<Vec<(u64, Arc<AtomicBool>)>>>,
+) {
+    let report: Topic = topic(REPORT);
+    while let Some(event) = events.recv().await {
+        loop {
+            match bus.request::<_, ReportAck>(&report, &event, Duration::from_secs(5)).await {
+                Ok(ack) => {
+                    if ack.unknown_agent {
+                        register(&bus, &info).await;
+                        continue;
+                    }
+                    if ack.cancel {
+                        for (id, flag) in cancels.lock().unwrap_or_else(|p| p.into_inner()).iter() {
+                            if *id == event.task_id {
+                                flag.store(true, Ordering::Relaxed);
+                            }
+                        }
+                    }
+                    break;
+                }
+                Err(_) => tokio::time::sleep(Duration::from_millis(300)).await,
+            }
+        }
+    }
+}

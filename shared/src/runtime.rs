@@ -1,0 +1,223 @@
+//! The control protocol between the coordinator and its agents (workers and sim actors), carried
+//! by the [`Bus`](crate::transport::Bus) as JSON:
+//!
+//! | topic | who serves | request → reply |
+//! |---|---|---|
+//! | [`REGISTER`] | coordinator | [`AgentInfo`] → [`Registered`] |
+//! | [`NEXT`] | coordinator | [`NextRequest`] → `Option<`[`Assignment`]`>` (a long poll) |
+//! | [`REPORT`] | coordinator | [`Report`] → [`ReportAck`], sent after the journal write |
+//! | `hdmi/alive/<agent>` | agent's liveliness token | vanishes when the agent dies |
+//!
+//! Agents pull work: a free slot asks [`NEXT`]; the coordinator answers with a task whose kind the
+//! agent runs, or with nothing after `wait_ms`.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::transport::{HostId, Topic};
+
+/// Agents register here.
+pub const REGISTER: &str = "hdmi/coord/register";
+/// Agents ask for work here.
+pub const NEXT: &str = "hdmi/coord/next";
+/// Agents report task events here.
+pub const REPORT: &str = "hdmi/coord/report";
+/// Parent of the agents' liveliness tokens.
+pub const ALIVE: &str = "hdmi/alive";
+
+/// A topic constant as a [`Topic`].
+pub fn topic(name: &str) -> Topic {
+    Topic::new(name).unwrap_or_else(|e| unreachable!("protocol topic {name}: {e}"))
+}
+
+/// Which role an agent plays.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Role {
+    /// `hdmi worker`: models, training, graph search.
+    Worker,
+    /// `hdmi sim-actor`: MuJoCo environments, datasets, rollouts.
+    SimActor,
+}
+
+impl Role {
+    /// The role's name on the command line and in the API.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Worker => "worker",
+            Self::SimActor => "sim-actor",
+        }
+    }
+}
+
+/// What an agent tells the coordinator about itself.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AgentInfo {
+    /// Unique agent id (`<hostname>-<pid>` unless given).
+    pub id: String,
+    /// Its role.
+    pub role: Role,
+    /// Host identity: equal ids share shared memory.
+    pub host: HostId,
+    /// Human-readable host name.
+    pub hostname: String,
+    /// CPU cores.
+    pub cores: u32,
+    /// Compute devices (`cpu`, `cuda:0`…).
+    pub devices: Vec<String>,
+    /// Free memory at registration, bytes.
+    pub free_memory_bytes: u64,
+    /// Task kinds it runs.
+    pub kinds: Vec<String>,
+    /// Tasks it runs at once.
+    pub slots: u32,
+}
+
+impl AgentInfo {
+    /// Describes this process.
+    pub fn current(id: Option<String>, role: Role, kinds: Vec<String>, slots: u32) -> Self {
+        let hostname = std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .map(|s| s.trim().to_owned())
+            .unwrap_or_else(|_| "localhost".into());
+        let id =
+            id.unwrap_or_else(|| format!("{}-{}-{}", role.as_str(), hostname, std::process::id()));
+        let cores = std::thread::available_parallelism().map(|n| n.get() as u32).unwrap_or(1);
+        Self {
+            id,
+            role,
+            host: HostId::current(),
+            hostname,
+            cores,
+            devices: vec!["cpu".into()],
+            free_memory_bytes: free_memory_bytes(),
+            kinds,
+            slots: slots.max(1),
+        }
+    }
+}
+
+/// `MemAvailable` from /proc/meminfo, bytes (0 if unknown).
+pub fn free_memory_bytes() -> u64 {
+    std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("MemAvailable:"))
+                .and_then(|l| l.split_whitespace().nth(1).and_then(|kb| kb.parse::<u64>().ok()))
+        })
+        .map(|kb| kb * 1024)
+        .unwrap_or(0)
+}
+
+/// The reply to a registration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Registered {
+    /// The coordinator instance (changes on restart).
+    pub coordinator: String,
+}
+
+/// A free slot asks for work.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NextRequest {
+    /// The agent.
+    pub agent: String,
+    /// How long the coordinator may hold the request waiting for a task, ms.
+    pub wait_ms: u64,
+}
+
+/// A finished task's output, as an input of another.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InputArtifact {
+    /// The producing task's id.
+    pub task_id: u64,
+    /// Its output folder.
+    pub out: PathBuf,
+    /// Its content address.
+    pub key: String,
+    /// Its result summary.
+    pub summary: serde_json::Value,
+}
+
+/// A task handed to an agent.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Assignment {
+    /// Task id.
+    pub task_id: u64,
+    /// Attempt number, from 1.
+    pub attempt: u32,
+    /// The job.
+    pub job_id: u64,
+    /// Task name in its job.
+    pub name: String,
+    /// Task kind.
+    pub kind: String,
+    /// The task's own config.
+    pub spec: serde_json::Value,
+    /// Outputs of the tasks it depends on, by task name.
+    pub inputs: BTreeMap<String, InputArtifact>,
+    /// Its output folder (content-addressed: a retry finds the previous attempt's checkpoints).
+    pub out: PathBuf,
+}
+
+/// What happened in a running task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TaskEvent {
+    /// Work done so far.
+    Progress {
+        /// Units done.
+        done: f64,
+        /// Units in all.
+        total: f64,
+        /// What it is doing.
+        message: String,
+    },
+    /// A scalar at a step (loss, score).
+    Metric {
+        /// Step.
+        step: u64,
+        /// Name.
+        name: String,
+        /// Value.
+        value: f64,
+    },
+    /// A log line.
+    Log(String),
+    /// A checkpoint was written (path relative to the task's output folder).
+    Checkpoint {
+        /// Step.
+        step: u64,
+        /// Path.
+        path: String,
+        /// sha256 of its manifest.
+        sha256: String,
+    },
+    /// Finished, with a summary (the artifact's record).
+    Done(serde_json::Value),
+    /// Failed, with the error.
+    Failed(String),
+}
+
+/// One event of one attempt.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// The agent.
+    pub agent: String,
+    /// The task.
+    pub task_id: u64,
+    /// The attempt.
+    pub attempt: u32,
+    /// The event.
+    pub event: TaskEvent,
+}
+
+/// The coordinator's answer to a report, sent once the report is journaled.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ReportAck {
+    /// Stop the task: its job was cancelled or failed, or the attempt is no longer current.
+    pub cancel: bool,
+    /// The coordinator does not know this agent (it restarted): register again.
+    pub unknown_agent: bool,
+}
