@@ -5,11 +5,15 @@
 //! - `cli::dataset`: `hdmi dataset generate | info | replay`;
 //! - `cli::train`: `hdmi train` and `hdmi sample` (the flat diffusion model);
 //! - `cli::subgoals`: `hdmi subgoals extract | show` (the hierarchical dataset);
+//! - `cli::runtime`: `hdmi run`, `hdmi coordinator | worker | sim-actor`, `hdmi job ...`,
+//!   `hdmi launch slurm | kubernetes` (the distributed runtime);
+//! - `job`: job configs and the planner that turns them into task DAGs;
 //! - `figures`: PNG figures (Maze2D maps with trajectories and subgoals);
 //! - `progress`: progress reporting for long commands (a bar on a terminal, periodic lines otherwise).
 
 mod cli;
 mod figures;
+mod job;
 mod progress;
 
 use std::process::ExitCode;
@@ -39,6 +43,20 @@ enum Command {
     /// Subgoal extraction: the hierarchical dataset, and pictures of it.
     #[command(subcommand)]
     Subgoals(cli::subgoals::SubgoalsCommand),
+    /// Run a job on this machine: an embedded coordinator, local workers and sim actors.
+    Run(cli::runtime::RunArgs),
+    /// Jobs on a running coordinator (the gRPC API's client).
+    #[command(subcommand)]
+    Job(cli::runtime::JobCommand),
+    /// Serve the coordinator: gRPC API, journal, scheduler.
+    Coordinator(cli::runtime::CoordinatorArgs),
+    /// Serve as a worker (models, training, graph search) of a coordinator.
+    Worker(cli::runtime::AgentArgs),
+    /// Serve as a sim actor (MuJoCo datasets and rollouts) of a coordinator.
+    SimActor(cli::runtime::AgentArgs),
+    /// Start workers and sim actors on a cluster (Slurm script, Kubernetes manifests).
+    #[command(subcommand)]
+    Launch(cli::runtime::LaunchCommand),
 }
 
 fn main() -> ExitCode {
@@ -52,6 +70,12 @@ fn main() -> ExitCode {
         Command::Train(args) => cli::train::train(args),
         Command::Sample(args) => cli::train::sample(args),
         Command::Subgoals(cmd) => cli::subgoals::run(cmd),
+        Command::Run(args) => cli::runtime::run(args),
+        Command::Job(cmd) => cli::runtime::job(cmd),
+        Command::Coordinator(args) => cli::runtime::coordinator(args),
+        Command::Worker(args) => cli::runtime::agent(hdmi_shared::runtime::Role::Worker, args),
+        Command::SimActor(args) => cli::runtime::agent(hdmi_shared::runtime::Role::SimActor, args),
+        Command::Launch(cmd) => cli::runtime::launch(cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -119,7 +119,7 @@ pub enum Segmentation {
 }
 
 /// Why an episode ended.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum EpisodeEnd {
     /// `terminals` was set on its last row.
     Terminal,
@@ -130,7 +130,7 @@ pub enum EpisodeEnd {
 }
 
 /// A run of consecutive rows `start..end` forming one episode.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Episode {
     /// First row.
     pub start: usize,

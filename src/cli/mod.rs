@@ -2,6 +2,7 @@
 
 pub mod dataset;
 pub mod env;
+pub mod runtime;
 pub mod subgoals;
 pub mod train;
 

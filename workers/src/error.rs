@@ -33,6 +33,12 @@ pub enum Error {
     /// The dataset could not be used.
     #[error(transparent)]
     Dataset(#[from] hdmi_shared::Error),
+    /// Training was asked to stop (its task was cancelled); a checkpoint of `step` was written.
+    #[error("stopped at step {step} (checkpoint written)")]
+    Stopped {
+        /// The last update done.
+        step: u64,
+    },
     /// Inputs whose shapes do not fit the model.
     #[error("shape mismatch: {0}")]
     Shape(String),

@@ -27,6 +27,7 @@ pub mod hierarchy;
 pub mod models;
 pub mod normalizer;
 pub mod optim;
+pub mod role;
 pub mod train;
 
 pub use error::{Error, Result};

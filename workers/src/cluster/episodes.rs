@@ -7,7 +7,7 @@ use hdmi_shared::{D4rlDataset, Episode, Segmentation};
 use super::kmeans::{KMeans, KMeansConfig};
 
 /// The clusters of a dataset's episodes.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeClusters {
     /// The episodes, as cut by the dataset's flags.
     pub episodes: Vec<Episode>,

@@ -2,6 +2,7 @@
 //! the hierarchical dataset (see the module above for the method and its choices).
 
 use std::collections::BTreeMap;
+use std::path::Path;
 use std::time::Instant;
 
 use hdmi_shared::{D4rlDataset, Episode};
@@ -12,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::store::{self, Arrays, ClusterStats, Manifest};
 use super::{ExtractConfig, Extractor, baselines};
-use crate::cluster::cluster_episodes;
+use crate::cluster::{EpisodeClusters, cluster_episodes};
 use crate::critic::{Critic, DistanceCritic, GoalSampling, GoalTransitions};
 use crate::error::{Result, invalid};
 use crate::graph::floyd_warshall::DistanceMatrix;
@@ -53,8 +54,9 @@ pub struct ClusterPlan {
     pub components: usize,
 }
 
-/// Runs the whole extraction of `cfg` on `data` (whose file has sha256 `sha256`), writing the
-/// hierarchical dataset into `cfg.run.out`.
+/// Runs the whole extraction of `cfg` on `data` (whose file has sha256 `sha256`) in this process,
+/// writing the hierarchical dataset into `cfg.run.out`: the stages below, one after the other,
+/// exactly as the distributed job runs them as separate tasks.
 pub fn extract(
     cfg: &ExtractConfig,
     data: &D4rlDataset,
@@ -63,21 +65,17 @@ pub fn extract(
 ) -> Result<Summary> {
     cfg.validate()?;
     crate::set_threads(cfg.run.threads);
-    let s = data.observations.width;
     let mut times = BTreeMap::new();
 
     let clock = Instant::now();
     progress.stage("cluster", 1);
-    let clusters =
-        cluster_episodes(data, cfg.cluster.target_size, cfg.cluster.min_episode_len, cfg.run.seed)
-            .map_err(|e| invalid("cluster", e))?;
+    let clusters = cluster_stage(cfg, data)?;
     progress.advance(1);
     times.insert("cluster".to_owned(), clock.elapsed().as_secs_f64());
 
-    let returns = normalized_returns(data, &clusters.episodes);
     let critic = if cfg.extractor == Extractor::Sorb {
         let clock = Instant::now();
-        let critic = train_critic(cfg, data, sha256, progress)?;
+        let critic = critic_stage(cfg, data, sha256, &cfg.critic_config().run.out, progress)?;
         times.insert("critic".to_owned(), clock.elapsed().as_secs_f64());
         Some(critic)
     } else {
@@ -85,8 +83,126 @@ pub fn extract(
     };
 
     let clock = Instant::now();
+    let part = subgoal_stage(cfg, data, &clusters, critic.as_ref(), Shard::ALL, progress)?;
+    times.insert("subgoals".to_owned(), clock.elapsed().as_secs_f64());
+    assemble(cfg, sha256, vec![part], times, &cfg.run.out, progress)
+}
+
+/// Stage 1: clusters the episodes (deterministic given the config's seed).
+pub fn cluster_stage(cfg: &ExtractConfig, data: &D4rlDataset) -> Result<EpisodeClusters> {
+    cluster_episodes(data, cfg.cluster.target_size, cfg.cluster.min_episode_len, cfg.run.seed)
+        .map_err(|e| invalid("cluster", e))
+}
+
+/// The clusters file of a cluster task's output folder.
+pub const CLUSTERS_FILE: &str = "clusters.json";
+
+/// Writes clusters into `dir/clusters.json` (atomically).
+pub fn save_clusters(dir: &Path, clusters: &EpisodeClusters) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| invalid(&dir.display().to_string(), e.to_string()))?;
+    let text = serde_json::to_vec(clusters).map_err(|e| invalid("clusters", e.to_string()))?;
+    let path = dir.join(CLUSTERS_FILE);
+    hdmi_shared::fs::write_atomic(&path, &text)
+        .map_err(|e| invalid(&path.display().to_string(), e.to_string()))
+}
+
+/// Reads `dir/clusters.json`, checking it against the dataset it indexes.
+pub fn load_clusters(dir: &Path, data: &D4rlDataset) -> Result<EpisodeClusters> {
+    let path = dir.join(CLUSTERS_FILE);
+    let name = path.display().to_string();
+    let text = std::fs::read(&path).map_err(|e| invalid(&name, e.to_string()))?;
+    let c: EpisodeClusters =
+        serde_json::from_slice(&text).map_err(|e| invalid(&name, e.to_string()))?;
+    let rows = data.observations.len();
+    if c.labels.len() != c.episodes.len()
+        || c.episodes.iter().any(|e| e.start >= e.end || e.end > rows)
+        || c.labels.iter().any(|&l| l >= c.k())
+    {
+        return Err(invalid(&name, format!("does not index this dataset of {rows} rows")));
+    }
+    Ok(c)
+}
+
+/// Stage 2 (SoRB only): trains the distance critic in `out`, or resumes it there (a finished one
+/// is reused).
+pub fn critic_stage(
+    cfg: &ExtractConfig,
+    data: &D4rlDataset,
+    sha256: &str,
+    out: &Path,
+    progress: &mut dyn Progress,
+) -> Result<DistanceCritic> {
+    let mut ccfg = cfg.critic_config();
+    ccfg.run.out = out.to_owned();
+    let sampling = GoalSampling {
+        stride: ccfg.data.stride,
+        bins: ccfg.critic.bins as usize,
+        future_goal_prob: ccfg.data.future_goal_prob,
+    };
+    let discrete = ccfg.critic.algorithm == crate::critic::Algorithm::Iqn;
+    let transitions = GoalTransitions::new(
+        data,
+        hdmi_shared::Segmentation::Flags,
+        ccfg.data.goal_dims,
+        discrete,
+        sampling,
+        sha256.to_owned(),
+    )?;
+    let steps = ccfg.train.steps;
+    let learner = Critic::new(ccfg, transitions)?;
+    let mut trainer = match checkpoint::latest(out) {
+        Some(dir) => Trainer::resume(learner, &dir)?,
+        None => Trainer::new(learner)?,
+    };
+    progress.stage("critic", steps);
+    progress.advance(trainer.step());
+    let last = trainer.run(|l| progress.advance(l.step))?;
+    drop(trainer);
+    DistanceCritic::load(&last, None)
+}
+
+/// Which clusters a subgoal task plans: those with `cluster % count == index`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    /// This shard.
+    pub index: usize,
+    /// Shards in all.
+    pub count: usize,
+}
+
+impl Shard {
+    /// Every cluster.
+    pub const ALL: Self = Self { index: 0, count: 1 };
+
+    fn has(self, cluster: usize) -> bool {
+        cluster % self.count.max(1) == self.index
+    }
+}
+
+/// What a subgoal task produces: its clusters' goal sequences (indexed locally), segments and
+/// inverse-dynamics triples, and their statistics.
+#[derive(Clone, Debug)]
+pub struct Part {
+    /// The arrays (goal sequences padded to this part's longest).
+    pub arrays: Arrays,
+    /// Per planned cluster.
+    pub stats: Vec<ClusterStats>,
+}
+
+/// Stage 3: Alg. 1 (or a baseline rule) on the clusters of `shard`.
+pub fn subgoal_stage(
+    cfg: &ExtractConfig,
+    data: &D4rlDataset,
+    clusters: &EpisodeClusters,
+    critic: Option<&DistanceCritic>,
+    shard: Shard,
+    progress: &mut dyn Progress,
+) -> Result<Part> {
+    let s = data.observations.width;
+    let returns = normalized_returns(data, &clusters.episodes);
     let k = clusters.k();
-    progress.stage("subgoals", k as u64);
+    let mine: Vec<usize> = (0..k).filter(|&c| shard.has(c)).collect();
+    progress.stage("subgoals", mine.len() as u64);
     let mut arrays = Arrays {
         state_dim: s,
         action_dim: data.actions.width,
@@ -95,10 +211,10 @@ pub fn extract(
     };
     let mut sequences: Vec<(Vec<f32>, f32, i64)> = Vec::new();
     let mut stats = Vec::new();
-    for c in 0..k {
+    for (done, &c) in mine.iter().enumerate() {
         let members: Vec<usize> =
             (0..clusters.episodes.len()).filter(|&e| clusters.labels[e] == c).collect();
-        progress.advance(c as u64);
+        progress.advance(done as u64);
         if members.is_empty() {
             continue;
         }
@@ -107,8 +223,8 @@ pub fn extract(
         let mut seg_steps = Vec::new();
         let subgoal_count;
         let mut plan_stats = (0, 0, 0);
-        if let Some(critic) = &critic {
-            let rep = representative(data, &clusters, &members);
+        if let Some(critic) = critic {
+            let rep = representative(data, clusters, &members);
             let (start, terminal) = (
                 data.observations.row(rep.start).to_vec(),
                 data.observations.row(rep.end - 1).to_vec(),
@@ -150,6 +266,13 @@ pub fn extract(
             }
             subgoal_count = total as f64 / members.len() as f64;
         }
+        for e in &episodes {
+            for t in e.start..e.end - 1 {
+                arrays.transitions_states.extend_from_slice(data.observations.row(t));
+                arrays.transitions_actions.extend_from_slice(data.actions.row(t));
+                arrays.transitions_next_states.extend_from_slice(data.observations.row(t + 1));
+            }
+        }
         let mean = seg_steps.iter().sum::<usize>() as f64 / seg_steps.len().max(1) as f64;
         stats.push(ClusterStats {
             cluster: c,
@@ -166,29 +289,77 @@ pub fn extract(
             ],
         });
     }
-    progress.advance(k as u64);
+    progress.advance(mine.len() as u64);
     arrays.goal_len = sequences.iter().map(|(q, _, _)| q.len() / s).max().unwrap_or(2);
     for (seq, label, source) in &sequences {
-        let len = seq.len() / s;
-        arrays.goal_sequences.extend_from_slice(seq);
-        for _ in len..arrays.goal_len {
-            arrays.goal_sequences.extend_from_slice(&seq[seq.len() - s..]);
-        }
-        arrays.goal_lengths.push(len as i64);
-        arrays.goal_returns.push(*label);
-        arrays.goal_sources.push(*source);
+        push_goal_sequence(&mut arrays, seq, *label, *source);
     }
-    for e in &clusters.episodes {
-        for t in e.start..e.end - 1 {
-            arrays.transitions_states.extend_from_slice(data.observations.row(t));
-            arrays.transitions_actions.extend_from_slice(data.actions.row(t));
-            arrays.transitions_next_states.extend_from_slice(data.observations.row(t + 1));
-        }
-    }
-    times.insert("subgoals".to_owned(), clock.elapsed().as_secs_f64());
+    Ok(Part { arrays, stats })
+}
 
+/// Appends one goal sequence, padded to `arrays.goal_len` by repeating its last state.
+fn push_goal_sequence(arrays: &mut Arrays, seq: &[f32], label: f32, source: i64) {
+    let s = arrays.state_dim;
+    let len = seq.len() / s;
+    arrays.goal_sequences.extend_from_slice(seq);
+    for _ in len..arrays.goal_len {
+        arrays.goal_sequences.extend_from_slice(&seq[seq.len() - s..]);
+    }
+    arrays.goal_lengths.push(len as i64);
+    arrays.goal_returns.push(label);
+    arrays.goal_sources.push(source);
+}
+
+/// Stage 4: merges the parts into one hierarchical dataset in `out` (goal sequences re-padded to
+/// the longest, segment indices shifted), with the merged statistics and stage times.
+pub fn assemble(
+    cfg: &ExtractConfig,
+    sha256: &str,
+    parts: Vec<Part>,
+    times: BTreeMap<String, f64>,
+    out: &Path,
+    progress: &mut dyn Progress,
+) -> Result<Summary> {
     let clock = Instant::now();
     progress.stage("write", 1);
+    let first = parts.first().ok_or_else(|| invalid("assemble", "no part to assemble"))?;
+    let s = first.arrays.state_dim;
+    let mut arrays = Arrays {
+        state_dim: s,
+        action_dim: first.arrays.action_dim,
+        segment_len: first.arrays.segment_len,
+        goal_len: parts.iter().map(|p| p.arrays.goal_len).max().unwrap_or(2),
+        ..Default::default()
+    };
+    let mut stats = Vec::new();
+    for part in parts {
+        let a = part.arrays;
+        if (a.state_dim, a.action_dim, a.segment_len) != (s, arrays.action_dim, arrays.segment_len)
+        {
+            return Err(invalid(
+                "assemble",
+                "the parts have different state, action or segment sizes",
+            ));
+        }
+        let offset = arrays.goals() as i64;
+        for g in 0..a.goals() {
+            let len = a.goal_lengths[g] as usize;
+            push_goal_sequence(
+                &mut arrays,
+                &a.goal_sequence(g)[..len * s],
+                a.goal_returns[g],
+                a.goal_sources[g],
+            );
+        }
+        arrays.segments.extend_from_slice(&a.segments);
+        arrays.segment_goal.extend(a.segment_goal.iter().map(|g| g + offset));
+        arrays.segment_index.extend_from_slice(&a.segment_index);
+        arrays.transitions_states.extend_from_slice(&a.transitions_states);
+        arrays.transitions_actions.extend_from_slice(&a.transitions_actions);
+        arrays.transitions_next_states.extend_from_slice(&a.transitions_next_states);
+        stats.extend(part.stats);
+    }
+    stats.sort_by_key(|c| c.cluster);
     let manifest = Manifest {
         format: store::FORMAT,
         source: cfg.data.path.clone(),
@@ -199,15 +370,36 @@ pub fn extract(
         stage_seconds: times,
         arrays_sha256: String::new(),
     };
-    store::write(&cfg.run.out, &arrays, manifest)?;
+    store::write(out, &arrays, manifest)?;
     progress.advance(1);
-    let (_, manifest) = store::read(&cfg.run.out, Some(sha256))?;
+    let (_, manifest) = store::read(out, Some(sha256))?;
     Ok(Summary {
         goal_sequences: arrays.goals(),
         segments: arrays.segment_count(),
         manifest,
         write_seconds: clock.elapsed().as_secs_f64(),
     })
+}
+
+/// Writes a part into `dir` (a hierarchical dataset of its own clusters).
+pub fn save_part(cfg: &ExtractConfig, sha256: &str, part: &Part, dir: &Path) -> Result<()> {
+    let manifest = Manifest {
+        format: store::FORMAT,
+        source: cfg.data.path.clone(),
+        source_sha256: sha256.to_owned(),
+        config: serde_json::to_value(cfg).map_err(|e| invalid("config", e.to_string()))?,
+        seed: cfg.run.seed,
+        clusters: part.stats.clone(),
+        stage_seconds: BTreeMap::new(),
+        arrays_sha256: String::new(),
+    };
+    store::write(dir, &part.arrays, manifest)
+}
+
+/// Reads a part written by [`save_part`], verifying its hashes.
+pub fn load_part(dir: &Path, sha256: &str) -> Result<Part> {
+    let (arrays, manifest) = store::read(dir, Some(sha256))?;
+    Ok(Part { arrays, stats: manifest.clusters })
 }
 
 /// Episode returns, min-max normalized to [0, 1] over `episodes`.
@@ -222,11 +414,7 @@ fn normalized_returns(data: &D4rlDataset, episodes: &[Episode]) -> Vec<f32> {
 }
 
 /// The member whose (first ‖ last) state is nearest the cluster's centroid.
-fn representative(
-    data: &D4rlDataset,
-    clusters: &crate::cluster::EpisodeClusters,
-    members: &[usize],
-) -> Episode {
+fn representative(data: &D4rlDataset, clusters: &EpisodeClusters, members: &[usize]) -> Episode {
     let dim = clusters.kmeans.dim;
     let c = clusters.labels[members[0]];
     let centre = &clusters.kmeans.centers[c * dim..(c + 1) * dim];
@@ -239,42 +427,6 @@ fn representative(
         .map(|&m| clusters.episodes[m])
         .min_by(|a, b| dist(a).total_cmp(&dist(b)))
         .expect("members is not empty")
-}
-
-/// Trains the critic in `run.out/critic`, or resumes it there (a finished one is reused).
-fn train_critic(
-    cfg: &ExtractConfig,
-    data: &D4rlDataset,
-    sha256: &str,
-    progress: &mut dyn Progress,
-) -> Result<DistanceCritic> {
-    let ccfg = cfg.critic_config();
-    let sampling = GoalSampling {
-        stride: ccfg.data.stride,
-        bins: ccfg.critic.bins as usize,
-        future_goal_prob: ccfg.data.future_goal_prob,
-    };
-    let discrete = ccfg.critic.algorithm == crate::critic::Algorithm::Iqn;
-    let transitions = GoalTransitions::new(
-        data,
-        hdmi_shared::Segmentation::Flags,
-        ccfg.data.goal_dims,
-        discrete,
-        sampling,
-        sha256.to_owned(),
-    )?;
-    let out = ccfg.run.out.clone();
-    let steps = ccfg.train.steps;
-    let learner = Critic::new(ccfg, transitions)?;
-    let mut trainer = match checkpoint::latest(&out) {
-        Some(dir) => Trainer::resume(learner, &dir)?,
-        None => Trainer::new(learner)?,
-    };
-    progress.stage("critic", steps);
-    progress.advance(trainer.step());
-    let last = trainer.run(|l| progress.advance(l.step))?;
-    drop(trainer);
-    DistanceCritic::load(&last, None)
 }
 
 /// Alg. 1 on one cluster: the search buffer, its distance graph (legs ≥ MaxDist cut), all-pairs

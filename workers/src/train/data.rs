@@ -2,12 +2,9 @@
 //! D4RL-layout dataset, normalized, behind the [`Dataset`] trait that the hierarchical dataset of
 //! issue 4 implements too.
 
-use std::path::Path;
-
 use hdmi_shared::{D4rlDataset, Segmentation};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use sha2::{Digest, Sha256};
 use tch::{Device, Kind, Tensor};
 
 use crate::error::{Error, Result};
@@ -47,16 +44,7 @@ pub struct WindowDataset {
     pub sha256: String,
 }
 
-/// sha256 of a file, lower-case hex.
-pub fn file_sha256(path: &Path) -> std::io::Result<String> {
-    let bytes = std::fs::read(path)?;
-    Ok(hex(&Sha256::digest(&bytes)))
-}
-
-/// Lower-case hex of bytes.
-pub fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
+pub use hdmi_shared::fs::{file_sha256, hex};
 
 impl WindowDataset {
     /// Windows of `horizon` rows from the episodes (stored flags) of `data`, normalized by `kind`.

@@ -114,6 +114,7 @@ pub struct Trainer<L: Learner> {
     ema: Copy<L::Nets>,
     opt: Adam,
     step: u64,
+    stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 impl<L: Learner> Trainer<L> {
@@ -131,7 +132,7 @@ impl<L: Learner> Trainer<L> {
         ema.vs.copy(&live.vs)?;
         let opt =
             Adam::new(&live.vs, learner.config().train().adam, |name| learner.learning_rate(name));
-        Ok(Self { learner, device, meta, live, ema, opt, step: 0 })
+        Ok(Self { learner, device, meta, live, ema, opt, step: 0, stop: None })
     }
 
     /// Continues the run saved in checkpoint `dir`: weights, EMA, optimizer state and step. Fails,
@@ -226,6 +227,12 @@ impl<L: Learner> Trainer<L> {
         });
     }
 
+    /// Makes [`Trainer::run`] stop (after writing a checkpoint) once `flag` is set: a cancelled
+    /// task ends cleanly and a later attempt resumes from there.
+    pub fn stop_when(&mut self, flag: std::sync::Arc<std::sync::atomic::AtomicBool>) {
+        self.stop = Some(flag);
+    }
+
     /// Trains to `train.steps`, writing metrics and checkpoints under the run folder and calling
     /// `progress` after every update. Returns the last checkpoint's folder.
     pub fn run(&mut self, mut progress: impl FnMut(&StepLosses)) -> Result<PathBuf> {
@@ -241,6 +248,10 @@ impl<L: Learner> Trainer<L> {
         let mut window = Instant::now();
         let mut last = None;
         while self.step < t.steps {
+            if self.stop.as_ref().is_some_and(|f| f.load(std::sync::atomic::Ordering::Relaxed)) {
+                self.save_checkpoint()?;
+                return Err(Error::Stopped { step: self.step });
+            }
             let losses = self.train_step();
             if self.step.is_multiple_of(t.log_every) || self.step == t.steps {
                 let rate = t.log_every.min(self.step) as f64 / window.elapsed().as_secs_f64();

@@ -1,0 +1,770 @@
+//! The distributed runtime's commands: the roles (`hdmi coordinator | worker | sim-actor`), the
+//! API client (`hdmi job submit | list | status | watch | cancel`), the laptop launcher
+//! (`hdmi run`), and the cluster launchers (`hdmi launch slurm | kubernetes`).
+
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use hdmi_coordinator::launcher::{AgentFleet, KubernetesOptions, LocalLauncher, SlurmOptions};
+use hdmi_coordinator::{CoordinatorOptions, RetryPolicy};
+use hdmi_shared::agent::{AgentOptions, run_agent};
+use hdmi_shared::api::coordinator_client::CoordinatorClient;
+use hdmi_shared::api::{self, JobState, TaskState, job_event};
+use hdmi_shared::runtime::{AgentInfo, Role};
+use hdmi_shared::transport::Endpoint;
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use tonic::transport::Channel;
+
+/// The default gRPC address of a standalone coordinator.
+pub const DEFAULT_API: &str = "http://127.0.0.1:50051";
+
+/// `hdmi coordinator`.
+#[derive(Args)]
+pub struct CoordinatorArgs {
+    /// Run root: journal.sqlite, artifacts/, jobs/.
+    #[arg(long, default_value = "runs")]
+    root: PathBuf,
+    /// gRPC listen address.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    grpc: SocketAddr,
+    /// zenoh listen endpoint for workers and sim actors.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    zenoh: String,
+    /// Require this bearer token on every API call (or set HDMI_TOKEN).
+    #[arg(long, env = "HDMI_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Attempts per task before its job fails.
+    #[arg(long, default_value_t = 3)]
+    max_attempts: u32,
+}
+
+/// `hdmi worker` and `hdmi sim-actor`.
+#[derive(Args)]
+pub struct AgentArgs {
+    /// The coordinator's zenoh endpoint.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    coordinator: String,
+    /// Agent id (default: role-hostname-pid).
+    #[arg(long)]
+    id: Option<String>,
+    /// Tasks run at once.
+    #[arg(long, default_value_t = 1)]
+    slots: u32,
+    /// Threads per task (libtorch intra-op, rayon).
+    #[arg(long, default_value_t = 1)]
+    threads: u32,
+}
+
+/// How to reach the API.
+#[derive(Args, Clone)]
+pub struct ApiArgs {
+    /// The coordinator's gRPC URL.
+    #[arg(long, env = "HDMI_API", default_value = DEFAULT_API)]
+    api: String,
+    /// Bearer token (or HDMI_TOKEN).
+    #[arg(long, env = "HDMI_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+}
+
+/// `hdmi job ...`.
+#[derive(Subcommand)]
+pub enum JobCommand {
+    /// Submit a job config; prints the job id (`--watch` follows it to its end).
+    Submit {
+        /// The job config (TOML).
+        config: PathBuf,
+        /// Follow the job until it ends; exit non-zero if it fails.
+        #[arg(long)]
+        watch: bool,
+        #[command(flatten)]
+        api: ApiArgs,
+    },
+    /// List jobs.
+    List {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        api: ApiArgs,
+    },
+    /// Show a job's DAG: tasks, states, dependencies, attempts.
+    Status {
+        /// Job id.
+        id: u64,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        api: ApiArgs,
+    },
+    /// Follow a job's events until it ends; exit non-zero if it fails.
+    Watch {
+        /// Job id.
+        id: u64,
+        #[command(flatten)]
+        api: ApiArgs,
+    },
+    /// Cancel a job.
+    Cancel {
+        /// Job id.
+        id: u64,
+        #[command(flatten)]
+        api: ApiArgs,
+    },
+    /// List the coordinator's workers and sim actors.
+    Workers {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        api: ApiArgs,
+    },
+}
+
+/// `hdmi run`.
+#[derive(Args)]
+pub struct RunArgs {
+    /// The job config (TOML).
+    config: PathBuf,
+    /// Run root: journal.sqlite, artifacts/, jobs/ (reused across runs: finished tasks are cached).
+    #[arg(long, default_value = "runs")]
+    root: PathBuf,
+}
+
+/// `hdmi launch ...`: start agents on a cluster.
+#[derive(Subcommand)]
+pub enum LaunchCommand {
+    /// Write an sbatch script that starts workers and sim actors with srun (`--submit` runs sbatch).
+    Slurm {
+        #[command(flatten)]
+        fleet: FleetArgs,
+        /// `--job-name`.
+        #[arg(long, default_value = "hdmi")]
+        job_name: String,
+        /// `--partition`.
+        #[arg(long)]
+        partition: Option<String>,
+        /// `--time`.
+        #[arg(long, default_value = "24:00:00")]
+        time: String,
+        /// GPUs per worker.
+        #[arg(long, default_value_t = 0)]
+        gpus_per_worker: u32,
+        /// The hdmi binary on the nodes.
+        #[arg(long, default_value = "hdmi")]
+        program: String,
+        /// Folder for Slurm's output files.
+        #[arg(long, default_value = "logs")]
+        log_dir: String,
+        /// Where to write the script.
+        #[arg(long, default_value = "ops/slurm/hdmi.sbatch")]
+        out: PathBuf,
+        /// Submit it with sbatch.
+        #[arg(long)]
+        submit: bool,
+    },
+    /// Write Kubernetes Job manifests for workers and sim actors.
+    Kubernetes {
+        #[command(flatten)]
+        fleet: FleetArgs,
+        /// Name prefix.
+        #[arg(long, default_value = "hdmi")]
+        name: String,
+        /// Namespace.
+        #[arg(long, default_value = "default")]
+        namespace: String,
+        /// Container image with the hdmi binary.
+        #[arg(long)]
+        image: String,
+        /// GPUs per worker pod.
+        #[arg(long, default_value_t = 0)]
+        gpus_per_worker: u32,
+        /// Memory per pod.
+        #[arg(long, default_value = "8Gi")]
+        memory: String,
+        /// Folder for the manifests.
+        #[arg(long, default_value = "ops/kubernetes")]
+        out_dir: PathBuf,
+    },
+}
+
+/// Agents to start.
+#[derive(Args)]
+pub struct FleetArgs {
+    /// The coordinator's zenoh endpoint as the nodes see it.
+    #[arg(long)]
+    coordinator: String,
+    /// Worker processes.
+    #[arg(long, default_value_t = 2)]
+    workers: u32,
+    /// Sim-actor processes.
+    #[arg(long, default_value_t = 1)]
+    sim_actors: u32,
+    /// Tasks per worker.
+    #[arg(long, default_value_t = 1)]
+    worker_slots: u32,
+    /// Threads per agent.
+    #[arg(long, default_value_t = 4)]
+    threads: u32,
+}
+
+impl FleetArgs {
+    fn fleet(&self) -> Result<AgentFleet> {
+        let ep = Endpoint::parse(&self.coordinator)?;
+        Ok(AgentFleet {
+            coordinator: ep.to_string(),
+            workers: self.workers,
+            sim_actors: self.sim_actors,
+            worker_slots: self.worker_slots,
+            threads: self.threads,
+        })
+    }
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+async fn shutdown_signal() {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
+    }
+}
+
+/// `hdmi coordinator`.
+pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
+    let opts = CoordinatorOptions {
+        root: args.root,
+        grpc: args.grpc,
+        zenoh: Endpoint::parse(&args.zenoh)?,
+        token: args.token,
+        policy: RetryPolicy { max_attempts: args.max_attempts.max(1), ..RetryPolicy::default() },
+    };
+    runtime()?.block_on(hdmi_coordinator::serve(
+        opts,
+        Arc::new(crate::job::HdmiPlanner),
+        shutdown_signal(),
+    ))?;
+    Ok(())
+}
+
+/// `hdmi worker` / `hdmi sim-actor`.
+pub fn agent(role: Role, args: AgentArgs) -> Result<()> {
+    let coordinator = Endpoint::parse(&args.coordinator)?;
+    let threads = args.threads.max(1);
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(threads as usize).build_global();
+    let executor: Arc<dyn hdmi_shared::agent::Executor> = match role {
+        Role::Worker => Arc::new(hdmi_workers::role::WorkerExecutor { threads: threads as i32 }),
+        Role::SimActor => {
+            let cleaned = hdmi_shared::transport::shm::remove_stale_resources();
+            if cleaned > 0 {
+                eprintln!("removed the shared-memory resources of {cleaned} dead process(es)");
+            }
+            Arc::new(hdmi_sim::role::SimExecutor)
+        }
+    };
+    let info = AgentInfo::current(args.id, role, executor.kinds(), args.slots);
+    runtime()?.block_on(run_agent(
+        AgentOptions { coordinator, info },
+        executor,
+        shutdown_signal(),
+    ))?;
+    Ok(())
+}
+
+/// An API client that adds the bearer token to each call.
+pub struct Client {
+    inner: CoordinatorClient<Channel>,
+    token: Option<String>,
+}
+
+impl Client {
+    /// Connects to `url`, retrying for up to `patience`.
+    pub async fn connect(url: &str, token: Option<String>, patience: Duration) -> Result<Self> {
+        let deadline = std::time::Instant::now() + patience;
+        loop {
+            match CoordinatorClient::connect(url.to_owned()).await {
+                Ok(inner) => {
+                    return Ok(Self { inner: inner.max_decoding_message_size(64 << 20), token });
+                }
+                Err(e) if std::time::Instant::now() >= deadline => {
+                    bail!(
+                        "cannot reach the coordinator at {url}: {e} (is `hdmi coordinator` running?)"
+                    )
+                }
+                Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+            }
+        }
+    }
+
+    fn req<T>(&self, msg: T) -> tonic::Request<T> {
+        let mut r = tonic::Request::new(msg);
+        if let Some(t) = &self.token
+            && let Ok(v) = format!("Bearer {t}").parse()
+        {
+            r.metadata_mut().insert("authorization", v);
+        }
+        r
+    }
+
+    /// SubmitJob.
+    pub async fn submit(&mut self, config: &str, origin: &str) -> Result<api::Job> {
+        let r = self.req(api::SubmitJobRequest {
+            config_toml: config.to_owned(),
+            origin: origin.to_owned(),
+        });
+        Ok(self.inner.submit_job(r).await.map_err(status)?.into_inner())
+    }
+
+    /// GetJob.
+    pub async fn job(&mut self, id: u64) -> Result<api::Job> {
+        let r = self.req(api::GetJobRequest { job_id: id });
+        Ok(self.inner.get_job(r).await.map_err(status)?.into_inner())
+    }
+
+    /// CancelJob.
+    pub async fn cancel(&mut self, id: u64) -> Result<api::Job> {
+        let r = self.req(api::CancelJobRequest { job_id: id });
+        Ok(self.inner.cancel_job(r).await.map_err(status)?.into_inner())
+    }
+
+    /// Follows a job until it ends, showing its tasks; returns the final job.
+    pub async fn watch(&mut self, id: u64) -> Result<api::Job> {
+        let job = self.job(id).await?;
+        let mut display = JobDisplay::new(&job);
+        let r = self.req(api::WatchJobRequest { job_id: id, after_seq: 0 });
+        let mut stream = self.inner.watch_job(r).await.map_err(status)?.into_inner();
+        while let Some(event) = stream.message().await.map_err(status)? {
+            display.event(&event);
+        }
+        let job = self.job(id).await?;
+        display.finish(&job);
+        Ok(job)
+    }
+}
+
+fn status(s: tonic::Status) -> anyhow::Error {
+    anyhow::anyhow!("{}: {}", code_name(s.code()), s.message())
+}
+
+fn code_name(c: tonic::Code) -> &'static str {
+    match c {
+        tonic::Code::InvalidArgument => "invalid argument",
+        tonic::Code::Unauthenticated => "unauthenticated",
+        tonic::Code::NotFound => "not found",
+        tonic::Code::Unavailable => "coordinator unavailable",
+        tonic::Code::FailedPrecondition => "failed precondition",
+        _ => "error",
+    }
+}
+
+fn task_state_name(s: i32) -> &'static str {
+    TaskState::try_from(s).map_or("?", |s| match s {
+        TaskState::Unspecified => "?",
+        TaskState::Waiting => "waiting",
+        TaskState::Ready => "ready",
+        TaskState::Running => "running",
+        TaskState::Done => "done",
+        TaskState::Failed => "failed",
+        TaskState::Cancelled => "cancelled",
+    })
+}
+
+fn job_state_name(s: i32) -> &'static str {
+    JobState::try_from(s).map_or("?", |s| match s {
+        JobState::Unspecified => "?",
+        JobState::Running => "running",
+        JobState::Done => "done",
+        JobState::Failed => "failed",
+        JobState::Cancelled => "cancelled",
+    })
+}
+
+/// Shows a job's tasks: a bar per running task on a terminal, lines otherwise.
+struct JobDisplay {
+    bars: Option<(MultiProgress, BTreeMap<String, ProgressBar>)>,
+    last_tenth: BTreeMap<String, u64>,
+}
+
+impl JobDisplay {
+    fn new(job: &api::Job) -> Self {
+        eprintln!(
+            "job {} ({}): {} tasks, run folder {}",
+            job.id,
+            job.name,
+            job.tasks.len(),
+            job.out
+        );
+        let bars = std::io::stderr().is_terminal().then(|| (MultiProgress::new(), BTreeMap::new()));
+        Self { bars, last_tenth: BTreeMap::new() }
+    }
+
+    fn line(&self, text: String) {
+        match &self.bars {
+            Some((m, _)) => {
+                let _ = m.println(text);
+            }
+            None => eprintln!("{text}"),
+        }
+    }
+
+    fn event(&mut self, e: &api::JobEvent) {
+        match &e.event {
+            Some(job_event::Event::State(s)) => {
+                let state = task_state_name(*s);
+                if let Some((_, bars)) = &mut self.bars
+                    && *s != TaskState::Running as i32
+                    && let Some(bar) = bars.remove(&e.task)
+                {
+                    bar.finish_and_clear();
+                }
+                self.line(format!("  {:<14} {state}", e.task));
+            }
+            Some(job_event::Event::Progress(p)) => {
+                if let Some((m, bars)) = &mut self.bars {
+                    let bar = bars.entry(e.task.clone()).or_insert_with(|| {
+                        let b = m.add(ProgressBar::new(p.total.max(1.0) as u64));
+                        b.set_style(
+                            ProgressStyle::with_template(
+                                "  {prefix:<14} [{bar:30}] {pos}/{len} {msg} ({eta})",
+                            )
+                            .unwrap_or_else(|_| ProgressStyle::default_bar())
+                            .progress_chars("=> "),
+                        );
+                        b.set_prefix(e.task.clone());
+                        b
+                    });
+                    bar.set_length(p.total.max(1.0) as u64);
+                    bar.set_position(p.done as u64);
+                    bar.set_message(p.message.clone());
+                } else if p.total > 0.0 {
+                    let tenth = (10.0 * p.done / p.total) as u64;
+                    if self.last_tenth.get(&e.task).is_none_or(|&t| tenth > t) {
+                        self.last_tenth.insert(e.task.clone(), tenth);
+                        eprintln!(
+                            "  {:<14} {} {:.0}/{:.0} ({}%)",
+                            e.task,
+                            p.message,
+                            p.done,
+                            p.total,
+                            tenth * 10
+                        );
+                    }
+                }
+            }
+            Some(job_event::Event::Log(l)) => self.line(format!("  {:<14} {l}", e.task)),
+            Some(job_event::Event::JobState(s)) => {
+                if *s != JobState::Running as i32 {
+                    self.line(format!("job {}", job_state_name(*s)));
+                }
+            }
+            Some(job_event::Event::Metric(_)) | None => {}
+        }
+    }
+
+    fn finish(&mut self, job: &api::Job) {
+        if let Some((m, bars)) = &mut self.bars {
+            for (_, b) in std::mem::take(bars) {
+                b.finish_and_clear();
+            }
+            let _ = m.clear();
+        }
+        print_job(job);
+    }
+}
+
+fn print_job(job: &api::Job) {
+    println!("job {} {} — {}", job.id, job.name, job_state_name(job.state));
+    if !job.error.is_empty() {
+        println!("  error: {}", job.error);
+    }
+    println!(
+        "  {:<14} {:<10} {:>8} {:<7} {:<24} depends on",
+        "task", "state", "attempts", "cached", "worker"
+    );
+    for t in &job.tasks {
+        println!(
+            "  {:<14} {:<10} {:>8} {:<7} {:<24} {}",
+            t.name,
+            task_state_name(t.state),
+            t.attempts,
+            if t.cached { "yes" } else { "" },
+            t.worker,
+            t.depends_on.join(", ")
+        );
+    }
+    println!("  run folder: {}", job.out);
+}
+
+fn job_json(job: &api::Job) -> serde_json::Value {
+    serde_json::json!({
+        "id": job.id, "name": job.name, "state": job_state_name(job.state), "error": job.error,
+        "out": job.out, "created_unix": job.created_unix, "finished_unix": job.finished_unix,
+        "tasks": job.tasks.iter().map(|t| serde_json::json!({
+            "id": t.id, "name": t.name, "kind": t.kind, "state": task_state_name(t.state),
+            "depends_on": t.depends_on, "key": t.key, "attempts": t.attempts, "worker": t.worker,
+            "cached": t.cached, "error": t.error, "out": t.out,
+            "progress": [t.progress_done, t.progress_total],
+        })).collect::<Vec<_>>(),
+    })
+}
+
+/// `hdmi job ...`.
+pub fn job(cmd: JobCommand) -> Result<()> {
+    runtime()?.block_on(async move {
+        let connect = |a: &ApiArgs| {
+            let (url, token) = (a.api.clone(), a.token.clone());
+            async move { Client::connect(&url, token, Duration::from_secs(3)).await }
+        };
+        match cmd {
+            JobCommand::Submit { config, watch, api } => {
+                let text = std::fs::read_to_string(&config)
+                    .with_context(|| format!("cannot read {}", config.display()))?;
+                let mut c = connect(&api).await?;
+                let job = c.submit(&text, &config.display().to_string()).await?;
+                println!("{}", job.id);
+                if watch {
+                    let job = c.watch(job.id).await?;
+                    if job.state != JobState::Done as i32 {
+                        bail!("job {} {}: {}", job.id, job_state_name(job.state), job.error);
+                    }
+                }
+            }
+            JobCommand::List { json, api } => {
+                let mut c = connect(&api).await?;
+                let r = c.req(api::ListJobsRequest {});
+                let jobs = c.inner.list_jobs(r).await.map_err(status)?.into_inner().jobs;
+                if json {
+                    println!("{}", serde_json::Value::Array(jobs.iter().map(job_json).collect()));
+                } else {
+                    println!(
+                        "{:>4}  {:<24} {:<10} {:>6}  run folder",
+                        "id", "name", "state", "tasks"
+                    );
+                    for j in &jobs {
+                        let done =
+                            j.tasks.iter().filter(|t| t.state == TaskState::Done as i32).count();
+                        println!(
+                            "{:>4}  {:<24} {:<10} {:>3}/{:<3} {}",
+                            j.id,
+                            j.name,
+                            job_state_name(j.state),
+                            done,
+                            j.tasks.len(),
+                            j.out
+                        );
+                    }
+                }
+            }
+            JobCommand::Status { id, json, api } => {
+                let job = connect(&api).await?.job(id).await?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&job_json(&job))?);
+                } else {
+                    print_job(&job);
+                }
+            }
+            JobCommand::Watch { id, api } => {
+                let job = connect(&api).await?.watch(id).await?;
+                if job.state != JobState::Done as i32 {
+                    bail!("job {id} {}: {}", job_state_name(job.state), job.error);
+                }
+            }
+            JobCommand::Cancel { id, api } => {
+                let job = connect(&api).await?.cancel(id).await?;
+                println!("job {id} {}", job_state_name(job.state));
+            }
+            JobCommand::Workers { json, api } => {
+                let mut c = connect(&api).await?;
+                let r = c.req(api::ListWorkersRequest {});
+                let workers = c.inner.list_workers(r).await.map_err(status)?.into_inner().workers;
+                if json {
+                    let v: Vec<_> = workers
+                        .iter()
+                        .map(|w| {
+                            serde_json::json!({
+                                "id": w.id, "role": w.role, "host": w.host, "cores": w.cores,
+                                "devices": w.devices, "free_memory_bytes": w.free_memory_bytes,
+                                "kinds": w.kinds, "alive": w.alive, "running": w.running,
+                            })
+                        })
+                        .collect();
+                    println!("{}", serde_json::Value::Array(v));
+                } else {
+                    for w in &workers {
+                        println!(
+                            "{:<28} {:<9} {:<5} {} cores  running: {}",
+                            w.id,
+                            w.role,
+                            if w.alive { "alive" } else { "gone" },
+                            w.cores,
+                            w.running.join(", ")
+                        );
+                    }
+                }
+            }
+        }
+        Ok(())
+    })
+}
+
+fn free_port() -> Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// `hdmi run`: an embedded coordinator, local agents, one job.
+pub fn run(args: RunArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&args.config)
+        .with_context(|| format!("cannot read {}", args.config.display()))?;
+    let origin = args.config.display().to_string();
+    let cfg = crate::job::parse(&text, &origin).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+    let grpc: SocketAddr = format!("127.0.0.1:{}", free_port()?).parse()?;
+    let zenoh = Endpoint::parse(&format!("tcp/127.0.0.1:{}", free_port()?))?;
+    let token = Some(format!(
+        "{:x}",
+        std::process::id() as u64 * 0x9E37_79B9 ^ hdmi_coordinator::scheduler::now().to_bits()
+    ));
+    let rt = runtime()?;
+    rt.block_on(async move {
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let opts = CoordinatorOptions {
+            root: args.root.clone(),
+            grpc,
+            zenoh: zenoh.clone(),
+            token: token.clone(),
+            policy: RetryPolicy {
+                max_attempts: cfg.runtime.max_attempts,
+                ..RetryPolicy::default()
+            },
+        };
+        let server =
+            tokio::spawn(hdmi_coordinator::serve(opts, Arc::new(crate::job::HdmiPlanner), async {
+                let _ = stop_rx.await;
+            }));
+        let fleet = AgentFleet {
+            coordinator: zenoh.to_string(),
+            workers: cfg.runtime.workers,
+            sim_actors: cfg.runtime.sim_actors,
+            worker_slots: cfg.runtime.worker_slots,
+            threads: cfg.runtime.threads,
+        };
+        let exe = std::env::current_exe().context("cannot find the hdmi binary")?;
+        let launcher = LocalLauncher::start(exe, fleet, args.root.join("logs"))
+            .context("cannot start the local workers")?;
+        let launcher = Arc::new(std::sync::Mutex::new(launcher));
+        let supervisor = {
+            let l = launcher.clone();
+            tokio::spawn(async move {
+                loop {
+                    tokio::time::sleep(Duration::from_millis(500)).await;
+                    let restarted = l.lock().unwrap_or_else(|p| p.into_inner()).supervise();
+                    if let Ok(ids) = restarted {
+                        for id in ids {
+                            eprintln!("restarted {id}, which had exited");
+                        }
+                    }
+                }
+            })
+        };
+        let outcome = async {
+            let url = format!("http://{grpc}");
+            let mut client = Client::connect(&url, token.clone(), Duration::from_secs(30)).await?;
+            let job = client.submit(&text, &origin).await?;
+            let id = job.id;
+            let mut watcher = Client::connect(&url, token.clone(), Duration::from_secs(5)).await?;
+            tokio::select! {
+                job = watcher.watch(id) => job,
+                () = shutdown_signal() => {
+                    eprintln!("interrupted: cancelling job {id}");
+                    let job = client.cancel(id).await?;
+                    print_job(&job);
+                    bail!("job {id} cancelled");
+                }
+            }
+        }
+        .await;
+        supervisor.abort();
+        launcher.lock().unwrap_or_else(|p| p.into_inner()).stop(Duration::from_secs(3));
+        let _ = stop_tx.send(());
+        let _ = server.await;
+        let job = outcome?;
+        if job.state != JobState::Done as i32 {
+            bail!("job {} {}: {}", job.id, job_state_name(job.state), job.error);
+        }
+        Ok(())
+    })
+}
+
+/// `hdmi launch ...`.
+pub fn launch(cmd: LaunchCommand) -> Result<()> {
+    match cmd {
+        LaunchCommand::Slurm {
+            fleet,
+            job_name,
+            partition,
+            time,
+            gpus_per_worker,
+            program,
+            log_dir,
+            out,
+            submit,
+        } => {
+            let script = hdmi_coordinator::launcher::slurm_script(
+                &fleet.fleet()?,
+                &SlurmOptions { job_name, partition, time, gpus_per_worker, program, log_dir },
+            );
+            if let Some(dir) = out.parent() {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("cannot create {}", dir.display()))?;
+            }
+            hdmi_shared::fs::write_atomic(&out, script.as_bytes())
+                .with_context(|| format!("cannot write {}", out.display()))?;
+            println!("{}", out.display());
+            if submit {
+                let status = std::process::Command::new("sbatch")
+                    .arg(&out)
+                    .status()
+                    .context("cannot run sbatch (is Slurm installed here?)")?;
+                if !status.success() {
+                    bail!("sbatch {} failed: {status}", out.display());
+                }
+            }
+        }
+        LaunchCommand::Kubernetes {
+            fleet,
+            name,
+            namespace,
+            image,
+            gpus_per_worker,
+            memory,
+            out_dir,
+        } => {
+            let files = hdmi_coordinator::launcher::kubernetes_manifests(
+                &fleet.fleet()?,
+                &KubernetesOptions { name, namespace, image, gpus_per_worker, memory },
+            );
+            std::fs::create_dir_all(&out_dir)
+                .with_context(|| format!("cannot create {}", out_dir.display()))?;
+            for (file, text) in files {
+                let path = out_dir.join(file);
+                hdmi_shared::fs::write_atomic(&path, text.as_bytes())
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+                println!("{}", path.display());
+            }
+        }
+    }
+    Ok(())
+}

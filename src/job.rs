@@ -1,0 +1,392 @@
+//! Job configs (`configs/*.toml` given to `hdmi run` and `hdmi job submit`) and the planner that
+//! turns one into the task DAG the coordinator schedules.
+//!
+//! ```toml
+//! name = "umaze-smoke"            # the run folder's name
+//! [runtime]                       # what `hdmi run` starts locally (ignored by a cluster coordinator)
+//! workers = 2
+//! sim_actors = 1
+//! threads = 1                     # libtorch / rayon threads per agent
+//! subgoal_shards = 2              # subgoal tasks, each planning every n-th cluster
+//! [dataset]                       # env + steps (generate) or path (load)
+//! env = "maze2d-umaze"
+//! steps = 20000
+//! [subgoals]                      # the sections of `hdmi subgoals extract` configs, less run.out / data.path
+//! [train]                         # the sections of `hdmi train` configs, less run.out / data.path
+//! ```
+//!
+//! The DAG: `dataset` → `cluster`, `critic` (SoRB) → `subgoals-0..n` → `assemble`; `dataset` →
+//! `train`. The end-to-end issue adds the hierarchical diffusers, evaluation and the report.
+//! Relative paths are resolved by the process that plans (the coordinator).
+
+use std::path::PathBuf;
+
+use hdmi_coordinator::{ConfigError, JobPlan, Planner, TaskSpec};
+use hdmi_sim::role::DatasetSpec;
+use hdmi_workers::hierarchy::{ExtractConfig, Extractor};
+use hdmi_workers::train::TrainConfig;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+/// A job config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobConfig {
+    /// Job name: letters, digits, `-`, `_`.
+    pub name: String,
+    /// Local runtime sizing.
+    #[serde(default)]
+    pub runtime: RuntimeConfig,
+    /// The offline dataset.
+    #[serde(default)]
+    pub dataset: Option<DatasetConfig>,
+    /// Subgoal extraction (a `hdmi subgoals extract` config without `run.out` and `data.path`).
+    #[serde(default)]
+    pub subgoals: Option<toml::Table>,
+    /// The flat model (a `hdmi train` config without `run.out` and `data.path`).
+    #[serde(default)]
+    pub train: Option<toml::Table>,
+    /// Trivial tasks (scheduler benchmarks and tests).
+    #[serde(default)]
+    pub sleep: Option<SleepConfig>,
+}
+
+/// What `hdmi run` starts on this machine.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RuntimeConfig {
+    /// Worker processes.
+    #[serde(default = "two")]
+    pub workers: u32,
+    /// Sim-actor processes.
+    #[serde(default = "one")]
+    pub sim_actors: u32,
+    /// Threads per agent.
+    #[serde(default = "one")]
+    pub threads: u32,
+    /// Tasks per worker at once.
+    #[serde(default = "one")]
+    pub worker_slots: u32,
+    /// Subgoal tasks (each plans clusters `c` with `c % n == i`).
+    #[serde(default = "two")]
+    pub subgoal_shards: u32,
+    /// Attempts per task before the job fails.
+    #[serde(default = "three")]
+    pub max_attempts: u32,
+}
+
+fn one() -> u32 {
+    1
+}
+fn two() -> u32 {
+    2
+}
+fn three() -> u32 {
+    3
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        Self {
+            workers: 2,
+            sim_actors: 1,
+            threads: 1,
+            worker_slots: 1,
+            subgoal_shards: 2,
+            max_attempts: 3,
+        }
+    }
+}
+
+/// The dataset: generated (`env`, `steps`) or loaded (`path`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetConfig {
+    /// Map to generate on.
+    #[serde(default)]
+    pub env: Option<String>,
+    /// Rows to generate.
+    #[serde(default)]
+    pub steps: Option<u64>,
+    /// Generation seed.
+    #[serde(default)]
+    pub seed: u64,
+    /// Action noise (D4RL: 0.5).
+    #[serde(default = "half")]
+    pub action_noise: f64,
+    /// An existing D4RL-layout file instead.
+    #[serde(default)]
+    pub path: Option<PathBuf>,
+}
+
+fn half() -> f64 {
+    0.5
+}
+
+/// Trivial tasks.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SleepConfig {
+    /// How many.
+    pub tasks: u32,
+    /// Each sleeps this long, ms.
+    #[serde(default)]
+    pub ms: u64,
+}
+
+fn field(path: &str, message: impl Into<String>) -> ConfigError {
+    ConfigError { field: path.to_owned(), message: message.into() }
+}
+
+/// Deserializes `value` as `T`, naming the failing field path under `prefix`.
+fn typed<T: serde::de::DeserializeOwned>(
+    value: toml::Value,
+    prefix: &str,
+) -> Result<T, ConfigError> {
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        let inner = e.path().to_string();
+        let path = match (prefix.is_empty(), inner == ".") {
+            (true, _) => inner,
+            (false, true) => prefix.to_owned(),
+            (false, false) => format!("{prefix}.{inner}"),
+        };
+        field(&path, e.into_inner().to_string())
+    })
+}
+
+/// Fills the fields a job sets itself (`run.out`, `data.path`), refusing them from the user.
+fn with_job_fields(mut table: toml::Table, section: &str) -> Result<toml::Value, ConfigError> {
+    for (sub, key) in [("run", "out"), ("data", "path")] {
+        let entry = table.entry(sub).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let toml::Value::Table(t) = entry else {
+            return Err(field(&format!("{section}.{sub}"), "must be a table"));
+        };
+        if t.contains_key(key) {
+            return Err(field(
+                &format!("{section}.{sub}.{key}"),
+                "is set by the job (the task's output folder / the job's dataset): remove it",
+            ));
+        }
+        t.insert(key.to_owned(), toml::Value::String(String::new()));
+    }
+    Ok(toml::Value::Table(table))
+}
+
+fn workers_error(section: &str, e: hdmi_workers::Error) -> ConfigError {
+    match e {
+        hdmi_workers::Error::InvalidConfig { field: f, problem } => {
+            field(&format!("{section}.{f}"), problem)
+        }
+        other => field(section, other.to_string()),
+    }
+}
+
+/// Parses and validates a job config.
+pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
+    let table: toml::Table = text.parse().map_err(|e: toml::de::Error| {
+        field("", format!("{origin}: {}", e.to_string().trim_end().replace('\n', " ")))
+    })?;
+    let cfg: JobConfig = typed(toml::Value::Table(table), "")?;
+    if cfg.name.is_empty()
+        || !cfg.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    {
+        return Err(field("name", "must be letters, digits, `-` or `_` (it names the run folder)"));
+    }
+    let r = &cfg.runtime;
+    for (f, v) in [
+        ("runtime.workers", r.workers),
+        ("runtime.threads", r.threads),
+        ("runtime.worker_slots", r.worker_slots),
+        ("runtime.subgoal_shards", r.subgoal_shards),
+        ("runtime.max_attempts", r.max_attempts),
+    ] {
+        if v == 0 {
+            return Err(field(f, "must be at least 1"));
+        }
+    }
+    if let Some(d) = &cfg.dataset {
+        match (&d.env, d.steps, &d.path) {
+            (Some(env), Some(steps), None) => {
+                hdmi_sim::Maze::by_name(env).map_err(|e| field("dataset.env", e.to_string()))?;
+                if steps == 0 {
+                    return Err(field("dataset.steps", "must be at least 1"));
+                }
+                if r.sim_actors == 0 {
+                    return Err(field(
+                        "runtime.sim_actors",
+                        "a generated dataset needs a sim actor",
+                    ));
+                }
+            }
+            (None, None, Some(_)) => {}
+            (Some(_), None, None) => {
+                return Err(field("dataset.steps", "is needed with dataset.env"));
+            }
+            _ => {
+                return Err(field("dataset", "give either env and steps (generate) or path (load)"));
+            }
+        }
+    }
+    if cfg.dataset.is_none() && (cfg.subgoals.is_some() || cfg.train.is_some()) {
+        return Err(field("dataset", "is needed by [subgoals] and [train]"));
+    }
+    if cfg.dataset.is_none() && cfg.sleep.is_none() {
+        return Err(field("", "the job has nothing to do: add [dataset] (and stages) or [sleep]"));
+    }
+    if let Some(t) = &cfg.subgoals {
+        extract_config(t)?;
+    }
+    if let Some(t) = &cfg.train {
+        train_config(t)?;
+    }
+    Ok(cfg)
+}
+
+fn extract_config(t: &toml::Table) -> Result<ExtractConfig, ConfigError> {
+    let cfg: ExtractConfig = typed(with_job_fields(t.clone(), "subgoals")?, "subgoals")?;
+    cfg.validate().map_err(|e| workers_error("subgoals", e))?;
+    Ok(cfg)
+}
+
+fn train_config(t: &toml::Table) -> Result<TrainConfig, ConfigError> {
+    let cfg: TrainConfig = typed(with_job_fields(t.clone(), "train")?, "train")?;
+    cfg.validate().map_err(|e| workers_error("train", e))?;
+    Ok(cfg)
+}
+
+fn task(name: &str, kind: &str, spec: serde_json::Value, deps: &[String]) -> TaskSpec {
+    TaskSpec { name: name.to_owned(), kind: kind.to_owned(), spec, deps: deps.to_vec() }
+}
+
+/// Plans a parsed job.
+pub fn plan(cfg: &JobConfig) -> Result<JobPlan, ConfigError> {
+    let mut tasks = Vec::new();
+    if let Some(d) = &cfg.dataset {
+        let spec = match (&d.env, d.steps, &d.path) {
+            (Some(env), Some(steps), _) => DatasetSpec::Generate {
+                env: env.clone(),
+                steps,
+                seed: d.seed,
+                action_noise: d.action_noise,
+            },
+            (_, _, Some(path)) => {
+                let path = std::fs::canonicalize(path)
+                    .map_err(|e| field("dataset.path", format!("{}: {e}", path.display())))?;
+                let sha256 = hdmi_shared::fs::file_sha256(&path)
+                    .map_err(|e| field("dataset.path", format!("{}: {e}", path.display())))?;
+                DatasetSpec::Load { path, sha256 }
+            }
+            _ => return Err(field("dataset", "give either env and steps or path")),
+        };
+        let spec = serde_json::to_value(spec).map_err(|e| field("dataset", e.to_string()))?;
+        tasks.push(task("dataset", "dataset", spec, &[]));
+    }
+    let dataset = ["dataset".to_owned()];
+    if let Some(t) = &cfg.subgoals {
+        let ex = extract_config(t)?;
+        let extract = serde_json::to_value(&ex).map_err(|e| field("subgoals", e.to_string()))?;
+        tasks.push(task("cluster", "cluster", json!({ "extract": extract }), &dataset));
+        let mut shard_deps = vec!["dataset".to_owned(), "cluster".to_owned()];
+        if ex.extractor == Extractor::Sorb {
+            tasks.push(task("critic", "critic", json!({ "extract": extract }), &dataset));
+            shard_deps.push("critic".into());
+        }
+        let n = cfg.runtime.subgoal_shards;
+        let mut assemble_deps = vec!["dataset".to_owned()];
+        for i in 0..n {
+            let name = format!("subgoals-{i}");
+            let spec = json!({ "extract": extract, "shard": { "index": i, "count": n } });
+            tasks.push(task(&name, "subgoals", spec, &shard_deps));
+            assemble_deps.push(name);
+        }
+        tasks.push(task("assemble", "assemble", json!({ "extract": extract }), &assemble_deps));
+    }
+    if let Some(t) = &cfg.train {
+        let tc = train_config(t)?;
+        let spec = json!({ "train": serde_json::to_value(&tc).map_err(|e| field("train", e.to_string()))? });
+        tasks.push(task("train", "train", spec, &dataset));
+    }
+    if let Some(s) = &cfg.sleep {
+        for i in 0..s.tasks {
+            tasks.push(task(
+                &format!("sleep-{i}"),
+                "sleep",
+                json!({ "ms": s.ms, "index": i }),
+                &[],
+            ));
+        }
+    }
+    let resolved = serde_json::to_value(cfg).map_err(|e| field("", e.to_string()))?;
+    Ok(JobPlan { name: cfg.name.clone(), resolved, tasks })
+}
+
+/// The HDMI pipeline's planner, for the coordinator.
+pub struct HdmiPlanner;
+
+impl Planner for HdmiPlanner {
+    fn plan(&self, config_toml: &str, origin: &str) -> Result<JobPlan, ConfigError> {
+        plan(&parse(config_toml, origin)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(text: &str) -> ConfigError {
+        parse(text, "test.toml").unwrap_err()
+    }
+
+    #[test]
+    fn errors_name_the_field_path() {
+        let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n";
+        assert_eq!(err(&format!("{base}bogus = 1\n")).field, "dataset");
+        assert_eq!(err(&format!("{base}[runtime]\nworkers = 0\n")).field, "runtime.workers");
+        assert_eq!(
+            err("name = \"j\"\n[dataset]\nenv = \"maze2d-nowhere\"\nsteps = 1\n").field,
+            "dataset.env"
+        );
+        assert_eq!(
+            err("name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 0\n").field,
+            "dataset.steps"
+        );
+        assert_eq!(
+            err(&format!("{base}[train.train]\nsteps = \"many\"\n")).field,
+            "train.train.steps"
+        );
+        assert_eq!(err(&format!("{base}[train.train]\nsteps = 0\n")).field, "train.train.steps");
+        let e = err(&format!("{base}[subgoals]\n[subgoals.data]\ngoal_dims = 2\npath = \"x\"\n"));
+        assert_eq!(e.field, "subgoals.data.path");
+        let e = err(&format!(
+            "{base}[subgoals]\n[subgoals.data]\ngoal_dims = 2\n[subgoals.search]\nmax_dist = 99.0\n"
+        ));
+        assert_eq!(e.field, "subgoals.search.max_dist", "{e}");
+        assert_eq!(err("name = \"a b\"\n[sleep]\ntasks = 1\n").field, "name");
+        assert!(err("name = \n").message.contains("test.toml"));
+    }
+
+    #[test]
+    fn the_dag_has_one_subgoal_task_per_shard() {
+        let text = "name = \"j\"\n[runtime]\nsubgoal_shards = 3\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n\
+                    [subgoals]\n[subgoals.data]\ngoal_dims = 2\n[train]\n";
+        let p = plan(&parse(text, "t").unwrap()).unwrap();
+        let names: Vec<&str> = p.tasks.iter().map(|t| t.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "dataset",
+                "cluster",
+                "critic",
+                "subgoals-0",
+                "subgoals-1",
+                "subgoals-2",
+                "assemble",
+                "train"
+            ]
+        );
+        let assemble = p.tasks.iter().find(|t| t.name == "assemble").unwrap();
+        assert_eq!(assemble.deps, ["dataset", "subgoals-0", "subgoals-1", "subgoals-2"]);
+        assert_eq!(p.tasks[3].deps, ["dataset", "cluster", "critic"]);
+        hdmi_coordinator::dag::Dag::new(&p).unwrap();
+    }
+}

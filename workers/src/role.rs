@@ -1,0 +1,298 @@
+//! The worker role (`hdmi worker`): the task kinds a worker runs, each a thin wrapper over the
+//! capability it names, reading its inputs from the output folders of the tasks it depends on.
+//!
+//! | kind | inputs | output folder |
+//! |---|---|---|
+//! | `cluster` | `dataset` | `clusters.json` ([`extract::cluster_stage`]) |
+//! | `critic` | `dataset` | the distance critic's checkpoints ([`extract::critic_stage`]); resumes |
+//! | `subgoals` | `dataset`, `cluster`, `critic` (SoRB) | one shard's part ([`extract::subgoal_stage`]) |
+//! | `assemble` | `dataset`, `subgoals-*` | the hierarchical dataset ([`extract::assemble`]) |
+//! | `train` | `dataset` | the flat model's run: metrics, checkpoints; resumes |
+//! | `sleep` | — | nothing: a trivial task, for scheduler benchmarks and tests |
+//!
+//! A dataset input's summary is `{"path", "sha256", "rows"}` (the sim actor's `dataset` task).
+//! Specs carry the stage's config with `run.out` and `data.path` left empty: the worker fills them
+//! in from the assignment, so that a task's content address depends on what it computes, not
+//! on where.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use hdmi_shared::D4rlDataset;
+use hdmi_shared::agent::{Executor, TaskContext};
+use hdmi_shared::runtime::Assignment;
+use serde::Deserialize;
+use serde_json::json;
+
+use crate::critic::DistanceCritic;
+use crate::hierarchy::ExtractConfig;
+use crate::hierarchy::extract::{self, Progress, Shard};
+use crate::train::{Flat, TrainConfig, Trainer, WindowDataset, checkpoint};
+
+/// Task kinds of [`WorkerExecutor`].
+pub const KINDS: [&str; 6] = ["cluster", "critic", "subgoals", "assemble", "train", "sleep"];
+
+/// Runs the worker's task kinds with `threads` libtorch threads each.
+pub struct WorkerExecutor {
+    /// libtorch intra-op threads per task.
+    pub threads: i32,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ExtractSpec {
+    extract: ExtractConfig,
+    #[serde(default)]
+    shard: Option<ShardSpec>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ShardSpec {
+    index: usize,
+    count: usize,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrainSpec {
+    train: TrainConfig,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SleepSpec {
+    ms: u64,
+}
+
+/// A dataset input, as the `dataset` task summarizes it.
+#[derive(Deserialize)]
+struct DatasetInput {
+    path: PathBuf,
+    sha256: String,
+}
+
+fn spec<T: serde::de::DeserializeOwned>(task: &Assignment) -> Result<T, String> {
+    serde_json::from_value(task.spec.clone())
+        .map_err(|e| format!("task `{}`: bad {} spec: {e}", task.name, task.kind))
+}
+
+fn input<'a>(
+    task: &'a Assignment,
+    name: &str,
+) -> Result<&'a hdmi_shared::runtime::InputArtifact, String> {
+    task.inputs
+        .get(name)
+        .ok_or_else(|| format!("task `{}` needs the output of `{name}`", task.name))
+}
+
+fn dataset(task: &Assignment) -> Result<(D4rlDataset, DatasetInput), String> {
+    let d: DatasetInput = serde_json::from_value(input(task, "dataset")?.summary.clone())
+        .map_err(|e| format!("the dataset task's summary: {e}"))?;
+    let data = D4rlDataset::read_hdf5(&d.path).map_err(|e| e.to_string())?;
+    let actual =
+        hdmi_shared::fs::file_sha256(&d.path).map_err(|e| format!("{}: {e}", d.path.display()))?;
+    if actual != d.sha256 {
+        return Err(format!(
+            "{} has sha256 {actual}, but the dataset task recorded {}: it changed on disk",
+            d.path.display(),
+            d.sha256
+        ));
+    }
+    Ok((data, d))
+}
+
+/// Reports extraction stages as task progress.
+struct StageProgress<'a> {
+    ctx: &'a TaskContext,
+    stage: String,
+    total: u64,
+}
+
+impl Progress for StageProgress<'_> {
+    fn stage(&mut self, name: &str, total: u64) {
+        self.stage = name.to_owned();
+        self.total = total;
+        self.ctx.progress(0.0, total as f64, name);
+    }
+    fn advance(&mut self, done: u64) {
+        self.ctx.progress(done as f64, self.total as f64, &self.stage);
+    }
+}
+
+impl WorkerExecutor {
+    fn extract_config(
+        &self,
+        task: &Assignment,
+        data_path: &std::path::Path,
+    ) -> Result<(ExtractConfig, Option<Shard>), String> {
+        let s: ExtractSpec = spec(task)?;
+        let mut cfg = s.extract;
+        cfg.run.out = task.out.clone();
+        cfg.run.threads = self.threads;
+        cfg.data.path = data_path.to_owned();
+        cfg.validate().map_err(|e| e.to_string())?;
+        Ok((cfg, s.shard.map(|s| Shard { index: s.index, count: s.count })))
+    }
+
+    fn run_task(&self, task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, String> {
+        crate::set_threads(self.threads);
+        let started = std::time::Instant::now();
+        let mut progress = StageProgress { ctx, stage: task.kind.clone(), total: 1 };
+        let mut summary = match task.kind.as_str() {
+            "sleep" => {
+                let s: SleepSpec = spec(task)?;
+                std::thread::sleep(std::time::Duration::from_millis(s.ms));
+                json!({})
+            }
+            "cluster" => {
+                let (data, d) = dataset(task)?;
+                let (cfg, _) = self.extract_config(task, &d.path)?;
+                progress.stage("cluster", 1);
+                let clusters = extract::cluster_stage(&cfg, &data).map_err(|e| e.to_string())?;
+                extract::save_clusters(&task.out, &clusters).map_err(|e| e.to_string())?;
+                progress.advance(1);
+                json!({ "clusters": clusters.k(), "episodes": clusters.episodes.len() })
+            }
+            "critic" => {
+                let (data, d) = dataset(task)?;
+                let (cfg, _) = self.extract_config(task, &d.path)?;
+                let resumed_from = checkpoint::latest(&task.out)
+                    .and_then(|c| checkpoint::read_manifest(&c).ok())
+                    .map_or(0, |m| m.step);
+                extract::critic_stage(&cfg, &data, &d.sha256, &task.out, &mut progress)
+                    .map_err(|e| e.to_string())?;
+                let last = checkpoint::latest(&task.out).ok_or("the critic wrote no checkpoint")?;
+                json!({ "checkpoint": last, "resumed_from": resumed_from })
+            }
+            "subgoals" => {
+                let (data, d) = dataset(task)?;
+                let (cfg, shard) = self.extract_config(task, &d.path)?;
+                let clusters = extract::load_clusters(&input(task, "cluster")?.out, &data)
+                    .map_err(|e| e.to_string())?;
+                let critic = match task.inputs.get("critic") {
+                    Some(c) => {
+                        let last = checkpoint::latest(&c.out)
+                            .ok_or_else(|| format!("{}: no critic checkpoint", c.out.display()))?;
+                        Some(DistanceCritic::load(&last, None).map_err(|e| e.to_string())?)
+                    }
+                    None => None,
+                };
+                let shard = shard.unwrap_or(Shard::ALL);
+                let part = extract::subgoal_stage(
+                    &cfg,
+                    &data,
+                    &clusters,
+                    critic.as_ref(),
+                    shard,
+                    &mut progress,
+                )
+                .map_err(|e| e.to_string())?;
+                extract::save_part(&cfg, &d.sha256, &part, &task.out).map_err(|e| e.to_string())?;
+                json!({
+                    "clusters": part.stats.iter().map(|c| c.cluster).collect::<Vec<_>>(),
+                    "goal_sequences": part.arrays.goals(),
+                    "segments": part.arrays.segment_count(),
+                })
+            }
+            "assemble" => {
+                let (_, d) = dataset(task)?;
+                let (cfg, _) = self.extract_config(task, &d.path)?;
+                let mut parts = Vec::new();
+                let mut times = BTreeMap::new();
+                for (name, art) in &task.inputs {
+                    let stage = name.split('-').next().unwrap_or(name);
+                    if let Some(s) = art.summary.get("seconds").and_then(|v| v.as_f64()) {
+                        *times.entry(stage.to_owned()).or_insert(0.0) += s;
+                    }
+                    if name.starts_with("subgoals") {
+                        parts.push(
+                            extract::load_part(&art.out, &d.sha256).map_err(|e| e.to_string())?,
+                        );
+                    }
+                }
+                let summary =
+                    extract::assemble(&cfg, &d.sha256, parts, times, &task.out, &mut progress)
+                        .map_err(|e| e.to_string())?;
+                json!({
+                    "path": task.out,
+                    "goal_sequences": summary.goal_sequences,
+                    "segments": summary.segments,
+                    "clusters": summary.manifest.clusters.len(),
+                })
+            }
+            "train" => self.train(task, ctx)?,
+            other => return Err(format!("a worker does not run `{other}` tasks")),
+        };
+        if let serde_json::Value::Object(m) = &mut summary {
+            m.insert("seconds".into(), json!(started.elapsed().as_secs_f64()));
+        }
+        Ok(summary)
+    }
+
+    fn train(&self, task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, String> {
+        let (data, d) = dataset(task)?;
+        let mut cfg = spec::<TrainSpec>(task)?.train;
+        cfg.run.out = task.out.clone();
+        cfg.run.threads = self.threads;
+        cfg.data.path = d.path.clone();
+        cfg.validate().map_err(|e| e.to_string())?;
+        std::fs::create_dir_all(&task.out).map_err(|e| format!("{}: {e}", task.out.display()))?;
+        let resolved = serde_json::to_string_pretty(&cfg).map_err(|e| e.to_string())?;
+        hdmi_shared::fs::write_atomic(&task.out.join("config.json"), resolved.as_bytes())
+            .map_err(|e| e.to_string())?;
+        let windows =
+            WindowDataset::new(&data, cfg.data.horizon as usize, cfg.data.normalizer, d.sha256)
+                .map_err(|e| e.to_string())?;
+        let learner = Flat::new(cfg.clone(), windows).map_err(|e| e.to_string())?;
+        let mut trainer = match checkpoint::latest(&task.out) {
+            Some(dir) => Trainer::resume(learner, &dir).map_err(|e| e.to_string())?,
+            None => Trainer::new(learner).map_err(|e| e.to_string())?,
+        };
+        let resumed_from = trainer.step();
+        if resumed_from > 0 {
+            ctx.log(format!("resuming from the checkpoint at step {resumed_from}"));
+        }
+        trainer.stop_when(ctx.cancel_flag());
+        let steps = cfg.train.steps;
+        let log_every = cfg.train.log_every;
+        let checkpoint_every = cfg.train.checkpoint_every;
+        let last = trainer
+            .run(|l| {
+                ctx.progress(l.step as f64, steps as f64, "train");
+                if l.step.is_multiple_of(log_every) || l.step == steps {
+                    ctx.metric(l.step, "loss", l.loss);
+                    for (name, v) in &l.parts {
+                        ctx.metric(l.step, name, *v);
+                    }
+                }
+                if l.step.is_multiple_of(checkpoint_every)
+                    && let Some(dir) = checkpoint::latest(&task.out)
+                {
+                    announce_checkpoint(ctx, &task.out, &dir, l.step);
+                }
+            })
+            .map_err(|e| e.to_string())?;
+        Ok(json!({ "checkpoint": last, "step": trainer.step(), "resumed_from": resumed_from }))
+    }
+}
+
+/// Tells the coordinator about a checkpoint: its folder (relative to the task's) and the sha256 of
+/// its manifest, which holds the sha256 of every file in it.
+fn announce_checkpoint(ctx: &TaskContext, out: &std::path::Path, dir: &std::path::Path, step: u64) {
+    let manifest = dir.join(checkpoint::MANIFEST_FILE);
+    if let Ok(sha) = hdmi_shared::fs::file_sha256(&manifest) {
+        let rel = dir.strip_prefix(out).unwrap_or(dir);
+        ctx.checkpoint(step, &rel.to_string_lossy(), &sha);
+    }
+}
+
+impl Executor for WorkerExecutor {
+    fn kinds(&self) -> Vec<String> {
+        KINDS.iter().map(|k| (*k).to_owned()).collect()
+    }
+
+    fn run(&self, task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, String> {
+        self.run_task(task, ctx)
+    }
+}
