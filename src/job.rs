@@ -223,7 +223,10 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
                 return Err(field("dataset.steps", "is needed with dataset.env"));
             }
             _ => {
-                return Err(field("dataset", "give either env and steps (generate) or path (load)"));
+                return Err(field(
+                    "dataset",
+                    "give either env and steps (generate) or path (load)",
+                ));
             }
         }
     }

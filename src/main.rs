@@ -54,9 +54,18 @@ enum Command {
     Worker(cli::runtime::AgentArgs),
     /// Serve as a sim actor (MuJoCo datasets and rollouts) of a coordinator.
     SimActor(cli::runtime::AgentArgs),
+    /// Checkpoints of running jobs: fetch one from the agent that wrote it, verified.
+    #[command(subcommand)]
+    Checkpoint(CheckpointCommand),
     /// Start workers and sim actors on a cluster (Slurm script, Kubernetes manifests).
     #[command(subcommand)]
     Launch(cli::runtime::LaunchCommand),
+}
+
+#[derive(Subcommand)]
+enum CheckpointCommand {
+    /// Fetch a task's latest checkpoint over the checkpoint exchange, checking every sha256.
+    Fetch(cli::checkpoint::FetchArgs),
 }
 
 fn main() -> ExitCode {
@@ -76,6 +85,7 @@ fn main() -> ExitCode {
         Command::Worker(args) => cli::runtime::agent(hdmi_shared::runtime::Role::Worker, args),
         Command::SimActor(args) => cli::runtime::agent(hdmi_shared::runtime::Role::SimActor, args),
         Command::Launch(cmd) => cli::runtime::launch(cmd),
+        Command::Checkpoint(CheckpointCommand::Fetch(args)) => cli::checkpoint::fetch(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -342,6 +342,23 @@ impl Journal {
         Ok(())
     }
 
+    /// The latest checkpoint of a task: (attempt, step, path, sha256, agent).
+    pub fn latest_checkpoint(
+        &self,
+        task_id: u64,
+    ) -> Result<Option<(u32, u64, String, String, String)>> {
+        self.conn
+            .query_row(
+                "SELECT c.attempt, c.step, c.path, c.sha256, a.worker FROM checkpoints c
+                 JOIN attempts a ON a.task_id = c.task_id AND a.attempt = c.attempt
+                 WHERE c.task_id = ?1 ORDER BY c.step DESC, c.rowid DESC LIMIT 1",
+                params![task_id as i64],
+                |r| Ok((r.get(0)?, r.get::<_, i64>(1)? as u64, r.get(2)?, r.get(3)?, r.get(4)?)),
+            )
+            .optional()
+            .map_err(sql(&self.path))
+    }
+
     /// Records an artifact (a done task's output, by content address).
     pub fn insert_artifact(
         &self,

@@ -624,6 +624,26 @@ impl Scheduler {
         Ok(())
     }
 
+    /// Where the latest checkpoint of `task_id` is (its agent must be known to name the host).
+    pub fn checkpoint(
+        &self,
+        task_id: u64,
+    ) -> Result<Option<hdmi_shared::runtime::CheckpointLocation>> {
+        let Some(task) = self.tasks.get(&task_id) else { return Ok(None) };
+        let Some((_, step, path, sha, agent)) = self.journal.latest_checkpoint(task_id)? else {
+            return Ok(None);
+        };
+        let Some(a) = self.agents.get(&agent) else { return Ok(None) };
+        Ok(Some(hdmi_shared::runtime::CheckpointLocation {
+            task_id,
+            step,
+            dir: task.record.out.join(path),
+            manifest_sha256: sha,
+            agent,
+            host: a.info.host.clone(),
+        }))
+    }
+
     /// True when some task is ready to hand out.
     pub fn has_ready(&self) -> bool {
         self.tasks.values().any(|t| t.record.state == TaskState::Ready as i32)

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use hdmi_shared::api::coordinator_server::CoordinatorServer;
 use hdmi_shared::runtime::{
-    ALIVE, AgentInfo, NEXT, NextRequest, REGISTER, REPORT, Registered, Report, topic,
+    ALIVE, AgentInfo, CHECKPOINT, NEXT, NextRequest, REGISTER, REPORT, Registered, Report, topic,
 };
 use hdmi_shared::transport::{Bus, BusOptions, Endpoint};
 use tokio::sync::Notify;
@@ -62,8 +62,12 @@ pub async fn serve(
         work: Notify::new(),
         instance: format!("{}-{}", std::process::id(), crate::scheduler::now()),
     });
-    let bus =
-        Bus::open(&BusOptions { listen: vec![opts.zenoh.clone()], ..Default::default() }).await?;
+    let bus = Bus::open(&BusOptions {
+        listen: vec![opts.zenoh.clone()],
+        router: true,
+        ..Default::default()
+    })
+    .await?;
     let _services = control_services(&bus, shared.clone()).await?;
 
     let token = opts.token.clone();
@@ -148,6 +152,13 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             }
         })
         .await?;
+    let s = shared.clone();
+    let checkpoint = bus
+        .create_service(&topic(CHECKPOINT), move |task_id: u64| {
+            let s = s.clone();
+            async move { s.lock().checkpoint(task_id).map_err(|e| e.to_string()) }
+        })
+        .await?;
     let watch = bus.open_liveliness(&format!("{ALIVE}/*")).await?;
     let s = shared;
     let liveliness = tokio::spawn(async move {
@@ -162,7 +173,7 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             s.work.notify_waiters();
         }
     });
-    Ok((register, next, report, AbortOnDrop(liveliness)))
+    Ok((register, next, report, checkpoint, AbortOnDrop(liveliness)))
 }
 
 struct AbortOnDrop(tokio::task::JoinHandle<()>);

@@ -107,6 +107,7 @@ pub async fn run_agent(
             .await?;
     let info = opts.info.clone();
     let _alive = bus.create_liveliness(&topic(ALIVE).join(&info.id)?).await?;
+    let files = crate::exchange::serve_files(&bus, &info.id).await?;
     register(&bus, &info).await;
     eprintln!(
         "{} {} connected to {} (kinds: {}; {} slot(s))",
@@ -136,6 +137,7 @@ pub async fn run_agent(
             {
                 Ok(Some(task)) => {
                     busy.fetch_add(1, Ordering::SeqCst);
+                    files.served.allow(&task.out);
                     let cancel = Arc::new(AtomicBool::new(false));
                     cancels
                         .lock()

@@ -9,12 +9,14 @@
 //! - [`transport`]: the one transport API (zenoh [`transport::Bus`] for control and cross-host
 //!   bytes, iceoryx2 [`transport::shm`] for same-host bulk bytes), topics, bulk arrays.
 //! - [`runtime`]: the coordinator ↔ agent control protocol (registration, task pull, reports).
+//! - [`exchange`]: task files (checkpoints) between agents, shared memory or zenoh by host, sha256-checked.
 //! - [`agent`]: the loop `hdmi worker` and `hdmi sim-actor` run around an executor.
 
 pub mod agent;
 pub mod api;
 pub mod d4rl;
 pub mod error;
+pub mod exchange;
 pub mod fs;
 pub mod runtime;
 pub mod transport;

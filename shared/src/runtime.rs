@@ -6,6 +6,8 @@
 //! | [`REGISTER`] | coordinator | [`AgentInfo`] → [`Registered`] |
 //! | [`NEXT`] | coordinator | [`NextRequest`] → `Option<`[`Assignment`]`>` (a long poll) |
 //! | [`REPORT`] | coordinator | [`Report`] → [`ReportAck`], sent after the journal write |
+//! | [`CHECKPOINT`] | coordinator | task id (`u64`) → `Option<`[`CheckpointLocation`]`>` |
+//! | `hdmi/files/<agent>` | each agent | a file of its task folders ([`crate::exchange`]) |
 //! | `hdmi/alive/<agent>` | agent's liveliness token | vanishes when the agent dies |
 //!
 //! Agents pull work: a free slot asks [`NEXT`]; the coordinator answers with a task whose kind the
@@ -24,6 +26,8 @@ pub const REGISTER: &str = "hdmi/coord/register";
 pub const NEXT: &str = "hdmi/coord/next";
 /// Agents report task events here.
 pub const REPORT: &str = "hdmi/coord/report";
+/// Consumers ask where a task's latest checkpoint is here.
+pub const CHECKPOINT: &str = "hdmi/coord/checkpoint";
 /// Parent of the agents' liveliness tokens.
 pub const ALIVE: &str = "hdmi/alive";
 
@@ -220,4 +224,21 @@ pub struct ReportAck {
     pub cancel: bool,
     /// The coordinator does not know this agent (it restarted): register again.
     pub unknown_agent: bool,
+}
+
+/// Where a task's latest checkpoint is, and how to check it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointLocation {
+    /// The task.
+    pub task_id: u64,
+    /// The checkpoint's step.
+    pub step: u64,
+    /// Its folder on the producer's host.
+    pub dir: PathBuf,
+    /// sha256 of its `manifest.json` (which holds the sha256 of every other file).
+    pub manifest_sha256: String,
+    /// The agent that wrote it (and serves it).
+    pub agent: String,
+    /// That agent's host.
+    pub host: HostId,
 }

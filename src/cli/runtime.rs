@@ -107,6 +107,9 @@ pub enum JobCommand {
     Watch {
         /// Job id.
         id: u64,
+        /// Print each event as a JSON line instead.
+        #[arg(long)]
+        json: bool,
         #[command(flatten)]
         api: ApiArgs,
     },
@@ -341,17 +344,23 @@ impl Client {
         Ok(self.inner.cancel_job(r).await.map_err(status)?.into_inner())
     }
 
-    /// Follows a job until it ends, showing its tasks; returns the final job.
-    pub async fn watch(&mut self, id: u64) -> Result<api::Job> {
+    /// Follows a job until it ends, showing its tasks (or printing JSON lines); returns the
+    /// final job.
+    pub async fn watch(&mut self, id: u64, json: bool) -> Result<api::Job> {
         let job = self.job(id).await?;
-        let mut display = JobDisplay::new(&job);
+        let mut display = (!json).then(|| JobDisplay::new(&job));
         let r = self.req(api::WatchJobRequest { job_id: id, after_seq: 0 });
         let mut stream = self.inner.watch_job(r).await.map_err(status)?.into_inner();
         while let Some(event) = stream.message().await.map_err(status)? {
-            display.event(&event);
+            match &mut display {
+                Some(d) => d.event(&event),
+                None => println!("{}", event_json(&event)),
+            }
         }
         let job = self.job(id).await?;
-        display.finish(&job);
+        if let Some(d) = &mut display {
+            d.finish(&job);
+        }
         Ok(job)
     }
 }
@@ -509,6 +518,23 @@ fn print_job(job: &api::Job) {
     println!("  run folder: {}", job.out);
 }
 
+fn event_json(e: &api::JobEvent) -> serde_json::Value {
+    let (kind, value) = match &e.event {
+        Some(job_event::Event::State(s)) => ("state", serde_json::json!(task_state_name(*s))),
+        Some(job_event::Event::JobState(s)) => ("job_state", serde_json::json!(job_state_name(*s))),
+        Some(job_event::Event::Progress(p)) => (
+            "progress",
+            serde_json::json!({ "done": p.done, "total": p.total, "message": p.message }),
+        ),
+        Some(job_event::Event::Metric(m)) => {
+            ("metric", serde_json::json!({ "step": m.step, "name": m.name, "value": m.value }))
+        }
+        Some(job_event::Event::Log(l)) => ("log", serde_json::json!(l)),
+        None => ("unknown", serde_json::Value::Null),
+    };
+    serde_json::json!({ "seq": e.seq, "unix": e.unix, "task": e.task, kind: value })
+}
+
 fn job_json(job: &api::Job) -> serde_json::Value {
     serde_json::json!({
         "id": job.id, "name": job.name, "state": job_state_name(job.state), "error": job.error,
@@ -537,7 +563,7 @@ pub fn job(cmd: JobCommand) -> Result<()> {
                 let job = c.submit(&text, &config.display().to_string()).await?;
                 println!("{}", job.id);
                 if watch {
-                    let job = c.watch(job.id).await?;
+                    let job = c.watch(job.id, false).await?;
                     if job.state != JobState::Done as i32 {
                         bail!("job {} {}: {}", job.id, job_state_name(job.state), job.error);
                     }
@@ -577,8 +603,8 @@ pub fn job(cmd: JobCommand) -> Result<()> {
                     print_job(&job);
                 }
             }
-            JobCommand::Watch { id, api } => {
-                let job = connect(&api).await?.watch(id).await?;
+            JobCommand::Watch { id, json, api } => {
+                let job = connect(&api).await?.watch(id, json).await?;
                 if job.state != JobState::Done as i32 {
                     bail!("job {id} {}: {}", job_state_name(job.state), job.error);
                 }
@@ -686,7 +712,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             let id = job.id;
             let mut watcher = Client::connect(&url, token.clone(), Duration::from_secs(5)).await?;
             tokio::select! {
-                job = watcher.watch(id) => job,
+                job = watcher.watch(id, false) => job,
                 () = shutdown_signal() => {
                     eprintln!("interrupted: cancelling job {id}");
                     let job = client.cancel(id).await?;

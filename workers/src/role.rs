@@ -63,6 +63,10 @@ struct TrainSpec {
 #[serde(deny_unknown_fields)]
 struct SleepSpec {
     ms: u64,
+    /// Tells otherwise identical sleep tasks apart (so that the cache does not merge them).
+    #[serde(default)]
+    #[allow(dead_code)]
+    index: u64,
 }
 
 /// A dataset input, as the `dataset` task summarizes it.

@@ -229,6 +229,10 @@ pub struct BusOptions {
     pub connect: Vec<Endpoint>,
     /// How long a silent peer is kept before its liveliness tokens vanish (default 3 s).
     pub lease: Option<Duration>,
+    /// Run as a zenoh router (the coordinator), which forwards between the sessions connected to
+    /// it; otherwise the session is a zenoh client of the routers it connects to (agents, CLI), so
+    /// agents on different hosts reach each other through the coordinator.
+    pub router: bool,
 }
 
 /// A zenoh session set up the hdmi way. Cheap to clone.
@@ -238,7 +242,8 @@ pub struct Bus {
 }
 
 impl Bus {
-    /// Opens a peer session: explicit endpoints, multicast and gossip scouting off.
+    /// Opens a session (client, or router when asked): explicit endpoints, multicast and gossip
+    /// scouting off.
     pub async fn open(opts: &BusOptions) -> Result<Self> {
         let endpoints = || {
             format!(
@@ -258,7 +263,7 @@ impl Bus {
         };
         let lease = opts.lease.unwrap_or(Duration::from_secs(3)).as_millis().max(500);
         for (key, value) in [
-            ("mode", "\"peer\"".to_owned()),
+            ("mode", if opts.router { "\"router\"" } else { "\"client\"" }.to_owned()),
             ("scouting/multicast/enabled", "false".into()),
             ("scouting/gossip/enabled", "false".into()),
             ("listen/endpoints", list(&opts.listen)),
@@ -531,9 +536,10 @@ mod tests {
     async fn request_reply_pubsub_and_liveliness_over_loopback() {
         let port = free_port();
         let ep = Endpoint::parse(&format!("127.0.0.1:{port}")).unwrap();
-        let server = Bus::open(&BusOptions { listen: vec![ep.clone()], ..Default::default() })
-            .await
-            .unwrap();
+        let server =
+            Bus::open(&BusOptions { listen: vec![ep.clone()], router: true, ..Default::default() })
+                .await
+                .unwrap();
         let client =
             Bus::open(&BusOptions { connect: vec![ep], ..Default::default() }).await.unwrap();
         let topic = Topic::new("test/double").unwrap();

@@ -1,0 +1,602 @@
+//! The distributed runtime with real processes: `hdmi coordinator`, `hdmi worker` and `hdmi
+//! sim-actor` talking over zenoh (TCP), iceoryx2 and gRPC, journaled in SQLite. Killed processes
+//! are killed with SIGKILL. The tests run one at a time (they share two cores).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// A child process killed (SIGKILL) and reaped when dropped.
+struct Proc(Child);
+
+impl Proc {
+    fn kill9(&mut self) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGKILL) };
+        let _ = self.0.wait();
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.kill9();
+    }
+}
+
+/// A coordinator and its agents, each a separate `hdmi` process; `prefix` runs every command
+/// inside a network namespace (`ip netns exec NS`) when set.
+struct Cluster {
+    root: PathBuf,
+    _dir: tempfile::TempDir,
+    grpc: String,
+    zenoh_listen: String,
+    token: Option<String>,
+    coordinator: Option<Proc>,
+    agents: BTreeMap<String, Proc>,
+    netns: Option<String>,
+}
+
+fn hdmi_command(netns: Option<&str>) -> Command {
+    match netns {
+        Some(ns) => {
+            let mut c = Command::new("ip");
+            c.args(["netns", "exec", ns, env!("CARGO_BIN_EXE_hdmi")]);
+            c
+        }
+        None => Command::new(env!("CARGO_BIN_EXE_hdmi")),
+    }
+}
+
+impl Cluster {
+    fn new(token: Option<&str>) -> Self {
+        Self::with_zenoh(token, &format!("tcp/127.0.0.1:{}", free_port()), None)
+    }
+
+    fn with_zenoh(token: Option<&str>, zenoh_listen: &str, netns: Option<&str>) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = Self {
+            root: dir.path().join("runs"),
+            _dir: dir,
+            grpc: format!("127.0.0.1:{}", free_port()),
+            zenoh_listen: zenoh_listen.to_owned(),
+            token: token.map(str::to_owned),
+            coordinator: None,
+            agents: BTreeMap::new(),
+            netns: netns.map(str::to_owned),
+        };
+        c.start_coordinator();
+        c
+    }
+
+    fn log(&self, name: &str) -> std::fs::File {
+        std::fs::create_dir_all(self.root.join("logs")).unwrap();
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(self.root.join("logs").join(format!("{name}.log")))
+            .unwrap()
+    }
+
+    fn start_coordinator(&mut self) {
+        let mut cmd = hdmi_command(self.netns.as_deref());
+        cmd.args(["coordinator", "--root"]).arg(&self.root).args([
+            "--grpc",
+            &self.grpc,
+            "--zenoh",
+            &self.zenoh_listen,
+        ]);
+        if let Some(t) = &self.token {
+            cmd.args(["--token", t]);
+        }
+        let log = self.log("coordinator");
+        cmd.stdout(log.try_clone().unwrap()).stderr(log).stdin(Stdio::null());
+        self.coordinator = Some(Proc(cmd.spawn().unwrap()));
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while !self.api(&["job", "list"]).status.success() {
+            assert!(Instant::now() < deadline, "the coordinator did not come up: {}", self.logs());
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    fn agent(&mut self, role: &str, id: &str, endpoint: &str, netns: Option<&str>) {
+        let mut cmd = hdmi_command(netns);
+        cmd.args([role, "--coordinator", endpoint, "--id", id, "--threads", "1"]);
+        let log = self.log(id);
+        cmd.stdout(log.try_clone().unwrap()).stderr(log).stdin(Stdio::null());
+        self.agents.insert(id.to_owned(), Proc(cmd.spawn().unwrap()));
+    }
+
+    fn worker(&mut self, id: &str) {
+        let ep = self.zenoh_listen.clone();
+        self.agent("worker", id, &ep, None);
+    }
+
+    fn sim_actor(&mut self, id: &str) {
+        let ep = self.zenoh_listen.clone();
+        self.agent("sim-actor", id, &ep, None);
+    }
+
+    fn logs(&self) -> String {
+        let mut out = String::new();
+        if let Ok(dir) = std::fs::read_dir(self.root.join("logs")) {
+            for e in dir.flatten() {
+                let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+                let tail: Vec<&str> = text.lines().rev().take(15).collect();
+                out += &format!(
+                    "\n--- {} ---\n{}",
+                    e.path().display(),
+                    tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+                );
+            }
+        }
+        out
+    }
+
+    /// Runs an `hdmi` API command against this coordinator (with its token).
+    fn api(&self, args: &[&str]) -> Output {
+        self.api_with(args, self.token.as_deref())
+    }
+
+    fn api_with(&self, args: &[&str], token: Option<&str>) -> Output {
+        let mut cmd = hdmi_command(self.netns.as_deref());
+        cmd.args(args).env("HDMI_API", format!("http://{}", self.grpc)).env_remove("HDMI_TOKEN");
+        if let Some(t) = token {
+            cmd.env("HDMI_TOKEN", t);
+        }
+        cmd.output().unwrap()
+    }
+
+    fn ok(&self, args: &[&str]) -> String {
+        let out = self.api(args);
+        assert!(
+            out.status.success(),
+            "hdmi {args:?} failed: {}{}",
+            String::from_utf8_lossy(&out.stderr),
+            self.logs()
+        );
+        String::from_utf8(out.stdout).unwrap()
+    }
+
+    fn submit(&self, config: &str) -> u64 {
+        let path = self.root.join(format!("job-{}.toml", free_port()));
+        std::fs::write(&path, config).unwrap();
+        self.ok(&["job", "submit", path.to_str().unwrap()]).trim().parse().unwrap()
+    }
+
+    fn status(&self, job: u64) -> Value {
+        serde_json::from_str(&self.ok(&["job", "status", &job.to_string(), "--json"])).unwrap()
+    }
+
+    fn task<'a>(status: &'a Value, name: &str) -> &'a Value {
+        status["tasks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|t| t["name"] == name)
+            .unwrap_or_else(|| panic!("no task {name}"))
+    }
+
+    /// Polls until `pred` holds on the job's status.
+    fn wait_until(
+        &self,
+        job: u64,
+        what: &str,
+        timeout: Duration,
+        pred: impl Fn(&Value) -> bool,
+    ) -> Value {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let s = self.status(job);
+            if pred(&s) {
+                return s;
+            }
+            assert!(
+                s["state"] == "running" || pred(&s),
+                "job ended before {what}: {s:#}{}",
+                self.logs()
+            );
+            assert!(
+                Instant::now() < deadline,
+                "timed out waiting for {what}: {s:#}{}",
+                self.logs()
+            );
+            std::thread::sleep(Duration::from_millis(150));
+        }
+    }
+
+    fn wait_done(&self, job: u64, timeout: Duration) -> Value {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let s = self.status(job);
+            if s["state"] != "running" {
+                assert_eq!(s["state"], "done", "job {job}: {s:#}{}", self.logs());
+                return s;
+            }
+            assert!(Instant::now() < deadline, "job {job} still running: {s:#}{}", self.logs());
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+
+    fn journal(&self) -> rusqlite::Connection {
+        rusqlite::Connection::open(self.root.join("journal.sqlite")).unwrap()
+    }
+}
+
+/// Attempts of `task_id`: (attempt, worker, outcome, started).
+fn attempts(db: &rusqlite::Connection, task_id: u64) -> Vec<(u32, String, String, f64)> {
+    let mut stmt = db.prepare("SELECT attempt, worker, outcome, started FROM attempts WHERE task_id = ?1 ORDER BY attempt").unwrap();
+    stmt.query_map([task_id as i64], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)))
+        .unwrap()
+        .map(Result::unwrap)
+        .collect()
+}
+
+fn summary(db: &rusqlite::Connection, task_id: u64) -> Value {
+    let text: String = db
+        .query_row("SELECT summary FROM tasks WHERE id = ?1", [task_id as i64], |r| r.get(0))
+        .unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+const DATASET: &str = "[dataset]\nenv = \"maze2d-umaze\"\nsteps = 5000\n";
+
+fn train_section(steps: u64, checkpoint_every: u64) -> String {
+    format!(
+        "[train]\n[train.model]\npreset = \"laptop\"\n[train.diffusion]\nsteps = 10\n\
+         [train.train]\nsteps = {steps}\nbatch_size = 8\nlog_every = 20\ncheckpoint_every = {checkpoint_every}\nema_start = 10\n"
+    )
+}
+
+const SUBGOALS: &str = "[subgoals]\n[subgoals.data]\ngoal_dims = 2\n[subgoals.cluster]\ntarget_size = 20\n\
+    [subgoals.critic]\nhidden = 64\n[subgoals.critic_train]\nsteps = 800\nbatch_size = 64\ncritic_lr = 1e-3\nactor_lr = 1e-3\n\
+    checkpoint_every = 200\n[subgoals.search]\nbuffer_size = 60\nmax_dist = 8.0\n";
+
+fn sha256(path: &Path) -> String {
+    let out = Command::new("sha256sum").arg(path).output().unwrap();
+    String::from_utf8(out.stdout).unwrap().split_whitespace().next().unwrap().to_owned()
+}
+
+#[test]
+fn a_job_runs_across_a_coordinator_two_workers_and_a_sim_actor_and_reruns_from_the_cache() {
+    let _serial = serial();
+    let mut c = Cluster::new(None);
+    c.worker("t1-worker-a");
+    c.worker("t1-worker-b");
+    c.sim_actor("t1-sim");
+    let config = format!("name = \"whole\"\n{DATASET}{SUBGOALS}{}", train_section(150, 50));
+    let job = c.submit(&config);
+    let s = c.wait_done(job, Duration::from_secs(300));
+    let names: Vec<&str> =
+        s["tasks"].as_array().unwrap().iter().map(|t| t["name"].as_str().unwrap()).collect();
+    for want in ["dataset", "cluster", "critic", "subgoals-0", "subgoals-1", "assemble", "train"] {
+        assert!(names.contains(&want), "{want} missing from {names:?}");
+    }
+    // Each task ran once, on an agent that runs its kind.
+    for t in s["tasks"].as_array().unwrap() {
+        assert_eq!(t["state"], "done", "{t:#}");
+        assert_eq!(t["attempts"], 1, "{t:#}");
+        let worker = t["worker"].as_str().unwrap();
+        if t["name"] == "dataset" {
+            assert_eq!(worker, "t1-sim");
+        } else {
+            assert!(worker.starts_with("t1-worker-"), "{t:#}");
+        }
+    }
+    let assemble = Cluster::task(&s, "assemble");
+    assert!(Path::new(assemble["out"].as_str().unwrap()).join("hierarchy.safetensors").exists());
+    // The run folder has the resolved config and links to every task's output.
+    let out = PathBuf::from(s["out"].as_str().unwrap());
+    assert!(out.join("config.json").exists() && out.join("tasks/assemble/manifest.json").exists());
+
+    let workers: Value = serde_json::from_str(&c.ok(&["job", "workers", "--json"])).unwrap();
+    let alive: Vec<&str> = workers
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|w| w["alive"] == true)
+        .map(|w| w["id"].as_str().unwrap())
+        .collect();
+    assert_eq!(alive.len(), 3, "{workers:#}");
+
+    // The checkpoint exchange on one host goes over iceoryx2, and every file checks out.
+    let train = Cluster::task(&s, "train");
+    let fetched = c.root.join("fetched");
+    let out = c.ok(&[
+        "checkpoint",
+        "fetch",
+        "--coordinator",
+        &c.zenoh_listen,
+        "--task",
+        &train["id"].to_string(),
+        "--out",
+        fetched.to_str().unwrap(),
+        "--json",
+    ]);
+    let f: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(f["route"], "iceoryx2", "{f:#}");
+    assert_eq!(f["step"], 150);
+    let source = PathBuf::from(train["out"].as_str().unwrap()).join("checkpoints/step-000000150");
+    for file in f["files"].as_array().unwrap() {
+        let name = file["file"].as_str().unwrap();
+        assert_eq!(
+            sha256(&PathBuf::from(f["dir"].as_str().unwrap()).join(name)),
+            sha256(&source.join(name)),
+            "{name}"
+        );
+    }
+
+    // The same job again: every task is served from the content-addressed cache.
+    let again = c.submit(&config);
+    let s = c.wait_done(again, Duration::from_secs(60));
+    for t in s["tasks"].as_array().unwrap() {
+        assert_eq!((t["cached"].as_bool(), t["attempts"].as_u64()), (Some(true), Some(0)), "{t:#}");
+    }
+}
+
+#[test]
+fn a_worker_killed_mid_training_is_replaced_and_the_shard_resumes_from_its_checkpoint() {
+    let _serial = serial();
+    let mut c = Cluster::new(None);
+    c.worker("t2-worker-a");
+    c.worker("t2-worker-b");
+    c.sim_actor("t2-sim");
+    let job = c.submit(&format!("name = \"killworker\"\n{DATASET}{}", train_section(1200, 100)));
+    let s = c.wait_until(job, "training past step 300", Duration::from_secs(300), |s| {
+        let t = Cluster::task(s, "train");
+        t["state"] == "running" && t["progress"][0].as_f64().unwrap_or(0.0) >= 300.0
+    });
+    let victim = Cluster::task(&s, "train")["worker"].as_str().unwrap().to_owned();
+    c.agents.get_mut(&victim).unwrap().kill9();
+    let s = c.wait_done(job, Duration::from_secs(300));
+    let train = Cluster::task(&s, "train");
+    let id = train["id"].as_u64().unwrap();
+    let db = c.journal();
+    let a = attempts(&db, id);
+    assert_eq!(a.len(), 2, "{a:?}");
+    assert_eq!((a[0].1.as_str(), a[0].2.as_str()), (victim.as_str(), "lost"));
+    assert_eq!(a[1].2, "done");
+    assert_ne!(a[1].1, victim, "the retry ran on the surviving worker");
+    let resumed = summary(&db, id)["resumed_from"].as_u64().unwrap();
+    assert!(resumed >= 300, "the second attempt resumed from step {resumed}");
+    assert_eq!(summary(&db, id)["step"], 1200);
+}
+
+#[test]
+fn a_coordinator_killed_mid_job_resumes_from_its_journal_without_rerunning_finished_tasks() {
+    let _serial = serial();
+    let mut c = Cluster::new(None);
+    c.worker("t3-worker-a");
+    c.worker("t3-worker-b");
+    c.sim_actor("t3-sim");
+    let job =
+        c.submit(&format!("name = \"killcoord\"\n{DATASET}{SUBGOALS}{}", train_section(1500, 100)));
+    c.wait_until(job, "the dataset and a running training", Duration::from_secs(300), |s| {
+        Cluster::task(s, "dataset")["state"] == "done"
+            && Cluster::task(s, "train")["state"] == "running"
+    });
+    c.coordinator.as_mut().unwrap().kill9();
+    let killed_at = hdmi_now();
+    let done_before: Vec<(u64, usize)> = {
+        let db = c.journal();
+        let mut stmt = db.prepare("SELECT id FROM tasks WHERE state = 4").unwrap();
+        let ids: Vec<u64> = stmt
+            .query_map([], |r| r.get::<_, i64>(0))
+            .unwrap()
+            .map(|r| r.unwrap() as u64)
+            .collect();
+        ids.into_iter().map(|id| (id, attempts(&db, id).len())).collect()
+    };
+    assert!(!done_before.is_empty());
+    std::thread::sleep(Duration::from_secs(1));
+    c.start_coordinator();
+    let s = c.wait_done(job, Duration::from_secs(300));
+    let db = c.journal();
+    for (id, n) in &done_before {
+        let a = attempts(&db, *id);
+        assert_eq!(a.len(), *n, "finished task {id} ran again after the restart: {a:?}");
+        assert!(a.iter().all(|x| x.3 < killed_at), "{a:?}");
+    }
+    for t in s["tasks"].as_array().unwrap() {
+        let a = attempts(&db, t["id"].as_u64().unwrap());
+        assert_eq!(a.iter().filter(|x| x.2 == "done").count(), 1, "{}: {a:?}", t["name"]);
+    }
+}
+
+fn hdmi_now() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64()
+}
+
+#[test]
+fn the_api_requires_its_token_names_bad_fields_streams_events_in_order_and_serves_reflection() {
+    let _serial = serial();
+    let mut c = Cluster::new(Some("s3cret"));
+    let no_token = c.api_with(&["job", "list"], None);
+    assert!(!no_token.status.success());
+    assert!(String::from_utf8_lossy(&no_token.stderr).contains("unauthenticated"), "{no_token:?}");
+    let wrong = c.api_with(&["job", "list"], Some("guess"));
+    assert!(
+        String::from_utf8_lossy(&wrong.stderr)
+            .contains("unauthenticated: the bearer token is wrong"),
+        "{wrong:?}"
+    );
+
+    let bad = c.root.join("bad.toml");
+    std::fs::write(&bad, "name = \"bad\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 0\n").unwrap();
+    let out = c.api(&["job", "submit", bad.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("invalid argument") && err.contains("`dataset.steps`: must be at least 1"),
+        "{err}"
+    );
+    std::fs::write(&bad, "name = \"bad\"\n[sleep]\ntasks = 1\nsnooze = 3\n").unwrap();
+    let err = String::from_utf8_lossy(&c.api(&["job", "submit", bad.to_str().unwrap()]).stderr)
+        .into_owned();
+    assert!(err.contains("`sleep`") && err.contains("snooze"), "{err}");
+    let err = String::from_utf8_lossy(&c.api(&["job", "status", "0"]).stderr).into_owned();
+    assert!(err.contains("invalid argument: `job_id`"), "{err}");
+
+    c.worker("t4-worker");
+    let job = c.submit("name = \"sleepy\"\n[sleep]\ntasks = 3\nms = 50\n");
+    let out = c.ok(&["job", "watch", &job.to_string(), "--json"]);
+    let events: Vec<Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let seqs: Vec<u64> = events.iter().map(|e| e["seq"].as_u64().unwrap()).collect();
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    for task in ["sleep-0", "sleep-1", "sleep-2"] {
+        let states: Vec<&str> = events
+            .iter()
+            .filter(|e| e["task"] == task)
+            .filter_map(|e| e["state"].as_str())
+            .collect();
+        assert_eq!(states, ["running", "done"], "{task}: {events:#?}");
+    }
+    assert_eq!(events.last().unwrap()["job_state"], "done");
+    assert_eq!(events.first().unwrap()["job_state"], "running");
+
+    // Server reflection lists the service.
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let services = rt.block_on(async {
+        use tonic_reflection::pb::v1::ServerReflectionRequest;
+        use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+        use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+        use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", c.grpc))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut client = ServerReflectionClient::new(channel);
+        let req = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut stream = client
+            .server_reflection_info(tokio_stream::iter(vec![req]))
+            .await
+            .unwrap()
+            .into_inner();
+        let resp = stream.message().await.unwrap().unwrap();
+        match resp.message_response {
+            Some(MessageResponse::ListServicesResponse(l)) => {
+                l.service.into_iter().map(|s| s.name).collect::<Vec<_>>()
+            }
+            other => panic!("{other:?}"),
+        }
+    });
+    assert!(services.contains(&"hdmi.v1.Coordinator".to_owned()), "{services:?}");
+    drop(c.agents.remove("t4-worker"));
+}
+
+/// Two network namespaces joined by a veth pair; removed when dropped.
+struct Namespaces {
+    a: String,
+    b: String,
+}
+
+fn ip(args: &[&str]) -> bool {
+    Command::new("ip").args(args).status().is_ok_and(|s| s.success())
+}
+
+/// Removes a namespace if it exists (left by an interrupted run), silently.
+fn remove_netns(name: &str) {
+    let _ = Command::new("ip").args(["netns", "del", name]).stderr(Stdio::null()).status();
+}
+
+impl Namespaces {
+    fn create(tag: &str) -> Option<Self> {
+        let (a, b) = (format!("hdmi-{tag}-a"), format!("hdmi-{tag}-b"));
+        remove_netns(&a);
+        remove_netns(&b);
+        if !ip(&["netns", "add", &a]) {
+            return None;
+        }
+        let ns = Self { a, b };
+        let (va, vb) = (format!("v{tag}a"), format!("v{tag}b"));
+        let ok = ip(&["netns", "add", &ns.b])
+            && ip(&["link", "add", &va, "type", "veth", "peer", "name", &vb])
+            && ip(&["link", "set", &va, "netns", &ns.a])
+            && ip(&["link", "set", &vb, "netns", &ns.b])
+            && ip(&["-n", &ns.a, "addr", "add", "10.203.7.1/24", "dev", &va])
+            && ip(&["-n", &ns.b, "addr", "add", "10.203.7.2/24", "dev", &vb])
+            && ip(&["-n", &ns.a, "link", "set", &va, "up"])
+            && ip(&["-n", &ns.b, "link", "set", &vb, "up"])
+            && ip(&["-n", &ns.a, "link", "set", "lo", "up"])
+            && ip(&["-n", &ns.b, "link", "set", "lo", "up"]);
+        assert!(ok, "could not set up the veth pair between {} and {}", ns.a, ns.b);
+        Some(ns)
+    }
+}
+
+impl Drop for Namespaces {
+    fn drop(&mut self) {
+        remove_netns(&self.a);
+        remove_netns(&self.b);
+    }
+}
+
+#[test]
+fn a_worker_in_another_network_namespace_trains_over_zenoh_tcp_and_its_checkpoint_crosses_intact() {
+    let _serial = serial();
+    let is_root = unsafe { libc::geteuid() } == 0;
+    let Some(ns) =
+        Namespaces::create(&format!("{}", std::process::id() % 10000)).filter(|_| is_root)
+    else {
+        // Creating network namespaces needs root (CI runs as root).
+        eprintln!("SKIPPED: cannot create network namespaces here (not root)");
+        assert!(!is_root, "root but no network namespaces");
+        return;
+    };
+    let endpoint = format!("tcp/10.203.7.1:{}", free_port());
+    let mut c = Cluster::with_zenoh(None, &endpoint, Some(&ns.a));
+    c.agent("sim-actor", "t5-sim", &endpoint, Some(&ns.a));
+    c.agent("worker", "t5-worker-remote", &endpoint, Some(&ns.b));
+    // The worker's namespace cannot reach the coordinator's loopback: zenoh over the veth is all.
+    let job = c.submit(&format!("name = \"crosshost\"\n{DATASET}{}", train_section(120, 40)));
+    let s = c.wait_done(job, Duration::from_secs(300));
+    let train = Cluster::task(&s, "train");
+    assert_eq!(train["worker"], "t5-worker-remote");
+    let fetched = c.root.join("fetched");
+    let mut cmd = hdmi_command(Some(&ns.a));
+    let out = cmd
+        .args([
+            "checkpoint",
+            "fetch",
+            "--coordinator",
+            &endpoint,
+            "--task",
+            &train["id"].to_string(),
+            "--out",
+        ])
+        .arg(&fetched)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stderr), c.logs());
+    let f: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(f["route"], "zenoh", "{f:#}");
+    assert_eq!(f["agent"], "t5-worker-remote");
+    let source = PathBuf::from(train["out"].as_str().unwrap()).join("checkpoints/step-000000120");
+    let files = f["files"].as_array().unwrap();
+    assert!(files.len() >= 4, "{f:#}");
+    for file in files {
+        let name = file["file"].as_str().unwrap();
+        let got = PathBuf::from(f["dir"].as_str().unwrap()).join(name);
+        assert_eq!(sha256(&got), sha256(&source.join(name)), "{name}");
+        assert_eq!(sha256(&got), file["sha256"].as_str().unwrap(), "{name}");
+    }
+    c.agents.clear();
+    c.coordinator = None;
+}
