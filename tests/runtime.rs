@@ -600,3 +600,49 @@ fn a_worker_in_another_network_namespace_trains_over_zenoh_tcp_and_its_checkpoin
     c.agents.clear();
     c.coordinator = None;
 }
+
+#[test]
+fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_envs() {
+    use hdmi_shared::transport::{Bus, BusOptions, Endpoint, Route};
+    use hdmi_sim::remote::{OpenRequest, SimClient};
+    let _serial = serial();
+    let mut c = Cluster::new(None);
+    c.sim_actor("t6-sim");
+    let rt =
+        tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let bus = rt
+        .block_on(Bus::open(&BusOptions {
+            connect: vec![Endpoint::parse(&c.zenoh_listen).unwrap()],
+            ..Default::default()
+        }))
+        .unwrap();
+    let open = OpenRequest { env: "maze2d-umaze".into(), batch: 8, seed: 3, threads: 1 };
+    let compiled = hdmi_sim::CompiledMaze::by_name("maze2d-umaze").unwrap();
+    let actions: Vec<Vec<f32>> =
+        (0..30).map(|t| (0..16).map(|i| (((t * 16 + i) as f32) * 0.37).sin()).collect()).collect();
+    for route in [Route::SharedMemory, Route::Network] {
+        // The service comes up shortly after the process starts.
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let (mut client, first) = loop {
+            match SimClient::open(route, "t6-sim", Some((bus.clone(), rt.handle().clone())), &open)
+            {
+                Ok(x) => break x,
+                Err(e) => {
+                    assert!(Instant::now() < deadline, "{route:?}: {e}{}", c.logs());
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+            }
+        };
+        let mut local = hdmi_sim::VecEnv::with_threads(&compiled, 8, 3, 1);
+        assert_eq!(first, local.observations, "{route:?}: reset observations");
+        for a in &actions {
+            let remote = client.step(a).unwrap();
+            local.actions.copy_from_slice(a);
+            local.step();
+            assert_eq!(remote.observations, local.observations, "{route:?}");
+            assert_eq!(remote.rewards, local.rewards, "{route:?}");
+        }
+        let e = client.step(&[0.0; 3]).unwrap_err().to_string();
+        assert!(e.contains("encode") || e.contains("needs") || e.contains("shape"), "{e}");
+    }
+}

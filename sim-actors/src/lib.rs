@@ -19,6 +19,7 @@ pub mod error;
 pub mod maps;
 pub mod mjcf;
 pub mod ref_scores;
+pub mod remote;
 pub mod role;
 pub mod vec_env;
 

@@ -267,24 +267,27 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
 /// `hdmi worker` / `hdmi sim-actor`.
 pub fn agent(role: Role, args: AgentArgs) -> Result<()> {
     let coordinator = Endpoint::parse(&args.coordinator)?;
+    // Before this process makes iceoryx2 resources of its own: iceoryx2 tells a dead node by its
+    // process lock, which a process cannot see on its own nodes.
+    let cleaned = hdmi_shared::transport::shm::remove_stale_resources();
+    if cleaned > 0 {
+        eprintln!("removed the shared-memory resources of {cleaned} dead process(es)");
+    }
     let threads = args.threads.max(1);
     let _ = rayon::ThreadPoolBuilder::new().num_threads(threads as usize).build_global();
     let executor: Arc<dyn hdmi_shared::agent::Executor> = match role {
         Role::Worker => Arc::new(hdmi_workers::role::WorkerExecutor { threads: threads as i32 }),
-        Role::SimActor => {
-            let cleaned = hdmi_shared::transport::shm::remove_stale_resources();
-            if cleaned > 0 {
-                eprintln!("removed the shared-memory resources of {cleaned} dead process(es)");
-            }
-            Arc::new(hdmi_sim::role::SimExecutor)
-        }
+        Role::SimActor => Arc::new(hdmi_sim::role::SimExecutor),
     };
     let info = AgentInfo::current(args.id, role, executor.kinds(), args.slots);
-    runtime()?.block_on(run_agent(
-        AgentOptions { coordinator, info },
-        executor,
-        shutdown_signal(),
-    ))?;
+    runtime()?.block_on(async move {
+        // A sim actor also serves batched env steps (iceoryx2 on this host, zenoh elsewhere).
+        let _steps = match role {
+            Role::SimActor => Some(hdmi_sim::remote::serve_steps(&coordinator, &info.id).await?),
+            Role::Worker => None,
+        };
+        run_agent(AgentOptions { coordinator, info }, executor, shutdown_signal()).await
+    })?;
     Ok(())
 }
 

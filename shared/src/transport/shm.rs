@@ -49,18 +49,24 @@ fn node(topic: &Topic) -> Result<Node<ipc::Service>> {
         .map_err(|e| fail(topic, "node", e))
 }
 
-fn service(node: &Node<ipc::Service>, topic: &Topic) -> Result<Rr> {
+/// The service of `topic`: a server creates it (or reopens its own after a restart); a client
+/// only opens it, so that a client never leaves behind a service no server made.
+fn service(node: &Node<ipc::Service>, topic: &Topic, create: bool) -> Result<Rr> {
     let name: ServiceName =
         topic.as_str().try_into().map_err(|e| fail(topic, "service name", e))?;
-    node.service_builder(&name)
+    let builder = node
+        .service_builder(&name)
         .request_response::<[u8], [u8]>()
         .max_active_requests_per_client(1)
         .max_response_buffer_size(1)
         .max_servers(1)
         .max_clients(8)
-        .max_nodes(10)
-        .open_or_create()
-        .map_err(|e| fail(topic, "service", e))
+        .max_nodes(10);
+    if create {
+        builder.open_or_create().map_err(|e| fail(topic, "service", e))
+    } else {
+        builder.open().map_err(|e| fail(topic, "open (is its server running?)", e))
+    }
 }
 
 /// Serves requests on a topic from a dedicated thread until dropped.
@@ -100,7 +106,7 @@ impl ShmServer {
             .spawn(move || {
                 let setup = || -> Result<_> {
                     let node = node(&topic)?;
-                    let service = service(&node, &topic)?;
+                    let service = service(&node, &topic, true)?;
                     let server = service
                         .server_builder()
                         .initial_max_slice_len(initial_response_len.max(1))
@@ -202,10 +208,10 @@ impl Deref for ShmResponse {
 }
 
 impl ShmClient {
-    /// Opens (or creates, if the server is not up yet) the service of `topic`.
+    /// Opens the service of `topic`; fails if no server has created it.
     pub fn open(topic: &Topic, initial_request_len: usize) -> Result<Self> {
         let node = node(topic)?;
-        let service = service(&node, topic)?;
+        let service = service(&node, topic, false)?;
         let client = service
             .client_builder()
             .initial_max_slice_len(initial_request_len.max(1))
@@ -266,6 +272,9 @@ mod tests {
         })
         .unwrap();
         let client = ShmClient::open(&topic, 4).unwrap();
+        let e =
+            ShmClient::open(&Topic::new("hdmi/test/nobody-serves-this").unwrap(), 4).err().unwrap();
+        assert!(e.to_string().contains("is its server running?"), "{e}");
         for n in [3usize, 5000, 3 << 20] {
             let r = client
                 .request(
