@@ -611,10 +611,10 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
     let rt =
         tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let bus = rt
-        .block_on(Bus::open(&BusOptions {
-            connect: vec![Endpoint::parse(&c.zenoh_listen).unwrap()],
-            ..Default::default()
-        }))
+        .block_on(Bus::open(&BusOptions::client(
+            Endpoint::parse(&c.zenoh_listen).unwrap(),
+            Some(Duration::from_secs(30)),
+        )))
         .unwrap();
     let open = OpenRequest { env: "maze2d-umaze".into(), batch: 8, seed: 3, threads: 1 };
     let compiled = hdmi_sim::CompiledMaze::by_name("maze2d-umaze").unwrap();

@@ -103,7 +103,7 @@ pub async fn run_agent(
     stop: impl std::future::Future<Output = ()>,
 ) -> Result<()> {
     let bus =
-        Bus::open(&BusOptions { connect: vec![opts.coordinator.clone()], ..Default::default() })
+        Bus::open(&BusOptions::client(opts.coordinator.clone(), None))
             .await?;
     let info = opts.info.clone();
     let _alive = bus.create_liveliness(&topic(ALIVE).join(&info.id)?).await?;
@@ -123,11 +123,13 @@ pub async fn run_agent(
     let forwarder =
         tokio::spawn(forward_reports(bus.clone(), info.clone(), events_rx, cancels.clone()));
     let busy = Arc::new(AtomicU32::new(0));
+    // Woken by a task thread when its slot frees.
+    let slot_freed = Arc::new(tokio::sync::Notify::new());
     let poll = async {
         let next = topic(NEXT);
         loop {
             if busy.load(Ordering::SeqCst) >= info.slots {
-                tokio::time::sleep(Duration::from_millis(20)).await;
+                let _ = tokio::time::timeout(Duration::from_millis(500), slot_freed.notified()).await;
                 continue;
             }
             let request = NextRequest { agent: info.id.clone(), wait_ms: 1000 };
@@ -153,6 +155,7 @@ pub async fn run_agent(
                     };
                     let executor = executor.clone();
                     let busy = busy.clone();
+                    let slot_freed = slot_freed.clone();
                     let cancels = cancels.clone();
                     let spawned = std::thread::Builder::new()
                         .name(format!("task-{}", task.task_id))
@@ -180,6 +183,7 @@ pub async fn run_agent(
                                 .unwrap_or_else(|p| p.into_inner())
                                 .retain(|(id, _)| *id != task.task_id);
                             busy.fetch_sub(1, Ordering::SeqCst);
+                            slot_freed.notify_one();
                         });
                     if let Err(e) = spawned {
                         eprintln!("warning: cannot start a task thread: {e}");

@@ -153,11 +153,22 @@ pub async fn fetch_file(
     path: &Path,
     timeout: Duration,
 ) -> Result<(Vec<u8>, Route)> {
+    let route = Route::for_peer(host);
+    Ok((fetch_file_via(bus, route, agent, path, timeout).await?, route))
+}
+
+/// Fetches `path` from `agent` by the given route (benchmarks compare the two).
+pub async fn fetch_file_via(
+    bus: &Bus,
+    route: Route,
+    agent: &str,
+    path: &Path,
+    timeout: Duration,
+) -> Result<Vec<u8>> {
     let topic = files_topic(agent)?;
     let request = serde_json::to_vec(&FileRequest { path: path.to_owned() })
         .map_err(|e| TransportError::Backend { topic: topic.to_string(), reason: e.to_string() })?;
-    let route = Route::for_peer(host);
-    let bytes = match route {
+    match route {
         Route::SharedMemory => {
             let t = topic.clone();
             tokio::task::spawn_blocking(move || -> Result<Vec<u8>> {
@@ -170,11 +181,10 @@ pub async fn fetch_file(
             .map_err(|e| TransportError::Backend {
                 topic: topic.to_string(),
                 reason: e.to_string(),
-            })??
+            })?
         }
-        Route::Network => unframe(&topic, &bus.request_bytes(&topic, request, timeout).await?)?,
-    };
-    Ok((bytes, route))
+        Route::Network => unframe(&topic, &bus.request_bytes(&topic, request, timeout).await?),
+    }
 }
 
 /// [`fetch_file`], then checks the bytes' sha256.

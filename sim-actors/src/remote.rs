@@ -131,7 +131,7 @@ pub async fn serve_steps(
         .spawn(move || env_thread(rx))
         .map_err(|e| TransportError::Backend { topic: topic.to_string(), reason: e.to_string() })?;
     let bus =
-        Bus::open(&BusOptions { connect: vec![coordinator.clone()], ..Default::default() }).await?;
+        Bus::open(&BusOptions::client(coordinator.clone(), None)).await?;
     let ztx = std::sync::Mutex::new(tx.clone());
     let zenoh = bus
         .create_bytes_service(&topic, move |request| {

@@ -35,7 +35,7 @@ pub fn fetch(args: FetchArgs) -> Result<()> {
     let endpoint = Endpoint::parse(&args.coordinator)?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     rt.block_on(async move {
-        let bus = Bus::open(&BusOptions { connect: vec![endpoint], ..Default::default() }).await?;
+        let bus = Bus::open(&BusOptions::client(endpoint, Some(Duration::from_secs(30)))).await?;
         let timeout = Duration::from_secs(30);
         let mut location: Option<CheckpointLocation> = None;
         let mut last_error = String::new();

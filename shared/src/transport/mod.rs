@@ -220,7 +220,7 @@ impl Route {
     }
 }
 
-/// How a [`Bus`] joins the mesh.
+/// How a [`Bus`] joins the mesh. (The derived default has `patience: None`: wait forever.)
 #[derive(Clone, Debug, Default)]
 pub struct BusOptions {
     /// Endpoints to listen on (the coordinator's; workers usually listen on none).
@@ -233,6 +233,16 @@ pub struct BusOptions {
     /// it; otherwise the session is a zenoh client of the routers it connects to (agents, CLI), so
     /// agents on different hosts reach each other through the coordinator.
     pub router: bool,
+    /// How long a client waits for its router to be reachable at open (`None`: forever, as
+    /// agents started before their coordinator do).
+    pub patience: Option<Duration>,
+}
+
+impl BusOptions {
+    /// A client of the coordinator at `endpoint`, waiting for it at most `patience`.
+    pub fn client(endpoint: Endpoint, patience: Option<Duration>) -> Self {
+        Self { connect: vec![endpoint], patience, ..Default::default() }
+    }
 }
 
 /// A zenoh session set up the hdmi way. Cheap to clone.
@@ -278,8 +288,25 @@ impl Bus {
         ] {
             config.insert_json5(key, &value).map_err(open_err)?;
         }
-        let session = zenoh::open(config).await.map_err(open_err)?;
-        Ok(Self { session })
+        // A client cannot open before its router listens: retry until it does.
+        let patience = if opts.router { Some(Duration::ZERO) } else { opts.patience };
+        let deadline = patience.map(|p| std::time::Instant::now() + p);
+        let mut warned = false;
+        loop {
+            match zenoh::open(config.clone()).await {
+                Ok(session) => return Ok(Self { session }),
+                Err(e) if deadline.is_some_and(|d| std::time::Instant::now() >= d) => {
+                    return Err(open_err(e));
+                }
+                Err(e) => {
+                    if !warned {
+                        eprintln!("waiting for {}: {e}", endpoints());
+                        warned = true;
+                    }
+                    tokio::time::sleep(Duration::from_millis(300)).await;
+                }
+            }
+        }
     }
 
     /// Publishes `msg` on `topic`, blocking on congestion rather than dropping.
