@@ -10,6 +10,8 @@
 //!
 //! Each figure is the median of several repetitions.
 
+#![allow(clippy::unwrap_used)] // test helpers: a failed unwrap is a failed run
+
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -86,24 +88,35 @@ async fn wait_done(client: &mut CoordinatorClient<tonic::transport::Channel>, id
 fn serve_blob(zenoh: &str) {
     use hdmi_shared::transport::Topic;
     use hdmi_shared::transport::shm::{Reply, ShmServer};
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let rt =
+        tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let topic = Topic::new("hdmi/bench/blob").unwrap();
     let blob: std::sync::Arc<Vec<u8>> = std::sync::Arc::new(pattern(BLOB));
     let b = blob.clone();
     let _shm = ShmServer::create(&topic, BLOB, move |_| {
         let b = b.clone();
-        Ok(Reply { len: BLOB, write: Box::new(move |out| Ok(out.copy_from_slice(&b))) })
+        let write = move |out: &mut [u8]| {
+            out.copy_from_slice(&b);
+            Ok(())
+        };
+        Ok(Reply { len: BLOB, write: Box::new(write) })
     })
     .unwrap();
     rt.block_on(async {
-        let bus = Bus::open(&BusOptions::client(Endpoint::parse(zenoh).unwrap(), Some(Duration::from_secs(30)))).await.unwrap();
-        let b = blob.clone();
-        let _z = bus.create_bytes_service(&topic, move |_| {
-            let b = b.clone();
-            async move { Ok(b.to_vec()) }
-        })
+        let bus = Bus::open(&BusOptions::client(
+            Endpoint::parse(zenoh).unwrap(),
+            Some(Duration::from_secs(30)),
+        ))
         .await
         .unwrap();
+        let b = blob.clone();
+        let _z = bus
+            .create_bytes_service(&topic, move |_| {
+                let b = b.clone();
+                async move { Ok(b.to_vec()) }
+            })
+            .await
+            .unwrap();
         std::future::pending::<()>().await;
     });
 }
@@ -116,7 +129,9 @@ fn pattern(size: usize) -> Vec<u8> {
 
 /// Touches every byte (a sum of 8-byte words), as a consumer reading in place would.
 fn checksum(bytes: &[u8]) -> u64 {
-    bytes.chunks_exact(8).fold(0u64, |a, c| a.wrapping_add(u64::from_le_bytes(c.try_into().unwrap_or([0; 8]))))
+    bytes
+        .chunks_exact(8)
+        .fold(0u64, |a, c| a.wrapping_add(u64::from_le_bytes(c.try_into().unwrap_or([0; 8]))))
 }
 
 fn main() {
@@ -137,10 +152,15 @@ fn main() {
     );
     let _w1 = spawn(&["worker", "--coordinator", &zenoh, "--id", "bench-w1"], &root.join("w1.log"));
     let _w2 = spawn(&["worker", "--coordinator", &zenoh, "--id", "bench-w2"], &root.join("w2.log"));
-    let _sim = spawn(&["sim-actor", "--coordinator", &zenoh, "--id", "bench-sim"], &root.join("sim.log"));
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let _sim =
+        spawn(&["sim-actor", "--coordinator", &zenoh, "--id", "bench-sim"], &root.join("sim.log"));
+    let rt =
+        tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let bus = rt
-        .block_on(Bus::open(&BusOptions::client(Endpoint::parse(&zenoh).unwrap(), Some(Duration::from_secs(30)))))
+        .block_on(Bus::open(&BusOptions::client(
+            Endpoint::parse(&zenoh).unwrap(),
+            Some(Duration::from_secs(30)),
+        )))
         .unwrap();
 
     // 3 first (it also gives us a finished task whose folder a worker serves).
@@ -150,7 +170,8 @@ fn main() {
         let (mut c, warm) = submit(&url, "name = \"warm\"\n[sleep]\ntasks = 4\n").await;
         wait_done(&mut c, warm).await;
         let start = Instant::now();
-        let (mut c, id) = submit(&url, &format!("name = \"trivial\"\n[sleep]\ntasks = {tasks}\n")).await;
+        let (mut c, id) =
+            submit(&url, &format!("name = \"trivial\"\n[sleep]\ntasks = {tasks}\n")).await;
         wait_done(&mut c, id).await;
         (c, id, start.elapsed().as_secs_f64())
     });
@@ -189,7 +210,15 @@ fn main() {
             (0..reps)
                 .map(|_| {
                     let t = Instant::now();
-                    let got = rt.block_on(fetch_file_via(&bus, route, &agent, &path, Duration::from_secs(60))).unwrap();
+                    let got = rt
+                        .block_on(fetch_file_via(
+                            &bus,
+                            route,
+                            &agent,
+                            &path,
+                            Duration::from_secs(60),
+                        ))
+                        .unwrap();
                     let rate = mb / t.elapsed().as_secs_f64();
                     assert!(got == blob, "{route:?}: the bytes differ");
                     rate
@@ -204,7 +233,10 @@ fn main() {
                 let t = Instant::now();
                 let got = rt.block_on(async {
                     let mut s = client
-                        .get_artifact(api::GetArtifactRequest { task_id: task.id, path: "blob.bin".into() })
+                        .get_artifact(api::GetArtifactRequest {
+                            task_id: task.id,
+                            path: "blob.bin".into(),
+                        })
                         .await
                         .unwrap()
                         .into_inner();
@@ -283,7 +315,9 @@ fn main() {
         (0..reps + 1)
             .map(|_| {
                 let t = Instant::now();
-                let r = rt.block_on(bus.request_bytes(&topic, vec![0], Duration::from_secs(30))).unwrap();
+                let r = rt
+                    .block_on(bus.request_bytes(&topic, vec![0], Duration::from_secs(30)))
+                    .unwrap();
                 assert_eq!(checksum(&r), want);
                 mb / t.elapsed().as_secs_f64()
             })
@@ -314,7 +348,12 @@ fn main() {
     for route in [Route::SharedMemory, Route::Network] {
         let deadline = Instant::now() + Duration::from_secs(20);
         let (mut sim, _) = loop {
-            match SimClient::open(route, "bench-sim", Some((bus.clone(), rt.handle().clone())), &open) {
+            match SimClient::open(
+                route,
+                "bench-sim",
+                Some((bus.clone(), rt.handle().clone())),
+                &open,
+            ) {
                 Ok(x) => break x,
                 Err(e) => {
                     assert!(Instant::now() < deadline, "{route:?}: {e}");

@@ -368,6 +368,27 @@ mod tests {
         assert!(err("name = \n").message.contains("test.toml"));
     }
 
+    /// Every job config shipped in `configs/` (all but the `flat-*` and `subgoals-*` stage
+    /// configs) parses and plans.
+    #[test]
+    fn shipped_job_configs_plan() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut checked = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let name = path.file_name().unwrap().to_string_lossy().into_owned();
+            if name.ends_with(".toml")
+                && !name.starts_with("flat-")
+                && !name.starts_with("subgoals-")
+            {
+                let text = std::fs::read_to_string(&path).unwrap();
+                plan(&parse(&text, &name).unwrap_or_else(|e| panic!("{name}: {e}"))).unwrap();
+                checked += 1;
+            }
+        }
+        assert!(checked >= 1, "no job config in {}", dir.display());
+    }
+
     #[test]
     fn the_dag_has_one_subgoal_task_per_shard() {
         let text = "name = \"j\"\n[runtime]\nsubgoal_shards = 3\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n\

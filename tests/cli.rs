@@ -416,3 +416,61 @@ buffer_size = 250
     let err = fails(&["subgoals", "show", out.to_str().expect("utf-8")]);
     assert!(err.contains("hierarchy.safetensors has sha256"), "{err}");
 }
+
+#[test]
+fn launch_writes_a_slurm_script_and_kubernetes_jobs_for_the_coordinator() {
+    let dir = tempfile::tempdir().unwrap();
+    let script = dir.path().join("hdmi.sbatch");
+    ok(&[
+        "launch",
+        "slurm",
+        "--coordinator",
+        "10.1.2.3:7447",
+        "--workers",
+        "3",
+        "--sim-actors",
+        "1",
+        "--threads",
+        "8",
+        "--partition",
+        "gpu",
+        "--gpus-per-worker",
+        "1",
+        "--out",
+        script.to_str().unwrap(),
+    ]);
+    let text = std::fs::read_to_string(&script).unwrap();
+    assert!(
+        text.contains("#SBATCH --ntasks=4") && text.contains("--coordinator tcp/10.1.2.3:7447"),
+        "{text}"
+    );
+    assert!(Command::new("bash").arg("-n").arg(&script).status().unwrap().success());
+    let k8s = dir.path().join("k8s");
+    let out = ok(&[
+        "launch",
+        "kubernetes",
+        "--coordinator",
+        "tcp/hdmi-coordinator:7447",
+        "--image",
+        "hdmi:0.1",
+        "--workers",
+        "2",
+        "--out-dir",
+        k8s.to_str().unwrap(),
+    ]);
+    assert_eq!(out.lines().count(), 2, "{out}");
+    let workers: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(k8s.join("hdmi-workers.yaml")).unwrap())
+            .unwrap();
+    assert_eq!(workers["spec"]["parallelism"], 2);
+    assert_eq!(workers["spec"]["template"]["spec"]["containers"][0]["image"], "hdmi:0.1");
+    let err = fails(&[
+        "launch",
+        "slurm",
+        "--coordinator",
+        "udp/1.2.3.4:5",
+        "--out",
+        script.to_str().unwrap(),
+    ]);
+    assert!(err.contains("invalid endpoint `udp/1.2.3.4:5`"), "{err}");
+}

@@ -2,6 +2,8 @@
 //! sim-actor` talking over zenoh (TCP), iceoryx2 and gRPC, journaled in SQLite. Killed processes
 //! are killed with SIGKILL. The tests run one at a time (they share two cores).
 
+#![allow(clippy::unwrap_used)] // test helpers: a failed unwrap is a failed run
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -645,4 +647,99 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
         let e = client.step(&[0.0; 3]).unwrap_err().to_string();
         assert!(e.contains("encode") || e.contains("needs") || e.contains("shape"), "{e}");
     }
+}
+
+fn pids_of(pattern: &str) -> Vec<String> {
+    let out = Command::new("pgrep").args(["-f", "--", pattern]).output().unwrap();
+    String::from_utf8_lossy(&out.stdout).split_whitespace().map(str::to_owned).collect()
+}
+
+#[test]
+fn hdmi_run_drives_the_shipped_smoke_job_with_local_processes() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/smoke-umaze.toml");
+    let out = Command::new(env!("CARGO_BIN_EXE_hdmi"))
+        .args(["run", config.to_str().unwrap(), "--root"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("smoke-umaze — done"), "{stdout}");
+    for task in ["dataset", "cluster", "critic", "subgoals-0", "subgoals-1", "assemble", "train"] {
+        assert!(
+            stdout.lines().any(|l| l.trim_start().starts_with(task) && l.contains("done")),
+            "{task}: {stdout}"
+        );
+    }
+    let folder = dir.path().join("jobs/0001-smoke-umaze");
+    assert!(stdout.contains(&format!("run folder: {}", folder.display())), "{stdout}");
+    assert!(
+        folder.join("config.json").exists()
+            && folder.join("tasks/assemble/hierarchy.safetensors").exists()
+    );
+    assert!(pids_of("--id local-worker-").is_empty(), "local workers outlived hdmi run");
+}
+
+#[test]
+fn ctrl_c_cancels_hdmi_run_stops_its_processes_and_leaves_the_journal_consistent() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("long.toml");
+    std::fs::write(&config, format!("name = \"long\"\n{DATASET}{}", train_section(100_000, 500)))
+        .unwrap();
+    let mut run = Proc(
+        Command::new(env!("CARGO_BIN_EXE_hdmi"))
+            .args(["run", config.to_str().unwrap(), "--root"])
+            .arg(dir.path())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let journal = dir.path().join("journal.sqlite");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let running = journal.exists()
+            && rusqlite::Connection::open(&journal)
+                .and_then(|db| {
+                    db.query_row(
+                        "SELECT COUNT(*) FROM tasks WHERE name = 'train' AND state = 3",
+                        [],
+                        |r| r.get::<_, i64>(0),
+                    )
+                })
+                .is_ok_and(|n| n == 1);
+        if running {
+            break;
+        }
+        assert!(Instant::now() < deadline, "training never started");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(run.0.id() as i32, libc::SIGINT) };
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let status = loop {
+        if let Some(s) = run.0.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "hdmi run did not exit after Ctrl-C");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(!status.success());
+    assert!(
+        pids_of("--id local-worker-").is_empty() && pids_of("--id local-sim-").is_empty(),
+        "agents left running"
+    );
+    let db = rusqlite::Connection::open(&journal).unwrap();
+    let job_state: i64 = db.query_row("SELECT state FROM jobs", [], |r| r.get(0)).unwrap();
+    assert_eq!(job_state, 4, "the job is journaled as cancelled");
+    let running: i64 =
+        db.query_row("SELECT COUNT(*) FROM tasks WHERE state = 3", [], |r| r.get(0)).unwrap();
+    assert_eq!(running, 0, "no task is left running in the journal");
+    let open_attempts: i64 = db
+        .query_row("SELECT COUNT(*) FROM attempts WHERE outcome = 'running'", [], |r| r.get(0))
+        .unwrap();
+    assert_eq!(open_attempts, 0);
 }

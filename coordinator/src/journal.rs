@@ -120,6 +120,21 @@ pub struct AttemptRecord {
     pub error: String,
 }
 
+/// A journaled checkpoint.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CheckpointRecord {
+    /// The attempt that wrote it.
+    pub attempt: u32,
+    /// Its step.
+    pub step: u64,
+    /// Its folder, relative to the task's output folder.
+    pub path: String,
+    /// sha256 of its manifest.
+    pub sha256: String,
+    /// The agent of that attempt.
+    pub agent: String,
+}
+
 /// The SQLite journal.
 pub struct Journal {
     conn: Connection,
@@ -342,18 +357,23 @@ impl Journal {
         Ok(())
     }
 
-    /// The latest checkpoint of a task: (attempt, step, path, sha256, agent).
-    pub fn latest_checkpoint(
-        &self,
-        task_id: u64,
-    ) -> Result<Option<(u32, u64, String, String, String)>> {
+    /// The latest checkpoint of a task.
+    pub fn latest_checkpoint(&self, task_id: u64) -> Result<Option<CheckpointRecord>> {
         self.conn
             .query_row(
                 "SELECT c.attempt, c.step, c.path, c.sha256, a.worker FROM checkpoints c
                  JOIN attempts a ON a.task_id = c.task_id AND a.attempt = c.attempt
                  WHERE c.task_id = ?1 ORDER BY c.step DESC, c.rowid DESC LIMIT 1",
                 params![task_id as i64],
-                |r| Ok((r.get(0)?, r.get::<_, i64>(1)? as u64, r.get(2)?, r.get(3)?, r.get(4)?)),
+                |r| {
+                    Ok(CheckpointRecord {
+                        attempt: r.get(0)?,
+                        step: r.get::<_, i64>(1)? as u64,
+                        path: r.get(2)?,
+                        sha256: r.get(3)?,
+                        agent: r.get(4)?,
+                    })
+                },
             )
             .optional()
             .map_err(sql(&self.path))

@@ -300,11 +300,11 @@ impl Scheduler {
             .collect();
         for id in candidates {
             let record = self.tasks[&id].record.clone();
-            if let Some((_, out, summary)) = self.journal.artifact(&record.key)? {
-                if out.exists() {
-                    self.finish_cached(id, out, summary)?;
-                    continue;
-                }
+            if let Some((_, out, summary)) = self.journal.artifact(&record.key)?
+                && out.exists()
+            {
+                self.finish_cached(id, out, summary)?;
+                continue;
             }
             if busy_keys.contains(&record.key) || !kinds.contains(&record.kind) {
                 continue;
@@ -630,17 +630,15 @@ impl Scheduler {
         task_id: u64,
     ) -> Result<Option<hdmi_shared::runtime::CheckpointLocation>> {
         let Some(task) = self.tasks.get(&task_id) else { return Ok(None) };
-        let Some((_, step, path, sha, agent)) = self.journal.latest_checkpoint(task_id)? else {
-            return Ok(None);
-        };
-        let Some(a) = self.agents.get(&agent) else { return Ok(None) };
+        let Some(c) = self.journal.latest_checkpoint(task_id)? else { return Ok(None) };
+        let Some(a) = self.agents.get(&c.agent) else { return Ok(None) };
         Ok(Some(hdmi_shared::runtime::CheckpointLocation {
             task_id,
-            step,
-            dir: task.record.out.join(path),
-            manifest_sha256: sha,
-            agent,
+            step: c.step,
+            dir: task.record.out.join(c.path),
+            manifest_sha256: c.sha256,
             host: a.info.host.clone(),
+            agent: c.agent,
         }))
     }
 

@@ -15,6 +15,9 @@ use crate::runtime::{
 };
 use crate::transport::{Bus, BusOptions, Endpoint, Result, Topic};
 
+/// The cancellation flags of the running tasks, by task id.
+type Cancels = Arc<Mutex<Vec<(u64, Arc<AtomicBool>)>>>;
+
 /// Runs tasks of the kinds it names.
 pub trait Executor: Send + Sync + 'static {
     /// Task kinds this executor runs.
@@ -102,9 +105,7 @@ pub async fn run_agent(
     executor: Arc<dyn Executor>,
     stop: impl std::future::Future<Output = ()>,
 ) -> Result<()> {
-    let bus =
-        Bus::open(&BusOptions::client(opts.coordinator.clone(), None))
-            .await?;
+    let bus = Bus::open(&BusOptions::client(opts.coordinator.clone(), None)).await?;
     let info = opts.info.clone();
     let _alive = bus.create_liveliness(&topic(ALIVE).join(&info.id)?).await?;
     let files = crate::exchange::serve_files(&bus, &info.id).await?;
@@ -119,7 +120,7 @@ pub async fn run_agent(
     );
 
     let (events_tx, events_rx) = mpsc::unbounded_channel::<Report>();
-    let cancels: Arc<Mutex<Vec<(u64, Arc<AtomicBool>)>>> = Arc::default();
+    let cancels: Cancels = Arc::default();
     let forwarder =
         tokio::spawn(forward_reports(bus.clone(), info.clone(), events_rx, cancels.clone()));
     let busy = Arc::new(AtomicU32::new(0));
@@ -129,7 +130,8 @@ pub async fn run_agent(
         let next = topic(NEXT);
         loop {
             if busy.load(Ordering::SeqCst) >= info.slots {
-                let _ = tokio::time::timeout(Duration::from_millis(500), slot_freed.notified()).await;
+                let _ =
+                    tokio::time::timeout(Duration::from_millis(500), slot_freed.notified()).await;
                 continue;
             }
             let request = NextRequest { agent: info.id.clone(), wait_ms: 1000 };
@@ -231,7 +233,7 @@ async fn forward_reports(
     bus: Bus,
     info: AgentInfo,
     mut events: mpsc::UnboundedReceiver<Report>,
-    cancels: Arc<Mutex<Vec<(u64, Arc<AtomicBool>)>>>,
+    cancels: Cancels,
 ) {
     let report: Topic = topic(REPORT);
     while let Some(event) = events.recv().await {

@@ -130,8 +130,7 @@ pub async fn serve_steps(
         .name("sim-session".into())
         .spawn(move || env_thread(rx))
         .map_err(|e| TransportError::Backend { topic: topic.to_string(), reason: e.to_string() })?;
-    let bus =
-        Bus::open(&BusOptions::client(coordinator.clone(), None)).await?;
+    let bus = Bus::open(&BusOptions::client(coordinator.clone(), None)).await?;
     let ztx = std::sync::Mutex::new(tx.clone());
     let zenoh = bus
         .create_bytes_service(&topic, move |request| {
@@ -151,10 +150,7 @@ pub async fn serve_steps(
         let (rtx, rrx) = mpsc::channel();
         tx.send((request.to_vec(), rtx)).map_err(|_| "the env thread is gone".to_owned())?;
         let answer = rrx.recv().map_err(|_| "the env thread is gone".to_owned())?;
-        Ok(Reply {
-            len: answer.len(),
-            write: Box::new(move |out| Ok(out.copy_from_slice(&answer))),
-        })
+        Ok(Reply::bytes(answer))
     })
     .map_err(|e| eprintln!("warning: no shared-memory step service ({e})"))
     .ok();

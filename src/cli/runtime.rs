@@ -662,10 +662,11 @@ pub fn run(args: RunArgs) -> Result<()> {
     let cfg = crate::job::parse(&text, &origin).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
     let grpc: SocketAddr = format!("127.0.0.1:{}", free_port()?).parse()?;
     let zenoh = Endpoint::parse(&format!("tcp/127.0.0.1:{}", free_port()?))?;
-    let token = Some(format!(
-        "{:x}",
-        std::process::id() as u64 * 0x9E37_79B9 ^ hdmi_coordinator::scheduler::now().to_bits()
-    ));
+    // The embedded coordinator's API listens on loopback only, behind a one-run token.
+    let mut secret = [0u8; 16];
+    std::io::Read::read_exact(&mut std::fs::File::open("/dev/urandom")?, &mut secret)
+        .context("cannot read /dev/urandom for the API token")?;
+    let token = Some(hdmi_shared::fs::hex(&secret));
     let rt = runtime()?;
     rt.block_on(async move {
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();

@@ -31,10 +31,10 @@ pub fn remove_stale_resources() -> usize {
     let mut cleaned = 0;
     let config = Config::global_config();
     let _ = Node::<ipc::Service>::list(config, |state| {
-        if let NodeState::Dead(view) = state {
-            if view.try_remove_stale_resources().is_ok() {
-                cleaned += 1;
-            }
+        if let NodeState::Dead(view) = state
+            && view.try_remove_stale_resources().is_ok()
+        {
+            cleaned += 1;
         }
         CallbackProgression::Continue
     });
@@ -75,18 +75,27 @@ pub struct ShmServer {
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
+/// Fills a loaned response slice.
+pub type Writer = Box<dyn FnOnce(&mut [u8]) -> std::result::Result<(), String> + Send>;
+
 /// What a handler answers: the response length, and a writer that fills the loaned slice.
 pub struct Reply {
     /// Bytes of the response.
     pub len: usize,
     /// Fills exactly `len` bytes.
-    pub write: Box<dyn FnOnce(&mut [u8]) -> std::result::Result<(), String> + Send>,
+    pub write: Writer,
 }
 
 impl Reply {
     /// A reply that copies `bytes` (for small control answers).
     pub fn bytes(bytes: Vec<u8>) -> Self {
-        Self { len: bytes.len(), write: Box::new(move |out| Ok(out.copy_from_slice(&bytes))) }
+        Self {
+            len: bytes.len(),
+            write: Box::new(move |out| {
+                out.copy_from_slice(&bytes);
+                Ok(())
+            }),
+        }
     }
 }
 
