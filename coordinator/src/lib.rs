@@ -9,6 +9,23 @@
 //! - [`api`]: the gRPC service (auth, validation, streaming);
 //! - [`server`]: the coordinator process (gRPC + zenoh control services);
 //! - [`launcher`]: starting agents: local child processes, Slurm batch scripts, Kubernetes Jobs.
+//!
+//! Choices where DESIGN.md or the issue left room, and where this departs from them:
+//! - Agents *pull* work (a long poll on `hdmi/coord/next`) rather than being pushed to: a slot
+//!   that frees asks at once, so there is no assignment state to lose when either side dies.
+//! - The coordinator's zenoh session is a *router* and agents are its *clients*: with scouting
+//!   off, zenoh peers would not reach each other through it, and the router forwards between
+//!   hosts (the cross-namespace test checks it).
+//! - Subgoal extraction fans out into one task per *shard of clusters* (`subgoals-i` plans the
+//!   clusters `c` with `c % n == i`), not one per cluster: k is only known once the dataset exists,
+//!   and DAGs are fixed at submission. `runtime.subgoal_shards` sets n.
+//! - Extraction tasks' content addresses cover the whole extraction config, so changing, e.g., the
+//!   search settings also recomputes the clusters and the critic (safe, sometimes wasteful).
+//! - A task's output folder is its content address under the run root; a retry reuses it and
+//!   resumes from the checkpoints there. Checkpoints are announced to the coordinator (journaled
+//!   with the sha256 of their manifest) and pulled by consumers from the agent that wrote them.
+//! - Job configs are parsed by the binary's planner ([`Planner`]), which knows the pipeline's
+//!   config types: this crate never links libtorch or MuJoCo.
 
 pub mod api;
 pub mod dag;
