@@ -343,7 +343,7 @@ mod tests {
     #[test]
     fn errors_name_the_field_path() {
         let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n";
-        assert_eq!(err(&format!("{base}bogus = 1\n")).field, "dataset");
+        assert_eq!(err(&format!("{base}bogus = 1\n")).field, "dataset.bogus");
         assert_eq!(err(&format!("{base}[runtime]\nworkers = 0\n")).field, "runtime.workers");
         assert_eq!(
             err("name = \"j\"\n[dataset]\nenv = \"maze2d-nowhere\"\nsteps = 1\n").field,

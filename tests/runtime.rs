@@ -447,7 +447,7 @@ fn the_api_requires_its_token_names_bad_fields_streams_events_in_order_and_serve
     std::fs::write(&bad, "name = \"bad\"\n[sleep]\ntasks = 1\nsnooze = 3\n").unwrap();
     let err = String::from_utf8_lossy(&c.api(&["job", "submit", bad.to_str().unwrap()]).stderr)
         .into_owned();
-    assert!(err.contains("`sleep`") && err.contains("snooze"), "{err}");
+    assert!(err.contains("`sleep.snooze`: unknown field `snooze`"), "{err}");
     let err = String::from_utf8_lossy(&c.api(&["job", "status", "0"]).stderr).into_owned();
     assert!(err.contains("invalid argument: `job_id`"), "{err}");
 

@@ -124,6 +124,9 @@ impl Scheduler {
     pub fn open(root: &Path, policy: RetryPolicy) -> Result<Self> {
         std::fs::create_dir_all(root.join("artifacts"))
             .map_err(|e| Error::Io { path: root.join("artifacts"), reason: e.to_string() })?;
+        // Absolute, so that the journal's paths hold whatever the cwd of a later restart.
+        let root = &std::fs::canonicalize(root)
+            .map_err(|e| Error::Io { path: root.to_owned(), reason: e.to_string() })?;
         let journal = Journal::open(&root.join("journal.sqlite"))?;
         let (events, _) = broadcast::channel(4096);
         let mut s = Self {
