@@ -6,16 +6,16 @@
 //! answers a bulk f32 array (B, 6): observation (4), reward, done. Answers start with a status
 //! byte (0 ok, 1 error + message).
 //!
-//! MuJoCo envs are not `Send`, so one thread owns the session and both backends hand it their
-//! requests. The actions are decoded straight from the shared-memory request and the answer is
-//! written into the loaned response; the hop to the env thread costs one copy of each (1.5 KiB
-//! for 64 envs).
+//! MuJoCo envs are not `Send`, so the iceoryx2 server's thread owns the session: shared-memory
+//! requests are answered right there (actions decoded from the request in place, the answer
+//! copied once into the loaned response: 1.5 KiB for 64 envs), and zenoh requests reach the same
+//! thread through a channel it drains between shared-memory requests.
 
 use std::sync::mpsc;
 use std::time::Duration;
 
 use hdmi_shared::transport::bulk::{decode_f32, encode_f32};
-use hdmi_shared::transport::shm::{Reply, ShmClient, ShmServer};
+use hdmi_shared::transport::shm::{Reply, ShmClient, ShmHandler, ShmServer};
 use hdmi_shared::transport::{Bus, BusOptions, Endpoint, Route, Service, Topic, TransportError};
 use serde::{Deserialize, Serialize};
 
@@ -58,11 +58,17 @@ fn answer_ok(payload: Vec<u8>) -> Vec<u8> {
     v
 }
 
-/// The env thread: owns the session, answers requests in order.
-fn env_thread(jobs: mpsc::Receiver<Job>) {
-    let mut session: Option<VecEnv> = None;
-    while let Ok((request, reply)) = jobs.recv() {
-        let answer = match request.split_first() {
+/// The session and the requests it answers.
+struct Session {
+    env: Option<VecEnv>,
+    /// Requests from the zenoh side.
+    jobs: mpsc::Receiver<Job>,
+}
+
+impl Session {
+    fn answer(&mut self, request: &[u8]) -> Vec<u8> {
+        let session = &mut self.env;
+        match request.split_first() {
             Some((0, json)) => match serde_json::from_slice::<OpenRequest>(json) {
                 Ok(open) => match CompiledMaze::by_name(&open.env) {
                     Ok(compiled) if open.batch > 0 => {
@@ -74,7 +80,7 @@ fn env_thread(jobs: mpsc::Receiver<Job>) {
                         );
                         let obs =
                             encode_f32(&[open.batch as u64, OBS_DIM as u64], &env.observations);
-                        session = Some(env);
+                        *session = Some(env);
                         answer_ok(obs)
                     }
                     Ok(_) => answer_error("batch must be at least 1"),
@@ -82,7 +88,7 @@ fn env_thread(jobs: mpsc::Receiver<Job>) {
                 },
                 Err(e) => answer_error(&format!("malformed open request: {e}")),
             },
-            Some((1, bulk)) => match (&mut session, decode_f32(bulk)) {
+            Some((1, bulk)) => match (session, decode_f32(bulk)) {
                 (None, _) => answer_error("no session: open one first"),
                 (_, Err(e)) => answer_error(&e.to_string()),
                 (Some(env), Ok((shape, actions))) => {
@@ -107,15 +113,38 @@ fn env_thread(jobs: mpsc::Receiver<Job>) {
                 }
             },
             _ => answer_error("unknown op"),
-        };
-        let _ = reply.send(answer);
+        }
+    }
+
+    /// Answers zenoh requests until the channel is empty; false when it is closed.
+    fn drain(&mut self) -> bool {
+        loop {
+            match self.jobs.try_recv() {
+                Ok((request, reply)) => {
+                    let answer = self.answer(&request);
+                    let _ = reply.send(answer);
+                }
+                Err(mpsc::TryRecvError::Empty) => return true,
+                Err(mpsc::TryRecvError::Disconnected) => return false,
+            }
+        }
+    }
+}
+
+impl ShmHandler for Session {
+    fn handle(&mut self, request: &[u8]) -> std::result::Result<Reply, String> {
+        Ok(Reply::bytes(self.answer(request)))
+    }
+
+    fn idle(&mut self) {
+        self.drain();
     }
 }
 
 /// A running step service; dropping it stops it.
 pub struct StepServer {
     _zenoh: Service,
-    _shm: Option<ShmServer>,
+    _shm: ShmServer,
     _bus: Bus,
 }
 
@@ -126,12 +155,9 @@ pub async fn serve_steps(
 ) -> hdmi_shared::transport::Result<StepServer> {
     let topic = sim_topic(agent)?;
     let (tx, rx) = mpsc::channel::<Job>();
-    std::thread::Builder::new()
-        .name("sim-session".into())
-        .spawn(move || env_thread(rx))
-        .map_err(|e| TransportError::Backend { topic: topic.to_string(), reason: e.to_string() })?;
     let bus = Bus::open(&BusOptions::client(coordinator.clone(), None)).await?;
-    let ztx = std::sync::Mutex::new(tx.clone());
+    let shm = ShmServer::create_with(&topic, 4096, move || Session { env: None, jobs: rx })?;
+    let ztx = std::sync::Mutex::new(tx);
     let zenoh = bus
         .create_bytes_service(&topic, move |request| {
             let tx = ztx.lock().unwrap_or_else(|p| p.into_inner()).clone();
@@ -146,14 +172,6 @@ pub async fn serve_steps(
             }
         })
         .await?;
-    let shm = ShmServer::create(&topic, 4096, move |request| {
-        let (rtx, rrx) = mpsc::channel();
-        tx.send((request.to_vec(), rtx)).map_err(|_| "the env thread is gone".to_owned())?;
-        let answer = rrx.recv().map_err(|_| "the env thread is gone".to_owned())?;
-        Ok(Reply::bytes(answer))
-    })
-    .map_err(|e| eprintln!("warning: no shared-memory step service ({e})"))
-    .ok();
     Ok(StepServer { _zenoh: zenoh, _shm: shm, _bus: bus })
 }
 
@@ -270,31 +288,34 @@ impl SimClient {
 mod tests {
     use super::*;
 
-    fn call(tx: &mpsc::Sender<Job>, request: Vec<u8>) -> Vec<u8> {
-        let (rtx, rrx) = mpsc::channel();
-        tx.send((request, rtx)).unwrap();
-        rrx.recv_timeout(Duration::from_secs(20)).unwrap()
-    }
-
     #[test]
-    fn the_env_thread_opens_steps_and_names_bad_requests() {
+    fn the_session_opens_steps_and_names_bad_requests() {
         let (tx, rx) = mpsc::channel::<Job>();
-        std::thread::spawn(move || env_thread(rx));
+        let mut session = Session { env: None, jobs: rx };
         let topic = Topic::new("t").unwrap();
-        let e = unframe(&topic, &call(&tx, vec![1])).unwrap_err().to_string();
+        let e = unframe(&topic, &session.answer(&[1])).unwrap_err().to_string();
         assert!(e.contains("no session"), "{e}");
         let open = OpenRequest { env: "maze2d-umaze".into(), batch: 2, seed: 1, threads: 1 };
         let mut req = vec![0u8];
         req.extend(serde_json::to_vec(&open).unwrap());
-        let obs = unframe(&topic, &call(&tx, req)).unwrap();
+        let obs = unframe(&topic, &session.answer(&req)).unwrap();
         assert_eq!(obs.len(), 2 * OBS_DIM);
         let mut step = vec![1u8];
         step.extend(encode_f32(&[2, 2], &[0.5, 0.0, 0.0, -0.5]));
-        let out = unframe(&topic, &call(&tx, step)).unwrap();
+        let out = unframe(&topic, &session.answer(&step)).unwrap();
         assert_eq!(out.len(), 2 * STEP_WIDTH);
         let mut bad = vec![1u8];
         bad.extend(encode_f32(&[3, 2], &[0.0; 6]));
-        let e = unframe(&topic, &call(&tx, bad)).unwrap_err().to_string();
+        let e = unframe(&topic, &session.answer(&bad)).unwrap_err().to_string();
         assert!(e.contains("the session needs [2, 2]"), "{e}");
+        // Zenoh-side requests are answered when the server thread is idle.
+        let (rtx, rrx) = mpsc::channel();
+        tx.send((vec![9], rtx)).unwrap();
+        assert!(session.drain());
+        assert!(
+            unframe(&topic, &rrx.recv().unwrap()).unwrap_err().to_string().contains("unknown op")
+        );
+        drop(tx);
+        assert!(!session.drain());
     }
 }

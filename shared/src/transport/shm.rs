@@ -69,6 +69,14 @@ fn service(node: &Node<ipc::Service>, topic: &Topic, create: bool) -> Result<Rr>
     }
 }
 
+/// What a [`ShmServer`] runs on its thread.
+pub trait ShmHandler {
+    /// Answers one request, read in place.
+    fn handle(&mut self, request: &[u8]) -> std::result::Result<Reply, String>;
+    /// Called while no request is waiting.
+    fn idle(&mut self) {}
+}
+
 /// Serves requests on a topic from a dedicated thread until dropped.
 pub struct ShmServer {
     stop: Arc<AtomicBool>,
@@ -102,9 +110,26 @@ impl Reply {
 impl ShmServer {
     /// Creates the service for `topic` and serves it with `handler` (request bytes in place → a
     /// [`Reply`]). A handler error is answered with an empty response and logged.
-    pub fn create<F>(topic: &Topic, initial_response_len: usize, mut handler: F) -> Result<Self>
+    pub fn create<F>(topic: &Topic, initial_response_len: usize, handler: F) -> Result<Self>
     where
         F: FnMut(&[u8]) -> std::result::Result<Reply, String> + Send + 'static,
+    {
+        struct Plain<F>(F);
+        impl<F: FnMut(&[u8]) -> std::result::Result<Reply, String>> ShmHandler for Plain<F> {
+            fn handle(&mut self, request: &[u8]) -> std::result::Result<Reply, String> {
+                (self.0)(request)
+            }
+        }
+        Self::create_with(topic, initial_response_len, move || Plain(handler))
+    }
+
+    /// Like [`ShmServer::create`], with a handler made by `make` *on the server thread*: it may
+    /// own things that are not `Send` (MuJoCo envs), and its [`ShmHandler::idle`] runs between
+    /// requests (to serve other queues from the same thread).
+    pub fn create_with<H, M>(topic: &Topic, initial_response_len: usize, make: M) -> Result<Self>
+    where
+        H: ShmHandler,
+        M: FnOnce() -> H + Send + 'static,
     {
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<()>>();
@@ -124,6 +149,7 @@ impl ShmServer {
                         .map_err(|e| fail(&topic, "server", e))?;
                     Ok((node, service, server))
                 };
+                let mut handler = make();
                 let (_node, _service, server) = match setup() {
                     Ok(s) => {
                         let _ = ready_tx.send(Ok(()));
@@ -134,11 +160,19 @@ impl ShmServer {
                         return;
                     }
                 };
+                // Spin for a while after each request (the next often follows at once), then
+                // poll every 50 µs.
+                let mut last = Instant::now();
                 while !stop_flag.load(Ordering::Relaxed) {
                     let request = match server.receive() {
                         Ok(Some(r)) => r,
                         Ok(None) => {
-                            std::thread::sleep(Duration::from_micros(50));
+                            handler.idle();
+                            if last.elapsed() < Duration::from_millis(2) {
+                                std::thread::yield_now();
+                            } else {
+                                std::thread::sleep(Duration::from_micros(50));
+                            }
                             continue;
                         }
                         Err(e) => {
@@ -147,7 +181,8 @@ impl ShmServer {
                             continue;
                         }
                     };
-                    let reply = handler(request.payload()).unwrap_or_else(|e| {
+                    last = Instant::now();
+                    let reply = handler.handle(request.payload()).unwrap_or_else(|e| {
                         eprintln!("warning: `{topic}`: {e}");
                         Reply::bytes(Vec::new())
                     });
