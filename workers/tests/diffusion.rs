@@ -15,6 +15,14 @@ use tch::{Device, Kind, Tensor, nn};
 
 const CPU: (Kind, Device) = (Kind::Float, Device::Cpu);
 
+/// libtorch's generator is global and tests run on parallel threads: each seeded test holds this
+/// lock, so its draws (and so its result) are the same on every run.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn exclusive() -> std::sync::MutexGuard<'static, ()> {
+    TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn tiny(x_dim: i64, cond_dim: i64, horizon: i64) -> DitConfig {
     DitConfig {
         width: 32,
@@ -32,6 +40,7 @@ fn max_abs(t: &Tensor) -> f64 {
 
 #[test]
 fn dit_shapes_and_zero_init() {
+    let _rng = exclusive();
     tch::manual_seed(0);
     for learn_sigma in [false, true] {
         let vs = nn::VarStore::new(Device::Cpu);
@@ -91,6 +100,7 @@ fn train(vs: &nn::VarStore, steps: usize, lr: f64, mut loss: impl FnMut() -> Ten
 
 #[test]
 fn adaln_gates_open_when_trained() {
+    let _rng = exclusive();
     tch::manual_seed(1);
     let vs = nn::VarStore::new(Device::Cpu);
     let dit = Dit::new(&vs.root(), &tiny(2, 0, 4)).unwrap();
@@ -136,6 +146,7 @@ impl NoiseModel for Oracle {
 
 #[test]
 fn a_perfect_oracle_chain_returns_x0() {
+    let _rng = exclusive();
     tch::manual_seed(2);
     let schedule = Schedule::cosine(100);
     let x0 = Tensor::rand([5, 6, 3], CPU) * 1.8 - 0.9;
@@ -183,6 +194,7 @@ impl NoiseModel for Fixed {
 
 #[test]
 fn guidance_combines_the_two_predictions_exactly() {
+    let _rng = exclusive(); // unseeded, but its draws would shift a seeded test's
     let fixed =
         Fixed { cond_out: Tensor::randn([3, 5, 2], CPU), null_out: Tensor::randn([3, 5, 2], CPU) };
     let x = Tensor::randn([3, 5, 2], CPU);
@@ -199,6 +211,7 @@ fn guidance_combines_the_two_predictions_exactly() {
 
 #[test]
 fn guided_dit_prediction_matches_separate_passes() {
+    let _rng = exclusive();
     tch::manual_seed(3);
     let vs = nn::VarStore::new(Device::Cpu);
     let dit = Dit::new(&vs.root(), &tiny(3, 1, 8)).unwrap();
@@ -264,6 +277,7 @@ impl NoiseModel for Watch<'_> {
 
 #[test]
 fn inpainted_entries_hold_after_every_step() {
+    let _rng = exclusive();
     tch::manual_seed(4);
     let vs = nn::VarStore::new(Device::Cpu);
     let dit = Dit::new(&vs.root(), &DitConfig { learn_sigma: true, ..tiny(4, 1, 10) }).unwrap();
@@ -312,6 +326,7 @@ fn blob_shares(samples: &Tensor) -> (f64, f64) {
 /// Gaussian fitted to the data: ≈ 4 %, checked below), and each blob gets 35–65 % of them (data: 50 %).
 #[test]
 fn learns_a_two_mode_distribution() {
+    let _rng = exclusive();
     tch::manual_seed(5);
     let vs = nn::VarStore::new(Device::Cpu);
     let dit = Dit::new(
@@ -353,6 +368,7 @@ fn learns_a_two_mode_distribution() {
 
 #[test]
 fn inverse_dynamics_recovers_a_linear_map() {
+    let _rng = exclusive();
     tch::manual_seed(6);
     let vs = nn::VarStore::new(Device::Cpu);
     let cfg = InverseDynamicsConfig { state_dim: 4, action_dim: 2, hidden: 128, discrete: false };
@@ -376,6 +392,7 @@ fn inverse_dynamics_recovers_a_linear_map() {
 #[test]
 fn temporal_unet_shapes_conditioning_and_learning() {
     use hdmi_workers::models::{TemporalUnet, UnetConfig};
+    let _rng = exclusive();
     tch::manual_seed(8);
     for (cond_dim, learn_sigma) in [(0, false), (1, true)] {
         let vs = nn::VarStore::new(Device::Cpu);
@@ -430,6 +447,7 @@ fn temporal_unet_shapes_conditioning_and_learning() {
 
 #[test]
 fn discrete_inverse_dynamics_learns_the_move_between_states() {
+    let _rng = exclusive();
     tch::manual_seed(9);
     let vs = nn::VarStore::new(Device::Cpu);
     let cfg = InverseDynamicsConfig { state_dim: 2, action_dim: 4, hidden: 64, discrete: true };
