@@ -334,7 +334,14 @@ fn main() {
     // 2. Batched env steps.
     let batch = 64;
     let steps = 2000;
-    let open = OpenRequest { env: "maze2d-umaze".into(), batch, seed: 0, threads: 1 };
+    let open = OpenRequest {
+        session: 1,
+        env: "maze2d-umaze".into(),
+        batch,
+        seed: 0,
+        threads: 1,
+        random_targets: false,
+    };
     let actions: Vec<f32> = (0..batch * 2).map(|i| ((i as f32) * 0.61).sin()).collect();
     let compiled = hdmi_sim::CompiledMaze::by_name("maze2d-umaze").unwrap();
     let mut local = hdmi_sim::VecEnv::with_threads(&compiled, batch, 0, 1);

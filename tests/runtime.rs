@@ -618,7 +618,14 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
             Some(Duration::from_secs(30)),
         )))
         .unwrap();
-    let open = OpenRequest { env: "maze2d-umaze".into(), batch: 8, seed: 3, threads: 1 };
+    let open = OpenRequest {
+        session: 1,
+        env: "maze2d-umaze".into(),
+        batch: 8,
+        seed: 3,
+        threads: 1,
+        random_targets: false,
+    };
     let compiled = hdmi_sim::CompiledMaze::by_name("maze2d-umaze").unwrap();
     let actions: Vec<Vec<f32>> =
         (0..30).map(|t| (0..16).map(|i| (((t * 16 + i) as f32) * 0.37).sin()).collect()).collect();
@@ -636,7 +643,7 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
             }
         };
         let mut local = hdmi_sim::VecEnv::with_threads(&compiled, 8, 3, 1);
-        assert_eq!(first, local.observations, "{route:?}: reset observations");
+        assert_eq!(first.observations, local.observations, "{route:?}: reset observations");
         for a in &actions {
             let remote = client.step(a).unwrap();
             local.actions.copy_from_slice(a);

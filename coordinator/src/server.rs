@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use hdmi_shared::api::coordinator_server::CoordinatorServer;
 use hdmi_shared::runtime::{
-    ALIVE, AgentInfo, CHECKPOINT, NEXT, NextRequest, REGISTER, REPORT, Registered, Report, topic,
+    AGENTS, ALIVE, AgentInfo, CHECKPOINT, NEXT, NextRequest, REGISTER, REPORT, Registered, Report, topic,
 };
 use hdmi_shared::transport::{Bus, BusOptions, Endpoint};
 use tokio::sync::Notify;
@@ -159,6 +159,16 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             async move { s.lock().checkpoint(task_id).map_err(|e| e.to_string()) }
         })
         .await?;
+    let s = shared.clone();
+    let agents = bus
+        .create_service(&topic(AGENTS), move |(): ()| {
+            let s = s.clone();
+            async move {
+                let s = s.lock();
+                Ok(s.agents.values().filter(|a| a.alive).map(|a| a.info.clone()).collect::<Vec<_>>())
+            }
+        })
+        .await?;
     let watch = bus.open_liveliness(&format!("{ALIVE}/*")).await?;
     let s = shared;
     let liveliness = tokio::spawn(async move {
@@ -173,7 +183,7 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             s.work.notify_waiters();
         }
     });
-    Ok((register, next, report, checkpoint, AbortOnDrop(liveliness)))
+    Ok((register, next, report, checkpoint, agents, AbortOnDrop(liveliness)))
 }
 
 struct AbortOnDrop(tokio::task::JoinHandle<()>);

@@ -40,6 +40,8 @@ pub struct TaskContext {
     agent: String,
     cancel: Arc<AtomicBool>,
     last_progress: Mutex<Option<Instant>>,
+    bus: Bus,
+    runtime: tokio::runtime::Handle,
 }
 
 impl TaskContext {
@@ -81,6 +83,12 @@ impl TaskContext {
     /// True once the coordinator asked this task to stop.
     pub fn cancelled(&self) -> bool {
         self.cancel.load(Ordering::Relaxed)
+    }
+
+    /// The agent's connection to the coordinator, and the runtime that drives it (a task's
+    /// thread is not a runtime thread: use `runtime().block_on`).
+    pub fn bus(&self) -> (&Bus, &tokio::runtime::Handle) {
+        (&self.bus, &self.runtime)
     }
 
     /// The cancellation flag, for code that polls it.
@@ -154,6 +162,8 @@ pub async fn run_agent(
                         agent: info.id.clone(),
                         cancel,
                         last_progress: Mutex::new(None),
+                        bus: bus.clone(),
+                        runtime: tokio::runtime::Handle::current(),
                     };
                     let executor = executor.clone();
                     let busy = busy.clone();

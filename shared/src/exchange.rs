@@ -209,3 +209,101 @@ pub async fn fetch_verified(
     }
     Ok((bytes, route))
 }
+/// The manifest file of a checkpoint folder: JSON whose `files` maps each file to its sha256.
+pub const CHECKPOINT_MANIFEST: &str = "manifest.json";
+
+/// A checkpoint fetched and verified into a folder of the consumer's own.
+#[derive(Clone, Debug)]
+pub struct FetchedCheckpoint {
+    /// The folder written (`step-NNNNNNNNN` under the requested parent).
+    pub dir: PathBuf,
+    /// The training step.
+    pub step: u64,
+    /// How the bytes came.
+    pub route: Route,
+    /// (file, bytes, sha256), the manifest first.
+    pub files: Vec<(String, usize, String)>,
+}
+
+/// Asks the coordinator where task `task_id`'s latest checkpoint is, retrying for up to `patience`
+/// while it has none (or the coordinator does not answer).
+pub async fn locate_checkpoint(
+    bus: &Bus,
+    task_id: u64,
+    patience: Duration,
+) -> Result<crate::runtime::CheckpointLocation> {
+    use crate::runtime::{CHECKPOINT, CheckpointLocation, topic};
+    let deadline = std::time::Instant::now() + patience;
+    loop {
+        let answer = bus
+            .request::<_, Option<CheckpointLocation>>(
+                &topic(CHECKPOINT),
+                &task_id,
+                Duration::from_secs(2),
+            )
+            .await;
+        let problem = match answer {
+            Ok(Some(location)) => return Ok(location),
+            Ok(None) => TransportError::Remote {
+                topic: CHECKPOINT.into(),
+                message: format!("task {task_id} has no checkpoint yet"),
+            },
+            Err(e) => e,
+        };
+        if std::time::Instant::now() >= deadline {
+            return Err(problem);
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// Fetches the checkpoint at `loc` from the agent that wrote it (iceoryx2 on the same host, zenoh
+/// otherwise): the manifest, checked against the announced sha256, then every file it lists,
+/// each checked against the manifest. The checkpoint is written under `parent` with a temporary
+/// name and renamed into place, so a reader never sees half of it.
+pub async fn fetch_checkpoint(
+    bus: &Bus,
+    loc: &crate::runtime::CheckpointLocation,
+    parent: &Path,
+    timeout: Duration,
+) -> Result<FetchedCheckpoint> {
+    let io = |path: &Path, e: std::io::Error| TransportError::Backend {
+        topic: path.display().to_string(),
+        reason: e.to_string(),
+    };
+    let manifest_path = loc.dir.join(CHECKPOINT_MANIFEST);
+    let (bytes, route) =
+        fetch_verified(bus, &loc.agent, &loc.host, &manifest_path, &loc.manifest_sha256, timeout)
+            .await?;
+    #[derive(Deserialize)]
+    struct Listing {
+        files: std::collections::BTreeMap<String, String>,
+    }
+    let listing: Listing = serde_json::from_slice(&bytes).map_err(|e| TransportError::Decode {
+        topic: manifest_path.display().to_string(),
+        reason: format!("not a checkpoint manifest: {e}"),
+    })?;
+    let name = format!("step-{:09}", loc.step);
+    let tmp = parent.join(format!(".{name}.tmp"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+    std::fs::write(tmp.join(CHECKPOINT_MANIFEST), &bytes).map_err(|e| io(&tmp, e))?;
+    let mut files = vec![(CHECKPOINT_MANIFEST.to_owned(), bytes.len(), loc.manifest_sha256.clone())];
+    for (file, sha) in &listing.files {
+        if file.contains('/') || file.starts_with('.') {
+            return Err(TransportError::Decode {
+                topic: manifest_path.display().to_string(),
+                reason: format!("the manifest lists `{file}`, which is not a plain file name"),
+            });
+        }
+        let (data, _) =
+            fetch_verified(bus, &loc.agent, &loc.host, &loc.dir.join(file), sha, timeout).await?;
+        std::fs::write(tmp.join(file), &data).map_err(|e| io(&tmp, e))?;
+        files.push((file.clone(), data.len(), sha.clone()));
+    }
+    let dir = parent.join(&name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::rename(&tmp, &dir).map_err(|e| io(&dir, e))?;
+    Ok(FetchedCheckpoint { dir, step: loc.step, route, files })
+}
+

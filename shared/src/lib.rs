@@ -10,6 +10,7 @@
 //!   bytes, iceoryx2 [`transport::shm`] for same-host bulk bytes), topics, bulk arrays.
 //! - [`runtime`]: the coordinator ↔ agent control protocol (registration, task pull, reports).
 //! - [`exchange`]: task files (checkpoints) between agents, shared memory or zenoh by host, sha256-checked.
+//! - [`sim`]: the sim actors' batched-step protocol and its client.
 //! - [`agent`]: the loop `hdmi worker` and `hdmi sim-actor` run around an executor.
 
 pub mod agent;
@@ -19,6 +20,7 @@ pub mod error;
 pub mod exchange;
 pub mod fs;
 pub mod runtime;
+pub mod sim;
 pub mod transport;
 
 pub use d4rl::{D4rlDataset, Episode, EpisodeEnd, Rows, Segmentation};

@@ -28,6 +28,8 @@ pub const NEXT: &str = "hdmi/coord/next";
 pub const REPORT: &str = "hdmi/coord/report";
 /// Consumers ask where a task's latest checkpoint is here.
 pub const CHECKPOINT: &str = "hdmi/coord/checkpoint";
+/// Tasks ask which agents are alive here (an evaluation task looks for sim actors).
+pub const AGENTS: &str = "hdmi/coord/agents";
 /// Parent of the agents' liveliness tokens.
 pub const ALIVE: &str = "hdmi/alive";
 

@@ -24,9 +24,9 @@ use crate::maps::Maze;
 use crate::mjcf;
 
 /// Observation size: x, y, vx, vy.
-pub const OBS_DIM: usize = 4;
+pub const OBS_DIM: usize = hdmi_shared::sim::OBS_DIM;
 /// Action size: one motor per axis.
-pub const ACT_DIM: usize = 2;
+pub const ACT_DIM: usize = hdmi_shared::sim::ACT_DIM;
 /// D4RL clips qvel element-wise to this before each step.
 pub const MAX_SPEED: f64 = 5.0;
 

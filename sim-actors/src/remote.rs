@@ -1,119 +1,101 @@
-//! Batched environment stepping served by a sim actor, on `hdmi/sim/<agent>`: over iceoryx2 to
-//! clients on the same host, over zenoh to the others (the same bytes either way).
+//! The sim actor's batched-step server on `hdmi/sim/<agent>` (the protocol and the client are
+//! in [`hdmi_shared::sim`], re-exported here).
 //!
-//! Requests start with an op byte: `0` + JSON [`OpenRequest`] (re)creates the session's
-//! [`VecEnv`] and answers its observations; `1` + a bulk f32 array of actions (B, 2) steps it and
-//! answers a bulk f32 array (B, 6): observation (4), reward, done. Answers start with a status
-//! byte (0 ok, 1 error + message).
-//!
-//! MuJoCo envs are not `Send`, so the iceoryx2 server's thread owns the session: shared-memory
+//! MuJoCo envs are not `Send`, so the iceoryx2 server's thread owns the sessions: shared-memory
 //! requests are answered right there (actions decoded from the request in place, the answer
 //! copied once into the loaned response: 1.5 KiB for 64 envs), and zenoh requests reach the same
 //! thread through a channel it drains between shared-memory requests.
 
 use std::sync::mpsc;
-use std::time::Duration;
 
 use hdmi_shared::transport::bulk::{decode_f32, encode_f32};
-use hdmi_shared::transport::shm::{Reply, ShmClient, ShmHandler, ShmServer};
-use hdmi_shared::transport::{Bus, BusOptions, Endpoint, Route, Service, Topic, TransportError};
-use serde::{Deserialize, Serialize};
+use hdmi_shared::transport::shm::{Reply, ShmHandler, ShmServer};
+use hdmi_shared::transport::{Bus, BusOptions, Endpoint, Service};
 
-use crate::env::{ACT_DIM, OBS_DIM};
+pub use hdmi_shared::sim::*;
+
 use crate::{CompiledMaze, VecEnv};
-
-/// Values per env in a step answer: observation, reward, done.
-pub const STEP_WIDTH: usize = OBS_DIM + 2;
-
-/// The step service topic of a sim actor.
-pub fn sim_topic(agent: &str) -> hdmi_shared::transport::Result<Topic> {
-    Topic::new("hdmi/sim")?.join(agent)
-}
-
-/// Opens a session.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct OpenRequest {
-    /// Map name.
-    pub env: String,
-    /// Envs in the batch.
-    pub batch: usize,
-    /// Seed.
-    pub seed: u64,
-    /// Threads stepping them.
-    pub threads: usize,
-}
 
 type Job = (Vec<u8>, mpsc::Sender<Vec<u8>>);
 
-fn answer_error(message: &str) -> Vec<u8> {
-    let mut v = vec![1u8];
-    v.extend_from_slice(message.as_bytes());
-    v
-}
-
-fn answer_ok(payload: Vec<u8>) -> Vec<u8> {
-    let mut v = Vec::with_capacity(payload.len() + 1);
-    v.push(0);
-    v.extend_from_slice(&payload);
-    v
-}
-
-/// The session and the requests it answers.
-struct Session {
-    env: Option<VecEnv>,
+/// The sessions and the requests they answer.
+struct Sessions {
+    envs: std::collections::BTreeMap<u64, VecEnv>,
     /// Requests from the zenoh side.
     jobs: mpsc::Receiver<Job>,
 }
 
-impl Session {
+impl Sessions {
     fn answer(&mut self, request: &[u8]) -> Vec<u8> {
-        let session = &mut self.env;
         match request.split_first() {
             Some((0, json)) => match serde_json::from_slice::<OpenRequest>(json) {
-                Ok(open) => match CompiledMaze::by_name(&open.env) {
-                    Ok(compiled) if open.batch > 0 => {
-                        let env = VecEnv::with_threads(
-                            &compiled,
-                            open.batch,
-                            open.seed,
-                            open.threads.max(1),
-                        );
-                        let obs =
-                            encode_f32(&[open.batch as u64, OBS_DIM as u64], &env.observations);
-                        *session = Some(env);
-                        answer_ok(obs)
-                    }
-                    Ok(_) => answer_error("batch must be at least 1"),
-                    Err(e) => answer_error(&e.to_string()),
-                },
+                Ok(open) => self.open(&open),
                 Err(e) => answer_error(&format!("malformed open request: {e}")),
             },
-            Some((1, bulk)) => match (session, decode_f32(bulk)) {
-                (None, _) => answer_error("no session: open one first"),
-                (_, Err(e)) => answer_error(&e.to_string()),
-                (Some(env), Ok((shape, actions))) => {
-                    if shape != [env.len() as u64, ACT_DIM as u64] {
-                        answer_error(&format!(
-                            "actions of shape {shape:?}, the session needs [{}, {ACT_DIM}]",
-                            env.len()
-                        ))
-                    } else {
-                        env.actions.copy_from_slice(&actions);
-                        env.step();
-                        let mut out = Vec::with_capacity(env.len() * STEP_WIDTH);
-                        for i in 0..env.len() {
-                            out.extend_from_slice(
-                                &env.observations[i * OBS_DIM..(i + 1) * OBS_DIM],
-                            );
-                            out.push(env.rewards[i]);
-                            out.push(f32::from(env.dones[i]));
-                        }
-                        answer_ok(encode_f32(&[env.len() as u64, STEP_WIDTH as u64], &out))
-                    }
+            Some((1, rest)) => match session_id(rest) {
+                Some((id, bulk)) => self.step(id, bulk),
+                None => answer_error("a step request needs a session id"),
+            },
+            Some((2, rest)) => match session_id(rest) {
+                Some((id, _)) => {
+                    self.envs.remove(&id);
+                    answer_ok(Vec::new())
                 }
+                None => answer_error("a close request needs a session id"),
             },
             _ => answer_error("unknown op"),
         }
+    }
+
+    fn open(&mut self, open: &OpenRequest) -> Vec<u8> {
+        if open.batch == 0 {
+            return answer_error("batch must be at least 1");
+        }
+        if self.envs.len() >= MAX_SESSIONS && !self.envs.contains_key(&open.session) {
+            return answer_error(&format!("this sim actor already holds {MAX_SESSIONS} sessions"));
+        }
+        let compiled = match CompiledMaze::by_name(&open.env) {
+            Ok(c) => c,
+            Err(e) => return answer_error(&e.to_string()),
+        };
+        let mut env = VecEnv::with_threads(&compiled, open.batch, open.seed, open.threads.max(1));
+        let mut out = Vec::with_capacity(open.batch * STEP_WIDTH);
+        let first = env.observations.clone();
+        for (e, obs) in env.envs_mut().iter_mut().zip(first.chunks_exact(OBS_DIM)) {
+            if open.random_targets {
+                e.set_target(None);
+            }
+            let t = e.target();
+            out.extend_from_slice(obs);
+            out.extend_from_slice(&[t[0] as f32, t[1] as f32]);
+        }
+        self.envs.insert(open.session, env);
+        answer_ok(encode_f32(&[open.batch as u64, STEP_WIDTH as u64], &out))
+    }
+
+    fn step(&mut self, id: u64, bulk: &[u8]) -> Vec<u8> {
+        let Some(env) = self.envs.get_mut(&id) else {
+            return answer_error(&format!("no session {id}: open it first"));
+        };
+        let (shape, actions) = match decode_f32(bulk) {
+            Ok(v) => v,
+            Err(e) => return answer_error(&e.to_string()),
+        };
+        if shape != [env.len() as u64, ACT_DIM as u64] {
+            return answer_error(&format!(
+                "actions of shape {shape:?}, the session needs [{}, {ACT_DIM}]",
+                env.len()
+            ));
+        }
+        env.actions.copy_from_slice(&actions);
+        env.step();
+        let mut out = Vec::with_capacity(env.len() * STEP_WIDTH);
+        for i in 0..env.len() {
+            out.extend_from_slice(&env.observations[i * OBS_DIM..(i + 1) * OBS_DIM]);
+            out.push(env.rewards[i]);
+            out.push(f32::from(env.dones[i]));
+        }
+        answer_ok(encode_f32(&[env.len() as u64, STEP_WIDTH as u64], &out))
     }
 
     /// Answers zenoh requests until the channel is empty; false when it is closed.
@@ -131,7 +113,7 @@ impl Session {
     }
 }
 
-impl ShmHandler for Session {
+impl ShmHandler for Sessions {
     fn handle(&mut self, request: &[u8]) -> std::result::Result<Reply, String> {
         Ok(Reply::bytes(self.answer(request)))
     }
@@ -156,7 +138,7 @@ pub async fn serve_steps(
     let topic = sim_topic(agent)?;
     let (tx, rx) = mpsc::channel::<Job>();
     let bus = Bus::open(&BusOptions::client(coordinator.clone(), None)).await?;
-    let shm = ShmServer::create_with(&topic, 4096, move || Session { env: None, jobs: rx })?;
+    let shm = ShmServer::create_with(&topic, 4096, move || Sessions { envs: Default::default(), jobs: rx })?;
     let ztx = std::sync::Mutex::new(tx);
     let zenoh = bus
         .create_bytes_service(&topic, move |request| {
@@ -175,147 +157,61 @@ pub async fn serve_steps(
     Ok(StepServer { _zenoh: zenoh, _shm: shm, _bus: bus })
 }
 
-/// How a [`SimClient`] reaches its sim actor.
-pub enum SimLink {
-    /// iceoryx2 (same host).
-    Shm(ShmClient),
-    /// zenoh, driven from synchronous code through a runtime handle.
-    Zenoh {
-        /// A session connected to the coordinator.
-        bus: Bus,
-        /// The runtime to drive it on.
-        runtime: tokio::runtime::Handle,
-    },
-}
-
-/// A batched-step client (synchronous: it runs on a task's own thread).
-pub struct SimClient {
-    link: SimLink,
-    topic: Topic,
-    batch: usize,
-    timeout: Duration,
-}
-
-/// One step's answer.
-#[derive(Clone, Debug, PartialEq)]
-pub struct StepBatch {
-    /// (B, 4).
-    pub observations: Vec<f32>,
-    /// (B,).
-    pub rewards: Vec<f32>,
-    /// (B,): the episode ended and the env was reset.
-    pub dones: Vec<bool>,
-}
-
-fn unframe(topic: &Topic, bytes: &[u8]) -> hdmi_shared::transport::Result<Vec<f32>> {
-    match bytes.split_first() {
-        Some((0, bulk)) => Ok(decode_f32(bulk)?.1),
-        Some((_, msg)) => Err(TransportError::Remote {
-            topic: topic.to_string(),
-            message: String::from_utf8_lossy(msg).into_owned(),
-        }),
-        None => {
-            Err(TransportError::Remote { topic: topic.to_string(), message: "empty answer".into() })
-        }
-    }
-}
-
-impl SimClient {
-    /// Connects to `agent`'s step service by `route` and opens a session; returns the client and
-    /// the first observations (B, 4).
-    pub fn open(
-        route: Route,
-        agent: &str,
-        bus: Option<(Bus, tokio::runtime::Handle)>,
-        open: &OpenRequest,
-    ) -> hdmi_shared::transport::Result<(Self, Vec<f32>)> {
-        let topic = sim_topic(agent)?;
-        let link = match (route, bus) {
-            (Route::SharedMemory, _) => SimLink::Shm(ShmClient::open(&topic, 4096)?),
-            (Route::Network, Some((bus, runtime))) => SimLink::Zenoh { bus, runtime },
-            (Route::Network, None) => {
-                return Err(TransportError::Backend {
-                    topic: topic.to_string(),
-                    reason: "the network route needs a zenoh session".into(),
-                });
-            }
-        };
-        let mut c = Self { link, topic, batch: open.batch, timeout: Duration::from_secs(10) };
-        let mut request = vec![0u8];
-        request.extend(serde_json::to_vec(open).unwrap_or_default());
-        let obs = c.call(&request)?;
-        Ok((c, obs))
-    }
-
-    fn call(&mut self, request: &[u8]) -> hdmi_shared::transport::Result<Vec<f32>> {
-        match &self.link {
-            SimLink::Shm(client) => {
-                let answer =
-                    client.request(request.len(), |b| b.copy_from_slice(request), self.timeout)?;
-                unframe(&self.topic, &answer)
-            }
-            SimLink::Zenoh { bus, runtime } => {
-                let answer = runtime.block_on(bus.request_bytes(
-                    &self.topic,
-                    request.to_vec(),
-                    self.timeout,
-                ))?;
-                unframe(&self.topic, &answer)
-            }
-        }
-    }
-
-    /// Steps every env with its row of `actions` (B, 2).
-    pub fn step(&mut self, actions: &[f32]) -> hdmi_shared::transport::Result<StepBatch> {
-        let mut request = vec![1u8];
-        request.extend(encode_f32(&[self.batch as u64, ACT_DIM as u64], actions));
-        let values = self.call(&request)?;
-        let mut b = StepBatch {
-            observations: Vec::with_capacity(self.batch * OBS_DIM),
-            rewards: Vec::with_capacity(self.batch),
-            dones: Vec::with_capacity(self.batch),
-        };
-        for row in values.chunks_exact(STEP_WIDTH) {
-            b.observations.extend_from_slice(&row[..OBS_DIM]);
-            b.rewards.push(row[OBS_DIM]);
-            b.dones.push(row[OBS_DIM + 1] > 0.5);
-        }
-        Ok(b)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn the_session_opens_steps_and_names_bad_requests() {
+    fn sessions_open_step_close_and_name_bad_requests() {
         let (tx, rx) = mpsc::channel::<Job>();
-        let mut session = Session { env: None, jobs: rx };
-        let topic = Topic::new("t").unwrap();
-        let e = unframe(&topic, &session.answer(&[1])).unwrap_err().to_string();
-        assert!(e.contains("no session"), "{e}");
-        let open = OpenRequest { env: "maze2d-umaze".into(), batch: 2, seed: 1, threads: 1 };
-        let mut req = vec![0u8];
-        req.extend(serde_json::to_vec(&open).unwrap());
-        let obs = unframe(&topic, &session.answer(&req)).unwrap();
-        assert_eq!(obs.len(), 2 * OBS_DIM);
-        let mut step = vec![1u8];
-        step.extend(encode_f32(&[2, 2], &[0.5, 0.0, 0.0, -0.5]));
-        let out = unframe(&topic, &session.answer(&step)).unwrap();
-        assert_eq!(out.len(), 2 * STEP_WIDTH);
-        let mut bad = vec![1u8];
-        bad.extend(encode_f32(&[3, 2], &[0.0; 6]));
-        let e = unframe(&topic, &session.answer(&bad)).unwrap_err().to_string();
-        assert!(e.contains("the session needs [2, 2]"), "{e}");
+        let mut sessions = Sessions { envs: Default::default(), jobs: rx };
+        let topic = hdmi_shared::transport::Topic::new("t").unwrap();
+        let step = |id: u64, shape: [u64; 2], actions: &[f32]| {
+            let mut r = vec![1u8];
+            r.extend(id.to_le_bytes());
+            r.extend(encode_f32(&shape, actions));
+            r
+        };
+        let e = unframe(&topic, &sessions.answer(&step(7, [2, 2], &[0.0; 4]))).unwrap_err();
+        assert!(e.to_string().contains("no session 7"), "{e}");
+        let open = |session: u64, random_targets: bool| {
+            let o = OpenRequest {
+                session,
+                env: "maze2d-umaze".into(),
+                batch: 2,
+                seed: 1,
+                threads: 1,
+                random_targets,
+            };
+            let mut req = vec![0u8];
+            req.extend(serde_json::to_vec(&o).unwrap());
+            req
+        };
+        let fixed = unframe(&topic, &sessions.answer(&open(7, false))).unwrap();
+        assert_eq!(fixed.len(), 2 * STEP_WIDTH);
+        // umaze's fixed goal is cell (1, 1); the first observation is where the env was reset.
+        let goal = CompiledMaze::by_name("maze2d-umaze").unwrap().maze.goal_xy();
+        assert_eq!(&fixed[4..6], &[goal[0] as f32, goal[1] as f32]);
+        let first = VecEnv::new(&CompiledMaze::by_name("maze2d-umaze").unwrap(), 2, 1).observations;
+        assert_eq!(&fixed[..4], &first[..4]);
+        let random = unframe(&topic, &sessions.answer(&open(8, true))).unwrap();
+        assert_ne!(&random[4..6], &fixed[4..6], "a random target differs from the fixed goal");
+        let out = unframe(&topic, &sessions.answer(&step(7, [2, 2], &[0.5, 0.0, 0.0, -0.5])));
+        assert_eq!(out.unwrap().len(), 2 * STEP_WIDTH);
+        let e = unframe(&topic, &sessions.answer(&step(7, [3, 2], &[0.0; 6]))).unwrap_err();
+        assert!(e.to_string().contains("the session needs [2, 2]"), "{e}");
+        let mut close = vec![2u8];
+        close.extend(7u64.to_le_bytes());
+        assert!(unframe(&topic, &sessions.answer(&close)).unwrap().is_empty());
+        assert_eq!(sessions.envs.keys().copied().collect::<Vec<_>>(), [8]);
         // Zenoh-side requests are answered when the server thread is idle.
         let (rtx, rrx) = mpsc::channel();
         tx.send((vec![9], rtx)).unwrap();
-        assert!(session.drain());
+        assert!(sessions.drain());
         assert!(
             unframe(&topic, &rrx.recv().unwrap()).unwrap_err().to_string().contains("unknown op")
         );
         drop(tx);
-        assert!(!session.drain());
+        assert!(!sessions.drain());
     }
 }

@@ -13,7 +13,7 @@ pub mod schedule;
 use tch::{Kind, Tensor};
 
 pub use loss::{LossParts, training_loss};
-pub use sampler::{Method, SamplerConfig, sample};
+pub use sampler::{Method, SamplerConfig, WarmStart, sample, sample_with};
 pub use schedule::Schedule;
 
 /// A network that predicts the noise in a noised sequence.

@@ -176,7 +176,7 @@ pub fn ddim_step(
 }
 
 /// Samples `shape` = (B, L, S) sequences from `model`, conditioned on `cond` (B, Y) if given and
-/// constrained by `inpaint` if given.
+/// constrained by `inpaint` if given, drawing noise from libtorch's generator.
 pub fn sample(
     model: &dyn NoiseModel,
     schedule: &Schedule,
@@ -186,28 +186,70 @@ pub fn sample(
     cfg: &SamplerConfig,
     device: Device,
 ) -> Tensor {
+    let mut randn = || Tensor::randn(shape, (Kind::Float, device));
+    sample_with(model, schedule, shape, cond, inpaint, cfg, None, &mut randn)
+}
+
+/// A warm start: begin the reverse process from `plan` (B, L, S), noised to the step a fraction
+/// `depth` ∈ (0, 1] of the way up the schedule, instead of from pure noise (1 = from the top).
+pub struct WarmStart<'a> {
+    /// The previous plan, in model units.
+    pub plan: &'a Tensor,
+    /// How far up the schedule to re-noise it.
+    pub depth: f64,
+}
+
+/// [`sample`] with the caller's noise (each call of `noise` gives a fresh (B, L, S) standard
+/// normal draw: a planner draws every env's noise from its own generator, so a batch samples what
+/// each env would alone) and an optional [`WarmStart`].
+#[allow(clippy::too_many_arguments)]
+pub fn sample_with(
+    model: &dyn NoiseModel,
+    schedule: &Schedule,
+    shape: [i64; 3],
+    cond: Option<&Tensor>,
+    inpaint: Option<&Inpaint>,
+    cfg: &SamplerConfig,
+    warm: Option<WarmStart<'_>>,
+    noise: &mut dyn FnMut() -> Tensor,
+) -> Tensor {
     tch::no_grad(|| {
         let constrain = |x: Tensor| match inpaint {
             Some(c) => c.apply(&x),
             None => x,
         };
-        let randn = || Tensor::randn(shape, (Kind::Float, device));
-        let mut x = constrain(randn() * cfg.temperature);
-        match cfg.method {
-            Method::Ddpm => {
-                for k in (0..schedule.steps()).rev() {
-                    let pred = predict(model, &x, k, cond, cfg.guidance);
-                    x = constrain(ddpm_step(schedule, &x, k, &pred, &randn(), cfg));
-                }
-            }
+        let top = schedule.steps() - 1;
+        let start = warm.as_ref().map_or(top, |w| {
+            ((w.depth.clamp(0.0, 1.0) * top as f64).round() as usize).min(top)
+        });
+        // The steps to run, from the highest down (schedule indices).
+        let ks: Vec<usize> = match cfg.method {
+            Method::Ddpm => (0..=start).collect(),
             Method::Ddim { steps, .. } => {
-                let ks = respaced_steps(schedule.steps(), steps);
-                for i in (0..ks.len()).rev() {
-                    let k_prev = i.checked_sub(1).map(|j| ks[j]);
-                    let pred = predict(model, &x, ks[i], cond, cfg.guidance);
-                    x = constrain(ddim_step(schedule, &x, ks[i], k_prev, &pred.eps, &randn(), cfg));
-                }
+                let all = respaced_steps(schedule.steps(), steps);
+                let below: Vec<usize> = all.iter().copied().filter(|&k| k <= start).collect();
+                if below.is_empty() { vec![0] } else { below }
             }
+        };
+        let first = ks[ks.len() - 1];
+        let mut x = match &warm {
+            None => constrain(noise() * cfg.temperature),
+            Some(w) => {
+                let k = Tensor::full([shape[0]], first as i64, (Kind::Int64, w.plan.device()));
+                constrain(schedule.q_sample(w.plan, &k, &(noise() * cfg.temperature)))
+            }
+        };
+        for i in (0..ks.len()).rev() {
+            let k = ks[i];
+            let pred = predict(model, &x, k, cond, cfg.guidance);
+            x = match cfg.method {
+                Method::Ddpm => ddpm_step(schedule, &x, k, &pred, &noise(), cfg),
+                Method::Ddim { .. } => {
+                    let k_prev = i.checked_sub(1).map(|j| ks[j]);
+                    ddim_step(schedule, &x, k, k_prev, &pred.eps, &noise(), cfg)
+                }
+            };
+            x = constrain(x);
         }
         x
     })

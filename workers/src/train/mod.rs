@@ -1,13 +1,15 @@
 //! Training: the shared trainer (EMA, metrics, checkpoints, exact resume) behind the [`Learner`]
-//! trait, the shared config sections, the window dataset, and the flat model's learner.
+//! trait, the shared config sections, the window dataset, the flat model's learner, and HDMI's three learners.
 
 pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod flat;
+pub mod hierarchical;
 pub mod trainer;
 
 pub use config::{LoopConfig, RunConfig, TrainConfig, TrainerConfig};
 pub use data::{Batch, Dataset, WindowDataset};
 pub use flat::{Flat, FlatMeta, FlatNets};
+pub use hierarchical::{InverseLearner, Level, LevelConfig, LevelDiffuser};
 pub use trainer::{Learner, Loaded, Loss, StepLosses, Trainer, load_ema};

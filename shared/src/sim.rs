@@ -1,0 +1,227 @@
+//! The batched-step protocol of sim actors, and its client (`hdmi_sim::remote` has the server,
+//! which owns the MuJoCo envs). Clients hold sessions, each a vector env named by a client-chosen
+//! u64 (an evaluation task uses its task id), so several clients can share one sim actor. On
+//! `hdmi/sim/<agent>`, over iceoryx2 to clients on the same host and zenoh to the others (the same
+//! bytes either way), requests start with an op byte:
+//! - `0` + JSON [`OpenRequest`] (re)creates a session and answers a bulk f32 array (B, 6): each
+//!   env's first observation (4) and its target (2);
+//! - `1` + the session (u64 LE) + a bulk f32 array of actions (B, 2) steps it and answers a bulk
+//!   f32 array (B, 6): observation (4), reward, done;
+//! - `2` + the session (u64 LE) closes it.
+//!
+//! Answers start with a status byte (0 ok, 1 error + message).
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::transport::bulk::{decode_f32, encode_f32};
+use crate::transport::shm::ShmClient;
+use crate::transport::{Bus, Result, Route, Topic, TransportError};
+
+/// Maze2D observation size: position and velocity.
+pub const OBS_DIM: usize = 4;
+/// Maze2D action size.
+pub const ACT_DIM: usize = 2;
+
+/// Values per env in a step answer: observation, reward, done.
+pub const STEP_WIDTH: usize = OBS_DIM + 2;
+
+/// The step service topic of a sim actor.
+pub fn sim_topic(agent: &str) -> Result<Topic> {
+    Topic::new("hdmi/sim")?.join(agent)
+}
+
+/// At most this many sessions live at once on one sim actor.
+pub const MAX_SESSIONS: usize = 64;
+
+/// Opens a session.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OpenRequest {
+    /// The session's name (replaces a session of the same name).
+    pub session: u64,
+    /// Map name.
+    pub env: String,
+    /// Envs in the batch.
+    pub batch: usize,
+    /// Seed.
+    pub seed: u64,
+    /// Threads stepping them.
+    pub threads: usize,
+    /// Draw each env's target at random (D4RL `set_target()`: Diffuser's Multi2D protocol)
+    /// instead of the map's fixed goal. The target is drawn once, when the session opens.
+    #[serde(default)]
+    pub random_targets: bool,
+}
+
+/// The answer status of an error, followed by its message.
+pub fn answer_error(message: &str) -> Vec<u8> {
+    let mut v = vec![1u8];
+    v.extend_from_slice(message.as_bytes());
+    v
+}
+
+/// The answer status of success, followed by the payload.
+pub fn answer_ok(payload: Vec<u8>) -> Vec<u8> {
+    let mut v = Vec::with_capacity(payload.len() + 1);
+    v.push(0);
+    v.extend_from_slice(&payload);
+    v
+}
+
+/// Splits a request body into its session id and the rest.
+pub fn session_id(bytes: &[u8]) -> Option<(u64, &[u8])> {
+    let (id, rest) = bytes.split_at_checked(8)?;
+    Some((u64::from_le_bytes(id.try_into().ok()?), rest))
+}
+
+/// How a [`SimClient`] reaches its sim actor.
+pub enum SimLink {
+    /// iceoryx2 (same host).
+    Shm(ShmClient),
+    /// zenoh, driven from synchronous code through a runtime handle.
+    Zenoh {
+        /// A session connected to the coordinator.
+        bus: Bus,
+        /// The runtime to drive it on.
+        runtime: tokio::runtime::Handle,
+    },
+}
+
+/// A batched-step client of one session (synchronous: it runs on a task's own thread). Dropping
+/// it closes the session.
+pub struct SimClient {
+    link: SimLink,
+    topic: Topic,
+    session: u64,
+    batch: usize,
+    timeout: Duration,
+}
+
+/// A session's first observations and targets.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Opened {
+    /// (B, 4).
+    pub observations: Vec<f32>,
+    /// (B, 2): each env's goal position.
+    pub targets: Vec<f32>,
+}
+
+/// One step's answer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepBatch {
+    /// (B, 4).
+    pub observations: Vec<f32>,
+    /// (B,).
+    pub rewards: Vec<f32>,
+    /// (B,): the episode ended and the env was reset.
+    pub dones: Vec<bool>,
+}
+
+/// An answer's payload, or its error.
+pub fn unframe(topic: &Topic, bytes: &[u8]) -> Result<Vec<f32>> {
+    match bytes.split_first() {
+        Some((0, [])) => Ok(Vec::new()),
+        Some((0, bulk)) => Ok(decode_f32(bulk)?.1),
+        Some((_, msg)) => Err(TransportError::Remote {
+            topic: topic.to_string(),
+            message: String::from_utf8_lossy(msg).into_owned(),
+        }),
+        None => {
+            Err(TransportError::Remote { topic: topic.to_string(), message: "empty answer".into() })
+        }
+    }
+}
+
+impl SimClient {
+    /// Connects to `agent`'s step service by `route` and opens the session `open` names.
+    pub fn open(
+        route: Route,
+        agent: &str,
+        bus: Option<(Bus, tokio::runtime::Handle)>,
+        open: &OpenRequest,
+    ) -> Result<(Self, Opened)> {
+        let topic = sim_topic(agent)?;
+        let link = match (route, bus) {
+            (Route::SharedMemory, _) => SimLink::Shm(ShmClient::open(&topic, 4096)?),
+            (Route::Network, Some((bus, runtime))) => SimLink::Zenoh { bus, runtime },
+            (Route::Network, None) => {
+                return Err(TransportError::Backend {
+                    topic: topic.to_string(),
+                    reason: "the network route needs a zenoh session".into(),
+                });
+            }
+        };
+        let c = Self {
+            link,
+            topic,
+            session: open.session,
+            batch: open.batch,
+            timeout: Duration::from_secs(10),
+        };
+        let mut request = vec![0u8];
+        request.extend(serde_json::to_vec(open).unwrap_or_default());
+        let values = c.call(&request)?;
+        let mut opened = Opened {
+            observations: Vec::with_capacity(open.batch * OBS_DIM),
+            targets: Vec::with_capacity(open.batch * 2),
+        };
+        for row in values.chunks_exact(STEP_WIDTH) {
+            opened.observations.extend_from_slice(&row[..OBS_DIM]);
+            opened.targets.extend_from_slice(&row[OBS_DIM..]);
+        }
+        Ok((c, opened))
+    }
+
+    fn call(&self, request: &[u8]) -> Result<Vec<f32>> {
+        match &self.link {
+            SimLink::Shm(client) => {
+                let answer =
+                    client.request(request.len(), |b| b.copy_from_slice(request), self.timeout)?;
+                unframe(&self.topic, &answer)
+            }
+            SimLink::Zenoh { bus, runtime } => {
+                let answer = runtime.block_on(bus.request_bytes(
+                    &self.topic,
+                    request.to_vec(),
+                    self.timeout,
+                ))?;
+                unframe(&self.topic, &answer)
+            }
+        }
+    }
+
+    /// Envs in the session.
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+
+    /// Steps every env with its row of `actions` (B, 2).
+    pub fn step(&mut self, actions: &[f32]) -> Result<StepBatch> {
+        let mut request = vec![1u8];
+        request.extend(self.session.to_le_bytes());
+        request.extend(encode_f32(&[self.batch as u64, ACT_DIM as u64], actions));
+        let values = self.call(&request)?;
+        let mut b = StepBatch {
+            observations: Vec::with_capacity(self.batch * OBS_DIM),
+            rewards: Vec::with_capacity(self.batch),
+            dones: Vec::with_capacity(self.batch),
+        };
+        for row in values.chunks_exact(STEP_WIDTH) {
+            b.observations.extend_from_slice(&row[..OBS_DIM]);
+            b.rewards.push(row[OBS_DIM]);
+            b.dones.push(row[OBS_DIM + 1] > 0.5);
+        }
+        Ok(b)
+    }
+}
+
+impl Drop for SimClient {
+    fn drop(&mut self) {
+        let mut request = vec![2u8];
+        request.extend(self.session.to_le_bytes());
+        let _ = self.call(&request);
+    }
+}
+

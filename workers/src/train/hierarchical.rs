@@ -1,0 +1,444 @@
+//! HDMI's three learners, each its own training shard on the hierarchical dataset of issue 4
+//! (`hierarchy.safetensors`; paper §3.2–3.3, Alg. 2 and 4):
+//!
+//! - the **goal diffuser**: a DiT over subgoal sequences τ_g (N, S). Goal reaching (Alg. 4) trains
+//!   it unconditionally, with the first and last positions inpainted; reward maximizing (Alg. 2)
+//!   conditions it on the return label y, dropped with probability p_u for classifier-free
+//!   guidance (`condition.returns`, `condition.drop_prob`);
+//! - the **trajectory diffuser**: a DiT over the segments τ_s (M, S) that lead from one subgoal to
+//!   the next, first and last state inpainted (Alg. 2 with p_u = 1: no condition);
+//! - the **inverse dynamics** F(s_t, s_{t+1}) → a_t on the dataset's transitions.
+//!
+//! One choice the paper leaves open: the goal diffuser's training examples. The extraction gives
+//! one shared subgoal sequence per cluster (11 on umaze), too few to learn a distribution from,
+//! and each begins at its cluster's initial state, while a planner starts wherever the agent is.
+//! So every trajectory of a cluster contributes its own example: its first state followed by the
+//! cluster's shared subgoals (paper §3.1: "each subgoal sequence corresponds to a set of diverse
+//! trajectories"); the shared sequences themselves are kept as well.
+//!
+//! All three normalize states and actions with normalizers fitted on the dataset's transitions,
+//! so their checkpoints agree on units.
+
+use std::path::PathBuf;
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor, nn};
+
+use super::config::{DiffusionConfig, LoopConfig, ModelConfig, RunConfig, TrainerConfig};
+use super::trainer::{Learner, Loss};
+use crate::diffusion::{Inpaint, Schedule, training_loss};
+use crate::error::{Error, Result, invalid};
+use crate::hierarchy::store;
+use crate::models::{Dit, DitConfig, InverseDynamics, InverseDynamicsConfig};
+use crate::normalizer::{Normalizer, NormalizerKind};
+
+/// Which of HDMI's learners a run trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Level {
+    /// The goal diffuser over subgoal sequences.
+    Goal,
+    /// The trajectory diffuser over segments between subgoals.
+    Trajectory,
+    /// The inverse dynamics.
+    InverseDynamics,
+}
+
+impl Level {
+    /// The name in configs and task names.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Goal => "goal",
+            Self::Trajectory => "trajectory",
+            Self::InverseDynamics => "inverse_dynamics",
+        }
+    }
+}
+
+/// The hierarchical dataset a level trains on.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LevelDataConfig {
+    /// The folder holding `hierarchy.safetensors` and `manifest.json`.
+    pub path: PathBuf,
+    /// How states and actions are normalized.
+    #[serde(default = "default_normalizer")]
+    pub normalizer: NormalizerKind,
+}
+
+fn default_normalizer() -> NormalizerKind {
+    NormalizerKind::Limits
+}
+
+/// The goal diffuser's condition.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConditionConfig {
+    /// Condition on the return label y (reward maximizing, Alg. 2); false = goal reaching (Alg. 4).
+    pub returns: bool,
+    /// p_u: the probability of dropping y in training (classifier-free guidance).
+    pub drop_prob: f64,
+}
+
+impl Default for ConditionConfig {
+    fn default() -> Self {
+        Self { returns: false, drop_prob: 0.25 }
+    }
+}
+
+/// One level's training run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LevelConfig {
+    /// Where the run lives and how it is seeded.
+    pub run: RunConfig,
+    /// The hierarchical dataset.
+    pub data: LevelDataConfig,
+    /// Which learner.
+    pub level: Level,
+    /// The DiT (diffusers) and the inverse dynamics' width.
+    #[serde(default)]
+    pub model: ModelConfig,
+    /// The diffusion process (diffusers).
+    #[serde(default)]
+    pub diffusion: DiffusionConfig,
+    /// The goal diffuser's condition.
+    #[serde(default)]
+    pub condition: ConditionConfig,
+    /// The optimization loop.
+    #[serde(default)]
+    pub train: LoopConfig,
+}
+
+impl TrainerConfig for LevelConfig {
+    fn run(&self) -> &RunConfig {
+        &self.run
+    }
+
+    fn train(&self) -> LoopConfig {
+        self.train.clone()
+    }
+}
+
+impl LevelConfig {
+    /// Checks every field; errors name the field path.
+    pub fn validate(&self) -> Result<()> {
+        self.run.validate()?;
+        if !["paper", "laptop"].contains(&self.model.preset.as_str()) {
+            return Err(invalid(
+                "model.preset",
+                format!("`{}` is not paper or laptop", self.model.preset),
+            ));
+        }
+        if self.diffusion.steps < 2 {
+            return Err(invalid("diffusion.steps", "must be at least 2"));
+        }
+        if !(0.0..=1.0).contains(&self.condition.drop_prob) {
+            return Err(invalid("condition.drop_prob", "must be in [0, 1]"));
+        }
+        if self.condition.returns && self.level != Level::Goal {
+            return Err(invalid("condition.returns", "only the goal diffuser is conditioned"));
+        }
+        self.train.validate()
+    }
+
+    fn dit(&self, state_dim: i64, horizon: i64) -> DitConfig {
+        let m = &self.model;
+        let cond = i64::from(self.condition.returns);
+        let base = if m.preset == "paper" {
+            DitConfig::paper(state_dim, cond, horizon)
+        } else {
+            DitConfig::laptop(state_dim, cond, horizon)
+        };
+        DitConfig {
+            width: m.width.unwrap_or(base.width),
+            depth: m.depth.unwrap_or(base.depth),
+            heads: m.heads.unwrap_or(base.heads),
+            mlp_dim: m.mlp_dim.unwrap_or(base.mlp_dim),
+            dropout: m.dropout.unwrap_or(base.dropout),
+            learn_sigma: self.diffusion.learn_sigma,
+            ..base
+        }
+    }
+}
+
+/// A level's training examples, normalized.
+pub struct LevelData {
+    /// (count, L, S) sequences (diffusers), or (count, S) states (inverse dynamics).
+    values: Vec<f32>,
+    /// (count,) return labels (goal diffuser).
+    returns: Vec<f32>,
+    /// (count, S) next states and (count, A) actions (inverse dynamics).
+    next_states: Vec<f32>,
+    actions: Vec<f32>,
+    count: usize,
+    length: usize,
+    state_dim: usize,
+    action_dim: usize,
+    state_normalizer: Normalizer,
+    action_normalizer: Normalizer,
+    sha256: String,
+}
+
+/// The goal diffuser's examples from the arrays (see the module docs): (values, returns, count).
+pub fn goal_examples(a: &store::Arrays) -> (Vec<f32>, Vec<f32>, usize) {
+    let (n, s) = (a.goal_len, a.state_dim);
+    let mut values = a.goal_sequences.clone();
+    let mut returns = a.goal_returns.clone();
+    for p in (0..a.segment_count()).filter(|&p| a.segment_index[p] == 1) {
+        let g = a.segment_goal[p] as usize;
+        let start = values.len();
+        values.extend_from_slice(a.goal_sequence(g));
+        values[start..start + s].copy_from_slice(&a.segment(p)[..s]);
+        returns.push(a.goal_returns[g]);
+    }
+    let count = values.len() / (n * s);
+    (values, returns, count)
+}
+
+impl LevelData {
+    /// Reads the hierarchical dataset of `cfg` and builds its level's examples.
+    pub fn load(cfg: &LevelConfig) -> Result<Self> {
+        let (a, manifest) = store::read(&cfg.data.path, None)?;
+        let (s, act) = (a.state_dim, a.action_dim);
+        let kind = cfg.data.normalizer;
+        let state_normalizer = Normalizer::fit(kind, &a.transitions_states, s);
+        let action_normalizer = Normalizer::fit(kind, &a.transitions_actions, act);
+        let (mut values, returns, count, length) = match cfg.level {
+            Level::Goal => {
+                let (v, r, c) = goal_examples(&a);
+                (v, r, c, a.goal_len)
+            }
+            Level::Trajectory => (a.segments.clone(), Vec::new(), a.segment_count(), a.segment_len),
+            Level::InverseDynamics => {
+                let rows = a.transitions_states.len() / s.max(1);
+                (a.transitions_states.clone(), Vec::new(), rows, 1)
+            }
+        };
+        if count == 0 {
+            return Err(Error::Shape(format!(
+                "{}: the hierarchical dataset has no examples for the {} level",
+                cfg.data.path.display(),
+                cfg.level.as_str()
+            )));
+        }
+        state_normalizer.normalize(&mut values);
+        let (mut next_states, mut actions) = (Vec::new(), Vec::new());
+        if cfg.level == Level::InverseDynamics {
+            next_states = a.transitions_next_states.clone();
+            actions = a.transitions_actions.clone();
+            state_normalizer.normalize(&mut next_states);
+            action_normalizer.normalize(&mut actions);
+        }
+        Ok(Self {
+            values,
+            returns,
+            next_states,
+            actions,
+            count,
+            length,
+            state_dim: s,
+            action_dim: act,
+            state_normalizer,
+            action_normalizer,
+            sha256: manifest.arrays_sha256,
+        })
+    }
+
+    /// Examples.
+    pub fn len(&self) -> usize {
+        self.count
+    }
+
+    /// Whether there are none (never, once loaded).
+    pub fn is_empty(&self) -> bool {
+        self.count == 0
+    }
+
+    fn rows(&self, rows: &[usize], values: &[f32], width: usize, device: Device) -> Tensor {
+        let mut out = Vec::with_capacity(rows.len() * width);
+        for &r in rows {
+            out.extend_from_slice(&values[r * width..(r + 1) * width]);
+        }
+        Tensor::from_slice(&out).to_device(device)
+    }
+}
+
+/// The networks of a diffuser level.
+pub struct DiffuserNets {
+    /// The noise model.
+    pub diffuser: Dit,
+}
+
+/// What a diffuser-level checkpoint records.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DiffuserMeta {
+    /// Goal or trajectory.
+    pub level: Level,
+    /// The noise model's sizes (its horizon is the sequence length).
+    pub dit: DitConfig,
+    /// State normalizer fitted on the dataset's transitions.
+    pub state_normalizer: Normalizer,
+}
+
+/// The goal or trajectory diffuser's training.
+pub struct LevelDiffuser {
+    cfg: LevelConfig,
+    data: LevelData,
+    schedule: Schedule,
+}
+
+impl LevelDiffuser {
+    /// Validates `cfg` (a goal or trajectory level) and loads its data.
+    pub fn new(cfg: LevelConfig) -> Result<Self> {
+        cfg.validate()?;
+        if cfg.level == Level::InverseDynamics {
+            return Err(invalid("level", "the inverse dynamics is not a diffuser"));
+        }
+        let data = LevelData::load(&cfg)?;
+        Ok(Self { schedule: Schedule::cosine(cfg.diffusion.steps), cfg, data })
+    }
+}
+
+impl Learner for LevelDiffuser {
+    type Nets = DiffuserNets;
+    type Meta = DiffuserMeta;
+    type Config = LevelConfig;
+    const KIND: &'static str = "level_diffuser";
+
+    fn config(&self) -> &LevelConfig {
+        &self.cfg
+    }
+
+    fn meta(&self) -> DiffuserMeta {
+        DiffuserMeta {
+            level: self.cfg.level,
+            dit: self.cfg.dit(self.data.state_dim as i64, self.data.length as i64),
+            state_normalizer: self.data.state_normalizer.clone(),
+        }
+    }
+
+    fn dataset_sha256(&self) -> &str {
+        &self.data.sha256
+    }
+
+    fn build(meta: &DiffuserMeta, vs: &nn::VarStore) -> Result<DiffuserNets> {
+        Ok(DiffuserNets { diffuser: Dit::new(&(vs.root() / "diffuser"), &meta.dit)? })
+    }
+
+    fn loss(&self, live: &DiffuserNets, _: &DiffuserNets, rng: &mut ChaCha8Rng, device: Device) -> Loss {
+        let d = &self.data;
+        let b = self.cfg.train.batch_size;
+        let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..d.count)).collect();
+        let (l, s) = (d.length as i64, d.state_dim as i64);
+        let x0 = d.rows(&picks, &d.values, d.length * d.state_dim, device).view([b, l, s]);
+        let inpaint = Inpaint::none([b, l, s])
+            .to_device(device)
+            .fix_position(0, &x0.select(1, 0))
+            .fix_position(l - 1, &x0.select(1, l - 1));
+        let y = self
+            .cfg
+            .condition
+            .returns
+            .then(|| d.rows(&picks, &d.returns, 1, device).view([b, 1]));
+        let parts = training_loss(
+            &live.diffuser,
+            &self.schedule,
+            &x0,
+            y.as_ref(),
+            self.cfg.condition.drop_prob,
+            None,
+            Some(&inpaint),
+        );
+        let vb = parts.vb.unwrap_or_else(|| Tensor::zeros([], (Kind::Float, device)));
+        Loss { total: parts.total, parts: vec![("diffusion_mse", parts.mse), ("diffusion_vb", vb)] }
+    }
+}
+
+/// The inverse dynamics' networks.
+pub struct InverseNets {
+    /// The MLP.
+    pub inverse_dynamics: InverseDynamics,
+}
+
+/// What an inverse-dynamics checkpoint records.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InverseMeta {
+    /// The MLP's sizes.
+    pub inverse_dynamics: InverseDynamicsConfig,
+    /// State normalizer (the diffusers' too).
+    pub state_normalizer: Normalizer,
+    /// Action normalizer.
+    pub action_normalizer: Normalizer,
+}
+
+/// The inverse dynamics' training.
+pub struct InverseLearner {
+    cfg: LevelConfig,
+    data: LevelData,
+}
+
+impl InverseLearner {
+    /// Validates `cfg` (the inverse-dynamics level) and loads its data.
+    pub fn new(cfg: LevelConfig) -> Result<Self> {
+        cfg.validate()?;
+        if cfg.level != Level::InverseDynamics {
+            return Err(invalid("level", "must be inverse_dynamics"));
+        }
+        let data = LevelData::load(&cfg)?;
+        Ok(Self { cfg, data })
+    }
+}
+
+impl Learner for InverseLearner {
+    type Nets = InverseNets;
+    type Meta = InverseMeta;
+    type Config = LevelConfig;
+    const KIND: &'static str = "inverse_dynamics";
+
+    fn config(&self) -> &LevelConfig {
+        &self.cfg
+    }
+
+    fn meta(&self) -> InverseMeta {
+        InverseMeta {
+            inverse_dynamics: InverseDynamicsConfig {
+                state_dim: self.data.state_dim as i64,
+                action_dim: self.data.action_dim as i64,
+                hidden: self.cfg.model.inverse_dynamics_hidden,
+                discrete: false,
+            },
+            state_normalizer: self.data.state_normalizer.clone(),
+            action_normalizer: self.data.action_normalizer.clone(),
+        }
+    }
+
+    fn dataset_sha256(&self) -> &str {
+        &self.data.sha256
+    }
+
+    fn build(meta: &InverseMeta, vs: &nn::VarStore) -> Result<InverseNets> {
+        Ok(InverseNets {
+            inverse_dynamics: InverseDynamics::new(
+                &(vs.root() / "inverse_dynamics"),
+                &meta.inverse_dynamics,
+            )?,
+        })
+    }
+
+    fn loss(&self, live: &InverseNets, _: &InverseNets, rng: &mut ChaCha8Rng, device: Device) -> Loss {
+        let d = &self.data;
+        let b = self.cfg.train.batch_size;
+        let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..d.count)).collect();
+        let (s, a) = (d.state_dim as i64, d.action_dim as i64);
+        let states = d.rows(&picks, &d.values, d.state_dim, device).view([b, s]);
+        let next = d.rows(&picks, &d.next_states, d.state_dim, device).view([b, s]);
+        let actions = d.rows(&picks, &d.actions, d.action_dim, device).view([b, a]);
+        let loss = live.inverse_dynamics.loss(&states, &next, &actions);
+        Loss { total: loss.shallow_clone(), parts: vec![("inverse_dynamics", loss)] }
+    }
+}
