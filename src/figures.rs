@@ -4,7 +4,8 @@
 //! - [`MazeFigure`]: a Maze2D map with trajectories and subgoal sequences (the HDMI paper's Fig. 8);
 //! - [`PALETTE`]: the fixed colours that layers pick by index;
 //! - `render_png`: the one place that opens a bitmap, runs a drawing and writes the file, for every
-//!   figure kind (learning curves will be the next).
+//!   figure kind;
+//! - [`CurveFigure`]: learning curves on a log axis.
 
 use std::path::Path;
 
@@ -164,6 +165,62 @@ impl MazeFigure {
             }
         }
         Ok(())
+    }
+}
+
+/// Learning curves: one line per series of (step, value) points, value on a log₁₀ axis, each
+/// series scaled into the same frame (no text: see the module docs; the report names the colours).
+pub struct CurveFigure {
+    series: Vec<(Vec<(f64, f64)>, usize)>,
+}
+
+impl CurveFigure {
+    /// An empty figure.
+    pub fn new() -> Self {
+        Self { series: Vec::new() }
+    }
+
+    /// Adds a series in palette colour `colour`; non-positive values are left out.
+    pub fn series(&mut self, points: &[(f64, f64)], colour: usize) -> &mut Self {
+        let kept = points.iter().filter(|p| p.1 > 0.0).map(|&(x, y)| (x, y.log10())).collect();
+        self.series.push((kept, colour));
+        self
+    }
+
+    /// Writes the PNG (640 × 400).
+    pub fn save(&self, path: &Path) -> anyhow::Result<()> {
+        let all = self.series.iter().flat_map(|s| s.0.iter());
+        let (mut x1, mut y0, mut y1) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
+        for &(x, y) in all {
+            x1 = x1.max(x);
+            y0 = y0.min(y);
+            y1 = y1.max(y);
+        }
+        if !y0.is_finite() {
+            bail!("{}: no positive values to plot", path.display());
+        }
+        let pad = ((y1 - y0) * 0.05).max(1e-3);
+        render_png(path, (640, 400), |area| {
+            area.fill(&WHITE)?;
+            let mut chart = ChartBuilder::on(area)
+                .margin(16)
+                .build_cartesian_2d(0.0..x1, (y0 - pad)..(y1 + pad))?;
+            chart.plotting_area().draw(&Rectangle::new(
+                [(0.0, y0 - pad), (x1, y1 + pad)],
+                BLACK.stroke_width(1),
+            ))?;
+            for (points, colour) in &self.series {
+                let style = palette(*colour).stroke_width(2);
+                chart.draw_series(std::iter::once(PathElement::new(points.clone(), style)))?;
+            }
+            Ok(())
+        })
+    }
+}
+
+impl Default for CurveFigure {
+    fn default() -> Self {
+        Self::new()
     }
 }
 

@@ -15,8 +15,11 @@
 //! [train]                         # the sections of `hdmi train` configs, less run.out / data.path
 //! ```
 //!
-//! The DAG: `dataset` → `cluster`, `critic` (SoRB) → `subgoals-0..n` → `assemble`; `dataset` →
-//! `train`. The end-to-end issue adds the hierarchical diffusers, evaluation and the report.
+//! The DAG: `dataset` → `cluster`, `critic` (SoRB) → `subgoals-0..n` → `assemble` →
+//! `train-goal`, `train-trajectory`, `train-inverse` (HDMI's three shards, `[hdmi]`); `dataset` →
+//! `train` (the flat baseline); then per row (HDMI, flat), protocol and shard an `evaluate-*` task
+//! on the row's training tasks, a `reference` task (the reference policies, on a sim actor), and
+//! the `report` on everything (`[evaluate]`).
 //! Relative paths are resolved by the process that plans (the coordinator).
 
 use std::path::PathBuf;
@@ -24,7 +27,9 @@ use std::path::PathBuf;
 use hdmi_coordinator::{ConfigError, JobPlan, Planner, TaskSpec};
 use hdmi_sim::role::DatasetSpec;
 use hdmi_workers::hierarchy::{ExtractConfig, Extractor};
-use hdmi_workers::train::TrainConfig;
+use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Protocol};
+use hdmi_workers::planner::{FlatPlannerConfig, HdmiPlannerConfig};
+use hdmi_workers::train::{Level, LevelConfig, TrainConfig};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
@@ -46,9 +51,73 @@ pub struct JobConfig {
     /// The flat model (a `hdmi train` config without `run.out` and `data.path`).
     #[serde(default)]
     pub train: Option<toml::Table>,
+    /// HDMI's three training shards (`[hdmi.goal]`, `[hdmi.trajectory]`, `[hdmi.inverse_dynamics]`:
+    /// `hdmi-workers` level configs without `run.out`, `data.path` and `level`).
+    #[serde(default)]
+    pub hdmi: Option<HdmiSection>,
+    /// Evaluation and the report.
+    #[serde(default)]
+    pub evaluate: Option<EvaluateConfig>,
     /// Trivial tasks (scheduler benchmarks and tests).
     #[serde(default)]
     pub sleep: Option<SleepConfig>,
+}
+
+/// HDMI's three learners.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HdmiSection {
+    /// The goal diffuser.
+    #[serde(default)]
+    pub goal: toml::Table,
+    /// The trajectory diffuser.
+    #[serde(default)]
+    pub trajectory: toml::Table,
+    /// The inverse dynamics.
+    #[serde(default)]
+    pub inverse_dynamics: toml::Table,
+}
+
+/// How the trained policies are evaluated.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvaluateConfig {
+    /// Episodes per row and protocol.
+    pub episodes: usize,
+    /// Evaluation tasks per row and protocol (the episodes split across them and the sim actors).
+    #[serde(default = "one_usize")]
+    pub shards: usize,
+    /// Seed of the evaluation envs and planners.
+    #[serde(default)]
+    pub seed: u64,
+    /// `single_task` and/or `multi2d`.
+    #[serde(default = "single_task")]
+    pub protocols: Vec<Protocol>,
+    /// Episodes of each reference policy (random, D4RL's controller recipe, re-planning expert).
+    #[serde(default = "hundred")]
+    pub reference_episodes: usize,
+    /// Episodes whose executed paths the report draws.
+    #[serde(default = "four")]
+    pub record_paths: usize,
+    /// HDMI's planner knobs.
+    #[serde(default)]
+    pub planner: HdmiPlannerConfig,
+    /// The flat baseline's planner knobs (evaluated when `[train]` is present).
+    #[serde(default)]
+    pub flat_planner: FlatPlannerConfig,
+}
+
+fn one_usize() -> usize {
+    1
+}
+fn hundred() -> usize {
+    100
+}
+fn four() -> usize {
+    4
+}
+fn single_task() -> Vec<Protocol> {
+    vec![Protocol::SingleTask]
 }
 
 /// What `hdmi run` starts on this machine.
@@ -155,7 +224,22 @@ fn typed<T: serde::de::DeserializeOwned>(
 }
 
 /// Fills the fields a job sets itself (`run.out`, `data.path`), refusing them from the user.
-fn with_job_fields(mut table: toml::Table, section: &str) -> Result<toml::Value, ConfigError> {
+fn with_job_fields(table: toml::Table, section: &str) -> Result<toml::Value, ConfigError> {
+    with_fields(table, section, &[])
+}
+
+/// [`with_job_fields`], plus top-level `extra` keys set by the job.
+fn with_fields(
+    mut table: toml::Table,
+    section: &str,
+    extra: &[(&str, &str)],
+) -> Result<toml::Value, ConfigError> {
+    for (key, value) in extra {
+        if table.contains_key(*key) {
+            return Err(field(&format!("{section}.{key}"), "is set by the job: remove it"));
+        }
+        table.insert((*key).to_owned(), toml::Value::String((*value).to_owned()));
+    }
     for (sub, key) in [("run", "out"), ("data", "path")] {
         let entry = table.entry(sub).or_insert_with(|| toml::Value::Table(toml::Table::new()));
         let toml::Value::Table(t) = entry else {
@@ -230,6 +314,30 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
             }
         }
     }
+    if cfg.hdmi.is_some() && cfg.subgoals.is_none() {
+        return Err(field("hdmi", "trains on the hierarchical dataset: add [subgoals]"));
+    }
+    if let Some(e) = &cfg.evaluate {
+        if cfg.hdmi.is_none() && cfg.train.is_none() {
+            return Err(field("evaluate", "has nothing to evaluate: add [hdmi] and/or [train]"));
+        }
+        if e.episodes == 0 {
+            return Err(field("evaluate.episodes", "must be at least 1"));
+        }
+        if e.shards == 0 || e.shards > e.episodes {
+            return Err(field("evaluate.shards", "must be between 1 and evaluate.episodes"));
+        }
+        if e.protocols.is_empty() {
+            return Err(field("evaluate.protocols", "name at least one protocol"));
+        }
+        if r.sim_actors == 0 {
+            return Err(field("runtime.sim_actors", "evaluation needs a sim actor"));
+        }
+        e.planner.validate().map_err(|err| workers_error("evaluate.planner", err))?;
+        if eval_env(&cfg).is_none() {
+            return Err(field("dataset.env", "evaluation needs the map: give dataset.env"));
+        }
+    }
     if cfg.dataset.is_none() && (cfg.subgoals.is_some() || cfg.train.is_some()) {
         return Err(field("dataset", "is needed by [subgoals] and [train]"));
     }
@@ -242,7 +350,44 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
     if let Some(t) = &cfg.train {
         train_config(t)?;
     }
+    if let Some(h) = &cfg.hdmi {
+        for (level, t) in h.levels() {
+            level_config(level, t)?;
+        }
+    }
     Ok(cfg)
+}
+
+impl HdmiSection {
+    fn levels(&self) -> [(Level, &toml::Table); 3] {
+        [
+            (Level::Goal, &self.goal),
+            (Level::Trajectory, &self.trajectory),
+            (Level::InverseDynamics, &self.inverse_dynamics),
+        ]
+    }
+}
+
+fn level_config(level: Level, t: &toml::Table) -> Result<LevelConfig, ConfigError> {
+    let section = format!("hdmi.{}", level.as_str());
+    let cfg: LevelConfig =
+        typed(with_fields(t.clone(), &section, &[("level", level.as_str())])?, &section)?;
+    cfg.validate().map_err(|e| workers_error(&section, e))?;
+    Ok(cfg)
+}
+
+/// The map episodes run on: the dataset's.
+fn eval_env(cfg: &JobConfig) -> Option<String> {
+    cfg.dataset.as_ref().and_then(|d| d.env.clone())
+}
+
+/// The training task of each level.
+fn level_task(level: Level) -> &'static str {
+    match level {
+        Level::Goal => "train-goal",
+        Level::Trajectory => "train-trajectory",
+        Level::InverseDynamics => "train-inverse",
+    }
 }
 
 fn extract_config(t: &toml::Table) -> Result<ExtractConfig, ConfigError> {
@@ -309,6 +454,17 @@ pub fn plan(cfg: &JobConfig) -> Result<JobPlan, ConfigError> {
         let spec = json!({ "train": serde_json::to_value(&tc).map_err(|e| field("train", e.to_string()))? });
         tasks.push(task("train", "train", spec, &dataset));
     }
+    if let Some(h) = &cfg.hdmi {
+        for (level, t) in h.levels() {
+            let lc = level_config(level, t)?;
+            let spec = serde_json::to_value(&lc).map_err(|e| field("hdmi", e.to_string()))?;
+            tasks.push(task(level_task(level), "train-level", json!({ "level": spec }), &["assemble".to_owned()]));
+        }
+    }
+    let resolved = serde_json::to_value(cfg).map_err(|e| field("", e.to_string()))?;
+    if let Some(e) = &cfg.evaluate {
+        plan_evaluation(cfg, e, &resolved, &mut tasks)?;
+    }
     if let Some(s) = &cfg.sleep {
         for i in 0..s.tasks {
             tasks.push(task(
@@ -319,7 +475,6 @@ pub fn plan(cfg: &JobConfig) -> Result<JobPlan, ConfigError> {
             ));
         }
     }
-    let resolved = serde_json::to_value(cfg).map_err(|e| field("", e.to_string()))?;
     Ok(JobPlan { name: cfg.name.clone(), resolved, tasks })
 }
 
@@ -413,4 +568,62 @@ mod tests {
         assert_eq!(p.tasks[3].deps, ["dataset", "cluster", "critic"]);
         hdmi_coordinator::dag::Dag::new(&p).unwrap();
     }
+}
+
+/// The evaluation tasks of every row and protocol, the reference rows, and the report.
+fn plan_evaluation(
+    cfg: &JobConfig,
+    e: &EvaluateConfig,
+    resolved: &serde_json::Value,
+    tasks: &mut Vec<TaskSpec>,
+) -> Result<(), ConfigError> {
+    let env = eval_env(cfg).ok_or_else(|| field("dataset.env", "evaluation needs the map"))?;
+    let refs = hdmi_sim::ref_scores::normalizing(&env)
+        .ok_or_else(|| field("dataset.env", format!("{env} has no reference scores")))?;
+    let mut rows: Vec<(&str, PlannerSpec, Vec<String>)> = Vec::new();
+    if cfg.hdmi.is_some() {
+        let deps = [Level::Goal, Level::Trajectory, Level::InverseDynamics]
+            .map(|l| level_task(l).to_owned())
+            .to_vec();
+        rows.push(("HDMI", PlannerSpec::Hdmi(e.planner.clone()), deps));
+    }
+    if cfg.train.is_some() {
+        rows.push(("Flat diffuser", PlannerSpec::Flat(e.flat_planner.clone()), vec!["train".into()]));
+    }
+    let mut report_deps: Vec<String> = tasks.iter().map(|t| t.name.clone()).collect();
+    for (label, planner, deps) in rows {
+        let slug = if label == "HDMI" { "hdmi" } else { "flat" };
+        for protocol in &e.protocols {
+            let p = match protocol {
+                Protocol::SingleTask => "single",
+                Protocol::Multi2d => "multi2d",
+            };
+            let mut first = 0;
+            for i in 0..e.shards {
+                let episodes = e.episodes / e.shards + usize::from(i < e.episodes % e.shards);
+                let spec = EvalSpec {
+                    label: label.to_owned(),
+                    env: env.clone(),
+                    protocol: *protocol,
+                    episodes,
+                    first_episode: first,
+                    seed: e.seed,
+                    ref_min: refs.min,
+                    ref_max: refs.max,
+                    record_paths: if i == 0 { e.record_paths } else { 0 },
+                    planner: planner.clone(),
+                };
+                first += episodes;
+                let name = format!("evaluate-{slug}-{p}-{i}");
+                let spec = serde_json::to_value(spec).map_err(|e| field("evaluate", e.to_string()))?;
+                tasks.push(task(&name, "evaluate", spec, &deps));
+                report_deps.push(name);
+            }
+        }
+    }
+    let reference = json!({ "env": env, "episodes": e.reference_episodes, "seed": e.seed });
+    tasks.push(task("reference", "reference", reference, &[]));
+    report_deps.push("reference".into());
+    tasks.push(task("report", "report", json!({ "name": cfg.name, "config": resolved }), &report_deps));
+    Ok(())
 }

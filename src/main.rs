@@ -15,6 +15,7 @@ mod cli;
 mod figures;
 mod job;
 mod progress;
+mod report;
 
 use std::process::ExitCode;
 

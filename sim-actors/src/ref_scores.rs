@@ -82,6 +82,14 @@ pub const MEASURED: &[(&str, f64, f64, f64)] = &[
     ("maze2d-large-2-dense", 28.76, 705.07, 1265.26),
 ];
 
+/// The reference returns that normalize a map's scores: D4RL's published values where they apply
+/// to this env (the v1 maps), else ours (`maze2d-open`, the tiled maps).
+pub fn normalizing(name: &str) -> Option<RefScores> {
+    let base = name.strip_suffix("-dense").unwrap_or(name);
+    let d4rl = crate::maps::MAPS.iter().any(|m| m.name == base && m.d4rl_normalizes);
+    if d4rl { published(name) } else { measured(name) }
+}
+
 /// Our measured REF_MIN / REF_MAX.
 pub fn measured(name: &str) -> Option<RefScores> {
     MEASURED.iter().find(|m| m.0 == name).map(|&(_, min, max, _)| RefScores { min, max })

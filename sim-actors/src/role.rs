@@ -3,6 +3,7 @@
 //! | kind | spec | output |
 //! |---|---|---|
 //! | `dataset` | `{"generate": {env, steps, seed, action_noise}}` or `{"load": {path, sha256}}` | `dataset.hdf5` (generated) and the summary `{path, sha256, rows, env}` |
+//! | `reference` | `{env, episodes, seed}` | the reference rows of a score table: the random policy, D4RL's controller recipe and the re-planning expert ([`crate::ref_scores::measure`]), with the D4RL reference returns that normalize scores |
 //!
 //! A loaded dataset is not copied: its summary points at the file, whose sha256 the planner took
 //! at submission and the worker checks again before use.
@@ -17,7 +18,19 @@ use serde_json::json;
 use crate::{CompiledMaze, GeneratorConfig, generate};
 
 /// Task kinds of [`SimExecutor`].
-pub const KINDS: [&str; 1] = ["dataset"];
+pub const KINDS: [&str; 2] = ["dataset", "reference"];
+
+/// A `reference` task's spec.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReferenceSpec {
+    /// Map name.
+    pub env: String,
+    /// Episodes per policy.
+    pub episodes: usize,
+    /// Seed.
+    pub seed: u64,
+}
 
 /// A `dataset` task's spec.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -55,6 +68,9 @@ impl Executor for SimExecutor {
     }
 
     fn run(&self, task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, String> {
+        if task.kind == "reference" {
+            return reference(task, ctx);
+        }
         if task.kind != "dataset" {
             return Err(format!("a sim actor does not run `{}` tasks", task.kind));
         }
@@ -101,4 +117,28 @@ impl Executor for SimExecutor {
             }
         }
     }
+}
+
+fn reference(task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, String> {
+    let spec: ReferenceSpec = serde_json::from_value(task.spec.clone())
+        .map_err(|e| format!("task `{}`: bad reference spec: {e}", task.name))?;
+    if spec.episodes == 0 {
+        return Err("reference.episodes must be at least 1".into());
+    }
+    let compiled = CompiledMaze::by_name(&spec.env).map_err(|e| e.to_string())?;
+    let refs = crate::ref_scores::normalizing(&spec.env)
+        .ok_or_else(|| format!("{} has no reference scores to normalize with", spec.env))?;
+    ctx.progress(0.0, 1.0, "reference policies");
+    let started = std::time::Instant::now();
+    let m = crate::ref_scores::measure(&compiled, spec.episodes, spec.seed);
+    ctx.progress(1.0, 1.0, "reference policies");
+    Ok(json!({
+        "env": spec.env,
+        "ref_min": refs.min,
+        "ref_max": refs.max,
+        "random": m.random,
+        "controller_recipe": m.controller_recipe,
+        "replanning_expert": m.replanning_expert,
+        "seconds": started.elapsed().as_secs_f64(),
+    }))
 }

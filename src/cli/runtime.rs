@@ -276,7 +276,9 @@ pub fn agent(role: Role, args: AgentArgs) -> Result<()> {
     let threads = args.threads.max(1);
     let _ = rayon::ThreadPoolBuilder::new().num_threads(threads as usize).build_global();
     let executor: Arc<dyn hdmi_shared::agent::Executor> = match role {
-        Role::Worker => Arc::new(hdmi_workers::role::WorkerExecutor { threads: threads as i32 }),
+        Role::Worker => Arc::new(crate::report::ReportExecutor {
+            inner: Arc::new(hdmi_workers::role::WorkerExecutor { threads: threads as i32 }),
+        }),
         Role::SimActor => Arc::new(hdmi_sim::role::SimExecutor),
     };
     let info = AgentInfo::current(args.id, role, executor.kinds(), args.slots);
@@ -504,12 +506,12 @@ fn print_job(job: &api::Job) {
         println!("  error: {}", job.error);
     }
     println!(
-        "  {:<14} {:<10} {:>8} {:<7} {:<24} depends on",
+        "  {:<24} {:<10} {:>8} {:<7} {:<24} depends on",
         "task", "state", "attempts", "cached", "worker"
     );
     for t in &job.tasks {
         println!(
-            "  {:<14} {:<10} {:>8} {:<7} {:<24} {}",
+            "  {:<24} {:<10} {:>8} {:<7} {:<24} {}",
             t.name,
             task_state_name(t.state),
             t.attempts,
@@ -519,6 +521,22 @@ fn print_job(job: &api::Job) {
         );
     }
     println!("  run folder: {}", job.out);
+}
+
+/// Prints the report's score table and path, when the job made one.
+fn print_report(job: &api::Job) {
+    let path = std::path::Path::new(&job.out).join("tasks/report").join(crate::report::REPORT_MD);
+    let Ok(text) = std::fs::read_to_string(&path) else { return };
+    let table: Vec<&str> = text
+        .lines()
+        .skip_while(|l| !l.starts_with("| Protocol"))
+        .take_while(|l| l.starts_with('|'))
+        .collect();
+    println!();
+    for line in table {
+        println!("{line}");
+    }
+    println!("\nreport: {}", path.display());
 }
 
 fn event_json(e: &api::JobEvent) -> serde_json::Value {
@@ -734,6 +752,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         if job.state != JobState::Done as i32 {
             bail!("job {} {}: {}", job.id, job_state_name(job.state), job.error);
         }
+        print_report(&job);
         Ok(())
     })
 }

@@ -15,18 +15,21 @@
 //!   exact resume), the flat model's learner and its window dataset;
 //! - [`error`]: the crate's error type.
 //!
-//! Still to come (issues 5–6): the hierarchical diffusers' learners, the planners, and the worker
-//! role.
+//! - [`planner`]: HDMI's batched hierarchical planner (Alg. 3/5) and the flat baseline planner;
+//! - [`evaluate`]: the `evaluate` task (a planner on the worker, episodes on a sim actor);
+//! - [`role`]: the worker's task kinds.
 
 pub mod cluster;
 pub mod critic;
 pub mod diffusion;
 pub mod error;
+pub mod evaluate;
 pub mod graph;
 pub mod hierarchy;
 pub mod models;
 pub mod normalizer;
 pub mod optim;
+pub mod planner;
 pub mod role;
 pub mod train;
 

@@ -8,6 +8,8 @@
 //! | `subgoals` | `dataset`, `cluster`, `critic` (SoRB) | one shard's part ([`extract::subgoal_stage`]) |
 //! | `assemble` | `dataset`, `subgoals-*` | the hierarchical dataset ([`extract::assemble`]) |
 //! | `train` | `dataset` | the flat model's run: metrics, checkpoints; resumes |
+//! | `train-level` | `assemble` | one HDMI level's run (goal, trajectory, inverse dynamics); resumes |
+//! | `evaluate` | the model's training tasks | episodes on a sim actor ([`crate::evaluate`]) |
 //! | `sleep` | — | nothing: a trivial task, for scheduler benchmarks and tests |
 //!
 //! A dataset input's summary is `{"path", "sha256", "rows"}` (the sim actor's `dataset` task).
@@ -27,10 +29,15 @@ use serde_json::json;
 use crate::critic::DistanceCritic;
 use crate::hierarchy::ExtractConfig;
 use crate::hierarchy::extract::{self, Progress, Shard};
-use crate::train::{Flat, TrainConfig, Trainer, WindowDataset, checkpoint};
+use crate::train::{
+    Flat, InverseLearner, Learner, Level, LevelConfig, LevelDiffuser, TrainConfig, Trainer,
+    TrainerConfig,
+    WindowDataset, checkpoint,
+};
 
 /// Task kinds of [`WorkerExecutor`].
-pub const KINDS: [&str; 6] = ["cluster", "critic", "subgoals", "assemble", "train", "sleep"];
+pub const KINDS: [&str; 8] =
+    ["cluster", "critic", "subgoals", "assemble", "train", "train-level", "evaluate", "sleep"];
 
 /// Runs the worker's task kinds with `threads` libtorch threads each.
 pub struct WorkerExecutor {
@@ -57,6 +64,12 @@ struct ShardSpec {
 #[serde(deny_unknown_fields)]
 struct TrainSpec {
     train: TrainConfig,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LevelSpec {
+    level: LevelConfig,
 }
 
 #[derive(Deserialize)]
@@ -226,6 +239,8 @@ impl WorkerExecutor {
                 })
             }
             "train" => self.train(task, ctx)?,
+            "train-level" => self.train_level(task, ctx)?,
+            "evaluate" => crate::evaluate::run(task, ctx)?,
             other => return Err(format!("a worker does not run `{other}` tasks")),
         };
         if let serde_json::Value::Object(m) = &mut summary {
@@ -241,44 +256,73 @@ impl WorkerExecutor {
         cfg.run.threads = self.threads;
         cfg.data.path = d.path.clone();
         cfg.validate().map_err(|e| e.to_string())?;
-        std::fs::create_dir_all(&task.out).map_err(|e| format!("{}: {e}", task.out.display()))?;
-        let resolved = serde_json::to_string_pretty(&cfg).map_err(|e| e.to_string())?;
-        hdmi_shared::fs::write_atomic(&task.out.join("config.json"), resolved.as_bytes())
-            .map_err(|e| e.to_string())?;
         let windows =
             WindowDataset::new(&data, cfg.data.horizon as usize, cfg.data.normalizer, d.sha256)
                 .map_err(|e| e.to_string())?;
-        let learner = Flat::new(cfg.clone(), windows).map_err(|e| e.to_string())?;
-        let mut trainer = match checkpoint::latest(&task.out) {
-            Some(dir) => Trainer::resume(learner, &dir).map_err(|e| e.to_string())?,
-            None => Trainer::new(learner).map_err(|e| e.to_string())?,
-        };
-        let resumed_from = trainer.step();
-        if resumed_from > 0 {
-            ctx.log(format!("resuming from the checkpoint at step {resumed_from}"));
-        }
-        trainer.stop_when(ctx.cancel_flag());
-        let steps = cfg.train.steps;
-        let log_every = cfg.train.log_every;
-        let checkpoint_every = cfg.train.checkpoint_every;
-        let last = trainer
-            .run(|l| {
-                ctx.progress(l.step as f64, steps as f64, "train");
-                if l.step.is_multiple_of(log_every) || l.step == steps {
-                    ctx.metric(l.step, "loss", l.loss);
-                    for (name, v) in &l.parts {
-                        ctx.metric(l.step, name, *v);
-                    }
-                }
-                if l.step.is_multiple_of(checkpoint_every)
-                    && let Some(dir) = checkpoint::latest(&task.out)
-                {
-                    announce_checkpoint(ctx, &task.out, &dir, l.step);
-                }
-            })
-            .map_err(|e| e.to_string())?;
-        Ok(json!({ "checkpoint": last, "step": trainer.step(), "resumed_from": resumed_from }))
+        run_trainer(task, ctx, Flat::new(cfg, windows).map_err(|e| e.to_string())?)
     }
+
+    fn train_level(
+        &self,
+        task: &Assignment,
+        ctx: &TaskContext,
+    ) -> Result<serde_json::Value, String> {
+        let mut cfg = spec::<LevelSpec>(task)?.level;
+        cfg.run.out = task.out.clone();
+        cfg.run.threads = self.threads;
+        cfg.data.path = input(task, "assemble")?.out.clone();
+        cfg.validate().map_err(|e| e.to_string())?;
+        match cfg.level {
+            Level::InverseDynamics => {
+                run_trainer(task, ctx, InverseLearner::new(cfg).map_err(|e| e.to_string())?)
+            }
+            _ => run_trainer(task, ctx, LevelDiffuser::new(cfg).map_err(|e| e.to_string())?),
+        }
+    }
+}
+
+/// Trains `learner` in the task's folder: writes the resolved config first, resumes from the
+/// latest checkpoint there, streams progress and metrics, announces every checkpoint, and stops
+/// at a checkpoint when the task is cancelled.
+fn run_trainer<L: Learner>(
+    task: &Assignment,
+    ctx: &TaskContext,
+    learner: L,
+) -> Result<serde_json::Value, String> {
+    std::fs::create_dir_all(&task.out).map_err(|e| format!("{}: {e}", task.out.display()))?;
+    let resolved = serde_json::to_string_pretty(learner.config()).map_err(|e| e.to_string())?;
+    hdmi_shared::fs::write_atomic(&task.out.join("config.json"), resolved.as_bytes())
+        .map_err(|e| e.to_string())?;
+    let train = learner.config().train();
+    let mut trainer = match checkpoint::latest(&task.out) {
+        Some(dir) => Trainer::resume(learner, &dir).map_err(|e| e.to_string())?,
+        None => Trainer::new(learner).map_err(|e| e.to_string())?,
+    };
+    let resumed_from = trainer.step();
+    if resumed_from > 0 {
+        ctx.log(format!("resuming from the checkpoint at step {resumed_from}"));
+    }
+    trainer.stop_when(ctx.cancel_flag());
+    let last = trainer
+        .run(|l| {
+            ctx.progress(l.step as f64, train.steps as f64, "train");
+            if l.step.is_multiple_of(train.log_every) || l.step == train.steps {
+                ctx.metric(l.step, "loss", l.loss);
+                for (name, v) in &l.parts {
+                    ctx.metric(l.step, name, *v);
+                }
+            }
+            if (l.step.is_multiple_of(train.checkpoint_every) || l.step == train.steps)
+                && let Some(dir) = checkpoint::latest(&task.out)
+            {
+                announce_checkpoint(ctx, &task.out, &dir, l.step);
+            }
+        })
+        .map_err(|e| e.to_string())?;
+    if let Some(dir) = checkpoint::latest(&task.out) {
+        announce_checkpoint(ctx, &task.out, &dir, trainer.step());
+    }
+    Ok(json!({ "checkpoint": last, "step": trainer.step(), "resumed_from": resumed_from }))
 }
 
 /// Tells the coordinator about a checkpoint: its folder (relative to the task's) and the sha256 of

@@ -1,0 +1,322 @@
+//! The `report` task: `report.md`, `report.json` and PNG figures for a finished pipeline, written
+//! into the task's folder from its inputs (every other task of the job):
+//!
+//! - the config, the dataset, and the time and steps of every stage;
+//! - the score table in the layout of the paper's Table 5: our rows (mean ± standard error of
+//!   100 × normalized return over episodes) beside the published numbers, quoted with their
+//!   source, and the reference rows measured on this env (random policy, D4RL's controller recipe,
+//!   the re-planning expert);
+//! - `figures/learning_curves.png` (the loss of every training task) and `figures/episodes.png`
+//!   (the maze with the first subgoal plan and the executed path of a few episodes, like Fig. 8).
+//!
+//! The worker role runs it ([`ReportExecutor`] wraps the worker's executor), because the report
+//! needs the maps and the figures, which live in this binary.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+use std::sync::Arc;
+
+use hdmi_shared::agent::{Executor, TaskContext};
+use hdmi_shared::runtime::Assignment;
+use hdmi_workers::evaluate::{EpisodeRecord, mean_stderr};
+use serde_json::{Value, json};
+
+use crate::figures::{CurveFigure, MazeFigure};
+
+/// The published Maze2D numbers the table quotes: (protocol, map, Diffuser, Decision Diffuser,
+/// HDMI), mean ± standard error.
+const PUBLISHED: [(&str, &str, [(f64, f64); 3]); 6] = [
+    ("single_task", "maze2d-umaze", [(113.9, 3.1), (116.2, 2.7), (120.1, 2.5)]),
+    ("single_task", "maze2d-medium", [(121.5, 2.7), (122.3, 2.1), (121.8, 1.6)]),
+    ("single_task", "maze2d-large", [(123.0, 6.4), (125.9, 1.6), (128.6, 2.9)]),
+    ("multi2d", "maze2d-umaze", [(128.9, 1.8), (128.2, 2.1), (131.3, 1.8)]),
+    ("multi2d", "maze2d-medium", [(127.2, 3.4), (129.7, 2.7), (131.6, 1.9)]),
+    ("multi2d", "maze2d-large", [(132.1, 5.8), (130.5, 4.2), (135.4, 2.5)]),
+];
+
+/// Where [`PUBLISHED`] comes from.
+const PUBLISHED_SOURCE: &str = "HDMI paper (ICML 2023), Table 5: Diffuser, DD and HDMI columns";
+
+/// The name of the report in its task folder.
+pub const REPORT_MD: &str = "report.md";
+
+/// The worker's executor plus the `report` kind.
+pub struct ReportExecutor {
+    /// The worker's own kinds.
+    pub inner: Arc<dyn Executor>,
+}
+
+impl Executor for ReportExecutor {
+    fn kinds(&self) -> Vec<String> {
+        let mut k = self.inner.kinds();
+        k.push("report".into());
+        k
+    }
+
+    fn run(&self, task: &Assignment, ctx: &TaskContext) -> Result<Value, String> {
+        if task.kind == "report" {
+            ctx.progress(0.0, 1.0, "report");
+            let out = write(task).map_err(|e| format!("{e:#}"))?;
+            ctx.progress(1.0, 1.0, "report");
+            Ok(out)
+        } else {
+            self.inner.run(task, ctx)
+        }
+    }
+}
+
+/// One row of the score table.
+struct Row {
+    label: String,
+    protocol: String,
+    mean: f64,
+    stderr: f64,
+    episodes: usize,
+}
+
+fn read_jsonl(path: &Path) -> Vec<Value> {
+    std::fs::read_to_string(path)
+        .map(|t| t.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
+        .unwrap_or_default()
+}
+
+fn fmt_score(mean: f64, stderr: f64) -> String {
+    format!("{mean:.1} ± {stderr:.1}")
+}
+
+/// Writes the report for `task` and returns its summary.
+pub fn write(task: &Assignment) -> anyhow::Result<Value> {
+    let out = &task.out;
+    std::fs::create_dir_all(out.join("figures"))?;
+    let spec_name = task.spec.get("name").and_then(Value::as_str).unwrap_or("job").to_owned();
+    // Stage times and steps.
+    let mut stages = Vec::new();
+    for (name, art) in &task.inputs {
+        let s = &art.summary;
+        stages.push(json!({
+            "task": name,
+            "seconds": s.get("seconds").and_then(Value::as_f64),
+            "step": s.get("step").and_then(Value::as_u64),
+            "cached_output": art.out,
+        }));
+    }
+    // Scores: evaluation shards grouped by (label, protocol).
+    let mut groups: BTreeMap<(String, String), Vec<f64>> = BTreeMap::new();
+    let mut speed = Vec::new();
+    let mut env = String::new();
+    for (name, art) in task.inputs.iter().filter(|(n, _)| n.starts_with("evaluate-")) {
+        let s = &art.summary;
+        let label = s.get("label").and_then(Value::as_str).unwrap_or(name).to_owned();
+        let protocol = s.get("protocol").and_then(Value::as_str).unwrap_or("?").to_owned();
+        env = s.get("env").and_then(Value::as_str).unwrap_or_default().to_owned();
+        let scores: Vec<f64> = s
+            .get("scores")
+            .and_then(Value::as_array)
+            .map(|a| a.iter().filter_map(Value::as_f64).collect())
+            .unwrap_or_default();
+        groups.entry((label, protocol)).or_default().extend(scores);
+        speed.push(json!({
+            "task": name,
+            "env_steps_per_second": s.get("env_steps_per_second"),
+            "decisions_per_second_per_env": s.get("decisions_per_second_per_env"),
+            "episodes": s.get("episodes"),
+            "route": s.get("route"),
+        }));
+    }
+    let mut rows: Vec<Row> = groups
+        .into_iter()
+        .map(|((label, protocol), scores)| {
+            let (mean, stderr) = mean_stderr(&scores);
+            Row { label, protocol, mean, stderr, episodes: scores.len() }
+        })
+        .collect();
+    let mut reference = Value::Null;
+    if let Some(r) = task.inputs.get("reference") {
+        let s = &r.summary;
+        reference = s.clone();
+        let (lo, hi) = (
+            s.get("ref_min").and_then(Value::as_f64).unwrap_or(0.0),
+            s.get("ref_max").and_then(Value::as_f64).unwrap_or(1.0),
+        );
+        for (key, label) in [
+            ("random", "Random policy"),
+            ("controller_recipe", "D4RL controller recipe"),
+            ("replanning_expert", "Re-planning expert"),
+        ] {
+            if let Some(st) = s.get(key) {
+                let mean = st.get("mean").and_then(Value::as_f64).unwrap_or(f64::NAN);
+                let se = st.get("stderr").and_then(Value::as_f64).unwrap_or(f64::NAN);
+                rows.push(Row {
+                    label: label.into(),
+                    protocol: "single_task".into(),
+                    mean: 100.0 * (mean - lo) / (hi - lo),
+                    stderr: 100.0 * se / (hi - lo),
+                    episodes: st.get("episodes").and_then(Value::as_u64).unwrap_or(0) as usize,
+                });
+            }
+        }
+        if env.is_empty() {
+            env = s.get("env").and_then(Value::as_str).unwrap_or_default().to_owned();
+        }
+    }
+    // Learning curves.
+    let mut curves = Vec::new();
+    let mut figure = CurveFigure::new();
+    let order = ["train-goal", "train-trajectory", "train-inverse", "train", "critic"];
+    for (colour, name) in order.iter().enumerate() {
+        let Some(art) = task.inputs.get(*name) else { continue };
+        let points: Vec<(f64, f64)> = read_jsonl(&art.out.join("metrics.jsonl"))
+            .iter()
+            .filter_map(|m| Some((m.get("step")?.as_f64()?, m.get("loss")?.as_f64()?)))
+            .collect();
+        if points.is_empty() {
+            continue;
+        }
+        figure.series(&points, colour);
+        let last = points.last().map_or(f64::NAN, |p| p.1);
+        curves.push(json!({ "task": name, "colour": colour, "points": points.len(), "final_loss": last }));
+    }
+    let curves_png = out.join("figures/learning_curves.png");
+    let have_curves = !curves.is_empty() && figure.save(&curves_png).is_ok();
+    // The maze with plans and paths.
+    let episodes_png = out.join("figures/episodes.png");
+    let mut drawn = 0;
+    if let Ok(maze) = hdmi_sim::maps::Maze::by_name(&env) {
+        let first = task
+            .inputs
+            .iter()
+            .filter(|(n, _)| n.starts_with("evaluate-hdmi-single") || n.starts_with("evaluate-"))
+            .find_map(|(_, a)| a.summary.get("episodes_file").and_then(Value::as_str));
+        if let Some(file) = first {
+            let mut fig = MazeFigure::new(&maze.grid);
+            for (i, rec) in read_jsonl(Path::new(file)).iter().enumerate() {
+                let Ok(r) = serde_json::from_value::<EpisodeRecord>(rec.clone()) else { continue };
+                if r.path.is_empty() {
+                    continue;
+                }
+                fig.trajectory(&r.path, i);
+                if !r.first_plan.is_empty() {
+                    fig.subgoals(&r.first_plan, i);
+                }
+                drawn += 1;
+            }
+            if drawn > 0 {
+                fig.save(&episodes_png)?;
+            }
+        }
+    }
+    // report.json and report.md.
+    let table: Vec<Value> = rows
+        .iter()
+        .map(|r| json!({ "row": r.label, "protocol": r.protocol, "mean": r.mean, "stderr": r.stderr, "episodes": r.episodes }))
+        .collect();
+    let published: Vec<Value> = PUBLISHED
+        .iter()
+        .filter(|p| p.1 == env)
+        .map(|(protocol, map, v)| json!({ "protocol": protocol, "map": map, "diffuser": v[0], "decision_diffuser": v[1], "hdmi": v[2] }))
+        .collect();
+    let dataset = task.inputs.get("dataset").map(|d| d.summary.clone());
+    let report = json!({
+        "name": spec_name,
+        "env": env,
+        "dataset": dataset,
+        "config": task.spec.get("config"),
+        "stages": stages,
+        "scores": table,
+        "published": { "source": PUBLISHED_SOURCE, "rows": published },
+        "reference": reference,
+        "planner_speed": speed,
+        "learning_curves": curves,
+        "figures": {
+            "learning_curves": have_curves.then_some(&curves_png),
+            "episodes": (drawn > 0).then_some(&episodes_png),
+        },
+    });
+    hdmi_shared::fs::write_atomic(
+        &out.join("report.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    let md = markdown(&spec_name, &env, &report, &rows);
+    hdmi_shared::fs::write_atomic(&out.join(REPORT_MD), md.as_bytes())?;
+    Ok(json!({ "report": out.join(REPORT_MD), "scores": table }))
+}
+
+/// The score table as Markdown lines.
+pub fn score_table(env: &str, rows: &[(String, String, f64, f64, usize)]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "| Protocol | Row | {env} | Episodes |");
+    let _ = writeln!(s, "|---|---|---|---|");
+    for (label, protocol, mean, se, n) in rows {
+        let _ = writeln!(s, "| {protocol} | {label} | {} | {n} |", fmt_score(*mean, *se));
+    }
+    for (protocol, map, v) in PUBLISHED.iter().filter(|p| p.1 == env) {
+        for (name, (m, e)) in ["Diffuser (published)", "DD (published)", "HDMI (published)"]
+            .iter()
+            .zip(v)
+        {
+            let _ = writeln!(s, "| {protocol} | {name} | {} | — |", fmt_score(*m, *e));
+        }
+        let _ = map;
+    }
+    s
+}
+
+fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# {name}: HDMI on {env}\n");
+    let _ = writeln!(s, "## Scores\n");
+    let _ = writeln!(
+        s,
+        "100 × D4RL-normalized return, mean ± standard error over episodes. Published rows: \
+         {PUBLISHED_SOURCE}. Reference rows are measured on this env.\n"
+    );
+    let tuples: Vec<_> = rows
+        .iter()
+        .map(|r| (r.label.clone(), r.protocol.clone(), r.mean, r.stderr, r.episodes))
+        .collect();
+    s.push_str(&score_table(env, &tuples));
+    let _ = writeln!(s, "\n## Stages\n\n| Task | Seconds | Steps |\n|---|---|---|");
+    for st in report["stages"].as_array().into_iter().flatten() {
+        let secs = st["seconds"].as_f64().map_or("—".into(), |v| format!("{v:.1}"));
+        let step = st["step"].as_u64().map_or("—".into(), |v| v.to_string());
+        let _ = writeln!(s, "| {} | {secs} | {step} |", st["task"].as_str().unwrap_or("?"));
+    }
+    let _ = writeln!(s, "\n## Planner speed\n\n| Task | Env steps/s | Decisions/s per env |");
+    let _ = writeln!(s, "|---|---|---|");
+    for p in report["planner_speed"].as_array().into_iter().flatten() {
+        let f = |k: &str| p[k].as_f64().map_or("—".into(), |v| format!("{v:.1}"));
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} |",
+            p["task"].as_str().unwrap_or("?"),
+            f("env_steps_per_second"),
+            f("decisions_per_second_per_env")
+        );
+    }
+    let _ = writeln!(s, "\n## Figures\n");
+    let colours = ["blue", "orange", "green", "red", "purple"];
+    for c in report["learning_curves"].as_array().into_iter().flatten() {
+        let i = c["colour"].as_u64().unwrap_or(0) as usize;
+        let _ = writeln!(
+            s,
+            "- learning curve of `{}` in {} (log₁₀ loss; final {:.4})",
+            c["task"].as_str().unwrap_or("?"),
+            colours.get(i).unwrap_or(&"?"),
+            c["final_loss"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    if report["figures"]["learning_curves"].is_string() {
+        let _ = writeln!(s, "\n![learning curves](figures/learning_curves.png)");
+    }
+    if report["figures"]["episodes"].is_string() {
+        let _ = writeln!(
+            s,
+            "\n![episodes](figures/episodes.png)\n\nThe first evaluation episodes: executed paths \
+             (thin lines) and the first subgoal plan (dots; square = start, ring = goal)."
+        );
+    }
+    let _ = writeln!(s, "\n## Dataset\n\n```json\n{:#}\n```", report["dataset"]);
+    let _ = writeln!(s, "\n## Config\n\n```json\n{:#}\n```", report["config"]);
+    s
+}

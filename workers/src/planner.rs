@@ -1,0 +1,714 @@
+//! Planners that turn observations into actions for a batch of environments at once, each env with
+//! its own goal, history and plans.
+//!
+//! - [`HdmiPlanner`]: Alg. 5 (goal reaching) and Alg. 3's return-conditioned goal level (reward
+//!   maximizing: classifier-free guidance with y = `return_target` when the goal diffuser was
+//!   trained with returns). The goal diffuser samples the subgoal sequence with the start and the
+//!   reached subgoals inpainted as a prefix (receding-horizon control: each replan after a subgoal
+//!   is reached has one free position fewer) and the goal inpainted last; the trajectory diffuser
+//!   samples the states to the next subgoal with the recent state history inpainted as a prefix and
+//!   the subgoal last; the action comes from the inverse dynamics on (s_t, ŝ_{t+1}), or from
+//!   Diffuser's tracking rule (`action = "track"`).
+//! - [`FlatPlanner`]: one diffuser over the whole horizon, start and goal inpainted (Diffuser's
+//!   protocol: plan once, track the planned states; `replan_every` re-plans from the current state).
+//!
+//! Goals are positions; a goal state has zero velocity, as in Diffuser. Noise comes from one
+//! generator per env (seeded from the planner seed and the env's index in the batch), so planning
+//! a batch gives each env exactly what planning it alone would.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use crate::diffusion::{Inpaint, SamplerConfig, Schedule, WarmStart, sample_with};
+use crate::error::{Result, invalid};
+use crate::models::{Dit, InverseDynamics};
+use crate::normalizer::Normalizer;
+use crate::train::hierarchical::{DiffuserMeta, InverseMeta, Level, LevelDiffuser};
+use crate::train::{Flat, InverseLearner, Loaded};
+
+/// How actions follow the planned next state.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionRule {
+    /// a = F(s_t, ŝ_{t+1}) (the paper).
+    InverseDynamics,
+    /// Diffuser's Maze2D controller: a = (p̂ − p) + (v̂ − v) toward the planned next state.
+    Track,
+}
+
+/// How one level samples and how often it re-plans.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LevelSampling {
+    /// DDPM or DDIM, guidance w, temperature α.
+    pub sampler: SamplerConfig,
+    /// Re-plan every this many env steps (1 = every step, as the paper); 0 = only when the plan
+    /// runs out (the goal level also re-plans whenever a subgoal is reached).
+    pub replan_every: usize,
+    /// Warm start: a re-plan starts from the previous plan noised this far up the schedule
+    /// (0 = off: from pure noise).
+    pub warm_start: f64,
+}
+
+impl Default for LevelSampling {
+    fn default() -> Self {
+        Self { sampler: SamplerConfig::default(), replan_every: 1, warm_start: 0.0 }
+    }
+}
+
+/// The hierarchical planner's knobs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HdmiPlannerConfig {
+    /// The goal level (re-plans when a subgoal is reached, and every `replan_every` steps if > 0).
+    pub goal: LevelSampling,
+    /// The trajectory level.
+    pub trajectory: LevelSampling,
+    /// A subgoal counts as reached within this distance of its position.
+    pub subgoal_radius: f32,
+    /// At most this many recent states are inpainted as the trajectory plan's prefix (≥ 1: the
+    /// current state).
+    pub history: usize,
+    /// The return condition y of a return-conditioned goal diffuser (Alg. 3: 1).
+    pub return_target: f32,
+    /// How the action follows the plan.
+    pub action: ActionRule,
+}
+
+impl Default for HdmiPlannerConfig {
+    fn default() -> Self {
+        Self {
+            goal: LevelSampling { replan_every: 0, ..LevelSampling::default() },
+            trajectory: LevelSampling::default(),
+            subgoal_radius: 0.5,
+            history: 1,
+            return_target: 1.0,
+            action: ActionRule::InverseDynamics,
+        }
+    }
+}
+
+impl HdmiPlannerConfig {
+    /// Checks the knobs; errors name the field.
+    pub fn validate(&self) -> Result<()> {
+        for (name, l) in [("goal", &self.goal), ("trajectory", &self.trajectory)] {
+            if !(0.0..=1.0).contains(&l.warm_start) {
+                return Err(invalid(&format!("{name}.warm_start"), "must be in [0, 1]"));
+            }
+            if !(l.sampler.temperature > 0.0) {
+                return Err(invalid(&format!("{name}.sampler.temperature"), "must be positive"));
+            }
+        }
+        if self.history < 1 {
+            return Err(invalid("history", "must be at least 1 (the current state)"));
+        }
+        if !(self.subgoal_radius > 0.0) {
+            return Err(invalid("subgoal_radius", "must be positive"));
+        }
+        Ok(())
+    }
+}
+
+/// What a planner did for one env, for records and figures.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Trace {
+    /// The first subgoal plan (positions), if the planner has a goal level.
+    pub first_plan: Vec<[f32; 2]>,
+    /// The subgoals reached, in order.
+    pub reached: Vec<[f32; 2]>,
+    /// Goal-level and trajectory-level samplings.
+    pub plans: [usize; 2],
+}
+
+/// A batched policy: one call advances every env.
+pub trait Policy {
+    /// Starts one episode per env: observations (B, S) and goal positions (B, 2).
+    fn reset(&mut self, observations: &[f32], goals: &[f32]) -> Result<()>;
+    /// The actions (B, A) for the observations (B, S).
+    fn act(&mut self, observations: &[f32]) -> Result<Vec<f32>>;
+    /// What it did for env `i`.
+    fn trace(&self, i: usize) -> Trace;
+}
+
+/// One generator per env, for noise that does not depend on the batch.
+struct EnvNoise(Vec<ChaCha8Rng>);
+
+impl EnvNoise {
+    fn new(seed: u64, envs: usize) -> Self {
+        Self(
+            (0..envs)
+                .map(|i| {
+                    let mut r = ChaCha8Rng::seed_from_u64(seed);
+                    r.set_stream(i as u64 + 1);
+                    r
+                })
+                .collect(),
+        )
+    }
+
+    /// A (rows.len(), L, S) standard normal draw, row j from env rows[j]'s generator.
+    fn draw(&mut self, rows: &[usize], l: i64, s: i64, device: Device) -> Tensor {
+        let per = (l * s) as usize;
+        let mut v = Vec::with_capacity(rows.len() * per);
+        for &r in rows {
+            v.extend((0..per).map(|_| {
+                let x: f32 = StandardNormal.sample(&mut self.0[r]);
+                x
+            }));
+        }
+        Tensor::from_slice(&v).view([rows.len() as i64, l, s]).to_device(device)
+    }
+}
+
+/// A loaded diffuser level.
+struct Diffuser {
+    dit: Dit,
+    schedule: Schedule,
+    length: i64,
+    cond_dim: i64,
+}
+
+impl Diffuser {
+    fn new(dit: Dit, steps: usize, length: i64, cond_dim: i64) -> Self {
+        Self { dit, schedule: Schedule::cosine(steps), length, cond_dim }
+    }
+
+    /// Samples sequences for the envs `rows`: each with its constrained `(position, state)`
+    /// entries (normalized), and optionally warm-started from `previous` (rows.len(), L, S).
+    #[allow(clippy::too_many_arguments)]
+    fn plan(
+        &self,
+        rows: &[usize],
+        constraints: &[Vec<(i64, Vec<f32>)>],
+        sampling: &LevelSampling,
+        y: Option<f32>,
+        previous: Option<&Tensor>,
+        noise: &mut EnvNoise,
+        s: i64,
+        device: Device,
+    ) -> Tensor {
+        let (b, l) = (rows.len() as i64, self.length);
+        let mut mask = vec![0f32; (b * l * s) as usize];
+        let mut values = vec![0f32; (b * l * s) as usize];
+        for (j, cs) in constraints.iter().enumerate() {
+            for (pos, state) in cs {
+                let at = (j as i64 * l * s + pos * s) as usize;
+                mask[at..at + s as usize].fill(1.0);
+                values[at..at + s as usize].copy_from_slice(state);
+            }
+        }
+        let shape = [b, l, s];
+        let inpaint = Inpaint {
+            mask: Tensor::from_slice(&mask).view(shape).to_device(device),
+            values: Tensor::from_slice(&values).view(shape).to_device(device),
+        };
+        let cond = (self.cond_dim > 0)
+            .then(|| Tensor::full([b, 1], f64::from(y.unwrap_or(1.0)), (Kind::Float, device)));
+        let warm = match (previous, sampling.warm_start > 0.0) {
+            (Some(plan), true) => Some(WarmStart { plan, depth: sampling.warm_start }),
+            _ => None,
+        };
+        let mut draw = || noise.draw(rows, l, s, device);
+        sample_with(
+            &self.dit,
+            &self.schedule,
+            shape,
+            cond.as_ref(),
+            Some(&inpaint),
+            &sampling.sampler,
+            warm,
+            &mut draw,
+        )
+    }
+}
+
+fn row(t: &Tensor, j: i64) -> Vec<f32> {
+    Vec::<f32>::try_from(t.get(j).to_kind(Kind::Float).contiguous().view([-1])).unwrap_or_default()
+}
+
+/// Per-env state of the hierarchical planner (normalized units).
+#[derive(Clone, Default)]
+struct EnvState {
+    goal: Vec<f32>,
+    /// h_g: the start, then every reached subgoal.
+    reached: Vec<Vec<f32>>,
+    /// The current subgoal plan (N × S).
+    goal_plan: Vec<f32>,
+    /// Steps since the goal level planned.
+    goal_age: usize,
+    /// h_s: states since the last subgoal.
+    history: Vec<Vec<f32>>,
+    /// The current state plan (M × S) and how many history states it had as prefix.
+    traj_plan: Vec<f32>,
+    traj_prefix: usize,
+    traj_age: usize,
+    replan_goal: bool,
+    trace: Trace,
+}
+
+/// HDMI's planner (see the module docs).
+pub struct HdmiPlanner {
+    cfg: HdmiPlannerConfig,
+    goal: Diffuser,
+    trajectory: Diffuser,
+    inverse: InverseDynamics,
+    states: Normalizer,
+    actions: Normalizer,
+    device: Device,
+    s: i64,
+    seed: u64,
+    noise: EnvNoise,
+    envs: Vec<EnvState>,
+}
+
+impl HdmiPlanner {
+    /// The planner over loaded checkpoints of the three levels.
+    pub fn new(
+        cfg: HdmiPlannerConfig,
+        goal: Loaded<LevelDiffuser>,
+        trajectory: Loaded<LevelDiffuser>,
+        inverse: Loaded<InverseLearner>,
+        seed: u64,
+    ) -> Result<Self> {
+        cfg.validate()?;
+        let check = |m: &DiffuserMeta, want: Level, field: &str| {
+            if m.level == want {
+                Ok(())
+            } else {
+                Err(invalid(field, format!("is a {} diffuser", m.level.as_str())))
+            }
+        };
+        check(&goal.meta, Level::Goal, "goal checkpoint")?;
+        check(&trajectory.meta, Level::Trajectory, "trajectory checkpoint")?;
+        let InverseMeta { state_normalizer, action_normalizer, .. } = inverse.meta.clone();
+        let s = goal.meta.dit.x_dim;
+        let device = goal.model.vs.device();
+        let level = |l: Loaded<LevelDiffuser>| {
+            let m = l.meta.dit.clone();
+            Diffuser::new(l.model.nets.diffuser, l.config.diffusion.steps, m.horizon, m.cond_dim)
+        };
+        Ok(Self {
+            cfg,
+            goal: level(goal),
+            trajectory: level(trajectory),
+            inverse: inverse.model.nets.inverse_dynamics,
+            states: state_normalizer,
+            actions: action_normalizer,
+            device,
+            s,
+            seed,
+            noise: EnvNoise::new(seed, 0),
+            envs: Vec::new(),
+        })
+    }
+
+    fn normalized(&self, raw: &[f32]) -> Vec<f32> {
+        let mut v = raw.to_vec();
+        self.states.normalize(&mut v);
+        v
+    }
+
+    fn position(&self, normalized: &[f32]) -> [f32; 2] {
+        let mut v = normalized.to_vec();
+        self.states.unnormalize(&mut v);
+        [v[0], v[1]]
+    }
+
+    /// The next subgoal of env `e` (normalized): the plan's entry after the reached prefix, or the
+    /// goal once the prefix fills the sequence.
+    fn next_subgoal(&self, e: &EnvState) -> Vec<f32> {
+        let n = self.goal.length as usize;
+        let s = self.s as usize;
+        let i = e.reached.len();
+        if i >= n - 1 || e.goal_plan.is_empty() {
+            e.goal.clone()
+        } else {
+            e.goal_plan[i * s..(i + 1) * s].to_vec()
+        }
+    }
+
+    fn plan_goals(&mut self, rows: &[usize]) {
+        let (n, s) = (self.goal.length, self.s as usize);
+        let rows: Vec<usize> =
+            rows.iter().copied().filter(|&r| self.envs[r].reached.len() < n as usize - 1).collect();
+        if rows.is_empty() {
+            return;
+        }
+        let constraints: Vec<Vec<(i64, Vec<f32>)>> = rows
+            .iter()
+            .map(|&r| {
+                let e = &self.envs[r];
+                let mut c: Vec<(i64, Vec<f32>)> =
+                    e.reached.iter().enumerate().map(|(i, g)| (i as i64, g.clone())).collect();
+                c.push((n - 1, e.goal.clone()));
+                c
+            })
+            .collect();
+        let previous = self.previous(&rows, |e| &e.goal_plan);
+        let plans = self.goal.plan(
+            &rows,
+            &constraints,
+            &self.cfg.goal,
+            Some(self.cfg.return_target),
+            previous.as_ref(),
+            &mut self.noise,
+            self.s,
+            self.device,
+        );
+        for (j, &r) in rows.iter().enumerate() {
+            let plan = row(&plans, j as i64);
+            let e = &mut self.envs[r];
+            if e.trace.first_plan.is_empty() {
+                let mut raw = plan.clone();
+                self.states.unnormalize(&mut raw);
+                e.trace.first_plan = raw.chunks_exact(s).map(|x| [x[0], x[1]]).collect();
+            }
+            e.goal_plan = plan;
+            e.goal_age = 0;
+            e.trace.plans[0] += 1;
+        }
+    }
+
+    /// The previous plans of `rows` as one tensor, if every one has a plan to warm-start from.
+    fn previous(&self, rows: &[usize], plan: impl Fn(&EnvState) -> &Vec<f32>) -> Option<Tensor> {
+        let mut v = Vec::new();
+        for &r in rows {
+            let p = plan(&self.envs[r]);
+            if p.is_empty() {
+                return None;
+            }
+            v.extend_from_slice(p);
+        }
+        let s = self.s;
+        Some(Tensor::from_slice(&v).view([rows.len() as i64, -1, s]).to_device(self.device))
+    }
+
+    fn plan_trajectories(&mut self, rows: &[usize]) {
+        let (m, s) = (self.trajectory.length, self.s as usize);
+        let keep = self.cfg.history.min(m as usize - 1);
+        let mut constraints = Vec::with_capacity(rows.len());
+        for &r in rows {
+            let e = &self.envs[r];
+            let h = &e.history[e.history.len().saturating_sub(keep)..];
+            let mut c: Vec<(i64, Vec<f32>)> =
+                h.iter().enumerate().map(|(i, x)| (i as i64, x.clone())).collect();
+            c.push((m - 1, self.next_subgoal(e)));
+            constraints.push(c);
+        }
+        let previous = self.previous(rows, |e| &e.traj_plan);
+        let plans = self.trajectory.plan(
+            rows,
+            &constraints,
+            &self.cfg.trajectory,
+            None,
+            previous.as_ref(),
+            &mut self.noise,
+            self.s,
+            self.device,
+        );
+        for (j, &r) in rows.iter().enumerate() {
+            let e = &mut self.envs[r];
+            e.traj_plan = row(&plans, j as i64);
+            e.traj_prefix = constraints[j].len() - 1;
+            e.traj_age = 0;
+            e.trace.plans[1] += 1;
+        }
+        let _ = s;
+    }
+
+    /// The subgoal plan of env `i` (positions), for figures.
+    pub fn subgoal_plan(&self, i: usize) -> Vec<[f32; 2]> {
+        let s = self.s as usize;
+        let mut raw = self.envs[i].goal_plan.clone();
+        self.states.unnormalize(&mut raw);
+        raw.chunks_exact(s).map(|x| [x[0], x[1]]).collect()
+    }
+}
+
+/// A goal state: the position with zero velocity.
+fn goal_state(goal: &[f32], s: usize) -> Vec<f32> {
+    let mut g = vec![0.0; s];
+    g[..2].copy_from_slice(&goal[..2]);
+    g
+}
+
+impl Policy for HdmiPlanner {
+    fn reset(&mut self, observations: &[f32], goals: &[f32]) -> Result<()> {
+        let s = self.s as usize;
+        let b = observations.len() / s;
+        if goals.len() != 2 * b {
+            return Err(invalid("goals", format!("{} values for {b} envs", goals.len())));
+        }
+        self.noise = EnvNoise::new(self.seed, b);
+        self.envs = (0..b)
+            .map(|i| {
+                let obs = self.normalized(&observations[i * s..(i + 1) * s]);
+                EnvState {
+                    goal: self.normalized(&goal_state(&goals[2 * i..2 * i + 2], s)),
+                    reached: vec![obs],
+                    replan_goal: true,
+                    ..EnvState::default()
+                }
+            })
+            .collect();
+        Ok(())
+    }
+
+    fn act(&mut self, observations: &[f32]) -> Result<Vec<f32>> {
+        let s = self.s as usize;
+        let b = self.envs.len();
+        if observations.len() != b * s {
+            return Err(invalid(
+                "observations",
+                format!("{} values for {b} envs of {s}", observations.len()),
+            ));
+        }
+        let obs: Vec<Vec<f32>> =
+            (0..b).map(|i| self.normalized(&observations[i * s..(i + 1) * s])).collect();
+        // Subgoals reached: RHC keeps them as the goal plan's prefix.
+        let n = self.goal.length as usize;
+        for i in 0..b {
+            let e = &self.envs[i];
+            if e.goal_plan.is_empty() || e.reached.len() >= n - 1 {
+                continue;
+            }
+            let sub = self.next_subgoal(e);
+            let (p, q) = (self.position(&obs[i]), self.position(&sub));
+            if ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() < self.cfg.subgoal_radius {
+                let e = &mut self.envs[i];
+                e.trace.reached.push(q);
+                e.reached.push(sub);
+                e.history.clear();
+                e.traj_plan.clear();
+                e.replan_goal = true;
+            }
+        }
+        let every = self.cfg.goal.replan_every;
+        let goal_rows: Vec<usize> = (0..b)
+            .filter(|&i| {
+                let e = &self.envs[i];
+                e.replan_goal || (every > 0 && e.goal_age >= every)
+            })
+            .collect();
+        self.plan_goals(&goal_rows);
+        for &i in &goal_rows {
+            self.envs[i].replan_goal = false;
+            self.envs[i].traj_plan.clear();
+        }
+        let m = self.trajectory.length as usize;
+        let every = self.cfg.trajectory.replan_every;
+        for (e, o) in self.envs.iter_mut().zip(&obs) {
+            e.history.push(o.clone());
+            e.goal_age += 1;
+        }
+        let traj_rows: Vec<usize> = (0..b)
+            .filter(|&i| {
+                let e = &self.envs[i];
+                let next = e.traj_prefix + e.traj_age;
+                e.traj_plan.is_empty() || (every > 0 && e.traj_age >= every) || next + 1 >= m
+            })
+            .collect();
+        self.plan_trajectories(&traj_rows);
+        // The planned next state of each env, then the action toward it.
+        let mut next = Vec::with_capacity(b * s);
+        for e in &mut self.envs {
+            let at = (e.traj_prefix + e.traj_age).min(m - 1);
+            next.extend_from_slice(&e.traj_plan[at * s..(at + 1) * s]);
+            e.traj_age += 1;
+        }
+        let now: Vec<f32> = obs.concat();
+        match self.cfg.action {
+            ActionRule::InverseDynamics => {
+                let t = |v: &[f32]| {
+                    Tensor::from_slice(v).view([b as i64, self.s]).to_device(self.device)
+                };
+                let a = self.inverse.act(&t(&now), &t(&next));
+                let mut a = Vec::<f32>::try_from(a.to_kind(Kind::Float).contiguous().view([-1]))
+                    .unwrap_or_default();
+                self.actions.unnormalize(&mut a);
+                Ok(a)
+            }
+            ActionRule::Track => {
+                let mut target = next;
+                self.states.unnormalize(&mut target);
+                Ok(track(observations, &target, s))
+            }
+        }
+    }
+
+    fn trace(&self, i: usize) -> Trace {
+        self.envs[i].trace.clone()
+    }
+}
+
+/// Diffuser's Maze2D controller toward `targets` (B, S): a = (p̂ − p) + (v̂ − v), per env.
+pub fn track(observations: &[f32], targets: &[f32], s: usize) -> Vec<f32> {
+    observations
+        .chunks_exact(s)
+        .zip(targets.chunks_exact(s))
+        .flat_map(|(o, t)| [(t[0] - o[0]) + (t[2] - o[2]), (t[1] - o[1]) + (t[3] - o[3])])
+        .collect()
+}
+
+/// The flat planner's knobs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FlatPlannerConfig {
+    /// Sampling and re-planning (Diffuser: plan once, `replan_every = 0`).
+    pub plan: LevelSampling,
+    /// How the action follows the plan (Diffuser's published numbers: `track`).
+    pub action: ActionRule,
+}
+
+impl Default for FlatPlannerConfig {
+    fn default() -> Self {
+        Self {
+            plan: LevelSampling { replan_every: 0, ..LevelSampling::default() },
+            action: ActionRule::Track,
+        }
+    }
+}
+
+/// One diffuser over the whole horizon (Diffuser / Decision-Diffuser style; see the module docs).
+pub struct FlatPlanner {
+    cfg: FlatPlannerConfig,
+    diffuser: Diffuser,
+    inverse: InverseDynamics,
+    states: Normalizer,
+    actions: Normalizer,
+    device: Device,
+    s: i64,
+    seed: u64,
+    noise: EnvNoise,
+    goals: Vec<Vec<f32>>,
+    plans: Vec<Vec<f32>>,
+    ages: Vec<usize>,
+    traces: Vec<Trace>,
+}
+
+impl FlatPlanner {
+    /// The planner over a loaded flat checkpoint.
+    pub fn new(cfg: FlatPlannerConfig, model: Loaded<Flat>, seed: u64) -> Result<Self> {
+        let meta = model.meta.clone();
+        let device = model.model.vs.device();
+        let steps = model.config.diffusion.steps;
+        let nets = model.model.nets;
+        Ok(Self {
+            cfg,
+            diffuser: Diffuser::new(nets.diffuser, steps, meta.dit.horizon, 0),
+            inverse: nets.inverse_dynamics,
+            states: meta.state_normalizer,
+            actions: meta.action_normalizer,
+            device,
+            s: meta.dit.x_dim,
+            seed,
+            noise: EnvNoise::new(seed, 0),
+            goals: Vec::new(),
+            plans: Vec::new(),
+            ages: Vec::new(),
+            traces: Vec::new(),
+        })
+    }
+}
+
+impl Policy for FlatPlanner {
+    fn reset(&mut self, observations: &[f32], goals: &[f32]) -> Result<()> {
+        let s = self.s as usize;
+        let b = observations.len() / s;
+        if goals.len() != 2 * b {
+            return Err(invalid("goals", format!("{} values for {b} envs", goals.len())));
+        }
+        self.noise = EnvNoise::new(self.seed, b);
+        self.goals = (0..b)
+            .map(|i| {
+                let mut g = goal_state(&goals[2 * i..2 * i + 2], s);
+                self.states.normalize(&mut g);
+                g
+            })
+            .collect();
+        self.plans = vec![Vec::new(); b];
+        self.ages = vec![0; b];
+        self.traces = vec![Trace::default(); b];
+        Ok(())
+    }
+
+    fn act(&mut self, observations: &[f32]) -> Result<Vec<f32>> {
+        let s = self.s as usize;
+        let b = self.goals.len();
+        if observations.len() != b * s {
+            return Err(invalid("observations", format!("{} values", observations.len())));
+        }
+        let h = self.diffuser.length as usize;
+        let every = self.cfg.plan.replan_every;
+        let rows: Vec<usize> = (0..b)
+            .filter(|&i| self.plans[i].is_empty() || (every > 0 && self.ages[i] >= every))
+            .collect();
+        if !rows.is_empty() {
+            let constraints: Vec<Vec<(i64, Vec<f32>)>> = rows
+                .iter()
+                .map(|&i| {
+                    let mut o = observations[i * s..(i + 1) * s].to_vec();
+                    self.states.normalize(&mut o);
+                    vec![(0, o), (h as i64 - 1, self.goals[i].clone())]
+                })
+                .collect();
+            let plans = self.diffuser.plan(
+                &rows,
+                &constraints,
+                &self.cfg.plan,
+                None,
+                None,
+                &mut self.noise,
+                self.s,
+                self.device,
+            );
+            for (j, &i) in rows.iter().enumerate() {
+                let mut p = row(&plans, j as i64);
+                self.states.unnormalize(&mut p);
+                if self.traces[i].first_plan.is_empty() {
+                    self.traces[i].first_plan = p.chunks_exact(s).map(|x| [x[0], x[1]]).collect();
+                }
+                self.plans[i] = p;
+                self.ages[i] = 0;
+                self.traces[i].plans[1] += 1;
+            }
+        }
+        // Diffuser's rule: track ŝ_{t+1}; past the plan's end, its last position at rest.
+        let mut targets = Vec::with_capacity(b * s);
+        for i in 0..b {
+            let t = self.ages[i] + 1;
+            let p = &self.plans[i];
+            if t < h {
+                targets.extend_from_slice(&p[t * s..(t + 1) * s]);
+            } else {
+                let mut last = p[(h - 1) * s..h * s].to_vec();
+                last[2..].fill(0.0);
+                targets.extend(last);
+            }
+            self.ages[i] += 1;
+        }
+        match self.cfg.action {
+            ActionRule::Track => Ok(track(observations, &targets, s)),
+            ActionRule::InverseDynamics => {
+                let (mut now, mut next) = (observations.to_vec(), targets);
+                self.states.normalize(&mut now);
+                self.states.normalize(&mut next);
+                let t = |v: &[f32]| {
+                    Tensor::from_slice(v).view([b as i64, self.s]).to_device(self.device)
+                };
+                let a = self.inverse.act(&t(&now), &t(&next));
+                let mut a = Vec::<f32>::try_from(a.to_kind(Kind::Float).contiguous().view([-1]))
+                    .unwrap_or_default();
+                self.actions.unnormalize(&mut a);
+                Ok(a)
+            }
+        }
+    }
+
+    fn trace(&self, i: usize) -> Trace {
+        self.traces[i].clone()
+    }
+}
