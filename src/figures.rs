@@ -205,10 +205,9 @@ impl CurveFigure {
             let mut chart = ChartBuilder::on(area)
                 .margin(16)
                 .build_cartesian_2d(0.0..x1, (y0 - pad)..(y1 + pad))?;
-            chart.plotting_area().draw(&Rectangle::new(
-                [(0.0, y0 - pad), (x1, y1 + pad)],
-                BLACK.stroke_width(1),
-            ))?;
+            chart
+                .plotting_area()
+                .draw(&Rectangle::new([(0.0, y0 - pad), (x1, y1 + pad)], BLACK.stroke_width(1)))?;
             for (points, colour) in &self.series {
                 let style = palette(*colour).stroke_width(2);
                 chart.draw_series(std::iter::once(PathElement::new(points.clone(), style)))?;

@@ -26,8 +26,8 @@ use std::path::PathBuf;
 
 use hdmi_coordinator::{ConfigError, JobPlan, Planner, TaskSpec};
 use hdmi_sim::role::DatasetSpec;
-use hdmi_workers::hierarchy::{ExtractConfig, Extractor};
 use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Protocol};
+use hdmi_workers::hierarchy::{ExtractConfig, Extractor};
 use hdmi_workers::planner::{FlatPlannerConfig, HdmiPlannerConfig};
 use hdmi_workers::train::{Level, LevelConfig, TrainConfig};
 use serde::{Deserialize, Serialize};
@@ -458,7 +458,12 @@ pub fn plan(cfg: &JobConfig) -> Result<JobPlan, ConfigError> {
         for (level, t) in h.levels() {
             let lc = level_config(level, t)?;
             let spec = serde_json::to_value(&lc).map_err(|e| field("hdmi", e.to_string()))?;
-            tasks.push(task(level_task(level), "train-level", json!({ "level": spec }), &["assemble".to_owned()]));
+            tasks.push(task(
+                level_task(level),
+                "train-level",
+                json!({ "level": spec }),
+                &["assemble".to_owned()],
+            ));
         }
     }
     let resolved = serde_json::to_value(cfg).map_err(|e| field("", e.to_string()))?;
@@ -485,6 +490,74 @@ impl Planner for HdmiPlanner {
     fn plan(&self, config_toml: &str, origin: &str) -> Result<JobPlan, ConfigError> {
         plan(&parse(config_toml, origin)?)
     }
+}
+
+/// The evaluation tasks of every row and protocol, the reference rows, and the report.
+fn plan_evaluation(
+    cfg: &JobConfig,
+    e: &EvaluateConfig,
+    resolved: &serde_json::Value,
+    tasks: &mut Vec<TaskSpec>,
+) -> Result<(), ConfigError> {
+    let env = eval_env(cfg).ok_or_else(|| field("dataset.env", "evaluation needs the map"))?;
+    let refs = hdmi_sim::ref_scores::normalizing(&env)
+        .ok_or_else(|| field("dataset.env", format!("{env} has no reference scores")))?;
+    let mut rows: Vec<(&str, PlannerSpec, Vec<String>)> = Vec::new();
+    if cfg.hdmi.is_some() {
+        let deps = [Level::Goal, Level::Trajectory, Level::InverseDynamics]
+            .map(|l| level_task(l).to_owned())
+            .to_vec();
+        rows.push(("HDMI", PlannerSpec::Hdmi(e.planner.clone()), deps));
+    }
+    if cfg.train.is_some() {
+        rows.push((
+            "Flat diffuser",
+            PlannerSpec::Flat(e.flat_planner.clone()),
+            vec!["train".into()],
+        ));
+    }
+    let mut report_deps: Vec<String> = tasks.iter().map(|t| t.name.clone()).collect();
+    for (label, planner, deps) in rows {
+        let slug = if label == "HDMI" { "hdmi" } else { "flat" };
+        for protocol in &e.protocols {
+            let p = match protocol {
+                Protocol::SingleTask => "single",
+                Protocol::Multi2d => "multi2d",
+            };
+            let mut first = 0;
+            for i in 0..e.shards {
+                let episodes = e.episodes / e.shards + usize::from(i < e.episodes % e.shards);
+                let spec = EvalSpec {
+                    label: label.to_owned(),
+                    env: env.clone(),
+                    protocol: *protocol,
+                    episodes,
+                    first_episode: first,
+                    seed: e.seed,
+                    ref_min: refs.min,
+                    ref_max: refs.max,
+                    record_paths: if i == 0 { e.record_paths } else { 0 },
+                    planner: planner.clone(),
+                };
+                first += episodes;
+                let name = format!("evaluate-{slug}-{p}-{i}");
+                let spec =
+                    serde_json::to_value(spec).map_err(|e| field("evaluate", e.to_string()))?;
+                tasks.push(task(&name, "evaluate", spec, &deps));
+                report_deps.push(name);
+            }
+        }
+    }
+    let reference = json!({ "env": env, "episodes": e.reference_episodes, "seed": e.seed });
+    tasks.push(task("reference", "reference", reference, &[]));
+    report_deps.push("reference".into());
+    tasks.push(task(
+        "report",
+        "report",
+        json!({ "name": cfg.name, "config": resolved }),
+        &report_deps,
+    ));
+    Ok(())
 }
 
 #[cfg(test)]
@@ -568,62 +641,4 @@ mod tests {
         assert_eq!(p.tasks[3].deps, ["dataset", "cluster", "critic"]);
         hdmi_coordinator::dag::Dag::new(&p).unwrap();
     }
-}
-
-/// The evaluation tasks of every row and protocol, the reference rows, and the report.
-fn plan_evaluation(
-    cfg: &JobConfig,
-    e: &EvaluateConfig,
-    resolved: &serde_json::Value,
-    tasks: &mut Vec<TaskSpec>,
-) -> Result<(), ConfigError> {
-    let env = eval_env(cfg).ok_or_else(|| field("dataset.env", "evaluation needs the map"))?;
-    let refs = hdmi_sim::ref_scores::normalizing(&env)
-        .ok_or_else(|| field("dataset.env", format!("{env} has no reference scores")))?;
-    let mut rows: Vec<(&str, PlannerSpec, Vec<String>)> = Vec::new();
-    if cfg.hdmi.is_some() {
-        let deps = [Level::Goal, Level::Trajectory, Level::InverseDynamics]
-            .map(|l| level_task(l).to_owned())
-            .to_vec();
-        rows.push(("HDMI", PlannerSpec::Hdmi(e.planner.clone()), deps));
-    }
-    if cfg.train.is_some() {
-        rows.push(("Flat diffuser", PlannerSpec::Flat(e.flat_planner.clone()), vec!["train".into()]));
-    }
-    let mut report_deps: Vec<String> = tasks.iter().map(|t| t.name.clone()).collect();
-    for (label, planner, deps) in rows {
-        let slug = if label == "HDMI" { "hdmi" } else { "flat" };
-        for protocol in &e.protocols {
-            let p = match protocol {
-                Protocol::SingleTask => "single",
-                Protocol::Multi2d => "multi2d",
-            };
-            let mut first = 0;
-            for i in 0..e.shards {
-                let episodes = e.episodes / e.shards + usize::from(i < e.episodes % e.shards);
-                let spec = EvalSpec {
-                    label: label.to_owned(),
-                    env: env.clone(),
-                    protocol: *protocol,
-                    episodes,
-                    first_episode: first,
-                    seed: e.seed,
-                    ref_min: refs.min,
-                    ref_max: refs.max,
-                    record_paths: if i == 0 { e.record_paths } else { 0 },
-                    planner: planner.clone(),
-                };
-                first += episodes;
-                let name = format!("evaluate-{slug}-{p}-{i}");
-                let spec = serde_json::to_value(spec).map_err(|e| field("evaluate", e.to_string()))?;
-                tasks.push(task(&name, "evaluate", spec, &deps));
-                report_deps.push(name);
-            }
-        }
-    }
-    let reference = json!({ "env": env, "episodes": e.reference_episodes, "seed": e.seed });
-    tasks.push(task("reference", "reference", reference, &[]));
-    report_deps.push("reference".into());
-    tasks.push(task("report", "report", json!({ "name": cfg.name, "config": resolved }), &report_deps));
-    Ok(())
 }

@@ -26,7 +26,10 @@ use crate::figures::{CurveFigure, MazeFigure};
 
 /// The published Maze2D numbers the table quotes: (protocol, map, Diffuser, Decision Diffuser,
 /// HDMI), mean ± standard error.
-const PUBLISHED: [(&str, &str, [(f64, f64); 3]); 6] = [
+type Published = (&'static str, &'static str, [(f64, f64); 3]);
+
+/// See [`Published`].
+const PUBLISHED: [Published; 6] = [
     ("single_task", "maze2d-umaze", [(113.9, 3.1), (116.2, 2.7), (120.1, 2.5)]),
     ("single_task", "maze2d-medium", [(121.5, 2.7), (122.3, 2.1), (121.8, 1.6)]),
     ("single_task", "maze2d-large", [(123.0, 6.4), (125.9, 1.6), (128.6, 2.9)]),
@@ -175,7 +178,9 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
         }
         figure.series(&points, colour);
         let last = points.last().map_or(f64::NAN, |p| p.1);
-        curves.push(json!({ "task": name, "colour": colour, "points": points.len(), "final_loss": last }));
+        curves.push(
+            json!({ "task": name, "colour": colour, "points": points.len(), "final_loss": last }),
+        );
     }
     let curves_png = out.join("figures/learning_curves.png");
     let have_curves = !curves.is_empty() && figure.save(&curves_png).is_ok();
@@ -251,9 +256,8 @@ pub fn score_table(env: &str, rows: &[(String, String, f64, f64, usize)]) -> Str
         let _ = writeln!(s, "| {protocol} | {label} | {} | {n} |", fmt_score(*mean, *se));
     }
     for (protocol, map, v) in PUBLISHED.iter().filter(|p| p.1 == env) {
-        for (name, (m, e)) in ["Diffuser (published)", "DD (published)", "HDMI (published)"]
-            .iter()
-            .zip(v)
+        for (name, (m, e)) in
+            ["Diffuser (published)", "DD (published)", "HDMI (published)"].iter().zip(v)
         {
             let _ = writeln!(s, "| {protocol} | {name} | {} | — |", fmt_score(*m, *e));
         }

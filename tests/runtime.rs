@@ -674,7 +674,22 @@ fn hdmi_run_drives_the_shipped_smoke_job_with_local_processes() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("smoke-umaze — done"), "{stdout}");
-    for task in ["dataset", "cluster", "critic", "subgoals-0", "subgoals-1", "assemble", "train"] {
+    for task in [
+        "dataset",
+        "cluster",
+        "critic",
+        "subgoals-0",
+        "subgoals-1",
+        "assemble",
+        "train",
+        "train-goal",
+        "train-trajectory",
+        "train-inverse",
+        "evaluate-hdmi-single-0",
+        "evaluate-flat-multi2d-1",
+        "reference",
+        "report",
+    ] {
         assert!(
             stdout.lines().any(|l| l.trim_start().starts_with(task) && l.contains("done")),
             "{task}: {stdout}"
@@ -686,6 +701,42 @@ fn hdmi_run_drives_the_shipped_smoke_job_with_local_processes() {
         folder.join("config.json").exists()
             && folder.join("tasks/assemble/hierarchy.safetensors").exists()
     );
+    // The report: its path printed, the score table (rows per protocol, reference rows, the
+    // published numbers), the JSON twin, and both figures as real PNGs.
+    let report = folder.join("tasks/report");
+    assert!(
+        stdout.contains(&format!("report: {}", report.join("report.md").display())),
+        "{stdout}"
+    );
+    let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    for row in [
+        "| single_task | HDMI |",
+        "| multi2d | HDMI |",
+        "| single_task | Flat diffuser |",
+        "| single_task | Re-planning expert |",
+        "| single_task | HDMI (published) | 120.1 ± 2.5 |",
+    ] {
+        assert!(md.contains(row) && stdout.contains(row), "{row}: {md}");
+    }
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(report.join("report.json")).unwrap()).unwrap();
+    let scores = json["scores"].as_array().unwrap();
+    let hdmi =
+        scores.iter().find(|r| r["row"] == "HDMI" && r["protocol"] == "single_task").unwrap();
+    assert_eq!(hdmi["episodes"], 4);
+    assert!(hdmi["mean"].as_f64().unwrap().is_finite());
+    for png in ["figures/learning_curves.png", "figures/episodes.png"] {
+        let bytes = std::fs::read(report.join(png)).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 1000, "{png}");
+    }
+    // Per-episode records.
+    let episodes =
+        std::fs::read_to_string(folder.join("tasks/evaluate-hdmi-single-0/episodes.jsonl"))
+            .unwrap();
+    let first: serde_json::Value = serde_json::from_str(episodes.lines().next().unwrap()).unwrap();
+    for key in ["start", "goal", "episode_return", "steps_to_goal", "subgoals_used", "path"] {
+        assert!(first.get(key).is_some(), "{key}: {first}");
+    }
     assert!(pids_of("--id local-worker-").is_empty(), "local workers outlived hdmi run");
 }
 

@@ -8,7 +8,8 @@ use std::time::{Duration, Instant};
 
 use hdmi_shared::api::coordinator_server::CoordinatorServer;
 use hdmi_shared::runtime::{
-    AGENTS, ALIVE, AgentInfo, CHECKPOINT, NEXT, NextRequest, REGISTER, REPORT, Registered, Report, topic,
+    AGENTS, ALIVE, AgentInfo, CHECKPOINT, NEXT, NextRequest, REGISTER, REPORT, Registered, Report,
+    topic,
 };
 use hdmi_shared::transport::{Bus, BusOptions, Endpoint};
 use tokio::sync::Notify;
@@ -165,7 +166,11 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             let s = s.clone();
             async move {
                 let s = s.lock();
-                Ok(s.agents.values().filter(|a| a.alive).map(|a| a.info.clone()).collect::<Vec<_>>())
+                Ok(s.agents
+                    .values()
+                    .filter(|a| a.alive)
+                    .map(|a| a.info.clone())
+                    .collect::<Vec<_>>())
             }
         })
         .await?;

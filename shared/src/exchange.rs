@@ -288,7 +288,8 @@ pub async fn fetch_checkpoint(
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
     std::fs::write(tmp.join(CHECKPOINT_MANIFEST), &bytes).map_err(|e| io(&tmp, e))?;
-    let mut files = vec![(CHECKPOINT_MANIFEST.to_owned(), bytes.len(), loc.manifest_sha256.clone())];
+    let mut files =
+        vec![(CHECKPOINT_MANIFEST.to_owned(), bytes.len(), loc.manifest_sha256.clone())];
     for (file, sha) in &listing.files {
         if file.contains('/') || file.starts_with('.') {
             return Err(TransportError::Decode {
@@ -306,4 +307,3 @@ pub async fn fetch_checkpoint(
     std::fs::rename(&tmp, &dir).map_err(|e| io(&dir, e))?;
     Ok(FetchedCheckpoint { dir, step: loc.step, route, files })
 }
-

@@ -224,4 +224,3 @@ impl Drop for SimClient {
         let _ = self.call(&request);
     }
 }
-

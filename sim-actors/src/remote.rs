@@ -138,7 +138,10 @@ pub async fn serve_steps(
     let topic = sim_topic(agent)?;
     let (tx, rx) = mpsc::channel::<Job>();
     let bus = Bus::open(&BusOptions::client(coordinator.clone(), None)).await?;
-    let shm = ShmServer::create_with(&topic, 4096, move || Sessions { envs: Default::default(), jobs: rx })?;
+    let shm = ShmServer::create_with(&topic, 4096, move || Sessions {
+        envs: Default::default(),
+        jobs: rx,
+    })?;
     let ztx = std::sync::Mutex::new(tx);
     let zenoh = bus
         .create_bytes_service(&topic, move |request| {

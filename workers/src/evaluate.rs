@@ -105,7 +105,10 @@ fn err(e: impl std::fmt::Display) -> String {
     e.to_string()
 }
 
-/// Fetches the latest checkpoint of input `name` into `out/checkpoints/name`.
+/// Fetches the latest checkpoint of input `name` into `out/checkpoints/name` through the
+/// checkpoint exchange. An input served from the artifact cache may have been written by a process
+/// that is gone (an earlier run): then its own folder is read, when this host can see it (the
+/// loader still checks every file against the checkpoint's manifest).
 fn fetch(task: &Assignment, ctx: &TaskContext, name: &str) -> Result<std::path::PathBuf, String> {
     let art = task
         .inputs
@@ -115,17 +118,27 @@ fn fetch(task: &Assignment, ctx: &TaskContext, name: &str) -> Result<std::path::
     let parent = task.out.join("checkpoints").join(name);
     std::fs::create_dir_all(&parent).map_err(|e| format!("{}: {e}", parent.display()))?;
     let got = rt.block_on(async {
-        let loc = locate_checkpoint(bus, art.task_id, Duration::from_secs(30)).await?;
+        let loc = locate_checkpoint(bus, art.task_id, Duration::from_secs(5)).await?;
         fetch_checkpoint(bus, &loc, &parent, Duration::from_secs(60)).await
     });
-    let got = got.map_err(|e| format!("fetching the checkpoint of `{name}`: {e}"))?;
-    let route = if got.route == Route::SharedMemory { "iceoryx2" } else { "zenoh" };
-    ctx.log(format!(
-        "{name}: step {} fetched over {route}, {} files verified",
-        got.step,
-        got.files.len()
-    ));
-    Ok(got.dir)
+    match got {
+        Ok(got) => {
+            let route = if got.route == Route::SharedMemory { "iceoryx2" } else { "zenoh" };
+            ctx.log(format!(
+                "{name}: step {} fetched over {route}, {} files verified",
+                got.step,
+                got.files.len()
+            ));
+            Ok(got.dir)
+        }
+        Err(e) => match crate::train::checkpoint::latest(&art.out) {
+            Some(dir) => {
+                ctx.log(format!("{name}: {e}; reading the cached {}", dir.display()));
+                Ok(dir)
+            }
+            None => Err(format!("fetching the checkpoint of `{name}`: {e}")),
+        },
+    }
 }
 
 fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, String> {
@@ -160,9 +173,10 @@ pub fn run(task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, St
     let seed = spec.seed.wrapping_add(spec.first_episode as u64);
     let mut policy: Box<dyn Policy> = match &spec.planner {
         PlannerSpec::Hdmi(cfg) => {
-            let goal = load_ema::<LevelDiffuser>(&fetch(task, ctx, "train-goal")?, None).map_err(err)?;
-            let traj =
-                load_ema::<LevelDiffuser>(&fetch(task, ctx, "train-trajectory")?, None).map_err(err)?;
+            let goal =
+                load_ema::<LevelDiffuser>(&fetch(task, ctx, "train-goal")?, None).map_err(err)?;
+            let traj = load_ema::<LevelDiffuser>(&fetch(task, ctx, "train-trajectory")?, None)
+                .map_err(err)?;
             let inv = load_ema::<InverseLearner>(&fetch(task, ctx, "train-inverse")?, None)
                 .map_err(err)?;
             Box::new(HdmiPlanner::new(cfg.clone(), goal, traj, inv, seed).map_err(err)?)

@@ -13,8 +13,8 @@
 //!   protocol: plan once, track the planned states; `replan_every` re-plans from the current state).
 //!
 //! Goals are positions; a goal state has zero velocity, as in Diffuser. Noise comes from one
-//! generator per env (seeded from the planner seed and the env's index in the batch), so planning
-//! a batch gives each env exactly what planning it alone would.
+//! generator per env, seeded from the planner seed and the env's start observation, so planning
+//! a batch draws for each env what planning it alone would.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -98,14 +98,14 @@ impl HdmiPlannerConfig {
             if !(0.0..=1.0).contains(&l.warm_start) {
                 return Err(invalid(&format!("{name}.warm_start"), "must be in [0, 1]"));
             }
-            if !(l.sampler.temperature > 0.0) {
+            if l.sampler.temperature.is_nan() || l.sampler.temperature <= 0.0 {
                 return Err(invalid(&format!("{name}.sampler.temperature"), "must be positive"));
             }
         }
         if self.history < 1 {
             return Err(invalid("history", "must be at least 1 (the current state)"));
         }
-        if !(self.subgoal_radius > 0.0) {
+        if self.subgoal_radius.is_nan() || self.subgoal_radius <= 0.0 {
             return Err(invalid("subgoal_radius", "must be positive"));
         }
         Ok(())
@@ -137,12 +137,17 @@ pub trait Policy {
 struct EnvNoise(Vec<ChaCha8Rng>);
 
 impl EnvNoise {
-    fn new(seed: u64, envs: usize) -> Self {
+    /// One generator per env of `observations` (B × `s` values).
+    fn new(seed: u64, observations: &[f32], s: usize) -> Self {
         Self(
-            (0..envs)
-                .map(|i| {
+            observations
+                .chunks_exact(s)
+                .map(|obs| {
+                    let stream = obs.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, x| {
+                        (h ^ u64::from(x.to_bits())).wrapping_mul(0x0100_0000_01b3)
+                    });
                     let mut r = ChaCha8Rng::seed_from_u64(seed);
-                    r.set_stream(i as u64 + 1);
+                    r.set_stream(stream);
                     r
                 })
                 .collect(),
@@ -300,7 +305,7 @@ impl HdmiPlanner {
             device,
             s,
             seed,
-            noise: EnvNoise::new(seed, 0),
+            noise: EnvNoise(Vec::new()),
             envs: Vec::new(),
         })
     }
@@ -387,7 +392,7 @@ impl HdmiPlanner {
     }
 
     fn plan_trajectories(&mut self, rows: &[usize]) {
-        let (m, s) = (self.trajectory.length, self.s as usize);
+        let m = self.trajectory.length;
         let keep = self.cfg.history.min(m as usize - 1);
         let mut constraints = Vec::with_capacity(rows.len());
         for &r in rows {
@@ -416,15 +421,17 @@ impl HdmiPlanner {
             e.traj_age = 0;
             e.trace.plans[1] += 1;
         }
-        let _ = s;
     }
 
-    /// The subgoal plan of env `i` (positions), for figures.
-    pub fn subgoal_plan(&self, i: usize) -> Vec<[f32; 2]> {
-        let s = self.s as usize;
-        let mut raw = self.envs[i].goal_plan.clone();
-        self.states.unnormalize(&mut raw);
-        raw.chunks_exact(s).map(|x| [x[0], x[1]]).collect()
+    /// Env `i`'s current plans in the dataset's units: the subgoal sequence (N × S) and the
+    /// state sequence (M × S), and how many of the subgoal plan's entries were inpainted from
+    /// the reached prefix h_g (the start and the subgoals reached).
+    pub fn plans(&self, i: usize) -> (Vec<f32>, Vec<f32>, usize) {
+        let e = &self.envs[i];
+        let (mut g, mut t) = (e.goal_plan.clone(), e.traj_plan.clone());
+        self.states.unnormalize(&mut g);
+        self.states.unnormalize(&mut t);
+        (g, t, e.reached.len())
     }
 }
 
@@ -442,7 +449,7 @@ impl Policy for HdmiPlanner {
         if goals.len() != 2 * b {
             return Err(invalid("goals", format!("{} values for {b} envs", goals.len())));
         }
-        self.noise = EnvNoise::new(self.seed, b);
+        self.noise = EnvNoise::new(self.seed, observations, s);
         self.envs = (0..b)
             .map(|i| {
                 let obs = self.normalized(&observations[i * s..(i + 1) * s]);
@@ -470,13 +477,13 @@ impl Policy for HdmiPlanner {
             (0..b).map(|i| self.normalized(&observations[i * s..(i + 1) * s])).collect();
         // Subgoals reached: RHC keeps them as the goal plan's prefix.
         let n = self.goal.length as usize;
-        for i in 0..b {
+        for (i, o) in obs.iter().enumerate() {
             let e = &self.envs[i];
             if e.goal_plan.is_empty() || e.reached.len() >= n - 1 {
                 continue;
             }
             let sub = self.next_subgoal(e);
-            let (p, q) = (self.position(&obs[i]), self.position(&sub));
+            let (p, q) = (self.position(o), self.position(&sub));
             if ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() < self.cfg.subgoal_radius {
                 let e = &mut self.envs[i];
                 e.trace.reached.push(q);
@@ -605,7 +612,7 @@ impl FlatPlanner {
             device,
             s: meta.dit.x_dim,
             seed,
-            noise: EnvNoise::new(seed, 0),
+            noise: EnvNoise(Vec::new()),
             goals: Vec::new(),
             plans: Vec::new(),
             ages: Vec::new(),
@@ -621,7 +628,7 @@ impl Policy for FlatPlanner {
         if goals.len() != 2 * b {
             return Err(invalid("goals", format!("{} values for {b} envs", goals.len())));
         }
-        self.noise = EnvNoise::new(self.seed, b);
+        self.noise = EnvNoise::new(self.seed, observations, s);
         self.goals = (0..b)
             .map(|i| {
                 let mut g = goal_state(&goals[2 * i..2 * i + 2], s);

@@ -31,8 +31,7 @@ use crate::hierarchy::ExtractConfig;
 use crate::hierarchy::extract::{self, Progress, Shard};
 use crate::train::{
     Flat, InverseLearner, Learner, Level, LevelConfig, LevelDiffuser, TrainConfig, Trainer,
-    TrainerConfig,
-    WindowDataset, checkpoint,
+    TrainerConfig, WindowDataset, checkpoint,
 };
 
 /// Task kinds of [`WorkerExecutor`].

@@ -219,9 +219,9 @@ pub fn sample_with(
             None => x,
         };
         let top = schedule.steps() - 1;
-        let start = warm.as_ref().map_or(top, |w| {
-            ((w.depth.clamp(0.0, 1.0) * top as f64).round() as usize).min(top)
-        });
+        let start = warm
+            .as_ref()
+            .map_or(top, |w| ((w.depth.clamp(0.0, 1.0) * top as f64).round() as usize).min(top));
         // The steps to run, from the highest down (schedule indices).
         let ks: Vec<usize> = match cfg.method {
             Method::Ddpm => (0..=start).collect(),

@@ -329,7 +329,13 @@ impl Learner for LevelDiffuser {
         Ok(DiffuserNets { diffuser: Dit::new(&(vs.root() / "diffuser"), &meta.dit)? })
     }
 
-    fn loss(&self, live: &DiffuserNets, _: &DiffuserNets, rng: &mut ChaCha8Rng, device: Device) -> Loss {
+    fn loss(
+        &self,
+        live: &DiffuserNets,
+        _: &DiffuserNets,
+        rng: &mut ChaCha8Rng,
+        device: Device,
+    ) -> Loss {
         let d = &self.data;
         let b = self.cfg.train.batch_size;
         let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..d.count)).collect();
@@ -339,11 +345,8 @@ impl Learner for LevelDiffuser {
             .to_device(device)
             .fix_position(0, &x0.select(1, 0))
             .fix_position(l - 1, &x0.select(1, l - 1));
-        let y = self
-            .cfg
-            .condition
-            .returns
-            .then(|| d.rows(&picks, &d.returns, 1, device).view([b, 1]));
+        let y =
+            self.cfg.condition.returns.then(|| d.rows(&picks, &d.returns, 1, device).view([b, 1]));
         let parts = training_loss(
             &live.diffuser,
             &self.schedule,
@@ -430,7 +433,13 @@ impl Learner for InverseLearner {
         })
     }
 
-    fn loss(&self, live: &InverseNets, _: &InverseNets, rng: &mut ChaCha8Rng, device: Device) -> Loss {
+    fn loss(
+        &self,
+        live: &InverseNets,
+        _: &InverseNets,
+        rng: &mut ChaCha8Rng,
+        device: Device,
+    ) -> Loss {
         let d = &self.data;
         let b = self.cfg.train.batch_size;
         let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..d.count)).collect();

@@ -1,0 +1,219 @@
+//! HDMI's batched planner on tiny trained levels: every returned plan keeps its inpainted
+//! constraints (the reached prefix and the goal; the state history and the subgoal), receding-
+//! horizon control fixes one more subgoal per replan (Alg. 3: the free horizon shrinks by one),
+//! and a batch plans for each env what planning it alone does.
+
+#![allow(clippy::unwrap_used)] // test helpers: a failed unwrap is a failed test
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use hdmi_workers::diffusion::{Method, SamplerConfig};
+use hdmi_workers::hierarchy::store::{self, Arrays, Manifest};
+use hdmi_workers::planner::{HdmiPlanner, HdmiPlannerConfig, LevelSampling, Policy};
+use hdmi_workers::train::config::{LoopConfig, RunConfig};
+use hdmi_workers::train::hierarchical::{Level, LevelDataConfig};
+use hdmi_workers::train::{
+    InverseLearner, LevelConfig, LevelDiffuser, Trainer, checkpoint, load_ema,
+};
+
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+const S: usize = 4;
+
+/// A small hierarchical dataset on a 4 × 4 open square: straight goal sequences and segments.
+fn dataset(dir: &Path) {
+    let (n, m) = (6, 8);
+    let line = |from: [f32; 2], to: [f32; 2], k: usize| -> Vec<f32> {
+        (0..k)
+            .flat_map(|i| {
+                let t = i as f32 / (k - 1) as f32;
+                [from[0] + (to[0] - from[0]) * t, from[1] + (to[1] - from[1]) * t, 0.1, -0.1]
+            })
+            .collect()
+    };
+    let ends = [([0.0, 0.0], [3.0, 3.0]), ([3.0, 0.0], [0.0, 3.0]), ([0.0, 3.0], [3.0, 0.0])];
+    let mut a =
+        Arrays { state_dim: S, action_dim: 2, goal_len: n, segment_len: m, ..Arrays::default() };
+    for (g, (from, to)) in ends.iter().enumerate() {
+        a.goal_sequences.extend(line(*from, *to, n));
+        a.goal_lengths.push(n as i64);
+        a.goal_returns.push(1.0);
+        a.goal_sources.push(g as i64);
+        let seq = line(*from, *to, n);
+        for i in 1..n {
+            let (p, q) = (&seq[(i - 1) * S..i * S], &seq[i * S..(i + 1) * S]);
+            a.segments.extend(line([p[0], p[1]], [q[0], q[1]], m));
+            a.segment_goal.push(g as i64);
+            a.segment_index.push(i as i64);
+        }
+    }
+    for i in 0..200 {
+        let x = (i % 20) as f32 * 0.15;
+        let y = (i / 20) as f32 * 0.3;
+        let (vx, vy) = (((i % 7) as f32 - 3.0) * 0.1, ((i % 5) as f32 - 2.0) * 0.1);
+        a.transitions_states.extend([x, y, vx, vy]);
+        a.transitions_actions.extend([0.3 * (x - 1.5), 0.3 * (y - 1.5)]);
+        a.transitions_next_states.extend([x + 0.01 * vx, y + 0.01 * vy, vx, vy]);
+    }
+    let manifest = Manifest {
+        format: store::FORMAT,
+        source: dir.join("none.hdf5"),
+        source_sha256: "0".repeat(64),
+        config: serde_json::json!({}),
+        seed: 0,
+        clusters: Vec::new(),
+        stage_seconds: BTreeMap::new(),
+        arrays_sha256: String::new(),
+    };
+    store::write(dir, &a, manifest).unwrap();
+}
+
+fn level(dir: &Path, level: Level) -> LevelConfig {
+    LevelConfig {
+        run: RunConfig { out: dir.join(level.as_str()), seed: 1, device: "cpu".into(), threads: 1 },
+        data: LevelDataConfig {
+            path: dir.join("hierarchy"),
+            normalizer: hdmi_workers::normalizer::NormalizerKind::Limits,
+        },
+        level,
+        model: Default::default(),
+        diffusion: hdmi_workers::train::config::DiffusionConfig { steps: 10, learn_sigma: false },
+        condition: Default::default(),
+        train: LoopConfig { steps: 3, batch_size: 4, checkpoint_every: 3, ..LoopConfig::default() },
+    }
+}
+
+fn planner(dir: &Path, cfg: HdmiPlannerConfig) -> HdmiPlanner {
+    let load = |l: Level| checkpoint::latest(&dir.join(l.as_str())).unwrap();
+    HdmiPlanner::new(
+        cfg,
+        load_ema::<LevelDiffuser>(&load(Level::Goal), None).unwrap(),
+        load_ema::<LevelDiffuser>(&load(Level::Trajectory), None).unwrap(),
+        load_ema::<InverseLearner>(&load(Level::InverseDynamics), None).unwrap(),
+        7,
+    )
+    .unwrap()
+}
+
+fn trained() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    dataset(&dir.path().join("hierarchy"));
+    for l in [Level::Goal, Level::Trajectory] {
+        Trainer::new(LevelDiffuser::new(level(dir.path(), l)).unwrap())
+            .unwrap()
+            .run(|_| {})
+            .unwrap();
+    }
+    let inv = InverseLearner::new(level(dir.path(), Level::InverseDynamics)).unwrap();
+    Trainer::new(inv).unwrap().run(|_| {}).unwrap();
+    dir
+}
+
+fn ddim() -> LevelSampling {
+    LevelSampling {
+        sampler: SamplerConfig {
+            method: Method::Ddim { steps: 4, eta: 0.5 },
+            ..Default::default()
+        },
+        replan_every: 1,
+        warm_start: 0.0,
+    }
+}
+
+fn close(a: &[f32], b: &[f32], tol: f32) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol)
+}
+
+/// Three envs inside the data's range, and their goals.
+const OBS: [f32; 12] = [0.5, 0.5, 0.1, -0.1, 2.5, 0.4, 0.1, -0.1, 1.0, 2.0, 0.1, -0.1];
+const GOALS: [f32; 6] = [2.5, 2.5, 0.5, 2.5, 2.0, 0.5];
+
+#[test]
+fn plans_keep_their_inpainted_prefix_goal_history_and_subgoal() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    let cfg = HdmiPlannerConfig { goal: ddim(), trajectory: ddim(), ..Default::default() };
+    let mut p = planner(dir.path(), cfg);
+    p.reset(&OBS, &GOALS).unwrap();
+    let mut obs = OBS.to_vec();
+    for step in 0..3 {
+        let actions = p.act(&obs).unwrap();
+        assert_eq!(actions.len(), 6);
+        for i in 0..3 {
+            let (goal_plan, traj_plan, fixed) = p.plans(i);
+            let n = goal_plan.len() / S;
+            // h_g: the start is the plan's first entry, the goal (at rest) its last.
+            assert!(close(&goal_plan[..S], &OBS[i * S..(i + 1) * S], 1e-4), "step {step} env {i}");
+            let goal = [GOALS[2 * i], GOALS[2 * i + 1], 0.0, 0.0];
+            assert!(close(&goal_plan[(n - 1) * S..], &goal, 1e-4), "env {i}: {goal_plan:?}");
+            assert!(fixed >= 1);
+            // The state plan starts at the current state and ends at the next subgoal.
+            let m = traj_plan.len() / S;
+            assert!(close(&traj_plan[..S], &obs[i * S..(i + 1) * S], 1e-4), "env {i}");
+            let sub = &goal_plan[fixed * S..(fixed + 1) * S];
+            assert!(close(&traj_plan[(m - 1) * S..], sub, 1e-4), "env {i}");
+        }
+        // Move the envs a little (the planner only sees observations).
+        for (o, a) in obs.chunks_exact_mut(S).zip(actions.chunks_exact(2)) {
+            o[0] += 0.05 * a[0].clamp(-1.0, 1.0);
+            o[1] += 0.05 * a[1].clamp(-1.0, 1.0);
+        }
+    }
+}
+
+#[test]
+fn receding_horizon_fixes_one_more_subgoal_per_replan() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    // A radius that every subgoal meets: each step reaches the next one.
+    let cfg = HdmiPlannerConfig {
+        goal: ddim(),
+        trajectory: ddim(),
+        subgoal_radius: 100.0,
+        ..Default::default()
+    };
+    let mut p = planner(dir.path(), cfg);
+    p.reset(&OBS[..S], &GOALS[..2]).unwrap();
+    let mut previous: Option<Vec<f32>> = None;
+    let mut fixed_seen = Vec::new();
+    for _ in 0..8 {
+        p.act(&OBS[..S]).unwrap();
+        let (plan, _, fixed) = p.plans(0);
+        let n = plan.len() / S;
+        fixed_seen.push(fixed);
+        if let Some(prev) = &previous {
+            // The entries fixed before this replan are kept exactly (up to normalization).
+            let keep = fixed.min(n - 1);
+            assert!(close(&plan[..keep * S], &prev[..keep * S], 1e-4), "{fixed}");
+        }
+        previous = Some(plan);
+    }
+    // h_g grows by one per step until only the goal is left: the free horizon N − 1 − |h_g|
+    // shrinks by one each replan (Alg. 3), then the goal itself is the subgoal.
+    assert_eq!(fixed_seen, [1, 2, 3, 4, 5, 5, 5, 5]);
+    assert_eq!(p.trace(0).plans[0], 4, "one goal-level sampling per free horizon: 4, 3, 2, 1");
+}
+
+#[test]
+fn a_batch_plans_for_each_env_what_it_plans_alone() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    let cfg = HdmiPlannerConfig { goal: ddim(), trajectory: ddim(), ..Default::default() };
+    let mut batch = planner(dir.path(), cfg.clone());
+    batch.reset(&OBS, &GOALS).unwrap();
+    let together = batch.act(&OBS).unwrap();
+    for i in 0..3 {
+        let mut alone = planner(dir.path(), cfg.clone());
+        alone.reset(&OBS[i * S..(i + 1) * S], &GOALS[2 * i..2 * i + 2]).unwrap();
+        let a = alone.act(&OBS[i * S..(i + 1) * S]).unwrap();
+        assert!(close(&a, &together[2 * i..2 * i + 2], 1e-4), "env {i}: {a:?} vs {together:?}");
+        let (g1, t1, _) = alone.plans(0);
+        let (g2, t2, _) = batch.plans(i);
+        assert!(close(&g1, &g2, 1e-4) && close(&t1, &t2, 1e-4), "env {i}");
+    }
+    // Different envs got different noise: their free plan entries differ.
+    let (g0, _, _) = batch.plans(0);
+    let (g1, _, _) = batch.plans(1);
+    assert!(!close(&g0[S..2 * S], &g1[S..2 * S], 1e-3));
+}
