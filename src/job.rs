@@ -27,7 +27,7 @@ use std::path::PathBuf;
 use hdmi_coordinator::{ConfigError, JobPlan, Planner, TaskSpec};
 use hdmi_sim::role::DatasetSpec;
 use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Protocol};
-use hdmi_workers::hierarchy::{ExtractConfig, Extractor};
+use hdmi_workers::hierarchy::{ExtractConfig, Extractor, store};
 use hdmi_workers::planner::{FlatPlannerConfig, HdmiPlannerConfig};
 use hdmi_workers::train::{Level, LevelConfig, TrainConfig};
 use serde::{Deserialize, Serialize};
@@ -201,6 +201,17 @@ pub struct SleepConfig {
     /// Each sleeps this long, ms.
     #[serde(default)]
     pub ms: u64,
+    /// Each reports metric `value` rising linearly to this over `steps` steps, and this as its
+    /// summary's `metrics.value` (a known objective for sweeps).
+    #[serde(default)]
+    pub value: f64,
+    /// Steps of the sleep (at least 1).
+    #[serde(default = "one_step")]
+    pub steps: u64,
+}
+
+fn one_step() -> u64 {
+    1
 }
 
 fn field(path: &str, message: impl Into<String>) -> ConfigError {
@@ -443,11 +454,16 @@ pub fn plan(cfg: &JobConfig) -> Result<JobPlan, ConfigError> {
         let mut assemble_deps = vec!["dataset".to_owned()];
         for i in 0..n {
             let name = format!("subgoals-{i}");
-            let spec = json!({ "extract": extract, "shard": { "index": i, "count": n } });
+            let spec = json!({
+                "extract": extract,
+                "shard": { "index": i, "count": n },
+                "format": store::FORMAT,
+            });
             tasks.push(task(&name, "subgoals", spec, &shard_deps));
             assemble_deps.push(name);
         }
-        tasks.push(task("assemble", "assemble", json!({ "extract": extract }), &assemble_deps));
+        let spec = json!({ "extract": extract, "format": store::FORMAT });
+        tasks.push(task("assemble", "assemble", spec, &assemble_deps));
     }
     if let Some(t) = &cfg.train {
         let tc = train_config(t)?;
@@ -475,7 +491,7 @@ pub fn plan(cfg: &JobConfig) -> Result<JobPlan, ConfigError> {
             tasks.push(task(
                 &format!("sleep-{i}"),
                 "sleep",
-                json!({ "ms": s.ms, "index": i }),
+                json!({ "ms": s.ms, "index": i, "value": s.value, "steps": s.steps }),
                 &[],
             ));
         }

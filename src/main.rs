@@ -49,6 +49,9 @@ enum Command {
     /// Jobs on a running coordinator (the gRPC API's client).
     #[command(subcommand)]
     Job(cli::runtime::JobCommand),
+    /// Hyperparameter sweeps on a running coordinator: submit, status, best trial.
+    #[command(subcommand)]
+    Sweep(cli::sweep::SweepCommand),
     /// Serve the coordinator: gRPC API, journal, scheduler.
     Coordinator(cli::runtime::CoordinatorArgs),
     /// Serve as a worker (models, training, graph search) of a coordinator.
@@ -82,6 +85,7 @@ fn main() -> ExitCode {
         Command::Subgoals(cmd) => cli::subgoals::run(cmd),
         Command::Run(args) => cli::runtime::run(args),
         Command::Job(cmd) => cli::runtime::job(cmd),
+        Command::Sweep(cmd) => cli::sweep::run(cmd),
         Command::Coordinator(args) => cli::runtime::coordinator(args),
         Command::Worker(args) => cli::runtime::agent(hdmi_shared::runtime::Role::Worker, args),
         Command::SimActor(args) => cli::runtime::agent(hdmi_shared::runtime::Role::SimActor, args),

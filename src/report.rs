@@ -244,7 +244,10 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
     )?;
     let md = markdown(&spec_name, &env, &report, &rows);
     hdmi_shared::fs::write_atomic(&out.join(REPORT_MD), md.as_bytes())?;
-    Ok(json!({ "report": out.join(REPORT_MD), "scores": table }))
+    // The rows' means by `ROW/PROTOCOL`: what a sweep's objective names (`HDMI/single_task`).
+    let metrics: serde_json::Map<String, Value> =
+        rows.iter().map(|r| (format!("{}/{}", r.label, r.protocol), json!(r.mean))).collect();
+    Ok(json!({ "report": out.join(REPORT_MD), "scores": table, "metrics": metrics }))
 }
 
 /// The score table as Markdown lines.

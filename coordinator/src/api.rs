@@ -337,4 +337,101 @@ impl Coordinator for Api {
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
+
+    async fn submit_sweep(
+        &self,
+        req: Request<api::SubmitSweepRequest>,
+    ) -> Result<Response<api::Sweep>, Status> {
+        let req = req.into_inner();
+        if req.sweep_toml.trim().is_empty() {
+            return Err(Status::invalid_argument("`sweep_toml`: empty"));
+        }
+        let origin =
+            if req.origin.is_empty() { "the submitted sweep".to_owned() } else { req.origin };
+        let shared = self.shared.clone();
+        let id = tokio::task::spawn_blocking(move || {
+            let planner = shared.planner.clone();
+            let mut s = shared.lock();
+            s.submit_sweep(&req.sweep_toml, &origin, planner.as_ref())
+        })
+        .await
+        .map_err(internal)?
+        .map_err(|e| match e {
+            SubmitError::Config(e) => Status::invalid_argument(e.to_string()),
+            SubmitError::Internal(e) => internal(e),
+        })?;
+        self.shared.work.notify_waiters();
+        sweep_view(&self.shared.lock(), id)
+            .map(Response::new)
+            .ok_or_else(|| Status::internal("sweep vanished"))
+    }
+
+    async fn get_sweep(
+        &self,
+        req: Request<api::GetSweepRequest>,
+    ) -> Result<Response<api::Sweep>, Status> {
+        let id = require_id(req.into_inner().sweep_id, "sweep_id")?;
+        sweep_view(&self.shared.lock(), id)
+            .map(Response::new)
+            .ok_or_else(|| Status::not_found(format!("no sweep {id}")))
+    }
+
+    async fn list_sweeps(
+        &self,
+        _: Request<api::ListSweepsRequest>,
+    ) -> Result<Response<api::ListSweepsResponse>, Status> {
+        let s = self.shared.lock();
+        let sweeps = s.sweeps.keys().filter_map(|&id| sweep_view(&s, id)).collect();
+        Ok(Response::new(api::ListSweepsResponse { sweeps }))
+    }
+
+    async fn cancel_sweep(
+        &self,
+        req: Request<api::CancelSweepRequest>,
+    ) -> Result<Response<api::Sweep>, Status> {
+        let id = require_id(req.into_inner().sweep_id, "sweep_id")?;
+        let mut s = self.shared.lock();
+        if !s.sweeps.contains_key(&id) {
+            return Err(Status::not_found(format!("no sweep {id}")));
+        }
+        s.cancel_sweep(id).map_err(internal)?;
+        sweep_view(&s, id).map(Response::new).ok_or_else(|| Status::internal("sweep vanished"))
+    }
+}
+
+/// A sweep as the API shows it.
+pub fn sweep_view(s: &Scheduler, id: u64) -> Option<api::Sweep> {
+    let run = s.sweeps.get(&id)?;
+    let o = &run.sweep.settings.objective;
+    let (cached, executed) = s.sweep_task_counts(id);
+    Some(api::Sweep {
+        id,
+        name: run.record.name.clone(),
+        state: run.record.state,
+        error: run.record.error.clone(),
+        objective_task: o.task.clone(),
+        objective_metric: o.metric.clone(),
+        mode: match o.mode {
+            crate::sweep::Mode::Max => "max".into(),
+            crate::sweep::Mode::Min => "min".into(),
+        },
+        num_trials: run.sweep.num_trials as u32,
+        trials: run
+            .trials
+            .iter()
+            .map(|t| api::Trial {
+                index: t.index as u32,
+                state: t.state,
+                params_json: t.point.to_string(),
+                job_ids: t.jobs.clone(),
+                has_value: t.value.is_some(),
+                value: t.value.unwrap_or(0.0),
+                error: t.error.clone(),
+            })
+            .collect(),
+        cached_tasks: cached as u32,
+        executed_tasks: executed as u32,
+        created_unix: run.record.created,
+        finished_unix: run.record.finished,
+    })
 }

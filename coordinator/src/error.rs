@@ -24,6 +24,9 @@ pub enum Error {
     /// No job with this id.
     #[error("no job {0}")]
     UnknownJob(u64),
+    /// No sweep with this id.
+    #[error("no sweep {0}")]
+    UnknownSweep(u64),
     /// No task with this id.
     #[error("no task {0}")]
     UnknownTask(u64),

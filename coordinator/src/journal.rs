@@ -39,6 +39,13 @@ CREATE TABLE IF NOT EXISTS artifacts (
 CREATE TABLE IF NOT EXISTS events (
     seq INTEGER PRIMARY KEY AUTOINCREMENT, job_id INTEGER NOT NULL, unix REAL NOT NULL,
     task TEXT NOT NULL, body TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS sweeps (
+    id INTEGER PRIMARY KEY, name TEXT NOT NULL, sweep TEXT NOT NULL, state INTEGER NOT NULL,
+    error TEXT NOT NULL DEFAULT '', created REAL NOT NULL, finished REAL NOT NULL DEFAULT 0);
+CREATE TABLE IF NOT EXISTS trials (
+    sweep_id INTEGER NOT NULL REFERENCES sweeps(id), idx INTEGER NOT NULL, point TEXT NOT NULL,
+    jobs TEXT NOT NULL, state INTEGER NOT NULL, value REAL, error TEXT NOT NULL DEFAULT '',
+    PRIMARY KEY (sweep_id, idx));
 CREATE INDEX IF NOT EXISTS events_by_job ON events (job_id, seq);
 CREATE INDEX IF NOT EXISTS metrics_by_task ON metrics (task_id, step);
 ";
@@ -99,6 +106,44 @@ pub struct JobRecord {
     pub created: f64,
     /// Unix seconds (0 while running).
     pub finished: f64,
+}
+
+/// A sweep row as stored.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SweepRecord {
+    /// Id.
+    pub id: u64,
+    /// Name.
+    pub name: String,
+    /// The submitted sweep file, self-contained (its base inline).
+    pub sweep: String,
+    /// `SweepState` as its proto number.
+    pub state: i32,
+    /// Why it failed.
+    pub error: String,
+    /// Unix seconds.
+    pub created: f64,
+    /// Unix seconds (0 while running).
+    pub finished: f64,
+}
+
+/// A trial row as stored.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrialRecord {
+    /// Its sweep.
+    pub sweep_id: u64,
+    /// Its number in the sweep (0-based, the order of proposal).
+    pub index: u64,
+    /// Its parameters (JSON object: path → value).
+    pub point: serde_json::Value,
+    /// Its jobs, one per seed.
+    pub jobs: Vec<u64>,
+    /// `TrialState` as its proto number.
+    pub state: i32,
+    /// Its objective (mean over its jobs), once known.
+    pub value: Option<f64>,
+    /// Why it failed.
+    pub error: String,
 }
 
 /// One attempt of a task.
@@ -536,6 +581,127 @@ impl Journal {
             })
             .map_err(sql(&self.path))?;
         rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+    }
+
+    /// Inserts a sweep and returns its id.
+    pub fn insert_sweep(&self, r: &SweepRecord) -> Result<u64> {
+        self.conn
+            .execute(
+                "INSERT INTO sweeps (name, sweep, state, error, created, finished)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                params![r.name, r.sweep, r.state, r.error, r.created, r.finished],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(self.conn.last_insert_rowid() as u64)
+    }
+
+    /// Updates a sweep's state, error and end time.
+    pub fn update_sweep(&self, r: &SweepRecord) -> Result<()> {
+        self.conn
+            .execute(
+                "UPDATE sweeps SET state = ?2, error = ?3, finished = ?4 WHERE id = ?1",
+                params![r.id as i64, r.state, r.error, r.finished],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// Every sweep.
+    pub fn sweeps(&self) -> Result<Vec<SweepRecord>> {
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT id, name, sweep, state, error, created, finished FROM sweeps ORDER BY id",
+            )
+            .map_err(sql(&self.path))?;
+        let rows = stmt
+            .query_map([], |r| {
+                Ok(SweepRecord {
+                    id: r.get::<_, i64>(0)? as u64,
+                    name: r.get(1)?,
+                    sweep: r.get(2)?,
+                    state: r.get(3)?,
+                    error: r.get(4)?,
+                    created: r.get(5)?,
+                    finished: r.get(6)?,
+                })
+            })
+            .map_err(sql(&self.path))?;
+        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+    }
+
+    /// Inserts or replaces a trial.
+    pub fn upsert_trial(&self, t: &TrialRecord) -> Result<()> {
+        self.conn
+            .execute(
+                "INSERT OR REPLACE INTO trials (sweep_id, idx, point, jobs, state, value, error)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+                params![
+                    t.sweep_id as i64,
+                    t.index as i64,
+                    json(&t.point),
+                    json(&t.jobs),
+                    t.state,
+                    t.value,
+                    t.error
+                ],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// Every trial of every sweep, by sweep and index.
+    pub fn trials(&self) -> Result<Vec<TrialRecord>> {
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT sweep_id, idx, point, jobs, state, value, error FROM trials
+                 ORDER BY sweep_id, idx",
+            )
+            .map_err(sql(&self.path))?;
+        let rows = stmt
+            .query_map([], |r| {
+                Ok(TrialRecord {
+                    sweep_id: r.get::<_, i64>(0)? as u64,
+                    index: r.get::<_, i64>(1)? as u64,
+                    point: parse(&r.get::<_, String>(2)?),
+                    jobs: serde_json::from_str(&r.get::<_, String>(3)?).unwrap_or_default(),
+                    state: r.get(4)?,
+                    value: r.get(5)?,
+                    error: r.get(6)?,
+                })
+            })
+            .map_err(sql(&self.path))?;
+        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+    }
+
+    /// The metric `name` of the tasks `task_ids`, in the order they were journaled:
+    /// (journal row, task id, step, value).
+    pub fn metric_series(&self, task_ids: &[u64], name: &str) -> Result<Vec<(i64, u64, u64, f64)>> {
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT rowid, task_id, step, value FROM metrics WHERE task_id = ?1 AND name = ?2",
+            )
+            .map_err(sql(&self.path))?;
+        let mut out = Vec::new();
+        for &id in task_ids {
+            let rows = stmt
+                .query_map(params![id as i64, name], |r| {
+                    Ok((
+                        r.get::<_, i64>(0)?,
+                        r.get::<_, i64>(1)? as u64,
+                        r.get::<_, i64>(2)? as u64,
+                        r.get(3)?,
+                    ))
+                })
+                .map_err(sql(&self.path))?;
+            for row in rows {
+                out.push(row.map_err(sql(&self.path))?);
+            }
+        }
+        out.sort_by_key(|r| r.0);
+        Ok(out)
     }
 
     /// A task's metrics: (step, name, value).

@@ -8,7 +8,9 @@
 //! - [`scheduler`]: the state machine of jobs, tasks, attempts and agents; retries; the cache;
 //! - [`api`]: the gRPC service (auth, validation, streaming);
 //! - [`server`]: the coordinator process (gRPC + zenoh control services);
-//! - [`launcher`]: starting agents: local child processes, Slurm batch scripts, Kubernetes Jobs.
+//! - [`launcher`]: starting agents: local child processes, Slurm batch scripts, Kubernetes Jobs;
+//! - [`sweep`]: sweep files, search spaces, searchers (grid, random, TPE) and trial schedulers
+//!   (ASHA, median stopping, PBT).
 //!
 //! Choices where DESIGN.md or the issue left room, and where this departs from them:
 //! - Agents *pull* work (a long poll on `hdmi/coord/next`) rather than being pushed to: a slot
@@ -34,6 +36,7 @@ pub mod journal;
 pub mod launcher;
 pub mod scheduler;
 pub mod server;
+pub mod sweep;
 
 pub use dag::{ConfigError, JobPlan, Planner, TaskSpec};
 pub use error::{Error, Result};

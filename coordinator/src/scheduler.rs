@@ -110,6 +110,8 @@ pub struct Scheduler {
     pub tasks: BTreeMap<u64, Task>,
     /// Agents by id.
     pub agents: BTreeMap<String, Agent>,
+    /// Sweeps by id.
+    pub sweeps: BTreeMap<u64, crate::sweep::driver::SweepRun>,
     events: broadcast::Sender<Event>,
 }
 
@@ -136,8 +138,10 @@ impl Scheduler {
             jobs: BTreeMap::new(),
             tasks: BTreeMap::new(),
             agents: BTreeMap::new(),
+            sweeps: BTreeMap::new(),
             events,
         };
+        s.sweeps = crate::sweep::driver::load(&s.journal)?;
         for record in s.journal.jobs()? {
             s.jobs.insert(record.id, Job { record, tasks: Vec::new() });
         }

@@ -145,7 +145,14 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
                     hdmi_shared::runtime::TaskEvent::Done(_)
                         | hdmi_shared::runtime::TaskEvent::Failed(_)
                 );
-                let ack = s.lock().report(report).map_err(|e| e.to_string())?;
+                let ack = {
+                    let mut sched = s.lock();
+                    let ack = sched.report(report).map_err(|e| e.to_string())?;
+                    if let Err(e) = sched.advance_sweeps(s.planner.as_ref()) {
+                        eprintln!("coordinator: sweeps: {e}");
+                    }
+                    ack
+                };
                 if ends {
                     s.work.notify_waiters();
                 }
@@ -174,6 +181,19 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             }
         })
         .await?;
+    // Sweeps also advance on a clock: after a restart, or when a trial ends without a report.
+    let s = shared.clone();
+    let sweeps = tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            let mut sched = s.lock();
+            if let Err(e) = sched.advance_sweeps(s.planner.as_ref()) {
+                eprintln!("coordinator: sweeps: {e}");
+            }
+            drop(sched);
+            s.work.notify_waiters();
+        }
+    });
     let watch = bus.open_liveliness(&format!("{ALIVE}/*")).await?;
     let s = shared;
     let liveliness = tokio::spawn(async move {
@@ -188,7 +208,7 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             s.work.notify_waiters();
         }
     });
-    Ok((register, next, report, checkpoint, agents, AbortOnDrop(liveliness)))
+    Ok((register, next, report, checkpoint, agents, AbortOnDrop(liveliness), AbortOnDrop(sweeps)))
 }
 
 struct AbortOnDrop(tokio::task::JoinHandle<()>);

@@ -5,6 +5,7 @@ pub mod dataset;
 pub mod env;
 pub mod runtime;
 pub mod subgoals;
+pub mod sweep;
 pub mod train;
 
 use std::process::ExitCode;

@@ -66,10 +66,10 @@ pub struct AgentArgs {
 pub struct ApiArgs {
     /// The coordinator's gRPC URL.
     #[arg(long, env = "HDMI_API", default_value = DEFAULT_API)]
-    api: String,
+    pub(crate) api: String,
     /// Bearer token (or HDMI_TOKEN).
     #[arg(long, env = "HDMI_TOKEN", hide_env_values = true)]
-    token: Option<String>,
+    pub(crate) token: Option<String>,
 }
 
 /// `hdmi job ...`.
@@ -230,7 +230,7 @@ impl FleetArgs {
     }
 }
 
-fn runtime() -> Result<tokio::runtime::Runtime> {
+pub(crate) fn runtime() -> Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -295,7 +295,7 @@ pub fn agent(role: Role, args: AgentArgs) -> Result<()> {
 
 /// An API client that adds the bearer token to each call.
 pub struct Client {
-    inner: CoordinatorClient<Channel>,
+    pub(crate) inner: CoordinatorClient<Channel>,
     token: Option<String>,
 }
 
@@ -318,7 +318,7 @@ impl Client {
         }
     }
 
-    fn req<T>(&self, msg: T) -> tonic::Request<T> {
+    pub(crate) fn req<T>(&self, msg: T) -> tonic::Request<T> {
         let mut r = tonic::Request::new(msg);
         if let Some(t) = &self.token
             && let Ok(v) = format!("Bearer {t}").parse()
@@ -370,7 +370,7 @@ impl Client {
     }
 }
 
-fn status(s: tonic::Status) -> anyhow::Error {
+pub(crate) fn status(s: tonic::Status) -> anyhow::Error {
     anyhow::anyhow!("{}: {}", code_name(s.code()), s.message())
 }
 

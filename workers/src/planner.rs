@@ -8,7 +8,8 @@
 //!   is reached has one free position fewer) and the goal inpainted last; the trajectory diffuser
 //!   samples the states to the next subgoal with the recent state history inpainted as a prefix and
 //!   the subgoal last; the action comes from the inverse dynamics on (s_t, ŝ_{t+1}), or from
-//!   Diffuser's tracking rule (`action = "track"`).
+//!   Diffuser's tracking rule (`action = "track"`). Once at the goal it holds it at rest
+//!   (`hold_goal`), as Diffuser does after its plan has run out.
 //! - [`FlatPlanner`]: one diffuser over the whole horizon, start and goal inpainted (Diffuser's
 //!   protocol: plan once, track the planned states; `replan_every` re-plans from the current state).
 //!
@@ -76,6 +77,10 @@ pub struct HdmiPlannerConfig {
     pub return_target: f32,
     /// How the action follows the plan.
     pub action: ActionRule,
+    /// Once within `subgoal_radius` of the goal, stop planning and hold the goal at rest: the
+    /// action rule steers toward (goal position, zero velocity), as Diffuser's protocol does once
+    /// its plan has run out (reference/maze2d.md §6.4).
+    pub hold_goal: bool,
 }
 
 impl Default for HdmiPlannerConfig {
@@ -87,6 +92,7 @@ impl Default for HdmiPlannerConfig {
             history: 1,
             return_target: 1.0,
             action: ActionRule::InverseDynamics,
+            hold_goal: true,
         }
     }
 }
@@ -251,6 +257,8 @@ struct EnvState {
     traj_prefix: usize,
     traj_age: usize,
     replan_goal: bool,
+    /// At the goal and holding it (`hold_goal`).
+    holding: bool,
     trace: Trace,
 }
 
@@ -475,16 +483,26 @@ impl Policy for HdmiPlanner {
         }
         let obs: Vec<Vec<f32>> =
             (0..b).map(|i| self.normalized(&observations[i * s..(i + 1) * s])).collect();
+        let radius = self.cfg.subgoal_radius;
+        let near = |p: [f32; 2], q: [f32; 2]| {
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() < radius
+        };
+        if self.cfg.hold_goal {
+            for (i, o) in obs.iter().enumerate() {
+                let at_goal = near(self.position(o), self.position(&self.envs[i].goal));
+                self.envs[i].holding |= at_goal;
+            }
+        }
         // Subgoals reached: RHC keeps them as the goal plan's prefix.
         let n = self.goal.length as usize;
         for (i, o) in obs.iter().enumerate() {
             let e = &self.envs[i];
-            if e.goal_plan.is_empty() || e.reached.len() >= n - 1 {
+            if e.holding || e.goal_plan.is_empty() || e.reached.len() >= n - 1 {
                 continue;
             }
             let sub = self.next_subgoal(e);
             let (p, q) = (self.position(o), self.position(&sub));
-            if ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() < self.cfg.subgoal_radius {
+            if near(p, q) {
                 let e = &mut self.envs[i];
                 e.trace.reached.push(q);
                 e.reached.push(sub);
@@ -497,7 +515,7 @@ impl Policy for HdmiPlanner {
         let goal_rows: Vec<usize> = (0..b)
             .filter(|&i| {
                 let e = &self.envs[i];
-                e.replan_goal || (every > 0 && e.goal_age >= every)
+                !e.holding && (e.replan_goal || (every > 0 && e.goal_age >= every))
             })
             .collect();
         self.plan_goals(&goal_rows);
@@ -515,13 +533,20 @@ impl Policy for HdmiPlanner {
             .filter(|&i| {
                 let e = &self.envs[i];
                 let next = e.traj_prefix + e.traj_age;
-                e.traj_plan.is_empty() || (every > 0 && e.traj_age >= every) || next + 1 >= m
+                !e.holding
+                    && (e.traj_plan.is_empty()
+                        || (every > 0 && e.traj_age >= every)
+                        || next + 1 >= m)
             })
             .collect();
         self.plan_trajectories(&traj_rows);
         // The planned next state of each env, then the action toward it.
         let mut next = Vec::with_capacity(b * s);
         for e in &mut self.envs {
+            if e.holding {
+                next.extend_from_slice(&e.goal);
+                continue;
+            }
             let at = (e.traj_prefix + e.traj_age).min(m - 1);
             next.extend_from_slice(&e.traj_plan[at * s..(at + 1) * s]);
             e.traj_age += 1;

@@ -27,8 +27,8 @@ use serde::Deserialize;
 use serde_json::json;
 
 use crate::critic::DistanceCritic;
-use crate::hierarchy::ExtractConfig;
 use crate::hierarchy::extract::{self, Progress, Shard};
+use crate::hierarchy::{ExtractConfig, store};
 use crate::train::{
     Flat, InverseLearner, Learner, Level, LevelConfig, LevelDiffuser, TrainConfig, Trainer,
     TrainerConfig, WindowDataset, checkpoint,
@@ -50,6 +50,10 @@ struct ExtractSpec {
     extract: ExtractConfig,
     #[serde(default)]
     shard: Option<ShardSpec>,
+    /// The hierarchical dataset format the job expects (subgoal and assemble tasks): it is part of
+    /// their content address, so a format change re-extracts instead of reusing old artifacts.
+    #[serde(default)]
+    format: Option<u32>,
 }
 
 #[derive(Deserialize)]
@@ -75,10 +79,20 @@ struct LevelSpec {
 #[serde(deny_unknown_fields)]
 struct SleepSpec {
     ms: u64,
+    /// The value it reports as metric `value`: rising linearly to this over `steps` steps (a
+    /// known objective for sweep tests and benchmarks).
+    #[serde(default)]
+    value: f64,
+    #[serde(default = "one_step")]
+    steps: u64,
     /// Tells otherwise identical sleep tasks apart (so that the cache does not merge them).
     #[serde(default)]
     #[allow(dead_code)]
     index: u64,
+}
+
+fn one_step() -> u64 {
+    1
 }
 
 /// A dataset input, as the `dataset` task summarizes it.
@@ -143,6 +157,14 @@ impl WorkerExecutor {
         data_path: &std::path::Path,
     ) -> Result<(ExtractConfig, Option<Shard>), String> {
         let s: ExtractSpec = spec(task)?;
+        if let Some(f) = s.format
+            && f != store::FORMAT
+        {
+            return Err(format!(
+                "the job asks for hierarchical dataset format {f}; this worker writes {}",
+                store::FORMAT
+            ));
+        }
         let mut cfg = s.extract;
         cfg.run.out = task.out.clone();
         cfg.run.threads = self.threads;
@@ -158,8 +180,15 @@ impl WorkerExecutor {
         let mut summary = match task.kind.as_str() {
             "sleep" => {
                 let s: SleepSpec = spec(task)?;
-                std::thread::sleep(std::time::Duration::from_millis(s.ms));
-                json!({})
+                let steps = s.steps.max(1);
+                for step in 1..=steps {
+                    if ctx.cancelled() {
+                        return Err("cancelled".into());
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(s.ms / steps));
+                    ctx.metric(step, "value", s.value * step as f64 / steps as f64);
+                }
+                json!({ "metrics": { "value": s.value } })
             }
             "cluster" => {
                 let (data, d) = dataset(task)?;

@@ -44,6 +44,7 @@ fn dataset(dir: &Path) {
         for i in 1..n {
             let (p, q) = (&seq[(i - 1) * S..i * S], &seq[i * S..(i + 1) * S]);
             a.segments.extend(line([p[0], p[1]], [q[0], q[1]], m));
+            a.segment_actions.extend((1..m).flat_map(|_| [q[0] - p[0], q[1] - p[1]]));
             a.segment_goal.push(g as i64);
             a.segment_index.push(i as i64);
         }
@@ -75,6 +76,7 @@ fn level(dir: &Path, level: Level) -> LevelConfig {
         data: LevelDataConfig {
             path: dir.join("hierarchy"),
             normalizer: hdmi_workers::normalizer::NormalizerKind::Limits,
+            inverse_pairs: Default::default(),
         },
         level,
         model: Default::default(),

@@ -51,17 +51,23 @@ pub fn segments(traj: &[f32], subgoals: &[f32], dim: usize, m: usize) -> Vec<Vec
         .collect()
 }
 
+/// Where resampled state `j` of `m` lies among `len` raw rows: the row it starts from and the
+/// fraction of the way to the next one.
+pub fn resample_position(j: usize, len: usize, m: usize) -> (usize, f32) {
+    let pos = if m == 1 || len == 1 {
+        (len - 1) as f64
+    } else {
+        j as f64 * (len - 1) as f64 / (m - 1) as f64
+    };
+    (pos.floor() as usize, (pos - pos.floor()) as f32)
+}
+
 /// `m` states linearly interpolated in time over the rows of `seg` (first and last kept exactly).
 pub fn resample(seg: &[f32], dim: usize, m: usize) -> Vec<f32> {
     let len = seg.len() / dim;
     let mut out = Vec::with_capacity(m * dim);
     for j in 0..m {
-        let pos = if m == 1 || len == 1 {
-            (len - 1) as f64
-        } else {
-            j as f64 * (len - 1) as f64 / (m - 1) as f64
-        };
-        let (lo, frac) = (pos.floor() as usize, (pos - pos.floor()) as f32);
+        let (lo, frac) = resample_position(j, len, m);
         let hi = (lo + 1).min(len - 1);
         for k in 0..dim {
             let (a, b) = (seg[lo * dim + k], seg[hi * dim + k]);

@@ -17,7 +17,7 @@ use crate::cluster::{EpisodeClusters, cluster_episodes};
 use crate::critic::{Critic, DistanceCritic, GoalSampling, GoalTransitions};
 use crate::error::{Result, invalid};
 use crate::graph::floyd_warshall::DistanceMatrix;
-use crate::graph::segments::{anchor_subgoals, segments};
+use crate::graph::segments::{anchor_subgoals, resample_position, segments};
 use crate::graph::subgoals::subgoal_sequence;
 use crate::train::{Trainer, checkpoint};
 
@@ -352,6 +352,7 @@ pub fn assemble(
             );
         }
         arrays.segments.extend_from_slice(&a.segments);
+        arrays.segment_actions.extend_from_slice(&a.segment_actions);
         arrays.segment_goal.extend(a.segment_goal.iter().map(|g| g + offset));
         arrays.segment_index.extend_from_slice(&a.segment_index);
         arrays.transitions_states.extend_from_slice(&a.transitions_states);
@@ -493,7 +494,8 @@ pub fn plan_cluster(
 /// Adds episode `e`'s segments toward `subgoals` and then its own last state, for goal sequence
 /// `g`, recording each raw segment length in env steps. A segment of no steps (a subgoal that
 /// anchors where the previous one did, because the trajectory never passes near it) is left out:
-/// resampled, it would be M copies of one state.
+/// resampled, it would be M copies of one state. Each segment's M − 1 actions are the dataset's
+/// actions at the raw rows its states 0..M−1 were interpolated from.
 fn add_segments(
     arrays: &mut Arrays,
     data: &D4rlDataset,
@@ -516,13 +518,68 @@ fn add_segments(
             n
         })
         .collect();
-    for (i, seg) in segments(traj, &targets, s, arrays.segment_len).into_iter().enumerate() {
+    let m = arrays.segment_len;
+    for (i, seg) in segments(traj, &targets, s, m).into_iter().enumerate() {
         if steps[i] == 0 {
             continue;
         }
         raw_steps.push(steps[i]);
+        let first = if i == 0 { 0 } else { anchors[i - 1] };
+        for j in 0..m.saturating_sub(1) {
+            let (lo, _) = resample_position(j, steps[i] + 1, m);
+            arrays.segment_actions.extend_from_slice(data.actions.row(e.start + first + lo));
+        }
         arrays.segments.extend_from_slice(&seg);
         arrays.segment_goal.push(g);
         arrays.segment_index.push(i as i64 + 1);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use hdmi_shared::{EpisodeEnd, Rows};
+
+    use super::*;
+
+    /// A walk along x, state t = (t, 0), whose action at t is (t, −1): an action names its row.
+    fn walk(t_len: usize) -> (D4rlDataset, Episode) {
+        let mut d =
+            D4rlDataset { observations: Rows::new(2), actions: Rows::new(2), ..Default::default() };
+        for t in 0..t_len {
+            d.observations.push(&[t as f32, 0.0]);
+            d.actions.push(&[t as f32, -1.0]);
+        }
+        (d, Episode { start: 0, end: t_len, ended_by: EpisodeEnd::Timeout })
+    }
+
+    #[test]
+    fn segment_actions_are_those_of_the_rows_the_states_were_interpolated_from() {
+        let (data, e) = walk(31);
+        let m = 6;
+        let mut arrays =
+            Arrays { state_dim: 2, action_dim: 2, segment_len: m, ..Arrays::default() };
+        let mut steps = Vec::new();
+        // Subgoals beside rows 10 and 25; the episode's last state (row 30) ends the third segment.
+        add_segments(&mut arrays, &data, &e, &[10.0, 0.5, 25.0, 0.5], 0, &mut steps);
+        assert_eq!(steps, [10, 15, 5]);
+        assert_eq!(arrays.segment_count(), 3);
+        assert_eq!(arrays.segment_actions.len(), 3 * (m - 1) * 2);
+        let rows = |p: usize| -> Vec<f32> {
+            arrays.segment_actions_of(p).chunks_exact(2).map(|a| a[0]).collect()
+        };
+        // Rows 0..=10 resampled to 6 states lie at rows 0, 2, 4, 6, 8 (and 10).
+        assert_eq!(rows(0), [0.0, 2.0, 4.0, 6.0, 8.0]);
+        // Rows 10..=25: positions 10, 13, 16, 19, 22.
+        assert_eq!(rows(1), [10.0, 13.0, 16.0, 19.0, 22.0]);
+        // Rows 25..=30, upsampled: positions 25, 26, 27, 28, 29.
+        assert_eq!(rows(2), [25.0, 26.0, 27.0, 28.0, 29.0]);
+        for p in 0..3 {
+            // Every state's x lies on or after its action's row and before the next one.
+            for (j, a) in arrays.segment_actions_of(p).chunks_exact(2).enumerate() {
+                let x = arrays.segment(p)[j * 2];
+                assert!(a[0] <= x && x < a[0] + 1.0, "segment {p} state {j}: x {x}, row {}", a[0]);
+                assert_eq!(a[1], -1.0);
+            }
+        }
     }
 }

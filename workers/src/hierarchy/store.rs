@@ -9,7 +9,9 @@
 //!   or the episode (baselines) it came from;
 //! - `segments` (P, M, S): τ_s, each ending at its subgoal; `segment_goal` (P,) i64 the goal
 //!   sequence it belongs to; `segment_index` (P,) i64 which subgoal it ends at (1-based position in
-//!   the goal sequence);
+//!   the goal sequence); `segment_actions` (P, M − 1, A): the dataset's action at the raw state
+//!   each of a segment's first M − 1 states was interpolated from, so that the inverse dynamics
+//!   can learn F(τ_s[j], τ_s[j + 1]) → a at the trajectory diffuser's own resolution;
 //! - `transitions_states`, `transitions_actions`, `transitions_next_states` (R, S | A | S): the
 //!   within-episode (s_t, a_t, s_{t+1}) triples for the inverse dynamics.
 
@@ -27,7 +29,7 @@ pub const ARRAYS_FILE: &str = "hierarchy.safetensors";
 /// The manifest.
 pub const MANIFEST_FILE: &str = "manifest.json";
 /// The manifest format this code writes and reads.
-pub const FORMAT: u32 = 1;
+pub const FORMAT: u32 = 2;
 
 /// What one cluster (or, for the baselines, all episodes together) gave.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -94,6 +96,8 @@ pub struct Arrays {
     pub goal_sources: Vec<i64>,
     /// (P, M, S).
     pub segments: Vec<f32>,
+    /// (P, M − 1, A).
+    pub segment_actions: Vec<f32>,
     /// (P,).
     pub segment_goal: Vec<i64>,
     /// (P,).
@@ -128,6 +132,12 @@ impl Arrays {
         let w = self.segment_len * self.state_dim;
         &self.segments[p * w..(p + 1) * w]
     }
+
+    /// Segment `p`'s actions: (M − 1, A) values.
+    pub fn segment_actions_of(&self, p: usize) -> &[f32] {
+        let w = (self.segment_len - 1) * self.action_dim;
+        &self.segment_actions[p * w..(p + 1) * w]
+    }
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
@@ -155,6 +165,7 @@ pub fn write(dir: &Path, arrays: &Arrays, mut manifest: Manifest) -> Result<()> 
         ("goal_returns", f(&arrays.goal_returns, &[g])),
         ("goal_sources", i(&arrays.goal_sources)),
         ("segments", f(&arrays.segments, &[p, arrays.segment_len as i64, s])),
+        ("segment_actions", f(&arrays.segment_actions, &[p, arrays.segment_len as i64 - 1, a])),
         ("segment_goal", i(&arrays.segment_goal)),
         ("segment_index", i(&arrays.segment_index)),
         ("transitions_states", f(&arrays.transitions_states, &[r, s])),
@@ -238,6 +249,7 @@ pub fn read(dir: &Path, source_sha256: Option<&str>) -> Result<(Arrays, Manifest
         goal_returns: floats(&get("goal_returns", 1)?)?,
         goal_sources: ints(&get("goal_sources", 1)?)?,
         segments: floats(&segments)?,
+        segment_actions: floats(&get("segment_actions", 3)?)?,
         segment_goal: ints(&get("segment_goal", 1)?)?,
         segment_index: ints(&get("segment_index", 1)?)?,
         transitions_states: floats(&get("transitions_states", 2)?)?,
@@ -246,6 +258,8 @@ pub fn read(dir: &Path, source_sha256: Option<&str>) -> Result<(Arrays, Manifest
     };
     if arrays.goal_lengths.len() * arrays.goal_len * arrays.state_dim != arrays.goal_sequences.len()
         || arrays.segment_goal.len() != arrays.segment_index.len()
+        || arrays.segment_actions.len()
+            != arrays.segment_count() * arrays.segment_len.saturating_sub(1) * arrays.action_dim
         || arrays.segment_goal.iter().any(|&g| g < 0 || g as usize >= arrays.goals())
     {
         return Err(bad(dir, "the arrays' sizes disagree with each other".into()));

@@ -7,14 +7,26 @@
 //!   guidance (`condition.returns`, `condition.drop_prob`);
 //! - the **trajectory diffuser**: a DiT over the segments τ_s (M, S) that lead from one subgoal to
 //!   the next, first and last state inpainted (Alg. 2 with p_u = 1: no condition);
-//! - the **inverse dynamics** F(s_t, s_{t+1}) → a_t on the dataset's transitions.
+//! - the **inverse dynamics** F(s_t, s_{t+1}) → a_t.
 //!
-//! One choice the paper leaves open: the goal diffuser's training examples. The extraction gives
-//! one shared subgoal sequence per cluster (11 on umaze), too few to learn a distribution from,
-//! and each begins at its cluster's initial state, while a planner starts wherever the agent is.
-//! So every trajectory of a cluster contributes its own example: its first state followed by the
-//! cluster's shared subgoals (paper §3.1: "each subgoal sequence corresponds to a set of diverse
-//! trajectories"); the shared sequences themselves are kept as well.
+//! Two choices the paper leaves open:
+//!
+//! - The goal diffuser's training examples. The extraction gives one shared subgoal sequence per
+//!   cluster (11 on umaze), too few to learn a distribution from; each begins at its cluster's
+//!   initial state and ends at its terminal one, while a planner starts wherever the agent is and
+//!   is sent to any goal. So every trajectory of a cluster contributes its own sequence: its first
+//!   state, the subgoals its segments end at, and its own last state (paper §3.1: "each subgoal
+//!   sequence corresponds to a set of diverse trajectories"). A sub-path of a shortest path is a
+//!   shortest path, so every window of such a sequence that keeps the trajectory's first or last
+//!   state is an example too, as is every window of the shared sequences (where the inner windows
+//!   of a cluster's trajectories would all repeat). A window of j states is padded to N with its
+//!   last one, as the shared sequences are.
+//! - The inverse dynamics' pairs. A segment τ_s resamples a stretch of 1 to 150 env steps to M
+//!   states, so consecutive plan states are not one env step apart. F learns from the dataset's
+//!   one-step transitions by default (`data.inverse_pairs = "transitions"`, as Decision Diffuser
+//!   trains it); `"segments"` trains it on the segments' consecutive states, the pairs Alg. 5
+//!   feeds it. On maze2d-umaze the second is far worse: the same state pair stands for 0.05 to 8
+//!   env steps, and the final loss is 0.18 against 0.002 (normalized actions).
 //!
 //! All three normalize states and actions with normalizers fitted on the dataset's transitions,
 //! so their checkpoints agree on units.
@@ -66,6 +78,22 @@ pub struct LevelDataConfig {
     /// How states and actions are normalized.
     #[serde(default = "default_normalizer")]
     pub normalizer: NormalizerKind,
+    /// The inverse dynamics' (s, s′) → a pairs (the other levels ignore it).
+    #[serde(default)]
+    pub inverse_pairs: InversePairs,
+}
+
+/// Which state pairs the inverse dynamics learns its actions from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InversePairs {
+    /// The dataset's one-step transitions (s_t, s_{t+1}), as Decision Diffuser trains it.
+    #[default]
+    Transitions,
+    /// Consecutive states of the segments τ_s, the trajectory diffuser's own resolution (Alg. 5
+    /// applies F to consecutive states of τ_{s,0}), with the action at the raw state each was
+    /// interpolated from.
+    Segments,
 }
 
 fn default_normalizer() -> NormalizerKind {
@@ -182,20 +210,85 @@ pub struct LevelData {
     sha256: String,
 }
 
-/// The goal diffuser's examples from the arrays (see the module docs): (values, returns, count).
+/// The goal diffuser's examples from the arrays (see the module docs): (values, returns, count),
+/// each padded to the arrays' goal length by repeating its last state.
 pub fn goal_examples(a: &store::Arrays) -> (Vec<f32>, Vec<f32>, usize) {
     let (n, s) = (a.goal_len, a.state_dim);
-    let mut values = a.goal_sequences.clone();
-    let mut returns = a.goal_returns.clone();
-    for p in (0..a.segment_count()).filter(|&p| a.segment_index[p] == 1) {
-        let g = a.segment_goal[p] as usize;
-        let start = values.len();
-        values.extend_from_slice(a.goal_sequence(g));
-        values[start..start + s].copy_from_slice(&a.segment(p)[..s]);
-        returns.push(a.goal_returns[g]);
+    let mut values = Vec::new();
+    let mut returns = Vec::new();
+    let mut push = |states: &[&[f32]], label: f32| {
+        for k in 0..n {
+            values.extend_from_slice(states[k.min(states.len() - 1)]);
+        }
+        returns.push(label);
+    };
+    for g in 0..a.goals() {
+        let len = (a.goal_lengths[g] as usize).clamp(1, n);
+        let seq: Vec<&[f32]> = a.goal_sequence(g).chunks_exact(s).take(len).collect();
+        for i in 0..len {
+            for j in i + 1..len {
+                push(&seq[i..=j], a.goal_returns[g]);
+            }
+        }
     }
-    let count = values.len() / (n * s);
+    for run in trajectory_runs(a) {
+        let g = a.segment_goal[run.start] as usize;
+        let mut seq: Vec<&[f32]> = vec![&a.segment(run.start)[..s]];
+        seq.extend(run.clone().map(|p| &a.segment(p)[(a.segment_len - 1) * s..]));
+        let last = seq.len() - 1;
+        for i in 0..last {
+            for j in i + 1..=last {
+                if i == 0 || j == last {
+                    push(&seq[i..=j], a.goal_returns[g]);
+                }
+            }
+        }
+    }
+    let count = returns.len();
     (values, returns, count)
+}
+
+/// The segments of each trajectory, as index ranges: a trajectory's segments are stored one after
+/// the other with rising subgoal positions.
+fn trajectory_runs(a: &store::Arrays) -> Vec<std::ops::Range<usize>> {
+    let mut runs = Vec::new();
+    let mut start = 0;
+    for p in 1..=a.segment_count() {
+        let ends = p == a.segment_count()
+            || a.segment_goal[p] != a.segment_goal[p - 1]
+            || a.segment_index[p] <= a.segment_index[p - 1];
+        if ends {
+            runs.push(start..p);
+            start = p;
+        }
+    }
+    runs
+}
+
+/// The inverse dynamics' examples: (states, next states, actions, count).
+fn inverse_examples(
+    a: &store::Arrays,
+    pairs: InversePairs,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, usize) {
+    let (s, act, m) = (a.state_dim, a.action_dim, a.segment_len);
+    match pairs {
+        InversePairs::Transitions => (
+            a.transitions_states.clone(),
+            a.transitions_next_states.clone(),
+            a.transitions_actions.clone(),
+            a.transitions_actions.len() / act.max(1),
+        ),
+        InversePairs::Segments => {
+            let (mut states, mut next) = (Vec::new(), Vec::new());
+            for p in 0..a.segment_count() {
+                let seg = a.segment(p);
+                states.extend_from_slice(&seg[..(m - 1) * s]);
+                next.extend_from_slice(&seg[s..]);
+            }
+            let count = a.segment_count() * (m - 1);
+            (states, next, a.segment_actions.clone(), count)
+        }
+    }
 }
 
 impl LevelData {
@@ -206,6 +299,7 @@ impl LevelData {
         let kind = cfg.data.normalizer;
         let state_normalizer = Normalizer::fit(kind, &a.transitions_states, s);
         let action_normalizer = Normalizer::fit(kind, &a.transitions_actions, act);
+        let (mut next_states, mut actions) = (Vec::new(), Vec::new());
         let (mut values, returns, count, length) = match cfg.level {
             Level::Goal => {
                 let (v, r, c) = goal_examples(&a);
@@ -213,8 +307,9 @@ impl LevelData {
             }
             Level::Trajectory => (a.segments.clone(), Vec::new(), a.segment_count(), a.segment_len),
             Level::InverseDynamics => {
-                let rows = a.transitions_states.len() / s.max(1);
-                (a.transitions_states.clone(), Vec::new(), rows, 1)
+                let (v, n, acts, c) = inverse_examples(&a, cfg.data.inverse_pairs);
+                (next_states, actions) = (n, acts);
+                (v, Vec::new(), c, 1)
             }
         };
         if count == 0 {
@@ -225,13 +320,8 @@ impl LevelData {
             )));
         }
         state_normalizer.normalize(&mut values);
-        let (mut next_states, mut actions) = (Vec::new(), Vec::new());
-        if cfg.level == Level::InverseDynamics {
-            next_states = a.transitions_next_states.clone();
-            actions = a.transitions_actions.clone();
-            state_normalizer.normalize(&mut next_states);
-            action_normalizer.normalize(&mut actions);
-        }
+        state_normalizer.normalize(&mut next_states);
+        action_normalizer.normalize(&mut actions);
         Ok(Self {
             values,
             returns,
@@ -449,5 +539,71 @@ impl Learner for InverseLearner {
         let actions = d.rows(&picks, &d.actions, d.action_dim, device).view([b, a]);
         let loss = live.inverse_dynamics.loss(&states, &next, &actions);
         Loss { total: loss.shallow_clone(), parts: vec![("inverse_dynamics", loss)] }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One shared sequence A → B → C (padded to 4) and two trajectories: one from S1 through B to
+    /// its own end E1 (two segments), one whose first segment was left out, from S2 straight to E2.
+    /// States are 1-D, actions 1-D, segments of 3 states.
+    fn arrays() -> store::Arrays {
+        let (a, b, c) = (1.0, 2.0, 3.0);
+        store::Arrays {
+            state_dim: 1,
+            action_dim: 1,
+            goal_len: 4,
+            segment_len: 3,
+            goal_sequences: vec![a, b, c, c],
+            goal_lengths: vec![3],
+            goal_returns: vec![0.5],
+            goal_sources: vec![0],
+            segments: vec![10.0, 11.0, b, b, 2.5, 13.0, 20.0, 21.0, 23.0],
+            segment_actions: vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
+            segment_goal: vec![0, 0, 0],
+            segment_index: vec![1, 2, 2],
+            ..store::Arrays::default()
+        }
+    }
+
+    fn examples(values: &[f32]) -> Vec<Vec<f32>> {
+        values.chunks_exact(4).map(<[f32]>::to_vec).collect()
+    }
+
+    #[test]
+    fn goal_examples_are_windows_keeping_a_real_start_or_end() {
+        let (values, returns, count) = goal_examples(&arrays());
+        let expected = [
+            // Every window of the shared sequence.
+            [1.0, 2.0, 2.0, 2.0],
+            [1.0, 2.0, 3.0, 3.0],
+            [2.0, 3.0, 3.0, 3.0],
+            // Trajectory 1, S1 = 10 → B → E1 = 13: its windows from S1 or to E1.
+            [10.0, 2.0, 2.0, 2.0],
+            [10.0, 2.0, 13.0, 13.0],
+            [2.0, 13.0, 13.0, 13.0],
+            // Trajectory 2, S2 = 20 → E2 = 23.
+            [20.0, 23.0, 23.0, 23.0],
+        ];
+        assert_eq!(count, expected.len());
+        assert_eq!(examples(&values), expected.map(|e| e.to_vec()));
+        assert_eq!(returns, vec![0.5; expected.len()], "every window keeps its cluster's label");
+    }
+
+    #[test]
+    fn inverse_pairs_are_consecutive_segment_states_or_transitions() {
+        let mut a = arrays();
+        let (s, n, acts, count) = inverse_examples(&a, InversePairs::Segments);
+        assert_eq!(count, 6);
+        assert_eq!(s, [10.0, 11.0, 2.0, 2.5, 20.0, 21.0]);
+        assert_eq!(n, [11.0, 2.0, 2.5, 13.0, 21.0, 23.0]);
+        assert_eq!(acts, a.segment_actions);
+        a.transitions_states = vec![1.0, 2.0];
+        a.transitions_next_states = vec![2.0, 3.0];
+        a.transitions_actions = vec![-1.0, -2.0];
+        let (s, n, acts, count) = inverse_examples(&a, InversePairs::Transitions);
+        assert_eq!((s, n, acts, count), (vec![1.0, 2.0], vec![2.0, 3.0], vec![-1.0, -2.0], 2));
     }
 }

@@ -1,0 +1,440 @@
+//! Running sweeps on the scheduler: trials are ordinary jobs (one per seed), proposed by the
+//! searcher as slots free up, stopped early by the trial scheduler from the objective's
+//! intermediate values, and settled when their jobs end.
+//!
+//! The journal holds the whole state: the sweep file, and one row per trial (its point, its jobs,
+//! its state and objective). The searcher and the trial scheduler are pure functions of that
+//! history (see [`super`]), so [`Scheduler::open`] only reloads the rows and the next
+//! [`Scheduler::advance_sweeps`] carries on: finished trials are never rerun, and a trial whose
+//! jobs were still running keeps them (the jobs themselves resume like any other).
+//!
+//! A trial row is written (with no jobs) before its jobs are submitted and updated after, so a
+//! crash in between leaves a trial with fewer jobs than seeds, which the next pass completes.
+//!
+//! Trials share upstream work through the content-addressed cache: trials that differ only in
+//! diffuser settings have identical dataset and extraction tasks, which run once.
+
+use std::collections::BTreeMap;
+
+use hdmi_shared::api::{JobState, SweepState, TrialState};
+
+use super::stopping::{Decision, Report, SchedulerConfig};
+use super::{Point, Sweep, search, set_path};
+use crate::dag::{ConfigError, Planner};
+use crate::error::Result;
+use crate::journal::{Journal, SweepRecord, TrialRecord};
+use crate::scheduler::{Scheduler, SubmitError, now};
+
+/// A sweep in memory.
+#[derive(Clone, Debug)]
+pub struct SweepRun {
+    /// As journaled.
+    pub record: SweepRecord,
+    /// The parsed sweep.
+    pub sweep: Sweep,
+    /// Its trials, by index.
+    pub trials: Vec<TrialRecord>,
+    /// Intermediate results already put to the trial scheduler.
+    decided: usize,
+    /// The searcher ran out (a grid is exhausted).
+    exhausted: bool,
+}
+
+impl SweepRun {
+    /// Trials whose jobs are still running.
+    pub fn running(&self) -> usize {
+        self.trials.iter().filter(|t| t.state == TrialState::Running as i32).count()
+    }
+
+    /// The best finished trial (done or stopped early with a value).
+    pub fn best(&self) -> Option<&TrialRecord> {
+        let mode = self.sweep.settings.objective.mode;
+        self.trials.iter().filter(|t| t.value.is_some_and(f64::is_finite)).min_by(|a, b| {
+            mode.loss(a.value.unwrap_or(f64::NAN))
+                .total_cmp(&mode.loss(b.value.unwrap_or(f64::NAN)))
+        })
+    }
+}
+
+/// The sweeps of a journal, for [`Scheduler::open`].
+pub fn load(journal: &Journal) -> Result<BTreeMap<u64, SweepRun>> {
+    let mut trials: BTreeMap<u64, Vec<TrialRecord>> = BTreeMap::new();
+    for t in journal.trials()? {
+        trials.entry(t.sweep_id).or_default().push(t);
+    }
+    let mut out = BTreeMap::new();
+    for record in journal.sweeps()? {
+        // It was validated when submitted; a file that no longer parses fails its sweep.
+        let sweep = match Sweep::from_text(&record.sweep, "the journaled sweep") {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("coordinator: sweep {}: {e}", record.id);
+                continue;
+            }
+        };
+        let trials = trials.remove(&record.id).unwrap_or_default();
+        out.insert(record.id, SweepRun { record, sweep, trials, decided: 0, exhausted: false });
+    }
+    Ok(out)
+}
+
+fn point_of(t: &TrialRecord) -> Point {
+    serde_json::from_value::<BTreeMap<String, toml::Value>>(t.point.clone()).unwrap_or_default()
+}
+
+/// A job name from a sweep name: letters, digits, `-` and `_` only.
+fn job_name(sweep: &str, index: u64, seed: Option<i64>) -> String {
+    let base: String = sweep
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '-' })
+        .collect();
+    match seed {
+        Some(s) => format!("{base}-t{index:03}-s{s}"),
+        None => format!("{base}-t{index:03}"),
+    }
+}
+
+impl Scheduler {
+    /// Validates and journals a sweep (its base inline), then starts its first trials.
+    pub fn submit_sweep(
+        &mut self,
+        text: &str,
+        origin: &str,
+        planner: &dyn Planner,
+    ) -> std::result::Result<u64, SubmitError> {
+        let sweep = Sweep::from_text(text, origin).map_err(SubmitError::Config)?;
+        sweep.check(planner, origin).map_err(SubmitError::Config)?;
+        let mut record = SweepRecord {
+            id: 0,
+            name: sweep.settings.name.clone(),
+            sweep: text.to_owned(),
+            state: SweepState::Running as i32,
+            error: String::new(),
+            created: now(),
+            finished: 0.0,
+        };
+        record.id = self.journal().insert_sweep(&record).map_err(SubmitError::Internal)?;
+        let id = record.id;
+        self.sweeps.insert(
+            id,
+            SweepRun { record, sweep, trials: Vec::new(), decided: 0, exhausted: false },
+        );
+        self.advance_sweeps(planner).map_err(SubmitError::Internal)?;
+        Ok(id)
+    }
+
+    /// Cancels a sweep: its running trials' jobs are cancelled, no new trial starts.
+    pub fn cancel_sweep(&mut self, id: u64) -> Result<()> {
+        let Some(mut run) = self.sweeps.remove(&id) else {
+            return Err(crate::Error::UnknownSweep(id));
+        };
+        let result = (|| {
+            for t in run.trials.iter_mut().filter(|t| t.state == TrialState::Running as i32) {
+                for &job in &t.jobs {
+                    if self
+                        .jobs
+                        .get(&job)
+                        .is_some_and(|j| j.record.state == JobState::Running as i32)
+                    {
+                        self.cancel(job)?;
+                    }
+                }
+                t.state = TrialState::Cancelled as i32;
+                self.journal().upsert_trial(t)?;
+            }
+            if run.record.state == SweepState::Running as i32 {
+                run.record.state = SweepState::Cancelled as i32;
+                run.record.error = "cancelled by the user".into();
+                run.record.finished = now();
+                self.journal().update_sweep(&run.record)?;
+            }
+            Ok(())
+        })();
+        self.sweeps.insert(id, run);
+        result
+    }
+
+    /// Settles ended trials, applies the trial scheduler to new intermediate results, starts
+    /// trials into free slots, and ends finished sweeps. Cheap when nothing changed.
+    pub fn advance_sweeps(&mut self, planner: &dyn Planner) -> Result<()> {
+        let running: Vec<u64> = self
+            .sweeps
+            .iter()
+            .filter(|(_, r)| r.record.state == SweepState::Running as i32)
+            .map(|(id, _)| *id)
+            .collect();
+        for id in running {
+            let Some(mut run) = self.sweeps.remove(&id) else { continue };
+            let result = self.advance_one(&mut run, planner);
+            self.sweeps.insert(id, run);
+            result?;
+        }
+        Ok(())
+    }
+
+    fn advance_one(&mut self, run: &mut SweepRun, planner: &dyn Planner) -> Result<()> {
+        self.settle_trials(run)?;
+        self.stop_early(run)?;
+        self.start_trials(run, planner)?;
+        if run.running() == 0 && (run.exhausted || run.trials.len() >= run.sweep.num_trials) {
+            let any_value = run.trials.iter().any(|t| t.value.is_some());
+            run.record.state =
+                if any_value { SweepState::Done as i32 } else { SweepState::Failed as i32 };
+            if !any_value {
+                run.record.error = "no trial produced the objective".into();
+            }
+            run.record.finished = now();
+            self.journal().update_sweep(&run.record)?;
+        }
+        Ok(())
+    }
+
+    /// The objective of a finished job: the objective task's `metrics` summary entry, else the
+    /// last value it reported under that name.
+    fn objective_of(&self, job: u64, sweep: &Sweep) -> Result<Option<f64>> {
+        let o = &sweep.settings.objective;
+        let Some(task) = self.task_named(job, &o.task) else { return Ok(None) };
+        if let Some(v) = task
+            .record
+            .summary
+            .get("metrics")
+            .and_then(|m| m.get(&o.metric))
+            .and_then(|v| v.as_f64())
+        {
+            return Ok(Some(v));
+        }
+        Ok(self.journal().metric_series(&[task.record.id], &o.metric)?.last().map(|r| r.3))
+    }
+
+    fn task_named(&self, job: u64, name: &str) -> Option<&crate::scheduler::Task> {
+        self.jobs
+            .get(&job)?
+            .tasks
+            .iter()
+            .filter_map(|id| self.tasks.get(id))
+            .find(|t| t.record.name == name)
+    }
+
+    fn settle_trials(&mut self, run: &mut SweepRun) -> Result<()> {
+        let seeds = run.sweep.settings.seeds as usize;
+        for i in 0..run.trials.len() {
+            let t = &run.trials[i];
+            if t.state != TrialState::Running as i32 || t.jobs.len() < seeds {
+                continue;
+            }
+            let states: Vec<i32> = t
+                .jobs
+                .iter()
+                .map(|j| self.jobs.get(j).map_or(JobState::Failed as i32, |x| x.record.state))
+                .collect();
+            if states.contains(&(JobState::Running as i32)) {
+                continue;
+            }
+            let mut t = t.clone();
+            if let Some(pos) = states.iter().position(|&s| s != JobState::Done as i32) {
+                let job = t.jobs[pos];
+                let why = self.jobs.get(&job).map(|j| j.record.error.clone()).unwrap_or_default();
+                t.state = if states[pos] == JobState::Cancelled as i32 {
+                    TrialState::Cancelled as i32
+                } else {
+                    TrialState::Failed as i32
+                };
+                t.error = format!("job {job}: {why}");
+            } else {
+                let mut values = Vec::new();
+                for &job in &t.jobs {
+                    match self.objective_of(job, &run.sweep)? {
+                        Some(v) => values.push(v),
+                        None => {
+                            t.error = format!(
+                                "job {job} has no `{}` from task `{}`",
+                                run.sweep.settings.objective.metric,
+                                run.sweep.settings.objective.task
+                            );
+                        }
+                    }
+                }
+                if values.len() == t.jobs.len() {
+                    t.value = Some(values.iter().sum::<f64>() / values.len() as f64);
+                    t.state = TrialState::Done as i32;
+                } else {
+                    t.state = TrialState::Failed as i32;
+                }
+            }
+            self.journal().upsert_trial(&t)?;
+            run.trials[i] = t;
+        }
+        Ok(())
+    }
+
+    /// Puts the objective's intermediate values (the first seed's job) to the trial scheduler,
+    /// in journal order.
+    fn stop_early(&mut self, run: &mut SweepRun) -> Result<()> {
+        if run.sweep.settings.scheduler == SchedulerConfig::None {
+            return Ok(());
+        }
+        let o = run.sweep.settings.objective.clone();
+        let mut task_trial = BTreeMap::new();
+        for t in &run.trials {
+            if let Some(task) = t.jobs.first().and_then(|&j| self.task_named(j, &o.task)) {
+                task_trial.insert(task.record.id, t.index as usize);
+            }
+        }
+        let ids: Vec<u64> = task_trial.keys().copied().collect();
+        let series = self.journal().metric_series(&ids, &o.metric)?;
+        let reports: Vec<Report> = series
+            .iter()
+            .map(|&(_, task, step, value)| Report { trial: task_trial[&task], step, value })
+            .collect();
+        if reports.len() <= run.decided {
+            return Ok(());
+        }
+        let points: BTreeMap<usize, Point> =
+            run.trials.iter().map(|t| (t.index as usize, point_of(t))).collect();
+        for k in run.decided..reports.len() {
+            let r = reports[k];
+            let t = &run.trials[r.trial];
+            if t.state != TrialState::Running as i32 {
+                continue;
+            }
+            let d = run.sweep.settings.scheduler.decide(
+                o.mode,
+                &reports[..k],
+                r,
+                &points,
+                &run.sweep.space,
+            );
+            if d == Decision::Stop {
+                let mut t = t.clone();
+                for &job in &t.jobs {
+                    if self
+                        .jobs
+                        .get(&job)
+                        .is_some_and(|j| j.record.state == JobState::Running as i32)
+                    {
+                        self.cancel(job)?;
+                    }
+                }
+                let best = reports[..=k]
+                    .iter()
+                    .filter(|x| x.trial == r.trial)
+                    .map(|x| x.value)
+                    .min_by(|a, b| o.mode.loss(*a).total_cmp(&o.mode.loss(*b)));
+                t.state = TrialState::Stopped as i32;
+                t.value = best;
+                t.error = format!("stopped early at step {} ({})", r.step, r.value);
+                self.journal().upsert_trial(&t)?;
+                run.trials[r.trial] = t;
+            }
+        }
+        run.decided = reports.len();
+        Ok(())
+    }
+
+    fn start_trials(&mut self, run: &mut SweepRun, planner: &dyn Planner) -> Result<()> {
+        let settings = run.sweep.settings.clone();
+        // First complete any trial whose submission was interrupted.
+        for i in 0..run.trials.len() {
+            if run.trials[i].state == TrialState::Running as i32
+                && run.trials[i].jobs.len() < settings.seeds as usize
+            {
+                let mut t = run.trials[i].clone();
+                self.submit_trial_jobs(&run.sweep, &mut t, planner)?;
+                run.trials[i] = t;
+            }
+        }
+        while !run.exhausted
+            && run.running() < settings.max_concurrent as usize
+            && run.trials.len() < run.sweep.num_trials
+        {
+            let index = run.trials.len();
+            let finished: Vec<(Point, f64)> =
+                run.trials.iter().filter_map(|t| t.value.map(|v| (point_of(t), v))).collect();
+            let Some(point) = search::propose(
+                &run.sweep.space,
+                &settings.search,
+                settings.objective.mode,
+                index,
+                &finished,
+            ) else {
+                run.exhausted = true;
+                break;
+            };
+            let mut t = TrialRecord {
+                sweep_id: run.record.id,
+                index: index as u64,
+                point: serde_json::to_value(&point).unwrap_or_default(),
+                jobs: Vec::new(),
+                state: TrialState::Running as i32,
+                value: None,
+                error: String::new(),
+            };
+            self.journal().upsert_trial(&t)?;
+            self.submit_trial_jobs(&run.sweep, &mut t, planner)?;
+            run.trials.push(t);
+        }
+        Ok(())
+    }
+
+    /// Submits the trial's missing jobs; a trial whose config is refused fails with the reason.
+    fn submit_trial_jobs(
+        &mut self,
+        sweep: &Sweep,
+        t: &mut TrialRecord,
+        planner: &dyn Planner,
+    ) -> Result<()> {
+        let seeds = sweep.settings.seeds;
+        let point = point_of(t);
+        while (t.jobs.len() as i64) < seeds {
+            let seed = t.jobs.len() as i64;
+            let name = job_name(&sweep.settings.name, t.index, (seeds > 1).then_some(seed));
+            let planned = sweep.trial_config(&point, seed).and_then(|text| {
+                let mut table: toml::Table = toml::from_str(&text)
+                    .map_err(|e| ConfigError { field: String::new(), message: e.to_string() })?;
+                set_path(&mut table, "name", toml::Value::String(name.clone()))
+                    .map_err(|m| ConfigError { field: "name".into(), message: m })?;
+                let text = toml::to_string(&table)
+                    .map_err(|e| ConfigError { field: String::new(), message: e.to_string() })?;
+                let plan = planner.plan(&text, &name)?;
+                Ok((text, plan))
+            });
+            let outcome = match planned {
+                Ok((text, plan)) => self.submit(&text, &plan).map_err(|e| match e {
+                    SubmitError::Config(c) => c.to_string(),
+                    SubmitError::Internal(e) => e.to_string(),
+                }),
+                Err(e) => Err(e.to_string()),
+            };
+            match outcome {
+                Ok(job) => t.jobs.push(job),
+                Err(e) => {
+                    t.state = TrialState::Failed as i32;
+                    t.error = e;
+                    break;
+                }
+            }
+            self.journal().upsert_trial(t)?;
+        }
+        self.journal().upsert_trial(t)
+    }
+
+    /// Tasks of the sweep's jobs done from the cache and done by running: (cached, executed).
+    pub fn sweep_task_counts(&self, id: u64) -> (usize, usize) {
+        let Some(run) = self.sweeps.get(&id) else { return (0, 0) };
+        let mut counts = (0, 0);
+        for job in run.trials.iter().flat_map(|t| &t.jobs) {
+            for task in self.jobs.get(job).map(|j| j.tasks.as_slice()).unwrap_or_default() {
+                let Some(task) = self.tasks.get(task) else { continue };
+                if task.record.state != hdmi_shared::api::TaskState::Done as i32 {
+                    continue;
+                }
+                if task.record.cached {
+                    counts.0 += 1;
+                } else {
+                    counts.1 += 1;
+                }
+            }
+        }
+        counts
+    }
+}

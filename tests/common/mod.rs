@@ -1,0 +1,272 @@
+//! Helpers of the runtime tests: a coordinator and its agents as real `hdmi` processes, API
+//! calls through the CLI, and journal queries.
+
+#![allow(clippy::unwrap_used, dead_code)] // test helpers; each test file uses some of them
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+pub static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// A child process killed (SIGKILL) and reaped when dropped.
+pub struct Proc(pub Child);
+
+impl Proc {
+    pub fn kill9(&mut self) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGKILL) };
+        let _ = self.0.wait();
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.kill9();
+    }
+}
+
+/// A coordinator and its agents, each a separate `hdmi` process; `prefix` runs every command
+/// inside a network namespace (`ip netns exec NS`) when set.
+pub struct Cluster {
+    pub root: PathBuf,
+    pub _dir: tempfile::TempDir,
+    pub grpc: String,
+    pub zenoh_listen: String,
+    pub token: Option<String>,
+    pub coordinator: Option<Proc>,
+    pub agents: BTreeMap<String, Proc>,
+    pub netns: Option<String>,
+}
+
+pub fn hdmi_command(netns: Option<&str>) -> Command {
+    match netns {
+        Some(ns) => {
+            let mut c = Command::new("ip");
+            c.args(["netns", "exec", ns, env!("CARGO_BIN_EXE_hdmi")]);
+            c
+        }
+        None => Command::new(env!("CARGO_BIN_EXE_hdmi")),
+    }
+}
+
+impl Cluster {
+    pub fn new(token: Option<&str>) -> Self {
+        Self::with_zenoh(token, &format!("tcp/127.0.0.1:{}", free_port()), None)
+    }
+
+    pub fn with_zenoh(token: Option<&str>, zenoh_listen: &str, netns: Option<&str>) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = Self {
+            root: dir.path().join("runs"),
+            _dir: dir,
+            grpc: format!("127.0.0.1:{}", free_port()),
+            zenoh_listen: zenoh_listen.to_owned(),
+            token: token.map(str::to_owned),
+            coordinator: None,
+            agents: BTreeMap::new(),
+            netns: netns.map(str::to_owned),
+        };
+        c.start_coordinator();
+        c
+    }
+
+    pub fn log(&self, name: &str) -> std::fs::File {
+        std::fs::create_dir_all(self.root.join("logs")).unwrap();
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(self.root.join("logs").join(format!("{name}.log")))
+            .unwrap()
+    }
+
+    pub fn start_coordinator(&mut self) {
+        let mut cmd = hdmi_command(self.netns.as_deref());
+        cmd.args(["coordinator", "--root"]).arg(&self.root).args([
+            "--grpc",
+            &self.grpc,
+            "--zenoh",
+            &self.zenoh_listen,
+        ]);
+        if let Some(t) = &self.token {
+            cmd.args(["--token", t]);
+        }
+        let log = self.log("coordinator");
+        cmd.stdout(log.try_clone().unwrap()).stderr(log).stdin(Stdio::null());
+        self.coordinator = Some(Proc(cmd.spawn().unwrap()));
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while !self.api(&["job", "list"]).status.success() {
+            assert!(Instant::now() < deadline, "the coordinator did not come up: {}", self.logs());
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    pub fn agent(&mut self, role: &str, id: &str, endpoint: &str, netns: Option<&str>) {
+        let mut cmd = hdmi_command(netns);
+        cmd.args([role, "--coordinator", endpoint, "--id", id, "--threads", "1"]);
+        let log = self.log(id);
+        cmd.stdout(log.try_clone().unwrap()).stderr(log).stdin(Stdio::null());
+        self.agents.insert(id.to_owned(), Proc(cmd.spawn().unwrap()));
+    }
+
+    pub fn worker(&mut self, id: &str) {
+        let ep = self.zenoh_listen.clone();
+        self.agent("worker", id, &ep, None);
+    }
+
+    pub fn sim_actor(&mut self, id: &str) {
+        let ep = self.zenoh_listen.clone();
+        self.agent("sim-actor", id, &ep, None);
+    }
+
+    pub fn logs(&self) -> String {
+        let mut out = String::new();
+        if let Ok(dir) = std::fs::read_dir(self.root.join("logs")) {
+            for e in dir.flatten() {
+                let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+                let tail: Vec<&str> = text.lines().rev().take(15).collect();
+                out += &format!(
+                    "\n--- {} ---\n{}",
+                    e.path().display(),
+                    tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+                );
+            }
+        }
+        out
+    }
+
+    /// Runs an `hdmi` API command against this coordinator (with its token).
+    pub fn api(&self, args: &[&str]) -> Output {
+        self.api_with(args, self.token.as_deref())
+    }
+
+    pub fn api_with(&self, args: &[&str], token: Option<&str>) -> Output {
+        let mut cmd = hdmi_command(self.netns.as_deref());
+        cmd.args(args).env("HDMI_API", format!("http://{}", self.grpc)).env_remove("HDMI_TOKEN");
+        if let Some(t) = token {
+            cmd.env("HDMI_TOKEN", t);
+        }
+        cmd.output().unwrap()
+    }
+
+    pub fn ok(&self, args: &[&str]) -> String {
+        let out = self.api(args);
+        assert!(
+            out.status.success(),
+            "hdmi {args:?} failed: {}{}",
+            String::from_utf8_lossy(&out.stderr),
+            self.logs()
+        );
+        String::from_utf8(out.stdout).unwrap()
+    }
+
+    pub fn submit(&self, config: &str) -> u64 {
+        let path = self.root.join(format!("job-{}.toml", free_port()));
+        std::fs::write(&path, config).unwrap();
+        self.ok(&["job", "submit", path.to_str().unwrap()]).trim().parse().unwrap()
+    }
+
+    pub fn status(&self, job: u64) -> Value {
+        serde_json::from_str(&self.ok(&["job", "status", &job.to_string(), "--json"])).unwrap()
+    }
+
+    pub fn task<'a>(status: &'a Value, name: &str) -> &'a Value {
+        status["tasks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|t| t["name"] == name)
+            .unwrap_or_else(|| panic!("no task {name}"))
+    }
+
+    /// Polls until `pred` holds on the job's status.
+    pub fn wait_until(
+        &self,
+        job: u64,
+        what: &str,
+        timeout: Duration,
+        pred: impl Fn(&Value) -> bool,
+    ) -> Value {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let s = self.status(job);
+            if pred(&s) {
+                return s;
+            }
+            assert!(
+                s["state"] == "running" || pred(&s),
+                "job ended before {what}: {s:#}{}",
+                self.logs()
+            );
+            assert!(
+                Instant::now() < deadline,
+                "timed out waiting for {what}: {s:#}{}",
+                self.logs()
+            );
+            std::thread::sleep(Duration::from_millis(150));
+        }
+    }
+
+    pub fn wait_done(&self, job: u64, timeout: Duration) -> Value {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let s = self.status(job);
+            if s["state"] != "running" {
+                assert_eq!(s["state"], "done", "job {job}: {s:#}{}", self.logs());
+                return s;
+            }
+            assert!(Instant::now() < deadline, "job {job} still running: {s:#}{}", self.logs());
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+
+    pub fn journal(&self) -> rusqlite::Connection {
+        rusqlite::Connection::open(self.root.join("journal.sqlite")).unwrap()
+    }
+}
+
+/// Attempts of `task_id`: (attempt, worker, outcome, started).
+pub fn attempts(db: &rusqlite::Connection, task_id: u64) -> Vec<(u32, String, String, f64)> {
+    let mut stmt = db.prepare("SELECT attempt, worker, outcome, started FROM attempts WHERE task_id = ?1 ORDER BY attempt").unwrap();
+    stmt.query_map([task_id as i64], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)))
+        .unwrap()
+        .map(Result::unwrap)
+        .collect()
+}
+
+pub fn summary(db: &rusqlite::Connection, task_id: u64) -> Value {
+    let text: String = db
+        .query_row("SELECT summary FROM tasks WHERE id = ?1", [task_id as i64], |r| r.get(0))
+        .unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+pub const DATASET: &str = "[dataset]\nenv = \"maze2d-umaze\"\nsteps = 5000\n";
+
+pub fn train_section(steps: u64, checkpoint_every: u64) -> String {
+    format!(
+        "[train]\n[train.model]\npreset = \"laptop\"\n[train.diffusion]\nsteps = 10\n\
+         [train.train]\nsteps = {steps}\nbatch_size = 8\nlog_every = 20\ncheckpoint_every = {checkpoint_every}\nema_start = 10\n"
+    )
+}
+
+pub const SUBGOALS: &str = "[subgoals]\n[subgoals.data]\ngoal_dims = 2\n[subgoals.cluster]\ntarget_size = 20\n\
+    [subgoals.critic]\nhidden = 64\n[subgoals.critic_train]\nsteps = 800\nbatch_size = 64\ncritic_lr = 1e-3\nactor_lr = 1e-3\n\
+    checkpoint_every = 200\n[subgoals.search]\nbuffer_size = 60\nmax_dist = 8.0\n";
+
+pub fn sha256(path: &Path) -> String {
+    let out = Command::new("sha256sum").arg(path).output().unwrap();
+    String::from_utf8(out.stdout).unwrap().split_whitespace().next().unwrap().to_owned()
+}

@@ -1,0 +1,245 @@
+//! Sweeps through a real coordinator and workers (separate processes), submitted and inspected
+//! with `hdmi sweep`: trials share upstream tasks through the cache, ASHA stops trials, bad
+//! sweep files are refused naming the field, and a coordinator killed mid-sweep resumes it.
+
+#![allow(clippy::unwrap_used)] // test helpers: a failed unwrap is a failed run
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use common::*;
+use serde_json::Value;
+
+fn write(c: &Cluster, name: &str, text: &str) -> String {
+    let path = c.root.join(name);
+    std::fs::create_dir_all(&c.root).unwrap();
+    std::fs::write(&path, text).unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+fn sweep_status(c: &Cluster, id: &str) -> Value {
+    serde_json::from_str(&c.ok(&["sweep", "status", id, "--json"])).unwrap()
+}
+
+fn wait_sweep(c: &Cluster, id: &str, timeout: Duration) -> Value {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let s = sweep_status(c, id);
+        if s["state"] != "running" {
+            return s;
+        }
+        assert!(Instant::now() < deadline, "sweep {id} still running: {s:#}{}", c.logs());
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// (name, executed, cached) counts of done tasks by name over every job.
+fn task_runs(c: &Cluster, name: &str) -> (i64, i64) {
+    let db = c.journal();
+    let count = |cached: i64| -> i64 {
+        db.query_row(
+            "SELECT COUNT(*) FROM tasks WHERE name = ?1 AND state = 4 AND cached = ?2",
+            rusqlite::params![name, cached],
+            |r| r.get(0),
+        )
+        .unwrap()
+    };
+    (count(0), count(1))
+}
+
+#[test]
+fn a_small_sweep_of_the_tiny_maze_job_completes_and_shares_its_upstream_tasks() {
+    let _one = serial();
+    let mut c = Cluster::new(None);
+    c.worker("w0");
+    c.worker("w1");
+    c.sim_actor("sim0");
+    let base = std::fs::canonicalize("configs/smoke-umaze.toml").unwrap();
+    let file = write(
+        &c,
+        "sweep.toml",
+        &format!(
+            "[sweep]\nname = \"goal-lr\"\nbase = \"{}\"\nmax_concurrent = 2\n\
+             [sweep.objective]\nmetric = \"HDMI/single_task\"\n[sweep.search]\nalgorithm = \"grid\"\n\
+             [params]\n\"hdmi.goal.train.adam.lr\" = {{ grid = [1e-4, 3e-4, 1e-3, 3e-3] }}\n",
+            base.display()
+        ),
+    );
+    let out = c.api(&["sweep", "submit", &file, "--watch"]);
+    assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stderr), c.logs());
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    let id = stdout.lines().next().unwrap().trim().to_owned();
+    assert!(stdout.contains("4/4 trials"), "{stdout}");
+    let s = sweep_status(&c, &id);
+    assert_eq!(s["state"], "done", "{s:#}");
+    let trials = s["trials"].as_array().unwrap();
+    assert_eq!(trials.len(), 4);
+    let mut lrs: Vec<f64> = trials
+        .iter()
+        .map(|t| {
+            assert_eq!(t["state"], "done", "{t:#}");
+            assert!(t["value"].as_f64().is_some_and(f64::is_finite), "{t:#}");
+            t["params"]["hdmi.goal.train.adam.lr"].as_f64().unwrap()
+        })
+        .collect();
+    lrs.sort_by(f64::total_cmp);
+    assert_eq!(lrs, [1e-4, 3e-4, 1e-3, 3e-3]);
+    // Ranked best first.
+    let values: Vec<f64> = trials.iter().map(|t| t["value"].as_f64().unwrap()).collect();
+    assert!(values.windows(2).all(|w| w[0] >= w[1]), "{values:?}");
+    // The trials differ only in the goal diffuser: everything upstream of it ran once.
+    for shared in
+        ["dataset", "cluster", "critic", "assemble", "train", "train-trajectory", "train-inverse"]
+    {
+        assert_eq!(task_runs(&c, shared), (1, 3), "{shared}: (run, from the cache)");
+    }
+    for own in ["train-goal", "evaluate-hdmi-single-0", "report"] {
+        assert_eq!(task_runs(&c, own), (4, 0), "{own}: one run per trial");
+    }
+    let cached = s["cached_tasks"].as_u64().unwrap();
+    assert!(cached >= 7 * 3, "cache saved {cached} task runs");
+    let best: Value = serde_json::from_str(&c.ok(&["sweep", "best", &id, "--json"])).unwrap();
+    assert_eq!(best["value"], trials[0]["value"]);
+}
+
+/// A sleep job whose task reports `value` rising to `sleep.value` over its steps.
+const SLEEP_BASE: &str =
+    "[base]\nname = \"t\"\n[base.sleep]\ntasks = 1\nms = 900\nsteps = 9\nvalue = 0.0\n";
+
+#[test]
+fn asha_stops_weak_trials_and_bad_sweep_files_are_refused_naming_the_field() {
+    let _one = serial();
+    let mut c = Cluster::new(None);
+    c.worker("w0");
+    c.worker("w1");
+    // Best first: the first trial sets a high bar at the rungs, the weaker ones that follow fall
+    // outside the top third.
+    let file = write(
+        &c,
+        "asha.toml",
+        &format!(
+            "[sweep]\nname = \"asha\"\nmax_concurrent = 2\n[sweep.objective]\ntask = \"sleep-0\"\n\
+             metric = \"value\"\n[sweep.search]\nalgorithm = \"grid\"\n[sweep.scheduler]\n\
+             algorithm = \"asha\"\ngrace_period = 1\nreduction_factor = 3\nmax_t = 9\n\
+             [params]\n\"sleep.value\" = {{ grid = [0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2] }}\n{SLEEP_BASE}"
+        ),
+    );
+    let id = c.ok(&["sweep", "submit", &file]).trim().to_owned();
+    let s = wait_sweep(&c, &id, Duration::from_secs(120));
+    assert_eq!(s["state"], "done", "{s:#}");
+    let trials = s["trials"].as_array().unwrap();
+    assert_eq!(trials.len(), 8);
+    assert_eq!(trials[0]["params"]["sleep.value"], 0.9, "best first: {s:#}");
+    assert_eq!(trials[0]["state"], "done");
+    assert!((trials[0]["value"].as_f64().unwrap() - 0.9).abs() < 1e-9);
+    let stopped: Vec<&Value> = trials.iter().filter(|t| t["state"] == "stopped").collect();
+    assert!(stopped.len() >= 4, "ASHA stopped only {}: {s:#}", stopped.len());
+    let db = c.journal();
+    for t in &stopped {
+        let v = t["value"].as_f64().unwrap();
+        let full = t["params"]["sleep.value"].as_f64().unwrap();
+        assert!(v < full, "a stopped trial reported only part of its curve: {t:#}");
+        // Its job was cancelled, not left running.
+        let job = t["jobs"][0].as_u64().unwrap();
+        let state: i64 = db
+            .query_row("SELECT state FROM jobs WHERE id = ?1", [job as i64], |r| r.get(0))
+            .unwrap();
+        assert_eq!(state, 4, "job {job} of a stopped trial is cancelled");
+    }
+
+    // Bad files: each refused with the field at fault, and nothing is journaled.
+    let bad = |name: &str, sweep: &str, params: &str| -> String {
+        let f = write(
+            &c,
+            name,
+            &format!(
+                "[sweep]\nname = \"bad\"\n{sweep}[sweep.objective]\ntask = \"sleep-0\"\nmetric = \"value\"\n\
+                 [params]\n{params}{SLEEP_BASE}"
+            ),
+        );
+        let out = c.api(&["sweep", "submit", &f]);
+        assert!(!out.status.success(), "{name} was accepted");
+        String::from_utf8(out.stderr).unwrap()
+    };
+    let e = bad("unknown.toml", "num_trials = 2\n", "\"sleep.valu\" = { uniform = [0.0, 1.0] }\n");
+    assert!(e.contains("params.\"sleep.valu\"") && e.contains("valu"), "{e}");
+    let e = bad("empty.toml", "num_trials = 2\n", "");
+    assert!(e.contains("`params`") && e.contains("empty"), "{e}");
+    let e = bad("budget.toml", "num_trials = -3\n", "\"sleep.value\" = { uniform = [0.0, 1.0] }\n");
+    assert!(e.contains("sweep.num_trials") && e.contains("-3"), "{e}");
+    let e =
+        bad("range.toml", "num_trials = 2\n", "\"sleep.value\" = { log_uniform = [0.0, 1.0] }\n");
+    assert!(e.contains("params.\"sleep.value\"") && e.contains("0 < low"), "{e}");
+    let sweeps: i64 = db.query_row("SELECT COUNT(*) FROM sweeps", [], |r| r.get(0)).unwrap();
+    assert_eq!(sweeps, 1, "refused sweeps are not journaled");
+}
+
+#[test]
+fn a_coordinator_killed_mid_sweep_resumes_it_without_losing_or_repeating_a_trial() {
+    let _one = serial();
+    let mut c = Cluster::new(None);
+    c.worker("w0");
+    c.worker("w1");
+    let file = write(
+        &c,
+        "tpe.toml",
+        &format!(
+            "[sweep]\nname = \"tpe\"\nnum_trials = 8\nmax_concurrent = 2\n[sweep.objective]\n\
+             task = \"sleep-0\"\nmetric = \"value\"\n[sweep.search]\nalgorithm = \"tpe\"\nstartup = 3\n\
+             [params]\n\"sleep.value\" = {{ uniform = [0.0, 1.0] }}\n\"sleep.ms\" = {{ int = [600, 900] }}\n\
+             {SLEEP_BASE}"
+        ),
+    );
+    let id = c.ok(&["sweep", "submit", &file]).trim().to_owned();
+    // Kill the coordinator once some trials have settled and others run.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let s = sweep_status(&c, &id);
+        let settled =
+            s["trials"].as_array().unwrap().iter().filter(|t| t["state"] == "done").count();
+        if settled >= 3 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "{s:#}{}", c.logs());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    c.coordinator.as_mut().unwrap().kill9();
+    let before: Vec<(i64, String)> = {
+        let db = c.journal();
+        let mut st = db.prepare("SELECT idx, point FROM trials ORDER BY idx").unwrap();
+        st.query_map([], |r| Ok((r.get(0)?, r.get(1)?))).unwrap().map(Result::unwrap).collect()
+    };
+    c.start_coordinator();
+    let s = wait_sweep(&c, &id, Duration::from_secs(120));
+    assert_eq!(s["state"], "done", "{s:#}");
+    let db = c.journal();
+    let after: Vec<(i64, String, String, i64)> = {
+        let mut st = db.prepare("SELECT idx, point, jobs, state FROM trials ORDER BY idx").unwrap();
+        st.query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)))
+            .unwrap()
+            .map(Result::unwrap)
+            .collect()
+    };
+    assert_eq!(after.iter().map(|t| t.0).collect::<Vec<_>>(), (0..8).collect::<Vec<i64>>());
+    // Trials proposed before the kill kept their points.
+    for (idx, point) in &before {
+        assert_eq!(&after[*idx as usize].1, point, "trial {idx} changed its point");
+    }
+    // Every trial done, with exactly one job, and no job name twice: nothing rerun.
+    for t in &after {
+        assert_eq!(t.3, 2, "trial {} state", t.0);
+        let jobs: Vec<u64> = serde_json::from_str(&t.2).unwrap();
+        assert_eq!(jobs.len(), 1, "trial {}: {jobs:?}", t.0);
+    }
+    let repeated: i64 = db
+        .query_row(
+            "SELECT COUNT(*) FROM (SELECT name FROM jobs GROUP BY name HAVING COUNT(*) > 1)",
+            [],
+            |r| r.get(0),
+        )
+        .unwrap();
+    assert_eq!(repeated, 0, "a trial's job was submitted twice");
+    let sleeps_run = task_runs(&c, "sleep-0").0;
+    assert_eq!(sleeps_run, 8, "each trial's task ran once");
+}
