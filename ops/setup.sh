@@ -4,11 +4,13 @@
 #   ops/setup.sh            # installs what is missing; a second run does nothing and takes ~1 s
 #
 # What it installs (all from package registries, by package name):
-#   - Debian packages: libhdf5-dev (HDF5 datasets), protobuf-compiler (gRPC codegen), pkg-config.
+#   - Debian packages: libhdf5-dev (HDF5 datasets), protobuf-compiler (gRPC codegen), pkg-config,
+#     chromium (the dashboard test's headless browser).
 #   - A Python venv at $HDMI_DEPS/venv with:
 #       mujoco==3.17.0  -> its wheel ships libmujoco.so.3.17.0, linked by mujoco-rs, and the Python
 #                          bindings used by the independent reference tests;
 #       h5py, numpy     -> the reference checks that our HDF5 files read like D4RL's;
+#       tensorboard     -> its event reader checks the coordinator's TensorBoard files;
 #       torch==2.13.0 + nvidia-cuda-runtime + nvidia-cuda-cupti, all --no-deps -> libtorch for tch
 #                          (CPU recipe: the wheel's libtorch_cpu.so needs only those two CUDA libraries).
 #   - $HDMI_DEPS/lib: symlinks libmujoco.so -> the wheel's libmujoco.so.3.17.0;
@@ -31,6 +33,8 @@ need_apt=()
 dpkg -s libhdf5-dev >/dev/null 2>&1 || need_apt+=(libhdf5-dev)
 command -v protoc >/dev/null 2>&1 || need_apt+=(protobuf-compiler)
 command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
+# The dashboard test renders the coordinator's page in real headless Chromium.
+command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
 if [ ${#need_apt[@]} -gt 0 ]; then
   sudo=""
   [ "$(id -u)" -eq 0 ] || sudo="sudo"
@@ -53,6 +57,10 @@ pip_install() { "$py" -m pip install -q --disable-pip-version-check "$@" >&2; }
 if ! "$py" -c 'import mujoco, h5py, numpy; assert mujoco.__version__ == "3.17.0"' 2>/dev/null; then
   log "installing mujoco==3.17.0, h5py, numpy"
   pip_install mujoco==3.17.0 h5py numpy
+fi
+if ! "$py" -c 'import tensorboard.backend.event_processing.event_accumulator' 2>/dev/null; then
+  log "installing tensorboard (its event reader checks our event files)"
+  pip_install tensorboard
 fi
 if [ ! -f "$site/torch/lib/libtorch_cpu.so" ] \
   || ! grep -qx '2.13.0' <("$py" -m pip show torch 2>/dev/null | sed -n 's/^Version: //p'); then

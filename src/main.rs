@@ -52,6 +52,8 @@ enum Command {
     /// Hyperparameter sweeps on a running coordinator: submit, status, best trial.
     #[command(subcommand)]
     Sweep(cli::sweep::SweepCommand),
+    /// A terminal view of a coordinator's agents, jobs and sweeps, redrawn every second.
+    Top(cli::top::TopArgs),
     /// Serve the coordinator: gRPC API, journal, scheduler.
     Coordinator(cli::runtime::CoordinatorArgs),
     /// Serve as a worker (models, training, graph search) of a coordinator.
@@ -86,6 +88,7 @@ fn main() -> ExitCode {
         Command::Run(args) => cli::runtime::run(args),
         Command::Job(cmd) => cli::runtime::job(cmd),
         Command::Sweep(cmd) => cli::sweep::run(cmd),
+        Command::Top(args) => cli::top::run(args),
         Command::Coordinator(args) => cli::runtime::coordinator(args),
         Command::Worker(args) => cli::runtime::agent(hdmi_shared::runtime::Role::Worker, args),
         Command::SimActor(args) => cli::runtime::agent(hdmi_shared::runtime::Role::SimActor, args),

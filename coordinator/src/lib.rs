@@ -8,6 +8,8 @@
 //! - [`scheduler`]: the state machine of jobs, tasks, attempts and agents; retries; the cache;
 //! - [`api`]: the gRPC service (auth, validation, streaming);
 //! - [`server`]: the coordinator process (gRPC + zenoh control services);
+//! - [`http`]: the dashboard, its JSON and the Prometheus endpoint;
+//! - [`tensorboard`]: per-task TensorBoard event files of every reported metric;
 //! - [`launcher`]: starting agents: local child processes, Slurm batch scripts, Kubernetes Jobs;
 //! - [`sweep`]: sweep files, search spaces, searchers (grid, random, TPE) and trial schedulers
 //!   (ASHA, median stopping, PBT).
@@ -32,11 +34,13 @@
 pub mod api;
 pub mod dag;
 pub mod error;
+pub mod http;
 pub mod journal;
 pub mod launcher;
 pub mod scheduler;
 pub mod server;
 pub mod sweep;
+pub mod tensorboard;
 
 pub use dag::{ConfigError, JobPlan, Planner, TaskSpec};
 pub use error::{Error, Result};

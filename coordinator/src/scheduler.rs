@@ -112,6 +112,7 @@ pub struct Scheduler {
     pub agents: BTreeMap<String, Agent>,
     /// Sweeps by id.
     pub sweeps: BTreeMap<u64, crate::sweep::driver::SweepRun>,
+    tensorboard: crate::tensorboard::EventFiles,
     events: broadcast::Sender<Event>,
 }
 
@@ -139,6 +140,7 @@ impl Scheduler {
             tasks: BTreeMap::new(),
             agents: BTreeMap::new(),
             sweeps: BTreeMap::new(),
+            tensorboard: Default::default(),
             events,
         };
         s.sweeps = crate::sweep::driver::load(&s.journal)?;
@@ -404,6 +406,16 @@ impl Scheduler {
             }
             TaskEvent::Metric { step, name: metric, value } => {
                 self.journal.insert_metric(report.task_id, step, &metric, value, t)?;
+                let job_out =
+                    self.jobs.get(&job_id).map(|j| j.record.out.clone()).unwrap_or_default();
+                let task = crate::tensorboard::TaskRef {
+                    job_out: &job_out,
+                    id: report.task_id,
+                    name: &name,
+                };
+                if let Err(e) = self.tensorboard.scalar(task, &metric, step, value, t) {
+                    eprintln!("coordinator: TensorBoard file of {name}: {e}");
+                }
                 self.emit(
                     job_id,
                     &name,
@@ -422,8 +434,12 @@ impl Scheduler {
                 )?;
                 self.emit(job_id, &name, json!({ "log": format!("checkpoint at step {step}: {path} (sha256 {sha256})") }))?;
             }
-            TaskEvent::Done(summary) => self.finish(report.task_id, summary)?,
+            TaskEvent::Done(summary) => {
+                self.tensorboard.close(report.task_id);
+                self.finish(report.task_id, summary)?
+            }
             TaskEvent::Failed(error) => {
+                self.tensorboard.close(report.task_id);
                 if let Some(a) = self.agents.get_mut(&report.agent) {
                     a.running.remove(&report.task_id);
                 }

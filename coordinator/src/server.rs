@@ -30,6 +30,8 @@ pub struct CoordinatorOptions {
     pub zenoh: Endpoint,
     /// Bearer token required on every API call, if set.
     pub token: Option<String>,
+    /// Dashboard and Prometheus listen address (HTTP), if any.
+    pub http: Option<SocketAddr>,
     /// Retries.
     pub policy: RetryPolicy,
 }
@@ -88,6 +90,24 @@ pub async fn serve(
         opts.zenoh,
         opts.root.join("journal.sqlite").display()
     );
+    let _http = match opts.http {
+        Some(addr) => {
+            let l = tokio::net::TcpListener::bind(addr)
+                .await
+                .map_err(|e| Error::Serve(format!("cannot listen on {addr} for HTTP: {e}")))?;
+            eprintln!(
+                "coordinator: dashboard on http://{}/ (Prometheus: /metrics)",
+                l.local_addr().map(|a| a.to_string()).unwrap_or_default()
+            );
+            let app = crate::http::router(shared.clone(), opts.token.clone());
+            Some(AbortOnDrop(tokio::spawn(async move {
+                if let Err(e) = axum::serve(l, app).await {
+                    eprintln!("coordinator: HTTP server: {e}");
+                }
+            })))
+        }
+        None => None,
+    };
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
     let result = tonic::transport::Server::builder()
         .add_service(api)

@@ -6,6 +6,7 @@ pub mod env;
 pub mod runtime;
 pub mod subgoals;
 pub mod sweep;
+pub mod top;
 pub mod train;
 
 use std::process::ExitCode;

@@ -42,6 +42,9 @@ pub struct CoordinatorArgs {
     /// Attempts per task before its job fails.
     #[arg(long, default_value_t = 3)]
     max_attempts: u32,
+    /// Serve the dashboard and Prometheus metrics (HTTP) on this address.
+    #[arg(long)]
+    http: Option<SocketAddr>,
 }
 
 /// `hdmi worker` and `hdmi sim-actor`.
@@ -138,6 +141,10 @@ pub struct RunArgs {
     /// Run root: journal.sqlite, artifacts/, jobs/ (reused across runs: finished tasks are cached).
     #[arg(long, default_value = "runs")]
     root: PathBuf,
+    /// Serve the dashboard and Prometheus metrics (HTTP) on this address; the URL printed carries
+    /// the run's token.
+    #[arg(long)]
+    http: Option<SocketAddr>,
 }
 
 /// `hdmi launch ...`: start agents on a cluster.
@@ -254,6 +261,7 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
         grpc: args.grpc,
         zenoh: Endpoint::parse(&args.zenoh)?,
         token: args.token,
+        http: args.http,
         policy: RetryPolicy { max_attempts: args.max_attempts.max(1), ..RetryPolicy::default() },
     };
     runtime()?.block_on(hdmi_coordinator::serve(
@@ -385,7 +393,7 @@ fn code_name(c: tonic::Code) -> &'static str {
     }
 }
 
-fn task_state_name(s: i32) -> &'static str {
+pub(crate) fn task_state_name(s: i32) -> &'static str {
     TaskState::try_from(s).map_or("?", |s| match s {
         TaskState::Unspecified => "?",
         TaskState::Waiting => "waiting",
@@ -397,7 +405,7 @@ fn task_state_name(s: i32) -> &'static str {
     })
 }
 
-fn job_state_name(s: i32) -> &'static str {
+pub(crate) fn job_state_name(s: i32) -> &'static str {
     JobState::try_from(s).map_or("?", |s| match s {
         JobState::Unspecified => "?",
         JobState::Running => "running",
@@ -693,11 +701,15 @@ pub fn run(args: RunArgs) -> Result<()> {
             grpc,
             zenoh: zenoh.clone(),
             token: token.clone(),
+            http: args.http,
             policy: RetryPolicy {
                 max_attempts: cfg.runtime.max_attempts,
                 ..RetryPolicy::default()
             },
         };
+        if let (Some(addr), Some(t)) = (args.http, &token) {
+            eprintln!("dashboard: http://{addr}/?token={t}");
+        }
         let server =
             tokio::spawn(hdmi_coordinator::serve(opts, Arc::new(crate::job::HdmiPlanner), async {
                 let _ = stop_rx.await;

@@ -44,6 +44,8 @@ pub struct Cluster {
     pub root: PathBuf,
     pub _dir: tempfile::TempDir,
     pub grpc: String,
+    /// The dashboard and Prometheus address (HTTP).
+    pub http: String,
     pub zenoh_listen: String,
     pub token: Option<String>,
     pub coordinator: Option<Proc>,
@@ -73,6 +75,7 @@ impl Cluster {
             root: dir.path().join("runs"),
             _dir: dir,
             grpc: format!("127.0.0.1:{}", free_port()),
+            http: format!("127.0.0.1:{}", free_port()),
             zenoh_listen: zenoh_listen.to_owned(),
             token: token.map(str::to_owned),
             coordinator: None,
@@ -99,6 +102,8 @@ impl Cluster {
             &self.grpc,
             "--zenoh",
             &self.zenoh_listen,
+            "--http",
+            &self.http,
         ]);
         if let Some(t) = &self.token {
             cmd.args(["--token", t]);
@@ -269,4 +274,18 @@ pub const SUBGOALS: &str = "[subgoals]\n[subgoals.data]\ngoal_dims = 2\n[subgoal
 pub fn sha256(path: &Path) -> String {
     let out = Command::new("sha256sum").arg(path).output().unwrap();
     String::from_utf8(out.stdout).unwrap().split_whitespace().next().unwrap().to_owned()
+}
+
+/// `GET path` on the coordinator's HTTP side: (status code, body).
+pub fn http_get(addr: &str, path: &str, token: Option<&str>) -> (u16, String) {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(addr).unwrap();
+    let auth = token.map(|t| format!("authorization: Bearer {t}\r\n")).unwrap_or_default();
+    write!(stream, "GET {path} HTTP/1.1\r\nhost: {addr}\r\n{auth}connection: close\r\n\r\n")
+        .unwrap();
+    let mut text = String::new();
+    stream.read_to_string(&mut text).unwrap();
+    let code = text.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    let body = text.split_once("\r\n\r\n").map(|(_, b)| b.to_owned()).unwrap_or_default();
+    (code, body)
 }

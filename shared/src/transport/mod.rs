@@ -317,6 +317,7 @@ impl Bus {
 
     /// Publishes raw bytes (bulk payloads across hosts).
     pub async fn put_bytes(&self, topic: &Topic, bytes: Vec<u8>) -> Result<()> {
+        count(&SENT, bytes.len());
         self.session
             .put(topic.as_str(), bytes)
             .congestion_control(CongestionControl::Block)
@@ -363,6 +364,7 @@ impl Bus {
         payload: Vec<u8>,
         timeout: Duration,
     ) -> Result<Vec<u8>> {
+        count(&SENT, payload.len());
         let replies = self
             .session
             .get(topic.as_str())
@@ -374,7 +376,11 @@ impl Bus {
             return Err(TransportError::NoReply { topic: topic.to_string(), timeout });
         };
         match reply.result() {
-            Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+            Ok(sample) => {
+                let bytes = sample.payload().to_bytes().into_owned();
+                count(&RECEIVED, bytes.len());
+                Ok(bytes)
+            }
             Err(e) => {
                 let message = String::from_utf8_lossy(&e.payload().to_bytes()).into_owned();
                 if message.contains("Timeout") {
@@ -431,8 +437,12 @@ impl Bus {
                 tokio::spawn(async move {
                     let bytes =
                         query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                    count(&RECEIVED, bytes.len());
                     let sent = match handler(bytes).await {
-                        Ok(reply) => query.reply(name.as_str(), reply).await,
+                        Ok(reply) => {
+                            count(&SENT, reply.len());
+                            query.reply(name.as_str(), reply).await
+                        }
                         Err(message) => query.reply_err(message).await,
                     };
                     if let Err(e) = sent {
@@ -479,6 +489,19 @@ impl Bus {
     }
 }
 
+static SENT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+static RECEIVED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+fn count(counter: &std::sync::atomic::AtomicU64, bytes: usize) {
+    counter.fetch_add(bytes as u64, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Bytes this process sent and received over zenoh (payloads of puts, queries and replies).
+pub fn traffic() -> (u64, u64) {
+    use std::sync::atomic::Ordering::Relaxed;
+    (SENT.load(Relaxed), RECEIVED.load(Relaxed))
+}
+
 /// Messages of one subscription.
 pub struct Subscription<T> {
     inner: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
@@ -490,7 +513,9 @@ impl<T: DeserializeOwned> Subscription<T> {
     pub async fn recv(&self) -> Option<(String, Result<T>)> {
         let sample = self.inner.recv_async().await.ok()?;
         let topic = sample.key_expr().to_string();
-        let decoded = serde_json::from_slice(&sample.payload().to_bytes())
+        let payload = sample.payload().to_bytes();
+        count(&RECEIVED, payload.len());
+        let decoded = serde_json::from_slice(&payload)
             .map_err(|e| TransportError::Decode { topic: topic.clone(), reason: e.to_string() });
         Some((topic, decoded))
     }

@@ -1,0 +1,301 @@
+//! The coordinator's HTTP side (`--http`): a live dashboard, its JSON, and a Prometheus text
+//! endpoint. Every path needs the API's bearer token when one is set, as `authorization: Bearer
+//! TOKEN` or `?token=TOKEN` (the dashboard passes its own on to its requests).
+//!
+//! - `GET /`: the dashboard (one page, no external assets): jobs, sweeps, workers, the DAG of
+//!   the selected job, its live training curves and evaluation scores, and a sweep view (the
+//!   objective against each parameter, the best trials). It polls the JSON below.
+//! - `GET /api/overview`: jobs (with tasks), sweeps (with trials) and workers.
+//! - `GET /api/jobs/{id}/metrics`: every metric series of the job's tasks.
+//! - `GET /metrics`: Prometheus text format (workers, tasks by state, queue depth, steps/s of
+//!   running tasks, transport bytes of this process).
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use axum::Router;
+use axum::extract::{Path, Query, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use hdmi_shared::api::{JobState, SweepState, TaskState};
+use serde_json::{Value, json};
+
+use crate::scheduler::Scheduler;
+use crate::server::Shared;
+
+const DASHBOARD: &str = include_str!("dashboard.html");
+
+struct Http {
+    shared: Arc<Shared>,
+    token: Option<String>,
+}
+
+/// The router, for [`crate::serve`].
+pub fn router(shared: Arc<Shared>, token: Option<String>) -> Router {
+    Router::new()
+        .route("/", get(dashboard))
+        .route("/metrics", get(prometheus))
+        .route("/api/overview", get(overview))
+        .route("/api/jobs/{id}/metrics", get(job_metrics))
+        .with_state(Arc::new(Http { shared, token }))
+}
+
+type Params = Query<BTreeMap<String, String>>;
+
+/// `Err(401)` unless the request carries the token (when one is set).
+fn authorize(
+    h: &Http,
+    headers: &HeaderMap,
+    params: &BTreeMap<String, String>,
+) -> Result<(), Response> {
+    let Some(token) = &h.token else { return Ok(()) };
+    let bearer = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
+    let given = bearer.or(params.get("token").map(String::as_str));
+    let ok = given.is_some_and(|g| {
+        g.len() == token.len()
+            && g.bytes().zip(token.bytes()).fold(0u8, |a, (x, y)| a | (x ^ y)) == 0
+    });
+    if ok {
+        Ok(())
+    } else {
+        Err((
+            StatusCode::UNAUTHORIZED,
+            "this coordinator requires its token: `authorization: Bearer TOKEN` or `?token=TOKEN`\n",
+        )
+            .into_response())
+    }
+}
+
+async fn dashboard(State(h): State<Arc<Http>>, headers: HeaderMap, Query(p): Params) -> Response {
+    if let Err(r) = authorize(&h, &headers, &p) {
+        return r;
+    }
+    ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], DASHBOARD).into_response()
+}
+
+fn state_name(s: i32) -> &'static str {
+    match TaskState::try_from(s) {
+        Ok(TaskState::Waiting) => "waiting",
+        Ok(TaskState::Ready) => "ready",
+        Ok(TaskState::Running) => "running",
+        Ok(TaskState::Done) => "done",
+        Ok(TaskState::Failed) => "failed",
+        Ok(TaskState::Cancelled) => "cancelled",
+        _ => "unknown",
+    }
+}
+
+fn job_state_name(s: i32) -> &'static str {
+    match JobState::try_from(s) {
+        Ok(JobState::Running) => "running",
+        Ok(JobState::Done) => "done",
+        Ok(JobState::Failed) => "failed",
+        Ok(JobState::Cancelled) => "cancelled",
+        _ => "unknown",
+    }
+}
+
+fn sweep_state_name(s: i32) -> &'static str {
+    match SweepState::try_from(s) {
+        Ok(SweepState::Running) => "running",
+        Ok(SweepState::Done) => "done",
+        Ok(SweepState::Failed) => "failed",
+        Ok(SweepState::Cancelled) => "cancelled",
+        _ => "unknown",
+    }
+}
+
+/// The dashboard's data: jobs (newest first) with their DAGs, sweeps with trials, workers.
+pub fn overview_json(s: &Scheduler) -> Value {
+    let jobs: Vec<Value> = s
+        .jobs
+        .values()
+        .rev()
+        .map(|j| {
+            let tasks: Vec<Value> = j
+                .tasks
+                .iter()
+                .filter_map(|id| s.tasks.get(id))
+                .map(|t| {
+                    let r = &t.record;
+                    json!({
+                        "id": r.id, "name": r.name, "kind": r.kind, "state": state_name(r.state),
+                        "deps": r.deps, "cached": r.cached, "worker": r.worker, "error": r.error,
+                        "progress": [t.progress.0, t.progress.1], "message": t.progress.2,
+                        "metrics": r.summary.get("metrics"),
+                    })
+                })
+                .collect();
+            json!({
+                "id": j.record.id, "name": j.record.name, "state": job_state_name(j.record.state),
+                "error": j.record.error, "created": j.record.created, "tasks": tasks,
+            })
+        })
+        .collect();
+    let sweeps: Vec<Value> = s
+        .sweeps
+        .values()
+        .rev()
+        .map(|run| {
+            let o = &run.sweep.settings.objective;
+            let trials: Vec<Value> = run
+                .trials
+                .iter()
+                .map(|t| {
+                    json!({
+                        "index": t.index, "state": t.state, "params": t.point, "value": t.value,
+                        "jobs": t.jobs, "error": t.error,
+                    })
+                })
+                .collect();
+            json!({
+                "id": run.record.id, "name": run.record.name,
+                "state": sweep_state_name(run.record.state), "error": run.record.error,
+                "metric": o.metric, "mode": if o.mode == crate::sweep::Mode::Max { "max" } else { "min" },
+                "num_trials": run.sweep.num_trials, "params": run.sweep.space.keys().collect::<Vec<_>>(),
+                "trials": trials,
+            })
+        })
+        .collect();
+    let workers: Vec<Value> = s
+        .agents
+        .values()
+        .map(|a| {
+            json!({
+                "id": a.info.id, "role": a.info.role, "host": a.info.hostname, "cores": a.info.cores,
+                "alive": a.alive, "running": a.running.len(), "last_seen": a.last_seen,
+            })
+        })
+        .collect();
+    json!({ "jobs": jobs, "sweeps": sweeps, "workers": workers })
+}
+
+async fn overview(State(h): State<Arc<Http>>, headers: HeaderMap, Query(p): Params) -> Response {
+    if let Err(r) = authorize(&h, &headers, &p) {
+        return r;
+    }
+    let v = overview_json(&h.shared.lock());
+    axum::Json(v).into_response()
+}
+
+async fn job_metrics(
+    State(h): State<Arc<Http>>,
+    headers: HeaderMap,
+    Path(id): Path<u64>,
+    Query(p): Params,
+) -> Response {
+    if let Err(r) = authorize(&h, &headers, &p) {
+        return r;
+    }
+    let s = h.shared.lock();
+    let Some(job) = s.jobs.get(&id) else {
+        return (StatusCode::NOT_FOUND, format!("no job {id}\n")).into_response();
+    };
+    let mut out = serde_json::Map::new();
+    for tid in &job.tasks {
+        let Some(task) = s.tasks.get(tid) else { continue };
+        let rows = match s.journal().metrics(*tid) {
+            Ok(r) => r,
+            Err(e) => return (StatusCode::INTERNAL_SERVER_ERROR, format!("{e}\n")).into_response(),
+        };
+        let mut series: BTreeMap<String, Vec<[f64; 2]>> = BTreeMap::new();
+        for (step, name, value) in rows {
+            series.entry(name).or_default().push([step as f64, value]);
+        }
+        if !series.is_empty() {
+            out.insert(task.record.name.clone(), json!(series));
+        }
+    }
+    axum::Json(Value::Object(out)).into_response()
+}
+
+/// The Prometheus text exposition of the scheduler's state.
+pub fn prometheus_text(s: &Scheduler) -> String {
+    let mut out = String::new();
+    let mut gauge = |name: &str, help: &str, rows: Vec<(String, f64)>| {
+        out += &format!("# HELP {name} {help}\n# TYPE {name} gauge\n");
+        for (labels, v) in rows {
+            out += &format!("{name}{labels} {v}\n");
+        }
+    };
+    let mut agents: BTreeMap<(String, bool), f64> = BTreeMap::new();
+    for a in s.agents.values() {
+        *agents.entry((format!("{:?}", a.info.role).to_lowercase(), a.alive)).or_default() += 1.0;
+    }
+    gauge(
+        "hdmi_agents",
+        "Registered workers and sim actors, by role and liveliness.",
+        agents
+            .into_iter()
+            .map(|((role, alive), n)| (format!("{{role=\"{role}\",alive=\"{alive}\"}}"), n))
+            .collect(),
+    );
+    let mut by_state: BTreeMap<&str, f64> =
+        ["waiting", "ready", "running", "done", "failed", "cancelled"]
+            .iter()
+            .map(|k| (*k, 0.0))
+            .collect();
+    for t in s.tasks.values() {
+        *by_state.entry(state_name(t.record.state)).or_default() += 1.0;
+    }
+    let ready = by_state.get("ready").copied().unwrap_or(0.0);
+    gauge(
+        "hdmi_tasks",
+        "Tasks by state.",
+        by_state.into_iter().map(|(k, v)| (format!("{{state=\"{k}\"}}"), v)).collect(),
+    );
+    gauge(
+        "hdmi_queue_depth",
+        "Tasks ready and waiting for a worker.",
+        vec![(String::new(), ready)],
+    );
+    let mut jobs: BTreeMap<&str, f64> = BTreeMap::new();
+    for j in s.jobs.values() {
+        *jobs.entry(job_state_name(j.record.state)).or_default() += 1.0;
+    }
+    gauge(
+        "hdmi_jobs",
+        "Jobs by state.",
+        jobs.into_iter().map(|(k, v)| (format!("{{state=\"{k}\"}}"), v)).collect(),
+    );
+    let mut sweeps: BTreeMap<&str, f64> = BTreeMap::new();
+    for r in s.sweeps.values() {
+        *sweeps.entry(sweep_state_name(r.record.state)).or_default() += 1.0;
+    }
+    gauge(
+        "hdmi_sweeps",
+        "Sweeps by state.",
+        sweeps.into_iter().map(|(k, v)| (format!("{{state=\"{k}\"}}"), v)).collect(),
+    );
+    let mut speeds = Vec::new();
+    for t in s.tasks.values().filter(|t| t.record.state == TaskState::Running as i32) {
+        let last = s
+            .journal()
+            .metrics(t.record.id)
+            .ok()
+            .and_then(|m| m.into_iter().rev().find(|(_, n, _)| n == "steps_per_s"));
+        if let Some((_, _, v)) = last {
+            speeds.push((format!("{{job=\"{}\",task=\"{}\"}}", t.record.job_id, t.record.name), v));
+        }
+    }
+    gauge("hdmi_task_steps_per_second", "Training steps per second of running tasks.", speeds);
+    let (sent, received) = hdmi_shared::transport::traffic();
+    out +=
+        "# HELP hdmi_transport_bytes_total Bytes this coordinator sent and received over zenoh.\n";
+    out += "# TYPE hdmi_transport_bytes_total counter\n";
+    out += &format!("hdmi_transport_bytes_total{{direction=\"sent\"}} {sent}\n");
+    out += &format!("hdmi_transport_bytes_total{{direction=\"received\"}} {received}\n");
+    out
+}
+
+async fn prometheus(State(h): State<Arc<Http>>, headers: HeaderMap, Query(p): Params) -> Response {
+    if let Err(r) = authorize(&h, &headers, &p) {
+        return r;
+    }
+    let text = prometheus_text(&h.shared.lock());
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response()
+}
