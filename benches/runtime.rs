@@ -6,7 +6,9 @@
 //!    memcpy of the same bytes;
 //! 2. batched env steps (64 envs) from a sim actor over iceoryx2 and zenoh, beside stepping the
 //!    same envs in this process;
-//! 3. 1000 trivial tasks through the coordinator and 2 workers (scheduler overhead).
+//! 3. 1000 trivial tasks through the coordinator and 2 workers (scheduler overhead);
+//! 4. sweeps of 1000 trivial (0 ms) and 100 short (100 ms) trials, each trial its own job
+//!    (per-trial overhead, beside Ray Tune's published figures).
 //!
 //! Each figure is the median of several repetitions.
 
@@ -180,6 +182,45 @@ fn main() {
         tasks as f64 / seconds,
         1000.0 * seconds / tasks as f64
     );
+
+    // 4. Sweeps of trivial trials: every trial its own job (a sleep task), proposed, submitted,
+    // run and settled by the coordinator, with 4 trials in flight on the 2 workers.
+    for (trials, ms) in [(1000u32, 0u64), (100, 100)] {
+        let sweep = format!(
+            "[sweep]\nname = \"bench-{ms}ms\"\nnum_trials = {trials}\nmax_concurrent = 4\n\
+             [sweep.objective]\ntask = \"sleep-0\"\nmetric = \"value\"\n[sweep.search]\nalgorithm = \"random\"\n\
+             [params]\n\"sleep.value\" = {{ uniform = [0.0, 1.0] }}\n\
+             [base]\nname = \"t\"\n[base.sleep]\ntasks = 1\nms = {ms}\n"
+        );
+        let seconds = rt.block_on(async {
+            let start = Instant::now();
+            let s = client
+                .submit_sweep(api::SubmitSweepRequest { sweep_toml: sweep, origin: "bench".into() })
+                .await
+                .unwrap()
+                .into_inner();
+            loop {
+                let s = client
+                    .get_sweep(api::GetSweepRequest { sweep_id: s.id })
+                    .await
+                    .unwrap()
+                    .into_inner();
+                if s.state != api::SweepState::Running as i32 {
+                    assert_eq!(s.state, api::SweepState::Done as i32, "{}", s.error);
+                    assert_eq!(s.trials.len(), trials as usize);
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            start.elapsed().as_secs_f64()
+        });
+        let ideal = trials as f64 * ms as f64 / 1000.0 / 2.0;
+        println!(
+            "sweep: {trials} trials of {ms} ms, 2 workers: {seconds:.2} s, {:.2} ms per trial, ideal {ideal:.1} s, bookkeeping {:.0}% (Ray Tune anchor: 10,000 one-second trials in 715 s against 625 s ideal; ~200 ms per trivial trial)",
+            1000.0 * seconds / trials as f64,
+            100.0 * (seconds - ideal) / seconds
+        );
+    }
 
     // 1. A 64 MiB file in a folder a worker served (the first sleep task's output folder).
     let job = rt.block_on(client.get_job(api::GetJobRequest { job_id: id })).unwrap().into_inner();

@@ -624,6 +624,7 @@ mod tests {
             if name.ends_with(".toml")
                 && !name.starts_with("flat-")
                 && !name.starts_with("subgoals-")
+                && !name.starts_with("sweep-")
             {
                 let text = std::fs::read_to_string(&path).unwrap();
                 plan(&parse(&text, &name).unwrap_or_else(|e| panic!("{name}: {e}"))).unwrap();
@@ -631,6 +632,24 @@ mod tests {
             }
         }
         assert!(checked >= 1, "no job config in {}", dir.display());
+    }
+
+    /// Every sweep file shipped in `configs/` loads, and its parameters are fields of its base.
+    #[test]
+    fn shipped_sweep_files_check_against_their_base() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut checked = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let name = path.file_name().unwrap().to_string_lossy().into_owned();
+            if name.starts_with("sweep-") && name.ends_with(".toml") {
+                let text = hdmi_coordinator::sweep::Sweep::inline_file(&path).unwrap();
+                let sweep = hdmi_coordinator::sweep::Sweep::from_text(&text, &name).unwrap();
+                sweep.check(&HdmiPlanner, &name).unwrap_or_else(|e| panic!("{name}: {e}"));
+                checked += 1;
+            }
+        }
+        assert!(checked >= 1, "no sweep file in {}", dir.display());
     }
 
     #[test]

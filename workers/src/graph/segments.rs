@@ -31,10 +31,40 @@ pub fn anchor_subgoals(traj: &[f32], subgoals: &[f32], dim: usize) -> Vec<usize>
     anchors
 }
 
+/// How a stretch of raw states shorter than a segment becomes one.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShortSegments {
+    /// Keep its states one env step apart and hold the subgoal for the rest: the plan's next
+    /// state is the next env step, which is what Diffuser's tracking rule and a one-step inverse
+    /// dynamics assume.
+    #[default]
+    Pad,
+    /// Interpolate it in time to M states, like the longer stretches are subsampled.
+    Stretch,
+}
+
+/// Where each of the `m` states of a segment made from `len` raw rows comes from: (row, fraction
+/// of the way to the next row). Longer stretches are subsampled evenly in time; shorter ones are
+/// stretched or padded with their last row, as `short` says.
+pub fn segment_positions(len: usize, m: usize, short: ShortSegments) -> Vec<(usize, f32)> {
+    if short == ShortSegments::Pad && len <= m {
+        (0..m).map(|j| (j.min(len - 1), 0.0)).collect()
+    } else {
+        (0..m).map(|j| resample_position(j, len, m)).collect()
+    }
+}
+
 /// The trajectory with the anchored states replaced by their subgoals, cut into one segment per
-/// subgoal (from the previous anchor, or the start, to this anchor), each resampled to `m` states.
-/// Returns `subgoals.len() / dim` segments of `m × dim` values.
-pub fn segments(traj: &[f32], subgoals: &[f32], dim: usize, m: usize) -> Vec<Vec<f32>> {
+/// subgoal (from the previous anchor, or the start, to this anchor), each made into `m` states
+/// ([`segment_positions`]). Returns `subgoals.len() / dim` segments of `m × dim` values.
+pub fn segments(
+    traj: &[f32],
+    subgoals: &[f32],
+    dim: usize,
+    m: usize,
+    short: ShortSegments,
+) -> Vec<Vec<f32>> {
     let anchors = anchor_subgoals(traj, subgoals, dim);
     let mut states = traj.to_vec();
     for (g, &t) in subgoals.chunks_exact(dim).zip(&anchors) {
@@ -44,7 +74,7 @@ pub fn segments(traj: &[f32], subgoals: &[f32], dim: usize, m: usize) -> Vec<Vec
     anchors
         .iter()
         .map(|&end| {
-            let seg = resample(&states[start * dim..(end + 1) * dim], dim, m);
+            let seg = place(&states[start * dim..(end + 1) * dim], dim, m, short);
             start = end;
             seg
         })
@@ -64,10 +94,14 @@ pub fn resample_position(j: usize, len: usize, m: usize) -> (usize, f32) {
 
 /// `m` states linearly interpolated in time over the rows of `seg` (first and last kept exactly).
 pub fn resample(seg: &[f32], dim: usize, m: usize) -> Vec<f32> {
+    place(seg, dim, m, ShortSegments::Stretch)
+}
+
+/// The `m` states of [`segment_positions`] over the rows of `seg`.
+fn place(seg: &[f32], dim: usize, m: usize, short: ShortSegments) -> Vec<f32> {
     let len = seg.len() / dim;
     let mut out = Vec::with_capacity(m * dim);
-    for j in 0..m {
-        let (lo, frac) = resample_position(j, len, m);
+    for (lo, frac) in segment_positions(len, m, short) {
         let hi = (lo + 1).min(len - 1);
         for k in 0..dim {
             let (a, b) = (seg[lo * dim + k], seg[hi * dim + k]);
@@ -99,7 +133,7 @@ mod tests {
     fn segments_end_exactly_at_their_subgoals_and_have_m_states() {
         let traj = walk(31);
         let subgoals = [10.2, 0.5, 30.0, 0.1];
-        let segs = segments(&traj, &subgoals, 2, 6);
+        let segs = segments(&traj, &subgoals, 2, 6, ShortSegments::Pad);
         assert_eq!(segs.len(), 2);
         for (seg, g) in segs.iter().zip(subgoals.chunks_exact(2)) {
             assert_eq!(seg.len(), 6 * 2);
@@ -114,7 +148,19 @@ mod tests {
     }
 
     #[test]
-    fn short_segments_are_interpolated_not_padded() {
+    fn short_segments_keep_env_steps_and_hold_their_subgoal_when_padded() {
+        let traj = walk(4);
+        let segs = segments(&traj, &[3.0, 0.2], 2, 6, ShortSegments::Pad);
+        let xs: Vec<f32> = segs[0].chunks_exact(2).map(|s| s[0]).collect();
+        assert_eq!(xs, [0.0, 1.0, 2.0, 3.0, 3.0, 3.0]);
+        assert_eq!(&segs[0][10..], &[3.0, 0.2], "the held state is the subgoal itself");
+        let stretched = segments(&traj, &[3.0, 0.2], 2, 6, ShortSegments::Stretch);
+        let xs: Vec<f32> = stretched[0].chunks_exact(2).map(|s| s[0]).collect();
+        assert_eq!(xs, [0.0, 0.6, 1.2, 1.8, 2.4, 3.0]);
+    }
+
+    #[test]
+    fn resampling_interpolates_short_stretches() {
         let seg = [0.0, 0.0, 1.0, 10.0, 2.0, 20.0];
         let out = resample(&seg, 2, 5);
         let expected = [0.0, 0.0, 0.5, 5.0, 1.0, 10.0, 1.5, 15.0, 2.0, 20.0];

@@ -17,7 +17,7 @@ use crate::cluster::{EpisodeClusters, cluster_episodes};
 use crate::critic::{Critic, DistanceCritic, GoalSampling, GoalTransitions};
 use crate::error::{Result, invalid};
 use crate::graph::floyd_warshall::DistanceMatrix;
-use crate::graph::segments::{anchor_subgoals, resample_position, segments};
+use crate::graph::segments::{ShortSegments, anchor_subgoals, segment_positions, segments};
 use crate::graph::subgoals::subgoal_sequence;
 use crate::train::{Trainer, checkpoint};
 
@@ -241,7 +241,14 @@ pub fn subgoal_stage(
             seq.extend_from_slice(&terminal);
             sequences.push((seq, label, c as i64));
             for e in &episodes {
-                add_segments(&mut arrays, data, e, &plan.subgoals, g, &mut seg_steps);
+                add_segments(
+                    &mut arrays,
+                    data,
+                    e,
+                    &plan.subgoals,
+                    (g, cfg.segments.short),
+                    &mut seg_steps,
+                );
             }
         } else {
             let interval = (cfg.search.max_dist * cfg.data.stride as f32).max(1.0) as usize;
@@ -262,7 +269,14 @@ pub fn subgoal_stage(
                 seq.extend_from_slice(&subgoals);
                 seq.extend_from_slice(&traj[traj.len() - s..]);
                 sequences.push((seq, returns[m], m as i64));
-                add_segments(&mut arrays, data, e, &subgoals, g, &mut seg_steps);
+                add_segments(
+                    &mut arrays,
+                    data,
+                    e,
+                    &subgoals,
+                    (g, cfg.segments.short),
+                    &mut seg_steps,
+                );
             }
             subgoal_count = total as f64 / members.len() as f64;
         }
@@ -501,7 +515,7 @@ fn add_segments(
     data: &D4rlDataset,
     e: &Episode,
     subgoals: &[f32],
-    g: i64,
+    (g, short): (i64, ShortSegments),
     raw_steps: &mut Vec<usize>,
 ) {
     let s = data.observations.width;
@@ -519,15 +533,20 @@ fn add_segments(
         })
         .collect();
     let m = arrays.segment_len;
-    for (i, seg) in segments(traj, &targets, s, m).into_iter().enumerate() {
+    for (i, seg) in segments(traj, &targets, s, m, short).into_iter().enumerate() {
         if steps[i] == 0 {
             continue;
         }
         raw_steps.push(steps[i]);
         let first = if i == 0 { 0 } else { anchors[i - 1] };
-        for j in 0..m.saturating_sub(1) {
-            let (lo, _) = resample_position(j, steps[i] + 1, m);
-            arrays.segment_actions.extend_from_slice(data.actions.row(e.start + first + lo));
+        let positions = segment_positions(steps[i] + 1, m, short);
+        for &(lo, _) in &positions[..m.saturating_sub(1)] {
+            if lo < steps[i] {
+                arrays.segment_actions.extend_from_slice(data.actions.row(e.start + first + lo));
+            } else {
+                // Holding the subgoal (a padded segment): no push.
+                arrays.segment_actions.extend(std::iter::repeat_n(0.0, data.actions.width));
+            }
         }
         arrays.segments.extend_from_slice(&seg);
         arrays.segment_goal.push(g);
@@ -560,7 +579,14 @@ mod tests {
             Arrays { state_dim: 2, action_dim: 2, segment_len: m, ..Arrays::default() };
         let mut steps = Vec::new();
         // Subgoals beside rows 10 and 25; the episode's last state (row 30) ends the third segment.
-        add_segments(&mut arrays, &data, &e, &[10.0, 0.5, 25.0, 0.5], 0, &mut steps);
+        add_segments(
+            &mut arrays,
+            &data,
+            &e,
+            &[10.0, 0.5, 25.0, 0.5],
+            (0, ShortSegments::Stretch),
+            &mut steps,
+        );
         assert_eq!(steps, [10, 15, 5]);
         assert_eq!(arrays.segment_count(), 3);
         assert_eq!(arrays.segment_actions.len(), 3 * (m - 1) * 2);
@@ -581,5 +607,13 @@ mod tests {
                 assert_eq!(a[1], -1.0);
             }
         }
+        // Padded: a 3-row stretch keeps its two steps' actions, then holds (no push).
+        let mut padded =
+            Arrays { state_dim: 2, action_dim: 2, segment_len: m, ..Arrays::default() };
+        add_segments(&mut padded, &data, &e, &[2.0, 0.5], (0, ShortSegments::Pad), &mut steps);
+        assert_eq!(
+            padded.segment_actions_of(0),
+            [0.0, -1.0, 1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        );
     }
 }

@@ -6,8 +6,9 @@
 //! 2. train the distance critic on the whole dataset ([`crate::critic`]);
 //! 3. per cluster: sample the search buffer, predict the pairwise distances, cut legs ≥ MaxDist,
 //!    Floyd–Warshall, Alg. 1 from the cluster's initial to its terminal state ([`crate::graph`]);
-//! 4. cut every trajectory of the cluster into segments ending at the subgoals, resampled to M
-//!    states, and write the dataset ([`store`]).
+//! 4. cut every trajectory of the cluster into segments ending at the subgoals, M states each
+//!    (longer stretches subsampled in time, shorter ones padded with their subgoal), and write the
+//!    dataset ([`store`]).
 //!
 //! The cluster's initial and terminal states are those of its member nearest the centroid (real
 //! states: a mean of positions could lie inside a wall). The return label y of a cluster is the
@@ -116,11 +117,13 @@ impl Default for SearchConfig {
 pub struct SegmentConfig {
     /// States per segment M (the trajectory diffuser's horizon).
     pub states: usize,
+    /// Stretches of fewer than M raw states: padded with their subgoal (default) or stretched.
+    pub short: crate::graph::segments::ShortSegments,
 }
 
 impl Default for SegmentConfig {
     fn default() -> Self {
-        Self { states: 20 }
+        Self { states: 20, short: Default::default() }
     }
 }
 
