@@ -117,6 +117,7 @@ fn is_final(body: &serde_json::Value) -> bool {
 
 type EventStream = Pin<Box<dyn Stream<Item = Result<api::JobEvent, Status>> + Send>>;
 type ChunkStream = Pin<Box<dyn Stream<Item = Result<api::ArtifactChunk, Status>> + Send>>;
+type SweepStream = Pin<Box<dyn Stream<Item = Result<api::Sweep, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl Coordinator for Api {
@@ -383,6 +384,43 @@ impl Coordinator for Api {
         let s = self.shared.lock();
         let sweeps = s.sweeps.keys().filter_map(|&id| sweep_view(&s, id)).collect();
         Ok(Response::new(api::ListSweepsResponse { sweeps }))
+    }
+
+    type WatchSweepStream = SweepStream;
+
+    async fn watch_sweep(
+        &self,
+        req: Request<api::WatchSweepRequest>,
+    ) -> Result<Response<SweepStream>, Status> {
+        let id = require_id(req.into_inner().sweep_id, "sweep_id")?;
+        if !self.shared.lock().sweeps.contains_key(&id) {
+            return Err(Status::not_found(format!("no sweep {id}")));
+        }
+        let shared = self.shared.clone();
+        let (tx, rx) = tokio::sync::mpsc::channel(16);
+        tokio::spawn(async move {
+            // Trials change state on the scheduler's clock; a snapshot goes out when they did.
+            let fingerprint = |v: &api::Sweep| {
+                (v.state, v.trials.iter().map(|t| (t.state, t.job_ids.len())).collect::<Vec<_>>())
+            };
+            let mut last = None;
+            loop {
+                let Some(view) = sweep_view(&shared.lock(), id) else { return };
+                let now = fingerprint(&view);
+                let ended = view.state != api::SweepState::Running as i32;
+                if last.as_ref() != Some(&now) {
+                    last = Some(now);
+                    if tx.send(Ok(view)).await.is_err() {
+                        return;
+                    }
+                }
+                if ended {
+                    return;
+                }
+                tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
     async fn cancel_sweep(

@@ -299,7 +299,7 @@ impl Scheduler {
             .filter(|task| task.record.state == TaskState::Running as i32)
             .map(|task| task.record.key.clone())
             .collect();
-        let candidates: Vec<u64> = self
+        let mut candidates: Vec<u64> = self
             .tasks
             .values()
             .filter(|task| {
@@ -307,6 +307,23 @@ impl Scheduler {
             })
             .map(|task| task.record.id)
             .collect();
+        // Fair sharing: the job (or, for a sweep's trials, the sweep) with the fewest running
+        // tasks goes first; among equals, the oldest task.
+        let mut sweep_of: BTreeMap<u64, u64> = BTreeMap::new();
+        for (id, run) in &self.sweeps {
+            for job in run.trials.iter().flat_map(|t| &t.jobs) {
+                sweep_of.insert(*job, *id);
+            }
+        }
+        let group = |job: u64| sweep_of.get(&job).map_or((0u8, job), |s| (1u8, *s));
+        let mut running: BTreeMap<(u8, u64), usize> = BTreeMap::new();
+        for task in self.tasks.values().filter(|t| t.record.state == TaskState::Running as i32) {
+            *running.entry(group(task.record.job_id)).or_default() += 1;
+        }
+        candidates.sort_by_key(|id| {
+            let job = self.tasks[id].record.job_id;
+            (running.get(&group(job)).copied().unwrap_or(0), *id)
+        });
         for id in candidates {
             let record = self.tasks[&id].record.clone();
             if let Some((_, out, summary)) = self.journal.artifact(&record.key)?
@@ -698,4 +715,43 @@ fn link_task(job_out: &Path, name: &str, out: &Path) {
     let _ = std::fs::remove_file(&link);
     #[cfg(unix)]
     let _ = std::os::unix::fs::symlink(out, &link);
+}
+
+#[cfg(test)]
+mod tests {
+    use hdmi_shared::runtime::{AgentInfo, Role};
+
+    use super::*;
+    use crate::dag::TaskSpec;
+
+    fn sleeps(name: &str, n: usize) -> JobPlan {
+        JobPlan {
+            name: name.into(),
+            resolved: json!({}),
+            tasks: (0..n)
+                .map(|i| TaskSpec {
+                    name: format!("sleep-{i}"),
+                    kind: "sleep".into(),
+                    spec: json!({ "ms": 0, "index": i, "job": name }),
+                    deps: Vec::new(),
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn workers_are_shared_fairly_between_jobs() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let mut s =
+            Scheduler::open(dir.path(), RetryPolicy::default()).unwrap_or_else(|e| panic!("{e}"));
+        let a = s.submit("", &sleeps("a", 4)).unwrap_or_else(|_| panic!("submit a"));
+        let b = s.submit("", &sleeps("b", 4)).unwrap_or_else(|_| panic!("submit b"));
+        s.register(AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 4))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let order: Vec<u64> = (0..4)
+            .map(|_| s.next("w").unwrap_or_else(|e| panic!("{e}")).map_or(0, |t| t.job_id))
+            .collect();
+        // The older job does not take every slot: each start goes to the job running fewer.
+        assert_eq!(order, [a, b, a, b]);
+    }
 }

@@ -167,31 +167,27 @@ pub fn run(cmd: SweepCommand) -> Result<()> {
                 let s = c.inner.submit_sweep(r).await.map_err(status)?.into_inner();
                 println!("{}", s.id);
                 if watch {
-                    let mut settled = 0;
-                    loop {
-                        let s = c.sweep(s.id).await?;
-                        let done: Vec<&api::Trial> = s
+                    let r = c.req(api::WatchSweepRequest { sweep_id: s.id });
+                    let mut stream = c.inner.watch_sweep(r).await.map_err(status)?.into_inner();
+                    let mut last = None;
+                    while let Some(s) = stream.message().await.map_err(status)? {
+                        let settled = s
                             .trials
                             .iter()
                             .filter(|t| t.state != TrialState::Running as i32)
-                            .collect();
-                        if done.len() != settled {
-                            settled = done.len();
-                            eprintln!(
-                                "sweep {}: {settled}/{} trials settled, {} running",
-                                s.id,
-                                s.num_trials,
-                                s.trials.len() - settled
-                            );
-                        }
-                        if s.state != SweepState::Running as i32 {
-                            print_sweep(&s);
-                            if s.state != SweepState::Done as i32 {
-                                bail!("sweep {} {}: {}", s.id, sweep_state_name(s.state), s.error);
-                            }
-                            break;
-                        }
-                        tokio::time::sleep(Duration::from_millis(500)).await;
+                            .count();
+                        eprintln!(
+                            "sweep {}: {settled}/{} trials settled, {} running",
+                            s.id,
+                            s.num_trials,
+                            s.trials.len() - settled
+                        );
+                        last = Some(s);
+                    }
+                    let s = last.ok_or_else(|| anyhow!("the sweep's stream ended at once"))?;
+                    print_sweep(&s);
+                    if s.state != SweepState::Done as i32 {
+                        bail!("sweep {} {}: {}", s.id, sweep_state_name(s.state), s.error);
                     }
                 }
             }

@@ -1,0 +1,69 @@
+#!/usr/bin/env python3
+"""Where an HDMI evaluation loses its score, from the per-episode records of a job.
+
+    ops/bench/hdmi_episodes.py runs/jobs/NNNN-NAME [--map maze2d-umaze]
+
+For each HDMI evaluation protocol of the job it counts: episodes whose first subgoal plan crosses
+a wall (the straight legs between consecutive subgoals sampled at 21 points, a point in a wall
+cell counting), episodes that reach the goal, and how many of the wall-free plans reach it. The
+layouts are D4RL's (row 0 at the top; a position (x, y) lies in cell (round(x), round(y))).
+Standard library only.
+"""
+import argparse
+import glob
+import json
+import os
+
+LAYOUTS = {
+    "maze2d-umaze": ["#####", "#GOO#", "###O#", "#OOO#", "#####"],
+    "maze2d-medium": ["########", "#OO##OO#", "#OO#OOO#", "##OOO###", "#OO#OOO#", "#O#OO#O#",
+                      "#OOO#OG#", "########"],
+    "maze2d-large": ["############", "#OOOO#OOOOO#", "#O##O#O#O#O#", "#OOOOOO#OOO#",
+                     "#O####O###O#", "#OO#O#OOOOO#", "##O#O#O#O###", "#OO#OOO#OGO#",
+                     "############"],
+}
+
+
+def in_wall(grid, x, y):
+    r, c = int(round(x)), int(round(y))
+    if r < 0 or c < 0 or r >= len(grid) or c >= len(grid[0]):
+        return True
+    return grid[r][c] == "#"
+
+
+def crosses(grid, plan):
+    for (a, b), (c, d) in zip(plan, plan[1:]):
+        for k in range(21):
+            t = k / 20
+            if in_wall(grid, a + (c - a) * t, b + (d - b) * t):
+                return True
+    return False
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("job", help="a job's run folder (runs/jobs/NNNN-NAME)")
+    ap.add_argument("--map", default="maze2d-umaze", choices=sorted(LAYOUTS))
+    args = ap.parse_args()
+    grid = LAYOUTS[args.map]
+    for protocol in ["single", "multi2d"]:
+        files = sorted(glob.glob(os.path.join(args.job, "tasks", f"evaluate-hdmi-{protocol}-*", "episodes.jsonl")))
+        rows = [json.loads(line) for f in files for line in open(f)]
+        if not rows:
+            continue
+        crossing = [crosses(grid, r["first_plan"]) for r in rows]
+        reached = [r["steps_to_goal"] is not None for r in rows]
+        free = [g for c, g in zip(crossing, reached) if not c]
+        print(json.dumps({
+            "protocol": protocol,
+            "episodes": len(rows),
+            "first_plan_crosses_a_wall": sum(crossing),
+            "goal_reached": sum(reached),
+            "wall_free_plans_reaching_the_goal": [sum(free), len(free)],
+            "mean_subgoals_used": sum(r["subgoals_used"] for r in rows) / len(rows),
+            "mean_score": sum(r["score"] for r in rows) / len(rows),
+        }))
+
+
+if __name__ == "__main__":
+    main()
