@@ -77,12 +77,11 @@ pub struct HdmiPlannerConfig {
     pub return_target: f32,
     /// How the action follows the plan.
     pub action: ActionRule,
-    /// Once within `subgoal_radius` of the goal, or once every subgoal of the plan is reached,
-    /// stop planning and hold the goal at rest: the action rule steers toward (goal position,
-    /// zero velocity), as Diffuser's protocol does once its plan has run out (reference/maze2d.md
-    /// §6.4). Without it the last leg is a trajectory plan from beside the goal to the goal,
-    /// which the trajectory diffuser (trained on segments resampled to M states) tends to make
-    /// nearly static: on maze2d-umaze, agents then stop about 0.5 from the goal.
+    /// Once within `subgoal_radius` of the goal, stop planning and hold the goal at rest: the
+    /// action rule steers toward (goal position, zero velocity), as Diffuser's protocol does once
+    /// its plan has run out (reference/maze2d.md §6.4). Without it an agent that reached the goal
+    /// drifts off again (on maze2d-umaze, episodes started at the goal scored 5 to 23 instead of
+    /// 200).
     pub hold_goal: bool,
 }
 
@@ -494,10 +493,8 @@ impl Policy for HdmiPlanner {
         let n = self.goal.length as usize;
         if self.cfg.hold_goal {
             for (i, o) in obs.iter().enumerate() {
-                let e = &self.envs[i];
-                let at_goal = near(self.position(o), self.position(&e.goal));
-                let used_up = !e.goal_plan.is_empty() && e.reached.len() >= n - 1;
-                self.envs[i].holding |= at_goal || used_up;
+                let at_goal = near(self.position(o), self.position(&self.envs[i].goal));
+                self.envs[i].holding |= at_goal;
             }
         }
         for (i, o) in obs.iter().enumerate() {

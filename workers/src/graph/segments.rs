@@ -35,13 +35,22 @@ pub fn anchor_subgoals(traj: &[f32], subgoals: &[f32], dim: usize) -> Vec<usize>
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ShortSegments {
-    /// Keep its states one env step apart and hold the subgoal for the rest: the plan's next
-    /// state is the next env step, which is what Diffuser's tracking rule and a one-step inverse
-    /// dynamics assume.
-    #[default]
-    Pad,
     /// Interpolate it in time to M states, like the longer stretches are subsampled.
+    #[default]
     Stretch,
+    /// Keep its states one env step apart and hold the subgoal for the rest: the plan's next
+    /// state is then the next env step, which is what Diffuser's tracking rule and a one-step
+    /// inverse dynamics assume. Measured worse on maze2d-umaze (single-task 32.0 against 61-73
+    /// stretched; Multi2D 113 against 111): agents stall beside the corner goal.
+    Pad,
+}
+
+impl ShortSegments {
+    /// Whether this is the default (left out of serialized configs, so that configs written
+    /// before the option existed keep their content addresses).
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 /// Where each of the `m` states of a segment made from `len` raw rows comes from: (row, fraction

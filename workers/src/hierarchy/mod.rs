@@ -6,9 +6,9 @@
 //! 2. train the distance critic on the whole dataset ([`crate::critic`]);
 //! 3. per cluster: sample the search buffer, predict the pairwise distances, cut legs ≥ MaxDist,
 //!    Floyd–Warshall, Alg. 1 from the cluster's initial to its terminal state ([`crate::graph`]);
-//! 4. cut every trajectory of the cluster into segments ending at the subgoals, M states each
-//!    (longer stretches subsampled in time, shorter ones padded with their subgoal), and write the
-//!    dataset ([`store`]).
+//! 4. cut every trajectory of the cluster into segments ending at the subgoals, resampled to M
+//!    states (`segments.short = "pad"` pads shorter stretches instead), and write the dataset
+//!    ([`store`]).
 //!
 //! The cluster's initial and terminal states are those of its member nearest the centroid (real
 //! states: a mean of positions could lie inside a wall). The return label y of a cluster is the
@@ -117,7 +117,10 @@ impl Default for SearchConfig {
 pub struct SegmentConfig {
     /// States per segment M (the trajectory diffuser's horizon).
     pub states: usize,
-    /// Stretches of fewer than M raw states: padded with their subgoal (default) or stretched.
+    /// Stretches of fewer than M raw states: stretched in time (default) or padded with their
+    /// subgoal. Left out of the serialized config at its default, so that extraction configs from
+    /// before this option keep their content addresses (and their cached artifacts).
+    #[serde(skip_serializing_if = "crate::graph::segments::ShortSegments::is_default")]
     pub short: crate::graph::segments::ShortSegments,
 }
 
