@@ -402,6 +402,9 @@ impl HdmiPlanner {
     }
 
     fn plan_trajectories(&mut self, rows: &[usize]) {
+        if rows.is_empty() {
+            return;
+        }
         let m = self.trajectory.length;
         let keep = self.cfg.history.min(m as usize - 1);
         let mut constraints = Vec::with_capacity(rows.len());
@@ -489,14 +492,14 @@ impl Policy for HdmiPlanner {
         let near = |p: [f32; 2], q: [f32; 2]| {
             ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() < radius
         };
-        // Subgoals reached: RHC keeps them as the goal plan's prefix.
-        let n = self.goal.length as usize;
         if self.cfg.hold_goal {
             for (i, o) in obs.iter().enumerate() {
                 let at_goal = near(self.position(o), self.position(&self.envs[i].goal));
                 self.envs[i].holding |= at_goal;
             }
         }
+        // Subgoals reached: RHC keeps them as the goal plan's prefix.
+        let n = self.goal.length as usize;
         for (i, o) in obs.iter().enumerate() {
             let e = &self.envs[i];
             if e.holding || e.goal_plan.is_empty() || e.reached.len() >= n - 1 {

@@ -168,11 +168,13 @@ fn plans_keep_their_inpainted_prefix_goal_history_and_subgoal() {
 fn receding_horizon_fixes_one_more_subgoal_per_replan() {
     let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
     let dir = trained();
-    // A radius that every subgoal meets: each step reaches the next one.
+    // A radius that every subgoal meets: each step reaches the next one (and the goal too, so the
+    // planner must not stop there to hold it).
     let cfg = HdmiPlannerConfig {
         goal: ddim(),
         trajectory: ddim(),
         subgoal_radius: 100.0,
+        hold_goal: false,
         ..Default::default()
     };
     let mut p = planner(dir.path(), cfg);
@@ -218,4 +220,35 @@ fn a_batch_plans_for_each_env_what_it_plans_alone() {
     let (g0, _, _) = batch.plans(0);
     let (g1, _, _) = batch.plans(1);
     assert!(!close(&g0[S..2 * S], &g1[S..2 * S], 1e-3));
+}
+
+#[test]
+fn an_env_at_its_goal_holds_it_at_rest_without_planning() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    let cfg = HdmiPlannerConfig {
+        goal: ddim(),
+        trajectory: ddim(),
+        action: hdmi_workers::planner::ActionRule::Track,
+        ..Default::default()
+    };
+    let mut p = planner(dir.path(), cfg);
+    // Env 0 starts 0.1 from its goal (inside the 0.5 radius), env 1 far from its own.
+    let obs = [2.4, 2.5, 0.1, -0.1, 0.5, 0.5, 0.1, -0.1];
+    let goals = [2.5, 2.5, 2.5, 0.5];
+    p.reset(&obs, &goals).unwrap();
+    for _ in 0..3 {
+        let a = p.act(&obs).unwrap();
+        // Diffuser's rule toward (goal, zero velocity): (2.5 − 2.4) + (0 − 0.1), (2.5 − 2.5) + (0 + 0.1).
+        assert!(close(&a[..2], &[0.0, 0.1], 1e-4), "{a:?}");
+    }
+    assert_eq!(p.trace(0).plans, [0, 0], "the holding env never planned");
+    assert!(p.trace(1).plans[0] >= 1 && p.trace(1).plans[1] >= 3, "{:?}", p.trace(1).plans);
+    // Every env holding: nothing left to plan, still an action each.
+    let mut q = planner(
+        dir.path(),
+        HdmiPlannerConfig { goal: ddim(), trajectory: ddim(), ..Default::default() },
+    );
+    q.reset(&obs[..4], &goals[..2]).unwrap();
+    assert_eq!(q.act(&obs[..4]).unwrap().len(), 2);
 }
