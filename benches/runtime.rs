@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 use hdmi_shared::api::coordinator_client::CoordinatorClient;
 use hdmi_shared::api::{self, JobState};
 use hdmi_shared::exchange::fetch_file_via;
-use hdmi_shared::transport::{Bus, BusOptions, Endpoint, Route};
+use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Route};
 use hdmi_sim::remote::{OpenRequest, SimClient};
 
 struct Proc(Child);
@@ -107,6 +107,7 @@ fn serve_blob(zenoh: &str) {
     rt.block_on(async {
         let bus = Bus::open(&BusOptions::client(
             Endpoint::parse(zenoh).unwrap(),
+            LinkSecurity::default(),
             Some(Duration::from_secs(30)),
         ))
         .await
@@ -161,6 +162,7 @@ fn main() {
     let bus = rt
         .block_on(Bus::open(&BusOptions::client(
             Endpoint::parse(&zenoh).unwrap(),
+            LinkSecurity::default(),
             Some(Duration::from_secs(30)),
         )))
         .unwrap();

@@ -35,6 +35,9 @@ command -v protoc >/dev/null 2>&1 || need_apt+=(protobuf-compiler)
 command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
 # The dashboard test renders the coordinator's page in real headless Chromium.
 command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
+# The TLS tests check certificates with openssl and fetch the HTTPS dashboard with curl.
+command -v openssl >/dev/null 2>&1 || need_apt+=(openssl)
+command -v curl >/dev/null 2>&1 || need_apt+=(curl)
 if [ ${#need_apt[@]} -gt 0 ]; then
   sudo=""
   [ "$(id -u)" -eq 0 ] || sudo="sudo"

@@ -7,6 +7,7 @@
 //! - `cli::subgoals`: `hdmi subgoals extract | show` (the hierarchical dataset);
 //! - `cli::runtime`: `hdmi run`, `hdmi coordinator | worker | sim-actor`, `hdmi job ...`,
 //!   `hdmi launch slurm | kubernetes` (the distributed runtime);
+//! - `cli::certs`: `hdmi certs` (a CA and node certificates for cluster TLS);
 //! - `job`: job configs and the planner that turns them into task DAGs;
 //! - `figures`: PNG figures (Maze2D maps with trajectories and subgoals);
 //! - `progress`: progress reporting for long commands (a bar on a terminal, periodic lines otherwise).
@@ -63,6 +64,8 @@ enum Command {
     /// Checkpoints of running jobs: fetch one from the agent that wrote it, verified.
     #[command(subcommand)]
     Checkpoint(CheckpointCommand),
+    /// Make a CA and a node certificate for a cluster's TLS (zenoh links, API, dashboard).
+    Certs(cli::certs::CertsArgs),
     /// Start workers and sim actors on a cluster (Slurm script, Kubernetes manifests).
     #[command(subcommand)]
     Launch(cli::runtime::LaunchCommand),
@@ -93,6 +96,7 @@ fn main() -> ExitCode {
         Command::Worker(args) => cli::runtime::agent(hdmi_shared::runtime::Role::Worker, args),
         Command::SimActor(args) => cli::runtime::agent(hdmi_shared::runtime::Role::SimActor, args),
         Command::Launch(cmd) => cli::runtime::launch(cmd),
+        Command::Certs(args) => cli::certs::run(args),
         Command::Checkpoint(CheckpointCommand::Fetch(args)) => cli::checkpoint::fetch(args),
     };
     match result {

@@ -347,7 +347,7 @@ fn a_worker_in_another_network_namespace_trains_over_zenoh_tcp_and_its_checkpoin
 
 #[test]
 fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_envs() {
-    use hdmi_shared::transport::{Bus, BusOptions, Endpoint, Route};
+    use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Route};
     use hdmi_sim::remote::{OpenRequest, SimClient};
     let _serial = serial();
     let mut c = Cluster::new(None);
@@ -357,6 +357,7 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
     let bus = rt
         .block_on(Bus::open(&BusOptions::client(
             Endpoint::parse(&c.zenoh_listen).unwrap(),
+            LinkSecurity::default(),
             Some(Duration::from_secs(30)),
         )))
         .unwrap();

@@ -27,6 +27,44 @@ pub struct AgentFleet {
     pub worker_slots: u32,
     /// Threads each agent uses (libtorch, rayon).
     pub threads: u32,
+    /// How the agents authenticate to the coordinator.
+    #[serde(default)]
+    pub security: AgentSecurity,
+}
+
+/// Where agents find their zenoh credentials: paths as the agents' nodes see them (a shared
+/// filesystem under Slurm, a mounted Secret under Kubernetes).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct AgentSecurity {
+    /// The CA certificate that signed the coordinator's (`tls/` endpoints).
+    pub zenoh_ca: Option<String>,
+    /// The user agents log in as.
+    pub zenoh_user: Option<String>,
+    /// The file holding its password.
+    pub zenoh_password_file: Option<String>,
+}
+
+impl AgentFleet {
+    /// The arguments that start one agent (`role` is `worker` or `sim-actor`), after the program.
+    pub fn agent_args(&self, role: &str, id: &str) -> Vec<String> {
+        let mut args = vec![role.to_owned(), "--coordinator".into(), self.coordinator.clone()];
+        args.extend(["--id".to_owned(), id.to_owned()]);
+        if role == "worker" {
+            args.extend(["--slots".to_owned(), self.worker_slots.to_string()]);
+        }
+        args.extend(["--threads".to_owned(), self.threads.to_string()]);
+        let s = &self.security;
+        for (flag, value) in [
+            ("--zenoh-ca", &s.zenoh_ca),
+            ("--zenoh-user", &s.zenoh_user),
+            ("--zenoh-password-file", &s.zenoh_password_file),
+        ] {
+            if let Some(v) = value {
+                args.extend([flag.to_owned(), v.clone()]);
+            }
+        }
+        args
+    }
 }
 
 /// Local child processes of `program` (the `hdmi` binary), restarted when they die.
@@ -48,31 +86,11 @@ impl LocalLauncher {
         let f = l.fleet.clone();
         for i in 0..f.workers {
             let id = format!("local-worker-{i}");
-            let args = vec![
-                "worker".into(),
-                "--coordinator".into(),
-                f.coordinator.clone(),
-                "--id".into(),
-                id.clone(),
-                "--slots".into(),
-                f.worker_slots.to_string(),
-                "--threads".into(),
-                f.threads.to_string(),
-            ];
-            l.spawn(id, args)?;
+            l.spawn(id.clone(), f.agent_args("worker", &id))?;
         }
         for i in 0..f.sim_actors {
             let id = format!("local-sim-{i}");
-            let args = vec![
-                "sim-actor".into(),
-                "--coordinator".into(),
-                f.coordinator.clone(),
-                "--id".into(),
-                id.clone(),
-                "--threads".into(),
-                f.threads.to_string(),
-            ];
-            l.spawn(id, args)?;
+            l.spawn(id.clone(), f.agent_args("sim-actor", &id))?;
         }
         Ok(l)
     }
@@ -182,25 +200,53 @@ pub fn slurm_script(fleet: &AgentFleet, o: &SlurmOptions) -> String {
     } else {
         String::new()
     };
+    // Each step's inner shell expands the Slurm ids; every other word is quoted for it.
+    let command = |role: &str, tag: &str| {
+        let id = format!("slurm-$SLURM_JOB_ID-{tag}-$SLURM_PROCID");
+        let words: Vec<String> = std::iter::once(o.program.clone())
+            .chain(fleet.agent_args(role, &id))
+            .map(|w| if w == id { format!("\"{w}\"") } else { double_quoted(&w) })
+            .collect();
+        words.join(" ")
+    };
     s += &format!(
-        "srun --exclusive --ntasks={w} --cpus-per-task={t}{gpus} bash -c '{p} worker --coordinator {c} --id slurm-$SLURM_JOB_ID-worker-$SLURM_PROCID --slots {slots} --threads {t}' &\n",
+        "srun --exclusive --ntasks={w} --cpus-per-task={t}{gpus} bash -c '{cmd}' &\n",
         w = fleet.workers,
         t = fleet.threads,
-        p = o.program,
-        c = fleet.coordinator,
-        slots = fleet.worker_slots
+        cmd = command("worker", "worker"),
     );
     if fleet.sim_actors > 0 {
         s += &format!(
-            "srun --exclusive --ntasks={n} --cpus-per-task={t} bash -c '{p} sim-actor --coordinator {c} --id slurm-$SLURM_JOB_ID-sim-$SLURM_PROCID --threads {t}' &\n",
+            "srun --exclusive --ntasks={n} --cpus-per-task={t} bash -c '{cmd}' &\n",
             n = fleet.sim_actors,
             t = fleet.threads,
-            p = o.program,
-            c = fleet.coordinator
+            cmd = command("sim-actor", "sim"),
         );
     }
     s += "wait\n";
     s
+}
+
+/// `w` for a shell inside single quotes: as it is when plain, else double-quoted with `"`, `\`,
+/// `$` and backquotes escaped; a single quote (which would end the outer quotes) becomes `'\''`.
+fn double_quoted(w: &str) -> String {
+    let plain = |c: char| c.is_ascii_alphanumeric() || "/._:-=@,+%".contains(c);
+    if !w.is_empty() && w.chars().all(plain) {
+        return w.to_owned();
+    }
+    let mut out = String::from("\"");
+    for c in w.chars() {
+        match c {
+            '"' | '\\' | '$' | '`' => {
+                out.push('\\');
+                out.push(c);
+            }
+            '\'' => out.push_str("'\\''"),
+            _ => out.push(c),
+        }
+    }
+    out.push('"');
+    out
 }
 
 /// Kubernetes options.
@@ -216,7 +262,14 @@ pub struct KubernetesOptions {
     pub gpus_per_worker: u32,
     /// Memory request per pod (`4Gi`).
     pub memory: String,
+    /// A Secret mounted read-only at [`ZENOH_SECRET_DIR`] in every pod (the agents' CA
+    /// certificate and password file), if any.
+    #[serde(default)]
+    pub zenoh_secret: Option<String>,
 }
+
+/// Where [`KubernetesOptions::zenoh_secret`] is mounted.
+pub const ZENOH_SECRET_DIR: &str = "/etc/hdmi/zenoh";
 
 /// Two Job manifests (workers, sim actors) as (file name, JSON text).
 pub fn kubernetes_manifests(fleet: &AgentFleet, o: &KubernetesOptions) -> Vec<(String, String)> {
@@ -225,10 +278,14 @@ pub fn kubernetes_manifests(fleet: &AgentFleet, o: &KubernetesOptions) -> Vec<(S
         if gpus > 0 {
             limits["nvidia.com/gpu"] = json!(gpus.to_string());
         }
-        let mut args = vec![role.to_owned(), "--coordinator".into(), fleet.coordinator.clone()];
-        args.extend(["--threads".to_owned(), fleet.threads.to_string()]);
-        if role == "worker" {
-            args.extend(["--slots".to_owned(), fleet.worker_slots.to_string()]);
+        // Each pod is one agent, named after itself.
+        let args = fleet.agent_args(role, "$(POD_NAME)");
+        let mut mounts = vec![json!({ "name": "dshm", "mountPath": "/dev/shm" })];
+        let mut volumes = vec![json!({ "name": "dshm", "emptyDir": { "medium": "Memory" } })];
+        if let Some(secret) = &o.zenoh_secret {
+            mounts
+                .push(json!({ "name": "zenoh", "mountPath": ZENOH_SECRET_DIR, "readOnly": true }));
+            volumes.push(json!({ "name": "zenoh", "secret": { "secretName": secret } }));
         }
         json!({
             "apiVersion": "batch/v1",
@@ -257,9 +314,9 @@ pub fn kubernetes_manifests(fleet: &AgentFleet, o: &KubernetesOptions) -> Vec<(S
                                 { "name": "POD_NAME", "valueFrom": { "fieldRef": { "fieldPath": "metadata.name" } } }
                             ],
                             "resources": { "requests": limits.clone(), "limits": limits },
-                            "volumeMounts": [{ "name": "dshm", "mountPath": "/dev/shm" }]
+                            "volumeMounts": mounts
                         }],
-                        "volumes": [{ "name": "dshm", "emptyDir": { "medium": "Memory" } }]
+                        "volumes": volumes
                     }
                 }
             }
@@ -291,6 +348,11 @@ mod tests {
             sim_actors: 2,
             worker_slots: 1,
             threads: 8,
+            security: AgentSecurity {
+                zenoh_ca: Some("/shared/hdmi certs/ca.pem".into()),
+                zenoh_user: Some("agent".into()),
+                zenoh_password_file: Some("/shared/it's $HOME/password".into()),
+            },
         }
     }
 
@@ -323,6 +385,55 @@ mod tests {
         std::fs::write(&p, &s).unwrap();
         let ok = Command::new("bash").arg("-n").arg(&p).status().unwrap();
         assert!(ok.success(), "bash -n rejects the script");
+
+        // Run it with a stand-in `srun` (one task per step, Slurm's variables set) and a
+        // stand-in program that records its arguments: every word arrives intact.
+        let bin = dir.path().join("bin");
+        std::fs::create_dir_all(&bin).unwrap();
+        let script = |name: &str, text: &str| {
+            use std::os::unix::fs::PermissionsExt;
+            let f = bin.join(name);
+            std::fs::write(&f, text).unwrap();
+            std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o755)).unwrap();
+        };
+        script(
+            "srun",
+            "#!/bin/bash\nwhile [[ $1 == --* ]]; do shift; done\nSLURM_JOB_ID=77 SLURM_PROCID=3 \"$@\"\n",
+        );
+        script("hdmi", "#!/bin/bash\nprintf '%s\\n' \"$@\" > \"$ARGS_DIR/$1\"\n");
+        let o = SlurmOptions { program: bin.join("hdmi").display().to_string(), ..o };
+        std::fs::write(&p, slurm_script(&fleet(), &o)).unwrap();
+        let path = format!("{}:{}", bin.display(), std::env::var("PATH").unwrap_or_default());
+        let out = Command::new("bash")
+            .arg(&p)
+            .env("PATH", path)
+            .env("ARGS_DIR", dir.path())
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let args = |role: &str| std::fs::read_to_string(dir.path().join(role)).unwrap();
+        let worker = args("worker");
+        assert_eq!(
+            worker.lines().collect::<Vec<_>>(),
+            [
+                "worker",
+                "--coordinator",
+                "tcp/10.0.0.5:7447",
+                "--id",
+                "slurm-77-worker-3",
+                "--slots",
+                "1",
+                "--threads",
+                "8",
+                "--zenoh-ca",
+                "/shared/hdmi certs/ca.pem",
+                "--zenoh-user",
+                "agent",
+                "--zenoh-password-file",
+                "/shared/it's $HOME/password",
+            ]
+        );
+        assert!(args("sim-actor").contains("--id\nslurm-77-sim-3\n"), "{}", args("sim-actor"));
     }
 
     #[test]
@@ -333,6 +444,7 @@ mod tests {
             image: "registry.example/hdmi:0.1".into(),
             gpus_per_worker: 1,
             memory: "8Gi".into(),
+            zenoh_secret: Some("hdmi-zenoh".into()),
         };
         let files = kubernetes_manifests(&fleet(), &o);
         assert_eq!(files.len(), 2);
@@ -345,6 +457,19 @@ mod tests {
         assert_eq!(c["args"][2], "tcp/10.0.0.5:7447");
         assert_eq!(c["resources"]["limits"]["nvidia.com/gpu"], "1");
         assert_eq!(c["resources"]["limits"]["cpu"], "8");
+        let args: Vec<&str> =
+            c["args"].as_array().unwrap().iter().map(|a| a.as_str().unwrap()).collect();
+        for pair in [
+            ["--id", "$(POD_NAME)"],
+            ["--zenoh-user", "agent"],
+            ["--zenoh-ca", "/shared/hdmi certs/ca.pem"],
+        ] {
+            assert!(args.windows(2).any(|w| w == pair), "missing {pair:?} in {args:?}");
+        }
+        let pod = &w["spec"]["template"]["spec"];
+        assert_eq!(pod["volumes"][1]["secret"]["secretName"], "hdmi-zenoh");
+        assert_eq!(c["volumeMounts"][1]["mountPath"], ZENOH_SECRET_DIR);
+        assert_eq!(c["volumeMounts"][1]["readOnly"], true);
         let s: serde_json::Value = serde_json::from_str(&files[1].1).unwrap();
         assert_eq!(s["spec"]["completions"], 2);
         assert!(

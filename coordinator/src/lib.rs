@@ -41,6 +41,7 @@ pub mod scheduler;
 pub mod server;
 pub mod sweep;
 pub mod tensorboard;
+pub mod tls;
 
 pub use dag::{ConfigError, JobPlan, Planner, TaskSpec};
 pub use error::{Error, Result};

@@ -11,13 +11,14 @@ use hdmi_shared::runtime::{
     AGENTS, ALIVE, AgentInfo, CHECKPOINT, NEXT, NextRequest, REGISTER, REPORT, Registered, Report,
     topic,
 };
-use hdmi_shared::transport::{Bus, BusOptions, Endpoint};
+use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity};
 use tokio::sync::Notify;
 
 use crate::api::{Api, check_token};
 use crate::dag::Planner;
 use crate::error::{Error, Result};
 use crate::scheduler::{RetryPolicy, Scheduler};
+use crate::tls::ServerTls;
 
 /// How to run a coordinator.
 #[derive(Clone)]
@@ -28,6 +29,10 @@ pub struct CoordinatorOptions {
     pub grpc: SocketAddr,
     /// zenoh listen endpoint for agents.
     pub zenoh: Endpoint,
+    /// The zenoh listener's TLS identity and the users it accepts.
+    pub zenoh_security: LinkSecurity,
+    /// The certificate and key the API and the dashboard serve TLS with, if any.
+    pub tls: Option<(PathBuf, PathBuf)>,
     /// Bearer token required on every API call, if set.
     pub token: Option<String>,
     /// Dashboard and Prometheus listen address (HTTP), if any.
@@ -58,6 +63,10 @@ pub async fn serve(
     planner: Arc<dyn Planner>,
     stop: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
+    let tls = match &opts.tls {
+        Some((cert, key)) => Some(ServerTls::load(cert, key)?),
+        None => None,
+    };
     let scheduler = Scheduler::open(&opts.root, opts.policy)?;
     let shared = Arc::new(Shared {
         scheduler: Mutex::new(scheduler),
@@ -68,6 +77,7 @@ pub async fn serve(
     let bus = Bus::open(&BusOptions {
         listen: vec![opts.zenoh.clone()],
         router: true,
+        security: opts.zenoh_security.clone(),
         ..Default::default()
     })
     .await?;
@@ -85,7 +95,8 @@ pub async fn serve(
         .await
         .map_err(|e| Error::Serve(format!("cannot listen on {} for gRPC: {e}", opts.grpc)))?;
     eprintln!(
-        "coordinator: gRPC on {}, agents on {}, journal {}",
+        "coordinator: gRPC on {}://{}, agents on {}, journal {}",
+        if tls.is_some() { "https" } else { "http" },
         listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
         opts.zenoh,
         opts.root.join("journal.sqlite").display()
@@ -96,12 +107,18 @@ pub async fn serve(
                 .await
                 .map_err(|e| Error::Serve(format!("cannot listen on {addr} for HTTP: {e}")))?;
             eprintln!(
-                "coordinator: dashboard on http://{}/ (Prometheus: /metrics)",
+                "coordinator: dashboard on {}://{}/ (Prometheus: /metrics)",
+                if tls.is_some() { "https" } else { "http" },
                 l.local_addr().map(|a| a.to_string()).unwrap_or_default()
             );
             let app = crate::http::router(shared.clone(), opts.token.clone());
+            let tls = tls.clone();
             Some(AbortOnDrop(tokio::spawn(async move {
-                if let Err(e) = axum::serve(l, app).await {
+                let served = match tls {
+                    Some(tls) => axum::serve(tls.listener(l), app).await,
+                    None => axum::serve(l, app).await,
+                };
+                if let Err(e) = served {
                     eprintln!("coordinator: HTTP server: {e}");
                 }
             })))
@@ -109,7 +126,12 @@ pub async fn serve(
         None => None,
     };
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
-    let result = tonic::transport::Server::builder()
+    let mut server = tonic::transport::Server::builder();
+    if let Some(tls) = &tls {
+        server =
+            server.tls_config(tls.grpc()).map_err(|e| Error::Serve(format!("gRPC TLS: {e}")))?;
+    }
+    let result = server
         .add_service(api)
         .add_service(reflection)
         .serve_with_incoming_shutdown(incoming, stop)

@@ -13,7 +13,7 @@ use crate::runtime::{
     ALIVE, AgentInfo, Assignment, NEXT, NextRequest, REGISTER, REPORT, Registered, Report,
     ReportAck, TaskEvent, topic,
 };
-use crate::transport::{Bus, BusOptions, Endpoint, Result, Topic};
+use crate::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Result, Topic};
 
 /// The cancellation flags of the running tasks, by task id.
 type Cancels = Arc<Mutex<Vec<(u64, Arc<AtomicBool>)>>>;
@@ -102,6 +102,8 @@ impl TaskContext {
 pub struct AgentOptions {
     /// The coordinator's zenoh endpoint.
     pub coordinator: Endpoint,
+    /// TLS and credentials for the link to it.
+    pub security: LinkSecurity,
     /// Who we are.
     pub info: AgentInfo,
 }
@@ -113,7 +115,8 @@ pub async fn run_agent(
     executor: Arc<dyn Executor>,
     stop: impl std::future::Future<Output = ()>,
 ) -> Result<()> {
-    let bus = Bus::open(&BusOptions::client(opts.coordinator.clone(), None)).await?;
+    let bus = Bus::open(&BusOptions::client(opts.coordinator.clone(), opts.security.clone(), None))
+        .await?;
     let info = opts.info.clone();
     let _alive = bus.create_liveliness(&topic(ALIVE).join(&info.id)?).await?;
     let files = crate::exchange::serve_files(&bus, &info.id).await?;

@@ -10,7 +10,7 @@ use std::sync::mpsc;
 
 use hdmi_shared::transport::bulk::{decode_f32, encode_f32};
 use hdmi_shared::transport::shm::{Reply, ShmHandler, ShmServer};
-use hdmi_shared::transport::{Bus, BusOptions, Endpoint, Service};
+use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Service};
 
 pub use hdmi_shared::sim::*;
 
@@ -133,11 +133,12 @@ pub struct StepServer {
 /// Serves batched steps for `agent`, connected to the coordinator at `coordinator`.
 pub async fn serve_steps(
     coordinator: &Endpoint,
+    security: &LinkSecurity,
     agent: &str,
 ) -> hdmi_shared::transport::Result<StepServer> {
     let topic = sim_topic(agent)?;
     let (tx, rx) = mpsc::channel::<Job>();
-    let bus = Bus::open(&BusOptions::client(coordinator.clone(), None)).await?;
+    let bus = Bus::open(&BusOptions::client(coordinator.clone(), security.clone(), None)).await?;
     let shm = ShmServer::create_with(&topic, 4096, move || Sessions {
         envs: Default::default(),
         jobs: rx,

@@ -27,6 +27,8 @@ pub struct FetchArgs {
     /// Print JSON (route, bytes, sha256 per file).
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    security: crate::cli::runtime::ZenohClientSecurity,
 }
 
 /// Fetches and verifies the checkpoint.
@@ -34,7 +36,11 @@ pub fn fetch(args: FetchArgs) -> Result<()> {
     let endpoint = Endpoint::parse(&args.coordinator)?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     rt.block_on(async move {
-        let bus = Bus::open(&BusOptions::client(endpoint, Some(Duration::from_secs(30)))).await?;
+        let bus = Bus::open(&BusOptions::client(
+            endpoint,
+            args.security.link(),
+            Some(Duration::from_secs(30)),
+        )).await?;
         let loc = locate_checkpoint(&bus, args.task, Duration::from_secs(10)).await?;
         let got = fetch_checkpoint(&bus, &loc, &args.out, Duration::from_secs(30))
             .await

@@ -1,5 +1,6 @@
 //! The subcommands, one module each.
 
+pub mod certs;
 pub mod checkpoint;
 pub mod dataset;
 pub mod env;

@@ -11,13 +11,15 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use hdmi_coordinator::launcher::{AgentFleet, KubernetesOptions, LocalLauncher, SlurmOptions};
+use hdmi_coordinator::launcher::{
+    AgentFleet, AgentSecurity, KubernetesOptions, LocalLauncher, SlurmOptions,
+};
 use hdmi_coordinator::{CoordinatorOptions, RetryPolicy};
 use hdmi_shared::agent::{AgentOptions, run_agent};
 use hdmi_shared::api::coordinator_client::CoordinatorClient;
 use hdmi_shared::api::{self, JobState, TaskState, job_event};
 use hdmi_shared::runtime::{AgentInfo, Role};
-use hdmi_shared::transport::Endpoint;
+use hdmi_shared::transport::{Endpoint, LinkSecurity};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use tonic::transport::Channel;
 
@@ -45,6 +47,74 @@ pub struct CoordinatorArgs {
     /// Serve the dashboard and Prometheus metrics (HTTP) on this address.
     #[arg(long)]
     http: Option<SocketAddr>,
+    /// Serve the API and the dashboard over TLS with this certificate (PEM; `hdmi certs` makes
+    /// one).
+    #[arg(long, env = "HDMI_API_CERT", requires = "api_key")]
+    api_cert: Option<PathBuf>,
+    /// The private key (PEM) of --api-cert.
+    #[arg(long, env = "HDMI_API_KEY", requires = "api_cert")]
+    api_key: Option<PathBuf>,
+    #[command(flatten)]
+    zenoh_security: ZenohListenSecurity,
+}
+
+/// The coordinator's zenoh listener: TLS on a `tls/` endpoint, and the users agents must log
+/// in as (cluster profiles; DESIGN.md §2).
+#[derive(Args, Clone, Default)]
+pub struct ZenohListenSecurity {
+    /// The certificate (PEM) a tls/ zenoh endpoint presents.
+    #[arg(long, env = "HDMI_ZENOH_CERT", requires = "zenoh_key")]
+    zenoh_cert: Option<PathBuf>,
+    /// The private key (PEM) of --zenoh-cert.
+    #[arg(long, env = "HDMI_ZENOH_KEY", requires = "zenoh_cert")]
+    zenoh_key: Option<PathBuf>,
+    /// `user:password` lines: agents must log in as one of them.
+    #[arg(long, env = "HDMI_ZENOH_USERS")]
+    zenoh_users: Option<PathBuf>,
+}
+
+impl ZenohListenSecurity {
+    fn link(&self) -> LinkSecurity {
+        LinkSecurity {
+            tls_identity: self.zenoh_cert.clone().zip(self.zenoh_key.clone()),
+            users_file: self.zenoh_users.clone(),
+            ..LinkSecurity::default()
+        }
+    }
+}
+
+/// How an agent (or the CLI) proves itself to the coordinator's zenoh listener and checks it.
+#[derive(Args, Clone, Default)]
+pub struct ZenohClientSecurity {
+    /// The CA certificate (PEM) that signed the coordinator's zenoh certificate (tls/ endpoints).
+    #[arg(long, env = "HDMI_ZENOH_CA")]
+    zenoh_ca: Option<PathBuf>,
+    /// The user to log in as (with --zenoh-password-file).
+    #[arg(long, env = "HDMI_ZENOH_USER", requires = "zenoh_password_file")]
+    zenoh_user: Option<String>,
+    /// The file holding that user's password.
+    #[arg(long, env = "HDMI_ZENOH_PASSWORD_FILE", requires = "zenoh_user")]
+    zenoh_password_file: Option<PathBuf>,
+}
+
+impl ZenohClientSecurity {
+    pub(crate) fn link(&self) -> LinkSecurity {
+        LinkSecurity {
+            tls_ca: self.zenoh_ca.clone(),
+            credentials: self.zenoh_user.clone().zip(self.zenoh_password_file.clone()),
+            ..LinkSecurity::default()
+        }
+    }
+
+    /// The same settings as an agent's arguments (paths as the agent's node sees them).
+    fn agent_args(&self) -> AgentSecurity {
+        let path = |p: &Option<PathBuf>| p.as_ref().map(|p| p.display().to_string());
+        AgentSecurity {
+            zenoh_ca: path(&self.zenoh_ca),
+            zenoh_user: self.zenoh_user.clone(),
+            zenoh_password_file: path(&self.zenoh_password_file),
+        }
+    }
 }
 
 /// `hdmi worker` and `hdmi sim-actor`.
@@ -62,6 +132,8 @@ pub struct AgentArgs {
     /// Threads per task (libtorch intra-op, rayon).
     #[arg(long, default_value_t = 1)]
     threads: u32,
+    #[command(flatten)]
+    security: ZenohClientSecurity,
 }
 
 /// How to reach the API.
@@ -73,6 +145,9 @@ pub struct ApiArgs {
     /// Bearer token (or HDMI_TOKEN).
     #[arg(long, env = "HDMI_TOKEN", hide_env_values = true)]
     pub(crate) token: Option<String>,
+    /// The CA certificate (PEM) that signed the coordinator's, for an https:// API.
+    #[arg(long, env = "HDMI_API_CA")]
+    pub(crate) api_ca: Option<PathBuf>,
 }
 
 /// `hdmi job ...`.
@@ -198,6 +273,10 @@ pub enum LaunchCommand {
         /// Memory per pod.
         #[arg(long, default_value = "8Gi")]
         memory: String,
+        /// A Secret (the agents' CA certificate, password file) mounted read-only at
+        /// /etc/hdmi/zenoh in every pod: point --zenoh-ca and --zenoh-password-file into it.
+        #[arg(long)]
+        zenoh_secret: Option<String>,
         /// Folder for the manifests.
         #[arg(long, default_value = "ops/kubernetes")]
         out_dir: PathBuf,
@@ -222,18 +301,36 @@ pub struct FleetArgs {
     /// Threads per agent.
     #[arg(long, default_value_t = 4)]
     threads: u32,
+    /// How agents authenticate to the coordinator: paths as the nodes see them.
+    #[command(flatten)]
+    security: ZenohClientSecurity,
+    /// Launch agents that reach the coordinator over plain TCP with no user and password
+    /// (refused otherwise: cluster links use TLS or user/password).
+    #[arg(long)]
+    insecure: bool,
 }
 
 impl FleetArgs {
     fn fleet(&self) -> Result<AgentFleet> {
         let ep = Endpoint::parse(&self.coordinator)?;
-        Ok(AgentFleet {
+        let fleet = AgentFleet {
             coordinator: ep.to_string(),
             workers: self.workers,
             sim_actors: self.sim_actors,
             worker_slots: self.worker_slots,
             threads: self.threads,
-        })
+            security: self.security.agent_args(),
+        };
+        if ep.is_tls() && self.security.zenoh_ca.is_none() {
+            bail!("--coordinator {ep} is TLS: give the agents the CA certificate (--zenoh-ca)");
+        }
+        if !self.insecure && !ep.is_tls() && self.security.zenoh_user.is_none() {
+            bail!(
+                "cluster agents must reach the coordinator over TLS (a tls/ --coordinator) or log in \
+                 (--zenoh-user, --zenoh-password-file); --insecure launches them without either"
+            );
+        }
+        Ok(fleet)
     }
 }
 
@@ -260,6 +357,8 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
         root: args.root,
         grpc: args.grpc,
         zenoh: Endpoint::parse(&args.zenoh)?,
+        zenoh_security: args.zenoh_security.link(),
+        tls: args.api_cert.zip(args.api_key),
         token: args.token,
         http: args.http,
         policy: RetryPolicy { max_attempts: args.max_attempts.max(1), ..RetryPolicy::default() },
@@ -275,6 +374,7 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
 /// `hdmi worker` / `hdmi sim-actor`.
 pub fn agent(role: Role, args: AgentArgs) -> Result<()> {
     let coordinator = Endpoint::parse(&args.coordinator)?;
+    let security = args.security.link();
     // Before this process makes iceoryx2 resources of its own: iceoryx2 tells a dead node by its
     // process lock, which a process cannot see on its own nodes.
     let cleaned = hdmi_shared::transport::shm::remove_stale_resources();
@@ -293,10 +393,12 @@ pub fn agent(role: Role, args: AgentArgs) -> Result<()> {
     runtime()?.block_on(async move {
         // A sim actor also serves batched env steps (iceoryx2 on this host, zenoh elsewhere).
         let _steps = match role {
-            Role::SimActor => Some(hdmi_sim::remote::serve_steps(&coordinator, &info.id).await?),
+            Role::SimActor => {
+                Some(hdmi_sim::remote::serve_steps(&coordinator, &security, &info.id).await?)
+            }
             Role::Worker => None,
         };
-        run_agent(AgentOptions { coordinator, info }, executor, shutdown_signal()).await
+        run_agent(AgentOptions { coordinator, security, info }, executor, shutdown_signal()).await
     })?;
     Ok(())
 }
@@ -308,13 +410,33 @@ pub struct Client {
 }
 
 impl Client {
-    /// Connects to `url`, retrying for up to `patience`.
-    pub async fn connect(url: &str, token: Option<String>, patience: Duration) -> Result<Self> {
+    /// Connects to the API `api` names, retrying for up to `patience`.
+    pub async fn connect(api: &ApiArgs, patience: Duration) -> Result<Self> {
+        let url = &api.api;
+        let mut endpoint = tonic::transport::Endpoint::from_shared(url.clone())
+            .with_context(|| format!("invalid API URL {url}"))?;
+        match &api.api_ca {
+            Some(ca) => {
+                let pem = std::fs::read(ca)
+                    .with_context(|| format!("cannot read the API CA {}", ca.display()))?;
+                let tls = tonic::transport::ClientTlsConfig::new()
+                    .ca_certificate(tonic::transport::Certificate::from_pem(pem));
+                endpoint = endpoint.tls_config(tls).with_context(|| format!("TLS for {url}"))?;
+            }
+            None if url.starts_with("https://") => {
+                bail!(
+                    "{url} is https: give the CA certificate that signed the coordinator's (--api-ca)"
+                )
+            }
+            None => {}
+        }
+        let token = api.token.clone();
         let deadline = std::time::Instant::now() + patience;
         loop {
-            match CoordinatorClient::connect(url.to_owned()).await {
-                Ok(inner) => {
-                    return Ok(Self { inner: inner.max_decoding_message_size(64 << 20), token });
+            match endpoint.connect().await {
+                Ok(channel) => {
+                    let inner = CoordinatorClient::new(channel).max_decoding_message_size(64 << 20);
+                    return Ok(Self { inner, token });
                 }
                 Err(e) if std::time::Instant::now() >= deadline => {
                     bail!(
@@ -581,8 +703,8 @@ fn job_json(job: &api::Job) -> serde_json::Value {
 pub fn job(cmd: JobCommand) -> Result<()> {
     runtime()?.block_on(async move {
         let connect = |a: &ApiArgs| {
-            let (url, token) = (a.api.clone(), a.token.clone());
-            async move { Client::connect(&url, token, Duration::from_secs(3)).await }
+            let a = a.clone();
+            async move { Client::connect(&a, Duration::from_secs(3)).await }
         };
         match cmd {
             JobCommand::Submit { config, watch, api } => {
@@ -700,6 +822,8 @@ pub fn run(args: RunArgs) -> Result<()> {
             root: args.root.clone(),
             grpc,
             zenoh: zenoh.clone(),
+            zenoh_security: LinkSecurity::default(),
+            tls: None,
             token: token.clone(),
             http: args.http,
             policy: RetryPolicy {
@@ -720,6 +844,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             sim_actors: cfg.runtime.sim_actors,
             worker_slots: cfg.runtime.worker_slots,
             threads: cfg.runtime.threads,
+            security: AgentSecurity::default(),
         };
         let exe = std::env::current_exe().context("cannot find the hdmi binary")?;
         let launcher = LocalLauncher::start(exe, fleet, args.root.join("logs"))
@@ -740,11 +865,11 @@ pub fn run(args: RunArgs) -> Result<()> {
             })
         };
         let outcome = async {
-            let url = format!("http://{grpc}");
-            let mut client = Client::connect(&url, token.clone(), Duration::from_secs(30)).await?;
+            let api = ApiArgs { api: format!("http://{grpc}"), token: token.clone(), api_ca: None };
+            let mut client = Client::connect(&api, Duration::from_secs(30)).await?;
             let job = client.submit(&text, &origin).await?;
             let id = job.id;
-            let mut watcher = Client::connect(&url, token.clone(), Duration::from_secs(5)).await?;
+            let mut watcher = Client::connect(&api, Duration::from_secs(5)).await?;
             tokio::select! {
                 job = watcher.watch(id, false) => job,
                 () = shutdown_signal() => {
@@ -811,11 +936,19 @@ pub fn launch(cmd: LaunchCommand) -> Result<()> {
             image,
             gpus_per_worker,
             memory,
+            zenoh_secret,
             out_dir,
         } => {
             let files = hdmi_coordinator::launcher::kubernetes_manifests(
                 &fleet.fleet()?,
-                &KubernetesOptions { name, namespace, image, gpus_per_worker, memory },
+                &KubernetesOptions {
+                    name,
+                    namespace,
+                    image,
+                    gpus_per_worker,
+                    memory,
+                    zenoh_secret,
+                },
             );
             std::fs::create_dir_all(&out_dir)
                 .with_context(|| format!("cannot create {}", out_dir.display()))?;

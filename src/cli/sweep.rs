@@ -152,8 +152,8 @@ impl Client {
 pub fn run(cmd: SweepCommand) -> Result<()> {
     runtime()?.block_on(async move {
         let connect = |a: &ApiArgs| {
-            let (url, token) = (a.api.clone(), a.token.clone());
-            async move { Client::connect(&url, token, Duration::from_secs(3)).await }
+            let a = a.clone();
+            async move { Client::connect(&a, Duration::from_secs(3)).await }
         };
         match cmd {
             SweepCommand::Submit { file, watch, api } => {

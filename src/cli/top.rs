@@ -121,8 +121,7 @@ fn frame(
 /// `hdmi top`.
 pub fn run(args: TopArgs) -> Result<()> {
     runtime()?.block_on(async move {
-        let mut c =
-            Client::connect(&args.api.api, args.api.token.clone(), Duration::from_secs(3)).await?;
+        let mut c = Client::connect(&args.api, Duration::from_secs(3)).await?;
         loop {
             let r = c.req(api::ListWorkersRequest {});
             let workers = c.inner.list_workers(r).await.map_err(status)?.into_inner().workers;

@@ -51,6 +51,43 @@ pub struct Cluster {
     pub coordinator: Option<Proc>,
     pub agents: BTreeMap<String, Proc>,
     pub netns: Option<String>,
+    /// TLS on every listener and a zenoh log-in for agents, when set.
+    pub secure: Option<Secure>,
+}
+
+/// A secured cluster's files: `hdmi certs` output in `dir`, and the one zenoh user.
+pub struct Secure {
+    pub dir: PathBuf,
+    pub user: String,
+    pub password_file: PathBuf,
+}
+
+impl Secure {
+    /// Certificates, a users file and a password file under `dir`.
+    pub fn create(dir: &Path) -> Self {
+        let out = hdmi_command(None).args(["certs", "--out"]).arg(dir).output().unwrap();
+        assert!(out.status.success(), "hdmi certs: {}", String::from_utf8_lossy(&out.stderr));
+        std::fs::write(dir.join("users"), "agent:correct horse\nother:battery staple\n").unwrap();
+        let password_file = dir.join("password");
+        std::fs::write(&password_file, "correct horse\n").unwrap();
+        Self { dir: dir.to_path_buf(), user: "agent".into(), password_file }
+    }
+
+    pub fn file(&self, name: &str) -> String {
+        self.dir.join(name).to_str().unwrap().to_owned()
+    }
+
+    /// What an agent adds to log in.
+    pub fn agent_args(&self) -> Vec<String> {
+        vec![
+            "--zenoh-ca".into(),
+            self.file("ca.pem"),
+            "--zenoh-user".into(),
+            self.user.clone(),
+            "--zenoh-password-file".into(),
+            self.password_file.to_str().unwrap().to_owned(),
+        ]
+    }
 }
 
 pub fn hdmi_command(netns: Option<&str>) -> Command {
@@ -70,7 +107,21 @@ impl Cluster {
     }
 
     pub fn with_zenoh(token: Option<&str>, zenoh_listen: &str, netns: Option<&str>) -> Self {
+        Self::build(token, zenoh_listen, netns, false)
+    }
+
+    /// A coordinator serving TLS on every listener (zenoh `tls/`, gRPC, dashboard) and
+    /// requiring a zenoh log-in; `worker`/`sim_actor`/`api` use the matching credentials.
+    pub fn secure(token: Option<&str>) -> Self {
+        Self::build(token, &format!("tls/127.0.0.1:{}", free_port()), None, true)
+    }
+
+    fn build(token: Option<&str>, zenoh_listen: &str, netns: Option<&str>, secure: bool) -> Self {
         let dir = tempfile::tempdir().unwrap();
+        let secure = secure.then(|| {
+            let certs = dir.path().join("certs");
+            Secure::create(&certs)
+        });
         let mut c = Self {
             root: dir.path().join("runs"),
             _dir: dir,
@@ -81,6 +132,7 @@ impl Cluster {
             coordinator: None,
             agents: BTreeMap::new(),
             netns: netns.map(str::to_owned),
+            secure,
         };
         c.start_coordinator();
         c
@@ -108,6 +160,11 @@ impl Cluster {
         if let Some(t) = &self.token {
             cmd.args(["--token", t]);
         }
+        if let Some(s) = &self.secure {
+            let (cert, key) = (s.file("node.pem"), s.file("node.key"));
+            cmd.args(["--api-cert", &cert, "--api-key", &key, "--zenoh-cert", &cert]);
+            cmd.args(["--zenoh-key", &key, "--zenoh-users", &s.file("users")]);
+        }
         let log = self.log("coordinator");
         cmd.stdout(log.try_clone().unwrap()).stderr(log).stdin(Stdio::null());
         self.coordinator = Some(Proc(cmd.spawn().unwrap()));
@@ -121,6 +178,9 @@ impl Cluster {
     pub fn agent(&mut self, role: &str, id: &str, endpoint: &str, netns: Option<&str>) {
         let mut cmd = hdmi_command(netns);
         cmd.args([role, "--coordinator", endpoint, "--id", id, "--threads", "1"]);
+        if let Some(s) = &self.secure {
+            cmd.args(s.agent_args());
+        }
         let log = self.log(id);
         cmd.stdout(log.try_clone().unwrap()).stderr(log).stdin(Stdio::null());
         self.agents.insert(id.to_owned(), Proc(cmd.spawn().unwrap()));
@@ -159,11 +219,20 @@ impl Cluster {
 
     pub fn api_with(&self, args: &[&str], token: Option<&str>) -> Output {
         let mut cmd = hdmi_command(self.netns.as_deref());
-        cmd.args(args).env("HDMI_API", format!("http://{}", self.grpc)).env_remove("HDMI_TOKEN");
+        cmd.args(args).env("HDMI_API", self.api_url()).env_remove("HDMI_TOKEN");
+        if let Some(s) = &self.secure {
+            cmd.env("HDMI_API_CA", s.file("ca.pem"));
+        }
         if let Some(t) = token {
             cmd.env("HDMI_TOKEN", t);
         }
         cmd.output().unwrap()
+    }
+
+    /// The API's URL (https when secure).
+    pub fn api_url(&self) -> String {
+        let scheme = if self.secure.is_some() { "https" } else { "http" };
+        format!("{scheme}://{}", self.grpc)
     }
 
     pub fn ok(&self, args: &[&str]) -> String {

@@ -1,7 +1,8 @@
 //! The one transport API every hdmi process uses (DESIGN.md §2): publish/subscribe and
 //! request/reply on validated [`Topic`]s, liveliness, and bulk arrays.
 //!
-//! - [`Bus`] is a zenoh session with explicit TCP endpoints and scouting off (never multicast):
+//! - [`Bus`] is a zenoh session with explicit TCP or TLS endpoints and scouting off (never multicast),
+//!   optionally with user/password authentication ([`LinkSecurity`]):
 //!   control messages (serde, JSON-encoded), events, liveliness tokens, and bulk bytes across hosts.
 //! - [`shm`] is the iceoryx2 side: zero-copy slices between processes of one host, for bulk
 //!   payloads (checkpoints, observation/action batches). [`Route::for_peer`] picks it when the
@@ -17,6 +18,7 @@ pub mod shm;
 
 use std::fmt;
 use std::future::Future;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -32,7 +34,7 @@ pub enum TransportError {
     /// A topic or endpoint string is malformed.
     #[error("invalid {what} `{value}`: {reason}")]
     Invalid {
-        /// "topic" or "endpoint".
+        /// "topic", "endpoint", "security file"…
         what: &'static str,
         /// The string.
         value: String,
@@ -145,13 +147,13 @@ impl fmt::Display for Topic {
     }
 }
 
-/// A zenoh TCP endpoint, `tcp/HOST:PORT` (the only transport compiled in; TLS for clusters is a
-/// feature away).
+/// A zenoh endpoint: `tcp/HOST:PORT`, or `tls/HOST:PORT` for a TLS link (cluster profiles; the
+/// session then needs the certificates of a [`LinkSecurity`]).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Endpoint(String);
 
 impl Endpoint {
-    /// Validates `s` (`tcp/127.0.0.1:7447`, `tcp/[::1]:7447`, `tcp/node12:7447`); a bare
+    /// Validates `s` (`tcp/127.0.0.1:7447`, `tcp/[::1]:7447`, `tls/node12:7447`); a bare
     /// `HOST:PORT` gets the `tcp/` prefix.
     pub fn parse(s: &str) -> Result<Self> {
         let full = if s.contains('/') { s.to_owned() } else { format!("tcp/{s}") };
@@ -160,7 +162,10 @@ impl Endpoint {
             value: s.to_owned(),
             reason: reason.to_owned(),
         };
-        let rest = full.strip_prefix("tcp/").ok_or_else(|| bad("only tcp/ endpoints"))?;
+        let rest = full
+            .strip_prefix("tcp/")
+            .or_else(|| full.strip_prefix("tls/"))
+            .ok_or_else(|| bad("only tcp/ and tls/ endpoints"))?;
         let (host, port) = rest.rsplit_once(':').ok_or_else(|| bad("expected HOST:PORT"))?;
         if host.is_empty() {
             return Err(bad("empty host"));
@@ -172,6 +177,11 @@ impl Endpoint {
     /// The endpoint string zenoh takes.
     pub fn as_str(&self) -> &str {
         &self.0
+    }
+
+    /// Whether the link is TLS.
+    pub fn is_tls(&self) -> bool {
+        self.0.starts_with("tls/")
     }
 }
 
@@ -220,6 +230,97 @@ impl Route {
     }
 }
 
+/// How a session proves who it is and checks its peers (DESIGN.md §2, security): TLS links
+/// and zenoh's user/password authentication. All paths are PEM or text files read by zenoh at
+/// open; [`LinkSecurity::check`] names a missing one first.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct LinkSecurity {
+    /// The CA certificate that signed the router's certificate (a client of `tls/` endpoints).
+    pub tls_ca: Option<PathBuf>,
+    /// The certificate and private key a `tls/` listener presents (the coordinator).
+    pub tls_identity: Option<(PathBuf, PathBuf)>,
+    /// The user name and the file holding the password this session presents.
+    pub credentials: Option<(String, PathBuf)>,
+    /// `user:password` lines, one per user, that a router accepts; with it set, sessions
+    /// without valid credentials are refused.
+    pub users_file: Option<PathBuf>,
+}
+
+impl LinkSecurity {
+    /// Checks that what `opts` needs is given and every named file is readable.
+    pub fn check(&self, opts: &BusOptions) -> Result<()> {
+        let missing = |e: &Endpoint, what: &str| TransportError::Invalid {
+            what: "endpoint",
+            value: e.to_string(),
+            reason: format!("a TLS endpoint needs {what}"),
+        };
+        if let Some(e) = opts.listen.iter().find(|e| e.is_tls())
+            && self.tls_identity.is_none()
+        {
+            return Err(missing(
+                e,
+                "a certificate and key to listen with (--zenoh-cert, --zenoh-key)",
+            ));
+        }
+        if let Some(e) = opts.connect.iter().find(|e| e.is_tls())
+            && self.tls_ca.is_none()
+        {
+            return Err(missing(
+                e,
+                "the CA certificate that signed the coordinator's (--zenoh-ca)",
+            ));
+        }
+        let files = self
+            .tls_ca
+            .iter()
+            .chain(self.users_file.iter())
+            .chain(self.tls_identity.iter().flat_map(|(c, k)| [c, k]));
+        for f in files.chain(self.credentials.iter().map(|(_, p)| p)) {
+            std::fs::metadata(f).map_err(|e| TransportError::Invalid {
+                what: "security file",
+                value: f.display().to_string(),
+                reason: e.to_string(),
+            })?;
+        }
+        Ok(())
+    }
+
+    /// The zenoh config entries (key, JSON5 value).
+    fn entries(&self) -> Result<Vec<(&'static str, String)>> {
+        let path = |p: &PathBuf| serde_json::to_string(&p.to_string_lossy()).unwrap_or_default();
+        let mut out = Vec::new();
+        if let Some(ca) = &self.tls_ca {
+            out.push(("transport/link/tls/root_ca_certificate", path(ca)));
+        }
+        if let Some((cert, key)) = &self.tls_identity {
+            out.push(("transport/link/tls/listen_certificate", path(cert)));
+            out.push(("transport/link/tls/listen_private_key", path(key)));
+        }
+        if let Some((user, file)) = &self.credentials {
+            let password = std::fs::read_to_string(file).map_err(|e| TransportError::Invalid {
+                what: "password file",
+                value: file.display().to_string(),
+                reason: e.to_string(),
+            })?;
+            let password = password.trim_end_matches(['\n', '\r']);
+            if user.is_empty() || password.is_empty() {
+                return Err(TransportError::Invalid {
+                    what: "credentials",
+                    value: format!("{user} ({})", file.display()),
+                    reason: "the user and the password must not be empty".into(),
+                });
+            }
+            let json = |v: &str| serde_json::to_string(v).unwrap_or_default();
+            out.push(("transport/auth/usrpwd/user", json(user)));
+            out.push(("transport/auth/usrpwd/password", json(password)));
+        }
+        if let Some(users) = &self.users_file {
+            out.push(("transport/auth/usrpwd/dictionary_file", path(users)));
+        }
+        Ok(out)
+    }
+}
+
 /// How a [`Bus`] joins the mesh. (The derived default has `patience: None`: wait forever.)
 #[derive(Clone, Debug, Default)]
 pub struct BusOptions {
@@ -236,12 +337,14 @@ pub struct BusOptions {
     /// How long a client waits for its router to be reachable at open (`None`: forever, as
     /// agents started before their coordinator do).
     pub patience: Option<Duration>,
+    /// TLS and authentication.
+    pub security: LinkSecurity,
 }
 
 impl BusOptions {
     /// A client of the coordinator at `endpoint`, waiting for it at most `patience`.
-    pub fn client(endpoint: Endpoint, patience: Option<Duration>) -> Self {
-        Self { connect: vec![endpoint], patience, ..Default::default() }
+    pub fn client(endpoint: Endpoint, security: LinkSecurity, patience: Option<Duration>) -> Self {
+        Self { connect: vec![endpoint], patience, security, ..Default::default() }
     }
 }
 
@@ -255,17 +358,26 @@ impl Bus {
     /// Opens a session (client, or router when asked): explicit endpoints, multicast and gossip
     /// scouting off.
     pub async fn open(opts: &BusOptions) -> Result<Self> {
+        // zenoh reports a refused log-in or certificate as "unable to connect": say what to check.
+        let secured =
+            opts.security != LinkSecurity::default() || opts.connect.iter().any(Endpoint::is_tls);
         let endpoints = || {
             format!(
-                "listen {:?}, connect {:?}",
+                "listen {:?}, connect {:?}{}",
                 opts.listen.iter().map(Endpoint::as_str).collect::<Vec<_>>(),
-                opts.connect.iter().map(Endpoint::as_str).collect::<Vec<_>>()
+                opts.connect.iter().map(Endpoint::as_str).collect::<Vec<_>>(),
+                if secured && !opts.connect.is_empty() {
+                    "; if the coordinator is up, it refused the CA certificate or the user/password"
+                } else {
+                    ""
+                }
             )
         };
         let open_err = |e: zenoh::Error| TransportError::Open {
             endpoints: endpoints(),
             reason: e.to_string(),
         };
+        opts.security.check(opts)?;
         let mut config = zenoh::Config::default();
         let list = |v: &[Endpoint]| {
             serde_json::to_string(&v.iter().map(Endpoint::as_str).collect::<Vec<_>>())
@@ -285,7 +397,10 @@ impl Bus {
             ("transport/link/tx/lease", lease.to_string()),
             ("transport/link/tx/keep_alive", "4".into()),
             ("adminspace/enabled", "false".into()),
-        ] {
+        ]
+        .into_iter()
+        .chain(opts.security.entries()?)
+        {
             config.insert_json5(key, &value).map_err(open_err)?;
         }
         // A client cannot open before its router listens: retry until it does.
@@ -573,7 +688,9 @@ mod tests {
     fn endpoints_are_validated() {
         assert_eq!(Endpoint::parse("127.0.0.1:7447").unwrap().as_str(), "tcp/127.0.0.1:7447");
         assert_eq!(Endpoint::parse("tcp/node1:80").unwrap().as_str(), "tcp/node1:80");
-        for bad in ["udp/1.2.3.4:5", "tcp/1.2.3.4", "tcp/:80", "tcp/h:99999", "h:x"] {
+        let tls = Endpoint::parse("tls/head.cluster:7447").unwrap();
+        assert!(tls.is_tls() && !Endpoint::parse("h:1").unwrap().is_tls());
+        for bad in ["udp/1.2.3.4:5", "tls/:80", "tcp/1.2.3.4", "tcp/:80", "tcp/h:99999", "h:x"] {
             assert!(Endpoint::parse(bad).is_err(), "{bad}");
         }
     }
