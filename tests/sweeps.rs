@@ -171,6 +171,13 @@ fn asha_stops_weak_trials_and_bad_sweep_files_are_refused_naming_the_field() {
     let e =
         bad("range.toml", "num_trials = 2\n", "\"sleep.value\" = { log_uniform = [0.0, 1.0] }\n");
     assert!(e.contains("params.\"sleep.value\"") && e.contains("0 < low"), "{e}");
+    // PBT clones the objective task's checkpoints: a sleep task has none, and one job per trial.
+    let pbt = "num_trials = 2\n[sweep.scheduler]\nalgorithm = \"pbt\"\ninterval = 3\n";
+    let e = bad("pbt-kind.toml", pbt, "\"sleep.value\" = { uniform = [0.0, 1.0] }\n");
+    assert!(e.contains("sweep.objective.task") && e.contains("`sleep`"), "{e}");
+    let seeds = format!("seeds = 2\nseed_paths = [\"sleep.steps\"]\n{pbt}");
+    let e = bad("pbt-seeds.toml", &seeds, "\"sleep.value\" = { uniform = [0.0, 1.0] }\n");
+    assert!(e.contains("sweep.seeds") && e.contains("one seed"), "{e}");
     let sweeps: i64 = db.query_row("SELECT COUNT(*) FROM sweeps", [], |r| r.get(0)).unwrap();
     assert_eq!(sweeps, 1, "refused sweeps are not journaled");
 }
@@ -242,4 +249,96 @@ fn a_coordinator_killed_mid_sweep_resumes_it_without_losing_or_repeating_a_trial
     assert_eq!(repeated, 0, "a trial's job was submitted twice");
     let sleeps_run = task_runs(&c, "sleep-0").0;
     assert_eq!(sleeps_run, 8, "each trial's task ran once");
+}
+
+#[test]
+fn pbt_continues_a_lagging_trial_from_the_leaders_checkpoint() {
+    let _one = serial();
+    let mut c = Cluster::new(None);
+    c.worker("w0");
+    c.worker("w1");
+    c.sim_actor("sim0");
+    // Two trials of a tiny flat-diffuser job, one with a learning rate too small to learn: at
+    // every 100 steps the worse one (by its latest training loss) takes the better one's latest
+    // checkpoint and a perturbed point.
+    let file = write(
+        &c,
+        "pbt.toml",
+        &format!(
+            "[sweep]\nname = \"pbt\"\nmax_concurrent = 2\n\
+             [sweep.objective]\ntask = \"train\"\nmetric = \"loss\"\nmode = \"min\"\n\
+             [sweep.search]\nalgorithm = \"grid\"\n\
+             [sweep.scheduler]\nalgorithm = \"pbt\"\ninterval = 100\nquantile = 0.5\nresample_prob = 0.0\n\
+             [params]\n\"train.train.adam.lr\" = {{ grid = [1e-7, 2e-3] }}\n\
+             [base]\nname = \"t\"\n{}{}",
+            DATASET.replace("[dataset]", "[base.dataset]"),
+            train_section(600, 50).replace("[train", "[base.train")
+        ),
+    );
+    let out = c.api(&["sweep", "submit", &file]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let id = String::from_utf8(out.stdout).unwrap().trim().to_owned();
+    let s = wait_sweep(&c, &id, Duration::from_secs(600));
+    assert_eq!(s["state"], "done", "{s:#}{}", c.logs());
+
+    let db = c.journal();
+    let exploits: Vec<(i64, i64, i64, i64, i64, i64)> = db
+        .prepare("SELECT trial, step, source, source_task, source_step, job FROM exploits ORDER BY rowid")
+        .unwrap()
+        .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?, r.get(5)?)))
+        .unwrap()
+        .map(Result::unwrap)
+        .collect();
+    assert!(!exploits.is_empty(), "no exploit step{}", c.logs());
+    let (trial, step, source, _, _, _) = exploits[0];
+    assert_eq!((trial, source), (0, 1), "the lagging trial (lr 1e-7) exploits the other first");
+    assert!(step >= 100, "{exploits:?}");
+    // The trial's last exploit (earlier ones' jobs were cancelled by the next): its trainer
+    // started from the source's checkpoint, not from scratch, and ran to the end.
+    let &(_, _, _, source_task, source_step, job) =
+        exploits.iter().rev().find(|e| e.0 == 0).unwrap();
+    assert!(source_step >= 50, "{exploits:?}");
+    let (task_id, summary): (i64, String) = db
+        .query_row(
+            "SELECT id, summary FROM tasks WHERE job_id = ?1 AND name = 'train'",
+            [job],
+            |r| Ok((r.get(0)?, r.get(1)?)),
+        )
+        .unwrap();
+    let summary: Value = serde_json::from_str(&summary).unwrap();
+    assert_eq!(summary["warm_started_from"]["task"], source_task, "{summary:#}");
+    assert_eq!(summary["warm_started_from"]["step"], source_step, "{summary:#}");
+    assert_eq!(summary["step"], 600, "{summary:#}");
+    let first_step: i64 = db
+        .query_row(
+            "SELECT MIN(step) FROM metrics WHERE task_id = ?1 AND name = 'loss'",
+            [task_id],
+            |r| r.get(0),
+        )
+        .unwrap();
+    // Its first reading is the cloned weights' own (or later, when an identical earlier exploit
+    // job, cancelled, had trained the same run part of the way and this one resumed it).
+    assert!(first_step >= source_step, "it reported from step {first_step}, before its start");
+    // The trial now carries its last explored point (the source's, perturbed: with resampling
+    // off, the grid value moves to a neighbour), its lineage of jobs, and a value.
+    let trials = s["trials"].as_array().unwrap();
+    let t0 = trials.iter().find(|t| t["index"] == 0).unwrap();
+    let last_point: String = db
+        .query_row(
+            "SELECT point FROM exploits WHERE trial = 0 ORDER BY rowid DESC LIMIT 1",
+            [],
+            |r| r.get(0),
+        )
+        .unwrap();
+    let last_point: Value = serde_json::from_str(&last_point).unwrap();
+    assert_eq!(t0["params"], last_point, "{t0:#}");
+    assert_eq!(t0["state"], "done", "{t0:#}");
+    assert!(t0["value"].as_f64().is_some_and(f64::is_finite), "{t0:#}");
+    let jobs: Vec<i64> = serde_json::from_str(
+        &db.query_row("SELECT jobs FROM trials WHERE idx = 0", [], |r| r.get::<_, String>(0))
+            .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(jobs.last(), Some(&job), "{jobs:?}");
+    assert_eq!(jobs.len(), 1 + exploits.iter().filter(|e| e.0 == 0).count(), "{jobs:?}");
 }

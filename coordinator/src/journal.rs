@@ -46,6 +46,10 @@ CREATE TABLE IF NOT EXISTS trials (
     sweep_id INTEGER NOT NULL REFERENCES sweeps(id), idx INTEGER NOT NULL, point TEXT NOT NULL,
     jobs TEXT NOT NULL, state INTEGER NOT NULL, value REAL, error TEXT NOT NULL DEFAULT '',
     PRIMARY KEY (sweep_id, idx));
+CREATE TABLE IF NOT EXISTS exploits (
+    sweep_id INTEGER NOT NULL REFERENCES sweeps(id), trial INTEGER NOT NULL,
+    step INTEGER NOT NULL, source INTEGER NOT NULL, source_task INTEGER NOT NULL,
+    source_step INTEGER NOT NULL, point TEXT NOT NULL, job INTEGER NOT NULL, unix REAL NOT NULL);
 CREATE INDEX IF NOT EXISTS events_by_job ON events (job_id, seq);
 CREATE INDEX IF NOT EXISTS metrics_by_task ON metrics (task_id, step);
 ";
@@ -136,7 +140,7 @@ pub struct TrialRecord {
     pub index: u64,
     /// Its parameters (JSON object: path → value).
     pub point: serde_json::Value,
-    /// Its jobs, one per seed.
+    /// Its jobs, one per seed; under PBT, one per exploit step, the current one last.
     pub jobs: Vec<u64>,
     /// `TrialState` as its proto number.
     pub state: i32,
@@ -144,6 +148,27 @@ pub struct TrialRecord {
     pub value: Option<f64>,
     /// Why it failed.
     pub error: String,
+}
+
+/// A PBT exploit step: a trial continued from another trial's checkpoint with new parameters.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ExploitRecord {
+    /// Its sweep.
+    pub sweep_id: u64,
+    /// The trial that exploited.
+    pub trial: u64,
+    /// Its training step when it did.
+    pub step: u64,
+    /// The trial whose checkpoint it took.
+    pub source: u64,
+    /// The source's task, and the step of the checkpoint taken.
+    pub source_task: u64,
+    /// The checkpoint's step.
+    pub source_step: u64,
+    /// The explored parameters.
+    pub point: serde_json::Value,
+    /// The job that continues the trial.
+    pub job: u64,
 }
 
 /// One attempt of a task.
@@ -648,6 +673,54 @@ impl Journal {
             )
             .map_err(sql(&self.path))?;
         Ok(())
+    }
+
+    /// Records a PBT exploit step.
+    pub fn insert_exploit(&self, e: &ExploitRecord) -> Result<()> {
+        self.conn
+            .execute(
+                "INSERT INTO exploits (sweep_id, trial, step, source, source_task, source_step,
+                 point, job, unix) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+                params![
+                    e.sweep_id as i64,
+                    e.trial as i64,
+                    e.step as i64,
+                    e.source as i64,
+                    e.source_task as i64,
+                    e.source_step as i64,
+                    json(&e.point),
+                    e.job as i64,
+                    crate::scheduler::now()
+                ],
+            )
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// A sweep's exploit steps, in order.
+    pub fn exploits(&self, sweep_id: u64) -> Result<Vec<ExploitRecord>> {
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT trial, step, source, source_task, source_step, point, job FROM exploits
+                 WHERE sweep_id = ?1 ORDER BY rowid",
+            )
+            .map_err(sql(&self.path))?;
+        let rows = stmt
+            .query_map(params![sweep_id as i64], |r| {
+                Ok(ExploitRecord {
+                    sweep_id,
+                    trial: r.get::<_, i64>(0)? as u64,
+                    step: r.get::<_, i64>(1)? as u64,
+                    source: r.get::<_, i64>(2)? as u64,
+                    source_task: r.get::<_, i64>(3)? as u64,
+                    source_step: r.get::<_, i64>(4)? as u64,
+                    point: parse(&r.get::<_, String>(5)?),
+                    job: r.get::<_, i64>(6)? as u64,
+                })
+            })
+            .map_err(sql(&self.path))?;
+        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
     }
 
     /// Every trial of every sweep, by sweep and index.

@@ -17,7 +17,6 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use hdmi_shared::agent::TaskContext;
-use hdmi_shared::exchange::{fetch_checkpoint, locate_checkpoint};
 use hdmi_shared::runtime::{AGENTS, AgentInfo, Assignment, Role, topic};
 use hdmi_shared::sim::{OBS_DIM, OpenRequest, SimClient};
 use hdmi_shared::transport::Route;
@@ -105,40 +104,14 @@ fn err(e: impl std::fmt::Display) -> String {
     e.to_string()
 }
 
-/// Fetches the latest checkpoint of input `name` into `out/checkpoints/name` through the
-/// checkpoint exchange. An input served from the artifact cache may have been written by a process
-/// that is gone (an earlier run): then its own folder is read, when this host can see it (the
-/// loader still checks every file against the checkpoint's manifest).
+/// Fetches the latest checkpoint of input `name` into `out/checkpoints/name`.
 fn fetch(task: &Assignment, ctx: &TaskContext, name: &str) -> Result<std::path::PathBuf, String> {
     let art = task
         .inputs
         .get(name)
         .ok_or_else(|| format!("task `{}` needs the output of `{name}`", task.name))?;
-    let (bus, rt) = ctx.bus();
     let parent = task.out.join("checkpoints").join(name);
-    std::fs::create_dir_all(&parent).map_err(|e| format!("{}: {e}", parent.display()))?;
-    let got = rt.block_on(async {
-        let loc = locate_checkpoint(bus, art.task_id, Duration::from_secs(5)).await?;
-        fetch_checkpoint(bus, &loc, &parent, Duration::from_secs(60)).await
-    });
-    match got {
-        Ok(got) => {
-            let route = if got.route == Route::SharedMemory { "iceoryx2" } else { "zenoh" };
-            ctx.log(format!(
-                "{name}: step {} fetched over {route}, {} files verified",
-                got.step,
-                got.files.len()
-            ));
-            Ok(got.dir)
-        }
-        Err(e) => match crate::train::checkpoint::latest(&art.out) {
-            Some(dir) => {
-                ctx.log(format!("{name}: {e}; reading the cached {}", dir.display()));
-                Ok(dir)
-            }
-            None => Err(format!("fetching the checkpoint of `{name}`: {e}")),
-        },
-    }
+    crate::role::fetch_checkpoint_of(ctx, art.task_id, &art.out, None, &parent, name)
 }
 
 fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, String> {

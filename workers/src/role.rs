@@ -67,12 +67,32 @@ struct ShardSpec {
 #[serde(deny_unknown_fields)]
 struct TrainSpec {
     train: TrainConfig,
+    #[serde(default)]
+    warm_start: Option<WarmStart>,
 }
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct LevelSpec {
     level: LevelConfig,
+    #[serde(default)]
+    warm_start: Option<WarmStart>,
+}
+
+/// PBT's exploit step, as the coordinator writes it into a training task's spec: start from one
+/// checkpoint of another trial's task instead of from scratch ([`Trainer::warm_start`]). The
+/// checkpoint is pinned (step and manifest sha256), so the spec, and with it the content
+/// address, says exactly what the run starts from.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct WarmStart {
+    /// The source task and its output folder.
+    task: u64,
+    out: PathBuf,
+    /// The checkpoint: its folder (relative to `out`), step and manifest sha256.
+    path: PathBuf,
+    step: u64,
+    sha256: String,
 }
 
 #[derive(Deserialize)]
@@ -279,7 +299,7 @@ impl WorkerExecutor {
 
     fn train(&self, task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, String> {
         let (data, d) = dataset(task)?;
-        let mut cfg = spec::<TrainSpec>(task)?.train;
+        let TrainSpec { train: mut cfg, warm_start } = spec::<TrainSpec>(task)?;
         cfg.run.out = task.out.clone();
         cfg.run.threads = self.threads;
         cfg.data.path = d.path.clone();
@@ -287,7 +307,8 @@ impl WorkerExecutor {
         let windows =
             WindowDataset::new(&data, cfg.data.horizon as usize, cfg.data.normalizer, d.sha256)
                 .map_err(|e| e.to_string())?;
-        run_trainer(task, ctx, Flat::new(cfg, windows).map_err(|e| e.to_string())?)
+        let learner = Flat::new(cfg, windows).map_err(|e| e.to_string())?;
+        run_trainer(task, ctx, learner, warm_start.as_ref())
     }
 
     fn train_level(
@@ -295,16 +316,17 @@ impl WorkerExecutor {
         task: &Assignment,
         ctx: &TaskContext,
     ) -> Result<serde_json::Value, String> {
-        let mut cfg = spec::<LevelSpec>(task)?.level;
+        let LevelSpec { level: mut cfg, warm_start } = spec::<LevelSpec>(task)?;
+        let warm = warm_start.as_ref();
         cfg.run.out = task.out.clone();
         cfg.run.threads = self.threads;
         cfg.data.path = input(task, "assemble")?.out.clone();
         cfg.validate().map_err(|e| e.to_string())?;
         match cfg.level {
             Level::InverseDynamics => {
-                run_trainer(task, ctx, InverseLearner::new(cfg).map_err(|e| e.to_string())?)
+                run_trainer(task, ctx, InverseLearner::new(cfg).map_err(|e| e.to_string())?, warm)
             }
-            _ => run_trainer(task, ctx, LevelDiffuser::new(cfg).map_err(|e| e.to_string())?),
+            _ => run_trainer(task, ctx, LevelDiffuser::new(cfg).map_err(|e| e.to_string())?, warm),
         }
     }
 }
@@ -316,20 +338,35 @@ fn run_trainer<L: Learner>(
     task: &Assignment,
     ctx: &TaskContext,
     learner: L,
+    warm_start: Option<&WarmStart>,
 ) -> Result<serde_json::Value, String> {
     std::fs::create_dir_all(&task.out).map_err(|e| format!("{}: {e}", task.out.display()))?;
     let resolved = serde_json::to_string_pretty(learner.config()).map_err(|e| e.to_string())?;
     hdmi_shared::fs::write_atomic(&task.out.join("config.json"), resolved.as_bytes())
         .map_err(|e| e.to_string())?;
     let train = learner.config().train();
-    let mut trainer = match checkpoint::latest(&task.out) {
-        Some(dir) => Trainer::resume(learner, &dir).map_err(|e| e.to_string())?,
-        None => Trainer::new(learner).map_err(|e| e.to_string())?,
+    // The task's own checkpoints first (a retry), then the warm start, else from scratch.
+    let warm_started_from = warm_start.map(|w| json!({ "task": w.task, "step": w.step }));
+    let (mut trainer, resumed_from) = match (checkpoint::latest(&task.out), warm_start) {
+        (Some(dir), _) => {
+            let t = Trainer::resume(learner, &dir).map_err(|e| e.to_string())?;
+            ctx.log(format!("resuming from the checkpoint at step {}", t.step()));
+            let step = t.step();
+            (t, step)
+        }
+        (None, Some(w)) => {
+            let into = task.out.join("warm-start");
+            let pin = Pin { path: &w.path, step: w.step, sha256: &w.sha256 };
+            let dir = fetch_checkpoint_of(ctx, w.task, &w.out, Some(pin), &into, "warm start")?;
+            let t = Trainer::warm_start(learner, &dir)
+                .map_err(|e| format!("warm start from task {}: {e}", w.task))?;
+            ctx.log(format!("warm-started from task {} at step {}", w.task, t.step()));
+            // The cloned weights' own reading, so that the trial has a value from its start.
+            ctx.metric(t.step(), "loss", t.current_loss());
+            (t, 0)
+        }
+        (None, None) => (Trainer::new(learner).map_err(|e| e.to_string())?, 0),
     };
-    let resumed_from = trainer.step();
-    if resumed_from > 0 {
-        ctx.log(format!("resuming from the checkpoint at step {resumed_from}"));
-    }
     trainer.stop_when(ctx.cancel_flag());
     let last = trainer
         .run(|l| {
@@ -350,7 +387,77 @@ fn run_trainer<L: Learner>(
     if let Some(dir) = checkpoint::latest(&task.out) {
         announce_checkpoint(ctx, &task.out, &dir, trainer.step());
     }
-    Ok(json!({ "checkpoint": last, "step": trainer.step(), "resumed_from": resumed_from }))
+    let mut summary =
+        json!({ "checkpoint": last, "step": trainer.step(), "resumed_from": resumed_from });
+    if let Some(w) = warm_started_from {
+        summary["warm_started_from"] = w;
+    }
+    Ok(summary)
+}
+
+/// One checkpoint of a task rather than its latest: its folder (relative to the task's), step
+/// and manifest sha256.
+#[derive(Clone, Copy)]
+pub(crate) struct Pin<'a> {
+    pub path: &'a std::path::Path,
+    pub step: u64,
+    pub sha256: &'a str,
+}
+
+/// Fetches task `source`'s latest checkpoint, or the `pin`ned one, into `parent` through the
+/// checkpoint exchange (every file's sha256 checked). A task served from the artifact cache may
+/// have been written by a process that is gone (an earlier run): then its folder `source_out` is
+/// read, when this host can see it (the loader still checks every file against the checkpoint's
+/// manifest, and a pinned manifest is checked against its sha256).
+pub(crate) fn fetch_checkpoint_of(
+    ctx: &TaskContext,
+    source: u64,
+    source_out: &std::path::Path,
+    pin: Option<Pin<'_>>,
+    parent: &std::path::Path,
+    label: &str,
+) -> Result<PathBuf, String> {
+    use hdmi_shared::exchange::{fetch_checkpoint, locate_checkpoint};
+    use hdmi_shared::transport::Route;
+    use std::time::Duration;
+    let (bus, rt) = ctx.bus();
+    std::fs::create_dir_all(parent).map_err(|e| format!("{}: {e}", parent.display()))?;
+    let got = rt.block_on(async {
+        // The coordinator names the agent serving the task's checkpoints (with its latest).
+        let mut loc = locate_checkpoint(bus, source, Duration::from_secs(5)).await?;
+        if let Some(p) = pin {
+            loc.dir = source_out.join(p.path);
+            loc.step = p.step;
+            loc.manifest_sha256 = p.sha256.to_owned();
+        }
+        fetch_checkpoint(bus, &loc, parent, Duration::from_secs(60)).await
+    });
+    let cached = || match pin {
+        None => checkpoint::latest(source_out),
+        Some(p) => {
+            let dir = source_out.join(p.path);
+            let sha = hdmi_shared::fs::file_sha256(&dir.join(checkpoint::MANIFEST_FILE)).ok()?;
+            (sha == p.sha256).then_some(dir)
+        }
+    };
+    match got {
+        Ok(got) => {
+            let route = if got.route == Route::SharedMemory { "iceoryx2" } else { "zenoh" };
+            ctx.log(format!(
+                "{label}: step {} fetched over {route}, {} files verified",
+                got.step,
+                got.files.len()
+            ));
+            Ok(got.dir)
+        }
+        Err(e) => match cached() {
+            Some(dir) => {
+                ctx.log(format!("{label}: {e}; reading the cached {}", dir.display()));
+                Ok(dir)
+            }
+            None => Err(format!("fetching the checkpoint of {label} (task {source}): {e}")),
+        },
+    }
 }
 
 /// Tells the coordinator about a checkpoint: its folder (relative to the task's) and the sha256 of

@@ -103,6 +103,8 @@ fn a_resumed_run_computes_the_uninterrupted_losses_bit_for_bit() {
         Trainer::resume(Flat::new(config(&dir.path().join("b"), 12), data()).unwrap(), &ckpt)
             .unwrap();
     assert_eq!(resumed.step(), 6);
+    // A reading without an update (what a warm start reports) changes none of what follows.
+    assert!(resumed.current_loss().is_finite());
     let rest = losses(&mut resumed, 12);
     assert_eq!(&all[6..], &rest[..], "losses after resume differ");
     // And the weights and their EMA end equal too.
@@ -146,6 +148,51 @@ fn training_writes_metrics_and_checkpoints_and_the_loss_falls() {
     let manifest = checkpoint::read_manifest(&last).unwrap();
     assert_eq!((manifest.step, manifest.dataset_sha256.as_str()), (60, "sha-of-synthetic"));
     assert_eq!(manifest.files.len(), 3);
+}
+
+#[test]
+fn a_warm_start_takes_another_runs_state_under_its_own_loop_settings() {
+    let _rng = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    let mut source = trainer(config(&dir.path().join("source"), 6), data()).unwrap();
+    let ckpt = source.run(|_| {}).unwrap();
+
+    // PBT's explore step changes the loop: a resume refuses that, a warm start takes it.
+    let mut explored = config(&dir.path().join("explored"), 12);
+    explored.train.adam.lr *= 0.5;
+    explored.train.batch_size = 4;
+    let e = match Trainer::resume(Flat::new(explored.clone(), data()).unwrap(), &ckpt) {
+        Ok(_) => panic!("a resume accepted another learning rate"),
+        Err(e) => e.to_string(),
+    };
+    assert!(e.contains("train.adam.lr") || e.contains("train.batch_size"), "{e}");
+    let mut warm = Trainer::warm_start(Flat::new(explored, data()).unwrap(), &ckpt).unwrap();
+    assert_eq!(warm.step(), 6);
+    // Its reading before any update is a real loss, and it leaves training's draws alone.
+    let before = warm.current_loss();
+    assert!(before.is_finite() && before > 0.0, "{before}");
+    assert_eq!(warm.current_loss(), before);
+    for (a, b) in [(source.live(), warm.live()), (source.ema(), warm.ema())] {
+        let (va, vb) = (a.vs.variables(), b.vs.variables());
+        for (name, t) in &va {
+            assert!(t.equal(&vb[name]), "{name} was not taken from the source");
+        }
+    }
+    let last = warm.run(|_| {}).unwrap();
+    assert_eq!(warm.step(), 12);
+    assert!(last.starts_with(dir.path().join("explored")), "{}", last.display());
+
+    // The networks, the diffusion and the data must still be the source's.
+    let mut wide = config(&dir.path().join("wide"), 12);
+    wide.model.width = Some(48);
+    assert!(Trainer::warm_start(Flat::new(wide, data()).unwrap(), &ckpt).is_err());
+    let mut longer = config(&dir.path().join("longer"), 12);
+    longer.diffusion.steps = 40;
+    let e = match Trainer::warm_start(Flat::new(longer, data()).unwrap(), &ckpt) {
+        Ok(_) => panic!("a warm start accepted other diffusion steps"),
+        Err(e) => e.to_string(),
+    };
+    assert!(e.contains("diffusion.steps"), "{e}");
 }
 
 /// Makes a 6-step checkpoint and returns its folder.

@@ -13,6 +13,11 @@
 //!
 //! Trials share upstream work through the content-addressed cache: trials that differ only in
 //! diffuser settings have identical dataset and extraction tasks, which run once.
+//!
+//! Under PBT a trial that exploits gets a new job: its point is the explored one, and its
+//! objective task (a trainer) carries a `warm_start` naming the source trial's task, whose latest
+//! checkpoint it starts from. The old job is cancelled and stays in the trial's job list (the
+//! current job is the last); each exploit step is journaled (`exploits`).
 
 use std::collections::BTreeMap;
 
@@ -22,7 +27,7 @@ use super::stopping::{Decision, Report, SchedulerConfig};
 use super::{Point, Sweep, search, set_path};
 use crate::dag::{ConfigError, Planner};
 use crate::error::Result;
-use crate::journal::{Journal, SweepRecord, TrialRecord};
+use crate::journal::{ExploitRecord, Journal, SweepRecord, TrialRecord};
 use crate::scheduler::{Scheduler, SubmitError, now};
 
 /// A sweep in memory.
@@ -76,6 +81,11 @@ pub fn load(journal: &Journal) -> Result<BTreeMap<u64, SweepRun>> {
         out.insert(record.id, SweepRun { record, sweep, trials, decided: 0, exhausted: false });
     }
     Ok(out)
+}
+
+/// The trial's current jobs: one per seed (under PBT, the last of its lineage).
+fn current_jobs(t: &TrialRecord, seeds: usize) -> &[u64] {
+    &t.jobs[t.jobs.len().saturating_sub(seeds)..]
 }
 
 fn point_of(t: &TrialRecord) -> Point {
@@ -174,7 +184,7 @@ impl Scheduler {
 
     fn advance_one(&mut self, run: &mut SweepRun, planner: &dyn Planner) -> Result<()> {
         self.settle_trials(run)?;
-        self.stop_early(run)?;
+        self.stop_early(run, planner)?;
         self.start_trials(run, planner)?;
         if run.running() == 0 && (run.exhausted || run.trials.len() >= run.sweep.num_trials) {
             let any_value = run.trials.iter().any(|t| t.value.is_some());
@@ -222,8 +232,8 @@ impl Scheduler {
             if t.state != TrialState::Running as i32 || t.jobs.len() < seeds {
                 continue;
             }
-            let states: Vec<i32> = t
-                .jobs
+            let jobs = current_jobs(t, seeds).to_vec();
+            let states: Vec<i32> = jobs
                 .iter()
                 .map(|j| self.jobs.get(j).map_or(JobState::Failed as i32, |x| x.record.state))
                 .collect();
@@ -232,7 +242,7 @@ impl Scheduler {
             }
             let mut t = t.clone();
             if let Some(pos) = states.iter().position(|&s| s != JobState::Done as i32) {
-                let job = t.jobs[pos];
+                let job = jobs[pos];
                 let why = self.jobs.get(&job).map(|j| j.record.error.clone()).unwrap_or_default();
                 t.state = if states[pos] == JobState::Cancelled as i32 {
                     TrialState::Cancelled as i32
@@ -242,7 +252,7 @@ impl Scheduler {
                 t.error = format!("job {job}: {why}");
             } else {
                 let mut values = Vec::new();
-                for &job in &t.jobs {
+                for &job in &jobs {
                     match self.objective_of(job, &run.sweep)? {
                         Some(v) => values.push(v),
                         None => {
@@ -254,7 +264,7 @@ impl Scheduler {
                         }
                     }
                 }
-                if values.len() == t.jobs.len() {
+                if values.len() == jobs.len() {
                     t.value = Some(values.iter().sum::<f64>() / values.len() as f64);
                     t.state = TrialState::Done as i32;
                 } else {
@@ -267,17 +277,24 @@ impl Scheduler {
         Ok(())
     }
 
-    /// Puts the objective's intermediate values (the first seed's job) to the trial scheduler,
-    /// in journal order.
-    fn stop_early(&mut self, run: &mut SweepRun) -> Result<()> {
+    /// Puts the objective's intermediate values to the trial scheduler, in journal order: the
+    /// first seed's job of each trial, or under PBT every job of its lineage (decisions are taken
+    /// only on its current job's values).
+    fn stop_early(&mut self, run: &mut SweepRun, planner: &dyn Planner) -> Result<()> {
         if run.sweep.settings.scheduler == SchedulerConfig::None {
             return Ok(());
         }
         let o = run.sweep.settings.objective.clone();
+        let lineage = run.sweep.settings.scheduler.is_pbt();
         let mut task_trial = BTreeMap::new();
+        let mut current_task = BTreeMap::new();
         for t in &run.trials {
-            if let Some(task) = t.jobs.first().and_then(|&j| self.task_named(j, &o.task)) {
-                task_trial.insert(task.record.id, t.index as usize);
+            let jobs = if lineage { &t.jobs[..] } else { &t.jobs[..t.jobs.len().min(1)] };
+            for &j in jobs {
+                if let Some(task) = self.task_named(j, &o.task) {
+                    task_trial.insert(task.record.id, t.index as usize);
+                    current_task.insert(t.index as usize, task.record.id);
+                }
             }
         }
         let ids: Vec<u64> = task_trial.keys().copied().collect();
@@ -289,14 +306,16 @@ impl Scheduler {
         if reports.len() <= run.decided {
             return Ok(());
         }
-        let points: BTreeMap<usize, Point> =
-            run.trials.iter().map(|t| (t.index as usize, point_of(t))).collect();
         for k in run.decided..reports.len() {
             let r = reports[k];
             let t = &run.trials[r.trial];
-            if t.state != TrialState::Running as i32 {
+            if t.state != TrialState::Running as i32
+                || current_task.get(&r.trial) != Some(&series[k].1)
+            {
                 continue;
             }
+            let points: BTreeMap<usize, Point> =
+                run.trials.iter().map(|t| (t.index as usize, point_of(t))).collect();
             let d = run.sweep.settings.scheduler.decide(
                 o.mode,
                 &reports[..k],
@@ -325,10 +344,95 @@ impl Scheduler {
                 t.error = format!("stopped early at step {} ({})", r.step, r.value);
                 self.journal().upsert_trial(&t)?;
                 run.trials[r.trial] = t;
+            } else if let Decision::Exploit { source, point } = d
+                && let Some(job) = self.exploit(run, r, source, &point, planner)?
+            {
+                // The trial's reports now come from its new job's task.
+                if let Some(task) = self.task_named(job, &o.task) {
+                    task_trial.insert(task.record.id, r.trial);
+                    current_task.insert(r.trial, task.record.id);
+                }
             }
         }
         run.decided = reports.len();
         Ok(())
+    }
+
+    /// PBT's exploit step for the trial of report `r`: cancels its job and continues it as a new
+    /// job with the explored `point`, its objective task warm-started from `source`'s latest
+    /// checkpoint. Returns the new job, or `None` (the trial goes on as it is) when the source
+    /// has no checkpoint yet or is no longer training: a finished trial's last checkpoint would
+    /// only make a copy of it.
+    fn exploit(
+        &mut self,
+        run: &mut SweepRun,
+        r: Report,
+        source: usize,
+        point: &Point,
+        planner: &dyn Planner,
+    ) -> Result<Option<u64>> {
+        let o = run.sweep.settings.objective.clone();
+        let Some(src) = run.trials[source].jobs.last().and_then(|&j| self.task_named(j, &o.task))
+        else {
+            return Ok(None);
+        };
+        if src.record.state != hdmi_shared::api::TaskState::Running as i32 {
+            return Ok(None);
+        }
+        let (src_task, src_out) = (src.record.id, src.record.out.clone());
+        let Some(ckpt) = self.journal().latest_checkpoint(src_task)? else { return Ok(None) };
+        let mut t = run.trials[r.trial].clone();
+        if let Some(&old) = t.jobs.last()
+            && self.jobs.get(&old).is_some_and(|j| j.record.state == JobState::Running as i32)
+        {
+            self.cancel(old)?;
+        }
+        let name =
+            format!("{}-x{}", job_name(&run.sweep.settings.name, t.index, None), t.jobs.len());
+        let warm = serde_json::json!({
+            "task": src_task, "out": src_out, "path": ckpt.path, "step": ckpt.step, "sha256": ckpt.sha256,
+        });
+        let submitted =
+            plan_trial_job(&run.sweep, point, 0, &name, planner).and_then(|(text, mut plan)| {
+                if let Some(task) = plan.tasks.iter_mut().find(|x| x.name == o.task) {
+                    task.spec["warm_start"] = warm.clone();
+                }
+                self.submit(&text, &plan).map_err(|e| match e {
+                    SubmitError::Config(c) => c,
+                    SubmitError::Internal(e) => {
+                        ConfigError { field: String::new(), message: e.to_string() }
+                    }
+                })
+            });
+        let job = match submitted {
+            Ok(job) => job,
+            Err(e) => {
+                t.state = TrialState::Failed as i32;
+                t.error = format!("exploit at step {}: {e}", r.step);
+                self.journal().upsert_trial(&t)?;
+                run.trials[r.trial] = t;
+                return Ok(None);
+            }
+        };
+        t.point = serde_json::to_value(point).unwrap_or_default();
+        t.jobs.push(job);
+        self.journal().upsert_trial(&t)?;
+        self.journal().insert_exploit(&ExploitRecord {
+            sweep_id: run.record.id,
+            trial: t.index,
+            step: r.step,
+            source: source as u64,
+            source_task: src_task,
+            source_step: ckpt.step,
+            point: t.point.clone(),
+            job,
+        })?;
+        eprintln!(
+            "coordinator: sweep {} trial {} exploits trial {source} (checkpoint at step {}) as job {job}",
+            run.record.id, t.index, ckpt.step
+        );
+        run.trials[r.trial] = t;
+        Ok(Some(job))
     }
 
     fn start_trials(&mut self, run: &mut SweepRun, planner: &dyn Planner) -> Result<()> {
@@ -388,16 +492,7 @@ impl Scheduler {
         while (t.jobs.len() as i64) < seeds {
             let seed = t.jobs.len() as i64;
             let name = job_name(&sweep.settings.name, t.index, (seeds > 1).then_some(seed));
-            let planned = sweep.trial_config(&point, seed).and_then(|text| {
-                let mut table: toml::Table = toml::from_str(&text)
-                    .map_err(|e| ConfigError { field: String::new(), message: e.to_string() })?;
-                set_path(&mut table, "name", toml::Value::String(name.clone()))
-                    .map_err(|m| ConfigError { field: "name".into(), message: m })?;
-                let text = toml::to_string(&table)
-                    .map_err(|e| ConfigError { field: String::new(), message: e.to_string() })?;
-                let plan = planner.plan(&text, &name)?;
-                Ok((text, plan))
-            });
+            let planned = plan_trial_job(sweep, &point, seed, &name, planner);
             let outcome = match planned {
                 Ok((text, plan)) => self.submit(&text, &plan).map_err(|e| match e {
                     SubmitError::Config(c) => c.to_string(),
@@ -416,6 +511,11 @@ impl Scheduler {
             self.journal().upsert_trial(t)?;
         }
         self.journal().upsert_trial(t)
+    }
+
+    /// A sweep's PBT exploit steps.
+    pub fn sweep_exploits(&self, id: u64) -> Result<Vec<ExploitRecord>> {
+        self.journal().exploits(id)
     }
 
     /// Tasks of the sweep's jobs done from the cache and done by running: (cached, executed).
@@ -437,4 +537,23 @@ impl Scheduler {
         }
         counts
     }
+}
+
+/// The job config (named `name`) and plan of a trial's job number `seed` at `point`.
+fn plan_trial_job(
+    sweep: &Sweep,
+    point: &Point,
+    seed: i64,
+    name: &str,
+    planner: &dyn Planner,
+) -> std::result::Result<(String, crate::dag::JobPlan), ConfigError> {
+    let text = sweep.trial_config(point, seed)?;
+    let mut table: toml::Table = toml::from_str(&text)
+        .map_err(|e| ConfigError { field: String::new(), message: e.to_string() })?;
+    set_path(&mut table, "name", toml::Value::String(name.to_owned()))
+        .map_err(|m| ConfigError { field: "name".into(), message: m })?;
+    let text = toml::to_string(&table)
+        .map_err(|e| ConfigError { field: String::new(), message: e.to_string() })?;
+    let plan = planner.plan(&text, name)?;
+    Ok((text, plan))
 }

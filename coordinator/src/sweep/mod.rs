@@ -24,6 +24,11 @@
 //! "evaluate.planner.trajectory.sampler.temperature" = { choice = [0.5, 1.0] }
 //! ```
 //!
+//! With `algorithm = "pbt"` (`interval`, `quantile`, `resample_prob`, `factors`), the objective
+//! task must be a trainer reporting the objective as it trains (e.g. `task = "train"`, `metric =
+//! "loss"`, `mode = "min"`): a trial in the bottom quantile at an interval boundary continues as a
+//! new job from a top trial's latest checkpoint with a perturbed point ([`driver`]).
+//!
 //! Searchers and schedulers are pure functions of the sweep's history (the points proposed so far
 //! and the results reported), seeded per trial: whoever holds the history (the journal) holds
 //! their whole state, so a restarted coordinator continues a sweep exactly where it was.
@@ -287,11 +292,10 @@ impl Sweep {
         }
         s.search.validate()?;
         s.scheduler.validate()?;
-        if matches!(s.scheduler, stopping::SchedulerConfig::Pbt { .. }) {
+        if s.scheduler.is_pbt() && s.seeds != 1 {
             return Err(field(
-                "sweep.scheduler.algorithm",
-                "pbt's exploit/explore rule exists, but cloning a checkpoint into a running trial \
-                 is not wired into sweeps yet: use asha, median or none",
+                "sweep.seeds",
+                "pbt continues each trial from one job's checkpoint: use one seed per trial",
             ));
         }
         Ok(Self { settings: file.sweep, base, space: file.params, num_trials })
@@ -302,9 +306,32 @@ impl Sweep {
     /// paths when a trial has several jobs.
     pub fn check(&self, planner: &dyn Planner, origin: &str) -> Result<(), ConfigError> {
         let text = toml::to_string(&self.base).map_err(|e| field("base", e.to_string()))?;
-        planner
+        let plan = planner
             .plan(&text, origin)
             .map_err(|e| field("base", format!("the base job config is invalid: {e}")))?;
+        if self.settings.scheduler.is_pbt() {
+            let o = &self.settings.objective;
+            match plan.tasks.iter().find(|t| t.name == o.task).map(|t| t.kind.as_str()) {
+                Some(k) if PBT_KINDS.contains(&k) => {}
+                Some(k) => {
+                    return Err(field(
+                        "sweep.objective.task",
+                        format!(
+                            "pbt clones the objective task's checkpoints, and `{}` is a `{k}` \
+                             task: name one of kind {}",
+                            o.task,
+                            PBT_KINDS.join(" or ")
+                        ),
+                    ));
+                }
+                None => {
+                    return Err(field(
+                        "sweep.objective.task",
+                        format!("the base job has no task `{}`", o.task),
+                    ));
+                }
+            }
+        }
         for (name, p) in &self.space {
             let one: Point = [(name.clone(), p.example())].into();
             planner.plan(&self.trial_config(&one, 0)?, origin).map_err(|e| {
@@ -336,6 +363,10 @@ impl Sweep {
         toml::to_string(&t).map_err(|e| field("", e.to_string()))
     }
 }
+
+/// Task kinds PBT can warm-start: trainers that take a `warm_start` in their spec (the workers'
+/// `train` and `train-level`).
+pub const PBT_KINDS: &[&str] = &["train", "train-level"];
 
 /// Sets the dotted `path` in `table` to `value`, creating missing tables on the way.
 pub fn set_path(table: &mut toml::Table, path: &str, value: toml::Value) -> Result<(), String> {

@@ -106,6 +106,11 @@ fn default_factors() -> [f64; 2] {
 }
 
 impl SchedulerConfig {
+    /// Whether this is population-based training (trials continue from others' checkpoints).
+    pub fn is_pbt(&self) -> bool {
+        matches!(self, Self::Pbt { .. })
+    }
+
     /// Checks the settings.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |f: &str, m: &str| {
@@ -227,22 +232,21 @@ impl SchedulerConfig {
                 if better(median, best) { Decision::Stop } else { Decision::Continue }
             }
             Self::Pbt { interval, quantile, resample_prob, factors, seed } => {
-                let last_mine =
-                    earlier.iter().filter(|r| r.trial == new.trial).map(|r| r.step).max();
-                if last_mine.is_some_and(|s| s / interval == new.step / interval)
+                // Decide when the trial's steps cross an interval boundary going forward from its
+                // previous report (after an exploit it goes on from its source's step: no
+                // decision until it has trained another boundary's worth).
+                let previous = earlier.iter().rev().find(|r| r.trial == new.trial).map(|r| r.step);
+                if previous.is_some_and(|s| s / interval >= new.step / interval)
                     || new.step < interval
                 {
                     return Decision::Continue;
                 }
-                // Every trial's latest result, this one's replaced by the new one.
+                // Every trial's latest result in report order (a trial that exploited goes on
+                // from its source's step, which may be lower), this one's the new one.
                 let mut latest: std::collections::BTreeMap<usize, (u64, f64)> = Default::default();
                 for r in earlier.iter().chain([&new]) {
-                    let e = latest.entry(r.trial).or_insert((r.step, r.value));
-                    if r.step >= e.0 {
-                        *e = (r.step, r.value);
-                    }
+                    latest.insert(r.trial, (r.step, r.value));
                 }
-                latest.insert(new.trial, (new.step, new.value));
                 let mut ranked: Vec<(usize, f64)> =
                     latest.iter().map(|(t, (_, v))| (*t, *v)).collect();
                 ranked
@@ -434,6 +438,24 @@ mod tests {
             &space,
         );
         assert_eq!(inside, Decision::Continue);
+        // After an exploit the trial goes on from its source's step (here 4 after 8): its first
+        // readings below or at the next boundary decide nothing; crossing it does.
+        let mut after = earlier.clone();
+        after.push(Report { trial: 0, step: 8, value: 0.0 });
+        let mut decide_after = |step: u64| {
+            let d = pbt.decide(
+                Mode::Max,
+                &after,
+                Report { trial: 0, step, value: 0.0 },
+                &points,
+                &space,
+            );
+            after.push(Report { trial: 0, step, value: 0.0 });
+            d
+        };
+        assert_eq!(decide_after(4), Decision::Continue);
+        assert_eq!(decide_after(7), Decision::Continue);
+        assert!(matches!(decide_after(8), Decision::Exploit { .. }));
         // Replaying the history gives the same decision.
         assert_eq!(
             pbt.decide(

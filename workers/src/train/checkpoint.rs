@@ -29,7 +29,7 @@ pub const MANIFEST_FILE: &str = "manifest.json";
 pub const FORMAT: u32 = 2;
 
 /// Settings a resumed run may change: where it runs, how long, and how often it reports.
-const RESUMABLE_CHANGES: &[&str] = &[
+pub const RESUMABLE_CHANGES: &[&str] = &[
     "run.out",
     "run.device",
     "run.threads",
@@ -168,14 +168,20 @@ pub fn typed<L: Learner>(m: &Manifest, dir: &Path) -> Result<(L::Config, L::Meta
     Ok((config, meta))
 }
 
+/// Settings a run warm-started from another run's checkpoint may change (PBT's explore step):
+/// where it runs and the whole optimization loop (learning rate, batch, EMA, steps).
+pub const WARM_START_CHANGES: &[&str] = &["run", "train"];
+
 /// Fails unless the checkpoint was made by this kind of learner, with these networks, this config
-/// (except [`RESUMABLE_CHANGES`]) and this dataset; the error names the first difference.
+/// (except the dotted paths in `may_differ`: [`RESUMABLE_CHANGES`] or [`WARM_START_CHANGES`]) and
+/// this dataset; the error names the first difference.
 pub fn check_compatible<L: Learner>(
     m: &Manifest,
     config: &L::Config,
     meta: &L::Meta,
     dataset_sha256: &str,
     dir: &Path,
+    may_differ: &[&str],
 ) -> Result<()> {
     let (_, theirs) = typed::<L>(m, dir)?;
     if &theirs != meta {
@@ -185,7 +191,7 @@ pub fn check_compatible<L: Learner>(
         ));
     }
     let ours = serde_json::to_value(config).map_err(|e| corrupt(dir, &e.to_string()))?;
-    if let Some(path) = first_difference(&m.config, &ours, "") {
+    if let Some(path) = first_difference(&m.config, &ours, "", may_differ) {
         return Err(corrupt(
             dir,
             &format!("it was made with a different `{path}` than this run's config"),
@@ -203,9 +209,9 @@ pub fn check_compatible<L: Learner>(
     Ok(())
 }
 
-/// The dotted path of the first field where two configs differ, ignoring [`RESUMABLE_CHANGES`].
-fn first_difference(a: &Value, b: &Value, path: &str) -> Option<String> {
-    if RESUMABLE_CHANGES.contains(&path) {
+/// The dotted path of the first field where two configs differ, ignoring `may_differ`.
+fn first_difference(a: &Value, b: &Value, path: &str, may_differ: &[&str]) -> Option<String> {
+    if may_differ.contains(&path) {
         return None;
     }
     match (a, b) {
@@ -217,6 +223,7 @@ fn first_difference(a: &Value, b: &Value, path: &str) -> Option<String> {
                     x.get(k).unwrap_or(&Value::Null),
                     y.get(k).unwrap_or(&Value::Null),
                     &sub,
+                    may_differ,
                 )
             })
         }

@@ -138,6 +138,17 @@ impl<L: Learner> Trainer<L> {
     /// Continues the run saved in checkpoint `dir`: weights, EMA, optimizer state and step. Fails,
     /// naming what differs, if the checkpoint is corrupt or belongs to another config or dataset.
     pub fn resume(learner: L, dir: &Path) -> Result<Self> {
+        Self::load(learner, dir, checkpoint::RESUMABLE_CHANGES)
+    }
+
+    /// Starts from another run's checkpoint `dir` (PBT's exploit step): its weights, EMA,
+    /// optimizer state and step, trained on under this run's own loop settings (learning rate,
+    /// batch, EMA, steps). The networks and the dataset must be the same.
+    pub fn warm_start(learner: L, dir: &Path) -> Result<Self> {
+        Self::load(learner, dir, checkpoint::WARM_START_CHANGES)
+    }
+
+    fn load(learner: L, dir: &Path, may_differ: &[&str]) -> Result<Self> {
         let mut t = Self::new(learner)?;
         let manifest = checkpoint::read_manifest(dir)?;
         checkpoint::check_compatible::<L>(
@@ -146,6 +157,7 @@ impl<L: Learner> Trainer<L> {
             &t.meta,
             t.learner.dataset_sha256(),
             dir,
+            may_differ,
         )?;
         checkpoint::load_into(&t.live.vs, &dir.join(checkpoint::MODEL_FILE), &manifest, dir)?;
         checkpoint::load_into(&t.ema.vs, &dir.join(checkpoint::EMA_FILE), &manifest, dir)?;
@@ -205,6 +217,27 @@ impl<L: Learner> Trainer<L> {
         self.opt.step();
         self.update_ema();
         StepLosses { step: n, loss: total, parts }
+    }
+
+    /// The loss of the live networks on `grad_accum` micro-batches, without an update: what a
+    /// warm-started run reports at the step it starts from. Training's random streams are not
+    /// disturbed (each update reseeds its own).
+    pub fn current_loss(&self) -> f64 {
+        let seed = self.learner.config().run().seed;
+        tch::manual_seed(step_seed(seed, u64::MAX - self.step));
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(u64::MAX - self.step);
+        let accum = self.learner.config().train().grad_accum;
+        tch::no_grad(|| {
+            (0..accum)
+                .map(|_| {
+                    let loss =
+                        self.learner.loss(&self.live.nets, &self.ema.nets, &mut rng, self.device);
+                    loss.total.double_value(&[])
+                })
+                .sum::<f64>()
+                / f64::from(accum)
+        })
     }
 
     /// Every `ema_every` updates: a copy before `ema_start`, else a blend with `ema_decay`.
