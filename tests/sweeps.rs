@@ -101,6 +101,31 @@ fn a_small_sweep_of_the_tiny_maze_job_completes_and_shares_its_upstream_tasks() 
     assert!(cached >= 7 * 3, "cache saved {cached} task runs");
     let best: Value = serde_json::from_str(&c.ok(&["sweep", "best", &id, "--json"])).unwrap();
     assert_eq!(best["value"], trials[0]["value"]);
+    // The report keeps no checkpoint: the best trial's are its trainers' last ones, kept.
+    let job = best["jobs"][0].as_i64().unwrap();
+    let checkpoints: Vec<&str> =
+        best["checkpoints"].as_array().unwrap().iter().map(|c| c.as_str().unwrap()).collect();
+    for trainer in ["train-goal", "train-trajectory", "train-inverse"] {
+        let out = task_out(&c, job, trainer);
+        assert!(
+            checkpoints
+                .iter()
+                .any(|c| c.starts_with(&out)
+                    && std::path::Path::new(c).join("manifest.json").is_file()),
+            "no kept checkpoint of {trainer} ({out}) in {checkpoints:?}"
+        );
+    }
+}
+
+/// The output folder of task `name` of job `job`.
+fn task_out(c: &Cluster, job: i64, name: &str) -> String {
+    c.journal()
+        .query_row(
+            "SELECT out FROM tasks WHERE job_id = ?1 AND name = ?2",
+            rusqlite::params![job, name],
+            |r| r.get(0),
+        )
+        .unwrap()
 }
 
 /// A sleep job whose task reports `value` rising to `sleep.value` over its steps.
@@ -341,4 +366,45 @@ fn pbt_continues_a_lagging_trial_from_the_leaders_checkpoint() {
     .unwrap();
     assert_eq!(jobs.last(), Some(&job), "{jobs:?}");
     assert_eq!(jobs.len(), 1 + exploits.iter().filter(|e| e.0 == 0).count(), "{jobs:?}");
+
+    // The best trial's best checkpoint is kept: the last checkpoint at or before its lowest loss.
+    let best: Value = serde_json::from_str(&c.ok(&["sweep", "best", &id, "--json"])).unwrap();
+    let job = best["jobs"].as_array().unwrap().last().unwrap().as_i64().unwrap();
+    let out = task_out(&c, job, "train");
+    let checkpoints = best["checkpoints"].as_array().unwrap();
+    assert_eq!(checkpoints.len(), 1, "{best:#}");
+    let dir = std::path::Path::new(checkpoints[0].as_str().unwrap());
+    assert!(
+        dir.starts_with(&out),
+        "{} is not the best job's train checkpoint ({out})",
+        dir.display()
+    );
+    let manifest: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    let best_step: i64 = db
+        .query_row(
+            "SELECT m.step FROM metrics m JOIN tasks t ON t.id = m.task_id
+             WHERE t.job_id = ?1 AND t.name = 'train' AND m.name = 'loss' ORDER BY m.value LIMIT 1",
+            [job],
+            |r| r.get(0),
+        )
+        .unwrap();
+    let first: i64 = db
+        .query_row(
+            "SELECT MIN(c.step) FROM checkpoints c JOIN tasks t ON t.id = c.task_id
+             WHERE t.job_id = ?1 AND t.name = 'train'",
+            [job],
+            |r| r.get(0),
+        )
+        .unwrap();
+    let step = manifest["step"].as_i64().unwrap();
+    if best_step >= first {
+        // Checkpoints every 50 steps: the one just before the best loss.
+        assert!(
+            step <= best_step && best_step - step < 50,
+            "checkpoint {step}, best at {best_step}"
+        );
+    } else {
+        assert_eq!(step, first, "the best loss came before any checkpoint: the first is kept");
+    }
 }

@@ -362,7 +362,7 @@ impl Coordinator for Api {
             SubmitError::Internal(e) => internal(e),
         })?;
         self.shared.work.notify_waiters();
-        sweep_view(&self.shared.lock(), id)
+        sweep_view(&self.shared.lock(), id, false)
             .map(Response::new)
             .ok_or_else(|| Status::internal("sweep vanished"))
     }
@@ -372,7 +372,7 @@ impl Coordinator for Api {
         req: Request<api::GetSweepRequest>,
     ) -> Result<Response<api::Sweep>, Status> {
         let id = require_id(req.into_inner().sweep_id, "sweep_id")?;
-        sweep_view(&self.shared.lock(), id)
+        sweep_view(&self.shared.lock(), id, true)
             .map(Response::new)
             .ok_or_else(|| Status::not_found(format!("no sweep {id}")))
     }
@@ -382,7 +382,7 @@ impl Coordinator for Api {
         _: Request<api::ListSweepsRequest>,
     ) -> Result<Response<api::ListSweepsResponse>, Status> {
         let s = self.shared.lock();
-        let sweeps = s.sweeps.keys().filter_map(|&id| sweep_view(&s, id)).collect();
+        let sweeps = s.sweeps.keys().filter_map(|&id| sweep_view(&s, id, false)).collect();
         Ok(Response::new(api::ListSweepsResponse { sweeps }))
     }
 
@@ -405,7 +405,7 @@ impl Coordinator for Api {
             };
             let mut last = None;
             loop {
-                let Some(view) = sweep_view(&shared.lock(), id) else { return };
+                let Some(view) = sweep_view(&shared.lock(), id, false) else { return };
                 let now = fingerprint(&view);
                 let ended = view.state != api::SweepState::Running as i32;
                 if last.as_ref() != Some(&now) {
@@ -433,12 +433,15 @@ impl Coordinator for Api {
             return Err(Status::not_found(format!("no sweep {id}")));
         }
         s.cancel_sweep(id).map_err(internal)?;
-        sweep_view(&s, id).map(Response::new).ok_or_else(|| Status::internal("sweep vanished"))
+        sweep_view(&s, id, false)
+            .map(Response::new)
+            .ok_or_else(|| Status::internal("sweep vanished"))
     }
 }
 
-/// A sweep as the API shows it.
-pub fn sweep_view(s: &Scheduler, id: u64) -> Option<api::Sweep> {
+/// A sweep as the API shows it; trials' checkpoints only `with_checkpoints` (GetSweep: they
+/// take journal queries per trial).
+pub fn sweep_view(s: &Scheduler, id: u64, with_checkpoints: bool) -> Option<api::Sweep> {
     let run = s.sweeps.get(&id)?;
     let o = &run.sweep.settings.objective;
     let (cached, executed) = s.sweep_task_counts(id);
@@ -465,6 +468,11 @@ pub fn sweep_view(s: &Scheduler, id: u64) -> Option<api::Sweep> {
                 has_value: t.value.is_some(),
                 value: t.value.unwrap_or(0.0),
                 error: t.error.clone(),
+                checkpoints: if with_checkpoints {
+                    s.trial_checkpoints(run, t).unwrap_or_default()
+                } else {
+                    Vec::new()
+                },
             })
             .collect(),
         cached_tasks: cached as u32,

@@ -427,6 +427,34 @@ impl Journal {
         Ok(())
     }
 
+    /// A task's best checkpoint for a score reported at `step`: the latest at or before it, else
+    /// its first (a score reported before any checkpoint).
+    pub fn checkpoint_for_step(&self, task_id: u64, step: u64) -> Result<Option<CheckpointRecord>> {
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT c.attempt, c.step, c.path, c.sha256, a.worker FROM checkpoints c
+                 JOIN attempts a ON a.task_id = c.task_id AND a.attempt = c.attempt
+                 WHERE c.task_id = ?1 ORDER BY c.step, c.rowid",
+            )
+            .map_err(sql(&self.path))?;
+        let all = stmt
+            .query_map(params![task_id as i64], |r| {
+                Ok(CheckpointRecord {
+                    attempt: r.get(0)?,
+                    step: r.get::<_, i64>(1)? as u64,
+                    path: r.get(2)?,
+                    sha256: r.get(3)?,
+                    agent: r.get(4)?,
+                })
+            })
+            .map_err(sql(&self.path))?
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(sql(&self.path))?;
+        let first = all.first().cloned();
+        Ok(all.into_iter().rev().find(|c| c.step <= step).or(first))
+    }
+
     /// The latest checkpoint of a task.
     pub fn latest_checkpoint(&self, task_id: u64) -> Result<Option<CheckpointRecord>> {
         self.conn

@@ -97,6 +97,7 @@ fn trial_json(t: &api::Trial) -> serde_json::Value {
         "index": t.index, "state": trial_state_name(t.state),
         "params": serde_json::from_str::<serde_json::Value>(&t.params_json).unwrap_or_default(),
         "value": t.has_value.then_some(t.value), "jobs": t.job_ids, "error": t.error,
+        "checkpoints": t.checkpoints,
     })
 }
 
@@ -232,6 +233,9 @@ pub fn run(cmd: SweepCommand) -> Result<()> {
                         "trial {}: {} = {:.6}\nparams: {}\njobs: {:?}",
                         best.index, s.objective_metric, best.value, best.params_json, best.job_ids
                     );
+                    for c in &best.checkpoints {
+                        println!("checkpoint: {c}");
+                    }
                 }
             }
             SweepCommand::Cancel { id, api } => {

@@ -513,6 +513,39 @@ impl Scheduler {
         self.journal().upsert_trial(t)
     }
 
+    /// The checkpoints behind a settled trial's value, one per current job: the objective task's
+    /// checkpoint at or before its best-scoring report when it keeps checkpoints (a trainer),
+    /// else the latest checkpoint of each of the job's tasks that keep them (the models an
+    /// evaluation or report scored). Nothing is deleted: these stay in the artifact store.
+    pub fn trial_checkpoints(&self, run: &SweepRun, t: &TrialRecord) -> Result<Vec<String>> {
+        let o = &run.sweep.settings.objective;
+        let mut out = Vec::new();
+        if t.value.is_none() {
+            return Ok(out);
+        }
+        for &job in current_jobs(t, run.sweep.settings.seeds as usize) {
+            let Some(task) = self.task_named(job, &o.task) else { continue };
+            let series = self.journal().metric_series(&[task.record.id], &o.metric)?;
+            let best = series
+                .iter()
+                .min_by(|a, b| o.mode.loss(a.3).total_cmp(&o.mode.loss(b.3)))
+                .map_or(u64::MAX, |r| r.2);
+            if let Some(c) = self.journal().checkpoint_for_step(task.record.id, best)? {
+                out.push(task.record.out.join(c.path).display().to_string());
+                continue;
+            }
+            let tasks = self.jobs.get(&job).map(|j| j.tasks.clone()).unwrap_or_default();
+            for id in tasks {
+                if let (Some(c), Some(task)) =
+                    (self.journal().latest_checkpoint(id)?, self.tasks.get(&id))
+                {
+                    out.push(task.record.out.join(c.path).display().to_string());
+                }
+            }
+        }
+        Ok(out)
+    }
+
     /// A sweep's PBT exploit steps.
     pub fn sweep_exploits(&self, id: u64) -> Result<Vec<ExploitRecord>> {
         self.journal().exploits(id)
