@@ -170,3 +170,29 @@ fn a_secured_cluster_runs_jobs_and_refuses_impostors() {
     let (ok, _) = curl(&other.file("ca.pem"), &format!("authorization: Bearer {token}"));
     assert!(!ok, "curl trusted a certificate from another CA");
 }
+
+#[test]
+fn a_coordinator_reachable_from_other_hosts_must_authenticate() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |args: &[&str]| {
+        let out = hdmi_command(None)
+            .args(["coordinator", "--root"])
+            .arg(dir.path())
+            .args(args)
+            .env_remove("HDMI_TOKEN")
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{args:?} was served");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let grpc = format!("0.0.0.0:{}", free_port());
+    let e = run(&["--grpc", &grpc]);
+    assert!(e.contains(&grpc) && e.contains("--token"), "{e}");
+    let http = format!("0.0.0.0:{}", free_port());
+    let e = run(&["--http", &http]);
+    assert!(e.contains(&http) && e.contains("--token"), "{e}");
+    let zenoh = format!("tcp/0.0.0.0:{}", free_port());
+    let e = run(&["--token", "t", "--zenoh", &zenoh]);
+    assert!(e.contains(&zenoh) && e.contains("--zenoh-users") && e.contains("tls/"), "{e}");
+    assert!(!dir.path().join("journal.sqlite").exists(), "a refused coordinator wrote its journal");
+}

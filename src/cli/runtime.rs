@@ -56,6 +56,10 @@ pub struct CoordinatorArgs {
     api_key: Option<PathBuf>,
     #[command(flatten)]
     zenoh_security: ZenohListenSecurity,
+    /// Listen beyond loopback without the cluster safeguards (refused otherwise): a token for
+    /// the API and dashboard, and TLS or a users file for zenoh.
+    #[arg(long)]
+    insecure: bool,
 }
 
 /// The coordinator's zenoh listener: TLS on a `tls/` endpoint, and the users agents must log
@@ -353,10 +357,30 @@ async fn shutdown_signal() {
 
 /// `hdmi coordinator`.
 pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
+    let zenoh = Endpoint::parse(&args.zenoh)?;
+    if !args.insecure {
+        // What other hosts can reach is a cluster profile: it must authenticate (DESIGN.md §2).
+        let exposed = |a: &SocketAddr| !a.ip().is_loopback();
+        if args.token.is_none()
+            && let Some(a) = std::iter::once(args.grpc).chain(args.http).find(exposed)
+        {
+            bail!(
+                "{a} is reachable from other hosts: set a bearer token (--token or HDMI_TOKEN), \
+                 or pass --insecure"
+            );
+        }
+        if !zenoh.is_loopback() && !zenoh.is_tls() && args.zenoh_security.zenoh_users.is_none() {
+            bail!(
+                "--zenoh {zenoh} is reachable from other hosts: use a tls/ endpoint \
+                 (--zenoh-cert, --zenoh-key) or make agents log in (--zenoh-users), or pass \
+                 --insecure"
+            );
+        }
+    }
     let opts = CoordinatorOptions {
         root: args.root,
         grpc: args.grpc,
-        zenoh: Endpoint::parse(&args.zenoh)?,
+        zenoh,
         zenoh_security: args.zenoh_security.link(),
         tls: args.api_cert.zip(args.api_key),
         token: args.token,

@@ -160,6 +160,10 @@ impl Cluster {
         if let Some(t) = &self.token {
             cmd.args(["--token", t]);
         }
+        if self.netns.is_some() && self.secure.is_none() {
+            // The cross-namespace test's zenoh listens on a veth address, in the clear.
+            cmd.arg("--insecure");
+        }
         if let Some(s) = &self.secure {
             let (cert, key) = (s.file("node.pem"), s.file("node.key"));
             cmd.args(["--api-cert", &cert, "--api-key", &key, "--zenoh-cert", &cert]);

@@ -183,6 +183,14 @@ impl Endpoint {
     pub fn is_tls(&self) -> bool {
         self.0.starts_with("tls/")
     }
+
+    /// Whether the host is this machine's loopback (`localhost`, `127.x.y.z`, `[::1]`): only
+    /// processes of this host can reach it.
+    pub fn is_loopback(&self) -> bool {
+        let host = self.0[4..].rsplit_once(':').map_or("", |(h, _)| h);
+        let host = host.trim_start_matches('[').trim_end_matches(']');
+        host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+    }
 }
 
 impl fmt::Display for Endpoint {
@@ -690,6 +698,17 @@ mod tests {
         assert_eq!(Endpoint::parse("tcp/node1:80").unwrap().as_str(), "tcp/node1:80");
         let tls = Endpoint::parse("tls/head.cluster:7447").unwrap();
         assert!(tls.is_tls() && !Endpoint::parse("h:1").unwrap().is_tls());
+        for (ep, loopback) in [
+            ("tcp/127.0.0.1:1", true),
+            ("tls/127.9.9.9:1", true),
+            ("localhost:1", true),
+            ("tcp/[::1]:1", true),
+            ("tcp/0.0.0.0:1", false),
+            ("tcp/10.0.0.5:1", false),
+            ("tls/head.cluster:1", false),
+        ] {
+            assert_eq!(Endpoint::parse(ep).unwrap().is_loopback(), loopback, "{ep}");
+        }
         for bad in ["udp/1.2.3.4:5", "tls/:80", "tcp/1.2.3.4", "tcp/:80", "tcp/h:99999", "h:x"] {
             assert!(Endpoint::parse(bad).is_err(), "{bad}");
         }
