@@ -15,8 +15,8 @@
 //! diffuser settings have identical dataset and extraction tasks, which run once.
 //!
 //! Under PBT a trial that exploits gets a new job: its point is the explored one, and its
-//! objective task (a trainer) carries a `warm_start` naming the source trial's task, whose latest
-//! checkpoint it starts from. The old job is cancelled and stays in the trial's job list (the
+//! objective task (a trainer) carries a `warm_start` naming the source trial's task and its
+//! latest checkpoint at that moment (step and sha256), which it starts from. The old job is cancelled and stays in the trial's job list (the
 //! current job is the last); each exploit step is journaled (`exploits`).
 
 use std::collections::BTreeMap;
@@ -306,6 +306,8 @@ impl Scheduler {
         if reports.len() <= run.decided {
             return Ok(());
         }
+        let mut points: BTreeMap<usize, Point> =
+            run.trials.iter().map(|t| (t.index as usize, point_of(t))).collect();
         for k in run.decided..reports.len() {
             let r = reports[k];
             let t = &run.trials[r.trial];
@@ -314,8 +316,6 @@ impl Scheduler {
             {
                 continue;
             }
-            let points: BTreeMap<usize, Point> =
-                run.trials.iter().map(|t| (t.index as usize, point_of(t))).collect();
             let d = run.sweep.settings.scheduler.decide(
                 o.mode,
                 &reports[..k],
@@ -347,6 +347,7 @@ impl Scheduler {
             } else if let Decision::Exploit { source, point } = d
                 && let Some(job) = self.exploit(run, r, source, &point, planner)?
             {
+                points.insert(r.trial, point);
                 // The trial's reports now come from its new job's task.
                 if let Some(task) = self.task_named(job, &o.task) {
                     task_trial.insert(task.record.id, r.trial);
