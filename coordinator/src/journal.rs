@@ -779,16 +779,27 @@ impl Journal {
     /// The metric `name` of the tasks `task_ids`, in the order they were journaled:
     /// (journal row, task id, step, value).
     pub fn metric_series(&self, task_ids: &[u64], name: &str) -> Result<Vec<(i64, u64, u64, f64)>> {
+        self.metric_series_after(task_ids, name, 0)
+    }
+
+    /// [`Journal::metric_series`] from journal row `after` on (exclusive).
+    pub fn metric_series_after(
+        &self,
+        task_ids: &[u64],
+        name: &str,
+        after: i64,
+    ) -> Result<Vec<(i64, u64, u64, f64)>> {
         let mut stmt = self
             .conn
             .prepare(
-                "SELECT rowid, task_id, step, value FROM metrics WHERE task_id = ?1 AND name = ?2",
+                "SELECT rowid, task_id, step, value FROM metrics
+                 WHERE task_id = ?1 AND name = ?2 AND rowid > ?3",
             )
             .map_err(sql(&self.path))?;
         let mut out = Vec::new();
         for &id in task_ids {
             let rows = stmt
-                .query_map(params![id as i64, name], |r| {
+                .query_map(params![id as i64, name, after], |r| {
                     Ok((
                         r.get::<_, i64>(0)?,
                         r.get::<_, i64>(1)? as u64,

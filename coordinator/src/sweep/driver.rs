@@ -39,13 +39,31 @@ pub struct SweepRun {
     pub sweep: Sweep,
     /// Its trials, by index.
     pub trials: Vec<TrialRecord>,
-    /// Intermediate results already put to the trial scheduler.
+    /// The objective's intermediate values read so far, in journal order, and the task each
+    /// came from. Each pass reads only the journal rows after `last_row`.
+    reports: Vec<Report>,
+    report_tasks: Vec<u64>,
+    last_row: i64,
+    /// How many of them were put to the trial scheduler.
     decided: usize,
     /// The searcher ran out (a grid is exhausted).
     exhausted: bool,
 }
 
 impl SweepRun {
+    fn new(record: SweepRecord, sweep: Sweep, trials: Vec<TrialRecord>) -> Self {
+        Self {
+            record,
+            sweep,
+            trials,
+            reports: Vec::new(),
+            report_tasks: Vec::new(),
+            last_row: 0,
+            decided: 0,
+            exhausted: false,
+        }
+    }
+
     /// Trials whose jobs are still running.
     pub fn running(&self) -> usize {
         self.trials.iter().filter(|t| t.state == TrialState::Running as i32).count()
@@ -78,7 +96,7 @@ pub fn load(journal: &Journal) -> Result<BTreeMap<u64, SweepRun>> {
             }
         };
         let trials = trials.remove(&record.id).unwrap_or_default();
-        out.insert(record.id, SweepRun { record, sweep, trials, decided: 0, exhausted: false });
+        out.insert(record.id, SweepRun::new(record, sweep, trials));
     }
     Ok(out)
 }
@@ -125,10 +143,7 @@ impl Scheduler {
         };
         record.id = self.journal().insert_sweep(&record).map_err(SubmitError::Internal)?;
         let id = record.id;
-        self.sweeps.insert(
-            id,
-            SweepRun { record, sweep, trials: Vec::new(), decided: 0, exhausted: false },
-        );
+        self.sweeps.insert(id, SweepRun::new(record, sweep, Vec::new()));
         self.advance_sweeps(planner).map_err(SubmitError::Internal)?;
         Ok(id)
     }
@@ -297,22 +312,27 @@ impl Scheduler {
                 }
             }
         }
+        // A task is tracked from its job's submission, before it can report: rows after the
+        // last one read are all that is new.
         let ids: Vec<u64> = task_trial.keys().copied().collect();
-        let series = self.journal().metric_series(&ids, &o.metric)?;
-        let reports: Vec<Report> = series
-            .iter()
-            .map(|&(_, task, step, value)| Report { trial: task_trial[&task], step, value })
-            .collect();
-        if reports.len() <= run.decided {
+        for (row, task, step, value) in
+            self.journal().metric_series_after(&ids, &o.metric, run.last_row)?
+        {
+            run.reports.push(Report { trial: task_trial[&task], step, value });
+            run.report_tasks.push(task);
+            run.last_row = row;
+        }
+        if run.reports.len() <= run.decided {
             return Ok(());
         }
+        let reports = &run.reports;
         let mut points: BTreeMap<usize, Point> =
             run.trials.iter().map(|t| (t.index as usize, point_of(t))).collect();
         for k in run.decided..reports.len() {
             let r = reports[k];
             let t = &run.trials[r.trial];
             if t.state != TrialState::Running as i32
-                || current_task.get(&r.trial) != Some(&series[k].1)
+                || current_task.get(&r.trial) != Some(&run.report_tasks[k])
             {
                 continue;
             }
@@ -345,7 +365,15 @@ impl Scheduler {
                 self.journal().upsert_trial(&t)?;
                 run.trials[r.trial] = t;
             } else if let Decision::Exploit { source, point } = d
-                && let Some(job) = self.exploit(run, r, source, &point, planner)?
+                && let Some(job) = self.exploit(
+                    &run.sweep,
+                    run.record.id,
+                    &mut run.trials,
+                    r,
+                    source,
+                    &point,
+                    planner,
+                )?
             {
                 points.insert(r.trial, point);
                 // The trial's reports now come from its new job's task.
@@ -364,16 +392,19 @@ impl Scheduler {
     /// checkpoint. Returns the new job, or `None` (the trial goes on as it is) when the source
     /// has no checkpoint yet or is no longer training: a finished trial's last checkpoint would
     /// only make a copy of it.
+    #[allow(clippy::too_many_arguments)]
     fn exploit(
         &mut self,
-        run: &mut SweepRun,
+        sweep: &Sweep,
+        sweep_id: u64,
+        trials: &mut [TrialRecord],
         r: Report,
         source: usize,
         point: &Point,
         planner: &dyn Planner,
     ) -> Result<Option<u64>> {
-        let o = run.sweep.settings.objective.clone();
-        let Some(src) = run.trials[source].jobs.last().and_then(|&j| self.task_named(j, &o.task))
+        let o = sweep.settings.objective.clone();
+        let Some(src) = trials[source].jobs.last().and_then(|&j| self.task_named(j, &o.task))
         else {
             return Ok(None);
         };
@@ -382,19 +413,18 @@ impl Scheduler {
         }
         let (src_task, src_out) = (src.record.id, src.record.out.clone());
         let Some(ckpt) = self.journal().latest_checkpoint(src_task)? else { return Ok(None) };
-        let mut t = run.trials[r.trial].clone();
+        let mut t = trials[r.trial].clone();
         if let Some(&old) = t.jobs.last()
             && self.jobs.get(&old).is_some_and(|j| j.record.state == JobState::Running as i32)
         {
             self.cancel(old)?;
         }
-        let name =
-            format!("{}-x{}", job_name(&run.sweep.settings.name, t.index, None), t.jobs.len());
+        let name = format!("{}-x{}", job_name(&sweep.settings.name, t.index, None), t.jobs.len());
         let warm = serde_json::json!({
             "task": src_task, "out": src_out, "path": ckpt.path, "step": ckpt.step, "sha256": ckpt.sha256,
         });
         let submitted =
-            plan_trial_job(&run.sweep, point, 0, &name, planner).and_then(|(text, mut plan)| {
+            plan_trial_job(sweep, point, 0, &name, planner).and_then(|(text, mut plan)| {
                 if let Some(task) = plan.tasks.iter_mut().find(|x| x.name == o.task) {
                     task.spec["warm_start"] = warm.clone();
                 }
@@ -411,7 +441,7 @@ impl Scheduler {
                 t.state = TrialState::Failed as i32;
                 t.error = format!("exploit at step {}: {e}", r.step);
                 self.journal().upsert_trial(&t)?;
-                run.trials[r.trial] = t;
+                trials[r.trial] = t;
                 return Ok(None);
             }
         };
@@ -419,7 +449,7 @@ impl Scheduler {
         t.jobs.push(job);
         self.journal().upsert_trial(&t)?;
         self.journal().insert_exploit(&ExploitRecord {
-            sweep_id: run.record.id,
+            sweep_id,
             trial: t.index,
             step: r.step,
             source: source as u64,
@@ -430,9 +460,9 @@ impl Scheduler {
         })?;
         eprintln!(
             "coordinator: sweep {} trial {} exploits trial {source} (checkpoint at step {}) as job {job}",
-            run.record.id, t.index, ckpt.step
+            sweep_id, t.index, ckpt.step
         );
-        run.trials[r.trial] = t;
+        trials[r.trial] = t;
         Ok(Some(job))
     }
 
