@@ -425,7 +425,13 @@ fn launch_writes_a_slurm_script_and_kubernetes_jobs_for_the_coordinator() {
         "launch",
         "slurm",
         "--coordinator",
-        "10.1.2.3:7447",
+        "tls/10.1.2.3:7447",
+        "--zenoh-ca",
+        "/shared/certs/ca.pem",
+        "--zenoh-user",
+        "agent",
+        "--zenoh-password-file",
+        "/shared/certs/password",
         "--workers",
         "3",
         "--sim-actors",
@@ -440,10 +446,13 @@ fn launch_writes_a_slurm_script_and_kubernetes_jobs_for_the_coordinator() {
         script.to_str().unwrap(),
     ]);
     let text = std::fs::read_to_string(&script).unwrap();
-    assert!(
-        text.contains("#SBATCH --ntasks=4") && text.contains("--coordinator tcp/10.1.2.3:7447"),
-        "{text}"
-    );
+    for want in [
+        "#SBATCH --ntasks=4",
+        "--coordinator tls/10.1.2.3:7447",
+        "--zenoh-ca /shared/certs/ca.pem --zenoh-user agent --zenoh-password-file /shared/certs/password",
+    ] {
+        assert!(text.contains(want), "missing {want:?} in {text}");
+    }
     assert!(Command::new("bash").arg("-n").arg(&script).status().unwrap().success());
     let k8s = dir.path().join("k8s");
     let out = ok(&[
@@ -451,6 +460,12 @@ fn launch_writes_a_slurm_script_and_kubernetes_jobs_for_the_coordinator() {
         "kubernetes",
         "--coordinator",
         "tcp/hdmi-coordinator:7447",
+        "--zenoh-user",
+        "agent",
+        "--zenoh-password-file",
+        "/etc/hdmi/zenoh/password",
+        "--zenoh-secret",
+        "hdmi-zenoh",
         "--image",
         "hdmi:0.1",
         "--workers",
@@ -464,6 +479,10 @@ fn launch_writes_a_slurm_script_and_kubernetes_jobs_for_the_coordinator() {
             .unwrap();
     assert_eq!(workers["spec"]["parallelism"], 2);
     assert_eq!(workers["spec"]["template"]["spec"]["containers"][0]["image"], "hdmi:0.1");
+    let pod = &workers["spec"]["template"]["spec"];
+    assert_eq!(pod["volumes"][1]["secret"]["secretName"], "hdmi-zenoh", "{pod:#}");
+    let args = pod["containers"][0]["args"].to_string();
+    assert!(args.contains(r#""--zenoh-password-file","/etc/hdmi/zenoh/password""#), "{args}");
     let err = fails(&[
         "launch",
         "slurm",
@@ -473,4 +492,11 @@ fn launch_writes_a_slurm_script_and_kubernetes_jobs_for_the_coordinator() {
         script.to_str().unwrap(),
     ]);
     assert!(err.contains("invalid endpoint `udp/1.2.3.4:5`"), "{err}");
+    // Agents on plain TCP with no log-in are refused, and TLS needs the CA.
+    let out = script.to_str().unwrap();
+    let err = fails(&["launch", "slurm", "--coordinator", "tcp/1.2.3.4:5", "--out", out]);
+    assert!(err.contains("--insecure") && err.contains("--zenoh-user"), "{err}");
+    let err = fails(&["launch", "slurm", "--coordinator", "tls/1.2.3.4:5", "--out", out]);
+    assert!(err.contains("--zenoh-ca"), "{err}");
+    ok(&["launch", "slurm", "--coordinator", "tcp/1.2.3.4:5", "--insecure", "--out", out]);
 }
