@@ -10,11 +10,17 @@
 //! - [`server`]: the coordinator process (gRPC + zenoh control services);
 //! - [`http`]: the dashboard, its JSON and the Prometheus endpoint;
 //! - [`tensorboard`]: per-task TensorBoard event files of every reported metric;
+//! - [`tls`]: TLS for the API and the dashboard (zenoh's TLS and log-in live in the transport);
 //! - [`launcher`]: starting agents: local child processes, Slurm batch scripts, Kubernetes Jobs;
 //! - [`sweep`]: sweep files, search spaces, searchers (grid, random, TPE) and trial schedulers
 //!   (ASHA, median stopping, PBT).
 //!
 //! Choices where DESIGN.md or the issue left room, and where this departs from them:
+//! - "Cluster profiles" are whatever other hosts can reach: a coordinator listening beyond
+//!   loopback must have a bearer token (API, dashboard) and TLS or a users file (zenoh) unless
+//!   started `--insecure`; the launchers hold agents to the same rule.
+//! - PBT's exploit step is a new job for the trial, not a change to a running one: jobs and
+//!   their DAGs stay immutable, and the warm start is part of the trainer's content address.
 //! - Agents *pull* work (a long poll on `hdmi/coord/next`) rather than being pushed to: a slot
 //!   that frees asks at once, so there is no assignment state to lose when either side dies.
 //! - The coordinator's zenoh session is a *router* and agents are its *clients*: with scouting
