@@ -19,7 +19,9 @@
 //! `train-goal`, `train-trajectory`, `train-inverse` (HDMI's three shards, `[hdmi]`); `dataset` →
 //! `train` (the flat baseline); then per row (HDMI, flat), protocol and shard an `evaluate-*` task
 //! on the row's training tasks, a `reference` task (the reference policies, on a sim actor), and
-//! the `report` on everything (`[evaluate]`).
+//! the `report` on everything (`[evaluate]`). With `[evaluate.progress]`, a `progress-*` task
+//! per row follows the row's training tasks (it starts once they run) and scores their
+//! checkpoints as they appear: the intermediate scores that sweeps' early stopping acts on.
 //! Relative paths are resolved by the process that plans (the coordinator).
 
 use std::path::PathBuf;
@@ -105,6 +107,32 @@ pub struct EvaluateConfig {
     /// The flat baseline's planner knobs (evaluated when `[train]` is present).
     #[serde(default)]
     pub flat_planner: FlatPlannerConfig,
+    /// Scores during training (`[evaluate.progress]`): a `progress-*` task per row follows the
+    /// row's trainers and evaluates their checkpoints as they appear.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub progress: Option<ProgressConfig>,
+}
+
+/// Evaluation during training: what sweeps' early stopping acts on (`task = "progress-hdmi"`,
+/// `metric = "score"`), and the report's score-over-steps table.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProgressConfig {
+    /// Training steps between evaluations (of the slowest of the row's trainers still running).
+    pub every: u64,
+    /// Episodes per evaluation (every evaluation runs the same starts and goals).
+    #[serde(default = "ten")]
+    pub episodes: usize,
+    /// Goal protocol.
+    #[serde(default = "single")]
+    pub protocol: Protocol,
+}
+
+fn ten() -> usize {
+    10
+}
+fn single() -> Protocol {
+    Protocol::SingleTask
 }
 
 fn one_usize() -> usize {
@@ -344,6 +372,14 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
         if r.sim_actors == 0 {
             return Err(field("runtime.sim_actors", "evaluation needs a sim actor"));
         }
+        if let Some(p) = &e.progress {
+            if p.every == 0 {
+                return Err(field("evaluate.progress.every", "must be at least 1 step"));
+            }
+            if p.episodes == 0 {
+                return Err(field("evaluate.progress.episodes", "must be at least 1"));
+            }
+        }
         e.planner.validate().map_err(|err| workers_error("evaluate.planner", err))?;
         if eval_env(&cfg).is_none() {
             return Err(field("dataset.env", "evaluation needs the map: give dataset.env"));
@@ -414,7 +450,13 @@ fn train_config(t: &toml::Table) -> Result<TrainConfig, ConfigError> {
 }
 
 fn task(name: &str, kind: &str, spec: serde_json::Value, deps: &[String]) -> TaskSpec {
-    TaskSpec { name: name.to_owned(), kind: kind.to_owned(), spec, deps: deps.to_vec() }
+    TaskSpec {
+        name: name.to_owned(),
+        kind: kind.to_owned(),
+        spec,
+        deps: deps.to_vec(),
+        follows: Vec::new(),
+    }
 }
 
 /// Plans a parsed job.
@@ -535,6 +577,27 @@ fn plan_evaluation(
     let mut report_deps: Vec<String> = tasks.iter().map(|t| t.name.clone()).collect();
     for (label, planner, deps) in rows {
         let slug = if label == "HDMI" { "hdmi" } else { "flat" };
+        if let Some(p) = &e.progress {
+            let spec = EvalSpec {
+                label: label.to_owned(),
+                env: env.clone(),
+                protocol: p.protocol,
+                episodes: p.episodes,
+                first_episode: 0,
+                seed: e.seed,
+                ref_min: refs.min,
+                ref_max: refs.max,
+                record_paths: 0,
+                planner: planner.clone(),
+                every: Some(p.every),
+            };
+            let name = format!("progress-{slug}");
+            let spec = serde_json::to_value(spec).map_err(|e| field("evaluate", e.to_string()))?;
+            let mut follower = task(&name, "evaluate", spec, &deps);
+            follower.follows = deps.clone();
+            tasks.push(follower);
+            report_deps.push(name);
+        }
         for protocol in &e.protocols {
             let p = match protocol {
                 Protocol::SingleTask => "single",
@@ -554,6 +617,7 @@ fn plan_evaluation(
                     ref_max: refs.max,
                     record_paths: if i == 0 { e.record_paths } else { 0 },
                     planner: planner.clone(),
+                    every: None,
                 };
                 first += episodes;
                 let name = format!("evaluate-{slug}-{p}-{i}");
@@ -675,5 +739,35 @@ mod tests {
         assert_eq!(assemble.deps, ["dataset", "subgoals-0", "subgoals-1", "subgoals-2"]);
         assert_eq!(p.tasks[3].deps, ["dataset", "cluster", "critic"]);
         hdmi_coordinator::dag::Dag::new(&p).unwrap();
+    }
+
+    #[test]
+    fn progress_tasks_follow_their_rows_trainers() {
+        let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                    [evaluate]\nepisodes = 2\n";
+        let p = plan(&parse(&format!("{base}[evaluate.progress]\nevery = 50\n"), "t").unwrap())
+            .unwrap();
+        let progress = p.tasks.iter().find(|t| t.name == "progress-flat").unwrap();
+        assert_eq!(
+            (progress.deps.as_slice(), progress.follows.as_slice()),
+            (&["train".to_owned()][..], &["train".to_owned()][..])
+        );
+        let spec: EvalSpec = serde_json::from_value(progress.spec.clone()).unwrap();
+        assert_eq!(
+            (spec.every, spec.episodes, spec.protocol),
+            (Some(50), 10, Protocol::SingleTask)
+        );
+        let report = p.tasks.iter().find(|t| t.name == "report").unwrap();
+        assert!(report.deps.contains(&progress.name));
+        // The final evaluation tasks do not follow: they start when training is done.
+        let last = p.tasks.iter().find(|t| t.name == "evaluate-flat-single-0").unwrap();
+        assert!(last.follows.is_empty() && last.spec.get("every").is_none());
+        hdmi_coordinator::dag::Dag::new(&p).unwrap();
+        let e = err(&format!("{base}[evaluate.progress]\nevery = 0\n"));
+        assert_eq!(e.field, "evaluate.progress.every");
+        let e = err(&format!("{base}[evaluate.progress]\nevery = 5\nepisodes = 0\n"));
+        assert_eq!(e.field, "evaluate.progress.episodes");
+        let e = err(&format!("{base}[evaluate.progress]\nevery = 5\nsteps = 1\n"));
+        assert_eq!(e.field, "evaluate.progress.steps", "{e}");
     }
 }

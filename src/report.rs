@@ -6,6 +6,7 @@
 //!   100 × normalized return over episodes) beside the published numbers, quoted with their
 //!   source, and the reference rows measured on this env (random policy, D4RL's controller recipe,
 //!   the re-planning expert);
+//! - the score during training of every `progress-*` task (`[evaluate.progress]`), by step;
 //! - `figures/learning_curves.png` (the loss of every training task) and `figures/episodes.png`
 //!   (the maze with the first subgoal plan and the executed path of a few episodes, like Fig. 8).
 //!
@@ -163,6 +164,16 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
             env = s.get("env").and_then(Value::as_str).unwrap_or_default().to_owned();
         }
     }
+    // Scores during training.
+    let progress: Vec<Value> = task
+        .inputs
+        .iter()
+        .filter(|(n, _)| n.starts_with("progress-"))
+        .map(|(name, art)| {
+            let s = &art.summary;
+            json!({ "task": name, "label": s["label"], "protocol": s["protocol"], "episodes": s["episodes"], "curve": s["curve"] })
+        })
+        .collect();
     // Learning curves.
     let mut curves = Vec::new();
     let mut figure = CurveFigure::new();
@@ -232,6 +243,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
         "published": { "source": PUBLISHED_SOURCE, "rows": published },
         "reference": reference,
         "planner_speed": speed,
+        "progress": progress,
         "learning_curves": curves,
         "figures": {
             "learning_curves": have_curves.then_some(&curves_png),
@@ -283,6 +295,35 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
         .map(|r| (r.label.clone(), r.protocol.clone(), r.mean, r.stderr, r.episodes))
         .collect();
     s.push_str(&score_table(env, &tuples));
+    for p in report["progress"].as_array().into_iter().flatten() {
+        let _ = writeln!(
+            s,
+            "\n## Score during training: {} ({}, {} episodes per evaluation)\n\n\
+             Step: the slowest training task's, while any trains.\n\n\
+             | Step | Score | Checkpoints |\n|---|---|---|",
+            p["label"].as_str().unwrap_or("?"),
+            p["protocol"].as_str().unwrap_or("?"),
+            p["episodes"]
+        );
+        for point in p["curve"].as_array().into_iter().flatten() {
+            let checkpoints: Vec<String> = point["checkpoints"]
+                .as_object()
+                .into_iter()
+                .flatten()
+                .map(|(task, step)| format!("{task} {step}"))
+                .collect();
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} |",
+                point["step"],
+                fmt_score(
+                    point["score"].as_f64().unwrap_or(f64::NAN),
+                    point["stderr"].as_f64().unwrap_or(f64::NAN)
+                ),
+                checkpoints.join(", ")
+            );
+        }
+    }
     let _ = writeln!(s, "\n## Stages\n\n| Task | Seconds | Steps |\n|---|---|---|");
     for st in report["stages"].as_array().into_iter().flatten() {
         let secs = st["seconds"].as_f64().map_or("—".into(), |v| format!("{v:.1}"));

@@ -1,6 +1,7 @@
 //! Sweeps through a real coordinator and workers (separate processes), submitted and inspected
-//! with `hdmi sweep`: trials share upstream tasks through the cache, ASHA stops trials, bad
-//! sweep files are refused naming the field, and a coordinator killed mid-sweep resumes it.
+//! with `hdmi sweep`: trials share upstream tasks through the cache, ASHA stops trials (on
+//! scripted curves, and on evaluation scores reported during training), bad sweep files are
+//! refused naming the field, a coordinator killed mid-sweep resumes it, and PBT clones.
 
 #![allow(clippy::unwrap_used)] // test helpers: a failed unwrap is a failed run
 
@@ -406,5 +407,108 @@ fn pbt_continues_a_lagging_trial_from_the_leaders_checkpoint() {
         );
     } else {
         assert_eq!(step, first, "the best loss came before any checkpoint: the first is kept");
+    }
+}
+
+/// (step, value) of metric `name` of task `task` of job `job`, in step order.
+fn metric_rows(db: &rusqlite::Connection, job: i64, task: &str, name: &str) -> Vec<(i64, f64)> {
+    db.prepare(
+        "SELECT m.step, m.value FROM metrics m JOIN tasks t ON t.id = m.task_id
+         WHERE t.job_id = ?1 AND t.name = ?2 AND m.name = ?3 ORDER BY m.rowid",
+    )
+    .unwrap()
+    .query_map(rusqlite::params![job, task, name], |r| Ok((r.get(0)?, r.get(1)?)))
+    .unwrap()
+    .map(Result::unwrap)
+    .collect()
+}
+
+#[test]
+fn trials_report_evaluation_scores_during_training_and_asha_reads_them() {
+    let _one = serial();
+    let mut c = Cluster::new(None);
+    c.worker("w0");
+    c.worker("w1");
+    c.sim_actor("sim0");
+    // A tiny flat-diffuser job whose `progress-flat` task follows the trainer and scores its
+    // checkpoints every 100 steps; ASHA's rungs are on those steps. One trial at a time, so
+    // that a trial's trainer and its follower each have a worker.
+    let file = write(
+        &c,
+        "progress.toml",
+        &format!(
+            "[sweep]\nname = \"progress\"\nmax_concurrent = 1\n\
+             [sweep.objective]\ntask = \"progress-flat\"\nmetric = \"score\"\nmode = \"max\"\n\
+             [sweep.search]\nalgorithm = \"grid\"\n\
+             [sweep.scheduler]\nalgorithm = \"asha\"\ngrace_period = 100\nreduction_factor = 2\nmax_t = 600\n\
+             [params]\n\"train.train.adam.lr\" = {{ grid = [2e-3, 1e-4] }}\n\
+             [base]\nname = \"t\"\n{}{}\
+             [base.evaluate]\nepisodes = 2\nreference_episodes = 2\n\
+             [base.evaluate.progress]\nevery = 100\nepisodes = 2\n\
+             [base.evaluate.flat_planner.plan.sampler]\nmethod = {{ kind = \"ddim\", steps = 5, eta = 0.0 }}\n",
+            DATASET.replace("[dataset]", "[base.dataset]"),
+            train_section(600, 50).replace("[train", "[base.train")
+        ),
+    );
+    let out = c.api(&["sweep", "submit", &file]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let id = String::from_utf8(out.stdout).unwrap().trim().to_owned();
+    let s = wait_sweep(&c, &id, Duration::from_secs(600));
+    assert_eq!(s["state"], "done", "{s:#}{}", c.logs());
+    let db = c.journal();
+    let trials = s["trials"].as_array().unwrap();
+    assert_eq!(trials.len(), 2);
+    for t in trials {
+        let job = t["jobs"][0].as_i64().unwrap();
+        let scores = metric_rows(&db, job, "progress-flat", "score");
+        assert!(!scores.is_empty(), "trial {t:#} reported no score{}", c.logs());
+        assert!(scores.windows(2).all(|w| w[0].0 < w[1].0), "steps go forward: {scores:?}");
+        // Every score is of a checkpoint the trainer announced, read while it trained.
+        let checkpoints: Vec<i64> = db
+            .prepare(
+                "SELECT c.step FROM checkpoints c JOIN tasks t ON t.id = c.task_id
+                 WHERE t.job_id = ?1 AND t.name = 'train'",
+            )
+            .unwrap()
+            .query_map([job], |r| r.get(0))
+            .unwrap()
+            .map(Result::unwrap)
+            .collect();
+        for (step, _) in &scores {
+            assert!(checkpoints.contains(step), "score at step {step}, no checkpoint there");
+        }
+        // The trial's value is its latest score (ASHA's input at each rung).
+        let value = t["value"].as_f64().unwrap();
+        assert!((value - scores.last().unwrap().1).abs() < 1e-9, "{t:#} vs {scores:?}");
+        if t["state"] == "done" {
+            // It ran to the end: intermediate scores, then the final checkpoint's.
+            assert!(scores.len() >= 2, "{scores:?}");
+            assert_eq!(scores.last().unwrap().0, 600, "{scores:?}");
+            let started = |name: &str| -> f64 {
+                db.query_row(
+                    "SELECT MIN(a.started) FROM attempts a JOIN tasks t ON t.id = a.task_id
+                     WHERE t.job_id = ?1 AND t.name = ?2",
+                    rusqlite::params![job, name],
+                    |r| r.get(0),
+                )
+                .unwrap()
+            };
+            let train_ended: f64 = db
+                .query_row(
+                    "SELECT MAX(a.ended) FROM attempts a JOIN tasks t ON t.id = a.task_id
+                     WHERE t.job_id = ?1 AND t.name = 'train'",
+                    [job],
+                    |r| r.get(0),
+                )
+                .unwrap();
+            assert!(started("progress-flat") < train_ended, "the follower started after training");
+            assert!(started("evaluate-flat-single-0") >= train_ended, "a plain evaluation waits");
+            let report = std::path::Path::new(&task_out(&c, job, "report")).join("report.md");
+            let md = std::fs::read_to_string(&report).unwrap();
+            assert!(md.contains("## Score during training: Flat diffuser"), "{md}");
+            assert!(md.contains("| 600 |"), "{md}");
+        } else {
+            assert_eq!(t["state"], "stopped", "{t:#}");
+        }
     }
 }

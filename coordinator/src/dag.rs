@@ -1,6 +1,10 @@
 //! Jobs as DAGs of tasks. A [`Planner`] turns a job config into a [`JobPlan`] (the pipeline's
 //! knowledge lives with the planner; the coordinator only schedules); [`Dag::new`] checks the
 //! graph with petgraph (unique names, known dependencies, no cycle) and orders it.
+//!
+//! A task starts once its inputs are done, except the inputs it *follows*: those need only have
+//! started. A follower (an evaluation of a model while it trains) reads what they publish as
+//! they go (their checkpoints) and ends after they do.
 
 use std::collections::BTreeMap;
 
@@ -45,6 +49,10 @@ pub struct TaskSpec {
     pub spec: serde_json::Value,
     /// Names of the tasks whose outputs it reads.
     pub deps: Vec<String>,
+    /// The deps it follows while they run: it may start once these have started (the others
+    /// done). Not part of the content address: it says when the task starts, not what it makes.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub follows: Vec<String>,
 }
 
 /// A planned job.
@@ -87,6 +95,12 @@ impl Dag {
                     return Err(err(format!("task `{}` depends on unknown task `{d}`", t.name)));
                 };
                 graph.add_edge(from, index[t.name.as_str()], ());
+            }
+            if let Some(f) = t.follows.iter().find(|f| !t.deps.contains(f)) {
+                return Err(err(format!(
+                    "task `{}` follows `{f}`, which is not one of its dependencies",
+                    t.name
+                )));
             }
         }
         let order = toposort(&graph, None).map_err(|cycle| {
@@ -143,6 +157,7 @@ mod tests {
             kind: "noop".into(),
             spec: json!({"n": name}),
             deps: deps.iter().map(|d| (*d).to_owned()).collect(),
+            follows: Vec::new(),
         }
     }
 
@@ -165,6 +180,10 @@ mod tests {
         let e = Dag::new(&plan(vec![task("a", &[]), task("a", &[])])).unwrap_err();
         assert!(e.message.contains("two tasks are named `a`"), "{e}");
         assert!(Dag::new(&plan(vec![])).is_err());
+        let mut follower = task("b", &["a"]);
+        follower.follows = vec!["c".into()];
+        let e = Dag::new(&plan(vec![task("a", &[]), task("c", &[]), follower])).unwrap_err();
+        assert!(e.message.contains("task `b` follows `c`, which is not one of its dep"), "{e}");
     }
 
     #[test]
@@ -177,6 +196,9 @@ mod tests {
         let c = Dag::new(&plan(changed)).unwrap();
         assert_ne!(a.keys[0], c.keys[0]);
         assert_ne!(a.keys[1], c.keys[1], "a changed input changes the dependent's key");
+        let mut following = vec![task("a", &[]), task("b", &["a"])];
+        following[1].follows = vec!["a".into()];
+        assert_eq!(Dag::new(&plan(following)).unwrap().keys, a.keys, "following is not content");
         // Object key order does not matter.
         assert_eq!(
             content_key("k", &json!({"x": 1, "y": 2}), &[]),

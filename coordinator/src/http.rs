@@ -124,7 +124,7 @@ pub fn overview_json(s: &Scheduler) -> Value {
                     let r = &t.record;
                     json!({
                         "id": r.id, "name": r.name, "kind": r.kind, "state": state_name(r.state),
-                        "deps": r.deps, "cached": r.cached, "worker": r.worker, "error": r.error,
+                        "deps": r.deps, "follows": r.follows, "cached": r.cached, "worker": r.worker, "error": r.error,
                         "progress": [t.progress.0, t.progress.1], "message": t.progress.2,
                         "metrics": r.summary.get("metrics"),
                     })

@@ -19,7 +19,8 @@ CREATE TABLE IF NOT EXISTS tasks (
     out TEXT NOT NULL, state INTEGER NOT NULL, attempts INTEGER NOT NULL DEFAULT 0,
     worker TEXT NOT NULL DEFAULT '', cached INTEGER NOT NULL DEFAULT 0,
     error TEXT NOT NULL DEFAULT '', not_before REAL NOT NULL DEFAULT 0,
-    summary TEXT NOT NULL DEFAULT 'null', UNIQUE (job_id, name));
+    summary TEXT NOT NULL DEFAULT 'null', follows TEXT NOT NULL DEFAULT '[]',
+    UNIQUE (job_id, name));
 CREATE TABLE IF NOT EXISTS attempts (
     task_id INTEGER NOT NULL REFERENCES tasks(id), attempt INTEGER NOT NULL,
     worker TEXT NOT NULL, started REAL NOT NULL, ended REAL NOT NULL DEFAULT 0,
@@ -69,6 +70,8 @@ pub struct TaskRecord {
     pub spec: serde_json::Value,
     /// Names of the tasks it depends on.
     pub deps: Vec<String>,
+    /// The deps it follows while they run ([`crate::dag::TaskSpec::follows`]).
+    pub follows: Vec<String>,
     /// Content address.
     pub key: String,
     /// Output folder.
@@ -219,6 +222,19 @@ fn json<T: serde::Serialize>(v: &T) -> String {
     serde_json::to_string(v).unwrap_or_else(|_| "null".into())
 }
 
+/// Brings a journal written by an older coordinator up to [`SCHEMA`]: columns added since are
+/// added with their defaults (which mean what an older coordinator did).
+fn migrate(conn: &Connection) -> rusqlite::Result<()> {
+    let columns: Vec<String> = conn
+        .prepare("SELECT name FROM pragma_table_info('tasks')")?
+        .query_map([], |r| r.get(0))?
+        .collect::<rusqlite::Result<_>>()?;
+    if !columns.iter().any(|c| c == "follows") {
+        conn.execute_batch("ALTER TABLE tasks ADD COLUMN follows TEXT NOT NULL DEFAULT '[]'")?;
+    }
+    Ok(())
+}
+
 fn parse(text: &str) -> serde_json::Value {
     serde_json::from_str(text).unwrap_or(serde_json::Value::Null)
 }
@@ -236,6 +252,7 @@ impl Journal {
         conn.pragma_update(None, "foreign_keys", "ON").map_err(sql(path))?;
         conn.busy_timeout(std::time::Duration::from_secs(5)).map_err(sql(path))?;
         conn.execute_batch(SCHEMA).map_err(sql(path))?;
+        migrate(&conn).map_err(sql(path))?;
         Ok(Self { conn, path: path.to_owned() })
     }
 
@@ -302,8 +319,8 @@ impl Journal {
         self.conn
             .execute(
                 "INSERT INTO tasks (job_id, name, kind, spec, deps, key, out, state, attempts,
-                    worker, cached, error, not_before, summary)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)",
+                    worker, cached, error, not_before, summary, follows)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15)",
                 params![
                     t.job_id as i64,
                     t.name,
@@ -318,7 +335,8 @@ impl Journal {
                     t.cached,
                     t.error,
                     t.not_before,
-                    json(&t.summary)
+                    json(&t.summary),
+                    json(&t.follows)
                 ],
             )
             .map_err(sql(&self.path))?;
@@ -584,7 +602,7 @@ impl Journal {
             .conn
             .prepare(
                 "SELECT id, job_id, name, kind, spec, deps, key, out, state, attempts, worker,
-                    cached, error, not_before, summary FROM tasks ORDER BY id",
+                    cached, error, not_before, summary, follows FROM tasks ORDER BY id",
             )
             .map_err(sql(&self.path))?;
         let rows = stmt
@@ -605,6 +623,7 @@ impl Journal {
                     error: r.get(12)?,
                     not_before: r.get(13)?,
                     summary: parse(&r.get::<_, String>(14)?),
+                    follows: serde_json::from_str(&r.get::<_, String>(15)?).unwrap_or_default(),
                 })
             })
             .map_err(sql(&self.path))?;
@@ -828,5 +847,49 @@ impl Journal {
             })
             .map_err(sql(&self.path))?;
         rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_journal_from_before_following_tasks_opens_with_their_columns_added() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.path().join("journal.sqlite");
+        let old = Connection::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        old.execute_batch(
+            "CREATE TABLE jobs (id INTEGER PRIMARY KEY, name TEXT NOT NULL, config TEXT NOT NULL,
+                plan TEXT NOT NULL, out TEXT NOT NULL, state INTEGER NOT NULL,
+                error TEXT NOT NULL DEFAULT '', created REAL NOT NULL,
+                finished REAL NOT NULL DEFAULT 0);
+             CREATE TABLE tasks (id INTEGER PRIMARY KEY, job_id INTEGER NOT NULL REFERENCES jobs(id),
+                name TEXT NOT NULL, kind TEXT NOT NULL, spec TEXT NOT NULL, deps TEXT NOT NULL,
+                key TEXT NOT NULL, out TEXT NOT NULL, state INTEGER NOT NULL,
+                attempts INTEGER NOT NULL DEFAULT 0, worker TEXT NOT NULL DEFAULT '',
+                cached INTEGER NOT NULL DEFAULT 0, error TEXT NOT NULL DEFAULT '',
+                not_before REAL NOT NULL DEFAULT 0, summary TEXT NOT NULL DEFAULT 'null',
+                UNIQUE (job_id, name));
+             INSERT INTO jobs (id, name, config, plan, out, state, created)
+                VALUES (1, 'j', '', '{}', '/tmp/j', 1, 0);
+             INSERT INTO tasks (job_id, name, kind, spec, deps, key, out, state)
+                VALUES (1, 'a', 'sleep', '{}', '[]', 'k', '/tmp/a', 2);",
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        drop(old);
+        let journal = Journal::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        let tasks = journal.tasks().unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(tasks.len(), 1);
+        assert_eq!((tasks[0].name.as_str(), tasks[0].follows.len()), ("a", 0));
+        let mut follower = tasks[0].clone();
+        follower.name = "b".into();
+        follower.deps = vec!["a".into()];
+        follower.follows = vec!["a".into()];
+        journal.insert_task(&follower).unwrap_or_else(|e| panic!("{e}"));
+        drop(journal);
+        // Opening again leaves the migrated table as it is.
+        let tasks = Journal::open(&path).and_then(|j| j.tasks()).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(tasks[1].follows, ["a"]);
     }
 }

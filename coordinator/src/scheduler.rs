@@ -219,6 +219,7 @@ impl Scheduler {
                         kind: t.kind.clone(),
                         spec: t.spec.clone(),
                         deps: t.deps.clone(),
+                        follows: t.follows.clone(),
                         key: key.clone(),
                         out: root.join("artifacts").join(format!("{}-{}", t.kind, &key[..16])),
                         state: if t.deps.is_empty() { TaskState::Ready } else { TaskState::Waiting }
@@ -357,6 +358,8 @@ impl Scheduler {
             a.running.insert(id);
         }
         self.emit(record.job_id, &record.name, state_body(TaskState::Running))?;
+        // Its followers may start now.
+        self.unblock(record.job_id)?;
         let mut inputs = BTreeMap::new();
         for dep in &record.deps {
             let Some(d) = self.task_by_name(record.job_id, dep) else { continue };
@@ -505,24 +508,31 @@ impl Scheduler {
         self.unblock(record.job_id)
     }
 
-    /// Waiting tasks whose inputs are all done become ready; a job whose tasks are all done is done.
+    /// Waiting tasks whose inputs are all done (the ones they follow: started) become ready; a
+    /// job whose tasks are all done is done.
     fn unblock(&mut self, job_id: u64) -> Result<()> {
         let Some(job) = self.jobs.get(&job_id) else { return Ok(()) };
         if job.record.state != JobState::Running as i32 {
             return Ok(());
         }
-        let done: BTreeSet<String> = job
-            .tasks
-            .iter()
-            .filter_map(|id| self.tasks.get(id))
-            .filter(|t| t.record.state == TaskState::Done as i32)
-            .map(|t| t.record.name.clone())
-            .collect();
+        let names_in = |state: TaskState| -> BTreeSet<String> {
+            job.tasks
+                .iter()
+                .filter_map(|id| self.tasks.get(id))
+                .filter(|t| t.record.state == state as i32)
+                .map(|t| t.record.name.clone())
+                .collect()
+        };
+        let done = names_in(TaskState::Done);
+        let running = names_in(TaskState::Running);
         let ids = job.tasks.clone();
         for id in &ids {
             let task = &self.tasks[id];
+            let available = |d: &String| {
+                done.contains(d) || (running.contains(d) && task.record.follows.contains(d))
+            };
             if task.record.state == TaskState::Waiting as i32
-                && task.record.deps.iter().all(|d| done.contains(d))
+                && task.record.deps.iter().all(available)
             {
                 let task = self.tasks.get_mut(id).ok_or(Error::UnknownTask(*id))?;
                 task.record.state = TaskState::Ready as i32;
@@ -575,10 +585,56 @@ impl Scheduler {
             &record.name,
             json!({ "state": state as i32, "error": error, "attempt": attempt }),
         )?;
+        if retry {
+            self.requeue_followers(job_id, &record.name)?;
+        }
         if state == TaskState::Failed {
             let message =
                 format!("task `{}` failed after {attempt} attempt(s): {error}", record.name);
             self.end_job(job_id, JobState::Failed, &message)?;
+        }
+        Ok(())
+    }
+
+    /// Task `name` went back to the queue: its followers wait for it to start again. A running
+    /// follower's attempt ends (its agent learns it from the next ack) without counting as a
+    /// failure, so that followers never hold slots that their inputs need.
+    fn requeue_followers(&mut self, job_id: u64, name: &str) -> Result<()> {
+        let Some(job) = self.jobs.get(&job_id) else { return Ok(()) };
+        let followers: Vec<u64> = job
+            .tasks
+            .iter()
+            .copied()
+            .filter(|id| {
+                let r = &self.tasks[id].record;
+                r.follows.iter().any(|f| f == name)
+                    && (r.state == TaskState::Ready as i32 || r.state == TaskState::Running as i32)
+            })
+            .collect();
+        let t = now();
+        for id in followers {
+            let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
+            let was_running = task.record.state == TaskState::Running as i32;
+            let worker = std::mem::take(&mut task.record.worker);
+            task.record.state = TaskState::Waiting as i32;
+            let record = task.record.clone();
+            self.journal.transaction(|j| {
+                j.update_task(&record)?;
+                if was_running {
+                    j.end_attempt(
+                        id,
+                        record.attempts,
+                        "requeued",
+                        &format!("`{name}` was requeued"),
+                        t,
+                    )?;
+                }
+                Ok(())
+            })?;
+            if let Some(a) = self.agents.get_mut(&worker) {
+                a.running.remove(&id);
+            }
+            self.emit(job_id, &record.name, state_body(TaskState::Waiting))?;
         }
         Ok(())
     }
@@ -679,6 +735,7 @@ impl Scheduler {
             manifest_sha256: c.sha256,
             host: a.info.host.clone(),
             agent: c.agent,
+            finished: task.record.state == TaskState::Done as i32,
         }))
     }
 
@@ -734,6 +791,7 @@ mod tests {
                     kind: "sleep".into(),
                     spec: json!({ "ms": 0, "index": i, "job": name }),
                     deps: Vec::new(),
+                    follows: Vec::new(),
                 })
                 .collect(),
         }
@@ -753,5 +811,60 @@ mod tests {
             .collect();
         // The older job does not take every slot: each start goes to the job running fewer.
         assert_eq!(order, [a, b, a, b]);
+    }
+
+    fn state_of(s: &Scheduler, id: u64) -> TaskState {
+        TaskState::try_from(s.tasks[&id].record.state).unwrap_or(TaskState::Failed)
+    }
+
+    #[test]
+    fn a_follower_starts_with_its_inputs_and_waits_again_when_one_is_requeued() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let policy = RetryPolicy { backoff: Duration::ZERO, ..RetryPolicy::default() };
+        let mut s = Scheduler::open(dir.path(), policy).unwrap_or_else(|e| panic!("{e}"));
+        let mut plan = sleeps("j", 2);
+        plan.tasks[1].deps = vec!["sleep-0".into()];
+        plan.tasks[1].follows = vec!["sleep-0".into()];
+        let mut last = sleeps("j", 3).tasks.swap_remove(2);
+        last.deps = vec!["sleep-0".into()];
+        plan.tasks.push(last);
+        s.submit("", &plan).unwrap_or_else(|_| panic!("submit"));
+        for w in ["w1", "w2", "w3"] {
+            let info = AgentInfo::current(Some(w.into()), Role::Worker, vec!["sleep".into()], 1);
+            s.register(info).unwrap_or_else(|e| panic!("{e}"));
+        }
+        let next = |s: &mut Scheduler, w: &str| {
+            s.next(w).unwrap_or_else(|e| panic!("{e}")).map(|t| t.name)
+        };
+        let id = |s: &Scheduler, name: &str| s.task_by_name(1, name).map_or(0, |t| t.record.id);
+        let (input, follower) = (id(&s, "sleep-0"), id(&s, "sleep-1"));
+        assert_eq!(next(&mut s, "w2"), Some("sleep-0".into()));
+        // The follower is ready as soon as its input runs; the plain dependent is not.
+        assert_eq!(next(&mut s, "w1"), Some("sleep-1".into()));
+        assert_eq!(next(&mut s, "w3"), None);
+        // Its input's agent dies: the input is queued again and the follower waits for it,
+        // freeing its slot; the follower's agent is told to stop at its next report.
+        s.set_alive("w2", false).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(
+            (state_of(&s, input), state_of(&s, follower)),
+            (TaskState::Ready, TaskState::Waiting)
+        );
+        let report = |s: &mut Scheduler, agent: &str, task_id: u64, attempt: u32, event| {
+            s.report(Report { agent: agent.into(), task_id, attempt, event })
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let metric = TaskEvent::Metric { step: 1, name: "score".into(), value: 1.0 };
+        assert!(report(&mut s, "w1", follower, 1, metric).cancel);
+        assert_eq!(next(&mut s, "w1"), Some("sleep-0".into()));
+        assert_eq!(next(&mut s, "w3"), Some("sleep-1".into()));
+        assert_eq!(s.tasks[&follower].record.attempts, 2);
+        // The follower may end before or after its input; the dependent starts when it is done.
+        report(&mut s, "w3", follower, 2, TaskEvent::Done(json!({})));
+        assert_eq!(next(&mut s, "w3"), None);
+        report(&mut s, "w1", input, 2, TaskEvent::Done(json!({})));
+        assert_eq!(next(&mut s, "w3"), Some("sleep-2".into()));
+        let attempts = s.journal.attempts(follower).unwrap_or_else(|e| panic!("{e}"));
+        let outcomes: Vec<&str> = attempts.iter().map(|a| a.outcome.as_str()).collect();
+        assert_eq!(outcomes, ["requeued", "done"]);
     }
 }

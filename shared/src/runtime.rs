@@ -243,4 +243,7 @@ pub struct CheckpointLocation {
     pub agent: String,
     /// That agent's host.
     pub host: HostId,
+    /// The task is done: this is its last checkpoint.
+    #[serde(default)]
+    pub finished: bool,
 }

@@ -11,19 +11,25 @@
 //!
 //! Output: `episodes.jsonl` (start, goal, return, score, steps to goal, subgoals used, the first
 //! subgoal plan and, for the first few episodes, the executed positions) and the summary.
+//!
+//! In follow mode (`every`, see [`follow`]) the task runs beside its model inputs' training
+//! and repeats steps 1–3 at their checkpoints as they appear: metric `score` over training
+//! steps, the curve in the summary, the last evaluation's episodes in `episodes.jsonl`.
 
+use std::collections::BTreeMap;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use hdmi_shared::agent::TaskContext;
-use hdmi_shared::runtime::{AGENTS, AgentInfo, Assignment, Role, topic};
+use hdmi_shared::runtime::{AGENTS, AgentInfo, Assignment, InputArtifact, Role, topic};
 use hdmi_shared::sim::{OBS_DIM, OpenRequest, SimClient};
 use hdmi_shared::transport::Route;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
+use serde_json::{Value, json};
 
 use crate::planner::{FlatPlanner, FlatPlannerConfig, HdmiPlanner, HdmiPlannerConfig, Policy};
+use crate::role::Pin;
 use crate::train::{Flat, InverseLearner, LevelDiffuser, load_ema};
 
 /// Goal protocol.
@@ -71,6 +77,11 @@ pub struct EvalSpec {
     pub record_paths: usize,
     /// The planner.
     pub planner: PlannerSpec,
+    /// Follow mode: evaluate the models while they train, every `every` training steps (the
+    /// job's DAG must let the task follow its model inputs: start while they run); unset,
+    /// evaluate their final checkpoints once.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub every: Option<u64>,
 }
 
 fn default_recorded() -> usize {
@@ -104,14 +115,51 @@ fn err(e: impl std::fmt::Display) -> String {
     e.to_string()
 }
 
-/// Fetches the latest checkpoint of input `name` into `out/checkpoints/name`.
-fn fetch(task: &Assignment, ctx: &TaskContext, name: &str) -> Result<std::path::PathBuf, String> {
-    let art = task
-        .inputs
+/// The inputs whose checkpoints make up the planner's models.
+fn model_inputs(planner: &PlannerSpec) -> &'static [&'static str] {
+    match planner {
+        PlannerSpec::Hdmi(_) => &["train-goal", "train-trajectory", "train-inverse"],
+        PlannerSpec::Flat(_) => &["train"],
+    }
+}
+
+fn input<'a>(task: &'a Assignment, name: &str) -> Result<&'a InputArtifact, String> {
+    task.inputs
         .get(name)
-        .ok_or_else(|| format!("task `{}` needs the output of `{name}`", task.name))?;
+        .ok_or_else(|| format!("task `{}` needs the output of `{name}`", task.name))
+}
+
+/// Fetches a checkpoint of input `name` (its latest, or the `pin`ned one) into
+/// `out/checkpoints/name`, replacing what an earlier fetch left there.
+fn fetch(
+    task: &Assignment,
+    ctx: &TaskContext,
+    name: &str,
+    pin: Option<Pin<'_>>,
+) -> Result<PathBuf, String> {
+    let art = input(task, name)?;
     let parent = task.out.join("checkpoints").join(name);
-    crate::role::fetch_checkpoint_of(ctx, art.task_id, &art.out, None, &parent, name)
+    if parent.exists() {
+        std::fs::remove_dir_all(&parent).map_err(|e| format!("{}: {e}", parent.display()))?;
+    }
+    crate::role::fetch_checkpoint_of(ctx, art.task_id, &art.out, pin, &parent, name)
+}
+
+/// The planner over the models in `dirs` (one checkpoint folder per [`model_inputs`] entry).
+fn load_policy(spec: &EvalSpec, dirs: &[PathBuf], seed: u64) -> Result<Box<dyn Policy>, String> {
+    Ok(match (&spec.planner, dirs) {
+        (PlannerSpec::Hdmi(cfg), [goal, traj, inv]) => {
+            let goal = load_ema::<LevelDiffuser>(goal, None).map_err(err)?;
+            let traj = load_ema::<LevelDiffuser>(traj, None).map_err(err)?;
+            let inv = load_ema::<InverseLearner>(inv, None).map_err(err)?;
+            Box::new(HdmiPlanner::new(cfg.clone(), goal, traj, inv, seed).map_err(err)?)
+        }
+        (PlannerSpec::Flat(cfg), [model]) => {
+            let model = load_ema::<Flat>(model, None).map_err(err)?;
+            Box::new(FlatPlanner::new(cfg.clone(), model, seed).map_err(err)?)
+        }
+        _ => return Err(format!("{} checkpoints for the {} planner", dirs.len(), spec.label)),
+    })
 }
 
 fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, String> {
@@ -135,30 +183,25 @@ fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, String> 
     }
 }
 
-/// Runs an `evaluate` task.
-pub fn run(task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, String> {
-    let spec: EvalSpec = serde_json::from_value(task.spec.clone())
-        .map_err(|e| format!("task `{}`: bad evaluate spec: {e}", task.name))?;
-    if spec.episodes == 0 {
-        return Err("evaluate.episodes must be at least 1".into());
-    }
-    std::fs::create_dir_all(&task.out).map_err(|e| format!("{}: {e}", task.out.display()))?;
-    let seed = spec.seed.wrapping_add(spec.first_episode as u64);
-    let mut policy: Box<dyn Policy> = match &spec.planner {
-        PlannerSpec::Hdmi(cfg) => {
-            let goal =
-                load_ema::<LevelDiffuser>(&fetch(task, ctx, "train-goal")?, None).map_err(err)?;
-            let traj = load_ema::<LevelDiffuser>(&fetch(task, ctx, "train-trajectory")?, None)
-                .map_err(err)?;
-            let inv = load_ema::<InverseLearner>(&fetch(task, ctx, "train-inverse")?, None)
-                .map_err(err)?;
-            Box::new(HdmiPlanner::new(cfg.clone(), goal, traj, inv, seed).map_err(err)?)
-        }
-        PlannerSpec::Flat(cfg) => {
-            let model = load_ema::<Flat>(&fetch(task, ctx, "train")?, None).map_err(err)?;
-            Box::new(FlatPlanner::new(cfg.clone(), model, seed).map_err(err)?)
-        }
-    };
+/// One batch of whole episodes and how it ran.
+struct Episodes {
+    records: Vec<EpisodeRecord>,
+    steps: usize,
+    seconds: f64,
+    reached_goal: usize,
+    sim_actor: String,
+    route: Route,
+}
+
+/// Runs `spec.episodes` whole episodes of `policy` on a sim actor, all advanced per call.
+fn run_episodes(
+    task: &Assignment,
+    ctx: &TaskContext,
+    spec: &EvalSpec,
+    policy: &mut dyn Policy,
+    seed: u64,
+    stage: &str,
+) -> Result<Episodes, String> {
     let sim = sim_actor(task, ctx)?;
     let route = Route::for_peer(&sim.host);
     let (bus, rt) = ctx.bus();
@@ -194,7 +237,7 @@ pub fn run(task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, St
             }
         }
         t += 1;
-        ctx.progress(t as f64, t as f64 + 1.0, &format!("{} step {t}", spec.label));
+        ctx.progress(t as f64, t as f64 + 1.0, &format!("{stage}{} step {t}", spec.label));
         // Every env started together and the maps' time limits are fixed: they end together.
         if step.dones.iter().all(|&d| d) {
             break;
@@ -225,25 +268,193 @@ pub fn run(task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, St
             }
         })
         .collect();
-    write_records(&task.out.join("episodes.jsonl"), &records)?;
-    let scores: Vec<f64> = records.iter().map(|r| r.score).collect();
+    let reached_goal = first_reward.iter().filter(|r| r.is_some()).count();
+    Ok(Episodes { records, steps: t, seconds, reached_goal, sim_actor: sim.id, route })
+}
+
+/// Writes `episodes.jsonl` and returns the task's summary of `run`.
+fn summarize(task: &Assignment, spec: &EvalSpec, run: &Episodes) -> Result<Value, String> {
+    let file = task.out.join("episodes.jsonl");
+    write_records(&file, &run.records)?;
+    let scores: Vec<f64> = run.records.iter().map(|r| r.score).collect();
     let (mean, stderr) = mean_stderr(&scores);
+    let (t, seconds) = (run.steps, run.seconds.max(1e-9));
     Ok(json!({
         "label": spec.label,
         "env": spec.env,
         "protocol": spec.protocol,
-        "episodes": b,
+        "episodes": spec.episodes,
         "steps": t,
         "mean_score": mean,
         "stderr": stderr,
         "scores": scores,
-        "reached_goal": first_reward.iter().filter(|r| r.is_some()).count(),
-        "sim_actor": sim.id,
-        "route": if route == Route::SharedMemory { "iceoryx2" } else { "zenoh" },
-        "env_steps_per_second": (t * b) as f64 / seconds.max(1e-9),
-        "decisions_per_second_per_env": t as f64 / seconds.max(1e-9),
-        "episodes_file": task.out.join("episodes.jsonl"),
+        "reached_goal": run.reached_goal,
+        "sim_actor": run.sim_actor,
+        "route": if run.route == Route::SharedMemory { "iceoryx2" } else { "zenoh" },
+        "env_steps_per_second": (t * spec.episodes) as f64 / seconds,
+        "decisions_per_second_per_env": t as f64 / seconds,
+        "episodes_file": file,
     }))
+}
+
+/// Runs an `evaluate` task.
+pub fn run(task: &Assignment, ctx: &TaskContext) -> Result<Value, String> {
+    let spec: EvalSpec = serde_json::from_value(task.spec.clone())
+        .map_err(|e| format!("task `{}`: bad evaluate spec: {e}", task.name))?;
+    if spec.episodes == 0 {
+        return Err("evaluate.episodes must be at least 1".into());
+    }
+    std::fs::create_dir_all(&task.out).map_err(|e| format!("{}: {e}", task.out.display()))?;
+    let seed = spec.seed.wrapping_add(spec.first_episode as u64);
+    if let Some(every) = spec.every {
+        return follow(task, ctx, &spec, every, seed);
+    }
+    let dirs = model_inputs(&spec.planner)
+        .iter()
+        .map(|name| fetch(task, ctx, name, None))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut policy = load_policy(&spec, &dirs, seed)?;
+    let run = run_episodes(task, ctx, &spec, policy.as_mut(), seed, "")?;
+    summarize(task, &spec, &run)
+}
+
+/// A checkpoint pinned: its folder (relative to its task's) and manifest sha256.
+#[derive(Clone, PartialEq)]
+struct Pinned {
+    path: PathBuf,
+    sha256: String,
+}
+
+/// Where one model input stands, as a follower sees it.
+struct InputState {
+    /// Its latest checkpoint's step, when it has one.
+    step: Option<u64>,
+    /// That checkpoint pinned; `None` for an input that was done before this task started: its
+    /// latest checkpoint is final.
+    pin: Option<Pinned>,
+    /// Done: that checkpoint is its last.
+    finished: bool,
+}
+
+/// Asks the coordinator where input `name`'s latest checkpoint is. An input that was done when
+/// this task started (perhaps served from the cache, with no checkpoint in this job) is known
+/// from its summary.
+fn input_state(task: &Assignment, ctx: &TaskContext, name: &str) -> Result<InputState, String> {
+    use hdmi_shared::exchange::locate_checkpoint;
+    let art = input(task, name)?;
+    if !art.summary.is_null() {
+        let step = art.summary.get("step").and_then(Value::as_u64).unwrap_or(0);
+        return Ok(InputState { step: Some(step), pin: None, finished: true });
+    }
+    let (bus, rt) = ctx.bus();
+    Ok(match rt.block_on(locate_checkpoint(bus, art.task_id, Duration::ZERO)) {
+        Ok(loc) => {
+            let rel = loc.dir.strip_prefix(&art.out).unwrap_or(&loc.dir).to_owned();
+            let pin = Some(Pinned { path: rel, sha256: loc.manifest_sha256 });
+            InputState { step: Some(loc.step), pin, finished: loc.finished }
+        }
+        // None yet (or the coordinator is briefly away): ask again on the next round.
+        Err(_) => InputState { step: None, pin: None, finished: false },
+    })
+}
+
+/// The follow mode (`every`): evaluates the models while they train, whenever every unfinished
+/// input has a checkpoint `every` steps past the last evaluation's, and once more at their last
+/// checkpoints when all are done. Each evaluation is reported as metrics `score` and
+/// `score_stderr` at the slowest unfinished input's step (at the end: the longest input's last
+/// step), so that sweep schedulers act on scores during training. Every evaluation uses the
+/// same seed, hence the same starts and goals.
+fn follow(
+    task: &Assignment,
+    ctx: &TaskContext,
+    spec: &EvalSpec,
+    every: u64,
+    seed: u64,
+) -> Result<Value, String> {
+    if every == 0 {
+        return Err("evaluate.every must be at least 1".into());
+    }
+    let names = model_inputs(&spec.planner);
+    // Inputs done before this task started are fetched once.
+    let mut done_dirs: BTreeMap<&str, PathBuf> = BTreeMap::new();
+    let mut due = every;
+    let mut curve: Vec<Value> = Vec::new();
+    let mut last: Option<(Episodes, Vec<Option<Pinned>>)> = None;
+    loop {
+        if ctx.cancelled() {
+            return Err("cancelled".into());
+        }
+        let states =
+            names.iter().map(|n| input_state(task, ctx, n)).collect::<Result<Vec<_>, _>>()?;
+        let all_finished = states.iter().all(|s| s.finished);
+        let pins: Vec<Option<Pinned>> = states.iter().map(|s| s.pin.clone()).collect();
+        let steps: Option<Vec<u64>> = states.iter().map(|s| s.step).collect();
+        let clock = steps.as_ref().map(|steps| {
+            let unfinished = steps.iter().zip(&states).filter(|(_, s)| !s.finished);
+            let slowest = unfinished.map(|(step, _)| *step).min();
+            slowest.unwrap_or_else(|| steps.iter().copied().max().unwrap_or(0))
+        });
+        let already = last.as_ref().is_some_and(|(_, evaluated)| *evaluated == pins);
+        let now = match clock {
+            Some(_) if all_finished => !already,
+            Some(c) => c >= due,
+            None => false,
+        };
+        if let (true, Some(clock), Some(steps)) = (now, clock, &steps) {
+            let mut dirs = Vec::new();
+            for (name, state) in names.iter().zip(&states) {
+                let dir = match &state.pin {
+                    Some(p) => {
+                        let step = state.step.unwrap_or(0);
+                        let pin = Pin { path: &p.path, step, sha256: &p.sha256 };
+                        fetch(task, ctx, name, Some(pin))?
+                    }
+                    None => match done_dirs.get(name) {
+                        Some(dir) => dir.clone(),
+                        None => {
+                            let dir = fetch(task, ctx, name, None)?;
+                            done_dirs.insert(name, dir.clone());
+                            dir
+                        }
+                    },
+                };
+                dirs.push(dir);
+            }
+            let mut policy = load_policy(spec, &dirs, seed)?;
+            let stage = format!("step {clock}: ");
+            let run = run_episodes(task, ctx, spec, policy.as_mut(), seed, &stage)?;
+            let scores: Vec<f64> = run.records.iter().map(|r| r.score).collect();
+            let (mean, stderr) = mean_stderr(&scores);
+            ctx.metric(clock, "score", mean);
+            ctx.metric(clock, "score_stderr", stderr);
+            ctx.log(format!("step {clock}: score {mean:.1} ± {stderr:.1}"));
+            let at: serde_json::Map<String, Value> =
+                names.iter().zip(steps).map(|(n, s)| ((*n).to_owned(), json!(s))).collect();
+            curve
+                .push(json!({ "step": clock, "score": mean, "stderr": stderr, "checkpoints": at }));
+            last = Some((run, pins));
+            due = (clock / every + 1) * every;
+            if !all_finished {
+                continue;
+            }
+        }
+        if all_finished {
+            // The last checkpoints are evaluated (now or on an earlier round, when they were
+            // already the inputs' latest).
+            let (run, _) = last.ok_or("the inputs finished with no checkpoint to evaluate")?;
+            let mut summary = summarize(task, spec, &run)?;
+            let score = summary["mean_score"].clone();
+            summary["curve"] = Value::Array(curve);
+            summary["metrics"] = json!({ "score": score });
+            return Ok(summary);
+        }
+        let waiting = match clock {
+            Some(c) => format!("at step {c}, next evaluation at {due}"),
+            None => "waiting for the first checkpoints".to_owned(),
+        };
+        ctx.progress(clock.unwrap_or(0) as f64, due as f64, &waiting);
+        std::thread::sleep(Duration::from_millis(500));
+    }
 }
 
 fn write_records(path: &Path, records: &[EpisodeRecord]) -> Result<(), String> {

@@ -7,7 +7,8 @@
 //! ```toml
 //! [sweep]
 //! name = "goal-lr"
-//! base = "smoke-umaze.toml"   # the job config, relative to this file (or an inline [base] table)
+//! base = "smoke-umaze.toml"   # the job config, relative to this file (or an inline [base] table;
+//!                             # with both, [base.*] fields are set over the file's)
 //! num_trials = 8
 //! max_concurrent = 2
 //! seeds = 1                   # jobs per trial, the objective is their mean
@@ -23,6 +24,12 @@
 //! "hdmi.goal.train.adam.lr" = { log_uniform = [1e-4, 1e-3] }
 //! "evaluate.planner.trajectory.sampler.temperature" = { choice = [0.5, 1.0] }
 //! ```
+//!
+//! ASHA and the median rule act on the objective task's metric events as they arrive. For
+//! evaluation scores during training, the base job sets `[evaluate.progress]` (`every` steps) and
+//! the objective names its follower: `task = "progress-hdmi"`, `metric = "score"` (see
+//! `configs/sweep-umaze-asha.toml`): that task runs beside the trainers and scores their
+//! checkpoints as they appear.
 //!
 //! With `algorithm = "pbt"` (`interval`, `quantile`, `resample_prob`, `factors`), the objective
 //! task must be a trainer reporting the objective as it trains (e.g. `task = "train"`, `metric =
@@ -145,8 +152,9 @@ pub struct Objective {
 pub struct SweepSettings {
     /// A name for listings.
     pub name: String,
-    /// The base job config file, relative to the sweep file (or give an inline `[base]`); the
-    /// CLI puts it inline before submitting ([`Sweep::inline_file`]).
+    /// The base job config file, relative to the sweep file (or give an inline `[base]`; with
+    /// both, the `[base]` fields change the file's); the CLI puts it inline before submitting
+    /// ([`Sweep::inline_file`]).
     #[serde(default)]
     pub base: Option<String>,
     /// Trials to run (grid search: at most the grid's size; default the whole grid).
@@ -207,9 +215,23 @@ struct SweepFile {
     params: BTreeMap<String, Param>,
 }
 
+/// Sets every field of `changes` in `base`, tables field by field (so that `[base.evaluate.x]`
+/// adds `x` and keeps the rest of `[evaluate]`), other values replaced whole.
+fn merge(base: &mut toml::Table, changes: toml::Table) {
+    for (key, value) in changes {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(c)) => merge(b, c),
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
+}
+
 impl Sweep {
     /// Reads the sweep file at `path` and returns it self-contained: a `base` file (relative to
-    /// the sweep file) is read and put inline as `[base]`. This is what is submitted.
+    /// the sweep file) is read and put inline as `[base]`, with the fields of the file's own
+    /// `[base]` tables, if any, set over it. This is what is submitted.
     pub fn inline_file(path: &Path) -> Result<String, ConfigError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| field("", format!("{}: {e}", path.display())))?;
@@ -219,14 +241,18 @@ impl Sweep {
             doc.get_mut("sweep").and_then(toml::Value::as_table_mut).and_then(|s| s.remove("base"));
         if let Some(rel) = rel {
             let rel = rel.as_str().ok_or_else(|| field("sweep.base", "must be a file path"))?;
-            if doc.contains_key("base") {
-                return Err(field("sweep.base", "give either a base file or a [base] table"));
-            }
             let p = path.parent().unwrap_or(Path::new(".")).join(rel);
             let base = std::fs::read_to_string(&p)
                 .map_err(|e| field("sweep.base", format!("{}: {e}", p.display())))?;
-            let base: toml::Table = toml::from_str(&base)
+            let mut base: toml::Table = toml::from_str(&base)
                 .map_err(|e| field("sweep.base", format!("{}: {}", p.display(), e.message())))?;
+            match doc.remove("base") {
+                Some(toml::Value::Table(changes)) => merge(&mut base, changes),
+                Some(_) => {
+                    return Err(field("base", "must be a table of changes to the base file"));
+                }
+                None => {}
+            }
             doc.insert("base".into(), toml::Value::Table(base));
         }
         toml::to_string(&doc).map_err(|e| field("", e.to_string()))
@@ -385,4 +411,36 @@ pub fn set_path(table: &mut toml::Table, path: &str, value: toml::Value) -> Resu
     }
     at.insert(last.to_string(), value);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn base_tables_change_the_base_file_field_by_field() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let write = |name: &str, text: &str| {
+            std::fs::write(dir.path().join(name), text).unwrap_or_else(|e| panic!("{e}"));
+            dir.path().join(name)
+        };
+        write("job.toml", "name = \"j\"\n[evaluate]\nepisodes = 50\nshards = 2\n");
+        let sweep = write(
+            "sweep.toml",
+            "[sweep]\nname = \"s\"\nbase = \"job.toml\"\n[base]\nname = \"k\"\n\
+             [base.evaluate]\nepisodes = 4\n[base.evaluate.progress]\nevery = 100\n",
+        );
+        let text = Sweep::inline_file(&sweep).unwrap_or_else(|e| panic!("{e}"));
+        let doc: toml::Table = toml::from_str(&text).unwrap_or_else(|e| panic!("{e}"));
+        let base = doc["base"].as_table().unwrap_or_else(|| panic!("{text}"));
+        let expected: toml::Table = toml::from_str(
+            "name = \"k\"\n[evaluate]\nepisodes = 4\nshards = 2\n[evaluate.progress]\nevery = 100\n",
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(base, &expected);
+        assert!(doc["sweep"].get("base").is_none(), "{text}");
+        let bad = write("bad.toml", "base = 3\n[sweep]\nname = \"s\"\nbase = \"job.toml\"\n");
+        let e = Sweep::inline_file(&bad).err().unwrap_or_else(|| panic!("accepted"));
+        assert_eq!(e.field, "base", "{e}");
+    }
 }
