@@ -5,8 +5,8 @@
 
 For each HDMI evaluation protocol of the job it counts: episodes whose first subgoal plan crosses
 a wall (the straight legs between consecutive subgoals sampled at 21 points, a point in a wall
-cell counting), episodes that reach the goal, and how many of the wall-free plans reach it. The
-layouts are D4RL's (row 0 at the top; a position (x, y) lies in cell (round(x), round(y))).
+cell counting), episodes that reach the goal, how many of the wall-free plans reach it, and, by
+start cell, the episodes that reach the goal and their mean score. The layouts are D4RL's (row 0 at the top; a position (x, y) lies in cell (round(x), round(y))).
 Standard library only.
 """
 import argparse
@@ -54,6 +54,15 @@ def main():
         crossing = [crosses(grid, r["first_plan"]) for r in rows]
         reached = [r["steps_to_goal"] is not None for r in rows]
         free = [g for c, g in zip(crossing, reached) if not c]
+        cells = {}
+        for r, g in zip(rows, reached):
+            cell = "%d,%d" % (round(r["start"][0]), round(r["start"][1]))
+            cells.setdefault(cell, []).append((g, r["score"]))
+        by_cell = {
+            c: {"reached": sum(g for g, _ in v), "episodes": len(v),
+                "mean_score": round(sum(s for _, s in v) / len(v), 1)}
+            for c, v in sorted(cells.items())
+        }
         print(json.dumps({
             "protocol": protocol,
             "episodes": len(rows),
@@ -62,6 +71,7 @@ def main():
             "wall_free_plans_reaching_the_goal": [sum(free), len(free)],
             "mean_subgoals_used": sum(r["subgoals_used"] for r in rows) / len(rows),
             "mean_score": sum(r["score"] for r in rows) / len(rows),
+            "by_start_cell": by_cell,
         }))
 
 

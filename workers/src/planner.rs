@@ -7,13 +7,15 @@
 //!   reached subgoals inpainted as a prefix (receding-horizon control: each replan after a subgoal
 //!   is reached has one free position fewer) and the goal inpainted last; the trajectory diffuser
 //!   samples the states to the next subgoal with the recent state history inpainted as a prefix and
-//!   the subgoal last; the action comes from the inverse dynamics on (s_t, ŝ_{t+1}), or from
-//!   Diffuser's tracking rule (`action = "track"`). Once at the goal it holds it at rest
-//!   (`hold_goal`), as Diffuser does after its plan has run out.
+//!   the subgoal last; the action comes from the inverse dynamics on (s_t, ŝ_{t+1}), from
+//!   Diffuser's tracking rule (`action = "track"`) or from D4RL's waypoint controller toward the
+//!   planned position (`"waypoint"`). Once at the goal it holds it at rest (`hold_goal`), as
+//!   Diffuser does after its plan has run out.
 //! - [`FlatPlanner`]: one diffuser over the whole horizon, start and goal inpainted (Diffuser's
 //!   protocol: plan once, track the planned states; `replan_every` re-plans from the current state).
 //!
-//! Goals are positions; a goal state has zero velocity, as in Diffuser. Noise comes from one
+//! Goals are positions; a goal state has zero velocity, as in Diffuser (or, with `goal_dims`,
+//! only its position is inpainted). Noise comes from one
 //! generator per env, seeded from the planner seed and the env's start observation, so planning
 //! a batch draws for each env what planning it alone would.
 
@@ -38,6 +40,10 @@ pub enum ActionRule {
     InverseDynamics,
     /// Diffuser's Maze2D controller: a = (p̂ − p) + (v̂ − v) toward the planned next state.
     Track,
+    /// The controller that made the D4RL data, toward the planned next position as its waypoint:
+    /// a = 10 (p̂ − p) − v (reference/maze2d.md §4). It reads no planned velocity, so it works
+    /// with plans whose velocities do not match their motion (states resampled in time).
+    Waypoint,
 }
 
 /// How one level samples and how often it re-plans.
@@ -77,6 +83,12 @@ pub struct HdmiPlannerConfig {
     pub return_target: f32,
     /// How the action follows the plan.
     pub action: ActionRule,
+    /// The goal (last in the subgoal plan) and the next subgoal (last in the state plan) are
+    /// inpainted in their first `goal_dims` values only (0: the whole state, as Alg. 3/5 and
+    /// Diffuser, whose goal is the position at rest). On Maze2D, 2 fixes positions and leaves
+    /// the velocity of arrival to the diffusers: the data passes the goal moving, not at rest.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub goal_dims: usize,
     /// Once within `subgoal_radius` of the goal, stop planning and hold the goal at rest: the
     /// action rule steers toward (goal position, zero velocity), as Diffuser's protocol does once
     /// its plan has run out (reference/maze2d.md §6.4). Without it an agent that reached the goal
@@ -94,6 +106,7 @@ impl Default for HdmiPlannerConfig {
             history: 1,
             return_target: 1.0,
             action: ActionRule::InverseDynamics,
+            goal_dims: 0,
             hold_goal: true,
         }
     }
@@ -190,7 +203,8 @@ impl Diffuser {
     }
 
     /// Samples sequences for the envs `rows`: each with its constrained `(position, state)`
-    /// entries (normalized), and optionally warm-started from `previous` (rows.len(), L, S).
+    /// entries (normalized; a NaN value leaves that dim free), and optionally warm-started from
+    /// `previous` (rows.len(), L, S).
     #[allow(clippy::too_many_arguments)]
     fn plan(
         &self,
@@ -209,8 +223,10 @@ impl Diffuser {
         for (j, cs) in constraints.iter().enumerate() {
             for (pos, state) in cs {
                 let at = (j as i64 * l * s + pos * s) as usize;
-                mask[at..at + s as usize].fill(1.0);
-                values[at..at + s as usize].copy_from_slice(state);
+                for (d, v) in state.iter().enumerate().filter(|(_, v)| !v.is_nan()) {
+                    mask[at + d] = 1.0;
+                    values[at + d] = *v;
+                }
             }
         }
         let shape = [b, l, s];
@@ -300,6 +316,10 @@ impl HdmiPlanner {
         check(&trajectory.meta, Level::Trajectory, "trajectory checkpoint")?;
         let InverseMeta { state_normalizer, action_normalizer, .. } = inverse.meta.clone();
         let s = goal.meta.dit.x_dim;
+        if cfg.goal_dims as i64 > s {
+            let why = format!("{} is more than the state's {s} values", cfg.goal_dims);
+            return Err(invalid("goal_dims", why));
+        }
         let device = goal.model.vs.device();
         let level = |l: Loaded<LevelDiffuser>| {
             let m = l.meta.dit.clone();
@@ -332,6 +352,14 @@ impl HdmiPlanner {
         [v[0], v[1]]
     }
 
+    /// A goal or subgoal as an inpainting constraint: its values past `goal_dims` left free.
+    fn goal_entries(&self, mut state: Vec<f32>) -> Vec<f32> {
+        if self.cfg.goal_dims > 0 {
+            state.iter_mut().skip(self.cfg.goal_dims).for_each(|v| *v = f32::NAN);
+        }
+        state
+    }
+
     /// The next subgoal of env `e` (normalized): the plan's entry after the reached prefix, or the
     /// goal once the prefix fills the sequence.
     fn next_subgoal(&self, e: &EnvState) -> Vec<f32> {
@@ -358,7 +386,7 @@ impl HdmiPlanner {
                 let e = &self.envs[r];
                 let mut c: Vec<(i64, Vec<f32>)> =
                     e.reached.iter().enumerate().map(|(i, g)| (i as i64, g.clone())).collect();
-                c.push((n - 1, e.goal.clone()));
+                c.push((n - 1, self.goal_entries(e.goal.clone())));
                 c
             })
             .collect();
@@ -413,7 +441,7 @@ impl HdmiPlanner {
             let h = &e.history[e.history.len().saturating_sub(keep)..];
             let mut c: Vec<(i64, Vec<f32>)> =
                 h.iter().enumerate().map(|(i, x)| (i as i64, x.clone())).collect();
-            c.push((m - 1, self.next_subgoal(e)));
+            c.push((m - 1, self.goal_entries(self.next_subgoal(e))));
             constraints.push(c);
         }
         let previous = self.previous(rows, |e| &e.traj_plan);
@@ -446,6 +474,10 @@ impl HdmiPlanner {
         self.states.unnormalize(&mut t);
         (g, t, e.reached.len())
     }
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// A goal state: the position with zero velocity.
@@ -568,10 +600,10 @@ impl Policy for HdmiPlanner {
                 self.actions.unnormalize(&mut a);
                 Ok(a)
             }
-            ActionRule::Track => {
+            rule => {
                 let mut target = next;
                 self.states.unnormalize(&mut target);
-                Ok(track(observations, &target, s))
+                Ok(follow(rule, observations, &target, s))
             }
         }
     }
@@ -588,6 +620,24 @@ pub fn track(observations: &[f32], targets: &[f32], s: usize) -> Vec<f32> {
         .zip(targets.chunks_exact(s))
         .flat_map(|(o, t)| [(t[0] - o[0]) + (t[2] - o[2]), (t[1] - o[1]) + (t[3] - o[3])])
         .collect()
+}
+
+/// D4RL's waypoint controller toward the positions of `targets` (B, S): a = 10 (p̂ − p) − v.
+pub fn waypoint(observations: &[f32], targets: &[f32], s: usize) -> Vec<f32> {
+    observations
+        .chunks_exact(s)
+        .zip(targets.chunks_exact(s))
+        .flat_map(|(o, t)| [10.0 * (t[0] - o[0]) - o[2], 10.0 * (t[1] - o[1]) - o[3]])
+        .collect()
+}
+
+/// The actions of a controller rule toward `targets` (the inverse dynamics is a network, not a
+/// rule: its callers run it themselves).
+fn follow(rule: ActionRule, observations: &[f32], targets: &[f32], s: usize) -> Vec<f32> {
+    match rule {
+        ActionRule::Waypoint => waypoint(observations, targets, s),
+        _ => track(observations, targets, s),
+    }
 }
 
 /// The flat planner's knobs.
@@ -728,7 +778,9 @@ impl Policy for FlatPlanner {
             self.ages[i] += 1;
         }
         match self.cfg.action {
-            ActionRule::Track => Ok(track(observations, &targets, s)),
+            rule @ (ActionRule::Track | ActionRule::Waypoint) => {
+                Ok(follow(rule, observations, &targets, s))
+            }
             ActionRule::InverseDynamics => {
                 let (mut now, mut next) = (observations.to_vec(), targets);
                 self.states.normalize(&mut now);

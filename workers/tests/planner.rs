@@ -86,7 +86,7 @@ fn level(dir: &Path, level: Level) -> LevelConfig {
     }
 }
 
-fn planner(dir: &Path, cfg: HdmiPlannerConfig) -> HdmiPlanner {
+fn try_planner(dir: &Path, cfg: HdmiPlannerConfig) -> hdmi_workers::Result<HdmiPlanner> {
     let load = |l: Level| checkpoint::latest(&dir.join(l.as_str())).unwrap();
     HdmiPlanner::new(
         cfg,
@@ -95,7 +95,10 @@ fn planner(dir: &Path, cfg: HdmiPlannerConfig) -> HdmiPlanner {
         load_ema::<InverseLearner>(&load(Level::InverseDynamics), None).unwrap(),
         7,
     )
-    .unwrap()
+}
+
+fn planner(dir: &Path, cfg: HdmiPlannerConfig) -> HdmiPlanner {
+    try_planner(dir, cfg).unwrap()
 }
 
 fn trained() -> tempfile::TempDir {
@@ -251,4 +254,44 @@ fn an_env_at_its_goal_holds_it_at_rest_without_planning() {
     );
     q.reset(&obs[..4], &goals[..2]).unwrap();
     assert_eq!(q.act(&obs[..4]).unwrap().len(), 2);
+}
+
+#[test]
+fn with_goal_dims_plans_end_at_the_goals_and_subgoals_positions_only() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    let cfg =
+        HdmiPlannerConfig { goal: ddim(), trajectory: ddim(), goal_dims: 2, ..Default::default() };
+    let mut p = planner(dir.path(), cfg);
+    p.reset(&OBS, &GOALS).unwrap();
+    p.act(&OBS).unwrap();
+    let mut free_velocities = 0;
+    for i in 0..3 {
+        let (goal_plan, traj_plan, fixed) = p.plans(i);
+        // The goal plan ends at the goal's position, arriving at whatever speed it samples.
+        let n = goal_plan.len() / S;
+        assert!(close(&goal_plan[(n - 1) * S..(n - 1) * S + 2], &GOALS[2 * i..2 * i + 2], 1e-4));
+        free_velocities += usize::from(!close(&goal_plan[(n - 1) * S + 2..], &[0.0, 0.0], 1e-3));
+        let m = traj_plan.len() / S;
+        let (end, sub) = (&traj_plan[(m - 1) * S..], &goal_plan[fixed * S..(fixed + 1) * S]);
+        assert!(close(&end[..2], &sub[..2], 1e-4), "env {i}: {end:?} vs {sub:?}");
+        // The current state is still the whole first state.
+        assert!(close(&traj_plan[..S], &OBS[i * S..(i + 1) * S], 1e-4), "env {i}");
+        free_velocities += usize::from(!close(&end[2..], &sub[2..], 1e-3));
+    }
+    assert!(free_velocities > 0, "the velocities of arrival were held to the (sub)goals'");
+    // More dims than the state has is refused, naming the field.
+    let cfg = HdmiPlannerConfig { goal_dims: 5, ..Default::default() };
+    let e = try_planner(dir.path(), cfg).err().unwrap();
+    assert!(e.to_string().contains("goal_dims"), "{e}");
+}
+
+#[test]
+fn the_waypoint_rule_is_d4rls_controller_toward_the_planned_position() {
+    // D4RL's waypoint controller (reference/maze2d.md §4): 10 (aim − pos) − vel, unclipped here.
+    let obs = [1.0, 2.0, 0.5, -0.25, 3.0, 1.0, 0.0, 0.0];
+    let targets = [1.1, 1.9, 9.0, 9.0, 3.0, 1.05, -9.0, 9.0];
+    let a = hdmi_workers::planner::waypoint(&obs, &targets, S);
+    let expected = [10.0 * 0.1 - 0.5, 10.0 * -0.1 + 0.25, 0.0, 10.0 * 0.05];
+    assert!(close(&a, &expected, 1e-5), "{a:?}");
 }
