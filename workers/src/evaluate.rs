@@ -361,9 +361,9 @@ fn input_state(task: &Assignment, ctx: &TaskContext, name: &str) -> Result<Input
 /// The follow mode (`every`): evaluates the models while they train, whenever every unfinished
 /// input has a checkpoint `every` steps past the last evaluation's, and once more at their last
 /// checkpoints when all are done. Each evaluation is reported as metrics `score` and
-/// `score_stderr` at the slowest unfinished input's step (at the end: the longest input's last
-/// step), so that sweep schedulers act on scores during training. Every evaluation uses the
-/// same seed, hence the same starts and goals.
+/// `score_stderr` at the slowest unfinished input's step (at the end: the last step of the
+/// longest input followed while it trained), so that sweep schedulers act on scores during
+/// training. Every evaluation uses the same seed, hence the same starts and goals.
 fn follow(
     task: &Assignment,
     ctx: &TaskContext,
@@ -390,9 +390,12 @@ fn follow(
         let pins: Vec<Option<Pinned>> = states.iter().map(|s| s.pin.clone()).collect();
         let steps: Option<Vec<u64>> = states.iter().map(|s| s.step).collect();
         let clock = steps.as_ref().map(|steps| {
-            let unfinished = steps.iter().zip(&states).filter(|(_, s)| !s.finished);
-            let slowest = unfinished.map(|(step, _)| *step).min();
-            slowest.unwrap_or_else(|| steps.iter().copied().max().unwrap_or(0))
+            let with = || steps.iter().copied().zip(&states);
+            // The slowest input still training; at the end, the longest one followed (an input
+            // done before this task started, such as one from the cache, sets no step).
+            let slowest = with().filter(|(_, s)| !s.finished).map(|(step, _)| step).min();
+            let followed = with().filter(|(_, s)| s.pin.is_some()).map(|(step, _)| step).max();
+            slowest.or(followed).unwrap_or_else(|| steps.iter().copied().max().unwrap_or(0))
         });
         let already = last.as_ref().is_some_and(|(_, evaluated)| *evaluated == pins);
         let now = match clock {
