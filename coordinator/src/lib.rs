@@ -19,6 +19,10 @@
 //! - "Cluster profiles" are whatever other hosts can reach: a coordinator listening beyond
 //!   loopback must have a bearer token (API, dashboard) and TLS or a users file (zenoh) unless
 //!   started `--insecure`; the launchers hold agents to the same rule.
+//! - A task may *follow* some of its inputs ([`dag::TaskSpec::follows`]): it starts once they
+//!   have started rather than finished, and goes back to waiting if one is requeued, so that it
+//!   never holds a slot its input needs. Evaluation during training is such a task; it reads
+//!   the checkpoints its inputs announce while they run.
 //! - PBT's exploit step is a new job for the trial, not a change to a running one: jobs and
 //!   their DAGs stay immutable, and the warm start is part of the trainer's content address.
 //! - Agents *pull* work (a long poll on `hdmi/coord/next`) rather than being pushed to: a slot
