@@ -381,6 +381,7 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
             }
         }
         e.planner.validate().map_err(|err| workers_error("evaluate.planner", err))?;
+        e.flat_planner.validate().map_err(|err| workers_error("evaluate.flat_planner", err))?;
         if eval_env(&cfg).is_none() {
             return Err(field("dataset.env", "evaluation needs the map: give dataset.env"));
         }
@@ -769,5 +770,18 @@ mod tests {
         assert_eq!(e.field, "evaluate.progress.episodes");
         let e = err(&format!("{base}[evaluate.progress]\nevery = 5\nsteps = 1\n"));
         assert_eq!(e.field, "evaluate.progress.steps", "{e}");
+    }
+
+    #[test]
+    fn a_lookahead_without_the_waypoint_rule_is_refused_naming_its_planner() {
+        let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                    [evaluate]\nepisodes = 2\n";
+        let ok = format!("{base}[evaluate.flat_planner]\naction = \"waypoint\"\nlookahead = 0.6\n");
+        plan(&parse(&ok, "t").unwrap()).unwrap();
+        for section in ["planner", "flat_planner"] {
+            let e =
+                err(&format!("{base}[evaluate.{section}]\naction = \"track\"\nlookahead = 0.6\n"));
+            assert_eq!(e.field, format!("evaluate.{section}.lookahead"), "{e}");
+        }
     }
 }

@@ -5,8 +5,8 @@
 //!
 //! JOB is a finished job's run folder (`runs/jobs/NNNN-umaze-laptop`: its `tasks/train-goal`,
 //! `train-trajectory` and `train-inverse`). The planner is the laptop config's (DDIM-10 at both
-//! levels, temperature 0.5, the tracking rule); `HDMI_ACTION=waypoint` and `HDMI_GOAL_DIMS=2`
-//! change the action rule and the goal inpainting.
+//! levels, temperature 0.5, the tracking rule); `HDMI_ACTION=waypoint`, `HDMI_LOOKAHEAD=0.5` and
+//! `HDMI_GOAL_DIMS=2` change the action rule, its lookahead and the goal inpainting.
 
 use std::path::Path;
 
@@ -44,6 +44,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         trajectory: LevelSampling { replan_every: 1, sampler, warm_start: 0.0 },
         action,
         goal_dims: std::env::var("HDMI_GOAL_DIMS").map_or(Ok(0), |d| d.parse())?,
+        lookahead: std::env::var("HDMI_LOOKAHEAD").map_or(Ok(0.0), |d| d.parse())?,
         ..Default::default()
     };
     let mut planner = HdmiPlanner::new(

@@ -40,9 +40,11 @@ pub enum ActionRule {
     InverseDynamics,
     /// Diffuser's Maze2D controller: a = (p̂ − p) + (v̂ − v) toward the planned next state.
     Track,
-    /// The controller that made the D4RL data, toward the planned next position as its waypoint:
-    /// a = 10 (p̂ − p) − v (reference/maze2d.md §4). It reads no planned velocity, so it works
-    /// with plans whose velocities do not match their motion (states resampled in time).
+    /// The controller that made the D4RL data, toward a planned position as its waypoint:
+    /// a = 10 (p̂ − p) − v (reference/maze2d.md §4), p̂ the next planned position or, with a
+    /// `lookahead` distance, the first planned position at least that far from the agent. It
+    /// reads no planned velocity, so it works with plans whose velocities do not match their
+    /// motion (states resampled in time, or a plan that starts out of its data).
     Waypoint,
 }
 
@@ -89,6 +91,12 @@ pub struct HdmiPlannerConfig {
     /// the velocity of arrival to the diffusers: the data passes the goal moving, not at rest.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub goal_dims: usize,
+    /// With `action = "waypoint"`: steer toward the first state of the plan, from the next one
+    /// on, whose position is at least this far from the agent's (the plan's last state if none is);
+    /// 0 = the next planned state. D4RL's controller steers toward cell centres, about a cell
+    /// ahead; toward the next planned state, one env step ahead, it brakes to a crawl.
+    #[serde(default, skip_serializing_if = "is_zero_f32")]
+    pub lookahead: f32,
     /// Once within `subgoal_radius` of the goal, stop planning and hold the goal at rest: the
     /// action rule steers toward (goal position, zero velocity), as Diffuser's protocol does once
     /// its plan has run out (reference/maze2d.md §6.4). Without it an agent that reached the goal
@@ -107,6 +115,7 @@ impl Default for HdmiPlannerConfig {
             return_target: 1.0,
             action: ActionRule::InverseDynamics,
             goal_dims: 0,
+            lookahead: 0.0,
             hold_goal: true,
         }
     }
@@ -129,7 +138,7 @@ impl HdmiPlannerConfig {
         if self.subgoal_radius.is_nan() || self.subgoal_radius <= 0.0 {
             return Err(invalid("subgoal_radius", "must be positive"));
         }
-        Ok(())
+        validate_lookahead(self.action, self.lookahead)
     }
 }
 
@@ -480,6 +489,40 @@ fn is_zero(n: &usize) -> bool {
     *n == 0
 }
 
+fn is_zero_f32(x: &f32) -> bool {
+    *x == 0.0
+}
+
+/// `lookahead` is a distance, read only by the waypoint rule.
+fn validate_lookahead(action: ActionRule, lookahead: f32) -> Result<()> {
+    if lookahead.is_nan() || lookahead < 0.0 {
+        return Err(invalid("lookahead", "must be a distance of 0 or more"));
+    }
+    if lookahead > 0.0 && action != ActionRule::Waypoint {
+        return Err(invalid("lookahead", "is read only by action = \"waypoint\""));
+    }
+    Ok(())
+}
+
+/// The index of the plan's first state from `from` on whose position (its first two values, in
+/// the agent's units via `position`) is at least `distance` from `p`; the last state if none is.
+fn lookahead_index(
+    plan: &[f32],
+    s: usize,
+    from: usize,
+    p: [f32; 2],
+    distance: f32,
+    position: impl Fn(&[f32]) -> [f32; 2],
+) -> usize {
+    let n = plan.len() / s;
+    (from..n)
+        .find(|&i| {
+            let q = position(&plan[i * s..(i + 1) * s]);
+            (q[0] - p[0]).hypot(q[1] - p[1]) >= distance
+        })
+        .unwrap_or(n - 1)
+}
+
 /// A goal state: the position with zero velocity.
 fn goal_state(goal: &[f32], s: usize) -> Vec<f32> {
     let mut g = vec![0.0; s];
@@ -579,13 +622,21 @@ impl Policy for HdmiPlanner {
         self.plan_trajectories(&traj_rows);
         // The planned next state of each env, then the action toward it.
         let mut next = Vec::with_capacity(b * s);
-        for e in &mut self.envs {
+        let lookahead = self.cfg.lookahead;
+        for (i, e) in self.envs.iter().enumerate() {
             if e.holding {
                 next.extend_from_slice(&e.goal);
                 continue;
             }
-            let at = (e.traj_prefix + e.traj_age).min(m - 1);
+            let mut at = (e.traj_prefix + e.traj_age).min(m - 1);
+            if lookahead > 0.0 {
+                let p = [observations[i * s], observations[i * s + 1]];
+                let position = |x: &[f32]| self.position(x);
+                at = lookahead_index(&e.traj_plan, s, at, p, lookahead, position);
+            }
             next.extend_from_slice(&e.traj_plan[at * s..(at + 1) * s]);
+        }
+        for e in self.envs.iter_mut().filter(|e| !e.holding) {
             e.traj_age += 1;
         }
         let now: Vec<f32> = obs.concat();
@@ -648,6 +699,9 @@ pub struct FlatPlannerConfig {
     pub plan: LevelSampling,
     /// How the action follows the plan (Diffuser's published numbers: `track`).
     pub action: ActionRule,
+    /// As [`HdmiPlannerConfig::lookahead`].
+    #[serde(default, skip_serializing_if = "is_zero_f32")]
+    pub lookahead: f32,
 }
 
 impl Default for FlatPlannerConfig {
@@ -655,7 +709,15 @@ impl Default for FlatPlannerConfig {
         Self {
             plan: LevelSampling { replan_every: 0, ..LevelSampling::default() },
             action: ActionRule::Track,
+            lookahead: 0.0,
         }
+    }
+}
+
+impl FlatPlannerConfig {
+    /// Checks the knobs; errors name the field.
+    pub fn validate(&self) -> Result<()> {
+        validate_lookahead(self.action, self.lookahead)
     }
 }
 
@@ -679,6 +741,7 @@ pub struct FlatPlanner {
 impl FlatPlanner {
     /// The planner over a loaded flat checkpoint.
     pub fn new(cfg: FlatPlannerConfig, model: Loaded<Flat>, seed: u64) -> Result<Self> {
+        cfg.validate()?;
         let meta = model.meta.clone();
         let device = model.model.vs.device();
         let steps = model.config.diffusion.steps;
@@ -763,11 +826,16 @@ impl Policy for FlatPlanner {
                 self.traces[i].plans[1] += 1;
             }
         }
-        // Diffuser's rule: track ŝ_{t+1}; past the plan's end, its last position at rest.
+        // Diffuser's rule: track ŝ_{t+1} (or the lookahead state); past the plan's end, its last
+        // position at rest.
         let mut targets = Vec::with_capacity(b * s);
         for i in 0..b {
-            let t = self.ages[i] + 1;
+            let mut t = self.ages[i] + 1;
             let p = &self.plans[i];
+            if t < h && self.cfg.lookahead > 0.0 {
+                let at = [observations[i * s], observations[i * s + 1]];
+                t = lookahead_index(p, s, t, at, self.cfg.lookahead, |x| [x[0], x[1]]);
+            }
             if t < h {
                 targets.extend_from_slice(&p[t * s..(t + 1) * s]);
             } else {

@@ -10,7 +10,7 @@ use std::path::Path;
 
 use hdmi_workers::diffusion::{Method, SamplerConfig};
 use hdmi_workers::hierarchy::store::{self, Arrays, Manifest};
-use hdmi_workers::planner::{HdmiPlanner, HdmiPlannerConfig, LevelSampling, Policy};
+use hdmi_workers::planner::{ActionRule, HdmiPlanner, HdmiPlannerConfig, LevelSampling, Policy};
 use hdmi_workers::train::config::{LoopConfig, RunConfig};
 use hdmi_workers::train::hierarchical::{Level, LevelDataConfig};
 use hdmi_workers::train::{
@@ -294,4 +294,54 @@ fn the_waypoint_rule_is_d4rls_controller_toward_the_planned_position() {
     let a = hdmi_workers::planner::waypoint(&obs, &targets, S);
     let expected = [10.0 * 0.1 - 0.5, 10.0 * -0.1 + 0.25, 0.0, 10.0 * 0.05];
     assert!(close(&a, &expected, 1e-5), "{a:?}");
+}
+
+#[test]
+fn with_a_lookahead_the_waypoint_rule_aims_at_the_first_planned_state_that_far_away() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    let cfg = |lookahead| HdmiPlannerConfig {
+        goal: ddim(),
+        trajectory: ddim(),
+        action: ActionRule::Waypoint,
+        lookahead,
+        ..Default::default()
+    };
+    // The plans do not depend on the lookahead (same seed, same states): take them from a
+    // planner without one, then aim at each env's plan about halfway along.
+    let mut p = planner(dir.path(), cfg(0.0));
+    p.reset(&OBS, &GOALS).unwrap();
+    let next = p.act(&OBS).unwrap();
+    let plans: Vec<Vec<f32>> = (0..3).map(|i| p.plans(i).1).collect();
+    let distance = |i: usize, k: usize| {
+        let (o, q) = (&OBS[i * S..], &plans[i][k * S..]);
+        (q[0] - o[0]).hypot(q[1] - o[1])
+    };
+    let m = plans[0].len() / S;
+    let lookahead = distance(0, m / 2);
+    let mut q = planner(dir.path(), cfg(lookahead));
+    q.reset(&OBS, &GOALS).unwrap();
+    let aimed = q.act(&OBS).unwrap();
+    let mut beyond_next = 0;
+    for i in 0..3 {
+        assert!(close(&q.plans(i).1, &plans[i], 1e-5), "env {i}: the lookahead changed the plan");
+        // The state plan's entry 0 is the current state; the next planned state is entry 1.
+        let k = (1..m).find(|&k| distance(i, k) >= lookahead).unwrap_or(m - 1);
+        beyond_next += usize::from(k > 1);
+        let (o, t) = (&OBS[i * S..(i + 1) * S], &plans[i][k * S..(k + 1) * S]);
+        let want = [10.0 * (t[0] - o[0]) - o[2], 10.0 * (t[1] - o[1]) - o[3]];
+        assert!(close(&aimed[2 * i..2 * i + 2], &want, 1e-4), "env {i}: {aimed:?} vs {want:?}");
+        let t1 = &plans[i][S..2 * S];
+        let want = [10.0 * (t1[0] - o[0]) - o[2], 10.0 * (t1[1] - o[1]) - o[3]];
+        assert!(close(&next[2 * i..2 * i + 2], &want, 1e-4), "env {i}: without a lookahead");
+    }
+    assert!(beyond_next > 0, "no env aimed past its next planned state");
+    // A lookahead is a distance, and only the waypoint rule reads it.
+    for (bad, why) in [(-1.0, "0 or more"), (f32::NAN, "0 or more")] {
+        let e = try_planner(dir.path(), cfg(bad)).err().unwrap();
+        assert!(e.to_string().contains("lookahead") && e.to_string().contains(why), "{e}");
+    }
+    let track = HdmiPlannerConfig { action: ActionRule::Track, ..cfg(0.5) };
+    let e = try_planner(dir.path(), track).err().unwrap();
+    assert!(e.to_string().contains("lookahead"), "{e}");
 }
