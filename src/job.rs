@@ -22,8 +22,10 @@
 //! the `report` on everything (`[evaluate]`). With `[evaluate.progress]`, a `progress-*` task
 //! per row follows the row's training tasks (it starts once they run) and scores their
 //! checkpoints as they appear: the intermediate scores that sweeps' early stopping acts on.
+//! `[evaluate.variants.hdmi.NAME]` and `[evaluate.variants.flat.NAME]` add rows over the same trained models with other planner knobs.
 //! Relative paths are resolved by the process that plans (the coordinator).
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use hdmi_coordinator::{ConfigError, JobPlan, Planner, TaskSpec};
@@ -111,6 +113,38 @@ pub struct EvaluateConfig {
     /// row's trainers and evaluates their checkpoints as they appear.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub progress: Option<ProgressConfig>,
+    /// More rows over the same trained models, each with its own planner knobs
+    /// (`[evaluate.variants.hdmi.NAME]`, `[evaluate.variants.flat.NAME]`): rows `HDMI (NAME)`
+    /// and `Flat diffuser (NAME)`, tasks `evaluate-hdmi-NAME-…`. For comparing action rules or
+    /// samplers in one report without training again.
+    #[serde(default, skip_serializing_if = "Variants::is_empty")]
+    pub variants: Variants,
+}
+
+/// `[evaluate.variants]`: extra rows by planner kind and name.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Variants {
+    /// HDMI's planner, other knobs.
+    #[serde(default)]
+    pub hdmi: BTreeMap<String, HdmiPlannerConfig>,
+    /// The flat baseline's planner, other knobs.
+    #[serde(default)]
+    pub flat: BTreeMap<String, FlatPlannerConfig>,
+}
+
+impl Variants {
+    fn is_empty(&self) -> bool {
+        self.hdmi.is_empty() && self.flat.is_empty()
+    }
+
+    /// Every variant as (its config section, its name, its planner).
+    fn all(&self) -> impl Iterator<Item = (String, &str, PlannerSpec)> {
+        let hdmi = self.hdmi.iter().map(|(n, p)| ("hdmi", n, PlannerSpec::Hdmi(p.clone())));
+        let flat = self.flat.iter().map(|(n, p)| ("flat", n, PlannerSpec::Flat(p.clone())));
+        hdmi.chain(flat)
+            .map(|(kind, name, p)| (format!("evaluate.variants.{kind}.{name}"), name.as_str(), p))
+    }
 }
 
 /// Evaluation during training: what sweeps' early stopping acts on (`task = "progress-hdmi"`,
@@ -304,15 +338,18 @@ fn workers_error(section: &str, e: hdmi_workers::Error) -> ConfigError {
     }
 }
 
+/// A name that can be part of a folder's or a task's name: letters, digits, `-` or `_`.
+fn valid_name(name: &str) -> bool {
+    !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
+
 /// Parses and validates a job config.
 pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
     let table: toml::Table = text.parse().map_err(|e: toml::de::Error| {
         field("", format!("{origin}: {}", e.to_string().trim_end().replace('\n', " ")))
     })?;
     let cfg: JobConfig = typed(toml::Value::Table(table), "")?;
-    if cfg.name.is_empty()
-        || !cfg.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-    {
+    if !valid_name(&cfg.name) {
         return Err(field("name", "must be letters, digits, `-` or `_` (it names the run folder)"));
     }
     let r = &cfg.runtime;
@@ -382,6 +419,23 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
         }
         e.planner.validate().map_err(|err| workers_error("evaluate.planner", err))?;
         e.flat_planner.validate().map_err(|err| workers_error("evaluate.flat_planner", err))?;
+        for (section, name, planner) in e.variants.all() {
+            if !valid_name(name) {
+                return Err(field(
+                    &section,
+                    "a variant's name must be letters, digits, `-` or `_`",
+                ));
+            }
+            let (trained, checked) = match &planner {
+                PlannerSpec::Hdmi(p) => (cfg.hdmi.is_some(), p.validate()),
+                PlannerSpec::Flat(p) => (cfg.train.is_some(), p.validate()),
+            };
+            if !trained {
+                let why = "its kind's models are not trained here: add [hdmi] or [train]";
+                return Err(field(&section, why));
+            }
+            checked.map_err(|err| workers_error(&section, err))?;
+        }
         if eval_env(&cfg).is_none() {
             return Err(field("dataset.env", "evaluation needs the map: give dataset.env"));
         }
@@ -561,26 +615,39 @@ fn plan_evaluation(
     let env = eval_env(cfg).ok_or_else(|| field("dataset.env", "evaluation needs the map"))?;
     let refs = hdmi_sim::ref_scores::normalizing(&env)
         .ok_or_else(|| field("dataset.env", format!("{env} has no reference scores")))?;
-    let mut rows: Vec<(&str, PlannerSpec, Vec<String>)> = Vec::new();
+    // (label, task-name slug, planner, deps, is a variant) per row.
+    let mut rows: Vec<(String, String, PlannerSpec, Vec<String>, bool)> = Vec::new();
+    let row = |planner: &PlannerSpec, variant: Option<&str>| {
+        let (label, slug, deps) = match planner {
+            PlannerSpec::Hdmi(_) => {
+                let deps = [Level::Goal, Level::Trajectory, Level::InverseDynamics]
+                    .map(|l| level_task(l).to_owned())
+                    .to_vec();
+                ("HDMI", "hdmi", deps)
+            }
+            PlannerSpec::Flat(_) => ("Flat diffuser", "flat", vec!["train".to_owned()]),
+        };
+        match variant {
+            None => (label.to_owned(), slug.to_owned(), planner.clone(), deps, false),
+            Some(v) => {
+                (format!("{label} ({v})"), format!("{slug}-{v}"), planner.clone(), deps, true)
+            }
+        }
+    };
     if cfg.hdmi.is_some() {
-        let deps = [Level::Goal, Level::Trajectory, Level::InverseDynamics]
-            .map(|l| level_task(l).to_owned())
-            .to_vec();
-        rows.push(("HDMI", PlannerSpec::Hdmi(e.planner.clone()), deps));
+        rows.push(row(&PlannerSpec::Hdmi(e.planner.clone()), None));
     }
     if cfg.train.is_some() {
-        rows.push((
-            "Flat diffuser",
-            PlannerSpec::Flat(e.flat_planner.clone()),
-            vec!["train".into()],
-        ));
+        rows.push(row(&PlannerSpec::Flat(e.flat_planner.clone()), None));
+    }
+    for (_, name, planner) in e.variants.all() {
+        rows.push(row(&planner, Some(name)));
     }
     let mut report_deps: Vec<String> = tasks.iter().map(|t| t.name.clone()).collect();
-    for (label, planner, deps) in rows {
-        let slug = if label == "HDMI" { "hdmi" } else { "flat" };
-        if let Some(p) = &e.progress {
+    for (label, slug, planner, deps, variant) in rows {
+        if let (Some(p), false) = (&e.progress, variant) {
             let spec = EvalSpec {
-                label: label.to_owned(),
+                label: label.clone(),
                 env: env.clone(),
                 protocol: p.protocol,
                 episodes: p.episodes,
@@ -608,7 +675,7 @@ fn plan_evaluation(
             for i in 0..e.shards {
                 let episodes = e.episodes / e.shards + usize::from(i < e.episodes % e.shards);
                 let spec = EvalSpec {
-                    label: label.to_owned(),
+                    label: label.clone(),
                     env: env.clone(),
                     protocol: *protocol,
                     episodes,
@@ -783,5 +850,35 @@ mod tests {
                 err(&format!("{base}[evaluate.{section}]\naction = \"track\"\nlookahead = 0.6\n"));
             assert_eq!(e.field, format!("evaluate.{section}.lookahead"), "{e}");
         }
+    }
+
+    #[test]
+    fn variants_add_rows_over_the_same_trained_models() {
+        let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                    [evaluate]\nepisodes = 3\nshards = 2\n";
+        let variant = "[evaluate.variants.flat.track]\naction = \"track\"\n";
+        let p = plan(&parse(&format!("{base}{variant}"), "t").unwrap()).unwrap();
+        let names: Vec<&str> = p.tasks.iter().map(|t| t.name.as_str()).collect();
+        for shard in ["0", "1"] {
+            let name = format!("evaluate-flat-track-single-{shard}");
+            let t = p.tasks.iter().find(|t| t.name == name).unwrap_or_else(|| panic!("{names:?}"));
+            assert_eq!(t.deps, ["train"]);
+            let spec: EvalSpec = serde_json::from_value(t.spec.clone()).unwrap();
+            assert_eq!(spec.label, "Flat diffuser (track)");
+            let PlannerSpec::Flat(f) = spec.planner else { panic!("{:?}", spec.planner) };
+            assert_eq!(f.action, hdmi_workers::planner::ActionRule::Track);
+            assert!(p.tasks.iter().any(|t| t.name == format!("evaluate-flat-single-{shard}")));
+        }
+        let report = p.tasks.iter().find(|t| t.name == "report").unwrap();
+        assert!(report.deps.iter().any(|d| d == "evaluate-flat-track-single-1"));
+        hdmi_coordinator::dag::Dag::new(&p).unwrap();
+        // A bad name, a kind whose models the job does not train, and a bad knob are refused.
+        let e = err(&format!("{base}[evaluate.variants.flat.\"a b\"]\n"));
+        assert_eq!(e.field, "evaluate.variants.flat.a b", "{e}");
+        let e = err(&format!("{base}[evaluate.variants.hdmi.paper]\n"));
+        assert_eq!(e.field, "evaluate.variants.hdmi.paper", "{e}");
+        assert!(e.message.contains("[hdmi]"), "{e}");
+        let e = err(&format!("{base}{variant}lookahead = 0.5\n"));
+        assert_eq!(e.field, "evaluate.variants.flat.track.lookahead", "{e}");
     }
 }
