@@ -66,6 +66,54 @@ pub fn subgoal_sequence(
     Ok(sequence)
 }
 
+/// A widened search's result: the subgoal sequence (node indices), the graph it was found on
+/// (legs at or above `max_dist` cut) and that `max_dist`.
+pub struct Widened {
+    /// The subgoals, as node indices.
+    pub sequence: Vec<usize>,
+    /// The cut graph the sequence was found on.
+    pub graph: DistanceMatrix,
+    /// The cut: the given MaxDist, or a doubling of it.
+    pub max_dist: f32,
+}
+
+/// [`subgoal_sequence`] on the critic's uncut distances `pairwise` (n × n, row-major) cut at
+/// `max_dist`; if no route reaches the terminal state, again with `max_dist` doubled, up to
+/// `widenings` times (the paper is silent on clusters whose sampled graph has a gap; a
+/// sparser subgoal sequence is kept rather than no sequence).
+pub fn widening_search(
+    pairwise: &[f32],
+    from_start: &[f32],
+    to_terminal: &[f32],
+    direct: f32,
+    max_dist: f32,
+    cap: usize,
+    widenings: usize,
+) -> Result<Widened, String> {
+    let n = from_start.len();
+    let mut max_dist = max_dist;
+    for attempt in 0..=widenings {
+        let cut: Vec<f32> = (0..n * n)
+            .map(|k| match pairwise[k] {
+                _ if k / n == k % n => 0.0,
+                d if d >= max_dist => f32::INFINITY,
+                d => d,
+            })
+            .collect();
+        let graph = DistanceMatrix::from_weights(n, cut)?;
+        let mut apsp = graph.clone();
+        apsp.floyd_warshall();
+        match subgoal_sequence(&graph, &apsp, from_start, to_terminal, direct, max_dist, cap) {
+            Ok(sequence) => return Ok(Widened { sequence, graph, max_dist }),
+            Err(e) if attempt == widenings => {
+                return Err(format!("{e}; also with MaxDist doubled {widenings} times"));
+            }
+            Err(_) => max_dist *= 2.0,
+        }
+    }
+    unreachable!("the last attempt returns")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -121,6 +169,28 @@ mod tests {
             subgoal_sequence(&w, &apsp, &from, &to, inf, 2.5, 10).unwrap(),
             vec![0, 1, 2, 3]
         );
+    }
+
+    #[test]
+    fn a_gap_in_the_graph_widens_max_dist_until_a_route_exists() {
+        // Nodes at 0, 1, 2 and 6, 7, 8 on a line: a gap of 4 between 2 and 6. Start at −1,
+        // terminal at 9; the critic predicts |x − y|.
+        let x = [0.0f32, 1.0, 2.0, 6.0, 7.0, 8.0];
+        let pairwise: Vec<f32> = (0..36).map(|k| (x[k / 6] - x[k % 6]).abs()).collect();
+        let from: Vec<f32> = x.iter().map(|v| v + 1.0).collect();
+        let to: Vec<f32> = x.iter().map(|v| 9.0 - v).collect();
+        // At MaxDist 1.5 the gap cuts every route: one doubling (3) still does, two (6) do not.
+        let w = widening_search(&pairwise, &from, &to, 10.0, 1.5, 10, 4).unwrap();
+        assert_eq!(w.max_dist, 6.0);
+        // Legs under 6, as far as each allows: −1 → 2 (3) → 7 (5) → 9 (2).
+        assert_eq!(w.sequence, vec![2, 4]);
+        assert!(w.graph.row(0)[5].is_infinite(), "the leg 0 → 8 is 8, above the widened cut");
+        // Without the gap the first cut is kept.
+        let w = widening_search(&pairwise, &from, &to, 10.0, 6.5, 10, 4).unwrap();
+        assert_eq!(w.max_dist, 6.5);
+        // Too few doublings: the error says so.
+        let e = widening_search(&pairwise, &from, &to, 10.0, 1.5, 10, 1).err().unwrap();
+        assert!(e.contains("no path") && e.contains("doubled 1 times"), "{e}");
     }
 
     #[test]

@@ -16,9 +16,8 @@ use super::{ExtractConfig, Extractor, baselines};
 use crate::cluster::{EpisodeClusters, cluster_episodes};
 use crate::critic::{Critic, DistanceCritic, GoalSampling, GoalTransitions};
 use crate::error::{Result, invalid};
-use crate::graph::floyd_warshall::DistanceMatrix;
 use crate::graph::segments::{ShortSegments, anchor_subgoals, segment_positions, segments};
-use crate::graph::subgoals::subgoal_sequence;
+use crate::graph::subgoals::{Widened, widening_search};
 use crate::train::{Trainer, checkpoint};
 
 /// Reports progress: a stage starts with a number of units, units get done.
@@ -52,7 +51,13 @@ pub struct ClusterPlan {
     pub edges: usize,
     /// Strongly connected components.
     pub components: usize,
+    /// The MaxDist the sequence was found at: `search.max_dist`, or a multiple of it when the
+    /// graph cut at `search.max_dist` had no route to the terminal state.
+    pub max_dist: f32,
 }
+
+/// How many times a cluster's search doubles MaxDist before it gives up (see [`plan_cluster`]).
+const WIDENINGS: usize = 4;
 
 /// Runs the whole extraction of `cfg` on `data` (whose file has sha256 `sha256`) in this process,
 /// writing the hierarchical dataset into `cfg.run.out`: the stages below, one after the other,
@@ -223,6 +228,7 @@ pub fn subgoal_stage(
         let mut seg_steps = Vec::new();
         let subgoal_count;
         let mut plan_stats = (0, 0, 0);
+        let mut widened_max_dist = None;
         if let Some(critic) = critic {
             let rep = representative(data, clusters, &members);
             let (start, terminal) = (
@@ -234,6 +240,7 @@ pub fn subgoal_stage(
             let plan = plan_cluster(critic, data, &episodes, &start, &terminal, cfg, &mut rng)
                 .map_err(|e| invalid(&format!("cluster {c}"), e))?;
             plan_stats = (plan.nodes, plan.edges, plan.components);
+            widened_max_dist = (plan.max_dist != cfg.search.max_dist).then_some(plan.max_dist);
             subgoal_count = (plan.subgoals.len() / s) as f64;
             let g = sequences.len() as i64;
             let mut seq = start.clone();
@@ -301,7 +308,12 @@ pub fn subgoal_stage(
                 mean,
                 seg_steps.iter().copied().max().unwrap_or(0) as f64,
             ],
+            widened_max_dist,
         });
+        if let Some(d) = widened_max_dist {
+            let at = cfg.search.max_dist;
+            eprintln!("cluster {c}: no route with legs under MaxDist {at}; searched at {d}");
+        }
     }
     progress.advance(mine.len() as u64);
     arrays.goal_len = sequences.iter().map(|(q, _, _)| q.len() / s).max().unwrap_or(2);
@@ -446,6 +458,12 @@ fn representative(data: &D4rlDataset, clusters: &EpisodeClusters, members: &[usi
 
 /// Alg. 1 on one cluster: the search buffer, its distance graph (legs ≥ MaxDist cut), all-pairs
 /// shortest paths, and the subgoal sequence from `start` to `terminal`.
+///
+/// Choice (the paper is silent): if no route of legs under MaxDist reaches the terminal state
+/// (the buffer's samples leave a gap, as on the tiled maps where a cluster's trajectories are
+/// few), the search runs again on the graph cut at twice MaxDist, up to [`WIDENINGS`] times. The
+/// cluster then gets sparser subgoals rather than failing the extraction; the MaxDist used is in
+/// its stats.
 pub fn plan_cluster(
     critic: &DistanceCritic,
     data: &D4rlDataset,
@@ -464,24 +482,19 @@ pub fn plan_cluster(
     let mut picked: Vec<usize> = sample(rng, rows.len(), n).into_iter().map(|i| rows[i]).collect();
     picked.sort_unstable();
     let buffer: Vec<f32> = picked.iter().flat_map(|&r| data.observations.row(r).to_vec()).collect();
-    let max_dist = cfg.search.max_dist;
-    let mut w = critic.pairwise(&buffer, &buffer);
-    for i in 0..n {
-        for j in 0..n {
-            let d = &mut w[i * n + j];
-            if i == j {
-                *d = 0.0;
-            } else if *d >= max_dist {
-                *d = f32::INFINITY;
-            }
-        }
-    }
+    let pairwise = critic.pairwise(&buffer, &buffer);
     let from_start = critic.pairwise(start, &buffer);
     let to_terminal = critic.pairwise(&buffer, terminal);
     let direct = critic.pairwise(start, terminal)[0];
-    let w = DistanceMatrix::from_weights(n, w)?;
-    let mut apsp = w.clone();
-    apsp.floyd_warshall();
+    let Widened { sequence, graph: w, max_dist } = widening_search(
+        &pairwise,
+        &from_start,
+        &to_terminal,
+        direct,
+        cfg.search.max_dist,
+        cfg.search.max_subgoals,
+        WIDENINGS,
+    )?;
     let mut graph = DiGraph::<usize, f32>::with_capacity(n, 0);
     let nodes: Vec<_> = (0..n).map(|i| graph.add_node(i)).collect();
     for i in 0..n {
@@ -492,17 +505,8 @@ pub fn plan_cluster(
         }
     }
     let components = petgraph::algo::kosaraju_scc(&graph).len();
-    let sequence = subgoal_sequence(
-        &w,
-        &apsp,
-        &from_start,
-        &to_terminal,
-        direct,
-        max_dist,
-        cfg.search.max_subgoals,
-    )?;
     let subgoals = sequence.iter().flat_map(|&u| buffer[u * s..(u + 1) * s].to_vec()).collect();
-    Ok(ClusterPlan { subgoals, nodes: n, edges: graph.edge_count(), components })
+    Ok(ClusterPlan { subgoals, nodes: n, edges: graph.edge_count(), components, max_dist })
 }
 
 /// Adds episode `e`'s segments toward `subgoals` and then its own last state, for goal sequence

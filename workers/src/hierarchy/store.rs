@@ -51,6 +51,10 @@ pub struct ClusterStats {
     pub return_label: f32,
     /// Raw segment lengths in env steps, before resampling: min, mean, max.
     pub segment_steps: [f64; 3],
+    /// The MaxDist its subgoals were searched at, when the graph cut at `search.max_dist` had no
+    /// route to its terminal state and the search widened it (absent otherwise).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub widened_max_dist: Option<f32>,
 }
 
 /// `manifest.json`.
