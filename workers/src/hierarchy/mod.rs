@@ -6,6 +6,8 @@
 //! 2. train the distance critic on the whole dataset ([`crate::critic`]);
 //! 3. per cluster: sample the search buffer, predict the pairwise distances, cut legs ≥ MaxDist,
 //!    Floyd–Warshall, Alg. 1 from the cluster's initial to its terminal state ([`crate::graph`]);
+//!    where the cut graph has no route, the search is repeated with MaxDist doubled, up to four
+//!    times (a choice: the paper is silent), and the cluster's stats say so;
 //! 4. cut every trajectory of the cluster into segments ending at the subgoals, resampled to M
 //!    states (`segments.short = "pad"` pads shorter stretches instead), and write the dataset
 //!    ([`store`]).
