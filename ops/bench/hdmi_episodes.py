@@ -21,6 +21,8 @@ LAYOUTS = {
     "maze2d-large": ["############", "#OOOO#OOOOO#", "#O##O#O#O#O#", "#OOOOOO#OOO#",
                      "#O####O###O#", "#OO#O#OOOOO#", "##O#O#O#O###", "#OO#OOO#OGO#",
                      "############"],
+    "maze2d-umaze-3": ["#############", "#OOOOOOOOGOO#", "###OOO#####O#", "#OOOOOOOOOOO#",
+                       "#############"],
 }
 
 
