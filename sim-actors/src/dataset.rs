@@ -10,7 +10,8 @@
 //!
 //! On tiled maps (DESIGN.md §4) random targets are restricted to the tile the ball is in and its
 //! neighbours ("the current tile or the next", read as either neighbour so the data covers every
-//! tile), so no episode spans the whole map.
+//! tile), so on three or more tiles no episode spans the whole map (on two, the tile and its
+//! neighbour are the whole map).
 //!
 //! D4RL's script has a quirk: after a target switch the next row repeats the previous observation
 //! (its `infos/qpos` is right). [`GeneratorConfig::stale_obs_quirk`] reproduces it; it is off by

@@ -3,5 +3,5 @@
 pub mod episodes;
 pub mod kmeans;
 
-pub use episodes::{EpisodeClusters, cluster_count, cluster_episodes};
+pub use episodes::{EpisodeClusters, cluster_count, cluster_episodes, splice_episodes};
 pub use kmeans::{KMeans, KMeansConfig};

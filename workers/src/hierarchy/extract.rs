@@ -95,7 +95,8 @@ pub fn extract(
 
 /// Stage 1: clusters the episodes (deterministic given the config's seed).
 pub fn cluster_stage(cfg: &ExtractConfig, data: &D4rlDataset) -> Result<EpisodeClusters> {
-    cluster_episodes(data, cfg.cluster.target_size, cfg.cluster.min_episode_len, cfg.run.seed)
+    let c = &cfg.cluster;
+    cluster_episodes(data, c.target_size, c.splice, c.min_episode_len, cfg.run.seed)
         .map_err(|e| invalid("cluster", e))
 }
 

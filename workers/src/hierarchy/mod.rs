@@ -2,7 +2,8 @@
 //! eq. 3, appendix H.2.1; baselines of appendix I.2), as stages that are pure functions of their
 //! inputs and a seed:
 //!
-//! 1. cluster the episodes by (initial, terminal) state ([`crate::cluster`]);
+//! 1. cluster the episodes by (initial, terminal) state ([`crate::cluster`]), after splicing
+//!    `cluster.splice` consecutive ones into each trajectory on the long-horizon maps;
 //! 2. train the distance critic on the whole dataset ([`crate::critic`]);
 //! 3. per cluster: sample the search buffer, predict the pairwise distances, cut legs ≥ MaxDist,
 //!    Floyd–Warshall, Alg. 1 from the cluster's initial to its terminal state ([`crate::graph`]);
@@ -83,15 +84,25 @@ fn default_extractor() -> Extractor {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ClusterConfig {
-    /// Trajectories per cluster, about (paper: 1000); k = ⌈episodes / this⌉.
+    /// Trajectories per cluster, about (paper: 1000); k = ⌈trajectories / this⌉.
     pub target_size: usize,
-    /// Episodes shorter than this are left out.
+    /// Consecutive episodes spliced into one trajectory before clustering (1: none), as the paper
+    /// does on its long-horizon maps ([`crate::cluster::splice_episodes`]). Only the subgoal
+    /// extraction sees the spliced trajectories; the critic and the flat model read the dataset's
+    /// own episodes.
+    #[serde(skip_serializing_if = "is_one")]
+    pub splice: usize,
+    /// Trajectories shorter than this are left out.
     pub min_episode_len: usize,
+}
+
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 impl Default for ClusterConfig {
     fn default() -> Self {
-        Self { target_size: 1000, min_episode_len: 10 }
+        Self { target_size: 1000, splice: 1, min_episode_len: 10 }
     }
 }
 
@@ -153,6 +164,9 @@ impl ExtractConfig {
         })?;
         if self.cluster.target_size < 1 {
             return Err(invalid("cluster.target_size", "must be at least 1"));
+        }
+        if self.cluster.splice < 1 {
+            return Err(invalid("cluster.splice", "must be at least 1 (1: no splicing)"));
         }
         if self.search.buffer_size < 2 {
             return Err(invalid("search.buffer_size", "must be at least 2"));
