@@ -22,7 +22,8 @@
 //! the `report` on everything (`[evaluate]`). With `[evaluate.progress]`, a `progress-*` task
 //! per row follows the row's training tasks (it starts once they run) and scores their
 //! checkpoints as they appear: the intermediate scores that sweeps' early stopping acts on.
-//! `[evaluate.variants.hdmi.NAME]` and `[evaluate.variants.flat.NAME]` add rows over the same trained models with other planner knobs.
+//! `[evaluate.variants.hdmi.NAME]` and `[evaluate.variants.flat.NAME]` add rows over the same
+//! trained models with other planner knobs: each lists the knobs it changes from its row's planner.
 //! Relative paths are resolved by the process that plans (the coordinator).
 
 use std::collections::BTreeMap;
@@ -116,7 +117,9 @@ pub struct EvaluateConfig {
     /// More rows over the same trained models, each with its own planner knobs
     /// (`[evaluate.variants.hdmi.NAME]`, `[evaluate.variants.flat.NAME]`): rows `HDMI (NAME)`
     /// and `Flat diffuser (NAME)`, tasks `evaluate-hdmi-NAME-…`. For comparing action rules or
-    /// samplers in one report without training again.
+    /// samplers in one report without training again. In the config file a variant lists only
+    /// what it changes: the rest comes from `[evaluate.planner]` or `[evaluate.flat_planner]`
+    /// (nested tables merged key by key); here it is the whole resolved planner.
     #[serde(default, skip_serializing_if = "Variants::is_empty")]
     pub variants: Variants,
 }
@@ -343,11 +346,45 @@ fn valid_name(name: &str) -> bool {
     !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
 }
 
+/// Makes each `[evaluate.variants.KIND.NAME]` table an overlay: it is merged over a copy of its
+/// row's own planner table (`evaluate.planner` for `hdmi`, `evaluate.flat_planner` for `flat`),
+/// nested tables key by key, so that a variant names only the knobs it changes. Anything that is
+/// not a table is left for the typed parse to refuse.
+fn overlay_variants(table: &mut toml::Table) {
+    fn merge(base: &mut toml::Table, over: toml::Table) {
+        for (key, value) in over {
+            match (base.get_mut(&key), value) {
+                (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+                (_, value) => {
+                    base.insert(key, value);
+                }
+            }
+        }
+    }
+    let Some(toml::Value::Table(evaluate)) = table.get_mut("evaluate") else { return };
+    for (kind, planner) in [("hdmi", "planner"), ("flat", "flat_planner")] {
+        let base = match evaluate.get(planner) {
+            Some(toml::Value::Table(t)) => t.clone(),
+            _ => toml::Table::new(),
+        };
+        let Some(toml::Value::Table(variants)) = evaluate.get_mut("variants") else { return };
+        let Some(toml::Value::Table(named)) = variants.get_mut(kind) else { continue };
+        for (_, variant) in named.iter_mut() {
+            if let toml::Value::Table(over) = variant {
+                let mut merged = base.clone();
+                merge(&mut merged, std::mem::take(over));
+                *over = merged;
+            }
+        }
+    }
+}
+
 /// Parses and validates a job config.
 pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
-    let table: toml::Table = text.parse().map_err(|e: toml::de::Error| {
+    let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| {
         field("", format!("{origin}: {}", e.to_string().trim_end().replace('\n', " ")))
     })?;
+    overlay_variants(&mut table);
     let cfg: JobConfig = typed(toml::Value::Table(table), "")?;
     if !valid_name(&cfg.name) {
         return Err(field("name", "must be letters, digits, `-` or `_` (it names the run folder)"));
@@ -880,5 +917,30 @@ mod tests {
         assert!(e.message.contains("[hdmi]"), "{e}");
         let e = err(&format!("{base}{variant}lookahead = 0.5\n"));
         assert_eq!(e.field, "evaluate.variants.flat.track.lookahead", "{e}");
+    }
+
+    #[test]
+    fn a_variant_changes_only_the_knobs_it_names() {
+        let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                    [evaluate]\nepisodes = 2\nshards = 1\nprotocols = [\"single_task\"]\n\
+                    [evaluate.flat_planner]\naction = \"waypoint\"\nlookahead = 0.6\n\
+                    [evaluate.flat_planner.plan]\nreplan_every = 1\n\
+                    [evaluate.flat_planner.plan.sampler]\n\
+                    method = { kind = \"ddim\", steps = 10, eta = 0.0 }\n";
+        let variant =
+            "[evaluate.variants.flat.far]\nlookahead = 1.0\nplan = { replan_every = 4 }\n";
+        let cfg = parse(&format!("{base}{variant}"), "t").unwrap();
+        let main = &cfg.evaluate.as_ref().unwrap().flat_planner;
+        let far = &cfg.evaluate.as_ref().unwrap().variants.flat["far"];
+        assert_eq!(far.action, hdmi_workers::planner::ActionRule::Waypoint);
+        assert_eq!(far.lookahead, 1.0);
+        assert_eq!(far.plan.replan_every, 4);
+        assert_eq!(far.plan.sampler, main.plan.sampler, "the nested sampler is kept");
+        assert_ne!(far.plan.sampler, FlatPlannerConfig::default().plan.sampler);
+        // Another action rule inherits the lookahead, which only the waypoint rule reads.
+        let e = err(&format!("{base}[evaluate.variants.flat.track]\naction = \"track\"\n"));
+        assert_eq!(e.field, "evaluate.variants.flat.track.lookahead", "{e}");
+        let track = "[evaluate.variants.flat.track]\naction = \"track\"\nlookahead = 0.0\n";
+        parse(&format!("{base}{track}"), "t").unwrap();
     }
 }
