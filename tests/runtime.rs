@@ -352,6 +352,12 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
     let _serial = serial();
     let mut c = Cluster::new(None);
     c.sim_actor("t6-sim");
+    // A second coordinator on this host with a sim actor of the same id (two `hdmi run`s): its
+    // iceoryx2 service is scoped to its own coordinator, so it comes up beside the first one.
+    let mut other = Cluster::new(None);
+    other.sim_actor("t6-sim");
+    // This process talks to the first coordinator's agents, as they do.
+    hdmi_shared::transport::shm::scope_to(&Endpoint::parse(&c.zenoh_listen).unwrap());
     let rt =
         tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let bus = rt
@@ -396,6 +402,15 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
         }
         let e = client.step(&[0.0; 3]).unwrap_err().to_string();
         assert!(e.contains("encode") || e.contains("needs") || e.contains("shape"), "{e}");
+    }
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !other.logs().contains("sim-actor t6-sim connected to") {
+        assert!(
+            Instant::now() < deadline,
+            "the second sim actor did not come up: {}",
+            other.logs()
+        );
+        std::thread::sleep(Duration::from_millis(100));
     }
 }
 

@@ -34,6 +34,7 @@ pub struct FetchArgs {
 /// Fetches and verifies the checkpoint.
 pub fn fetch(args: FetchArgs) -> Result<()> {
     let endpoint = Endpoint::parse(&args.coordinator)?;
+    hdmi_shared::transport::shm::scope_to(&endpoint);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     rt.block_on(async move {
         let bus = Bus::open(&BusOptions::client(

@@ -398,6 +398,7 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
 /// `hdmi worker` / `hdmi sim-actor`.
 pub fn agent(role: Role, args: AgentArgs) -> Result<()> {
     let coordinator = Endpoint::parse(&args.coordinator)?;
+    hdmi_shared::transport::shm::scope_to(&coordinator);
     let security = args.security.link();
     // Before this process makes iceoryx2 resources of its own: iceoryx2 tells a dead node by its
     // process lock, which a process cannot see on its own nodes.

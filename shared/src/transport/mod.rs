@@ -179,6 +179,12 @@ impl Endpoint {
         &self.0
     }
 
+    /// The port.
+    pub fn port(&self) -> u16 {
+        // `parse` checked that the text ends in `:PORT`.
+        self.0.rsplit_once(':').and_then(|(_, p)| p.parse().ok()).unwrap_or(0)
+    }
+
     /// Whether the link is TLS.
     pub fn is_tls(&self) -> bool {
         self.0.starts_with("tls/")

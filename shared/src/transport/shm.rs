@@ -10,14 +10,14 @@
 
 use std::mem::MaybeUninit;
 use std::ops::Deref;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::request_response::PortFactory;
 
-use super::{Result, Topic, TransportError};
+use super::{Endpoint, Result, Topic, TransportError};
 
 type Rr = PortFactory<ipc::Service, [u8], (), [u8], ()>;
 
@@ -49,11 +49,29 @@ fn node(topic: &Topic) -> Result<Node<ipc::Service>> {
         .map_err(|e| fail(topic, "node", e))
 }
 
+/// The prefix of this process's service names ([`scope_to`]).
+static SCOPE: OnceLock<String> = OnceLock::new();
+
+/// Scopes this process's iceoryx2 services to the coordinator at `coordinator`: each topic's
+/// service name starts with the coordinator's port. iceoryx2 names are global to the host, so
+/// without it the agents of two coordinators on one host (two `hdmi run`s, whose local agents
+/// have the same ids) would open each other's step and file services. Agents connect to their
+/// coordinator by one port, however they spell its host. Call it before making any server or
+/// client; later calls are ignored.
+pub fn scope_to(coordinator: &Endpoint) {
+    let _ = SCOPE.set(format!("hdmi-{}/", coordinator.port()));
+}
+
+/// The iceoryx2 service name of `topic` in this process's scope.
+fn service_name(topic: &Topic) -> String {
+    format!("{}{}", SCOPE.get().map_or("", String::as_str), topic.as_str())
+}
+
 /// The service of `topic`: a server creates it (or reopens its own after a restart); a client
 /// only opens it, so that a client never leaves behind a service no server made.
 fn service(node: &Node<ipc::Service>, topic: &Topic, create: bool) -> Result<Rr> {
     let name: ServiceName =
-        topic.as_str().try_into().map_err(|e| fail(topic, "service name", e))?;
+        service_name(topic).as_str().try_into().map_err(|e| fail(topic, "service name", e))?;
     let builder = node
         .service_builder(&name)
         .request_response::<[u8], [u8]>()
