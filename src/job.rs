@@ -581,7 +581,16 @@ pub fn plan(cfg: &JobConfig) -> Result<JobPlan, ConfigError> {
         tasks.push(task("cluster", "cluster", json!({ "extract": extract }), &dataset));
         let mut shard_deps = vec!["dataset".to_owned(), "cluster".to_owned()];
         if ex.extractor == Extractor::Sorb {
-            tasks.push(task("critic", "critic", json!({ "extract": extract }), &dataset));
+            // The critic reads neither the clustering nor the segments: leaving them out of its
+            // spec keeps its content address, and its trained networks, when they change. (The
+            // search stays: its MaxDist is checked against the critic's bins.)
+            let own = ExtractConfig {
+                cluster: Default::default(),
+                segments: Default::default(),
+                ..ex.clone()
+            };
+            let own = serde_json::to_value(&own).map_err(|e| field("subgoals", e.to_string()))?;
+            tasks.push(task("critic", "critic", json!({ "extract": own }), &dataset));
             shard_deps.push("critic".into());
         }
         let n = cfg.runtime.subgoal_shards;
@@ -917,6 +926,27 @@ mod tests {
         assert!(e.message.contains("[hdmi]"), "{e}");
         let e = err(&format!("{base}{variant}lookahead = 0.5\n"));
         assert_eq!(e.field, "evaluate.variants.flat.track.lookahead", "{e}");
+    }
+
+    #[test]
+    fn the_critic_keeps_its_spec_when_the_clustering_or_the_segments_change() {
+        let job = |extra: &str| {
+            let text = format!(
+                "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n\
+                 [subgoals]\n[subgoals.data]\nstride = 5\ngoal_dims = 2\n{extra}"
+            );
+            let p = plan(&parse(&text, "t").unwrap()).unwrap();
+            let spec = |name: &str| p.tasks.iter().find(|t| t.name == name).unwrap().spec.clone();
+            (spec("critic"), spec("cluster"))
+        };
+        let (critic, cluster) = job("");
+        let (spliced_critic, spliced_cluster) = job(
+            "[subgoals.cluster]\ntarget_size = 250\nsplice = 2\n[subgoals.segments]\nstates = 8\n",
+        );
+        assert_eq!(spliced_critic, critic);
+        assert_ne!(spliced_cluster, cluster);
+        let (trained_longer, _) = job("[subgoals.critic_train]\nsteps = 7\n");
+        assert_ne!(trained_longer, critic);
     }
 
     #[test]
