@@ -414,8 +414,13 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
     }
 }
 
-fn pids_of(pattern: &str) -> Vec<String> {
-    let out = Command::new("pgrep").args(["-f", "--", pattern]).output().unwrap();
+/// The processes of this build's `hdmi` whose `--id` starts with `prefix`: the local agents of
+/// an `hdmi run` started by these tests (`hdmi run` starts them from its own binary), and not
+/// those of another `hdmi run` on this machine.
+fn local_agents(prefix: &str) -> Vec<String> {
+    let exe = std::fs::canonicalize(env!("CARGO_BIN_EXE_hdmi")).unwrap();
+    let pattern = format!("^{} .*--id {prefix}", exe.display());
+    let out = Command::new("pgrep").args(["-f", "--", &pattern]).output().unwrap();
     String::from_utf8_lossy(&out.stdout).split_whitespace().map(str::to_owned).collect()
 }
 
@@ -495,7 +500,7 @@ fn hdmi_run_drives_the_shipped_smoke_job_with_local_processes() {
     for key in ["start", "goal", "episode_return", "steps_to_goal", "subgoals_used", "path"] {
         assert!(first.get(key).is_some(), "{key}: {first}");
     }
-    assert!(pids_of("--id local-worker-").is_empty(), "local workers outlived hdmi run");
+    assert!(local_agents("local-worker-").is_empty(), "local workers outlived hdmi run");
 }
 
 #[test]
@@ -545,7 +550,7 @@ fn ctrl_c_cancels_hdmi_run_stops_its_processes_and_leaves_the_journal_consistent
     };
     assert!(!status.success());
     assert!(
-        pids_of("--id local-worker-").is_empty() && pids_of("--id local-sim-").is_empty(),
+        local_agents("local-worker-").is_empty() && local_agents("local-sim-").is_empty(),
         "agents left running"
     );
     let db = rusqlite::Connection::open(&journal).unwrap();
