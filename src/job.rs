@@ -13,17 +13,27 @@
 //! steps = 20000
 //! [subgoals]                      # the sections of `hdmi subgoals extract` configs, less run.out / data.path
 //! [train]                         # the sections of `hdmi train` configs, less run.out / data.path
+//! [diffuser]                      # the same, for the Diffuser-style baseline (a long horizon)
 //! ```
 //!
 //! The DAG: `dataset` → `cluster`, `critic` (SoRB) → `subgoals-0..n` → `assemble` →
 //! `train-goal`, `train-trajectory`, `train-inverse` (HDMI's three shards, `[hdmi]`); `dataset` →
-//! `train` (the flat baseline); then per row (HDMI, flat), protocol and shard an `evaluate-*` task
+//! `train` (the flat baseline) and `train-diffuser` (the Diffuser-style one); then per row (HDMI,
+//! flat, Diffuser-style), protocol and shard an `evaluate-*` task
 //! on the row's training tasks, a `reference` task (the reference policies, on a sim actor), and
 //! the `report` on everything (`[evaluate]`). With `[evaluate.progress]`, a `progress-*` task
 //! per row follows the row's training tasks (it starts once they run) and scores their
 //! checkpoints as they appear: the intermediate scores that sweeps' early stopping acts on.
-//! `[evaluate.variants.hdmi.NAME]` and `[evaluate.variants.flat.NAME]` add rows over the same
-//! trained models with other planner knobs: each lists the knobs it changes from its row's planner.
+//! `[evaluate.variants.hdmi.NAME]`, `[evaluate.variants.flat.NAME]` and
+//! `[evaluate.variants.diffuser.NAME]` add rows over the same trained models with other planner
+//! knobs: each lists the knobs it changes from its row's planner.
+//!
+//! The two flat baselines share the DiT, the data and the training code and differ in horizon and
+//! use: `[train]` is a short-horizon model re-planned every step with the current state and the
+//! goal inpainted (Decision-Diffuser style, `[evaluate.flat_planner]`); `[diffuser]` one over a
+//! horizon as long as the task (Diffuser: 128 / 256 / 384 on umaze / medium / large), planned once
+//! per episode and tracked by Diffuser's rule unless `[evaluate.diffuser_planner]` says otherwise
+//! (reference/maze2d.md §6.4).
 //! Relative paths are resolved by the process that plans (the coordinator).
 
 use std::collections::BTreeMap;
@@ -34,7 +44,7 @@ use hdmi_sim::role::DatasetSpec;
 use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Protocol};
 use hdmi_workers::hierarchy::{ExtractConfig, Extractor, store};
 use hdmi_workers::planner::{FlatPlannerConfig, HdmiPlannerConfig};
-use hdmi_workers::train::{Level, LevelConfig, TrainConfig};
+use hdmi_workers::train::{Level, LevelConfig, SegmentationConfig, TrainConfig};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
@@ -56,6 +66,10 @@ pub struct JobConfig {
     /// The flat model (a `hdmi train` config without `run.out` and `data.path`).
     #[serde(default)]
     pub train: Option<toml::Table>,
+    /// The Diffuser-style baseline's model: a `hdmi train` config as `train`, usually with a
+    /// horizon as long as the task.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub diffuser: Option<toml::Table>,
     /// HDMI's three training shards (`[hdmi.goal]`, `[hdmi.trajectory]`, `[hdmi.inverse_dynamics]`:
     /// `hdmi-workers` level configs without `run.out`, `data.path` and `level`).
     #[serde(default)]
@@ -110,16 +124,22 @@ pub struct EvaluateConfig {
     /// The flat baseline's planner knobs (evaluated when `[train]` is present).
     #[serde(default)]
     pub flat_planner: FlatPlannerConfig,
+    /// The Diffuser-style baseline's planner knobs (evaluated when `[diffuser]` is present; by
+    /// default Diffuser's: plan once, track the planned states).
+    #[serde(default)]
+    pub diffuser_planner: FlatPlannerConfig,
     /// Scores during training (`[evaluate.progress]`): a `progress-*` task per row follows the
     /// row's trainers and evaluates their checkpoints as they appear.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub progress: Option<ProgressConfig>,
     /// More rows over the same trained models, each with its own planner knobs
-    /// (`[evaluate.variants.hdmi.NAME]`, `[evaluate.variants.flat.NAME]`): rows `HDMI (NAME)`
-    /// and `Flat diffuser (NAME)`, tasks `evaluate-hdmi-NAME-…`. For comparing action rules or
+    /// (`[evaluate.variants.hdmi.NAME]`, `[evaluate.variants.flat.NAME]`,
+    /// `[evaluate.variants.diffuser.NAME]`): rows `HDMI (NAME)`, `Flat diffuser (NAME)` and
+    /// `Diffuser-style (NAME)`, tasks `evaluate-hdmi-NAME-…`. For comparing action rules or
     /// samplers in one report without training again. In the config file a variant lists only
-    /// what it changes: the rest comes from `[evaluate.planner]` or `[evaluate.flat_planner]`
-    /// (nested tables merged key by key); here it is the whole resolved planner.
+    /// what it changes: the rest comes from its row's planner (`[evaluate.planner]`,
+    /// `[evaluate.flat_planner]` or `[evaluate.diffuser_planner]`, nested tables merged key by
+    /// key); here it is the whole resolved planner.
     #[serde(default, skip_serializing_if = "Variants::is_empty")]
     pub variants: Variants,
 }
@@ -134,18 +154,24 @@ pub struct Variants {
     /// The flat baseline's planner, other knobs.
     #[serde(default)]
     pub flat: BTreeMap<String, FlatPlannerConfig>,
+    /// The Diffuser-style baseline's planner, other knobs.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub diffuser: BTreeMap<String, FlatPlannerConfig>,
 }
 
 impl Variants {
     fn is_empty(&self) -> bool {
-        self.hdmi.is_empty() && self.flat.is_empty()
+        self.hdmi.is_empty() && self.flat.is_empty() && self.diffuser.is_empty()
     }
 
     /// Every variant as (its config section, its name, its planner).
     fn all(&self) -> impl Iterator<Item = (String, &str, PlannerSpec)> {
         let hdmi = self.hdmi.iter().map(|(n, p)| ("hdmi", n, PlannerSpec::Hdmi(p.clone())));
         let flat = self.flat.iter().map(|(n, p)| ("flat", n, PlannerSpec::Flat(p.clone())));
+        let diffuser =
+            self.diffuser.iter().map(|(n, p)| ("diffuser", n, PlannerSpec::Diffuser(p.clone())));
         hdmi.chain(flat)
+            .chain(diffuser)
             .map(|(kind, name, p)| (format!("evaluate.variants.{kind}.{name}"), name.as_str(), p))
     }
 }
@@ -347,7 +373,8 @@ fn valid_name(name: &str) -> bool {
 }
 
 /// Makes each `[evaluate.variants.KIND.NAME]` table an overlay: it is merged over a copy of its
-/// row's own planner table (`evaluate.planner` for `hdmi`, `evaluate.flat_planner` for `flat`),
+/// row's own planner table (`evaluate.planner` for `hdmi`, `evaluate.flat_planner` for `flat`,
+/// `evaluate.diffuser_planner` for `diffuser`),
 /// nested tables key by key, so that a variant names only the knobs it changes. Anything that is
 /// not a table is left for the typed parse to refuse.
 fn overlay_variants(table: &mut toml::Table) {
@@ -362,7 +389,9 @@ fn overlay_variants(table: &mut toml::Table) {
         }
     }
     let Some(toml::Value::Table(evaluate)) = table.get_mut("evaluate") else { return };
-    for (kind, planner) in [("hdmi", "planner"), ("flat", "flat_planner")] {
+    for (kind, planner) in
+        [("hdmi", "planner"), ("flat", "flat_planner"), ("diffuser", "diffuser_planner")]
+    {
         let base = match evaluate.get(planner) {
             Some(toml::Value::Table(t)) => t.clone(),
             _ => toml::Table::new(),
@@ -431,8 +460,11 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
         return Err(field("hdmi", "trains on the hierarchical dataset: add [subgoals]"));
     }
     if let Some(e) = &cfg.evaluate {
-        if cfg.hdmi.is_none() && cfg.train.is_none() {
-            return Err(field("evaluate", "has nothing to evaluate: add [hdmi] and/or [train]"));
+        if cfg.hdmi.is_none() && cfg.train.is_none() && cfg.diffuser.is_none() {
+            return Err(field(
+                "evaluate",
+                "has nothing to evaluate: add [hdmi], [train] and/or [diffuser]",
+            ));
         }
         if e.episodes == 0 {
             return Err(field("evaluate.episodes", "must be at least 1"));
@@ -456,6 +488,9 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
         }
         e.planner.validate().map_err(|err| workers_error("evaluate.planner", err))?;
         e.flat_planner.validate().map_err(|err| workers_error("evaluate.flat_planner", err))?;
+        e.diffuser_planner
+            .validate()
+            .map_err(|err| workers_error("evaluate.diffuser_planner", err))?;
         for (section, name, planner) in e.variants.all() {
             if !valid_name(name) {
                 return Err(field(
@@ -466,9 +501,11 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
             let (trained, checked) = match &planner {
                 PlannerSpec::Hdmi(p) => (cfg.hdmi.is_some(), p.validate()),
                 PlannerSpec::Flat(p) => (cfg.train.is_some(), p.validate()),
+                PlannerSpec::Diffuser(p) => (cfg.diffuser.is_some(), p.validate()),
             };
             if !trained {
-                let why = "its kind's models are not trained here: add [hdmi] or [train]";
+                let why =
+                    "its kind's models are not trained here: add [hdmi], [train] or [diffuser]";
                 return Err(field(&section, why));
             }
             checked.map_err(|err| workers_error(&section, err))?;
@@ -477,8 +514,10 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
             return Err(field("dataset.env", "evaluation needs the map: give dataset.env"));
         }
     }
-    if cfg.dataset.is_none() && (cfg.subgoals.is_some() || cfg.train.is_some()) {
-        return Err(field("dataset", "is needed by [subgoals] and [train]"));
+    if cfg.dataset.is_none()
+        && (cfg.subgoals.is_some() || cfg.train.is_some() || cfg.diffuser.is_some())
+    {
+        return Err(field("dataset", "is needed by [subgoals], [train] and [diffuser]"));
     }
     if cfg.dataset.is_none() && cfg.sleep.is_none() {
         return Err(field("", "the job has nothing to do: add [dataset] (and stages) or [sleep]"));
@@ -486,8 +525,22 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
     if let Some(t) = &cfg.subgoals {
         extract_config(t)?;
     }
-    if let Some(t) = &cfg.train {
-        train_config(t)?;
+    for (section, t) in flat_models(&cfg) {
+        let tc = train_config(t, section)?;
+        // Diffuser's cut is at the map's fixed goal: refuse any other point.
+        if let (SegmentationConfig::Diffuser { goal, .. }, Some(env)) =
+            (tc.data.segmentation, eval_env(&cfg))
+        {
+            let fixed = hdmi_sim::Maze::by_name(&env)
+                .map_err(|e| field("dataset.env", e.to_string()))?
+                .goal_xy();
+            if goal.iter().zip(fixed).any(|(g, f)| (f64::from(*g) - f).abs() > 1e-6) {
+                return Err(field(
+                    &format!("{section}.data.segmentation.goal"),
+                    format!("must be {env}'s fixed goal, [{}, {}]", fixed[0], fixed[1]),
+                ));
+            }
+        }
     }
     if let Some(h) = &cfg.hdmi {
         for (level, t) in h.levels() {
@@ -535,9 +588,25 @@ fn extract_config(t: &toml::Table) -> Result<ExtractConfig, ConfigError> {
     Ok(cfg)
 }
 
-fn train_config(t: &toml::Table) -> Result<TrainConfig, ConfigError> {
-    let cfg: TrainConfig = typed(with_job_fields(t.clone(), "train")?, "train")?;
-    cfg.validate().map_err(|e| workers_error("train", e))?;
+/// The flat models a job trains, as (config section, table): the section names the training
+/// task too (`train`, `train-diffuser`).
+fn flat_models(cfg: &JobConfig) -> impl Iterator<Item = (&'static str, &toml::Table)> {
+    [("train", &cfg.train), ("diffuser", &cfg.diffuser)]
+        .into_iter()
+        .filter_map(|(section, t)| Some((section, t.as_ref()?)))
+}
+
+/// The task that trains the flat model of config section `section`.
+fn flat_task(section: &str) -> String {
+    match section {
+        "train" => "train".to_owned(),
+        other => format!("train-{other}"),
+    }
+}
+
+fn train_config(t: &toml::Table, section: &str) -> Result<TrainConfig, ConfigError> {
+    let cfg: TrainConfig = typed(with_job_fields(t.clone(), section)?, section)?;
+    cfg.validate().map_err(|e| workers_error(section, e))?;
     Ok(cfg)
 }
 
@@ -608,10 +677,10 @@ pub fn plan(cfg: &JobConfig) -> Result<JobPlan, ConfigError> {
         let spec = json!({ "extract": extract, "format": store::FORMAT });
         tasks.push(task("assemble", "assemble", spec, &assemble_deps));
     }
-    if let Some(t) = &cfg.train {
-        let tc = train_config(t)?;
-        let spec = json!({ "train": serde_json::to_value(&tc).map_err(|e| field("train", e.to_string()))? });
-        tasks.push(task("train", "train", spec, &dataset));
+    for (section, t) in flat_models(cfg) {
+        let tc = train_config(t, section)?;
+        let tc = serde_json::to_value(&tc).map_err(|e| field(section, e.to_string()))?;
+        tasks.push(task(&flat_task(section), "train", json!({ "train": tc }), &dataset));
     }
     if let Some(h) = &cfg.hdmi {
         for (level, t) in h.levels() {
@@ -671,7 +740,8 @@ fn plan_evaluation(
                     .to_vec();
                 ("HDMI", "hdmi", deps)
             }
-            PlannerSpec::Flat(_) => ("Flat diffuser", "flat", vec!["train".to_owned()]),
+            PlannerSpec::Flat(_) => ("Flat diffuser", "flat", vec![flat_task("train")]),
+            PlannerSpec::Diffuser(_) => ("Diffuser-style", "diffuser", vec![flat_task("diffuser")]),
         };
         match variant {
             None => (label.to_owned(), slug.to_owned(), planner.clone(), deps, false),
@@ -685,6 +755,9 @@ fn plan_evaluation(
     }
     if cfg.train.is_some() {
         rows.push(row(&PlannerSpec::Flat(e.flat_planner.clone()), None));
+    }
+    if cfg.diffuser.is_some() {
+        rows.push(row(&PlannerSpec::Diffuser(e.diffuser_planner.clone()), None));
     }
     for (_, name, planner) in e.variants.all() {
         rows.push(row(&planner, Some(name)));
@@ -757,6 +830,7 @@ fn plan_evaluation(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hdmi_workers::planner::ActionRule;
 
     fn err(text: &str) -> ConfigError {
         parse(text, "test.toml").unwrap_err()
@@ -912,7 +986,7 @@ mod tests {
             let spec: EvalSpec = serde_json::from_value(t.spec.clone()).unwrap();
             assert_eq!(spec.label, "Flat diffuser (track)");
             let PlannerSpec::Flat(f) = spec.planner else { panic!("{:?}", spec.planner) };
-            assert_eq!(f.action, hdmi_workers::planner::ActionRule::Track);
+            assert_eq!(f.action, ActionRule::Track);
             assert!(p.tasks.iter().any(|t| t.name == format!("evaluate-flat-single-{shard}")));
         }
         let report = p.tasks.iter().find(|t| t.name == "report").unwrap();
@@ -962,7 +1036,7 @@ mod tests {
         let cfg = parse(&format!("{base}{variant}"), "t").unwrap();
         let main = &cfg.evaluate.as_ref().unwrap().flat_planner;
         let far = &cfg.evaluate.as_ref().unwrap().variants.flat["far"];
-        assert_eq!(far.action, hdmi_workers::planner::ActionRule::Waypoint);
+        assert_eq!(far.action, ActionRule::Waypoint);
         assert_eq!(far.lookahead, 1.0);
         assert_eq!(far.plan.replan_every, 4);
         assert_eq!(far.plan.sampler, main.plan.sampler, "the nested sampler is kept");
@@ -972,5 +1046,55 @@ mod tests {
         assert_eq!(e.field, "evaluate.variants.flat.track.lookahead", "{e}");
         let track = "[evaluate.variants.flat.track]\naction = \"track\"\nlookahead = 0.0\n";
         parse(&format!("{base}{track}"), "t").unwrap();
+    }
+
+    #[test]
+    fn the_diffuser_style_baseline_trains_its_own_flat_model_and_plans_once() {
+        let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                    [train.data]\nhorizon = 20\n[diffuser]\n[diffuser.data]\nhorizon = 128\n\
+                    [evaluate]\nepisodes = 2\nshards = 1\nprotocols = [\"single_task\"]\n";
+        let variant = "[evaluate.variants.diffuser.inverse]\naction = \"inverse_dynamics\"\n";
+        let p = plan(&parse(&format!("{base}{variant}"), "t").unwrap()).unwrap();
+        hdmi_coordinator::dag::Dag::new(&p).unwrap();
+        let task = |name: &str| p.tasks.iter().find(|t| t.name == name).unwrap();
+        let horizon = |name: &str| task(name).spec["train"]["data"]["horizon"].clone();
+        assert_eq!((horizon("train"), horizon("train-diffuser")), (json!(20), json!(128)));
+        assert_eq!(
+            (task("train-diffuser").kind.as_str(), &task("train-diffuser").deps[..]),
+            ("train", &["dataset".to_owned()][..])
+        );
+        for (name, action) in [
+            ("evaluate-diffuser-single-0", ActionRule::Track),
+            ("evaluate-diffuser-inverse-single-0", ActionRule::InverseDynamics),
+        ] {
+            let t = task(name);
+            assert_eq!(t.deps, ["train-diffuser"], "{name}");
+            let spec: EvalSpec = serde_json::from_value(t.spec.clone()).unwrap();
+            let PlannerSpec::Diffuser(d) = spec.planner else { panic!("{:?}", spec.planner) };
+            // Diffuser's protocol unless told otherwise: plan once, DDPM over all K steps.
+            assert_eq!((d.action, d.plan.replan_every), (action, 0), "{name}");
+            assert_eq!(d.plan.sampler.method, hdmi_workers::diffusion::Method::Ddpm);
+            assert!(spec.label.starts_with("Diffuser-style"), "{}", spec.label);
+        }
+        assert!(task("report").deps.iter().any(|d| d == "evaluate-diffuser-inverse-single-0"));
+        // The short-horizon flat row keeps its own planner and model.
+        assert_eq!(task("evaluate-flat-single-0").deps, ["train"]);
+        // Errors name the diffuser's own sections.
+        let e = err(&format!("{base}[diffuser.train]\nsteps = 0\n"));
+        assert_eq!(e.field, "diffuser.train.steps", "{e}");
+        let e = err(&format!("{base}[diffuser.run]\nout = \"x\"\n"));
+        assert_eq!(e.field, "diffuser.run.out", "{e}");
+        let cut = |goal: &str| {
+            format!("{base}[diffuser.data.segmentation]\nkind = \"diffuser\"\ngoal = {goal}\n")
+        };
+        let e = err(&cut("[3.0, 1.0]"));
+        assert_eq!(e.field, "diffuser.data.segmentation.goal", "{e}");
+        let fixed = hdmi_sim::Maze::by_name("maze2d-umaze").unwrap().goal_xy();
+        plan(&parse(&cut(&format!("[{:?}, {:?}]", fixed[0], fixed[1])), "t").unwrap()).unwrap();
+        let e = err(&format!("{base}[evaluate.diffuser_planner]\nlookahead = 0.5\n"));
+        assert_eq!(e.field, "evaluate.diffuser_planner.lookahead", "{e}");
+        let no_diffuser = base.replace("[diffuser]\n[diffuser.data]\nhorizon = 128\n", "");
+        let e = err(&format!("{no_diffuser}{variant}"));
+        assert_eq!(e.field, "evaluate.variants.diffuser.inverse", "{e}");
     }
 }

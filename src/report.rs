@@ -8,7 +8,8 @@
 //!   the re-planning expert);
 //! - the score during training of every `progress-*` task (`[evaluate.progress]`), by step;
 //! - `figures/learning_curves.png` (the loss of every training task) and `figures/episodes.png`
-//!   (the maze with the first subgoal plan and the executed path of a few episodes, like Fig. 8).
+//!   (the maze with the first subgoal plan and the executed path of a few of HDMI's episodes,
+//!   like Fig. 8).
 //!
 //! The worker role runs it ([`ReportExecutor`] wraps the worker's executor), because the report
 //! needs the maps and the figures, which live in this binary.
@@ -177,7 +178,8 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
     // Learning curves.
     let mut curves = Vec::new();
     let mut figure = CurveFigure::new();
-    let order = ["train-goal", "train-trajectory", "train-inverse", "train", "critic"];
+    let order =
+        ["train-goal", "train-trajectory", "train-inverse", "train", "train-diffuser", "critic"];
     for (colour, name) in order.iter().enumerate() {
         let Some(art) = task.inputs.get(*name) else { continue };
         let points: Vec<(f64, f64)> = read_jsonl(&art.out.join("metrics.jsonl"))
@@ -198,12 +200,9 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
     // The maze with plans and paths.
     let episodes_png = out.join("figures/episodes.png");
     let mut drawn = 0;
+    let episodes_from = episodes_to_draw(task);
     if let Ok(maze) = hdmi_sim::maps::Maze::by_name(&env) {
-        let first = task
-            .inputs
-            .iter()
-            .filter(|(n, _)| n.starts_with("evaluate-hdmi-single") || n.starts_with("evaluate-"))
-            .find_map(|(_, a)| a.summary.get("episodes_file").and_then(Value::as_str));
+        let first = episodes_from.and_then(|n| task.inputs[n].summary["episodes_file"].as_str());
         if let Some(file) = first {
             let mut fig = MazeFigure::new(&maze.grid);
             for (i, rec) in read_jsonl(Path::new(file)).iter().enumerate() {
@@ -248,6 +247,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
         "figures": {
             "learning_curves": have_curves.then_some(&curves_png),
             "episodes": (drawn > 0).then_some(&episodes_png),
+            "episodes_from": episodes_from.filter(|_| drawn > 0),
         },
     });
     hdmi_shared::fs::write_atomic(
@@ -260,6 +260,26 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
     let metrics: serde_json::Map<String, Value> =
         rows.iter().map(|r| (format!("{}/{}", r.label, r.protocol), json!(r.mean))).collect();
     Ok(json!({ "report": out.join(REPORT_MD), "scores": table, "metrics": metrics }))
+}
+
+/// The evaluation task whose first episodes the maze figure draws: HDMI's first single-task
+/// shard if the job has one, else the first main row's (flat, then Diffuser-style), else any
+/// evaluation with recorded episodes.
+fn episodes_to_draw(task: &Assignment) -> Option<&str> {
+    const PREFERRED: [&str; 6] = [
+        "evaluate-hdmi-single-0",
+        "evaluate-hdmi-multi2d-0",
+        "evaluate-flat-single-0",
+        "evaluate-flat-multi2d-0",
+        "evaluate-diffuser-single-0",
+        "evaluate-diffuser-multi2d-0",
+    ];
+    let rank = |name: &str| PREFERRED.iter().position(|p| *p == name).unwrap_or(PREFERRED.len());
+    task.inputs
+        .iter()
+        .filter(|(n, a)| n.starts_with("evaluate-") && a.summary["episodes_file"].is_string())
+        .min_by_key(|(n, _)| rank(n))
+        .map(|(n, _)| n.as_str())
 }
 
 /// The score table as Markdown lines.
@@ -361,7 +381,8 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
         let _ = writeln!(
             s,
             "\n![episodes](figures/episodes.png)\n\nThe first evaluation episodes: executed paths \
-             (thin lines) and the first subgoal plan (dots; square = start, ring = goal)."
+             (thin lines) and the first plan (dots; square = start, ring = goal), from `{}`.",
+            report["figures"]["episodes_from"].as_str().unwrap_or("?")
         );
     }
     let _ = writeln!(s, "\n## Dataset\n\n```json\n{:#}\n```", report["dataset"]);

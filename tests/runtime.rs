@@ -445,11 +445,13 @@ fn hdmi_run_drives_the_shipped_smoke_job_with_local_processes() {
         "subgoals-1",
         "assemble",
         "train",
+        "train-diffuser",
         "train-goal",
         "train-trajectory",
         "train-inverse",
         "evaluate-hdmi-single-0",
         "evaluate-flat-multi2d-1",
+        "evaluate-diffuser-single-0",
         "reference",
         "report",
     ] {
@@ -476,6 +478,7 @@ fn hdmi_run_drives_the_shipped_smoke_job_with_local_processes() {
         "| single_task | HDMI |",
         "| multi2d | HDMI |",
         "| single_task | Flat diffuser |",
+        "| multi2d | Diffuser-style |",
         "| single_task | Re-planning expert |",
         "| single_task | HDMI (published) | 120.1 ± 2.5 |",
     ] {
@@ -488,6 +491,15 @@ fn hdmi_run_drives_the_shipped_smoke_job_with_local_processes() {
         scores.iter().find(|r| r["row"] == "HDMI" && r["protocol"] == "single_task").unwrap();
     assert_eq!(hdmi["episodes"], 4);
     assert!(hdmi["mean"].as_f64().unwrap().is_finite());
+    let curves: Vec<&str> = json["learning_curves"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|c| c["task"].as_str())
+        .collect();
+    assert!(curves.contains(&"train-diffuser") && curves.contains(&"train"), "{curves:?}");
+    // The maze figure draws HDMI's episodes, whatever other rows sort before it.
+    assert_eq!(json["figures"]["episodes_from"], "evaluate-hdmi-single-0");
     for png in ["figures/learning_curves.png", "figures/episodes.png"] {
         let bytes = std::fs::read(report.join(png)).unwrap();
         assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 1000, "{png}");

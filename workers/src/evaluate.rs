@@ -48,8 +48,11 @@ pub enum Protocol {
 pub enum PlannerSpec {
     /// HDMI: inputs `train-goal`, `train-trajectory`, `train-inverse`.
     Hdmi(HdmiPlannerConfig),
-    /// The flat baseline: input `train`.
+    /// The flat baseline (a short horizon, re-planned: Decision-Diffuser style): input `train`.
     Flat(FlatPlannerConfig),
+    /// The Diffuser-style baseline (one diffuser over a horizon as long as the task, planned once
+    /// by default): input `train-diffuser`, a flat model like `train`'s.
+    Diffuser(FlatPlannerConfig),
 }
 
 /// An `evaluate` task's spec.
@@ -120,6 +123,7 @@ fn model_inputs(planner: &PlannerSpec) -> &'static [&'static str] {
     match planner {
         PlannerSpec::Hdmi(_) => &["train-goal", "train-trajectory", "train-inverse"],
         PlannerSpec::Flat(_) => &["train"],
+        PlannerSpec::Diffuser(_) => &["train-diffuser"],
     }
 }
 
@@ -154,7 +158,7 @@ fn load_policy(spec: &EvalSpec, dirs: &[PathBuf], seed: u64) -> Result<Box<dyn P
             let inv = load_ema::<InverseLearner>(inv, None).map_err(err)?;
             Box::new(HdmiPlanner::new(cfg.clone(), goal, traj, inv, seed).map_err(err)?)
         }
-        (PlannerSpec::Flat(cfg), [model]) => {
+        (PlannerSpec::Flat(cfg) | PlannerSpec::Diffuser(cfg), [model]) => {
             let model = load_ema::<Flat>(model, None).map_err(err)?;
             Box::new(FlatPlanner::new(cfg.clone(), model, seed).map_err(err)?)
         }

@@ -304,9 +304,9 @@ impl WorkerExecutor {
         cfg.run.threads = self.threads;
         cfg.data.path = d.path.clone();
         cfg.validate().map_err(|e| e.to_string())?;
-        let windows =
-            WindowDataset::new(&data, cfg.data.horizon as usize, cfg.data.normalizer, d.sha256)
-                .map_err(|e| e.to_string())?;
+        let (h, cut) = (cfg.data.horizon as usize, cfg.data.segmentation.to_shared());
+        let windows = WindowDataset::new(&data, h, cut, cfg.data.normalizer, d.sha256)
+            .map_err(|e| e.to_string())?;
         let learner = Flat::new(cfg, windows).map_err(|e| e.to_string())?;
         run_trainer(task, ctx, learner, warm_start.as_ref())
     }

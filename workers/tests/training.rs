@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use hdmi_shared::{D4rlDataset, Rows};
+use hdmi_shared::{D4rlDataset, Rows, Segmentation};
 use hdmi_workers::normalizer::NormalizerKind;
 use hdmi_workers::train::checkpoint::{self, MANIFEST_FILE, MODEL_FILE};
 use hdmi_workers::train::{Flat, StepLosses, TrainConfig, Trainer, WindowDataset};
@@ -76,8 +76,14 @@ checkpoint_every = 6
 }
 
 fn data() -> WindowDataset {
-    WindowDataset::new(&synthetic(2000), 8, NormalizerKind::Limits, "sha-of-synthetic".into())
-        .unwrap()
+    WindowDataset::new(
+        &synthetic(2000),
+        8,
+        Segmentation::Flags,
+        NormalizerKind::Limits,
+        "sha-of-synthetic".into(),
+    )
+    .unwrap()
 }
 
 fn trainer(cfg: TrainConfig, data: WindowDataset) -> hdmi_workers::Result<Trainer<Flat>> {
@@ -231,8 +237,14 @@ fn corrupt_or_mismatched_checkpoints_say_what_is_wrong() {
     assert!(err.contains("different model"), "{err}");
 
     // Another dataset.
-    let other =
-        WindowDataset::new(&synthetic(2000), 8, NormalizerKind::Limits, "another".into()).unwrap();
+    let other = WindowDataset::new(
+        &synthetic(2000),
+        8,
+        Segmentation::Flags,
+        NormalizerKind::Limits,
+        "another".into(),
+    )
+    .unwrap();
     assert!(resume_error(cfg(), other, &ckpt).contains("dataset sha256"));
 
     // A tensor of the wrong shape with a manifest that vouches for it.
@@ -320,4 +332,52 @@ fn shipped_configs_are_valid() {
         }
     }
     assert!(checked >= 2, "found {checked} training configs in {}", dir.display());
+}
+
+/// Windows lie inside the episodes of `data.segmentation`. Under the stored flags (episodes of
+/// 40 rows) there is no window of 64; Diffuser's cut, where the agent leaves the goal disc, gives
+/// every window of its longer episodes.
+#[test]
+fn diffuser_segmentation_gives_windows_longer_than_the_flagged_episodes() {
+    let mut d = synthetic(2000);
+    // The walk stays near the origin; rows 500..=505 and 1500..=1502 are put at the goal (5, 5).
+    for t in (500..=505).chain(1500..=1502) {
+        d.observations.data[t * 4..t * 4 + 2].copy_from_slice(&[5.0, 5.0]);
+    }
+    let flags = WindowDataset::new(&d, 64, Segmentation::Flags, NormalizerKind::Limits, "s".into());
+    let message = flags.err().unwrap().to_string();
+    assert!(message.contains("data.horizon") && message.contains("data.segmentation"), "{message}");
+    let cut = Segmentation::Diffuser { goal: [5.0, 5.0], threshold: 0.5 };
+    let windows = WindowDataset::new(&d, 64, cut, NormalizerKind::Limits, "s".into()).unwrap();
+    // It leaves the disc after rows 505 and 1502, and each episode drops its last row:
+    // episodes [0, 505), [506, 1502) and [1503, 1999) of 505, 996 and 496 rows.
+    let expected = [505, 996, 496].iter().map(|len| len - 64 + 1).sum::<usize>();
+    assert_eq!(windows.windows(), expected);
+}
+
+#[test]
+fn the_segmentation_is_configured_by_kind_and_left_out_of_configs_that_keep_the_flags() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = config(dir.path(), 1);
+    let json = serde_json::to_value(&base).unwrap();
+    assert!(json["data"].get("segmentation").is_none(), "{json}");
+    let text = |extra: &str| {
+        format!("[run]\nout = \"x\"\n[data]\npath = \"d.hdf5\"\n{extra}\n[train]\nsteps = 1\n")
+    };
+    let cfg = TrainConfig::from_toml(
+        &text("segmentation = { kind = \"diffuser\", goal = [1.0, 1.0] }"),
+        "t.toml",
+    )
+    .unwrap();
+    assert_eq!(
+        cfg.data.segmentation.to_shared(),
+        Segmentation::Diffuser { goal: [1.0, 1.0], threshold: 0.5 }
+    );
+    let bad = "segmentation = { kind = \"diffuser\", goal = [1.0, 1.0], threshold = 0.0 }";
+    let e = TrainConfig::from_toml(&text(bad), "t.toml").unwrap_err().to_string();
+    assert!(e.contains("data.segmentation.threshold"), "{e}");
+    let e = TrainConfig::from_toml(&text("segmentation = { kind = \"goals\" }"), "t.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("segmentation") && e.contains("unknown variant `goals`"), "{e}");
 }

@@ -74,6 +74,50 @@ pub struct DataConfig {
     /// Inpaint (and exclude from the loss) each window's last state (the goal, in goal reaching).
     #[serde(default = "yes")]
     pub inpaint_last: bool,
+    /// How the rows are cut into the episodes that windows lie inside.
+    #[serde(default, skip_serializing_if = "SegmentationConfig::is_flags")]
+    pub segmentation: SegmentationConfig,
+}
+
+/// How a dataset's rows are cut into episodes, for training windows (`data.segmentation`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum SegmentationConfig {
+    /// The stored `terminals` and `timeouts` flags. In Maze2D data a timeout marks every target
+    /// the controller reached, so episodes are single goal-to-goal runs (median 76 rows on umaze).
+    #[default]
+    Flags,
+    /// Diffuser's `maze2d_set_terminals` (reference/maze2d.md §6.1): an episode ends where the
+    /// agent leaves the disc of radius `threshold` around the map's fixed `goal`, each episode
+    /// dropping its last row. Its episodes are long (91 to 3,523 rows on our umaze data), which
+    /// windows as long as Diffuser's (H = 128 to 384) need.
+    Diffuser {
+        /// The map's fixed goal (x, y) (a job checks it against its map).
+        goal: [f32; 2],
+        /// Disc radius (Diffuser: 0.5).
+        #[serde(default = "half")]
+        threshold: f32,
+    },
+}
+
+impl SegmentationConfig {
+    fn is_flags(&self) -> bool {
+        *self == Self::Flags
+    }
+
+    /// The dataset's own cut.
+    pub fn to_shared(self) -> hdmi_shared::Segmentation {
+        match self {
+            Self::Flags => hdmi_shared::Segmentation::Flags,
+            Self::Diffuser { goal, threshold } => {
+                hdmi_shared::Segmentation::Diffuser { goal, threshold }
+            }
+        }
+    }
+}
+
+fn half() -> f32 {
+    0.5
 }
 
 fn default_horizon() -> i64 {
@@ -272,6 +316,17 @@ impl TrainConfig {
         self.run.validate()?;
         if self.data.horizon < 2 {
             return Err(invalid("data.horizon", "must be at least 2"));
+        }
+        if let SegmentationConfig::Diffuser { goal, threshold } = self.data.segmentation {
+            if !(threshold > 0.0 && threshold.is_finite()) {
+                return Err(invalid(
+                    "data.segmentation.threshold",
+                    format!("{threshold} is not a positive distance"),
+                ));
+            }
+            if !goal.iter().all(|g| g.is_finite()) {
+                return Err(invalid("data.segmentation.goal", "must be finite"));
+            }
         }
         if !["paper", "laptop"].contains(&self.model.preset.as_str()) {
             return Err(invalid(

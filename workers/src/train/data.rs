@@ -47,21 +47,26 @@ pub struct WindowDataset {
 pub use hdmi_shared::fs::{file_sha256, hex};
 
 impl WindowDataset {
-    /// Windows of `horizon` rows from the episodes (stored flags) of `data`, normalized by `kind`.
+    /// Windows of `horizon` rows from the episodes of `data` (cut by `segmentation`), normalized
+    /// by `kind`.
     pub fn new(
         data: &D4rlDataset,
         horizon: usize,
+        segmentation: Segmentation,
         kind: NormalizerKind,
         sha256: String,
     ) -> Result<Self> {
         let starts: Vec<usize> = data
-            .episodes(Segmentation::Flags)
+            .episodes(segmentation)
             .iter()
             .filter(|e| e.len() >= horizon)
             .flat_map(|e| e.start..=e.end - horizon)
             .collect();
         if starts.is_empty() {
-            return Err(Error::Shape(format!("no episode has {horizon} rows: lower data.horizon")));
+            return Err(Error::Shape(format!(
+                "no episode has {horizon} rows: lower data.horizon (or cut longer episodes, \
+                 data.segmentation)"
+            )));
         }
         let (s, a) = (data.observations.width, data.actions.width);
         let state_normalizer = Normalizer::fit(kind, &data.observations.data, s);

@@ -8,7 +8,7 @@ pub mod flat;
 pub mod hierarchical;
 pub mod trainer;
 
-pub use config::{LoopConfig, RunConfig, TrainConfig, TrainerConfig};
+pub use config::{LoopConfig, RunConfig, SegmentationConfig, TrainConfig, TrainerConfig};
 pub use data::{Batch, Dataset, WindowDataset};
 pub use flat::{Flat, FlatMeta, FlatNets};
 pub use hierarchical::{InverseLearner, Level, LevelConfig, LevelDiffuser};
