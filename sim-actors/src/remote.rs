@@ -98,18 +98,16 @@ impl Sessions {
         answer_ok(encode_f32(&[env.len() as u64, STEP_WIDTH as u64], &out))
     }
 
-    /// Answers zenoh requests until the channel is empty; false when it is closed.
-    fn drain(&mut self) -> bool {
-        loop {
-            match self.jobs.try_recv() {
-                Ok((request, reply)) => {
-                    let answer = self.answer(&request);
-                    let _ = reply.send(answer);
-                }
-                Err(mpsc::TryRecvError::Empty) => return true,
-                Err(mpsc::TryRecvError::Disconnected) => return false,
-            }
+    /// Answers the zenoh requests waiting (until the channel is empty or closed); returns how
+    /// many.
+    fn drain(&mut self) -> usize {
+        let mut answered = 0;
+        while let Ok((request, reply)) = self.jobs.try_recv() {
+            let answer = self.answer(&request);
+            let _ = reply.send(answer);
+            answered += 1;
         }
+        answered
     }
 }
 
@@ -118,8 +116,8 @@ impl ShmHandler for Sessions {
         Ok(Reply::bytes(self.answer(request)))
     }
 
-    fn idle(&mut self) {
-        self.drain();
+    fn idle(&mut self) -> bool {
+        self.drain() > 0
     }
 }
 
@@ -211,11 +209,12 @@ mod tests {
         // Zenoh-side requests are answered when the server thread is idle.
         let (rtx, rrx) = mpsc::channel();
         tx.send((vec![9], rtx)).unwrap();
-        assert!(sessions.drain());
+        assert_eq!(sessions.drain(), 1);
         assert!(
             unframe(&topic, &rrx.recv().unwrap()).unwrap_err().to_string().contains("unknown op")
         );
+        assert_eq!(sessions.drain(), 0);
         drop(tx);
-        assert!(!sessions.drain());
+        assert_eq!(sessions.drain(), 0);
     }
 }

@@ -335,6 +335,11 @@ impl LinkSecurity {
     }
 }
 
+/// The default [`BusOptions::lease`]: 10 s. At 3 s, a 2-core laptop that stalled for 4 s
+/// (linking a large binary beside a training run) had the coordinator declare its live agents
+/// dead three times over and fail their task.
+pub const DEFAULT_LEASE: Duration = Duration::from_secs(10);
+
 /// How a [`Bus`] joins the mesh. (The derived default has `patience: None`: wait forever.)
 #[derive(Clone, Debug, Default)]
 pub struct BusOptions {
@@ -342,7 +347,10 @@ pub struct BusOptions {
     pub listen: Vec<Endpoint>,
     /// Endpoints to connect to (retried forever in the background when down).
     pub connect: Vec<Endpoint>,
-    /// How long a silent peer is kept before its liveliness tokens vanish (default 3 s).
+    /// How long a silent peer is kept before its liveliness tokens vanish (default
+    /// [`DEFAULT_LEASE`]). A peer that exits or is killed closes its links, and its tokens vanish
+    /// at once whatever the lease; the lease only bounds how long a frozen or cut-off peer counts
+    /// as alive.
     pub lease: Option<Duration>,
     /// Run as a zenoh router (the coordinator), which forwards between the sessions connected to
     /// it; otherwise the session is a zenoh client of the routers it connects to (agents, CLI), so
@@ -397,7 +405,7 @@ impl Bus {
             serde_json::to_string(&v.iter().map(Endpoint::as_str).collect::<Vec<_>>())
                 .unwrap_or_else(|_| "[]".into())
         };
-        let lease = opts.lease.unwrap_or(Duration::from_secs(3)).as_millis().max(500);
+        let lease = opts.lease.unwrap_or(DEFAULT_LEASE).as_millis().max(500);
         for (key, value) in [
             ("mode", if opts.router { "\"router\"" } else { "\"client\"" }.to_owned()),
             ("scouting/multicast/enabled", "false".into()),

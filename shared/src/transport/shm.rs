@@ -91,8 +91,11 @@ fn service(node: &Node<ipc::Service>, topic: &Topic, create: bool) -> Result<Rr>
 pub trait ShmHandler {
     /// Answers one request, read in place.
     fn handle(&mut self, request: &[u8]) -> std::result::Result<Reply, String>;
-    /// Called while no request is waiting.
-    fn idle(&mut self) {}
+    /// Called while no request is waiting; returns whether it did other work (requests that
+    /// came another way), which keeps the server polling at full speed.
+    fn idle(&mut self) -> bool {
+        false
+    }
 }
 
 /// Serves requests on a topic from a dedicated thread until dropped.
@@ -179,17 +182,23 @@ impl ShmServer {
                     }
                 };
                 // Spin for a while after each request (the next often follows at once), then
-                // poll every 50 µs.
+                // poll every 50 µs; once idle for 100 ms, every millisecond, so that an idle
+                // server costs next to no CPU (at 50 µs it kept a fifth of a core busy).
                 let mut last = Instant::now();
                 while !stop_flag.load(Ordering::Relaxed) {
                     let request = match server.receive() {
                         Ok(Some(r)) => r,
                         Ok(None) => {
-                            handler.idle();
-                            if last.elapsed() < Duration::from_millis(2) {
+                            if handler.idle() {
+                                last = Instant::now();
+                            }
+                            let idle = last.elapsed();
+                            if idle < Duration::from_millis(2) {
                                 std::thread::yield_now();
-                            } else {
+                            } else if idle < Duration::from_millis(100) {
                                 std::thread::sleep(Duration::from_micros(50));
+                            } else {
+                                std::thread::sleep(Duration::from_millis(1));
                             }
                             continue;
                         }
