@@ -303,12 +303,18 @@ pub fn score_table(env: &str, rows: &[(String, String, f64, f64, usize)]) -> Str
 
 fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "# {name}: HDMI on {env}\n");
+    // A job may hold only a baseline (configs/*-diffuser-laptop.toml): the title names the job.
+    let _ = writeln!(s, "# {name} on {env}\n");
     let _ = writeln!(s, "## Scores\n");
+    let published = if PUBLISHED.iter().any(|p| p.1 == env) {
+        format!(" Published rows: {PUBLISHED_SOURCE}.")
+    } else {
+        String::new()
+    };
     let _ = writeln!(
         s,
-        "100 × D4RL-normalized return, mean ± standard error over episodes. Published rows: \
-         {PUBLISHED_SOURCE}. Reference rows are measured on this env.\n"
+        "100 × D4RL-normalized return, mean ± standard error over episodes.{published} Reference \
+         rows are measured on this env.\n"
     );
     let tuples: Vec<_> = rows
         .iter()

@@ -1,13 +1,16 @@
 #!/usr/bin/env python3
-"""Where an HDMI evaluation loses its score, from the per-episode records of a job.
+"""Where an evaluation row loses its score, from the per-episode records of a job.
 
-    ops/bench/hdmi_episodes.py runs/jobs/NNNN-NAME [--map maze2d-umaze]
+    ops/bench/hdmi_episodes.py runs/jobs/NNNN-NAME [--map maze2d-umaze] [--row hdmi]
 
-For each HDMI evaluation protocol of the job it counts: episodes whose first subgoal plan crosses
-a wall (the straight legs between consecutive subgoals sampled at 21 points, a point in a wall
-cell counting), episodes that reach the goal, how many of the wall-free plans reach it, and, by
-start cell, the episodes that reach the goal and their mean score. The layouts are D4RL's (row 0 at the top; a position (x, y) lies in cell (round(x), round(y))).
-Standard library only.
+For each evaluation protocol of one row of the job (`--row`: the task names' slug, `hdmi` by
+default; `hdmi-fresh`, `flat`, `diffuser`, `diffuser-waypoint`, ...) it counts: episodes whose
+first plan crosses a wall (the straight legs between consecutive planned positions, HDMI's
+subgoals or a flat model's states, sampled at 21 points, a point in a wall cell counting),
+episodes that reach the goal, how many of the wall-free plans reach it, and, by start cell, the
+episodes that reach the goal and their mean score. The layouts are D4RL's (row 0 at the top; a
+position (x, y) lies in cell (round(x), round(y))); the tiled maps' are the walls of
+`hdmi env xml NAME`. Standard library only.
 """
 import argparse
 import glob
@@ -23,6 +26,13 @@ LAYOUTS = {
                      "############"],
     "maze2d-umaze-3": ["#############", "#OOOOOOOOGOO#", "###OOO#####O#", "#OOOOOOOOOOO#",
                        "#############"],
+    "maze2d-medium-2": ["###############", "#OO##OOOOO##OO#", "#OO#OOOOOOO#OO#", "##OOO#####OOO##",
+                        "#OO#OOOOOOO#OO#", "#O#OO#OOO#OO#O#", "#OOO#OOOGO#OOO#", "###############"],
+    "maze2d-large-2": ["#######################", "#OOOO#OOOOOOOOOOO#OOOO#",
+                       "#O##O#O#O#OOO#O#O#O##O#", "#OOOOOO#OOOOOOO#OOOOOO#",
+                       "#O####O###OOO###O####O#", "#OO#O#OOOOOOOOOOO#O#OO#",
+                       "##O#O#O#O#####O#O#O#O##", "#OO#OOO#OOOOOGO#OOO#OO#",
+                       "#######################"],
 }
 
 
@@ -46,10 +56,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("job", help="a job's run folder (runs/jobs/NNNN-NAME)")
     ap.add_argument("--map", default="maze2d-umaze", choices=sorted(LAYOUTS))
+    ap.add_argument("--row", default="hdmi", help="the row's slug in its task names (evaluate-ROW-single-0)")
     args = ap.parse_args()
     grid = LAYOUTS[args.map]
     for protocol in ["single", "multi2d"]:
-        files = sorted(glob.glob(os.path.join(args.job, "tasks", f"evaluate-hdmi-{protocol}-*", "episodes.jsonl")))
+        files = sorted(glob.glob(os.path.join(args.job, "tasks", f"evaluate-{args.row}-{protocol}-*", "episodes.jsonl")))
         rows = [json.loads(line) for f in files for line in open(f)]
         if not rows:
             continue
@@ -66,6 +77,7 @@ def main():
             for c, v in sorted(cells.items())
         }
         print(json.dumps({
+            "row": args.row,
             "protocol": protocol,
             "episodes": len(rows),
             "first_plan_crosses_a_wall": sum(crossing),
