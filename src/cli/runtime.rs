@@ -7,7 +7,7 @@ use std::io::IsTerminal;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
@@ -22,6 +22,8 @@ use hdmi_shared::runtime::{AgentInfo, Role};
 use hdmi_shared::transport::{Endpoint, LinkSecurity};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use tonic::transport::Channel;
+
+use crate::progress::{LinePacer, percent};
 
 /// The default gRPC address of a standalone coordinator.
 pub const DEFAULT_API: &str = "http://127.0.0.1:50051";
@@ -565,7 +567,7 @@ pub(crate) fn job_state_name(s: i32) -> &'static str {
 /// Shows a job's tasks: a bar per running task on a terminal, lines otherwise.
 struct JobDisplay {
     bars: Option<(MultiProgress, BTreeMap<String, ProgressBar>)>,
-    last_tenth: BTreeMap<String, u64>,
+    pacers: BTreeMap<String, LinePacer>,
 }
 
 impl JobDisplay {
@@ -578,7 +580,7 @@ impl JobDisplay {
             job.out
         );
         let bars = std::io::stderr().is_terminal().then(|| (MultiProgress::new(), BTreeMap::new()));
-        Self { bars, last_tenth: BTreeMap::new() }
+        Self { bars, pacers: BTreeMap::new() }
     }
 
     fn line(&self, text: String) {
@@ -619,19 +621,21 @@ impl JobDisplay {
                     bar.set_length(p.total.max(1.0) as u64);
                     bar.set_position(p.done as u64);
                     bar.set_message(p.message.clone());
-                } else if p.total > 0.0 {
-                    let tenth = (10.0 * p.done / p.total) as u64;
-                    if self.last_tenth.get(&e.task).is_none_or(|&t| tenth > t) {
-                        self.last_tenth.insert(e.task.clone(), tenth);
-                        eprintln!(
-                            "  {:<14} {} {:.0}/{:.0} ({}%)",
-                            e.task,
-                            p.message,
-                            p.done,
-                            p.total,
-                            tenth * 10
-                        );
-                    }
+                } else if p.total > 0.0
+                    && self.pacers.entry(e.task.clone()).or_default().due(
+                        p.done,
+                        p.total,
+                        Instant::now(),
+                    )
+                {
+                    eprintln!(
+                        "  {:<14} {} {:.0}/{:.0} ({}%)",
+                        e.task,
+                        p.message,
+                        p.done,
+                        p.total,
+                        percent(p.done, p.total)
+                    );
                 }
             }
             Some(job_event::Event::Log(l)) => self.line(format!("  {:<14} {l}", e.task)),
