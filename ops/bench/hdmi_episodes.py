@@ -6,15 +6,20 @@
 For each evaluation protocol of one row of the job (`--row`: the task names' slug, `hdmi` by
 default; `hdmi-fresh`, `flat`, `diffuser`, `diffuser-waypoint`, ...) it counts: episodes whose
 first plan crosses a wall (the straight legs between consecutive planned positions, HDMI's
-subgoals or a flat model's states, sampled at 21 points, a point in a wall cell counting),
-episodes that reach the goal, how many of the wall-free plans reach it, and, by start cell, the
-episodes that reach the goal and their mean score. The layouts are D4RL's (row 0 at the top; a
-position (x, y) lies in cell (round(x), round(y))); the tiled maps' are the walls of
-`hdmi env xml NAME`. Standard library only.
+subgoals or a flat model's states, sampled at 21 points, a point in a wall cell counting); the
+share of the first plans' positions that lie in a wall cell or beyond the outer wall, and the
+median distance between consecutive planned positions (a flat model's plan should keep to free
+cells and to the data's own step, a median of about 0.035 in the Maze2D datasets; for HDMI's
+subgoal plans, whose tail repeats the goal, the step says little); episodes that reach the goal;
+how many of the wall-free plans reach it; and, by start cell, the episodes that reach the goal
+and their mean score. The layouts are D4RL's (row 0 at the top; a position (x, y) lies in cell
+(round(x), round(y))); the tiled maps' are the walls of `hdmi env xml NAME`. Standard library
+only.
 """
 import argparse
 import glob
 import json
+import math
 import os
 
 LAYOUTS = {
@@ -52,6 +57,11 @@ def crosses(grid, plan):
     return False
 
 
+def median(values):
+    values = sorted(values)
+    return values[len(values) // 2] if values else None
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("job", help="a job's run folder (runs/jobs/NNNN-NAME)")
@@ -65,6 +75,9 @@ def main():
         if not rows:
             continue
         crossing = [crosses(grid, r["first_plan"]) for r in rows]
+        positions = [p for r in rows for p in r["first_plan"]]
+        in_walls = sum(in_wall(grid, x, y) for x, y in positions)
+        steps = [math.dist(a, b) for r in rows for a, b in zip(r["first_plan"], r["first_plan"][1:])]
         reached = [r["steps_to_goal"] is not None for r in rows]
         free = [g for c, g in zip(crossing, reached) if not c]
         cells = {}
@@ -81,6 +94,8 @@ def main():
             "protocol": protocol,
             "episodes": len(rows),
             "first_plan_crosses_a_wall": sum(crossing),
+            "planned_positions_in_walls_percent": round(100 * in_walls / max(len(positions), 1), 1),
+            "median_planned_step": round(median(steps), 3) if steps else None,
             "goal_reached": sum(reached),
             "wall_free_plans_reaching_the_goal": [sum(free), len(free)],
             "mean_subgoals_used": sum(r["subgoals_used"] for r in rows) / len(rows),
