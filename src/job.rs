@@ -730,6 +730,8 @@ fn plan_evaluation(
     let env = eval_env(cfg).ok_or_else(|| field("dataset.env", "evaluation needs the map"))?;
     let refs = hdmi_sim::ref_scores::normalizing(&env)
         .ok_or_else(|| field("dataset.env", format!("{env} has no reference scores")))?;
+    let time_limit =
+        hdmi_sim::Maze::by_name(&env).map_err(|e| field("dataset.env", e.to_string()))?.time_limit;
     // (label, task-name slug, planner, deps, is a variant) per row.
     let mut rows: Vec<(String, String, PlannerSpec, Vec<String>, bool)> = Vec::new();
     let row = |planner: &PlannerSpec, variant: Option<&str>| {
@@ -774,6 +776,7 @@ fn plan_evaluation(
                 seed: e.seed,
                 ref_min: refs.min,
                 ref_max: refs.max,
+                time_limit: Some(time_limit),
                 record_paths: 0,
                 planner: planner.clone(),
                 every: Some(p.every),
@@ -802,6 +805,7 @@ fn plan_evaluation(
                     seed: e.seed,
                     ref_min: refs.min,
                     ref_max: refs.max,
+                    time_limit: Some(time_limit),
                     record_paths: if i == 0 { e.record_paths } else { 0 },
                     planner: planner.clone(),
                     every: None,
@@ -950,6 +954,10 @@ mod tests {
         // The final evaluation tasks do not follow: they start when training is done.
         let last = p.tasks.iter().find(|t| t.name == "evaluate-flat-single-0").unwrap();
         assert!(last.follows.is_empty() && last.spec.get("every").is_none());
+        // Both carry the map's episode length, their progress total (D4RL registers umaze
+        // with max_episode_steps = 300).
+        let last: EvalSpec = serde_json::from_value(last.spec.clone()).unwrap();
+        assert_eq!((spec.time_limit, last.time_limit), (Some(300), Some(300)));
         hdmi_coordinator::dag::Dag::new(&p).unwrap();
         let e = err(&format!("{base}[evaluate.progress]\nevery = 0\n"));
         assert_eq!(e.field, "evaluate.progress.every");

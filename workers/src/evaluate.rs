@@ -75,6 +75,11 @@ pub struct EvalSpec {
     pub ref_min: f64,
     /// See `ref_min`.
     pub ref_max: f64,
+    /// The map's episode length, the total of the task's progress (the sim actor ends every
+    /// episode there); unset in specs written before it was recorded, which then report the
+    /// step alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_limit: Option<usize>,
     /// Episodes whose executed positions are recorded (for figures).
     #[serde(default = "default_recorded")]
     pub record_paths: usize,
@@ -241,7 +246,14 @@ fn run_episodes(
             }
         }
         t += 1;
-        ctx.progress(t as f64, t as f64 + 1.0, &format!("{stage}{} step {t}", spec.label));
+        match spec.time_limit {
+            Some(limit) => {
+                ctx.progress(t as f64, limit as f64, &format!("{stage}{} steps", spec.label));
+            }
+            None => {
+                ctx.progress(t as f64, t as f64 + 1.0, &format!("{stage}{} step {t}", spec.label));
+            }
+        }
         // Every env started together and the maps' time limits are fixed: they end together.
         if step.dones.iter().all(|&d| d) {
             break;
