@@ -19,8 +19,8 @@
 //! The DAG: `dataset` → `cluster`, `critic` (SoRB) → `subgoals-0..n` → `assemble` →
 //! `train-goal`, `train-trajectory`, `train-inverse` (HDMI's three shards, `[hdmi]`); `dataset` →
 //! `train` (the flat baseline) and `train-diffuser` (the Diffuser-style one); then per row (HDMI,
-//! flat, Diffuser-style), protocol and shard an `evaluate-*` task
-//! on the row's training tasks, a `reference` task (the reference policies, on a sim actor), and
+//! flat, Diffuser-style), protocol, planning seed (`evaluate.planning_seeds`) and shard an
+//! `evaluate-*` task on the row's training tasks, a `reference` task (the reference policies, on a sim actor), and
 //! the `report` on everything (`[evaluate]`). With `[evaluate.progress]`, a `progress-*` task
 //! per row follows the row's training tasks (it starts once they run) and scores their
 //! checkpoints as they appear: the intermediate scores that sweeps' early stopping acts on.
@@ -101,14 +101,22 @@ pub struct HdmiSection {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EvaluateConfig {
-    /// Episodes per row and protocol.
+    /// Episodes per row, protocol and planning seed.
     pub episodes: usize,
-    /// Evaluation tasks per row and protocol (the episodes split across them and the sim actors).
+    /// Evaluation tasks per row, protocol and planning seed (the episodes split across them and
+    /// the sim actors).
     #[serde(default = "one_usize")]
     pub shards: usize,
     /// Seed of the evaluation envs and planners.
     #[serde(default)]
     pub seed: u64,
+    /// Planning seeds (the paper's tables: mean and standard error over 5): each row and protocol
+    /// runs `episodes` episodes per planning seed, every one with its own env and planner noise
+    /// (seed j's are the evaluation's episodes j·`episodes` to (j + 1)·`episodes` − 1). The
+    /// report gives the mean ± standard error over all of them and, beside it, over the seeds'
+    /// means.
+    #[serde(default = "one_usize", skip_serializing_if = "is_one")]
+    pub planning_seeds: usize,
     /// `single_task` and/or `multi2d`.
     #[serde(default = "single_task")]
     pub protocols: Vec<Protocol>,
@@ -198,6 +206,9 @@ fn single() -> Protocol {
     Protocol::SingleTask
 }
 
+fn is_one(n: &usize) -> bool {
+    *n == 1
+}
 fn one_usize() -> usize {
     1
 }
@@ -471,6 +482,9 @@ pub fn parse(text: &str, origin: &str) -> Result<JobConfig, ConfigError> {
         }
         if e.shards == 0 || e.shards > e.episodes {
             return Err(field("evaluate.shards", "must be between 1 and evaluate.episodes"));
+        }
+        if e.planning_seeds == 0 {
+            return Err(field("evaluate.planning_seeds", "must be at least 1"));
         }
         if e.protocols.is_empty() {
             return Err(field("evaluate.protocols", "name at least one protocol"));
@@ -774,6 +788,7 @@ fn plan_evaluation(
                 episodes: p.episodes,
                 first_episode: 0,
                 seed: e.seed,
+                planning_seed: 0,
                 ref_min: refs.min,
                 ref_max: refs.max,
                 time_limit: Some(time_limit),
@@ -793,29 +808,36 @@ fn plan_evaluation(
                 Protocol::SingleTask => "single",
                 Protocol::Multi2d => "multi2d",
             };
+            // Task `evaluate-{slug}-{p}-{i}` runs shard i % shards of planning seed i / shards;
+            // episode indices run on over the seeds, so every episode has its own seed.
             let mut first = 0;
-            for i in 0..e.shards {
-                let episodes = e.episodes / e.shards + usize::from(i < e.episodes % e.shards);
-                let spec = EvalSpec {
-                    label: label.clone(),
-                    env: env.clone(),
-                    protocol: *protocol,
-                    episodes,
-                    first_episode: first,
-                    seed: e.seed,
-                    ref_min: refs.min,
-                    ref_max: refs.max,
-                    time_limit: Some(time_limit),
-                    record_paths: if i == 0 { e.record_paths } else { 0 },
-                    planner: planner.clone(),
-                    every: None,
-                };
-                first += episodes;
-                let name = format!("evaluate-{slug}-{p}-{i}");
-                let spec =
-                    serde_json::to_value(spec).map_err(|e| field("evaluate", e.to_string()))?;
-                tasks.push(task(&name, "evaluate", spec, &deps));
-                report_deps.push(name);
+            for seed in 0..e.planning_seeds {
+                for shard in 0..e.shards {
+                    let i = seed * e.shards + shard;
+                    let episodes =
+                        e.episodes / e.shards + usize::from(shard < e.episodes % e.shards);
+                    let spec = EvalSpec {
+                        label: label.clone(),
+                        env: env.clone(),
+                        protocol: *protocol,
+                        episodes,
+                        first_episode: first,
+                        seed: e.seed,
+                        planning_seed: seed,
+                        ref_min: refs.min,
+                        ref_max: refs.max,
+                        time_limit: Some(time_limit),
+                        record_paths: if i == 0 { e.record_paths } else { 0 },
+                        planner: planner.clone(),
+                        every: None,
+                    };
+                    first += episodes;
+                    let name = format!("evaluate-{slug}-{p}-{i}");
+                    let spec =
+                        serde_json::to_value(spec).map_err(|e| field("evaluate", e.to_string()))?;
+                    tasks.push(task(&name, "evaluate", spec, &deps));
+                    report_deps.push(name);
+                }
             }
         }
     }
@@ -1008,6 +1030,54 @@ mod tests {
         assert!(e.message.contains("[hdmi]"), "{e}");
         let e = err(&format!("{base}{variant}lookahead = 0.5\n"));
         assert_eq!(e.field, "evaluate.variants.flat.track.lookahead", "{e}");
+    }
+
+    #[test]
+    fn planning_seeds_give_each_seed_its_own_episodes_and_keep_one_seed_jobs_as_they_were() {
+        let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                    [evaluate]\nepisodes = 5\nshards = 2\nprotocols = [\"single_task\"]\n";
+        let specs = |text: &str| -> Vec<(String, EvalSpec, serde_json::Value)> {
+            let p = plan(&parse(text, "t").unwrap()).unwrap();
+            p.tasks
+                .iter()
+                .filter(|t| t.name.starts_with("evaluate-"))
+                .map(|t| {
+                    (
+                        t.name.clone(),
+                        serde_json::from_value(t.spec.clone()).unwrap(),
+                        t.spec.clone(),
+                    )
+                })
+                .collect()
+        };
+        let seeded = specs(&format!("{base}planning_seeds = 3\n"));
+        let got: Vec<(&str, usize, usize, usize)> = seeded
+            .iter()
+            .map(|(n, s, _)| (n.as_str(), s.planning_seed, s.first_episode, s.episodes))
+            .collect();
+        assert_eq!(
+            got,
+            [
+                ("evaluate-flat-single-0", 0, 0, 3),
+                ("evaluate-flat-single-1", 0, 3, 2),
+                ("evaluate-flat-single-2", 1, 5, 3),
+                ("evaluate-flat-single-3", 1, 8, 2),
+                ("evaluate-flat-single-4", 2, 10, 3),
+                ("evaluate-flat-single-5", 2, 13, 2),
+            ]
+        );
+        // Planning seed 0's tasks are the one-seed job's, to the JSON: the same cache keys, so
+        // giving a job more seeds reuses its evaluations. A one-seed spec has no
+        // `planning_seed`: it is the JSON jobs wrote before planning seeds existed.
+        let one = specs(base);
+        assert_eq!(one.len(), 2);
+        for (name, spec, json) in &one {
+            let (_, seeded_spec, seeded_json) = seeded.iter().find(|(n, _, _)| n == name).unwrap();
+            assert_eq!((spec, json), (seeded_spec, seeded_json));
+            assert!(json.get("planning_seed").is_none(), "{json}");
+        }
+        let e = err(&format!("{base}planning_seeds = 0\n"));
+        assert_eq!(e.field, "evaluate.planning_seeds", "{e}");
     }
 
     #[test]

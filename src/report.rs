@@ -75,9 +75,12 @@ impl Executor for ReportExecutor {
 struct Row {
     label: String,
     protocol: String,
+    /// Over all its episodes, every planning seed's.
     mean: f64,
     stderr: f64,
     episodes: usize,
+    /// The mean score of each planning seed, in seed order (none for the reference rows).
+    seed_means: Vec<f64>,
 }
 
 fn read_jsonl(path: &Path) -> Vec<Value> {
@@ -106,8 +109,9 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
             "cached_output": art.out,
         }));
     }
-    // Scores: evaluation shards grouped by (label, protocol).
-    let mut groups: BTreeMap<(String, String), Vec<f64>> = BTreeMap::new();
+    // Scores: evaluation shards grouped by (label, protocol), then by planning seed.
+    type BySeed = BTreeMap<u64, Vec<f64>>;
+    let mut groups: BTreeMap<(String, String), BySeed> = BTreeMap::new();
     let mut speed = Vec::new();
     let mut env = String::new();
     for (name, art) in task.inputs.iter().filter(|(n, _)| n.starts_with("evaluate-")) {
@@ -120,7 +124,8 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
             .and_then(Value::as_array)
             .map(|a| a.iter().filter_map(Value::as_f64).collect())
             .unwrap_or_default();
-        groups.entry((label, protocol)).or_default().extend(scores);
+        let seed = s.get("planning_seed").and_then(Value::as_u64).unwrap_or(0);
+        groups.entry((label, protocol)).or_default().entry(seed).or_default().extend(scores);
         speed.push(json!({
             "task": name,
             "env_steps_per_second": s.get("env_steps_per_second"),
@@ -131,9 +136,11 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
     }
     let mut rows: Vec<Row> = groups
         .into_iter()
-        .map(|((label, protocol), scores)| {
+        .map(|((label, protocol), by_seed)| {
+            let scores: Vec<f64> = by_seed.values().flatten().copied().collect();
+            let seed_means = by_seed.values().map(|s| mean_stderr(s).0).collect();
             let (mean, stderr) = mean_stderr(&scores);
-            Row { label, protocol, mean, stderr, episodes: scores.len() }
+            Row { label, protocol, mean, stderr, episodes: scores.len(), seed_means }
         })
         .collect();
     let mut reference = Value::Null;
@@ -158,6 +165,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
                     mean: 100.0 * (mean - lo) / (hi - lo),
                     stderr: 100.0 * se / (hi - lo),
                     episodes: st.get("episodes").and_then(Value::as_u64).unwrap_or(0) as usize,
+                    seed_means: Vec::new(),
                 });
             }
         }
@@ -224,7 +232,14 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
     // report.json and report.md.
     let table: Vec<Value> = rows
         .iter()
-        .map(|r| json!({ "row": r.label, "protocol": r.protocol, "mean": r.mean, "stderr": r.stderr, "episodes": r.episodes }))
+        .map(|r| {
+            let mut row = json!({ "row": r.label, "protocol": r.protocol, "mean": r.mean, "stderr": r.stderr, "episodes": r.episodes });
+            if r.seed_means.len() > 1 {
+                let (mean, stderr) = mean_stderr(&r.seed_means);
+                row["planning_seeds"] = json!({ "means": r.seed_means, "mean": mean, "stderr": stderr });
+            }
+            row
+        })
         .collect();
     let published: Vec<Value> = PUBLISHED
         .iter()
@@ -321,6 +336,27 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
         .map(|r| (r.label.clone(), r.protocol.clone(), r.mean, r.stderr, r.episodes))
         .collect();
     s.push_str(&score_table(env, &tuples));
+    let seeded: Vec<&Row> = rows.iter().filter(|r| r.seed_means.len() > 1).collect();
+    if !seeded.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n## Over planning seeds\n\nThe rows above pool every planning seed's episodes; \
+             here each seed's mean score, and the mean ± standard error over those means (the \
+             paper's tables' measure).\n\n| Protocol | Row | Seeds' means | Over seeds |\n|---|---|---|---|"
+        );
+        for r in seeded {
+            let means: Vec<String> = r.seed_means.iter().map(|m| format!("{m:.1}")).collect();
+            let (mean, stderr) = mean_stderr(&r.seed_means);
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} |",
+                r.protocol,
+                r.label,
+                means.join(", "),
+                fmt_score(mean, stderr)
+            );
+        }
+    }
     for p in report["progress"].as_array().into_iter().flatten() {
         let _ = writeln!(
             s,
@@ -394,4 +430,66 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
     let _ = writeln!(s, "\n## Dataset\n\n```json\n{:#}\n```", report["dataset"]);
     let _ = writeln!(s, "\n## Config\n\n```json\n{:#}\n```", report["config"]);
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hdmi_shared::runtime::InputArtifact;
+
+    fn evaluation(label: &str, seed: Option<u64>, scores: &[f64]) -> InputArtifact {
+        let mut summary = json!({ "label": label, "env": "maze2d-umaze", "protocol": "single_task", "scores": scores });
+        if let Some(seed) = seed {
+            summary["planning_seed"] = json!(seed);
+        }
+        InputArtifact { task_id: 1, out: "/nonexistent".into(), key: String::new(), summary }
+    }
+
+    #[test]
+    fn rows_pool_the_planning_seeds_and_give_the_spread_of_their_means() {
+        let dir = tempfile::tempdir().unwrap();
+        let inputs = BTreeMap::from([
+            ("evaluate-hdmi-single-0".to_owned(), evaluation("HDMI", Some(0), &[10.0, 20.0])),
+            ("evaluate-hdmi-single-1".to_owned(), evaluation("HDMI", Some(0), &[30.0])),
+            ("evaluate-hdmi-single-2".to_owned(), evaluation("HDMI", Some(1), &[40.0, 50.0])),
+            // A summary written before planning seeds: one seed.
+            ("evaluate-flat-single-0".to_owned(), evaluation("Flat diffuser", None, &[1.0, 3.0])),
+        ]);
+        let task = Assignment {
+            task_id: 2,
+            attempt: 1,
+            job_id: 1,
+            name: "report".into(),
+            kind: "report".into(),
+            spec: json!({ "name": "j" }),
+            inputs,
+            out: dir.path().to_owned(),
+        };
+        let summary = write(&task).unwrap();
+        let row = |label: &str| {
+            summary["scores"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|r| r["row"] == label)
+                .unwrap()
+                .clone()
+        };
+        let hdmi = row("HDMI");
+        assert_eq!((hdmi["episodes"].clone(), hdmi["mean"].clone()), (json!(5), json!(30.0)));
+        // Seed means 20 and 45: their mean 32.5, and for two values the standard error is half
+        // their difference.
+        assert_eq!(
+            hdmi["planning_seeds"],
+            json!({ "means": [20.0, 45.0], "mean": 32.5, "stderr": 12.5 })
+        );
+        let flat = row("Flat diffuser");
+        assert_eq!(flat["mean"], json!(2.0));
+        assert!(flat.get("planning_seeds").is_none(), "{flat}");
+        let md = std::fs::read_to_string(dir.path().join(REPORT_MD)).unwrap();
+        let (_, seeds) = md.split_once("## Over planning seeds").unwrap();
+        let seeds = seeds.split("\n## ").next().unwrap();
+        assert!(seeds.contains("| single_task | HDMI | 20.0, 45.0 | 32.5 ± 12.5 |"), "{md}");
+        assert!(!seeds.contains("Flat diffuser"), "{md}");
+    }
 }

@@ -682,18 +682,21 @@ fn print_job(job: &api::Job) {
     println!("  run folder: {}", job.out);
 }
 
-/// Prints the report's score table and path, when the job made one.
+/// Prints the report's score tables (the scores, and their spread over planning seeds when
+/// there are several) and its path, when the job made one.
 fn print_report(job: &api::Job) {
     let path = std::path::Path::new(&job.out).join("tasks/report").join(crate::report::REPORT_MD);
     let Ok(text) = std::fs::read_to_string(&path) else { return };
-    let table: Vec<&str> = text
-        .lines()
-        .skip_while(|l| !l.starts_with("| Protocol"))
-        .take_while(|l| l.starts_with('|'))
-        .collect();
-    println!();
-    for line in table {
-        println!("{line}");
+    let mut in_table = false;
+    for line in text.lines() {
+        if line.starts_with("| Protocol") {
+            in_table = true;
+            println!();
+        }
+        in_table &= line.starts_with('|');
+        if in_table {
+            println!("{line}");
+        }
     }
     println!("\nreport: {}", path.display());
 }

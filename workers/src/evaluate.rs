@@ -69,8 +69,13 @@ pub struct EvalSpec {
     pub episodes: usize,
     /// Index of this task's first episode in the evaluation (for records).
     pub first_episode: usize,
-    /// Seed of the envs and the planner.
+    /// Seed of the envs and the planner (the task's envs and planner draw from `seed +
+    /// first_episode`, one stream per env).
     pub seed: u64,
+    /// The planning seed whose episodes these are (the report groups by it; see the job's
+    /// `evaluate.planning_seeds`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub planning_seed: usize,
     /// D4RL reference returns (random, expert) that normalize scores.
     pub ref_min: f64,
     /// See `ref_min`.
@@ -90,6 +95,10 @@ pub struct EvalSpec {
     /// evaluate their final checkpoints once.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub every: Option<u64>,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 fn default_recorded() -> usize {
@@ -299,6 +308,7 @@ fn summarize(task: &Assignment, spec: &EvalSpec, run: &Episodes) -> Result<Value
         "label": spec.label,
         "env": spec.env,
         "protocol": spec.protocol,
+        "planning_seed": spec.planning_seed,
         "episodes": spec.episodes,
         "steps": t,
         "mean_score": mean,
