@@ -1,7 +1,8 @@
 //! HDMI's batched planner on tiny trained levels: every returned plan keeps its inpainted
 //! constraints (the reached prefix and the goal; the state history and the subgoal), receding-
 //! horizon control fixes one more subgoal per replan (Alg. 3: the free horizon shrinks by one),
-//! and a batch plans for each env what planning it alone does.
+//! a batch plans for each env what planning it alone does, and a return-conditioned goal level
+//! with classifier-free guidance plans the route its return target asks for (Alg. 3).
 
 #![allow(clippy::unwrap_used)] // test helpers: a failed unwrap is a failed test
 
@@ -21,29 +22,50 @@ static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 const S: usize = 4;
 
+/// `k` states evenly spaced along the polyline through `corners`, moving at (0.1, −0.1).
+fn route(corners: &[[f32; 2]], k: usize) -> Vec<f32> {
+    let legs: Vec<f32> = corners
+        .windows(2)
+        .map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt())
+        .collect();
+    let total: f32 = legs.iter().sum();
+    (0..k)
+        .flat_map(|i| {
+            let mut at = total * i as f32 / (k - 1) as f32;
+            let mut leg = 0;
+            while leg + 1 < legs.len() && at > legs[leg] {
+                at -= legs[leg];
+                leg += 1;
+            }
+            let (p, q, t) = (corners[leg], corners[leg + 1], (at / legs[leg]).min(1.0));
+            [p[0] + (q[0] - p[0]) * t, p[1] + (q[1] - p[1]) * t, 0.1, -0.1]
+        })
+        .collect()
+}
+
 /// A small hierarchical dataset on a 4 × 4 open square: straight goal sequences and segments.
 fn dataset(dir: &Path) {
-    let (n, m) = (6, 8);
-    let line = |from: [f32; 2], to: [f32; 2], k: usize| -> Vec<f32> {
-        (0..k)
-            .flat_map(|i| {
-                let t = i as f32 / (k - 1) as f32;
-                [from[0] + (to[0] - from[0]) * t, from[1] + (to[1] - from[1]) * t, 0.1, -0.1]
-            })
-            .collect()
-    };
     let ends = [([0.0, 0.0], [3.0, 3.0]), ([3.0, 0.0], [0.0, 3.0]), ([0.0, 3.0], [3.0, 0.0])];
+    let routes: Vec<(Vec<[f32; 2]>, f32)> =
+        ends.iter().map(|(from, to)| (vec![*from, *to], 1.0)).collect();
+    dataset_of(dir, &routes);
+}
+
+/// A hierarchical dataset with one goal sequence of N = 6 subgoals along each route, labelled
+/// with its return, and segments of M = 8 states between consecutive subgoals.
+fn dataset_of(dir: &Path, routes: &[(Vec<[f32; 2]>, f32)]) {
+    let (n, m) = (6, 8);
     let mut a =
         Arrays { state_dim: S, action_dim: 2, goal_len: n, segment_len: m, ..Arrays::default() };
-    for (g, (from, to)) in ends.iter().enumerate() {
-        a.goal_sequences.extend(line(*from, *to, n));
+    for (g, (corners, ret)) in routes.iter().enumerate() {
+        let seq = route(corners, n);
+        a.goal_sequences.extend(&seq);
         a.goal_lengths.push(n as i64);
-        a.goal_returns.push(1.0);
+        a.goal_returns.push(*ret);
         a.goal_sources.push(g as i64);
-        let seq = line(*from, *to, n);
         for i in 1..n {
             let (p, q) = (&seq[(i - 1) * S..i * S], &seq[i * S..(i + 1) * S]);
-            a.segments.extend(line([p[0], p[1]], [q[0], q[1]], m));
+            a.segments.extend(route(&[[p[0], p[1]], [q[0], q[1]]], m));
             a.segment_actions.extend((1..m).flat_map(|_| [q[0] - p[0], q[1] - p[1]]));
             a.segment_goal.push(g as i64);
             a.segment_index.push(i as i64);
@@ -104,15 +126,18 @@ fn planner(dir: &Path, cfg: HdmiPlannerConfig) -> HdmiPlanner {
 fn trained() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
     dataset(&dir.path().join("hierarchy"));
-    for l in [Level::Goal, Level::Trajectory] {
-        Trainer::new(LevelDiffuser::new(level(dir.path(), l)).unwrap())
-            .unwrap()
-            .run(|_| {})
-            .unwrap();
-    }
-    let inv = InverseLearner::new(level(dir.path(), Level::InverseDynamics)).unwrap();
-    Trainer::new(inv).unwrap().run(|_| {}).unwrap();
+    train_levels(dir.path(), level(dir.path(), Level::Goal));
     dir
+}
+
+/// Trains the goal level as `goal` says, and the trajectory level and the inverse dynamics for
+/// the few steps of [`level`].
+fn train_levels(dir: &Path, goal: LevelConfig) {
+    for config in [goal, level(dir, Level::Trajectory)] {
+        Trainer::new(LevelDiffuser::new(config).unwrap()).unwrap().run(|_| {}).unwrap();
+    }
+    let inv = InverseLearner::new(level(dir, Level::InverseDynamics)).unwrap();
+    Trainer::new(inv).unwrap().run(|_| {}).unwrap();
 }
 
 fn ddim() -> LevelSampling {
@@ -344,4 +369,64 @@ fn with_a_lookahead_the_waypoint_rule_aims_at_the_first_planned_state_that_far_a
     let track = HdmiPlannerConfig { action: ActionRule::Track, ..cfg(0.5) };
     let e = try_planner(dir.path(), track).err().unwrap();
     assert!(e.to_string().contains("lookahead"), "{e}");
+}
+
+#[test]
+fn a_return_conditioned_goal_level_plans_the_route_its_return_target_asks_for() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    // Two routes between the same corners (Alg. 2's labels): along the bottom, then up, with
+    // return 1; up, then along the top, with return 0. Start and goal are inpainted alike, so
+    // only the return condition tells the goal diffuser which way to go.
+    let dir = tempfile::tempdir().unwrap();
+    let routes = [
+        (vec![[0.0, 0.0], [2.7, 0.0], [2.7, 2.7]], 1.0),
+        (vec![[0.0, 0.0], [0.0, 2.7], [2.7, 2.7]], 0.0),
+    ];
+    dataset_of(&dir.path().join("hierarchy"), &routes);
+    let mut goal_level = level(dir.path(), Level::Goal);
+    goal_level.condition.returns = true;
+    goal_level.train.steps = 2000;
+    goal_level.train.batch_size = 8;
+    goal_level.train.adam.lr = 1e-3;
+    goal_level.train.checkpoint_every = 2000;
+    train_levels(dir.path(), goal_level);
+    // Alg. 3's sampling: classifier-free guidance toward y = return_target.
+    let guided = |return_target: f32| HdmiPlannerConfig {
+        goal: LevelSampling {
+            sampler: SamplerConfig {
+                method: Method::Ddim { steps: 10, eta: 0.0 },
+                guidance: 1.5,
+                ..Default::default()
+            },
+            replan_every: 1,
+            warm_start: 0.0,
+        },
+        trajectory: ddim(),
+        return_target,
+        ..Default::default()
+    };
+    let start = [0.0, 0.0, 0.1, -0.1];
+    let goal = [2.7, 2.7];
+    let mut plans = Vec::new();
+    for target in [1.0, 0.0] {
+        let mut p = planner(dir.path(), guided(target));
+        p.reset(&start, &goal).unwrap();
+        p.act(&start).unwrap();
+        plans.push(p.plans(0).0);
+    }
+    let positions =
+        |plan: &[f32]| -> Vec<[f32; 2]> { plan.chunks_exact(S).map(|x| [x[0], x[1]]).collect() };
+    let [asked_high, asked_low] = [&plans[0], &plans[1]].map(|p| positions(p));
+    let [high, low] = [&routes[0].0, &routes[1].0].map(|r| positions(&route(r, 6)));
+    // x − y, averaged over the free subgoals: 1.62 along the return-1 route, −1.62 along the
+    // other.
+    let lean = |p: &[[f32; 2]]| p[1..5].iter().map(|q| q[0] - q[1]).sum::<f32>() / 4.0;
+    let dist = |a: [f32; 2], b: [f32; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+    assert!(lean(&asked_high) > 1.0, "y = 1: {asked_high:?}");
+    // (After these 2,000 updates the y = 0 plan keeps to its side of the diagonal but cuts the
+    // corner: a lean of about −0.5.)
+    assert!(lean(&asked_low) < -0.25, "y = 0: {asked_low:?}");
+    // The middle subgoal lies nearer the asked route's than the other route's.
+    assert!(dist(asked_high[2], high[2]) < dist(asked_high[2], low[2]), "{asked_high:?}");
+    assert!(dist(asked_low[2], low[2]) < dist(asked_low[2], high[2]), "{asked_low:?}");
 }
