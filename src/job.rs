@@ -40,13 +40,19 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use hdmi_coordinator::{ConfigError, JobPlan, Planner, TaskSpec};
-use hdmi_sim::role::DatasetSpec;
+use hdmi_shared::task::names;
+use hdmi_sim::role::{Dataset, DatasetSpec, Reference, ReferenceSpec};
 use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Protocol};
 use hdmi_workers::hierarchy::{ExtractConfig, Extractor, store};
+use hdmi_workers::kinds::{
+    Assemble, Cluster, Critic, Evaluate, ExtractSpec, LevelSpec, ShardSpec, Sleep, SleepSpec,
+    Subgoals, Train, TrainLevel, TrainSpec,
+};
 use hdmi_workers::planner::{FlatPlannerConfig, HdmiPlannerConfig};
 use hdmi_workers::train::{Level, LevelConfig, SegmentationConfig, TrainConfig};
 use serde::{Deserialize, Serialize};
-use serde_json::json;
+
+use crate::report::{Report, ReportSpec};
 
 /// A job config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -590,9 +596,9 @@ fn eval_env(cfg: &JobConfig) -> Option<String> {
 /// The training task of each level.
 fn level_task(level: Level) -> &'static str {
     match level {
-        Level::Goal => "train-goal",
-        Level::Trajectory => "train-trajectory",
-        Level::InverseDynamics => "train-inverse",
+        Level::Goal => names::TRAIN_GOAL,
+        Level::Trajectory => names::TRAIN_TRAJECTORY,
+        Level::InverseDynamics => names::TRAIN_INVERSE,
     }
 }
 
@@ -613,7 +619,7 @@ fn flat_models(cfg: &JobConfig) -> impl Iterator<Item = (&'static str, &toml::Ta
 /// The task that trains the flat model of config section `section`.
 fn flat_task(section: &str) -> String {
     match section {
-        "train" => "train".to_owned(),
+        "train" => names::TRAIN.to_owned(),
         other => format!("train-{other}"),
     }
 }
@@ -622,16 +628,6 @@ fn train_config(t: &toml::Table, section: &str) -> Result<TrainConfig, ConfigErr
     let cfg: TrainConfig = typed(with_job_fields(t.clone(), section)?, section)?;
     cfg.validate().map_err(|e| workers_error(section, e))?;
     Ok(cfg)
-}
-
-fn task(name: &str, kind: &str, spec: serde_json::Value, deps: &[String]) -> TaskSpec {
-    TaskSpec {
-        name: name.to_owned(),
-        kind: kind.to_owned(),
-        spec,
-        deps: deps.to_vec(),
-        follows: Vec::new(),
-    }
 }
 
 /// Plans a parsed job.
@@ -654,15 +650,19 @@ pub fn plan(cfg: &JobConfig) -> Result<JobPlan, ConfigError> {
             }
             _ => return Err(field("dataset", "give either env and steps or path")),
         };
-        let spec = serde_json::to_value(spec).map_err(|e| field("dataset", e.to_string()))?;
-        tasks.push(task("dataset", "dataset", spec, &[]));
+        tasks.push(TaskSpec::new::<Dataset>(names::DATASET, &spec, &[])?);
     }
-    let dataset = ["dataset".to_owned()];
+    let dataset = [names::DATASET.to_owned()];
     if let Some(t) = &cfg.subgoals {
         let ex = extract_config(t)?;
-        let extract = serde_json::to_value(&ex).map_err(|e| field("subgoals", e.to_string()))?;
-        tasks.push(task("cluster", "cluster", json!({ "extract": extract }), &dataset));
-        let mut shard_deps = vec!["dataset".to_owned(), "cluster".to_owned()];
+        let extract = |extract: &ExtractConfig, shard, format| ExtractSpec {
+            extract: extract.clone(),
+            shard,
+            format,
+        };
+        let cluster = extract(&ex, None, None);
+        tasks.push(TaskSpec::new::<Cluster>(names::CLUSTER, &cluster, &dataset)?);
+        let mut shard_deps = vec![names::DATASET.to_owned(), names::CLUSTER.to_owned()];
         if ex.extractor == Extractor::Sorb {
             // The critic reads neither the clustering nor the segments: leaving them out of its
             // spec keeps its content address, and its trained networks, when they change. (The
@@ -672,40 +672,31 @@ pub fn plan(cfg: &JobConfig) -> Result<JobPlan, ConfigError> {
                 segments: Default::default(),
                 ..ex.clone()
             };
-            let own = serde_json::to_value(&own).map_err(|e| field("subgoals", e.to_string()))?;
-            tasks.push(task("critic", "critic", json!({ "extract": own }), &dataset));
-            shard_deps.push("critic".into());
+            let critic = extract(&own, None, None);
+            tasks.push(TaskSpec::new::<Critic>(names::CRITIC, &critic, &dataset)?);
+            shard_deps.push(names::CRITIC.into());
         }
         let n = cfg.runtime.subgoal_shards;
-        let mut assemble_deps = vec!["dataset".to_owned()];
+        let mut assemble_deps = vec![names::DATASET.to_owned()];
         for i in 0..n {
-            let name = format!("subgoals-{i}");
-            let spec = json!({
-                "extract": extract,
-                "shard": { "index": i, "count": n },
-                "format": store::FORMAT,
-            });
-            tasks.push(task(&name, "subgoals", spec, &shard_deps));
+            let name = names::subgoals(i);
+            let shard = ShardSpec { index: i as usize, count: n as usize };
+            let spec = extract(&ex, Some(shard), Some(store::FORMAT));
+            tasks.push(TaskSpec::new::<Subgoals>(&name, &spec, &shard_deps)?);
             assemble_deps.push(name);
         }
-        let spec = json!({ "extract": extract, "format": store::FORMAT });
-        tasks.push(task("assemble", "assemble", spec, &assemble_deps));
+        let spec = extract(&ex, None, Some(store::FORMAT));
+        tasks.push(TaskSpec::new::<Assemble>(names::ASSEMBLE, &spec, &assemble_deps)?);
     }
     for (section, t) in flat_models(cfg) {
-        let tc = train_config(t, section)?;
-        let tc = serde_json::to_value(&tc).map_err(|e| field(section, e.to_string()))?;
-        tasks.push(task(&flat_task(section), "train", json!({ "train": tc }), &dataset));
+        let spec = TrainSpec { train: train_config(t, section)?, warm_start: None };
+        tasks.push(TaskSpec::new::<Train>(flat_task(section), &spec, &dataset)?);
     }
     if let Some(h) = &cfg.hdmi {
         for (level, t) in h.levels() {
-            let lc = level_config(level, t)?;
-            let spec = serde_json::to_value(&lc).map_err(|e| field("hdmi", e.to_string()))?;
-            tasks.push(task(
-                level_task(level),
-                "train-level",
-                json!({ "level": spec }),
-                &["assemble".to_owned()],
-            ));
+            let spec = LevelSpec { level: level_config(level, t)?, warm_start: None };
+            let deps = [names::ASSEMBLE.to_owned()];
+            tasks.push(TaskSpec::new::<TrainLevel>(level_task(level), &spec, &deps)?);
         }
     }
     let resolved = serde_json::to_value(cfg).map_err(|e| field("", e.to_string()))?;
@@ -713,13 +704,9 @@ pub fn plan(cfg: &JobConfig) -> Result<JobPlan, ConfigError> {
         plan_evaluation(cfg, e, &resolved, &mut tasks)?;
     }
     if let Some(s) = &cfg.sleep {
-        for i in 0..s.tasks {
-            tasks.push(task(
-                &format!("sleep-{i}"),
-                "sleep",
-                json!({ "ms": s.ms, "index": i, "value": s.value, "steps": s.steps }),
-                &[],
-            ));
+        for index in 0..s.tasks {
+            let spec = SleepSpec { ms: s.ms, index, value: s.value, steps: s.steps };
+            tasks.push(TaskSpec::new::<Sleep>(format!("sleep-{index}"), &spec, &[])?);
         }
     }
     Ok(JobPlan { name: cfg.name.clone(), resolved, tasks })
@@ -797,8 +784,7 @@ fn plan_evaluation(
                 every: Some(p.every),
             };
             let name = format!("progress-{slug}");
-            let spec = serde_json::to_value(spec).map_err(|e| field("evaluate", e.to_string()))?;
-            let mut follower = task(&name, "evaluate", spec, &deps);
+            let mut follower = TaskSpec::new::<Evaluate>(&name, &spec, &deps)?;
             follower.follows = deps.clone();
             tasks.push(follower);
             report_deps.push(name);
@@ -833,23 +819,17 @@ fn plan_evaluation(
                     };
                     first += episodes;
                     let name = format!("evaluate-{slug}-{p}-{i}");
-                    let spec =
-                        serde_json::to_value(spec).map_err(|e| field("evaluate", e.to_string()))?;
-                    tasks.push(task(&name, "evaluate", spec, &deps));
+                    tasks.push(TaskSpec::new::<Evaluate>(&name, &spec, &deps)?);
                     report_deps.push(name);
                 }
             }
         }
     }
-    let reference = json!({ "env": env, "episodes": e.reference_episodes, "seed": e.seed });
-    tasks.push(task("reference", "reference", reference, &[]));
-    report_deps.push("reference".into());
-    tasks.push(task(
-        "report",
-        "report",
-        json!({ "name": cfg.name, "config": resolved }),
-        &report_deps,
-    ));
+    let reference = ReferenceSpec { env, episodes: e.reference_episodes, seed: e.seed };
+    tasks.push(TaskSpec::new::<Reference>(names::REFERENCE, &reference, &[])?);
+    report_deps.push(names::REFERENCE.into());
+    let report = ReportSpec { name: cfg.name.clone(), config: Some(resolved.clone()) };
+    tasks.push(TaskSpec::new::<Report>(names::REPORT, &report, &report_deps)?);
     Ok(())
 }
 
@@ -857,6 +837,7 @@ fn plan_evaluation(
 mod tests {
     use super::*;
     use hdmi_workers::planner::ActionRule;
+    use serde_json::json;
 
     fn err(text: &str) -> ConfigError {
         parse(text, "test.toml").unwrap_err()
@@ -910,6 +891,48 @@ mod tests {
             }
         }
         assert!(checked >= 1, "no job config in {}", dir.display());
+    }
+
+    /// The shipped job configs, as (file name, text).
+    fn shipped_job_configs() -> Vec<(String, String)> {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut configs: Vec<(String, String)> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|entry| entry.unwrap().path())
+            .filter_map(|path| {
+                let name = path.file_name()?.to_string_lossy().into_owned();
+                let job = name.ends_with(".toml")
+                    && !["flat-", "subgoals-", "sweep-"].iter().any(|p| name.starts_with(p));
+                job.then(|| (name, std::fs::read_to_string(&path).unwrap()))
+            })
+            .collect();
+        configs.sort();
+        configs
+    }
+
+    /// The content address of every task of every shipped job config, as recorded in
+    /// `tests/data/content_keys.json` by the code before task specs were typed (commit
+    /// ccee25c): a change to how specs are built or serialized must not change what a task
+    /// computes, or every user's cache would silently miss.
+    #[test]
+    fn shipped_job_configs_keep_their_content_keys() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/content_keys.json");
+        let recorded: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let configs = shipped_job_configs();
+        assert_eq!(configs.len(), recorded["configs"].as_object().unwrap().len());
+        for (name, text) in configs {
+            let dag =
+                hdmi_coordinator::dag::Dag::new(&plan(&parse(&text, &name).unwrap()).unwrap())
+                    .unwrap();
+            let keys: BTreeMap<String, String> =
+                dag.tasks.iter().map(|t| t.name.clone()).zip(dag.keys).collect();
+            let want: BTreeMap<String, String> =
+                serde_json::from_value(recorded["configs"][&name].clone())
+                    .unwrap_or_else(|e| panic!("{name} is not recorded: {e}"));
+            assert_eq!(keys, want, "{name}");
+        }
     }
 
     /// Every sweep file shipped in `configs/` loads, and its parameters are fields of its base.

@@ -21,7 +21,9 @@ use std::sync::Arc;
 
 use hdmi_shared::agent::{Executor, TaskContext};
 use hdmi_shared::runtime::Assignment;
+use hdmi_shared::task::{TaskError, TaskKind, names};
 use hdmi_workers::evaluate::{EpisodeRecord, mean_stderr};
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use crate::figures::{CurveFigure, MazeFigure};
@@ -46,6 +48,38 @@ const PUBLISHED_SOURCE: &str = "HDMI paper (ICML 2023), Table 5: Diffuser, DD an
 /// The name of the report in its task folder.
 pub const REPORT_MD: &str = "report.md";
 
+/// The `report` task kind: its inputs are every other task of the job.
+pub struct Report;
+
+impl TaskKind for Report {
+    const KIND: &'static str = "report";
+    type Spec = ReportSpec;
+    type Summary = ReportSummary;
+}
+
+/// A `report` task's spec.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReportSpec {
+    /// The job's name (the report's title).
+    pub name: String,
+    /// The job's resolved config, quoted in the report.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub config: Option<Value>,
+}
+
+/// A `report` task's summary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReportSummary {
+    /// `report.md`.
+    pub report: std::path::PathBuf,
+    /// The score table's rows, as `report.json` has them.
+    pub scores: Vec<Value>,
+    /// Each row's mean score by `ROW/PROTOCOL`: what a sweep's objective names
+    /// (`HDMI/single_task`).
+    pub metrics: BTreeMap<String, f64>,
+}
+
 /// The worker's executor plus the `report` kind.
 pub struct ReportExecutor {
     /// The worker's own kinds.
@@ -55,16 +89,16 @@ pub struct ReportExecutor {
 impl Executor for ReportExecutor {
     fn kinds(&self) -> Vec<String> {
         let mut k = self.inner.kinds();
-        k.push("report".into());
+        k.push(Report::KIND.into());
         k
     }
 
-    fn run(&self, task: &Assignment, ctx: &TaskContext) -> Result<Value, String> {
-        if task.kind == "report" {
+    fn run(&self, task: &Assignment, ctx: &TaskContext) -> Result<Value, TaskError> {
+        if task.kind == Report::KIND {
             ctx.progress(0.0, 1.0, "report");
-            let out = write(task).map_err(|e| format!("{e:#}"))?;
+            let summary = write(task).map_err(|e| TaskError::Failed(format!("{e:#}")))?;
             ctx.progress(1.0, 1.0, "report");
-            Ok(out)
+            serde_json::to_value(summary).map_err(TaskError::failed)
         } else {
             self.inner.run(task, ctx)
         }
@@ -94,10 +128,11 @@ fn fmt_score(mean: f64, stderr: f64) -> String {
 }
 
 /// Writes the report for `task` and returns its summary.
-pub fn write(task: &Assignment) -> anyhow::Result<Value> {
+pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     let out = &task.out;
     std::fs::create_dir_all(out.join("figures"))?;
-    let spec_name = task.spec.get("name").and_then(Value::as_str).unwrap_or("job").to_owned();
+    let spec = task.spec_of::<Report>()?;
+    let spec_name = spec.name;
     // Stage times and steps.
     let mut stages = Vec::new();
     for (name, art) in &task.inputs {
@@ -144,13 +179,13 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
         })
         .collect();
     let mut reference = Value::Null;
-    if let Some(r) = task.inputs.get("reference") {
+    if let Some(r) = task.inputs.get(names::REFERENCE) {
         let s = &r.summary;
         reference = s.clone();
-        let (lo, hi) = (
-            s.get("ref_min").and_then(Value::as_f64).unwrap_or(0.0),
-            s.get("ref_max").and_then(Value::as_f64).unwrap_or(1.0),
-        );
+        let refs = hdmi_shared::score::RefScores {
+            min: s.get("ref_min").and_then(Value::as_f64).unwrap_or(0.0),
+            max: s.get("ref_max").and_then(Value::as_f64).unwrap_or(1.0),
+        };
         for (key, label) in [
             ("random", "Random policy"),
             ("controller_recipe", "D4RL controller recipe"),
@@ -162,8 +197,8 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
                 rows.push(Row {
                     label: label.into(),
                     protocol: "single_task".into(),
-                    mean: 100.0 * (mean - lo) / (hi - lo),
-                    stderr: 100.0 * se / (hi - lo),
+                    mean: refs.normalize(mean),
+                    stderr: refs.normalize_spread(se),
                     episodes: st.get("episodes").and_then(Value::as_u64).unwrap_or(0) as usize,
                     seed_means: Vec::new(),
                 });
@@ -186,8 +221,14 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
     // Learning curves.
     let mut curves = Vec::new();
     let mut figure = CurveFigure::new();
-    let order =
-        ["train-goal", "train-trajectory", "train-inverse", "train", "train-diffuser", "critic"];
+    let order = [
+        names::TRAIN_GOAL,
+        names::TRAIN_TRAJECTORY,
+        names::TRAIN_INVERSE,
+        names::TRAIN,
+        names::TRAIN_DIFFUSER,
+        names::CRITIC,
+    ];
     for (colour, name) in order.iter().enumerate() {
         let Some(art) = task.inputs.get(*name) else { continue };
         let points: Vec<(f64, f64)> = read_jsonl(&art.out.join("metrics.jsonl"))
@@ -246,12 +287,12 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
         .filter(|p| p.1 == env)
         .map(|(protocol, map, v)| json!({ "protocol": protocol, "map": map, "diffuser": v[0], "decision_diffuser": v[1], "hdmi": v[2] }))
         .collect();
-    let dataset = task.inputs.get("dataset").map(|d| d.summary.clone());
+    let dataset = task.inputs.get(names::DATASET).map(|d| d.summary.clone());
     let report = json!({
         "name": spec_name,
         "env": env,
         "dataset": dataset,
-        "config": task.spec.get("config"),
+        "config": spec.config,
         "stages": stages,
         "scores": table,
         "published": { "source": PUBLISHED_SOURCE, "rows": published },
@@ -272,9 +313,8 @@ pub fn write(task: &Assignment) -> anyhow::Result<Value> {
     let md = markdown(&spec_name, &env, &report, &rows);
     hdmi_shared::fs::write_atomic(&out.join(REPORT_MD), md.as_bytes())?;
     // The rows' means by `ROW/PROTOCOL`: what a sweep's objective names (`HDMI/single_task`).
-    let metrics: serde_json::Map<String, Value> =
-        rows.iter().map(|r| (format!("{}/{}", r.label, r.protocol), json!(r.mean))).collect();
-    Ok(json!({ "report": out.join(REPORT_MD), "scores": table, "metrics": metrics }))
+    let metrics = rows.iter().map(|r| (format!("{}/{}", r.label, r.protocol), r.mean)).collect();
+    Ok(ReportSummary { report: out.join(REPORT_MD), scores: table, metrics })
 }
 
 /// The evaluation task whose first episodes the maze figure draws: HDMI's first single-task
@@ -466,15 +506,7 @@ mod tests {
             out: dir.path().to_owned(),
         };
         let summary = write(&task).unwrap();
-        let row = |label: &str| {
-            summary["scores"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .find(|r| r["row"] == label)
-                .unwrap()
-                .clone()
-        };
+        let row = |label: &str| summary.scores.iter().find(|r| r["row"] == label).unwrap().clone();
         let hdmi = row("HDMI");
         assert_eq!((hdmi["episodes"].clone(), hdmi["mean"].clone()), (json!(5), json!(30.0)));
         // Seed means 20 and 45: their mean 32.5, and for two values the standard error is half

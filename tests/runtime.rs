@@ -210,37 +210,48 @@ fn the_api_requires_its_token_names_bad_fields_streams_events_in_order_and_serve
     assert_eq!(events.last().unwrap()["job_state"], "done");
     assert_eq!(events.first().unwrap()["job_state"], "running");
 
-    // Server reflection lists the service.
+    // Server reflection lists the service, to clients of either version (Python's
+    // grpcio-reflection speaks only v1alpha).
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-    let services = rt.block_on(async {
-        use tonic_reflection::pb::v1::ServerReflectionRequest;
-        use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
-        use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
-        use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-        let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", c.grpc))
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
-        let mut client = ServerReflectionClient::new(channel);
-        let req = ServerReflectionRequest {
-            host: String::new(),
-            message_request: Some(MessageRequest::ListServices(String::new())),
-        };
-        let mut stream = client
-            .server_reflection_info(tokio_stream::iter(vec![req]))
+    let channel = rt.block_on(async {
+        let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{}", c.grpc));
+        tokio::time::timeout(Duration::from_secs(10), endpoint.unwrap().connect())
             .await
             .unwrap()
-            .into_inner();
-        let resp = stream.message().await.unwrap().unwrap();
-        match resp.message_response {
-            Some(MessageResponse::ListServicesResponse(l)) => {
-                l.service.into_iter().map(|s| s.name).collect::<Vec<_>>()
-            }
-            other => panic!("{other:?}"),
-        }
+            .unwrap()
     });
-    assert!(services.contains(&"hdmi.v1.Coordinator".to_owned()), "{services:?}");
+    // The two versions' messages are the same, in modules of their own.
+    macro_rules! list_services {
+        ($version:ident) => {
+            rt.block_on(async {
+                use tonic_reflection::pb::$version::ServerReflectionRequest;
+                use tonic_reflection::pb::$version::server_reflection_client::ServerReflectionClient;
+                use tonic_reflection::pb::$version::server_reflection_request::MessageRequest;
+                use tonic_reflection::pb::$version::server_reflection_response::MessageResponse;
+                let req = ServerReflectionRequest {
+                    host: String::new(),
+                    message_request: Some(MessageRequest::ListServices(String::new())),
+                };
+                let mut client = ServerReflectionClient::new(channel.clone());
+                let call = client.server_reflection_info(tokio_stream::iter(vec![req]));
+                let mut stream = tokio::time::timeout(Duration::from_secs(10), call)
+                    .await
+                    .unwrap()
+                    .unwrap()
+                    .into_inner();
+                match stream.message().await.unwrap().unwrap().message_response {
+                    Some(MessageResponse::ListServicesResponse(l)) => {
+                        l.service.into_iter().map(|s| s.name).collect::<Vec<_>>()
+                    }
+                    other => panic!("{other:?}"),
+                }
+            })
+        };
+    }
+    let (v1, v1alpha) = (list_services!(v1), list_services!(v1alpha));
+    for services in [v1, v1alpha] {
+        assert!(services.contains(&"hdmi.v1.Coordinator".to_owned()), "{services:?}");
+    }
     drop(c.agents.remove("t4-worker"));
 }
 

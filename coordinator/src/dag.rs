@@ -22,6 +22,8 @@ pub struct ConfigError {
     pub message: String,
 }
 
+impl std::error::Error for ConfigError {}
+
 impl std::fmt::Display for ConfigError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         if self.field.is_empty() {
@@ -53,6 +55,22 @@ pub struct TaskSpec {
     /// done). Not part of the content address: it says when the task starts, not what it makes.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub follows: Vec<String>,
+}
+
+impl TaskSpec {
+    /// Task `name` of kind `K` with `spec`, reading the outputs of `deps`.
+    pub fn new<K: hdmi_shared::task::TaskKind>(
+        name: impl Into<String>,
+        spec: &K::Spec,
+        deps: &[String],
+    ) -> Result<Self, ConfigError> {
+        let name = name.into();
+        let spec = serde_json::to_value(spec).map_err(|e| ConfigError {
+            field: String::new(),
+            message: format!("task `{name}`: its {} spec does not serialize: {e}", K::KIND),
+        })?;
+        Ok(Self { name, kind: K::KIND.to_owned(), spec, deps: deps.to_vec(), follows: Vec::new() })
+    }
 }
 
 /// A planned job.

@@ -746,11 +746,13 @@ impl Scheduler {
 }
 
 /// Why a submission was refused.
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
 pub enum SubmitError {
     /// The config or its DAG is invalid.
+    #[error("{0}")]
     Config(ConfigError),
     /// The journal or the run folder could not be written.
+    #[error("{0}")]
     Internal(Error),
 }
 

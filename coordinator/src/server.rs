@@ -87,10 +87,16 @@ pub async fn serve(
     let api = CoordinatorServer::with_interceptor(Api { shared: shared.clone() }, move |req| {
         check_token(&token, req)
     });
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(hdmi_shared::api::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .map_err(|e| Error::Serve(format!("reflection: {e}")))?;
+    // Reflection in both versions: gRPC's tools moved to v1, but clients such as Python's
+    // grpcio-reflection still speak only v1alpha.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(hdmi_shared::api::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 =
+        reflection().build_v1().map_err(|e| Error::Serve(format!("reflection: {e}")))?;
+    let reflection_v1alpha =
+        reflection().build_v1alpha().map_err(|e| Error::Serve(format!("reflection: {e}")))?;
     let listener = tokio::net::TcpListener::bind(opts.grpc)
         .await
         .map_err(|e| Error::Serve(format!("cannot listen on {} for gRPC: {e}", opts.grpc)))?;
@@ -133,7 +139,8 @@ pub async fn serve(
     }
     let result = server
         .add_service(api)
-        .add_service(reflection)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         .serve_with_incoming_shutdown(incoming, stop)
         .await
         .map_err(|e| Error::Serve(format!("gRPC server: {e}")));

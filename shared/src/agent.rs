@@ -13,6 +13,7 @@ use crate::runtime::{
     ALIVE, AgentInfo, Assignment, NEXT, NextRequest, REGISTER, REPORT, Registered, Report,
     ReportAck, TaskEvent, topic,
 };
+use crate::task::TaskError;
 use crate::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Result, Topic};
 
 /// The cancellation flags of the running tasks, by task id.
@@ -22,14 +23,14 @@ type Cancels = Arc<Mutex<Vec<(u64, Arc<AtomicBool>)>>>;
 pub trait Executor: Send + Sync + 'static {
     /// Task kinds this executor runs.
     fn kinds(&self) -> Vec<String>;
-    /// Runs one task to its end on the calling (dedicated) thread: `Ok(summary)` or
-    /// `Err(message)`. Long tasks call [`TaskContext::progress`] and stop when
-    /// [`TaskContext::cancelled`].
+    /// Runs one task to its end on the calling (dedicated) thread: `Ok(summary)` (its kind's
+    /// [`TaskKind::Summary`](crate::task::TaskKind::Summary)) or the error. Long tasks call
+    /// [`TaskContext::progress`] and stop when [`TaskContext::cancelled`].
     fn run(
         &self,
         task: &Assignment,
         ctx: &TaskContext,
-    ) -> std::result::Result<serde_json::Value, String>;
+    ) -> std::result::Result<serde_json::Value, TaskError>;
 }
 
 /// A running task's line to the coordinator.
@@ -187,11 +188,11 @@ pub async fn run_agent(
                                             panic.downcast_ref::<&str>().map(|s| (*s).to_owned())
                                         })
                                         .unwrap_or_else(|| "unknown panic".into());
-                                    Err(format!("the task panicked: {what}"))
+                                    Err(TaskError::Failed(format!("the task panicked: {what}")))
                                 });
                             ctx.send(match outcome {
                                 Ok(summary) => TaskEvent::Done(summary),
-                                Err(e) => TaskEvent::Failed(e),
+                                Err(e) => TaskEvent::Failed(e.to_string()),
                             });
                             cancels
                                 .lock()

@@ -12,6 +12,9 @@
 //! - [`exchange`]: task files (checkpoints) between agents, shared memory or zenoh by host, sha256-checked.
 //! - [`sim`]: the sim actors' batched-step protocol and its client.
 //! - [`agent`]: the loop `hdmi worker` and `hdmi sim-actor` run around an executor.
+//! - [`score`]: D4RL's normalized score ([`score::RefScores`]).
+//! - [`task`]: task contracts: kinds with typed specs and summaries, the names tasks find each
+//!   other by, the task error.
 
 pub mod agent;
 pub mod api;
@@ -20,7 +23,9 @@ pub mod error;
 pub mod exchange;
 pub mod fs;
 pub mod runtime;
+pub mod score;
 pub mod sim;
+pub mod task;
 pub mod transport;
 
 pub use d4rl::{D4rlDataset, Episode, EpisodeEnd, Rows, Segmentation};

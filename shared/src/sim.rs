@@ -2,12 +2,12 @@
 //! which owns the MuJoCo envs). Clients hold sessions, each a vector env named by a client-chosen
 //! u64 (an evaluation task uses its task id), so several clients can share one sim actor. On
 //! `hdmi/sim/<agent>`, over iceoryx2 to clients on the same host and zenoh to the others (the same
-//! bytes either way), requests start with an op byte:
-//! - `0` + JSON [`OpenRequest`] (re)creates a session and answers a bulk f32 array (B, 6): each
-//!   env's first observation (4) and its target (2);
-//! - `1` + the session (u64 LE) + a bulk f32 array of actions (B, 2) steps it and answers a bulk
-//!   f32 array (B, 6): observation (4), reward, done;
-//! - `2` + the session (u64 LE) closes it.
+//! bytes either way), requests start with an op byte ([`Op`]):
+//! - [`Op::Open`] + JSON [`OpenRequest`] (re)creates a session and answers a bulk f32 array
+//!   (B, 6): each env's first observation (4) and its target (2);
+//! - [`Op::Step`] + the session (u64 LE) + a bulk f32 array of actions (B, 2) steps it and answers
+//!   a bulk f32 array (B, 6): observation (4), reward, done;
+//! - [`Op::Close`] + the session (u64 LE) closes it.
 //!
 //! Answers start with a status byte (0 ok, 1 error + message).
 
@@ -53,6 +53,37 @@ pub struct OpenRequest {
     /// instead of the map's fixed goal. The target is drawn once, when the session opens.
     #[serde(default)]
     pub random_targets: bool,
+}
+
+/// A request's op byte.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Op {
+    /// Open (or re-create) a session.
+    Open = 0,
+    /// Step a session.
+    Step = 1,
+    /// Close a session.
+    Close = 2,
+}
+
+impl Op {
+    /// A request of this op: its byte, then `body`.
+    pub fn request(self, body: impl IntoIterator<Item = u8>) -> Vec<u8> {
+        std::iter::once(self as u8).chain(body).collect()
+    }
+
+    /// Splits a request into its op and its body (`None` for an unknown op or an empty request).
+    pub fn parse(request: &[u8]) -> Option<(Self, &[u8])> {
+        let (&op, body) = request.split_first()?;
+        let op = match op {
+            0 => Self::Open,
+            1 => Self::Step,
+            2 => Self::Close,
+            _ => return None,
+        };
+        Some((op, body))
+    }
 }
 
 /// The answer status of an error, followed by its message.
@@ -160,9 +191,7 @@ impl SimClient {
             batch: open.batch,
             timeout: Duration::from_secs(10),
         };
-        let mut request = vec![0u8];
-        request.extend(serde_json::to_vec(open).unwrap_or_default());
-        let values = c.call(&request)?;
+        let values = c.call(&Op::Open.request(serde_json::to_vec(open).unwrap_or_default()))?;
         let mut opened = Opened {
             observations: Vec::with_capacity(open.batch * OBS_DIM),
             targets: Vec::with_capacity(open.batch * 2),
@@ -199,9 +228,8 @@ impl SimClient {
 
     /// Steps every env with its row of `actions` (B, 2).
     pub fn step(&mut self, actions: &[f32]) -> Result<StepBatch> {
-        let mut request = vec![1u8];
-        request.extend(self.session.to_le_bytes());
-        request.extend(encode_f32(&[self.batch as u64, ACT_DIM as u64], actions));
+        let actions = encode_f32(&[self.batch as u64, ACT_DIM as u64], actions);
+        let request = Op::Step.request(self.session.to_le_bytes().into_iter().chain(actions));
         let values = self.call(&request)?;
         let mut b = StepBatch {
             observations: Vec::with_capacity(self.batch * OBS_DIM),
@@ -219,8 +247,6 @@ impl SimClient {
 
 impl Drop for SimClient {
     fn drop(&mut self) {
-        let mut request = vec![2u8];
-        request.extend(self.session.to_le_bytes());
-        let _ = self.call(&request);
+        let _ = self.call(&Op::Close.request(self.session.to_le_bytes()));
     }
 }

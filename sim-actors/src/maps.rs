@@ -469,9 +469,9 @@ impl Maze {
         if self.spec.d4rl_normalizes { self.d4rl_scores() } else { self.our_scores() }
     }
 
-    /// 100 × (return − min) / (max − min), or `None` when the map has no reference scores yet.
+    /// D4RL's normalized score of `ret` ([`RefScores::normalize`]), or `None` when the map has no reference scores yet.
     pub fn normalized_score(&self, ret: f64) -> Option<f64> {
-        self.normalizing_scores().map(|s| 100.0 * (ret - s.min) / (s.max - s.min))
+        self.normalizing_scores().map(|s| s.normalize(ret))
     }
 }
 

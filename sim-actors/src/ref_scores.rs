@@ -21,19 +21,14 @@
 //! returns are normalized with our values.
 
 use rand::Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::controller::WaypointController;
 use crate::env::{CompiledMaze, Maze2dEnv, seeded_rng};
 
-/// The two scores that normalize a return.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
-pub struct RefScores {
-    /// REF_MIN: mean return of the random policy.
-    pub min: f64,
-    /// REF_MAX: mean return of D4RL's controller recipe.
-    pub max: f64,
-}
+/// The two scores that normalize a return (REF_MIN: the random policy's mean return; REF_MAX:
+/// D4RL's controller recipe's).
+pub use hdmi_shared::score::RefScores;
 
 /// D4RL's published values (`d4rl/pointmaze/__init__.py`; v1 ids, `maze2d-open` is v0).
 pub fn published(name: &str) -> Option<RefScores> {
@@ -147,7 +142,7 @@ mod tests {
 }
 
 /// Mean and standard error of a set of episode returns.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ReturnStats {
     /// Mean return.
     pub mean: f64,

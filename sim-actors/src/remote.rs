@@ -27,16 +27,16 @@ struct Sessions {
 
 impl Sessions {
     fn answer(&mut self, request: &[u8]) -> Vec<u8> {
-        match request.split_first() {
-            Some((0, json)) => match serde_json::from_slice::<OpenRequest>(json) {
+        match Op::parse(request) {
+            Some((Op::Open, json)) => match serde_json::from_slice::<OpenRequest>(json) {
                 Ok(open) => self.open(&open),
                 Err(e) => answer_error(&format!("malformed open request: {e}")),
             },
-            Some((1, rest)) => match session_id(rest) {
+            Some((Op::Step, rest)) => match session_id(rest) {
                 Some((id, bulk)) => self.step(id, bulk),
                 None => answer_error("a step request needs a session id"),
             },
-            Some((2, rest)) => match session_id(rest) {
+            Some((Op::Close, rest)) => match session_id(rest) {
                 Some((id, _)) => {
                     self.envs.remove(&id);
                     answer_ok(Vec::new())

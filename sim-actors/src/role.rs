@@ -2,8 +2,8 @@
 //!
 //! | kind | spec | output |
 //! |---|---|---|
-//! | `dataset` | `{"generate": {env, steps, seed, action_noise}}` or `{"load": {path, sha256}}` | `dataset.hdf5` (generated) and the summary `{path, sha256, rows, env}` |
-//! | `reference` | `{env, episodes, seed}` | the reference rows of a score table: the random policy, D4RL's controller recipe and the re-planning expert ([`crate::ref_scores::measure`]), with the D4RL reference returns that normalize scores |
+//! | [`Dataset`] | [`DatasetSpec`]: generate (env, steps, seed, action noise) or load (path, sha256) | `dataset.hdf5` (generated) and a [`DatasetSummary`] |
+//! | [`Reference`] | [`ReferenceSpec`] | a [`ReferenceSummary`]: the reference rows of a score table: the random policy, D4RL's controller recipe and the re-planning expert ([`crate::ref_scores::measure`]), with the D4RL reference returns that normalize scores |
 //!
 //! A loaded dataset is not copied: its summary points at the file, whose sha256 the planner took
 //! at submission and the worker checks again before use.
@@ -12,13 +12,32 @@ use std::path::PathBuf;
 
 use hdmi_shared::agent::{Executor, TaskContext};
 use hdmi_shared::runtime::Assignment;
+use hdmi_shared::task::{DatasetSummary, TaskError, TaskKind};
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
+use crate::ref_scores::ReturnStats;
 use crate::{CompiledMaze, GeneratorConfig, generate};
 
 /// Task kinds of [`SimExecutor`].
-pub const KINDS: [&str; 2] = ["dataset", "reference"];
+pub const KINDS: [&str; 2] = [Dataset::KIND, Reference::KIND];
+
+/// The `dataset` task kind: an offline dataset, generated or loaded.
+pub struct Dataset;
+
+impl TaskKind for Dataset {
+    const KIND: &'static str = "dataset";
+    type Spec = DatasetSpec;
+    type Summary = DatasetSummary;
+}
+
+/// The `reference` task kind: the reference policies' returns on a map.
+pub struct Reference;
+
+impl TaskKind for Reference {
+    const KIND: &'static str = "reference";
+    type Spec = ReferenceSpec;
+    type Summary = ReferenceSummary;
+}
 
 /// A `reference` task's spec.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -30,6 +49,34 @@ pub struct ReferenceSpec {
     pub episodes: usize,
     /// Seed.
     pub seed: u64,
+}
+
+/// A `reference` task's summary: the reference rows of a score table, and the reference returns
+/// that normalize them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReferenceSummary {
+    /// Map name.
+    pub env: String,
+    /// The return that scores 0.
+    pub ref_min: f64,
+    /// The return that scores 100.
+    pub ref_max: f64,
+    /// The uniform-random policy.
+    pub random: ReturnStats,
+    /// D4RL's controller recipe.
+    pub controller_recipe: ReturnStats,
+    /// The controller that plans afresh each episode.
+    pub replanning_expert: ReturnStats,
+    /// Seconds the task took.
+    #[serde(default)]
+    pub seconds: f64,
+}
+
+impl ReferenceSummary {
+    /// The reference returns that normalize scores on its map.
+    pub fn ref_scores(&self) -> crate::ref_scores::RefScores {
+        crate::ref_scores::RefScores { min: self.ref_min, max: self.ref_max }
+    }
 }
 
 /// A `dataset` task's spec.
@@ -67,78 +114,126 @@ impl Executor for SimExecutor {
         KINDS.iter().map(|k| (*k).to_owned()).collect()
     }
 
-    fn run(&self, task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, String> {
-        if task.kind == "reference" {
-            return reference(task, ctx);
-        }
-        if task.kind != "dataset" {
-            return Err(format!("a sim actor does not run `{}` tasks", task.kind));
-        }
-        let spec: DatasetSpec = serde_json::from_value(task.spec.clone())
-            .map_err(|e| format!("task `{}`: bad dataset spec: {e}", task.name))?;
-        let started = std::time::Instant::now();
-        match spec {
-            DatasetSpec::Generate { env, steps, seed, action_noise } => {
-                let compiled = CompiledMaze::by_name(&env).map_err(|e| e.to_string())?;
-                let cfg = GeneratorConfig {
-                    steps: steps as usize,
-                    seed,
-                    action_noise,
-                    stale_obs_quirk: false,
-                };
-                let data = generate(&compiled, &cfg, |done| {
-                    ctx.progress(done as f64, steps as f64, &format!("generate {env}"));
-                })
-                .map_err(|e| e.to_string())?;
-                std::fs::create_dir_all(&task.out)
-                    .map_err(|e| format!("{}: {e}", task.out.display()))?;
-                let path = task.out.join(DATASET_FILE);
-                data.write_hdf5(&path).map_err(|e| e.to_string())?;
-                let sha256 = hdmi_shared::fs::file_sha256(&path).map_err(|e| e.to_string())?;
-                Ok(json!({
-                    "path": path, "sha256": sha256, "rows": data.len(), "env": env,
-                    "seconds": started.elapsed().as_secs_f64(),
-                }))
+    fn run(&self, task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, TaskError> {
+        let summary = match task.kind.as_str() {
+            Reference::KIND => serde_json::to_value(reference(task, ctx)?),
+            Dataset::KIND => serde_json::to_value(dataset(task, ctx)?),
+            other => {
+                return Err(TaskError::UnknownKind { executor: "sim actor", kind: other.into() });
             }
-            DatasetSpec::Load { path, sha256 } => {
-                let actual = hdmi_shared::fs::file_sha256(&path)
-                    .map_err(|e| format!("{}: {e}", path.display()))?;
-                if actual != sha256 {
-                    return Err(format!(
-                        "{} changed since the job was submitted (sha256 {actual}, was {sha256})",
-                        path.display()
-                    ));
-                }
-                let data = hdmi_shared::D4rlDataset::read_hdf5(&path).map_err(|e| e.to_string())?;
-                Ok(json!({
-                    "path": path, "sha256": sha256, "rows": data.len(),
-                    "seconds": started.elapsed().as_secs_f64(),
-                }))
+        };
+        summary.map_err(TaskError::failed)
+    }
+}
+
+fn dataset(task: &Assignment, ctx: &TaskContext) -> Result<DatasetSummary, TaskError> {
+    let started = std::time::Instant::now();
+    match task.spec_of::<Dataset>()? {
+        DatasetSpec::Generate { env, steps, seed, action_noise } => {
+            let compiled = CompiledMaze::by_name(&env).map_err(TaskError::failed)?;
+            let cfg = GeneratorConfig {
+                steps: steps as usize,
+                seed,
+                action_noise,
+                stale_obs_quirk: false,
+            };
+            let data = generate(&compiled, &cfg, |done| {
+                ctx.progress(done as f64, steps as f64, &format!("generate {env}"));
+            })
+            .map_err(TaskError::failed)?;
+            std::fs::create_dir_all(&task.out).map_err(TaskError::io(&task.out))?;
+            let path = task.out.join(DATASET_FILE);
+            data.write_hdf5(&path)?;
+            let sha256 = hdmi_shared::fs::file_sha256(&path).map_err(TaskError::io(&path))?;
+            Ok(DatasetSummary {
+                path,
+                sha256,
+                rows: data.len(),
+                env: Some(env),
+                seconds: started.elapsed().as_secs_f64(),
+            })
+        }
+        DatasetSpec::Load { path, sha256 } => {
+            let actual = hdmi_shared::fs::file_sha256(&path).map_err(TaskError::io(&path))?;
+            if actual != sha256 {
+                return Err(TaskError::Failed(format!(
+                    "{} changed since the job was submitted (sha256 {actual}, was {sha256})",
+                    path.display()
+                )));
             }
+            let data = hdmi_shared::D4rlDataset::read_hdf5(&path)?;
+            Ok(DatasetSummary {
+                path,
+                sha256,
+                rows: data.len(),
+                env: None,
+                seconds: started.elapsed().as_secs_f64(),
+            })
         }
     }
 }
 
-fn reference(task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, String> {
-    let spec: ReferenceSpec = serde_json::from_value(task.spec.clone())
-        .map_err(|e| format!("task `{}`: bad reference spec: {e}", task.name))?;
+fn reference(task: &Assignment, ctx: &TaskContext) -> Result<ReferenceSummary, TaskError> {
+    let spec = task.spec_of::<Reference>()?;
     if spec.episodes == 0 {
-        return Err("reference.episodes must be at least 1".into());
+        return Err(TaskError::Failed("reference.episodes must be at least 1".into()));
     }
-    let compiled = CompiledMaze::by_name(&spec.env).map_err(|e| e.to_string())?;
-    let refs = crate::ref_scores::normalizing(&spec.env)
-        .ok_or_else(|| format!("{} has no reference scores to normalize with", spec.env))?;
+    let compiled = CompiledMaze::by_name(&spec.env).map_err(TaskError::failed)?;
+    let refs = crate::ref_scores::normalizing(&spec.env).ok_or_else(|| {
+        TaskError::Failed(format!("{} has no reference scores to normalize with", spec.env))
+    })?;
     ctx.progress(0.0, 1.0, "reference policies");
     let started = std::time::Instant::now();
     let m = crate::ref_scores::measure(&compiled, spec.episodes, spec.seed);
     ctx.progress(1.0, 1.0, "reference policies");
-    Ok(json!({
-        "env": spec.env,
-        "ref_min": refs.min,
-        "ref_max": refs.max,
-        "random": m.random,
-        "controller_recipe": m.controller_recipe,
-        "replanning_expert": m.replanning_expert,
-        "seconds": started.elapsed().as_secs_f64(),
-    }))
+    Ok(ReferenceSummary {
+        env: spec.env,
+        ref_min: refs.min,
+        ref_max: refs.max,
+        random: m.random,
+        controller_recipe: m.controller_recipe,
+        replanning_expert: m.replanning_expert,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Specs and summaries read back as they were written, and a spec's JSON is the one the
+    /// content addresses of existing artifacts were taken over.
+    #[test]
+    fn sim_task_contracts_round_trip() {
+        let spec = DatasetSpec::Generate {
+            env: "maze2d-umaze".into(),
+            steps: 10,
+            seed: 1,
+            action_noise: 0.5,
+        };
+        let json = serde_json::to_value(&spec).unwrap();
+        assert_eq!(
+            json,
+            serde_json::json!({ "generate": {
+                "env": "maze2d-umaze", "steps": 10, "seed": 1, "action_noise": 0.5 } })
+        );
+        assert_eq!(serde_json::from_value::<DatasetSpec>(json).unwrap(), spec);
+        let spec = ReferenceSpec { env: "maze2d-umaze".into(), episodes: 3, seed: 2 };
+        let json = serde_json::to_value(&spec).unwrap();
+        assert_eq!(json, serde_json::json!({ "env": "maze2d-umaze", "episodes": 3, "seed": 2 }));
+        assert_eq!(serde_json::from_value::<ReferenceSpec>(json).unwrap(), spec);
+        let stats = ReturnStats { mean: 1.0, stderr: 0.5, episodes: 3 };
+        let summary = ReferenceSummary {
+            env: "maze2d-umaze".into(),
+            ref_min: 23.85,
+            ref_max: 161.86,
+            random: stats,
+            controller_recipe: stats,
+            replanning_expert: stats,
+            seconds: 0.25,
+        };
+        let back: ReferenceSummary =
+            serde_json::from_value(serde_json::to_value(&summary).unwrap()).unwrap();
+        assert_eq!(back, summary);
+    }
 }

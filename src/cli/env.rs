@@ -156,11 +156,7 @@ fn measure(name: &str, episodes: usize, seed: u64, json: bool) -> Result<()> {
             if let Ok(mut p) = progress_lock.lock() {
                 p.set(n);
             }
-            Ok(MeasuredRow {
-                measurement,
-                d4rl,
-                expert_normalized: Some(100.0 * (expert - scale.min) / (scale.max - scale.min)),
-            })
+            Ok(MeasuredRow { measurement, d4rl, expert_normalized: Some(scale.normalize(expert)) })
         })
         .collect();
     progress.finish();

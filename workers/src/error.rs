@@ -51,3 +51,9 @@ pub type Result<T> = std::result::Result<T, Error>;
 pub fn invalid(field: &str, problem: impl Into<String>) -> Error {
     Error::InvalidConfig { field: field.to_owned(), problem: problem.into() }
 }
+
+impl From<Error> for hdmi_shared::task::TaskError {
+    fn from(e: Error) -> Self {
+        Self::Failed(e.to_string())
+    }
+}

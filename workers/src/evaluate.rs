@@ -22,14 +22,15 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use hdmi_shared::agent::TaskContext;
-use hdmi_shared::runtime::{AGENTS, AgentInfo, Assignment, InputArtifact, Role, topic};
+use hdmi_shared::runtime::{AGENTS, AgentInfo, Assignment, Role, topic};
 use hdmi_shared::sim::{OBS_DIM, OpenRequest, SimClient};
+use hdmi_shared::task::{TaskError, names};
 use hdmi_shared::transport::Route;
 use serde::{Deserialize, Serialize};
-use serde_json::{Value, json};
 
+use crate::kinds::{CurvePoint, EvalSummary, Evaluate, ScoreMetric, TrainSummary};
 use crate::planner::{FlatPlanner, FlatPlannerConfig, HdmiPlanner, HdmiPlannerConfig, Policy};
-use crate::role::Pin;
+use crate::task_io::Pin;
 use crate::train::{Flat, InverseLearner, LevelDiffuser, load_ema};
 
 /// Goal protocol.
@@ -97,6 +98,13 @@ pub struct EvalSpec {
     pub every: Option<u64>,
 }
 
+impl EvalSpec {
+    /// The reference returns that normalize this evaluation's scores.
+    pub fn ref_scores(&self) -> hdmi_shared::score::RefScores {
+        hdmi_shared::score::RefScores { min: self.ref_min, max: self.ref_max }
+    }
+}
+
 fn is_zero(n: &usize) -> bool {
     *n == 0
 }
@@ -128,23 +136,17 @@ pub struct EpisodeRecord {
     pub path: Vec<[f32; 2]>,
 }
 
-fn err(e: impl std::fmt::Display) -> String {
-    e.to_string()
+fn err(e: impl std::fmt::Display) -> TaskError {
+    TaskError::failed(e)
 }
 
 /// The inputs whose checkpoints make up the planner's models.
-fn model_inputs(planner: &PlannerSpec) -> &'static [&'static str] {
+pub fn model_inputs(planner: &PlannerSpec) -> &'static [&'static str] {
     match planner {
-        PlannerSpec::Hdmi(_) => &["train-goal", "train-trajectory", "train-inverse"],
-        PlannerSpec::Flat(_) => &["train"],
-        PlannerSpec::Diffuser(_) => &["train-diffuser"],
+        PlannerSpec::Hdmi(_) => &names::HDMI_TRAINERS,
+        PlannerSpec::Flat(_) => &[names::TRAIN],
+        PlannerSpec::Diffuser(_) => &[names::TRAIN_DIFFUSER],
     }
-}
-
-fn input<'a>(task: &'a Assignment, name: &str) -> Result<&'a InputArtifact, String> {
-    task.inputs
-        .get(name)
-        .ok_or_else(|| format!("task `{}` needs the output of `{name}`", task.name))
 }
 
 /// Fetches a checkpoint of input `name` (its latest, or the `pin`ned one) into
@@ -154,17 +156,17 @@ fn fetch(
     ctx: &TaskContext,
     name: &str,
     pin: Option<Pin<'_>>,
-) -> Result<PathBuf, String> {
-    let art = input(task, name)?;
+) -> Result<PathBuf, TaskError> {
+    let art = task.input(name)?;
     let parent = task.out.join("checkpoints").join(name);
     if parent.exists() {
-        std::fs::remove_dir_all(&parent).map_err(|e| format!("{}: {e}", parent.display()))?;
+        std::fs::remove_dir_all(&parent).map_err(TaskError::io(&parent))?;
     }
-    crate::role::fetch_checkpoint_of(ctx, art.task_id, &art.out, pin, &parent, name)
+    crate::task_io::fetch_checkpoint_of(ctx, art.task_id, &art.out, pin, &parent, name)
 }
 
 /// The planner over the models in `dirs` (one checkpoint folder per [`model_inputs`] entry).
-fn load_policy(spec: &EvalSpec, dirs: &[PathBuf], seed: u64) -> Result<Box<dyn Policy>, String> {
+fn load_policy(spec: &EvalSpec, dirs: &[PathBuf], seed: u64) -> Result<Box<dyn Policy>, TaskError> {
     Ok(match (&spec.planner, dirs) {
         (PlannerSpec::Hdmi(cfg), [goal, traj, inv]) => {
             let goal = load_ema::<LevelDiffuser>(goal, None).map_err(err)?;
@@ -176,17 +178,24 @@ fn load_policy(spec: &EvalSpec, dirs: &[PathBuf], seed: u64) -> Result<Box<dyn P
             let model = load_ema::<Flat>(model, None).map_err(err)?;
             Box::new(FlatPlanner::new(cfg.clone(), model, seed).map_err(err)?)
         }
-        _ => return Err(format!("{} checkpoints for the {} planner", dirs.len(), spec.label)),
+        _ => {
+            let n = dirs.len();
+            return Err(TaskError::Failed(format!(
+                "{n} checkpoints for the {} planner",
+                spec.label
+            )));
+        }
     })
 }
 
-fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, String> {
+fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, TaskError> {
     let (bus, rt) = ctx.bus();
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
-        let agents: Vec<AgentInfo> = rt
-            .block_on(bus.request(&topic(AGENTS), &(), Duration::from_secs(5)))
-            .map_err(|e| format!("asking the coordinator for sim actors: {e}"))?;
+        let agents: Vec<AgentInfo> =
+            rt.block_on(bus.request(&topic(AGENTS), &(), Duration::from_secs(5))).map_err(|e| {
+                TaskError::Failed(format!("asking the coordinator for sim actors: {e}"))
+            })?;
         let mut sims: Vec<AgentInfo> =
             agents.into_iter().filter(|a| a.role == Role::SimActor).collect();
         sims.sort_by(|a, b| a.id.cmp(&b.id));
@@ -195,7 +204,7 @@ fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, String> 
             return Ok(sims.swap_remove(i));
         }
         if Instant::now() >= deadline {
-            return Err("no sim actor is alive to run the episodes".into());
+            return Err(TaskError::Failed("no sim actor is alive to run the episodes".into()));
         }
         std::thread::sleep(Duration::from_millis(500));
     }
@@ -219,7 +228,7 @@ fn run_episodes(
     policy: &mut dyn Policy,
     seed: u64,
     stage: &str,
-) -> Result<Episodes, String> {
+) -> Result<Episodes, TaskError> {
     let sim = sim_actor(task, ctx)?;
     let route = Route::for_peer(&sim.host);
     let (bus, rt) = ctx.bus();
@@ -233,7 +242,7 @@ fn run_episodes(
     };
     let (mut client, opened) =
         SimClient::open(route, &sim.id, Some((bus.clone(), rt.clone())), &open)
-            .map_err(|e| format!("opening a session on sim actor {}: {e}", sim.id))?;
+            .map_err(|e| err(format!("opening a session on sim actor {}: {e}", sim.id)))?;
     let b = spec.episodes;
     policy.reset(&opened.observations, &opened.targets).map_err(err)?;
     let mut obs = opened.observations.clone();
@@ -247,7 +256,8 @@ fn run_episodes(
             p.push([obs[i * OBS_DIM], obs[i * OBS_DIM + 1]]);
         }
         let actions = policy.act(&obs).map_err(err)?;
-        let step = client.step(&actions).map_err(|e| format!("stepping on {}: {e}", sim.id))?;
+        let step =
+            client.step(&actions).map_err(|e| err(format!("stepping on {}: {e}", sim.id)))?;
         for i in 0..b {
             returns[i] += f64::from(step.rewards[i]);
             if step.rewards[i] > 0.0 && first_reward[i].is_none() {
@@ -268,15 +278,16 @@ fn run_episodes(
             break;
         }
         if step.dones.iter().any(|&d| d) {
-            return Err(format!("envs of one session ended at different steps (step {t})"));
+            return Err(err(format!("envs of one session ended at different steps (step {t})")));
         }
         if ctx.cancelled() {
-            return Err("cancelled".into());
+            return Err(TaskError::Cancelled);
         }
         obs = step.observations;
     }
     let seconds = started.elapsed().as_secs_f64();
-    let score = |r: f64| 100.0 * (r - spec.ref_min) / (spec.ref_max - spec.ref_min);
+    let refs = spec.ref_scores();
+    let score = |r: f64| refs.normalize(r);
     let records: Vec<EpisodeRecord> = (0..b)
         .map(|i| {
             let trace = policy.trace(i);
@@ -298,39 +309,40 @@ fn run_episodes(
 }
 
 /// Writes `episodes.jsonl` and returns the task's summary of `run`.
-fn summarize(task: &Assignment, spec: &EvalSpec, run: &Episodes) -> Result<Value, String> {
+fn summarize(task: &Assignment, spec: &EvalSpec, run: &Episodes) -> Result<EvalSummary, TaskError> {
     let file = task.out.join("episodes.jsonl");
     write_records(&file, &run.records)?;
     let scores: Vec<f64> = run.records.iter().map(|r| r.score).collect();
     let (mean, stderr) = mean_stderr(&scores);
     let (t, seconds) = (run.steps, run.seconds.max(1e-9));
-    Ok(json!({
-        "label": spec.label,
-        "env": spec.env,
-        "protocol": spec.protocol,
-        "planning_seed": spec.planning_seed,
-        "episodes": spec.episodes,
-        "steps": t,
-        "mean_score": mean,
-        "stderr": stderr,
-        "scores": scores,
-        "reached_goal": run.reached_goal,
-        "sim_actor": run.sim_actor,
-        "route": if run.route == Route::SharedMemory { "iceoryx2" } else { "zenoh" },
-        "env_steps_per_second": (t * spec.episodes) as f64 / seconds,
-        "decisions_per_second_per_env": t as f64 / seconds,
-        "episodes_file": file,
-    }))
+    Ok(EvalSummary {
+        label: spec.label.clone(),
+        env: spec.env.clone(),
+        protocol: spec.protocol,
+        planning_seed: spec.planning_seed,
+        episodes: spec.episodes,
+        steps: t,
+        mean_score: mean,
+        stderr,
+        scores,
+        reached_goal: run.reached_goal,
+        sim_actor: run.sim_actor.clone(),
+        route: if run.route == Route::SharedMemory { "iceoryx2" } else { "zenoh" }.to_owned(),
+        env_steps_per_second: (t * spec.episodes) as f64 / seconds,
+        decisions_per_second_per_env: t as f64 / seconds,
+        episodes_file: file,
+        curve: Vec::new(),
+        metrics: None,
+    })
 }
 
 /// Runs an `evaluate` task.
-pub fn run(task: &Assignment, ctx: &TaskContext) -> Result<Value, String> {
-    let spec: EvalSpec = serde_json::from_value(task.spec.clone())
-        .map_err(|e| format!("task `{}`: bad evaluate spec: {e}", task.name))?;
+pub fn run(task: &Assignment, ctx: &TaskContext) -> Result<EvalSummary, TaskError> {
+    let spec = task.spec_of::<Evaluate>()?;
     if spec.episodes == 0 {
-        return Err("evaluate.episodes must be at least 1".into());
+        return Err(err("evaluate.episodes must be at least 1"));
     }
-    std::fs::create_dir_all(&task.out).map_err(|e| format!("{}: {e}", task.out.display()))?;
+    std::fs::create_dir_all(&task.out).map_err(TaskError::io(&task.out))?;
     let seed = spec.seed.wrapping_add(spec.first_episode as u64);
     if let Some(every) = spec.every {
         return follow(task, ctx, &spec, every, seed);
@@ -365,11 +377,11 @@ struct InputState {
 /// Asks the coordinator where input `name`'s latest checkpoint is. An input that was done when
 /// this task started (perhaps served from the cache, with no checkpoint in this job) is known
 /// from its summary.
-fn input_state(task: &Assignment, ctx: &TaskContext, name: &str) -> Result<InputState, String> {
+fn input_state(task: &Assignment, ctx: &TaskContext, name: &str) -> Result<InputState, TaskError> {
     use hdmi_shared::exchange::locate_checkpoint;
-    let art = input(task, name)?;
+    let art = task.input(name)?;
     if !art.summary.is_null() {
-        let step = art.summary.get("step").and_then(Value::as_u64).unwrap_or(0);
+        let step = task.input_summary::<TrainSummary>(name)?.step;
         return Ok(InputState { step: Some(step), pin: None, finished: true });
     }
     let (bus, rt) = ctx.bus();
@@ -396,19 +408,19 @@ fn follow(
     spec: &EvalSpec,
     every: u64,
     seed: u64,
-) -> Result<Value, String> {
+) -> Result<EvalSummary, TaskError> {
     if every == 0 {
-        return Err("evaluate.every must be at least 1".into());
+        return Err(err("evaluate.every must be at least 1"));
     }
     let names = model_inputs(&spec.planner);
     // Inputs done before this task started are fetched once.
     let mut done_dirs: BTreeMap<&str, PathBuf> = BTreeMap::new();
     let mut due = every;
-    let mut curve: Vec<Value> = Vec::new();
+    let mut curve: Vec<CurvePoint> = Vec::new();
     let mut last: Option<(Episodes, Vec<Option<Pinned>>)> = None;
     loop {
         if ctx.cancelled() {
-            return Err("cancelled".into());
+            return Err(TaskError::Cancelled);
         }
         let states =
             names.iter().map(|n| input_state(task, ctx, n)).collect::<Result<Vec<_>, _>>()?;
@@ -457,10 +469,8 @@ fn follow(
             ctx.metric(clock, "score", mean);
             ctx.metric(clock, "score_stderr", stderr);
             ctx.log(format!("step {clock}: score {mean:.1} ± {stderr:.1}"));
-            let at: serde_json::Map<String, Value> =
-                names.iter().zip(steps).map(|(n, s)| ((*n).to_owned(), json!(s))).collect();
-            curve
-                .push(json!({ "step": clock, "score": mean, "stderr": stderr, "checkpoints": at }));
+            let checkpoints = names.iter().zip(steps).map(|(n, s)| ((*n).to_owned(), *s)).collect();
+            curve.push(CurvePoint { step: clock, score: mean, stderr, checkpoints });
             last = Some((run, pins));
             due = (clock / every + 1) * every;
             if !all_finished {
@@ -470,12 +480,11 @@ fn follow(
         if all_finished {
             // The last checkpoints are evaluated (now or on an earlier round, when they were
             // already the inputs' latest).
-            let (run, _) = last.ok_or("the inputs finished with no checkpoint to evaluate")?;
-            let mut summary = summarize(task, spec, &run)?;
-            let score = summary["mean_score"].clone();
-            summary["curve"] = Value::Array(curve);
-            summary["metrics"] = json!({ "score": score });
-            return Ok(summary);
+            let (run, _) =
+                last.ok_or_else(|| err("the inputs finished with no checkpoint to evaluate"))?;
+            let summary = summarize(task, spec, &run)?;
+            let metrics = Some(ScoreMetric { score: summary.mean_score });
+            return Ok(EvalSummary { curve, metrics, ..summary });
         }
         let waiting = match clock {
             Some(c) => format!("at step {c}, next evaluation at {due}"),
@@ -486,7 +495,7 @@ fn follow(
     }
 }
 
-fn write_records(path: &Path, records: &[EpisodeRecord]) -> Result<(), String> {
+fn write_records(path: &Path, records: &[EpisodeRecord]) -> Result<(), TaskError> {
     let mut text = Vec::new();
     for r in records {
         serde_json::to_writer(&mut text, r).map_err(err)?;

@@ -17,7 +17,9 @@
 //!
 //! - [`planner`]: HDMI's batched hierarchical planner (Alg. 3/5) and the flat baseline planner;
 //! - [`evaluate`]: the `evaluate` task (a planner on the worker, episodes on a sim actor);
-//! - [`role`]: the worker's task kinds.
+//! - [`kinds`]: the worker's task kinds: names, specs and summaries;
+//! - `task_io`: how tasks read their inputs and publish their checkpoints;
+//! - [`role`]: the worker's executor of those kinds.
 
 pub mod cluster;
 pub mod critic;
@@ -26,11 +28,13 @@ pub mod error;
 pub mod evaluate;
 pub mod graph;
 pub mod hierarchy;
+pub mod kinds;
 pub mod models;
 pub mod normalizer;
 pub mod optim;
 pub mod planner;
 pub mod role;
+mod task_io;
 pub mod train;
 
 pub use error::{Error, Result};

@@ -22,6 +22,7 @@
 use std::collections::BTreeMap;
 
 use hdmi_shared::api::{JobState, SweepState, TrialState};
+use hdmi_shared::task::WarmStart;
 
 use super::stopping::{Decision, Report, SchedulerConfig};
 use super::{Point, Sweep, search, set_path};
@@ -420,13 +421,21 @@ impl Scheduler {
             self.cancel(old)?;
         }
         let name = format!("{}-x{}", job_name(&sweep.settings.name, t.index, None), t.jobs.len());
-        let warm = serde_json::json!({
-            "task": src_task, "out": src_out, "path": ckpt.path, "step": ckpt.step, "sha256": ckpt.sha256,
-        });
+        let warm = WarmStart {
+            task: src_task,
+            out: src_out,
+            path: ckpt.path.clone().into(),
+            step: ckpt.step,
+            sha256: ckpt.sha256.clone(),
+        };
         let submitted =
             plan_trial_job(sweep, point, 0, &name, planner).and_then(|(text, mut plan)| {
                 if let Some(task) = plan.tasks.iter_mut().find(|x| x.name == o.task) {
-                    task.spec["warm_start"] = warm.clone();
+                    let warm = serde_json::to_value(&warm).map_err(|e| ConfigError {
+                        field: String::new(),
+                        message: format!("the warm start of task `{}`: {e}", o.task),
+                    })?;
+                    task.spec[WarmStart::SPEC_FIELD] = warm;
                 }
                 self.submit(&text, &plan).map_err(|e| match e {
                     SubmitError::Config(c) => c,

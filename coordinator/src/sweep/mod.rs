@@ -181,7 +181,7 @@ pub struct SweepSettings {
 }
 
 fn default_objective_task() -> String {
-    "report".into()
+    hdmi_shared::task::names::REPORT.into()
 }
 
 fn one() -> i64 {

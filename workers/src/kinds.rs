@@ -1,0 +1,418 @@
+//! The worker's task kinds ([`TaskKind`]s): each kind's name, spec and summary, as the job
+//! planner writes them and [`crate::role::WorkerExecutor`] reads them.
+//!
+//! The stage configs inside specs (`ExtractConfig`, `TrainConfig`, `LevelConfig`) carry
+//! `run.out`, `run.threads` and `data.path` as the planner left them; the worker sets them from
+//! the assignment (its output folder, its threads, its dataset input) before use.
+
+use std::path::PathBuf;
+
+use hdmi_shared::task::{TaskKind, WarmStart};
+use serde::{Deserialize, Serialize};
+
+use crate::evaluate::{EvalSpec, Protocol};
+use crate::hierarchy::ExtractConfig;
+use crate::train::{LevelConfig, TrainConfig};
+
+/// `cluster`: the dataset's trajectories clustered by their endpoints (input `dataset`).
+pub struct Cluster;
+/// `critic`: the distance critic of SoRB extraction (input `dataset`); resumes.
+pub struct Critic;
+/// `subgoals`: one shard of the clusters' subgoal search (inputs `dataset`, `cluster`, and
+/// `critic` for SoRB).
+pub struct Subgoals;
+/// `assemble`: the hierarchical dataset from the subgoal shards (inputs `dataset`,
+/// `subgoals-*`).
+pub struct Assemble;
+/// `train`: a flat model (input `dataset`); resumes.
+pub struct Train;
+/// `train-level`: one of HDMI's levels (input `assemble`); resumes.
+pub struct TrainLevel;
+/// `evaluate`: episodes of a planner on a sim actor (inputs: the planner's trainers).
+pub struct Evaluate;
+/// `sleep`: a trivial task, for scheduler benchmarks and tests.
+pub struct Sleep;
+
+impl TaskKind for Cluster {
+    const KIND: &'static str = "cluster";
+    type Spec = ExtractSpec;
+    type Summary = ClusterSummary;
+}
+impl TaskKind for Critic {
+    const KIND: &'static str = "critic";
+    type Spec = ExtractSpec;
+    type Summary = CriticSummary;
+}
+impl TaskKind for Subgoals {
+    const KIND: &'static str = "subgoals";
+    type Spec = ExtractSpec;
+    type Summary = SubgoalsSummary;
+}
+impl TaskKind for Assemble {
+    const KIND: &'static str = "assemble";
+    type Spec = ExtractSpec;
+    type Summary = AssembleSummary;
+}
+impl TaskKind for Train {
+    const KIND: &'static str = "train";
+    type Spec = TrainSpec;
+    type Summary = TrainSummary;
+}
+impl TaskKind for TrainLevel {
+    const KIND: &'static str = "train-level";
+    type Spec = LevelSpec;
+    type Summary = TrainSummary;
+}
+impl TaskKind for Evaluate {
+    const KIND: &'static str = "evaluate";
+    type Spec = EvalSpec;
+    type Summary = EvalSummary;
+}
+impl TaskKind for Sleep {
+    const KIND: &'static str = "sleep";
+    type Spec = SleepSpec;
+    type Summary = SleepSummary;
+}
+
+/// Task kinds of [`crate::role::WorkerExecutor`].
+pub const KINDS: [&str; 8] = [
+    Cluster::KIND,
+    Critic::KIND,
+    Subgoals::KIND,
+    Assemble::KIND,
+    Train::KIND,
+    TrainLevel::KIND,
+    Evaluate::KIND,
+    Sleep::KIND,
+];
+
+/// The spec of the extraction kinds (`cluster`, `critic`, `subgoals`, `assemble`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExtractSpec {
+    /// The extraction config (the critic's without the clustering and the segments, which it
+    /// does not read: changing them keeps its content address).
+    pub extract: ExtractConfig,
+    /// The clusters a `subgoals` task plans.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<ShardSpec>,
+    /// The hierarchical dataset format the job expects (`subgoals`, `assemble`): part of their
+    /// content address, so a format change re-extracts instead of reusing old artifacts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub format: Option<u32>,
+}
+
+/// Shard `index` of `count`: the clusters `c` with `c % count == index`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShardSpec {
+    /// This shard.
+    pub index: usize,
+    /// Shards in all.
+    pub count: usize,
+}
+
+/// A `train` task's spec.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSpec {
+    /// The flat model's config.
+    pub train: TrainConfig,
+    /// PBT's exploit step: start from another trial's checkpoint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub warm_start: Option<WarmStart>,
+}
+
+/// A `train-level` task's spec.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LevelSpec {
+    /// The level's config.
+    pub level: LevelConfig,
+    /// PBT's exploit step: start from another trial's checkpoint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub warm_start: Option<WarmStart>,
+}
+
+/// A `sleep` task's spec.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SleepSpec {
+    /// How long it sleeps, ms.
+    pub ms: u64,
+    /// Tells otherwise identical sleep tasks apart (so that the cache does not merge them).
+    #[serde(default)]
+    pub index: u32,
+    /// The value it reports as metric `value`: rising linearly to this over `steps` steps (a
+    /// known objective for sweep tests and benchmarks).
+    #[serde(default)]
+    pub value: f64,
+    /// Steps of the sleep.
+    #[serde(default = "one_step")]
+    pub steps: u64,
+}
+
+fn one_step() -> u64 {
+    1
+}
+
+/// A worker task's summary: its kind's, with the seconds it took.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Timed<S> {
+    /// The kind's summary.
+    #[serde(flatten)]
+    pub summary: S,
+    /// Seconds the task took.
+    #[serde(default)]
+    pub seconds: f64,
+}
+
+/// A `cluster` task's summary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ClusterSummary {
+    /// Clusters.
+    pub clusters: usize,
+    /// Episodes clustered.
+    pub episodes: usize,
+}
+
+/// A `critic` task's summary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CriticSummary {
+    /// Its last checkpoint.
+    pub checkpoint: PathBuf,
+    /// The step it resumed from (0: from scratch).
+    pub resumed_from: u64,
+}
+
+/// A `subgoals` task's summary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SubgoalsSummary {
+    /// The clusters it planned.
+    pub clusters: Vec<usize>,
+    /// Subgoal sequences found.
+    pub goal_sequences: usize,
+    /// Segments cut.
+    pub segments: usize,
+}
+
+/// An `assemble` task's summary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AssembleSummary {
+    /// The hierarchical dataset's folder.
+    pub path: PathBuf,
+    /// Subgoal sequences.
+    pub goal_sequences: usize,
+    /// Segments.
+    pub segments: usize,
+    /// Clusters.
+    pub clusters: usize,
+}
+
+/// A trainer's (`train`, `train-level`) summary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainSummary {
+    /// Its last checkpoint.
+    pub checkpoint: PathBuf,
+    /// The step it ended at.
+    pub step: u64,
+    /// The step it resumed from (0: from scratch or a warm start).
+    pub resumed_from: u64,
+    /// The warm start it began from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub warm_started_from: Option<WarmStartedFrom>,
+}
+
+/// Where a warm-started trainer began.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WarmStartedFrom {
+    /// The source task.
+    pub task: u64,
+    /// Its checkpoint's step.
+    pub step: u64,
+}
+
+/// An `evaluate` task's summary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalSummary {
+    /// The row (`HDMI`).
+    pub label: String,
+    /// The map.
+    pub env: String,
+    /// Goal protocol.
+    pub protocol: Protocol,
+    /// The planning seed of its episodes.
+    #[serde(default)]
+    pub planning_seed: usize,
+    /// Episodes.
+    pub episodes: usize,
+    /// Env steps per episode.
+    pub steps: usize,
+    /// Mean normalized score.
+    pub mean_score: f64,
+    /// Its standard error.
+    pub stderr: f64,
+    /// Every episode's normalized score.
+    pub scores: Vec<f64>,
+    /// Episodes that reached the goal.
+    pub reached_goal: usize,
+    /// The sim actor that stepped them.
+    pub sim_actor: String,
+    /// `iceoryx2` or `zenoh`.
+    pub route: String,
+    /// Env steps per second over all envs.
+    pub env_steps_per_second: f64,
+    /// Planner decisions per second per env.
+    pub decisions_per_second_per_env: f64,
+    /// `episodes.jsonl`.
+    pub episodes_file: PathBuf,
+    /// Follow mode: the score at each evaluated training step.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub curve: Vec<CurvePoint>,
+    /// Follow mode: the objective sweeps read (`metrics.score`, the last evaluation's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub metrics: Option<ScoreMetric>,
+}
+
+/// One evaluation of a follower.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CurvePoint {
+    /// The training step it evaluated at.
+    pub step: u64,
+    /// Mean normalized score.
+    pub score: f64,
+    /// Its standard error.
+    pub stderr: f64,
+    /// The step of each model input's checkpoint, by task name.
+    pub checkpoints: std::collections::BTreeMap<String, u64>,
+}
+
+/// The objective a follower reports.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ScoreMetric {
+    /// The last evaluation's mean normalized score.
+    pub score: f64,
+}
+
+/// A `sleep` task's summary.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SleepSummary {
+    /// The objective sweeps read (`metrics.value`).
+    pub metrics: SleepMetrics,
+}
+
+/// A `sleep` task's objective.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SleepMetrics {
+    /// The value of its spec.
+    pub value: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn round_trip<T>(value: &T) -> serde_json::Value
+    where
+        T: Serialize + serde::de::DeserializeOwned + PartialEq + std::fmt::Debug,
+    {
+        let json = serde_json::to_value(value).unwrap();
+        assert_eq!(&serde_json::from_value::<T>(json.clone()).unwrap(), value);
+        json
+    }
+
+    #[test]
+    fn extraction_specs_round_trip_and_leave_unset_fields_out_of_their_json() {
+        let extract: ExtractConfig = serde_json::from_value(json!({
+            "run": { "out": "" }, "data": { "path": "", "goal_dims": 2 }
+        }))
+        .unwrap();
+        let cluster = ExtractSpec { extract: extract.clone(), shard: None, format: None };
+        let json = round_trip(&cluster);
+        assert_eq!(json.as_object().unwrap().keys().collect::<Vec<_>>(), ["extract"]);
+        let shard = ExtractSpec {
+            extract,
+            shard: Some(ShardSpec { index: 1, count: 3 }),
+            format: Some(crate::hierarchy::store::FORMAT),
+        };
+        let json = round_trip(&shard);
+        assert_eq!(json["shard"], json!({ "index": 1, "count": 3 }));
+        assert_eq!(json["format"], json!(crate::hierarchy::store::FORMAT));
+    }
+
+    #[test]
+    fn trainer_specs_round_trip_with_and_without_a_warm_start() {
+        let train: TrainConfig =
+            serde_json::from_value(json!({ "run": { "out": "" }, "data": { "path": "" } }))
+                .unwrap();
+        let spec = TrainSpec { train, warm_start: None };
+        assert!(round_trip(&spec).get("warm_start").is_none());
+        let warm = WarmStart {
+            task: 4,
+            out: "/runs/a".into(),
+            path: "checkpoints/step-10".into(),
+            step: 10,
+            sha256: "ab".into(),
+        };
+        let spec = TrainSpec { warm_start: Some(warm), ..spec };
+        assert_eq!(round_trip(&spec)["warm_start"]["step"], json!(10));
+        let level: LevelConfig = serde_json::from_value(json!({
+            "level": "goal", "run": { "out": "" }, "data": { "path": "" }
+        }))
+        .unwrap();
+        round_trip(&LevelSpec { level, warm_start: None });
+        let sleep = SleepSpec { ms: 5, index: 2, value: 1.5, steps: 3 };
+        assert_eq!(round_trip(&sleep), json!({ "ms": 5, "index": 2, "value": 1.5, "steps": 3 }));
+    }
+
+    #[test]
+    fn summaries_round_trip_and_carry_their_seconds_beside_their_fields() {
+        let t = Timed { summary: ClusterSummary { clusters: 3, episodes: 40 }, seconds: 1.5 };
+        assert_eq!(round_trip(&t), json!({ "clusters": 3, "episodes": 40, "seconds": 1.5 }));
+        round_trip(&CriticSummary { checkpoint: "/c".into(), resumed_from: 2 });
+        round_trip(&SubgoalsSummary { clusters: vec![0, 2], goal_sequences: 2, segments: 9 });
+        round_trip(&AssembleSummary {
+            path: "/a".into(),
+            goal_sequences: 2,
+            segments: 9,
+            clusters: 2,
+        });
+        let train = TrainSummary {
+            checkpoint: "/t".into(),
+            step: 10,
+            resumed_from: 0,
+            warm_started_from: Some(WarmStartedFrom { task: 3, step: 5 }),
+        };
+        assert_eq!(round_trip(&train)["warm_started_from"], json!({ "task": 3, "step": 5 }));
+        let eval = EvalSummary {
+            label: "HDMI".into(),
+            env: "maze2d-umaze".into(),
+            protocol: Protocol::SingleTask,
+            planning_seed: 1,
+            episodes: 2,
+            steps: 300,
+            mean_score: 50.0,
+            stderr: 5.0,
+            scores: vec![45.0, 55.0],
+            reached_goal: 2,
+            sim_actor: "sim-a".into(),
+            route: "iceoryx2".into(),
+            env_steps_per_second: 1e4,
+            decisions_per_second_per_env: 100.0,
+            episodes_file: "/e/episodes.jsonl".into(),
+            curve: vec![CurvePoint {
+                step: 50,
+                score: 40.0,
+                stderr: 4.0,
+                checkpoints: [("train".to_owned(), 50)].into(),
+            }],
+            metrics: Some(ScoreMetric { score: 50.0 }),
+        };
+        assert_eq!(round_trip(&eval)["metrics"]["score"], json!(50.0));
+        let final_only = EvalSummary { curve: Vec::new(), metrics: None, ..eval };
+        let json = round_trip(&final_only);
+        assert!(json.get("curve").is_none() && json.get("metrics").is_none(), "{json}");
+        round_trip(&SleepSummary { metrics: SleepMetrics { value: 2.0 } });
+    }
+}
