@@ -391,7 +391,7 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     };
     runtime()?.block_on(hdmi_coordinator::serve(
         opts,
-        Arc::new(crate::job::HdmiPlanner),
+        Arc::new(crate::job::JobPlanner),
         shutdown_signal(),
     ))?;
     Ok(())
@@ -839,7 +839,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     let text = std::fs::read_to_string(&args.config)
         .with_context(|| format!("cannot read {}", args.config.display()))?;
     let origin = args.config.display().to_string();
-    let cfg = crate::job::parse(&text, &origin).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+    let cfg =
+        crate::job::parse(&text, &origin).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?.config;
     let grpc: SocketAddr = format!("127.0.0.1:{}", free_port()?).parse()?;
     let zenoh = Endpoint::parse(&format!("tcp/127.0.0.1:{}", free_port()?))?;
     // The embedded coordinator's API listens on loopback only, behind a one-run token.
@@ -867,7 +868,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             eprintln!("dashboard: http://{addr}/?token={t}");
         }
         let server =
-            tokio::spawn(hdmi_coordinator::serve(opts, Arc::new(crate::job::HdmiPlanner), async {
+            tokio::spawn(hdmi_coordinator::serve(opts, Arc::new(crate::job::JobPlanner), async {
                 let _ = stop_rx.await;
             }));
         let fleet = AgentFleet {

@@ -1,0 +1,277 @@
+//! The job config's TOML schema, as written: sections that `hdmi-workers` types (`[subgoals]`,
+//! `[train]`, `[diffuser]`, `[hdmi.*]`) are kept as tables here and typed by [`super::validate`].
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use hdmi_workers::evaluate::{PlannerSpec, Protocol};
+use hdmi_workers::planner::{FlatPlannerConfig, HdmiPlannerConfig};
+use serde::{Deserialize, Serialize};
+
+/// A job config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobConfig {
+    /// Job name: letters, digits, `-`, `_`.
+    pub name: String,
+    /// Local runtime sizing.
+    #[serde(default)]
+    pub runtime: RuntimeConfig,
+    /// The offline dataset.
+    #[serde(default)]
+    pub dataset: Option<DatasetConfig>,
+    /// Subgoal extraction (a `hdmi subgoals extract` config without `run.out` and `data.path`).
+    #[serde(default)]
+    pub subgoals: Option<toml::Table>,
+    /// The flat model (a `hdmi train` config without `run.out` and `data.path`).
+    #[serde(default)]
+    pub train: Option<toml::Table>,
+    /// The Diffuser-style baseline's model: a `hdmi train` config as `train`, usually with a
+    /// horizon as long as the task.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub diffuser: Option<toml::Table>,
+    /// HDMI's three training shards (`[hdmi.goal]`, `[hdmi.trajectory]`, `[hdmi.inverse_dynamics]`:
+    /// `hdmi-workers` level configs without `run.out`, `data.path` and `level`).
+    #[serde(default)]
+    pub hdmi: Option<HdmiSection>,
+    /// Evaluation and the report.
+    #[serde(default)]
+    pub evaluate: Option<EvaluateConfig>,
+    /// Trivial tasks (scheduler benchmarks and tests).
+    #[serde(default)]
+    pub sleep: Option<SleepConfig>,
+}
+
+/// HDMI's three learners.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HdmiSection {
+    /// The goal diffuser.
+    #[serde(default)]
+    pub goal: toml::Table,
+    /// The trajectory diffuser.
+    #[serde(default)]
+    pub trajectory: toml::Table,
+    /// The inverse dynamics.
+    #[serde(default)]
+    pub inverse_dynamics: toml::Table,
+}
+
+/// How the trained policies are evaluated.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvaluateConfig {
+    /// Episodes per row, protocol and planning seed.
+    pub episodes: usize,
+    /// Evaluation tasks per row, protocol and planning seed (the episodes split across them and
+    /// the sim actors).
+    #[serde(default = "one_usize")]
+    pub shards: usize,
+    /// Seed of the evaluation envs and planners.
+    #[serde(default)]
+    pub seed: u64,
+    /// Planning seeds (the paper's tables: mean and standard error over 5): each row and protocol
+    /// runs `episodes` episodes per planning seed, every one with its own env and planner noise
+    /// (seed j's are the evaluation's episodes j·`episodes` to (j + 1)·`episodes` − 1). The
+    /// report gives the mean ± standard error over all of them and, beside it, over the seeds'
+    /// means.
+    #[serde(default = "one_usize", skip_serializing_if = "is_one")]
+    pub planning_seeds: usize,
+    /// `single_task` and/or `multi2d`.
+    #[serde(default = "single_task")]
+    pub protocols: Vec<Protocol>,
+    /// Episodes of each reference policy (random, D4RL's controller recipe, re-planning expert).
+    #[serde(default = "hundred")]
+    pub reference_episodes: usize,
+    /// Episodes whose executed paths the report draws.
+    #[serde(default = "four")]
+    pub record_paths: usize,
+    /// HDMI's planner knobs.
+    #[serde(default)]
+    pub planner: HdmiPlannerConfig,
+    /// The flat baseline's planner knobs (evaluated when `[train]` is present).
+    #[serde(default)]
+    pub flat_planner: FlatPlannerConfig,
+    /// The Diffuser-style baseline's planner knobs (evaluated when `[diffuser]` is present; by
+    /// default Diffuser's: plan once, track the planned states).
+    #[serde(default)]
+    pub diffuser_planner: FlatPlannerConfig,
+    /// Scores during training (`[evaluate.progress]`): a `progress-*` task per row follows the
+    /// row's trainers and evaluates their checkpoints as they appear.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub progress: Option<ProgressConfig>,
+    /// More rows over the same trained models, each with its own planner knobs
+    /// (`[evaluate.variants.hdmi.NAME]`, `[evaluate.variants.flat.NAME]`,
+    /// `[evaluate.variants.diffuser.NAME]`): rows `HDMI (NAME)`, `Flat diffuser (NAME)` and
+    /// `Diffuser-style (NAME)`, tasks `evaluate-hdmi-NAME-…`. For comparing action rules or
+    /// samplers in one report without training again. In the config file a variant lists only
+    /// what it changes: the rest comes from its row's planner (`[evaluate.planner]`,
+    /// `[evaluate.flat_planner]` or `[evaluate.diffuser_planner]`, nested tables merged key by
+    /// key); here it is the whole resolved planner.
+    #[serde(default, skip_serializing_if = "Variants::is_empty")]
+    pub variants: Variants,
+}
+
+/// `[evaluate.variants]`: extra rows by planner kind and name.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Variants {
+    /// HDMI's planner, other knobs.
+    #[serde(default)]
+    pub hdmi: BTreeMap<String, HdmiPlannerConfig>,
+    /// The flat baseline's planner, other knobs.
+    #[serde(default)]
+    pub flat: BTreeMap<String, FlatPlannerConfig>,
+    /// The Diffuser-style baseline's planner, other knobs.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub diffuser: BTreeMap<String, FlatPlannerConfig>,
+}
+
+impl Variants {
+    pub(super) fn is_empty(&self) -> bool {
+        self.hdmi.is_empty() && self.flat.is_empty() && self.diffuser.is_empty()
+    }
+
+    /// Every variant as (its config section, its name, its planner).
+    pub(super) fn all(&self) -> impl Iterator<Item = (String, &str, PlannerSpec)> {
+        let hdmi = self.hdmi.iter().map(|(n, p)| ("hdmi", n, PlannerSpec::Hdmi(p.clone())));
+        let flat = self.flat.iter().map(|(n, p)| ("flat", n, PlannerSpec::Flat(p.clone())));
+        let diffuser =
+            self.diffuser.iter().map(|(n, p)| ("diffuser", n, PlannerSpec::Diffuser(p.clone())));
+        hdmi.chain(flat)
+            .chain(diffuser)
+            .map(|(kind, name, p)| (format!("evaluate.variants.{kind}.{name}"), name.as_str(), p))
+    }
+}
+
+/// Evaluation during training: what sweeps' early stopping acts on (`task = "progress-hdmi"`,
+/// `metric = "score"`), and the report's score-over-steps table.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProgressConfig {
+    /// Training steps between evaluations (of the slowest of the row's trainers still running).
+    pub every: u64,
+    /// Episodes per evaluation (every evaluation runs the same starts and goals).
+    #[serde(default = "ten")]
+    pub episodes: usize,
+    /// Goal protocol.
+    #[serde(default = "single")]
+    pub protocol: Protocol,
+}
+
+fn ten() -> usize {
+    10
+}
+fn single() -> Protocol {
+    Protocol::SingleTask
+}
+
+fn is_one(n: &usize) -> bool {
+    *n == 1
+}
+fn one_usize() -> usize {
+    1
+}
+fn hundred() -> usize {
+    100
+}
+fn four() -> usize {
+    4
+}
+fn single_task() -> Vec<Protocol> {
+    vec![Protocol::SingleTask]
+}
+
+/// What `hdmi run` starts on this machine.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RuntimeConfig {
+    /// Worker processes.
+    #[serde(default = "two")]
+    pub workers: u32,
+    /// Sim-actor processes.
+    #[serde(default = "one")]
+    pub sim_actors: u32,
+    /// Threads per agent.
+    #[serde(default = "one")]
+    pub threads: u32,
+    /// Tasks per worker at once.
+    #[serde(default = "one")]
+    pub worker_slots: u32,
+    /// Subgoal tasks (each plans clusters `c` with `c % n == i`).
+    #[serde(default = "two")]
+    pub subgoal_shards: u32,
+    /// Attempts per task before the job fails.
+    #[serde(default = "three")]
+    pub max_attempts: u32,
+}
+
+fn one() -> u32 {
+    1
+}
+fn two() -> u32 {
+    2
+}
+fn three() -> u32 {
+    3
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        Self {
+            workers: 2,
+            sim_actors: 1,
+            threads: 1,
+            worker_slots: 1,
+            subgoal_shards: 2,
+            max_attempts: 3,
+        }
+    }
+}
+
+/// The dataset: generated (`env`, `steps`) or loaded (`path`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetConfig {
+    /// Map to generate on.
+    #[serde(default)]
+    pub env: Option<String>,
+    /// Rows to generate.
+    #[serde(default)]
+    pub steps: Option<u64>,
+    /// Generation seed.
+    #[serde(default)]
+    pub seed: u64,
+    /// Action noise (D4RL: 0.5).
+    #[serde(default = "half")]
+    pub action_noise: f64,
+    /// An existing D4RL-layout file instead.
+    #[serde(default)]
+    pub path: Option<PathBuf>,
+}
+
+fn half() -> f64 {
+    0.5
+}
+
+/// Trivial tasks.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SleepConfig {
+    /// How many.
+    pub tasks: u32,
+    /// Each sleeps this long, ms.
+    #[serde(default)]
+    pub ms: u64,
+    /// Each reports metric `value` rising linearly to this over `steps` steps, and this as its
+    /// summary's `metrics.value` (a known objective for sweeps).
+    #[serde(default)]
+    pub value: f64,
+    /// Steps of the sleep (at least 1).
+    #[serde(default = "one_step")]
+    pub steps: u64,
+}
+
+fn one_step() -> u64 {
+    1
+}

@@ -1,0 +1,225 @@
+//! A validated job's task DAG, and the [`JobPlanner`] the coordinator plans submissions with.
+
+use hdmi_coordinator::{ConfigError, JobPlan, Planner, TaskSpec};
+use hdmi_shared::task::names;
+use hdmi_sim::role::{Dataset, DatasetSpec, Reference, ReferenceSpec};
+use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Protocol, model_inputs};
+use hdmi_workers::hierarchy::{ExtractConfig, Extractor, store};
+use hdmi_workers::kinds::{
+    Assemble, Cluster, Critic, Evaluate, ExtractSpec, LevelSpec, ShardSpec, Sleep, SleepSpec,
+    Subgoals, Train, TrainLevel, TrainSpec,
+};
+use hdmi_workers::train::Level;
+
+use super::config::EvaluateConfig;
+use super::validate::{Job, field, parse};
+use crate::report::{Report, ReportSpec};
+
+/// Plans a validated job.
+pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
+    let cfg = &job.config;
+    let mut tasks = Vec::new();
+    if let Some(d) = &cfg.dataset {
+        let spec = match (&d.env, d.steps, &d.path) {
+            (Some(env), Some(steps), _) => DatasetSpec::Generate {
+                env: env.clone(),
+                steps,
+                seed: d.seed,
+                action_noise: d.action_noise,
+            },
+            (_, _, Some(path)) => {
+                let path = std::fs::canonicalize(path)
+                    .map_err(|e| field("dataset.path", format!("{}: {e}", path.display())))?;
+                let sha256 = hdmi_shared::fs::file_sha256(&path)
+                    .map_err(|e| field("dataset.path", format!("{}: {e}", path.display())))?;
+                DatasetSpec::Load { path, sha256 }
+            }
+            _ => return Err(field("dataset", "give either env and steps or path")),
+        };
+        tasks.push(TaskSpec::new::<Dataset>(names::DATASET, &spec, &[])?);
+    }
+    let dataset = [names::DATASET.to_owned()];
+    if let Some(ex) = &job.extract {
+        let extract = |extract: &ExtractConfig, shard, format| ExtractSpec {
+            extract: extract.clone(),
+            shard,
+            format,
+        };
+        let cluster = extract(ex, None, None);
+        tasks.push(TaskSpec::new::<Cluster>(names::CLUSTER, &cluster, &dataset)?);
+        let mut shard_deps = vec![names::DATASET.to_owned(), names::CLUSTER.to_owned()];
+        if ex.extractor == Extractor::Sorb {
+            // The critic reads neither the clustering nor the segments: leaving them out of its
+            // spec keeps its content address, and its trained networks, when they change. (The
+            // search stays: its MaxDist is checked against the critic's bins.)
+            let own = ExtractConfig {
+                cluster: Default::default(),
+                segments: Default::default(),
+                ..ex.clone()
+            };
+            let critic = extract(&own, None, None);
+            tasks.push(TaskSpec::new::<Critic>(names::CRITIC, &critic, &dataset)?);
+            shard_deps.push(names::CRITIC.into());
+        }
+        let n = cfg.runtime.subgoal_shards;
+        let mut assemble_deps = vec![names::DATASET.to_owned()];
+        for i in 0..n {
+            let name = names::subgoals(i);
+            let shard = ShardSpec { index: i as usize, count: n as usize };
+            let spec = extract(ex, Some(shard), Some(store::FORMAT));
+            tasks.push(TaskSpec::new::<Subgoals>(&name, &spec, &shard_deps)?);
+            assemble_deps.push(name);
+        }
+        let spec = extract(ex, None, Some(store::FORMAT));
+        tasks.push(TaskSpec::new::<Assemble>(names::ASSEMBLE, &spec, &assemble_deps)?);
+    }
+    for model in &job.flat_models {
+        let spec = TrainSpec { train: model.config.clone(), warm_start: None };
+        tasks.push(TaskSpec::new::<Train>(model.task(), &spec, &dataset)?);
+    }
+    for (level, config) in &job.levels {
+        let spec = LevelSpec { level: config.clone(), warm_start: None };
+        let deps = [names::ASSEMBLE.to_owned()];
+        tasks.push(TaskSpec::new::<TrainLevel>(level_task(*level), &spec, &deps)?);
+    }
+    let resolved = serde_json::to_value(cfg).map_err(|e| field("", e.to_string()))?;
+    if let Some(e) = &cfg.evaluate {
+        plan_evaluation(job, e, &resolved, &mut tasks)?;
+    }
+    if let Some(s) = &cfg.sleep {
+        for index in 0..s.tasks {
+            let spec = SleepSpec { ms: s.ms, index, value: s.value, steps: s.steps };
+            tasks.push(TaskSpec::new::<Sleep>(format!("sleep-{index}"), &spec, &[])?);
+        }
+    }
+    Ok(JobPlan { name: cfg.name.clone(), resolved, tasks })
+}
+
+/// The training task of each level.
+fn level_task(level: Level) -> &'static str {
+    match level {
+        Level::Goal => names::TRAIN_GOAL,
+        Level::Trajectory => names::TRAIN_TRAJECTORY,
+        Level::InverseDynamics => names::TRAIN_INVERSE,
+    }
+}
+
+/// The HDMI pipeline's job planner, for the coordinator: a job config into its task DAG (not to
+/// be confused with the workers' `HdmiPlanner`, which plans actions: Alg. 3/5).
+pub struct JobPlanner;
+
+impl Planner for JobPlanner {
+    fn plan(&self, config_toml: &str, origin: &str) -> Result<JobPlan, ConfigError> {
+        plan(&parse(config_toml, origin)?)
+    }
+}
+
+/// The evaluation tasks of every row and protocol, the reference rows, and the report.
+fn plan_evaluation(
+    job: &Job,
+    e: &EvaluateConfig,
+    resolved: &serde_json::Value,
+    tasks: &mut Vec<TaskSpec>,
+) -> Result<(), ConfigError> {
+    let cfg = &job.config;
+    let env = job.eval_env().ok_or_else(|| field("dataset.env", "evaluation needs the map"))?;
+    let refs = hdmi_sim::ref_scores::normalizing(&env)
+        .ok_or_else(|| field("dataset.env", format!("{env} has no reference scores")))?;
+    let time_limit =
+        hdmi_sim::Maze::by_name(&env).map_err(|e| field("dataset.env", e.to_string()))?.time_limit;
+    // (label, task-name slug, planner, deps, is a variant) per row.
+    let mut rows: Vec<(String, String, PlannerSpec, Vec<String>, bool)> = Vec::new();
+    let row = |planner: &PlannerSpec, variant: Option<&str>| {
+        let (label, slug) = match planner {
+            PlannerSpec::Hdmi(_) => ("HDMI", "hdmi"),
+            PlannerSpec::Flat(_) => ("Flat diffuser", "flat"),
+            PlannerSpec::Diffuser(_) => ("Diffuser-style", "diffuser"),
+        };
+        // The trainers whose checkpoints the evaluation loads.
+        let deps: Vec<String> = model_inputs(planner).iter().map(|&n| n.to_owned()).collect();
+        match variant {
+            None => (label.to_owned(), slug.to_owned(), planner.clone(), deps, false),
+            Some(v) => {
+                (format!("{label} ({v})"), format!("{slug}-{v}"), planner.clone(), deps, true)
+            }
+        }
+    };
+    if cfg.hdmi.is_some() {
+        rows.push(row(&PlannerSpec::Hdmi(e.planner.clone()), None));
+    }
+    if cfg.train.is_some() {
+        rows.push(row(&PlannerSpec::Flat(e.flat_planner.clone()), None));
+    }
+    if cfg.diffuser.is_some() {
+        rows.push(row(&PlannerSpec::Diffuser(e.diffuser_planner.clone()), None));
+    }
+    for (_, name, planner) in e.variants.all() {
+        rows.push(row(&planner, Some(name)));
+    }
+    let mut report_deps: Vec<String> = tasks.iter().map(|t| t.name.clone()).collect();
+    for (label, slug, planner, deps, variant) in rows {
+        if let (Some(p), false) = (&e.progress, variant) {
+            let spec = EvalSpec {
+                label: label.clone(),
+                env: env.clone(),
+                protocol: p.protocol,
+                episodes: p.episodes,
+                first_episode: 0,
+                seed: e.seed,
+                planning_seed: 0,
+                ref_min: refs.min,
+                ref_max: refs.max,
+                time_limit: Some(time_limit),
+                record_paths: 0,
+                planner: planner.clone(),
+                every: Some(p.every),
+            };
+            let name = format!("progress-{slug}");
+            let mut follower = TaskSpec::new::<Evaluate>(&name, &spec, &deps)?;
+            follower.follows = deps.clone();
+            tasks.push(follower);
+            report_deps.push(name);
+        }
+        for protocol in &e.protocols {
+            let p = match protocol {
+                Protocol::SingleTask => "single",
+                Protocol::Multi2d => "multi2d",
+            };
+            // Task `evaluate-{slug}-{p}-{i}` runs shard i % shards of planning seed i / shards;
+            // episode indices run on over the seeds, so every episode has its own seed.
+            let mut first = 0;
+            for seed in 0..e.planning_seeds {
+                for shard in 0..e.shards {
+                    let i = seed * e.shards + shard;
+                    let episodes =
+                        e.episodes / e.shards + usize::from(shard < e.episodes % e.shards);
+                    let spec = EvalSpec {
+                        label: label.clone(),
+                        env: env.clone(),
+                        protocol: *protocol,
+                        episodes,
+                        first_episode: first,
+                        seed: e.seed,
+                        planning_seed: seed,
+                        ref_min: refs.min,
+                        ref_max: refs.max,
+                        time_limit: Some(time_limit),
+                        record_paths: if i == 0 { e.record_paths } else { 0 },
+                        planner: planner.clone(),
+                        every: None,
+                    };
+                    first += episodes;
+                    let name = format!("evaluate-{slug}-{p}-{i}");
+                    tasks.push(TaskSpec::new::<Evaluate>(&name, &spec, &deps)?);
+                    report_deps.push(name);
+                }
+            }
+        }
+    }
+    let reference = ReferenceSpec { env, episodes: e.reference_episodes, seed: e.seed };
+    tasks.push(TaskSpec::new::<Reference>(names::REFERENCE, &reference, &[])?);
+    report_deps.push(names::REFERENCE.into());
+    let report = ReportSpec { name: cfg.name.clone(), config: Some(resolved.clone()) };
+    tasks.push(TaskSpec::new::<Report>(names::REPORT, &report, &report_deps)?);
+    Ok(())
+}

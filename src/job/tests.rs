@@ -1,0 +1,357 @@
+//! The job planner's tests: validation errors, DAG shapes, content keys.
+
+use std::collections::BTreeMap;
+
+use hdmi_coordinator::ConfigError;
+use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Protocol};
+use hdmi_workers::planner::{ActionRule, FlatPlannerConfig};
+use serde_json::json;
+
+use super::plan::{JobPlanner, plan};
+use super::validate::parse;
+
+fn err(text: &str) -> ConfigError {
+    parse(text, "test.toml").unwrap_err()
+}
+
+#[test]
+fn errors_name_the_field_path() {
+    let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n";
+    assert_eq!(err(&format!("{base}bogus = 1\n")).field, "dataset.bogus");
+    assert_eq!(err(&format!("{base}[runtime]\nworkers = 0\n")).field, "runtime.workers");
+    assert_eq!(
+        err("name = \"j\"\n[dataset]\nenv = \"maze2d-nowhere\"\nsteps = 1\n").field,
+        "dataset.env"
+    );
+    assert_eq!(
+        err("name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 0\n").field,
+        "dataset.steps"
+    );
+    assert_eq!(err(&format!("{base}[train.train]\nsteps = \"many\"\n")).field, "train.train.steps");
+    assert_eq!(err(&format!("{base}[train.train]\nsteps = 0\n")).field, "train.train.steps");
+    let e = err(&format!("{base}[subgoals]\n[subgoals.data]\ngoal_dims = 2\npath = \"x\"\n"));
+    assert_eq!(e.field, "subgoals.data.path");
+    let e = err(&format!(
+        "{base}[subgoals]\n[subgoals.data]\ngoal_dims = 2\n[subgoals.search]\nmax_dist = 99.0\n"
+    ));
+    assert_eq!(e.field, "subgoals.search.max_dist", "{e}");
+    assert_eq!(err("name = \"a b\"\n[sleep]\ntasks = 1\n").field, "name");
+    assert!(err("name = \n").message.contains("test.toml"));
+}
+
+/// Every job config shipped in `configs/` (all but the `flat-*` and `subgoals-*` stage
+/// configs) parses and plans.
+#[test]
+fn shipped_job_configs_plan() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let mut checked = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        if name.ends_with(".toml")
+            && !name.starts_with("flat-")
+            && !name.starts_with("subgoals-")
+            && !name.starts_with("sweep-")
+        {
+            let text = std::fs::read_to_string(&path).unwrap();
+            plan(&parse(&text, &name).unwrap_or_else(|e| panic!("{name}: {e}"))).unwrap();
+            checked += 1;
+        }
+    }
+    assert!(checked >= 1, "no job config in {}", dir.display());
+}
+
+/// The shipped job configs, as (file name, text).
+fn shipped_job_configs() -> Vec<(String, String)> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let mut configs: Vec<(String, String)> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .filter_map(|path| {
+            let name = path.file_name()?.to_string_lossy().into_owned();
+            let job = name.ends_with(".toml")
+                && !["flat-", "subgoals-", "sweep-"].iter().any(|p| name.starts_with(p));
+            job.then(|| (name, std::fs::read_to_string(&path).unwrap()))
+        })
+        .collect();
+    configs.sort();
+    configs
+}
+
+/// The content address of every task of every shipped job config, as recorded in
+/// `tests/data/content_keys.json` by the code before task specs were typed (commit
+/// ccee25c): a change to how specs are built or serialized must not change what a task
+/// computes, or every user's cache would silently miss.
+#[test]
+fn shipped_job_configs_keep_their_content_keys() {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/content_keys.json");
+    let recorded: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let configs = shipped_job_configs();
+    assert_eq!(configs.len(), recorded["configs"].as_object().unwrap().len());
+    for (name, text) in configs {
+        let dag =
+            hdmi_coordinator::dag::Dag::new(&plan(&parse(&text, &name).unwrap()).unwrap()).unwrap();
+        let keys: BTreeMap<String, String> =
+            dag.tasks.iter().map(|t| t.name.clone()).zip(dag.keys).collect();
+        let want: BTreeMap<String, String> =
+            serde_json::from_value(recorded["configs"][&name].clone())
+                .unwrap_or_else(|e| panic!("{name} is not recorded: {e}"));
+        assert_eq!(keys, want, "{name}");
+    }
+}
+
+/// Every sweep file shipped in `configs/` loads, and its parameters are fields of its base.
+#[test]
+fn shipped_sweep_files_check_against_their_base() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let mut checked = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        if name.starts_with("sweep-") && name.ends_with(".toml") {
+            let text = hdmi_coordinator::sweep::Sweep::inline_file(&path).unwrap();
+            let sweep = hdmi_coordinator::sweep::Sweep::from_text(&text, &name).unwrap();
+            sweep.check(&JobPlanner, &name).unwrap_or_else(|e| panic!("{name}: {e}"));
+            checked += 1;
+        }
+    }
+    assert!(checked >= 1, "no sweep file in {}", dir.display());
+}
+
+#[test]
+fn the_dag_has_one_subgoal_task_per_shard() {
+    let text = "name = \"j\"\n[runtime]\nsubgoal_shards = 3\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n\
+                [subgoals]\n[subgoals.data]\ngoal_dims = 2\n[train]\n";
+    let p = plan(&parse(text, "t").unwrap()).unwrap();
+    let names: Vec<&str> = p.tasks.iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "dataset",
+            "cluster",
+            "critic",
+            "subgoals-0",
+            "subgoals-1",
+            "subgoals-2",
+            "assemble",
+            "train"
+        ]
+    );
+    let assemble = p.tasks.iter().find(|t| t.name == "assemble").unwrap();
+    assert_eq!(assemble.deps, ["dataset", "subgoals-0", "subgoals-1", "subgoals-2"]);
+    assert_eq!(p.tasks[3].deps, ["dataset", "cluster", "critic"]);
+    hdmi_coordinator::dag::Dag::new(&p).unwrap();
+}
+
+#[test]
+fn progress_tasks_follow_their_rows_trainers() {
+    let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                [evaluate]\nepisodes = 2\n";
+    let p =
+        plan(&parse(&format!("{base}[evaluate.progress]\nevery = 50\n"), "t").unwrap()).unwrap();
+    let progress = p.tasks.iter().find(|t| t.name == "progress-flat").unwrap();
+    assert_eq!(
+        (progress.deps.as_slice(), progress.follows.as_slice()),
+        (&["train".to_owned()][..], &["train".to_owned()][..])
+    );
+    let spec: EvalSpec = serde_json::from_value(progress.spec.clone()).unwrap();
+    assert_eq!((spec.every, spec.episodes, spec.protocol), (Some(50), 10, Protocol::SingleTask));
+    let report = p.tasks.iter().find(|t| t.name == "report").unwrap();
+    assert!(report.deps.contains(&progress.name));
+    // The final evaluation tasks do not follow: they start when training is done.
+    let last = p.tasks.iter().find(|t| t.name == "evaluate-flat-single-0").unwrap();
+    assert!(last.follows.is_empty() && last.spec.get("every").is_none());
+    // Both carry the map's episode length, their progress total (D4RL registers umaze
+    // with max_episode_steps = 300).
+    let last: EvalSpec = serde_json::from_value(last.spec.clone()).unwrap();
+    assert_eq!((spec.time_limit, last.time_limit), (Some(300), Some(300)));
+    hdmi_coordinator::dag::Dag::new(&p).unwrap();
+    let e = err(&format!("{base}[evaluate.progress]\nevery = 0\n"));
+    assert_eq!(e.field, "evaluate.progress.every");
+    let e = err(&format!("{base}[evaluate.progress]\nevery = 5\nepisodes = 0\n"));
+    assert_eq!(e.field, "evaluate.progress.episodes");
+    let e = err(&format!("{base}[evaluate.progress]\nevery = 5\nsteps = 1\n"));
+    assert_eq!(e.field, "evaluate.progress.steps", "{e}");
+}
+
+#[test]
+fn a_lookahead_without_the_waypoint_rule_is_refused_naming_its_planner() {
+    let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                [evaluate]\nepisodes = 2\n";
+    let ok = format!("{base}[evaluate.flat_planner]\naction = \"waypoint\"\nlookahead = 0.6\n");
+    plan(&parse(&ok, "t").unwrap()).unwrap();
+    for section in ["planner", "flat_planner"] {
+        let e = err(&format!("{base}[evaluate.{section}]\naction = \"track\"\nlookahead = 0.6\n"));
+        assert_eq!(e.field, format!("evaluate.{section}.lookahead"), "{e}");
+    }
+}
+
+#[test]
+fn variants_add_rows_over_the_same_trained_models() {
+    let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                [evaluate]\nepisodes = 3\nshards = 2\n";
+    let variant = "[evaluate.variants.flat.track]\naction = \"track\"\n";
+    let p = plan(&parse(&format!("{base}{variant}"), "t").unwrap()).unwrap();
+    let names: Vec<&str> = p.tasks.iter().map(|t| t.name.as_str()).collect();
+    for shard in ["0", "1"] {
+        let name = format!("evaluate-flat-track-single-{shard}");
+        let t = p.tasks.iter().find(|t| t.name == name).unwrap_or_else(|| panic!("{names:?}"));
+        assert_eq!(t.deps, ["train"]);
+        let spec: EvalSpec = serde_json::from_value(t.spec.clone()).unwrap();
+        assert_eq!(spec.label, "Flat diffuser (track)");
+        let PlannerSpec::Flat(f) = spec.planner else { panic!("{:?}", spec.planner) };
+        assert_eq!(f.action, ActionRule::Track);
+        assert!(p.tasks.iter().any(|t| t.name == format!("evaluate-flat-single-{shard}")));
+    }
+    let report = p.tasks.iter().find(|t| t.name == "report").unwrap();
+    assert!(report.deps.iter().any(|d| d == "evaluate-flat-track-single-1"));
+    hdmi_coordinator::dag::Dag::new(&p).unwrap();
+    // A bad name, a kind whose models the job does not train, and a bad knob are refused.
+    let e = err(&format!("{base}[evaluate.variants.flat.\"a b\"]\n"));
+    assert_eq!(e.field, "evaluate.variants.flat.a b", "{e}");
+    let e = err(&format!("{base}[evaluate.variants.hdmi.paper]\n"));
+    assert_eq!(e.field, "evaluate.variants.hdmi.paper", "{e}");
+    assert!(e.message.contains("[hdmi]"), "{e}");
+    let e = err(&format!("{base}{variant}lookahead = 0.5\n"));
+    assert_eq!(e.field, "evaluate.variants.flat.track.lookahead", "{e}");
+}
+
+#[test]
+fn planning_seeds_give_each_seed_its_own_episodes_and_keep_one_seed_jobs_as_they_were() {
+    let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                [evaluate]\nepisodes = 5\nshards = 2\nprotocols = [\"single_task\"]\n";
+    let specs = |text: &str| -> Vec<(String, EvalSpec, serde_json::Value)> {
+        let p = plan(&parse(text, "t").unwrap()).unwrap();
+        p.tasks
+            .iter()
+            .filter(|t| t.name.starts_with("evaluate-"))
+            .map(|t| {
+                (t.name.clone(), serde_json::from_value(t.spec.clone()).unwrap(), t.spec.clone())
+            })
+            .collect()
+    };
+    let seeded = specs(&format!("{base}planning_seeds = 3\n"));
+    let got: Vec<(&str, usize, usize, usize)> = seeded
+        .iter()
+        .map(|(n, s, _)| (n.as_str(), s.planning_seed, s.first_episode, s.episodes))
+        .collect();
+    assert_eq!(
+        got,
+        [
+            ("evaluate-flat-single-0", 0, 0, 3),
+            ("evaluate-flat-single-1", 0, 3, 2),
+            ("evaluate-flat-single-2", 1, 5, 3),
+            ("evaluate-flat-single-3", 1, 8, 2),
+            ("evaluate-flat-single-4", 2, 10, 3),
+            ("evaluate-flat-single-5", 2, 13, 2),
+        ]
+    );
+    // Planning seed 0's tasks are the one-seed job's, to the JSON: the same cache keys, so
+    // giving a job more seeds reuses its evaluations. A one-seed spec has no
+    // `planning_seed`: it is the JSON jobs wrote before planning seeds existed.
+    let one = specs(base);
+    assert_eq!(one.len(), 2);
+    for (name, spec, json) in &one {
+        let (_, seeded_spec, seeded_json) = seeded.iter().find(|(n, _, _)| n == name).unwrap();
+        assert_eq!((spec, json), (seeded_spec, seeded_json));
+        assert!(json.get("planning_seed").is_none(), "{json}");
+    }
+    let e = err(&format!("{base}planning_seeds = 0\n"));
+    assert_eq!(e.field, "evaluate.planning_seeds", "{e}");
+}
+
+#[test]
+fn the_critic_keeps_its_spec_when_the_clustering_or_the_segments_change() {
+    let job = |extra: &str| {
+        let text = format!(
+            "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n\
+             [subgoals]\n[subgoals.data]\nstride = 5\ngoal_dims = 2\n{extra}"
+        );
+        let p = plan(&parse(&text, "t").unwrap()).unwrap();
+        let spec = |name: &str| p.tasks.iter().find(|t| t.name == name).unwrap().spec.clone();
+        (spec("critic"), spec("cluster"))
+    };
+    let (critic, cluster) = job("");
+    let (spliced_critic, spliced_cluster) =
+        job("[subgoals.cluster]\ntarget_size = 250\nsplice = 2\n[subgoals.segments]\nstates = 8\n");
+    assert_eq!(spliced_critic, critic);
+    assert_ne!(spliced_cluster, cluster);
+    let (trained_longer, _) = job("[subgoals.critic_train]\nsteps = 7\n");
+    assert_ne!(trained_longer, critic);
+}
+
+#[test]
+fn a_variant_changes_only_the_knobs_it_names() {
+    let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                [evaluate]\nepisodes = 2\nshards = 1\nprotocols = [\"single_task\"]\n\
+                [evaluate.flat_planner]\naction = \"waypoint\"\nlookahead = 0.6\n\
+                [evaluate.flat_planner.plan]\nreplan_every = 1\n\
+                [evaluate.flat_planner.plan.sampler]\n\
+                method = { kind = \"ddim\", steps = 10, eta = 0.0 }\n";
+    let variant = "[evaluate.variants.flat.far]\nlookahead = 1.0\nplan = { replan_every = 4 }\n";
+    let cfg = parse(&format!("{base}{variant}"), "t").unwrap().config;
+    let main = &cfg.evaluate.as_ref().unwrap().flat_planner;
+    let far = &cfg.evaluate.as_ref().unwrap().variants.flat["far"];
+    assert_eq!(far.action, ActionRule::Waypoint);
+    assert_eq!(far.lookahead, 1.0);
+    assert_eq!(far.plan.replan_every, 4);
+    assert_eq!(far.plan.sampler, main.plan.sampler, "the nested sampler is kept");
+    assert_ne!(far.plan.sampler, FlatPlannerConfig::default().plan.sampler);
+    // Another action rule inherits the lookahead, which only the waypoint rule reads.
+    let e = err(&format!("{base}[evaluate.variants.flat.track]\naction = \"track\"\n"));
+    assert_eq!(e.field, "evaluate.variants.flat.track.lookahead", "{e}");
+    let track = "[evaluate.variants.flat.track]\naction = \"track\"\nlookahead = 0.0\n";
+    parse(&format!("{base}{track}"), "t").unwrap();
+}
+
+#[test]
+fn the_diffuser_style_baseline_trains_its_own_flat_model_and_plans_once() {
+    let base = "name = \"j\"\n[dataset]\nenv = \"maze2d-umaze\"\nsteps = 100\n[train]\n\
+                [train.data]\nhorizon = 20\n[diffuser]\n[diffuser.data]\nhorizon = 128\n\
+                [evaluate]\nepisodes = 2\nshards = 1\nprotocols = [\"single_task\"]\n";
+    let variant = "[evaluate.variants.diffuser.inverse]\naction = \"inverse_dynamics\"\n";
+    let p = plan(&parse(&format!("{base}{variant}"), "t").unwrap()).unwrap();
+    hdmi_coordinator::dag::Dag::new(&p).unwrap();
+    let task = |name: &str| p.tasks.iter().find(|t| t.name == name).unwrap();
+    let horizon = |name: &str| task(name).spec["train"]["data"]["horizon"].clone();
+    assert_eq!((horizon("train"), horizon("train-diffuser")), (json!(20), json!(128)));
+    assert_eq!(
+        (task("train-diffuser").kind.as_str(), &task("train-diffuser").deps[..]),
+        ("train", &["dataset".to_owned()][..])
+    );
+    for (name, action) in [
+        ("evaluate-diffuser-single-0", ActionRule::Track),
+        ("evaluate-diffuser-inverse-single-0", ActionRule::InverseDynamics),
+    ] {
+        let t = task(name);
+        assert_eq!(t.deps, ["train-diffuser"], "{name}");
+        let spec: EvalSpec = serde_json::from_value(t.spec.clone()).unwrap();
+        let PlannerSpec::Diffuser(d) = spec.planner else { panic!("{:?}", spec.planner) };
+        // Diffuser's protocol unless told otherwise: plan once, DDPM over all K steps.
+        assert_eq!((d.action, d.plan.replan_every), (action, 0), "{name}");
+        assert_eq!(d.plan.sampler.method, hdmi_workers::diffusion::Method::Ddpm);
+        assert!(spec.label.starts_with("Diffuser-style"), "{}", spec.label);
+    }
+    assert!(task("report").deps.iter().any(|d| d == "evaluate-diffuser-inverse-single-0"));
+    // The short-horizon flat row keeps its own planner and model.
+    assert_eq!(task("evaluate-flat-single-0").deps, ["train"]);
+    // Errors name the diffuser's own sections.
+    let e = err(&format!("{base}[diffuser.train]\nsteps = 0\n"));
+    assert_eq!(e.field, "diffuser.train.steps", "{e}");
+    let e = err(&format!("{base}[diffuser.run]\nout = \"x\"\n"));
+    assert_eq!(e.field, "diffuser.run.out", "{e}");
+    let cut = |goal: &str| {
+        format!("{base}[diffuser.data.segmentation]\nkind = \"diffuser\"\ngoal = {goal}\n")
+    };
+    let e = err(&cut("[3.0, 1.0]"));
+    assert_eq!(e.field, "diffuser.data.segmentation.goal", "{e}");
+    let fixed = hdmi_sim::Maze::by_name("maze2d-umaze").unwrap().goal_xy();
+    plan(&parse(&cut(&format!("[{:?}, {:?}]", fixed[0], fixed[1])), "t").unwrap()).unwrap();
+    let e = err(&format!("{base}[evaluate.diffuser_planner]\nlookahead = 0.5\n"));
+    assert_eq!(e.field, "evaluate.diffuser_planner.lookahead", "{e}");
+    let no_diffuser = base.replace("[diffuser]\n[diffuser.data]\nhorizon = 128\n", "");
+    let e = err(&format!("{no_diffuser}{variant}"));
+    assert_eq!(e.field, "evaluate.variants.diffuser.inverse", "{e}");
+}

@@ -1,0 +1,340 @@
+//! Parsing and validating a job config once, into a [`Job`] whose stage configs are typed: the
+//! planner reads those and never parses a table again.
+
+use hdmi_coordinator::ConfigError;
+use hdmi_shared::task::names;
+use hdmi_workers::evaluate::PlannerSpec;
+use hdmi_workers::hierarchy::ExtractConfig;
+use hdmi_workers::train::{Level, LevelConfig, SegmentationConfig, TrainConfig};
+
+use super::config::{HdmiSection, JobConfig};
+
+/// A config error at field `path`.
+pub(super) fn field(path: &str, message: impl Into<String>) -> ConfigError {
+    ConfigError { field: path.to_owned(), message: message.into() }
+}
+
+/// Deserializes `value` as `T`, naming the failing field path under `prefix`.
+fn typed<T: serde::de::DeserializeOwned>(
+    value: toml::Value,
+    prefix: &str,
+) -> Result<T, ConfigError> {
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        let inner = e.path().to_string();
+        let path = match (prefix.is_empty(), inner == ".") {
+            (true, _) => inner,
+            (false, true) => prefix.to_owned(),
+            (false, false) => format!("{prefix}.{inner}"),
+        };
+        field(&path, e.into_inner().to_string())
+    })
+}
+
+/// Fills the fields a job sets itself (`run.out`, `data.path`), refusing them from the user.
+fn with_job_fields(table: toml::Table, section: &str) -> Result<toml::Value, ConfigError> {
+    with_fields(table, section, &[])
+}
+
+/// [`with_job_fields`], plus top-level `extra` keys set by the job.
+fn with_fields(
+    mut table: toml::Table,
+    section: &str,
+    extra: &[(&str, &str)],
+) -> Result<toml::Value, ConfigError> {
+    for (key, value) in extra {
+        if table.contains_key(*key) {
+            return Err(field(&format!("{section}.{key}"), "is set by the job: remove it"));
+        }
+        table.insert((*key).to_owned(), toml::Value::String((*value).to_owned()));
+    }
+    for (sub, key) in [("run", "out"), ("data", "path")] {
+        let entry = table.entry(sub).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let toml::Value::Table(t) = entry else {
+            return Err(field(&format!("{section}.{sub}"), "must be a table"));
+        };
+        if t.contains_key(key) {
+            return Err(field(
+                &format!("{section}.{sub}.{key}"),
+                "is set by the job (the task's output folder / the job's dataset): remove it",
+            ));
+        }
+        t.insert(key.to_owned(), toml::Value::String(String::new()));
+    }
+    Ok(toml::Value::Table(table))
+}
+
+fn workers_error(section: &str, e: hdmi_workers::Error) -> ConfigError {
+    match e {
+        hdmi_workers::Error::InvalidConfig { field: f, problem } => {
+            field(&format!("{section}.{f}"), problem)
+        }
+        other => field(section, other.to_string()),
+    }
+}
+
+/// A name that can be part of a folder's or a task's name: letters, digits, `-` or `_`.
+fn valid_name(name: &str) -> bool {
+    !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
+
+/// Makes each `[evaluate.variants.KIND.NAME]` table an overlay: it is merged over a copy of its
+/// row's own planner table (`evaluate.planner` for `hdmi`, `evaluate.flat_planner` for `flat`,
+/// `evaluate.diffuser_planner` for `diffuser`),
+/// nested tables key by key, so that a variant names only the knobs it changes. Anything that is
+/// not a table is left for the typed parse to refuse.
+fn overlay_variants(table: &mut toml::Table) {
+    fn merge(base: &mut toml::Table, over: toml::Table) {
+        for (key, value) in over {
+            match (base.get_mut(&key), value) {
+                (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+                (_, value) => {
+                    base.insert(key, value);
+                }
+            }
+        }
+    }
+    let Some(toml::Value::Table(evaluate)) = table.get_mut("evaluate") else { return };
+    for (kind, planner) in
+        [("hdmi", "planner"), ("flat", "flat_planner"), ("diffuser", "diffuser_planner")]
+    {
+        let base = match evaluate.get(planner) {
+            Some(toml::Value::Table(t)) => t.clone(),
+            _ => toml::Table::new(),
+        };
+        let Some(toml::Value::Table(variants)) = evaluate.get_mut("variants") else { return };
+        let Some(toml::Value::Table(named)) = variants.get_mut(kind) else { continue };
+        for (_, variant) in named.iter_mut() {
+            if let toml::Value::Table(over) = variant {
+                let mut merged = base.clone();
+                merge(&mut merged, std::mem::take(over));
+                *over = merged;
+            }
+        }
+    }
+}
+
+/// A validated job: its config as written, and every stage's config typed.
+#[derive(Clone, Debug)]
+pub struct Job {
+    /// The config, variants overlaid on their rows' planners: the resolved config the run folder
+    /// and the report quote.
+    pub config: JobConfig,
+    /// Subgoal extraction (`[subgoals]`).
+    pub extract: Option<ExtractConfig>,
+    /// The flat models (`[train]`, then `[diffuser]`).
+    pub flat_models: Vec<FlatModel>,
+    /// HDMI's three levels (`[hdmi.*]`): goal, trajectory, inverse dynamics.
+    pub levels: Vec<(Level, LevelConfig)>,
+}
+
+/// A flat model a job trains.
+#[derive(Clone, Debug)]
+pub struct FlatModel {
+    /// Its config section (`train`, `diffuser`).
+    pub section: &'static str,
+    /// Its config.
+    pub config: TrainConfig,
+}
+
+impl FlatModel {
+    /// The task that trains it (`train`, `train-diffuser`).
+    pub fn task(&self) -> String {
+        match self.section {
+            "train" => names::TRAIN.to_owned(),
+            other => format!("train-{other}"),
+        }
+    }
+}
+
+impl Job {
+    /// The map episodes run on: the dataset's.
+    pub fn eval_env(&self) -> Option<String> {
+        eval_env(&self.config)
+    }
+}
+
+/// Parses and validates a job config.
+pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
+    let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| {
+        field("", format!("{origin}: {}", e.to_string().trim_end().replace('\n', " ")))
+    })?;
+    overlay_variants(&mut table);
+    let cfg: JobConfig = typed(toml::Value::Table(table), "")?;
+    if !valid_name(&cfg.name) {
+        return Err(field("name", "must be letters, digits, `-` or `_` (it names the run folder)"));
+    }
+    let r = &cfg.runtime;
+    for (f, v) in [
+        ("runtime.workers", r.workers),
+        ("runtime.threads", r.threads),
+        ("runtime.worker_slots", r.worker_slots),
+        ("runtime.subgoal_shards", r.subgoal_shards),
+        ("runtime.max_attempts", r.max_attempts),
+    ] {
+        if v == 0 {
+            return Err(field(f, "must be at least 1"));
+        }
+    }
+    if let Some(d) = &cfg.dataset {
+        match (&d.env, d.steps, &d.path) {
+            (Some(env), Some(steps), None) => {
+                hdmi_sim::Maze::by_name(env).map_err(|e| field("dataset.env", e.to_string()))?;
+                if steps == 0 {
+                    return Err(field("dataset.steps", "must be at least 1"));
+                }
+                if r.sim_actors == 0 {
+                    return Err(field(
+                        "runtime.sim_actors",
+                        "a generated dataset needs a sim actor",
+                    ));
+                }
+            }
+            (None, None, Some(_)) => {}
+            (Some(_), None, None) => {
+                return Err(field("dataset.steps", "is needed with dataset.env"));
+            }
+            _ => {
+                return Err(field(
+                    "dataset",
+                    "give either env and steps (generate) or path (load)",
+                ));
+            }
+        }
+    }
+    if cfg.hdmi.is_some() && cfg.subgoals.is_none() {
+        return Err(field("hdmi", "trains on the hierarchical dataset: add [subgoals]"));
+    }
+    if let Some(e) = &cfg.evaluate {
+        if cfg.hdmi.is_none() && cfg.train.is_none() && cfg.diffuser.is_none() {
+            return Err(field(
+                "evaluate",
+                "has nothing to evaluate: add [hdmi], [train] and/or [diffuser]",
+            ));
+        }
+        if e.episodes == 0 {
+            return Err(field("evaluate.episodes", "must be at least 1"));
+        }
+        if e.shards == 0 || e.shards > e.episodes {
+            return Err(field("evaluate.shards", "must be between 1 and evaluate.episodes"));
+        }
+        if e.planning_seeds == 0 {
+            return Err(field("evaluate.planning_seeds", "must be at least 1"));
+        }
+        if e.protocols.is_empty() {
+            return Err(field("evaluate.protocols", "name at least one protocol"));
+        }
+        if r.sim_actors == 0 {
+            return Err(field("runtime.sim_actors", "evaluation needs a sim actor"));
+        }
+        if let Some(p) = &e.progress {
+            if p.every == 0 {
+                return Err(field("evaluate.progress.every", "must be at least 1 step"));
+            }
+            if p.episodes == 0 {
+                return Err(field("evaluate.progress.episodes", "must be at least 1"));
+            }
+        }
+        e.planner.validate().map_err(|err| workers_error("evaluate.planner", err))?;
+        e.flat_planner.validate().map_err(|err| workers_error("evaluate.flat_planner", err))?;
+        e.diffuser_planner
+            .validate()
+            .map_err(|err| workers_error("evaluate.diffuser_planner", err))?;
+        for (section, name, planner) in e.variants.all() {
+            if !valid_name(name) {
+                return Err(field(
+                    &section,
+                    "a variant's name must be letters, digits, `-` or `_`",
+                ));
+            }
+            let (trained, checked) = match &planner {
+                PlannerSpec::Hdmi(p) => (cfg.hdmi.is_some(), p.validate()),
+                PlannerSpec::Flat(p) => (cfg.train.is_some(), p.validate()),
+                PlannerSpec::Diffuser(p) => (cfg.diffuser.is_some(), p.validate()),
+            };
+            if !trained {
+                let why =
+                    "its kind's models are not trained here: add [hdmi], [train] or [diffuser]";
+                return Err(field(&section, why));
+            }
+            checked.map_err(|err| workers_error(&section, err))?;
+        }
+        if eval_env(&cfg).is_none() {
+            return Err(field("dataset.env", "evaluation needs the map: give dataset.env"));
+        }
+    }
+    if cfg.dataset.is_none()
+        && (cfg.subgoals.is_some() || cfg.train.is_some() || cfg.diffuser.is_some())
+    {
+        return Err(field("dataset", "is needed by [subgoals], [train] and [diffuser]"));
+    }
+    if cfg.dataset.is_none() && cfg.sleep.is_none() {
+        return Err(field("", "the job has nothing to do: add [dataset] (and stages) or [sleep]"));
+    }
+    let extract = cfg.subgoals.as_ref().map(extract_config).transpose()?;
+    let mut flat_models = Vec::new();
+    for (section, t) in flat_sections(&cfg) {
+        let tc = train_config(t, section)?;
+        // Diffuser's cut is at the map's fixed goal: refuse any other point.
+        if let (SegmentationConfig::Diffuser { goal, .. }, Some(env)) =
+            (tc.data.segmentation, eval_env(&cfg))
+        {
+            let fixed = hdmi_sim::Maze::by_name(&env)
+                .map_err(|e| field("dataset.env", e.to_string()))?
+                .goal_xy();
+            if goal.iter().zip(fixed).any(|(g, f)| (f64::from(*g) - f).abs() > 1e-6) {
+                return Err(field(
+                    &format!("{section}.data.segmentation.goal"),
+                    format!("must be {env}'s fixed goal, [{}, {}]", fixed[0], fixed[1]),
+                ));
+            }
+        }
+        flat_models.push(FlatModel { section, config: tc });
+    }
+    let levels = match &cfg.hdmi {
+        Some(h) => h.levels().into_iter().map(|(l, t)| Ok((l, level_config(l, t)?))).collect(),
+        None => Ok(Vec::new()),
+    }?;
+    Ok(Job { config: cfg, extract, flat_models, levels })
+}
+
+impl HdmiSection {
+    fn levels(&self) -> [(Level, &toml::Table); 3] {
+        [
+            (Level::Goal, &self.goal),
+            (Level::Trajectory, &self.trajectory),
+            (Level::InverseDynamics, &self.inverse_dynamics),
+        ]
+    }
+}
+
+fn level_config(level: Level, t: &toml::Table) -> Result<LevelConfig, ConfigError> {
+    let section = format!("hdmi.{}", level.as_str());
+    let cfg: LevelConfig =
+        typed(with_fields(t.clone(), &section, &[("level", level.as_str())])?, &section)?;
+    cfg.validate().map_err(|e| workers_error(&section, e))?;
+    Ok(cfg)
+}
+
+/// The map episodes run on: the dataset's.
+fn eval_env(cfg: &JobConfig) -> Option<String> {
+    cfg.dataset.as_ref().and_then(|d| d.env.clone())
+}
+
+fn extract_config(t: &toml::Table) -> Result<ExtractConfig, ConfigError> {
+    let cfg: ExtractConfig = typed(with_job_fields(t.clone(), "subgoals")?, "subgoals")?;
+    cfg.validate().map_err(|e| workers_error("subgoals", e))?;
+    Ok(cfg)
+}
+
+/// The flat models' config sections, as (section, table).
+fn flat_sections(cfg: &JobConfig) -> impl Iterator<Item = (&'static str, &toml::Table)> {
+    [("train", &cfg.train), ("diffuser", &cfg.diffuser)]
+        .into_iter()
+        .filter_map(|(section, t)| Some((section, t.as_ref()?)))
+}
+
+fn train_config(t: &toml::Table, section: &str) -> Result<TrainConfig, ConfigError> {
+    let cfg: TrainConfig = typed(with_job_fields(t.clone(), section)?, section)?;
+    cfg.validate().map_err(|e| workers_error(section, e))?;
+    Ok(cfg)
+}
