@@ -62,7 +62,7 @@ pub fn job_view(s: &Scheduler, id: u64) -> Option<api::Job> {
             id: t.record.id,
             name: t.record.name.clone(),
             kind: t.record.kind.clone(),
-            state: t.record.state,
+            state: t.record.state.into(),
             depends_on: t.record.deps.clone(),
             key: t.record.key.clone(),
             attempts: t.record.attempts,
@@ -78,7 +78,7 @@ pub fn job_view(s: &Scheduler, id: u64) -> Option<api::Job> {
     Some(api::Job {
         id,
         name: job.record.name.clone(),
-        state: job.record.state,
+        state: job.record.state.into(),
         error: job.record.error.clone(),
         out: job.record.out.to_string_lossy().into_owned(),
         tasks,
@@ -283,7 +283,7 @@ impl Coordinator for Api {
             let s = self.shared.lock();
             let task =
                 s.tasks.get(&id).ok_or_else(|| Status::not_found(format!("no task {id}")))?;
-            if task.record.state != TaskState::Done as i32 {
+            if task.record.state != TaskState::Done {
                 return Err(Status::failed_precondition(format!("task {id} is not done")));
             }
             task.record.out.clone()
@@ -448,7 +448,7 @@ pub fn sweep_view(s: &Scheduler, id: u64, with_checkpoints: bool) -> Option<api:
     Some(api::Sweep {
         id,
         name: run.record.name.clone(),
-        state: run.record.state,
+        state: run.record.state.into(),
         error: run.record.error.clone(),
         objective_task: o.task.clone(),
         objective_metric: o.metric.clone(),
@@ -462,7 +462,7 @@ pub fn sweep_view(s: &Scheduler, id: u64, with_checkpoints: bool) -> Option<api:
             .iter()
             .map(|t| api::Trial {
                 index: t.index as u32,
-                state: t.state,
+                state: t.state.into(),
                 params_json: t.point.to_string(),
                 job_ids: t.jobs.clone(),
                 has_value: t.value.is_some(),

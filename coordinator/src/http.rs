@@ -18,7 +18,7 @@ use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
-use hdmi_shared::api::{JobState, SweepState, TaskState};
+use hdmi_shared::api::TaskState;
 use serde_json::{Value, json};
 
 use crate::scheduler::Scheduler;
@@ -77,38 +77,6 @@ async fn dashboard(State(h): State<Arc<Http>>, headers: HeaderMap, Query(p): Par
     ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], DASHBOARD).into_response()
 }
 
-fn state_name(s: i32) -> &'static str {
-    match TaskState::try_from(s) {
-        Ok(TaskState::Waiting) => "waiting",
-        Ok(TaskState::Ready) => "ready",
-        Ok(TaskState::Running) => "running",
-        Ok(TaskState::Done) => "done",
-        Ok(TaskState::Failed) => "failed",
-        Ok(TaskState::Cancelled) => "cancelled",
-        _ => "unknown",
-    }
-}
-
-fn job_state_name(s: i32) -> &'static str {
-    match JobState::try_from(s) {
-        Ok(JobState::Running) => "running",
-        Ok(JobState::Done) => "done",
-        Ok(JobState::Failed) => "failed",
-        Ok(JobState::Cancelled) => "cancelled",
-        _ => "unknown",
-    }
-}
-
-fn sweep_state_name(s: i32) -> &'static str {
-    match SweepState::try_from(s) {
-        Ok(SweepState::Running) => "running",
-        Ok(SweepState::Done) => "done",
-        Ok(SweepState::Failed) => "failed",
-        Ok(SweepState::Cancelled) => "cancelled",
-        _ => "unknown",
-    }
-}
-
 /// The dashboard's data: jobs (newest first) with their DAGs, sweeps with trials, workers.
 pub fn overview_json(s: &Scheduler) -> Value {
     let jobs: Vec<Value> = s
@@ -123,7 +91,7 @@ pub fn overview_json(s: &Scheduler) -> Value {
                 .map(|t| {
                     let r = &t.record;
                     json!({
-                        "id": r.id, "name": r.name, "kind": r.kind, "state": state_name(r.state),
+                        "id": r.id, "name": r.name, "kind": r.kind, "state": r.state.name(),
                         "deps": r.deps, "follows": r.follows, "cached": r.cached, "worker": r.worker, "error": r.error,
                         "progress": [t.progress.0, t.progress.1], "message": t.progress.2,
                         "metrics": r.summary.get("metrics"),
@@ -131,7 +99,7 @@ pub fn overview_json(s: &Scheduler) -> Value {
                 })
                 .collect();
             json!({
-                "id": j.record.id, "name": j.record.name, "state": job_state_name(j.record.state),
+                "id": j.record.id, "name": j.record.name, "state": j.record.state.name(),
                 "error": j.record.error, "created": j.record.created, "tasks": tasks,
             })
         })
@@ -147,14 +115,14 @@ pub fn overview_json(s: &Scheduler) -> Value {
                 .iter()
                 .map(|t| {
                     json!({
-                        "index": t.index, "state": t.state, "params": t.point, "value": t.value,
+                        "index": t.index, "state": t.state as i32, "params": t.point, "value": t.value,
                         "jobs": t.jobs, "error": t.error,
                     })
                 })
                 .collect();
             json!({
                 "id": run.record.id, "name": run.record.name,
-                "state": sweep_state_name(run.record.state), "error": run.record.error,
+                "state": run.record.state.name(), "error": run.record.error,
                 "metric": o.metric, "mode": if o.mode == crate::sweep::Mode::Max { "max" } else { "min" },
                 "num_trials": run.sweep.num_trials, "params": run.sweep.space.keys().collect::<Vec<_>>(),
                 "trials": trials,
@@ -240,7 +208,7 @@ pub fn prometheus_text(s: &Scheduler) -> String {
             .map(|k| (*k, 0.0))
             .collect();
     for t in s.tasks.values() {
-        *by_state.entry(state_name(t.record.state)).or_default() += 1.0;
+        *by_state.entry(t.record.state.name()).or_default() += 1.0;
     }
     let ready = by_state.get("ready").copied().unwrap_or(0.0);
     gauge(
@@ -255,7 +223,7 @@ pub fn prometheus_text(s: &Scheduler) -> String {
     );
     let mut jobs: BTreeMap<&str, f64> = BTreeMap::new();
     for j in s.jobs.values() {
-        *jobs.entry(job_state_name(j.record.state)).or_default() += 1.0;
+        *jobs.entry(j.record.state.name()).or_default() += 1.0;
     }
     gauge(
         "hdmi_jobs",
@@ -264,7 +232,7 @@ pub fn prometheus_text(s: &Scheduler) -> String {
     );
     let mut sweeps: BTreeMap<&str, f64> = BTreeMap::new();
     for r in s.sweeps.values() {
-        *sweeps.entry(sweep_state_name(r.record.state)).or_default() += 1.0;
+        *sweeps.entry(r.record.state.name()).or_default() += 1.0;
     }
     gauge(
         "hdmi_sweeps",
@@ -272,7 +240,7 @@ pub fn prometheus_text(s: &Scheduler) -> String {
         sweeps.into_iter().map(|(k, v)| (format!("{{state=\"{k}\"}}"), v)).collect(),
     );
     let mut speeds = Vec::new();
-    for t in s.tasks.values().filter(|t| t.record.state == TaskState::Running as i32) {
+    for t in s.tasks.values().filter(|t| t.record.state == TaskState::Running) {
         let last = s
             .journal()
             .metrics(t.record.id)

@@ -6,7 +6,19 @@ use std::path::{Path, PathBuf};
 
 use rusqlite::{Connection, OptionalExtension, params};
 
+use hdmi_shared::api::{JobState, SweepState, TaskState, TrialState};
+
 use crate::error::{Error, Result};
+
+/// Reads column `idx` as a state enum (stored as its proto number), refusing numbers it does not
+/// know.
+fn state_column<S: TryFrom<i32>>(r: &rusqlite::Row<'_>, idx: usize) -> rusqlite::Result<S> {
+    let n: i32 = r.get(idx)?;
+    S::try_from(n).map_err(|_| {
+        let why = format!("column {idx} holds state {n}, which this coordinator does not know");
+        rusqlite::Error::FromSqlConversionFailure(idx, rusqlite::types::Type::Integer, why.into())
+    })
+}
 
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS jobs (
@@ -76,8 +88,8 @@ pub struct TaskRecord {
     pub key: String,
     /// Output folder.
     pub out: PathBuf,
-    /// `TaskState` as its proto number.
-    pub state: i32,
+    /// Its state.
+    pub state: TaskState,
     /// Attempts started.
     pub attempts: u32,
     /// The agent of the current attempt.
@@ -105,8 +117,8 @@ pub struct JobRecord {
     pub plan: serde_json::Value,
     /// Run folder.
     pub out: PathBuf,
-    /// `JobState` as its proto number.
-    pub state: i32,
+    /// Its state.
+    pub state: JobState,
     /// Why it failed.
     pub error: String,
     /// Unix seconds.
@@ -124,8 +136,8 @@ pub struct SweepRecord {
     pub name: String,
     /// The submitted sweep file, self-contained (its base inline).
     pub sweep: String,
-    /// `SweepState` as its proto number.
-    pub state: i32,
+    /// Its state.
+    pub state: SweepState,
     /// Why it failed.
     pub error: String,
     /// Unix seconds.
@@ -145,8 +157,8 @@ pub struct TrialRecord {
     pub point: serde_json::Value,
     /// Its jobs, one per seed; under PBT, one per exploit step, the current one last.
     pub jobs: Vec<u64>,
-    /// `TrialState` as its proto number.
-    pub state: i32,
+    /// Its state.
+    pub state: TrialState,
     /// Its objective (mean over its jobs), once known.
     pub value: Option<f64>,
     /// Why it failed.
@@ -287,7 +299,7 @@ impl Journal {
                     job.config,
                     json(&job.plan),
                     job.out.to_string_lossy(),
-                    job.state,
+                    job.state as i32,
                     job.error,
                     job.created,
                     job.finished
@@ -305,7 +317,7 @@ impl Journal {
                 params![
                     job.id as i64,
                     job.out.to_string_lossy(),
-                    job.state,
+                    job.state as i32,
                     job.error,
                     job.finished
                 ],
@@ -329,7 +341,7 @@ impl Journal {
                     json(&t.deps),
                     t.key,
                     t.out.to_string_lossy(),
-                    t.state,
+                    t.state as i32,
                     t.attempts,
                     t.worker,
                     t.cached,
@@ -351,7 +363,7 @@ impl Journal {
                     not_before = ?7, summary = ?8 WHERE id = ?1",
                 params![
                     t.id as i64,
-                    t.state,
+                    t.state as i32,
                     t.attempts,
                     t.worker,
                     t.cached,
@@ -586,7 +598,7 @@ impl Journal {
                     config: r.get(2)?,
                     plan: parse(&r.get::<_, String>(3)?),
                     out: PathBuf::from(r.get::<_, String>(4)?),
-                    state: r.get(5)?,
+                    state: state_column(r, 5)?,
                     error: r.get(6)?,
                     created: r.get(7)?,
                     finished: r.get(8)?,
@@ -616,7 +628,7 @@ impl Journal {
                     deps: serde_json::from_str(&r.get::<_, String>(5)?).unwrap_or_default(),
                     key: r.get(6)?,
                     out: PathBuf::from(r.get::<_, String>(7)?),
-                    state: r.get(8)?,
+                    state: state_column(r, 8)?,
                     attempts: r.get(9)?,
                     worker: r.get(10)?,
                     cached: r.get(11)?,
@@ -661,7 +673,7 @@ impl Journal {
             .execute(
                 "INSERT INTO sweeps (name, sweep, state, error, created, finished)
                  VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
-                params![r.name, r.sweep, r.state, r.error, r.created, r.finished],
+                params![r.name, r.sweep, r.state as i32, r.error, r.created, r.finished],
             )
             .map_err(sql(&self.path))?;
         Ok(self.conn.last_insert_rowid() as u64)
@@ -672,7 +684,7 @@ impl Journal {
         self.conn
             .execute(
                 "UPDATE sweeps SET state = ?2, error = ?3, finished = ?4 WHERE id = ?1",
-                params![r.id as i64, r.state, r.error, r.finished],
+                params![r.id as i64, r.state as i32, r.error, r.finished],
             )
             .map_err(sql(&self.path))?;
         Ok(())
@@ -692,7 +704,7 @@ impl Journal {
                     id: r.get::<_, i64>(0)? as u64,
                     name: r.get(1)?,
                     sweep: r.get(2)?,
-                    state: r.get(3)?,
+                    state: state_column(r, 3)?,
                     error: r.get(4)?,
                     created: r.get(5)?,
                     finished: r.get(6)?,
@@ -713,7 +725,7 @@ impl Journal {
                     t.index as i64,
                     json(&t.point),
                     json(&t.jobs),
-                    t.state,
+                    t.state as i32,
                     t.value,
                     t.error
                 ],
@@ -786,7 +798,7 @@ impl Journal {
                     index: r.get::<_, i64>(1)? as u64,
                     point: parse(&r.get::<_, String>(2)?),
                     jobs: serde_json::from_str(&r.get::<_, String>(3)?).unwrap_or_default(),
-                    state: r.get(4)?,
+                    state: state_column(r, 4)?,
                     value: r.get(5)?,
                     error: r.get(6)?,
                 })

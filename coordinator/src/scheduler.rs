@@ -149,7 +149,7 @@ impl Scheduler {
         }
         let grace = now() + policy.reattach_grace.as_secs_f64();
         for record in s.journal.tasks()? {
-            let orphaned_until = (record.state == TaskState::Running as i32).then_some(grace);
+            let orphaned_until = (record.state == TaskState::Running).then_some(grace);
             if let Some(job) = s.jobs.get_mut(&record.job_id) {
                 job.tasks.push(record.id);
             }
@@ -197,7 +197,7 @@ impl Scheduler {
             config: config_toml.to_owned(),
             plan: serde_json::to_value(plan).unwrap_or_default(),
             out: PathBuf::new(),
-            state: JobState::Running as i32,
+            state: JobState::Running,
             error: String::new(),
             created,
             finished: 0.0,
@@ -222,8 +222,11 @@ impl Scheduler {
                         follows: t.follows.clone(),
                         key: key.clone(),
                         out: root.join("artifacts").join(format!("{}-{}", t.kind, &key[..16])),
-                        state: if t.deps.is_empty() { TaskState::Ready } else { TaskState::Waiting }
-                            as i32,
+                        state: if t.deps.is_empty() {
+                            TaskState::Ready
+                        } else {
+                            TaskState::Waiting
+                        },
                         attempts: 0,
                         worker: String::new(),
                         cached: false,
@@ -259,9 +262,7 @@ impl Scheduler {
         let running: BTreeSet<u64> = self
             .tasks
             .values()
-            .filter(|task| {
-                task.record.state == TaskState::Running as i32 && task.record.worker == info.id
-            })
+            .filter(|task| task.record.state == TaskState::Running && task.record.worker == info.id)
             .map(|task| task.record.id)
             .collect();
         self.agents.insert(info.id.clone(), Agent { info, alive: true, last_seen: t, running });
@@ -297,15 +298,13 @@ impl Scheduler {
         let busy_keys: BTreeSet<String> = self
             .tasks
             .values()
-            .filter(|task| task.record.state == TaskState::Running as i32)
+            .filter(|task| task.record.state == TaskState::Running)
             .map(|task| task.record.key.clone())
             .collect();
         let mut candidates: Vec<u64> = self
             .tasks
             .values()
-            .filter(|task| {
-                task.record.state == TaskState::Ready as i32 && task.record.not_before <= t
-            })
+            .filter(|task| task.record.state == TaskState::Ready && task.record.not_before <= t)
             .map(|task| task.record.id)
             .collect();
         // Fair sharing: the job (or, for a sweep's trials, the sweep) with the fewest running
@@ -318,7 +317,7 @@ impl Scheduler {
         }
         let group = |job: u64| sweep_of.get(&job).map_or((0u8, job), |s| (1u8, *s));
         let mut running: BTreeMap<(u8, u64), usize> = BTreeMap::new();
-        for task in self.tasks.values().filter(|t| t.record.state == TaskState::Running as i32) {
+        for task in self.tasks.values().filter(|t| t.record.state == TaskState::Running) {
             *running.entry(group(task.record.job_id)).or_default() += 1;
         }
         candidates.sort_by_key(|id| {
@@ -345,7 +344,7 @@ impl Scheduler {
         let t = now();
         let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
         task.record.attempts += 1;
-        task.record.state = TaskState::Running as i32;
+        task.record.state = TaskState::Running;
         task.record.worker = agent.to_owned();
         task.record.error.clear();
         task.orphaned_until = None;
@@ -406,7 +405,7 @@ impl Scheduler {
         let Some(task) = self.tasks.get(&report.task_id) else {
             return Ok(ReportAck { cancel: true, unknown_agent: false });
         };
-        let current = task.record.state == TaskState::Running as i32
+        let current = task.record.state == TaskState::Running
             && task.record.attempts == report.attempt
             && task.record.worker == report.agent;
         if !current {
@@ -467,14 +466,14 @@ impl Scheduler {
             }
         }
         let job_running =
-            self.jobs.get(&job_id).is_some_and(|j| j.record.state == JobState::Running as i32);
+            self.jobs.get(&job_id).is_some_and(|j| j.record.state == JobState::Running);
         Ok(ReportAck { cancel: !job_running, unknown_agent: false })
     }
 
     fn finish(&mut self, id: u64, summary: serde_json::Value) -> Result<()> {
         let t = now();
         let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
-        task.record.state = TaskState::Done as i32;
+        task.record.state = TaskState::Done;
         task.record.summary = summary.clone();
         task.progress.0 = task.progress.1;
         let record = task.record.clone();
@@ -493,7 +492,7 @@ impl Scheduler {
 
     fn finish_cached(&mut self, id: u64, out: PathBuf, summary: serde_json::Value) -> Result<()> {
         let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
-        task.record.state = TaskState::Done as i32;
+        task.record.state = TaskState::Done;
         task.record.cached = true;
         task.record.out = out;
         task.record.summary = summary;
@@ -512,14 +511,14 @@ impl Scheduler {
     /// job whose tasks are all done is done.
     fn unblock(&mut self, job_id: u64) -> Result<()> {
         let Some(job) = self.jobs.get(&job_id) else { return Ok(()) };
-        if job.record.state != JobState::Running as i32 {
+        if job.record.state != JobState::Running {
             return Ok(());
         }
         let names_in = |state: TaskState| -> BTreeSet<String> {
             job.tasks
                 .iter()
                 .filter_map(|id| self.tasks.get(id))
-                .filter(|t| t.record.state == state as i32)
+                .filter(|t| t.record.state == state)
                 .map(|t| t.record.name.clone())
                 .collect()
         };
@@ -531,11 +530,9 @@ impl Scheduler {
             let available = |d: &String| {
                 done.contains(d) || (running.contains(d) && task.record.follows.contains(d))
             };
-            if task.record.state == TaskState::Waiting as i32
-                && task.record.deps.iter().all(available)
-            {
+            if task.record.state == TaskState::Waiting && task.record.deps.iter().all(available) {
                 let task = self.tasks.get_mut(id).ok_or(Error::UnknownTask(*id))?;
-                task.record.state = TaskState::Ready as i32;
+                task.record.state = TaskState::Ready;
                 let record = task.record.clone();
                 self.journal.update_task(&record)?;
                 self.emit(job_id, &record.name, state_body(TaskState::Ready))?;
@@ -552,12 +549,12 @@ impl Scheduler {
         let t = now();
         let policy = self.policy;
         let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
-        if task.record.state != TaskState::Running as i32 {
+        if task.record.state != TaskState::Running {
             return Ok(());
         }
         let job_id = task.record.job_id;
         let job_running =
-            self.jobs.get(&job_id).is_some_and(|j| j.record.state == JobState::Running as i32);
+            self.jobs.get(&job_id).is_some_and(|j| j.record.state == JobState::Running);
         let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
         let attempt = task.record.attempts;
         task.record.error = error.to_owned();
@@ -568,7 +565,7 @@ impl Scheduler {
             TaskState::Ready
         } else {
             TaskState::Failed
-        } as i32;
+        };
         if retry {
             let backoff = policy.backoff.as_secs_f64() * 2f64.powi(attempt as i32 - 1);
             task.record.not_before = t + backoff.min(policy.max_backoff.as_secs_f64());
@@ -608,15 +605,15 @@ impl Scheduler {
             .filter(|id| {
                 let r = &self.tasks[id].record;
                 r.follows.iter().any(|f| f == name)
-                    && (r.state == TaskState::Ready as i32 || r.state == TaskState::Running as i32)
+                    && (r.state == TaskState::Ready || r.state == TaskState::Running)
             })
             .collect();
         let t = now();
         for id in followers {
             let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
-            let was_running = task.record.state == TaskState::Running as i32;
+            let was_running = task.record.state == TaskState::Running;
             let worker = std::mem::take(&mut task.record.worker);
-            task.record.state = TaskState::Waiting as i32;
+            task.record.state = TaskState::Waiting;
             let record = task.record.clone();
             self.journal.transaction(|j| {
                 j.update_task(&record)?;
@@ -642,10 +639,10 @@ impl Scheduler {
     /// Ends a job: its unfinished tasks are cancelled (running ones learn it from their next ack).
     fn end_job(&mut self, job_id: u64, state: JobState, error: &str) -> Result<()> {
         let Some(job) = self.jobs.get_mut(&job_id) else { return Ok(()) };
-        if job.record.state != JobState::Running as i32 {
+        if job.record.state != JobState::Running {
             return Ok(());
         }
-        job.record.state = state as i32;
+        job.record.state = state;
         job.record.error = error.to_owned();
         job.record.finished = now();
         let record = job.record.clone();
@@ -655,9 +652,9 @@ impl Scheduler {
             for id in &ids {
                 if let Some(t) = self.tasks.get(id) {
                     let s = t.record.state;
-                    if s == TaskState::Waiting as i32 || s == TaskState::Ready as i32 {
+                    if s == TaskState::Waiting || s == TaskState::Ready {
                         let mut r = t.record.clone();
-                        r.state = TaskState::Cancelled as i32;
+                        r.state = TaskState::Cancelled;
                         j.update_task(&r)?;
                     }
                 }
@@ -667,8 +664,8 @@ impl Scheduler {
         for id in &ids {
             if let Some(t) = self.tasks.get_mut(id) {
                 let s = t.record.state;
-                if s == TaskState::Waiting as i32 || s == TaskState::Ready as i32 {
-                    t.record.state = TaskState::Cancelled as i32;
+                if s == TaskState::Waiting || s == TaskState::Ready {
+                    t.record.state = TaskState::Cancelled;
                 }
             }
         }
@@ -685,7 +682,7 @@ impl Scheduler {
             .tasks
             .iter()
             .copied()
-            .filter(|id| self.tasks[id].record.state == TaskState::Running as i32)
+            .filter(|id| self.tasks[id].record.state == TaskState::Running)
             .collect();
         for id in running {
             let worker = self.tasks[&id].record.worker.clone();
@@ -735,13 +732,13 @@ impl Scheduler {
             manifest_sha256: c.sha256,
             host: a.info.host.clone(),
             agent: c.agent,
-            finished: task.record.state == TaskState::Done as i32,
+            finished: task.record.state == TaskState::Done,
         }))
     }
 
     /// True when some task is ready to hand out.
     pub fn has_ready(&self) -> bool {
-        self.tasks.values().any(|t| t.record.state == TaskState::Ready as i32)
+        self.tasks.values().any(|t| t.record.state == TaskState::Ready)
     }
 }
 

@@ -542,28 +542,6 @@ fn code_name(c: tonic::Code) -> &'static str {
     }
 }
 
-pub(crate) fn task_state_name(s: i32) -> &'static str {
-    TaskState::try_from(s).map_or("?", |s| match s {
-        TaskState::Unspecified => "?",
-        TaskState::Waiting => "waiting",
-        TaskState::Ready => "ready",
-        TaskState::Running => "running",
-        TaskState::Done => "done",
-        TaskState::Failed => "failed",
-        TaskState::Cancelled => "cancelled",
-    })
-}
-
-pub(crate) fn job_state_name(s: i32) -> &'static str {
-    JobState::try_from(s).map_or("?", |s| match s {
-        JobState::Unspecified => "?",
-        JobState::Running => "running",
-        JobState::Done => "done",
-        JobState::Failed => "failed",
-        JobState::Cancelled => "cancelled",
-    })
-}
-
 /// Shows a job's tasks: a bar per running task on a terminal, lines otherwise.
 struct JobDisplay {
     bars: Option<(MultiProgress, BTreeMap<String, ProgressBar>)>,
@@ -595,7 +573,7 @@ impl JobDisplay {
     fn event(&mut self, e: &api::JobEvent) {
         match &e.event {
             Some(job_event::Event::State(s)) => {
-                let state = task_state_name(*s);
+                let state = TaskState::name_of(*s);
                 if let Some((_, bars)) = &mut self.bars
                     && *s != TaskState::Running as i32
                     && let Some(bar) = bars.remove(&e.task)
@@ -641,7 +619,7 @@ impl JobDisplay {
             Some(job_event::Event::Log(l)) => self.line(format!("  {:<14} {l}", e.task)),
             Some(job_event::Event::JobState(s)) => {
                 if *s != JobState::Running as i32 {
-                    self.line(format!("job {}", job_state_name(*s)));
+                    self.line(format!("job {}", JobState::name_of(*s)));
                 }
             }
             Some(job_event::Event::Metric(_)) | None => {}
@@ -660,7 +638,7 @@ impl JobDisplay {
 }
 
 fn print_job(job: &api::Job) {
-    println!("job {} {} — {}", job.id, job.name, job_state_name(job.state));
+    println!("job {} {} — {}", job.id, job.name, JobState::name_of(job.state));
     if !job.error.is_empty() {
         println!("  error: {}", job.error);
     }
@@ -672,7 +650,7 @@ fn print_job(job: &api::Job) {
         println!(
             "  {:<24} {:<10} {:>8} {:<7} {:<24} {}",
             t.name,
-            task_state_name(t.state),
+            TaskState::name_of(t.state),
             t.attempts,
             if t.cached { "yes" } else { "" },
             t.worker,
@@ -703,8 +681,10 @@ fn print_report(job: &api::Job) {
 
 fn event_json(e: &api::JobEvent) -> serde_json::Value {
     let (kind, value) = match &e.event {
-        Some(job_event::Event::State(s)) => ("state", serde_json::json!(task_state_name(*s))),
-        Some(job_event::Event::JobState(s)) => ("job_state", serde_json::json!(job_state_name(*s))),
+        Some(job_event::Event::State(s)) => ("state", serde_json::json!(TaskState::name_of(*s))),
+        Some(job_event::Event::JobState(s)) => {
+            ("job_state", serde_json::json!(JobState::name_of(*s)))
+        }
         Some(job_event::Event::Progress(p)) => (
             "progress",
             serde_json::json!({ "done": p.done, "total": p.total, "message": p.message }),
@@ -720,10 +700,10 @@ fn event_json(e: &api::JobEvent) -> serde_json::Value {
 
 fn job_json(job: &api::Job) -> serde_json::Value {
     serde_json::json!({
-        "id": job.id, "name": job.name, "state": job_state_name(job.state), "error": job.error,
+        "id": job.id, "name": job.name, "state": JobState::name_of(job.state), "error": job.error,
         "out": job.out, "created_unix": job.created_unix, "finished_unix": job.finished_unix,
         "tasks": job.tasks.iter().map(|t| serde_json::json!({
-            "id": t.id, "name": t.name, "kind": t.kind, "state": task_state_name(t.state),
+            "id": t.id, "name": t.name, "kind": t.kind, "state": TaskState::name_of(t.state),
             "depends_on": t.depends_on, "key": t.key, "attempts": t.attempts, "worker": t.worker,
             "cached": t.cached, "error": t.error, "out": t.out,
             "progress": [t.progress_done, t.progress_total],
@@ -748,7 +728,7 @@ pub fn job(cmd: JobCommand) -> Result<()> {
                 if watch {
                     let job = c.watch(job.id, false).await?;
                     if job.state != JobState::Done as i32 {
-                        bail!("job {} {}: {}", job.id, job_state_name(job.state), job.error);
+                        bail!("job {} {}: {}", job.id, JobState::name_of(job.state), job.error);
                     }
                 }
             }
@@ -770,7 +750,7 @@ pub fn job(cmd: JobCommand) -> Result<()> {
                             "{:>4}  {:<24} {:<10} {:>3}/{:<3} {}",
                             j.id,
                             j.name,
-                            job_state_name(j.state),
+                            JobState::name_of(j.state),
                             done,
                             j.tasks.len(),
                             j.out
@@ -789,12 +769,12 @@ pub fn job(cmd: JobCommand) -> Result<()> {
             JobCommand::Watch { id, json, api } => {
                 let job = connect(&api).await?.watch(id, json).await?;
                 if job.state != JobState::Done as i32 {
-                    bail!("job {id} {}: {}", job_state_name(job.state), job.error);
+                    bail!("job {id} {}: {}", JobState::name_of(job.state), job.error);
                 }
             }
             JobCommand::Cancel { id, api } => {
                 let job = connect(&api).await?.cancel(id).await?;
-                println!("job {id} {}", job_state_name(job.state));
+                println!("job {id} {}", JobState::name_of(job.state));
             }
             JobCommand::Workers { json, api } => {
                 let mut c = connect(&api).await?;
@@ -920,7 +900,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         let _ = server.await;
         let job = outcome?;
         if job.state != JobState::Done as i32 {
-            bail!("job {} {}: {}", job.id, job_state_name(job.state), job.error);
+            bail!("job {} {}: {}", job.id, JobState::name_of(job.state), job.error);
         }
         print_report(&job);
         Ok(())

@@ -58,27 +58,6 @@ pub enum SweepCommand {
     },
 }
 
-fn sweep_state_name(s: i32) -> &'static str {
-    match SweepState::try_from(s) {
-        Ok(SweepState::Running) => "running",
-        Ok(SweepState::Done) => "done",
-        Ok(SweepState::Failed) => "failed",
-        Ok(SweepState::Cancelled) => "cancelled",
-        _ => "unknown",
-    }
-}
-
-fn trial_state_name(s: i32) -> &'static str {
-    match TrialState::try_from(s) {
-        Ok(TrialState::Running) => "running",
-        Ok(TrialState::Done) => "done",
-        Ok(TrialState::Failed) => "failed",
-        Ok(TrialState::Stopped) => "stopped",
-        Ok(TrialState::Cancelled) => "cancelled",
-        _ => "unknown",
-    }
-}
-
 /// The trials, best first (those without a value last, by index).
 fn ranked(s: &api::Sweep) -> Vec<&api::Trial> {
     let sign = if s.mode == "min" { 1.0 } else { -1.0 };
@@ -94,7 +73,7 @@ fn ranked(s: &api::Sweep) -> Vec<&api::Trial> {
 
 fn trial_json(t: &api::Trial) -> serde_json::Value {
     serde_json::json!({
-        "index": t.index, "state": trial_state_name(t.state),
+        "index": t.index, "state": TrialState::name_of(t.state),
         "params": serde_json::from_str::<serde_json::Value>(&t.params_json).unwrap_or_default(),
         "value": t.has_value.then_some(t.value), "jobs": t.job_ids, "error": t.error,
         "checkpoints": t.checkpoints,
@@ -103,7 +82,7 @@ fn trial_json(t: &api::Trial) -> serde_json::Value {
 
 fn sweep_json(s: &api::Sweep) -> serde_json::Value {
     serde_json::json!({
-        "id": s.id, "name": s.name, "state": sweep_state_name(s.state), "error": s.error,
+        "id": s.id, "name": s.name, "state": SweepState::name_of(s.state), "error": s.error,
         "objective": { "task": s.objective_task, "metric": s.objective_metric, "mode": s.mode },
         "num_trials": s.num_trials, "cached_tasks": s.cached_tasks,
         "executed_tasks": s.executed_tasks,
@@ -116,7 +95,7 @@ fn print_sweep(s: &api::Sweep) {
         "sweep {} ({}): {}, {}/{} trials, objective {} of {} ({}){}",
         s.id,
         s.name,
-        sweep_state_name(s.state),
+        SweepState::name_of(s.state),
         s.trials.len(),
         s.num_trials,
         s.objective_metric,
@@ -135,7 +114,7 @@ fn print_sweep(s: &api::Sweep) {
         println!(
             "{:>5}  {:<9} {:>12}  {}{note}",
             t.index,
-            trial_state_name(t.state),
+            TrialState::name_of(t.state),
             value,
             t.params_json
         );
@@ -188,7 +167,7 @@ pub fn run(cmd: SweepCommand) -> Result<()> {
                     let s = last.ok_or_else(|| anyhow!("the sweep's stream ended at once"))?;
                     print_sweep(&s);
                     if s.state != SweepState::Done as i32 {
-                        bail!("sweep {} {}: {}", s.id, sweep_state_name(s.state), s.error);
+                        bail!("sweep {} {}: {}", s.id, SweepState::name_of(s.state), s.error);
                     }
                 }
             }
@@ -207,7 +186,7 @@ pub fn run(cmd: SweepCommand) -> Result<()> {
                         "{:>4}  {:<24} {:<10} {:>3}/{:<3}  {best}",
                         s.id,
                         s.name,
-                        sweep_state_name(s.state),
+                        SweepState::name_of(s.state),
                         s.trials.len(),
                         s.num_trials
                     );
@@ -242,7 +221,7 @@ pub fn run(cmd: SweepCommand) -> Result<()> {
                 let mut c = connect(&api).await?;
                 let r = c.req(api::CancelSweepRequest { sweep_id: id });
                 let s = c.inner.cancel_sweep(r).await.map_err(status)?.into_inner();
-                println!("sweep {id} {}", sweep_state_name(s.state));
+                println!("sweep {id} {}", SweepState::name_of(s.state));
             }
         }
         Ok(())

@@ -6,7 +6,7 @@ use anyhow::Result;
 use clap::Args;
 use hdmi_shared::api::{self, JobState, SweepState, TaskState};
 
-use super::runtime::{ApiArgs, Client, job_state_name, runtime, status, task_state_name};
+use super::runtime::{ApiArgs, Client, runtime, status};
 
 /// `hdmi top`.
 #[derive(Args)]
@@ -73,7 +73,7 @@ fn frame(
                 if t.progress_total > 0.0 {
                     format!("{} {:.0}%", t.name, 100.0 * t.progress_done / t.progress_total)
                 } else {
-                    format!("{} {}", t.name, task_state_name(t.state))
+                    format!("{} {}", t.name, TaskState::name_of(t.state))
                 }
             })
             .collect();
@@ -81,7 +81,7 @@ fn frame(
             "{:>4}  {:<28} {:<9} {:>3}/{:<3}  {}\n",
             j.id,
             j.name,
-            job_state_name(j.state),
+            JobState::name_of(j.state),
             done,
             j.tasks.len(),
             active.join(", ")
@@ -98,13 +98,7 @@ fn frame(
                 .max_by(|a, b| (sign * a.value).total_cmp(&(sign * b.value)))
                 .map(|t| format!("{:.4} (trial {})", t.value, t.index))
                 .unwrap_or_else(|| "—".into());
-            let state = match SweepState::try_from(s.state) {
-                Ok(SweepState::Running) => "running",
-                Ok(SweepState::Done) => "done",
-                Ok(SweepState::Failed) => "failed",
-                Ok(SweepState::Cancelled) => "cancelled",
-                _ => "unknown",
-            };
+            let state = SweepState::name_of(s.state);
             out += &format!(
                 "{:>4}  {:<24} {:<9} {:>3}/{:<3}  {best}\n",
                 s.id,

@@ -67,7 +67,7 @@ impl SweepRun {
 
     /// Trials whose jobs are still running.
     pub fn running(&self) -> usize {
-        self.trials.iter().filter(|t| t.state == TrialState::Running as i32).count()
+        self.trials.iter().filter(|t| t.state == TrialState::Running).count()
     }
 
     /// The best finished trial (done or stopped early with a value).
@@ -137,7 +137,7 @@ impl Scheduler {
             id: 0,
             name: sweep.settings.name.clone(),
             sweep: text.to_owned(),
-            state: SweepState::Running as i32,
+            state: SweepState::Running,
             error: String::new(),
             created: now(),
             finished: 0.0,
@@ -155,21 +155,17 @@ impl Scheduler {
             return Err(crate::Error::UnknownSweep(id));
         };
         let result = (|| {
-            for t in run.trials.iter_mut().filter(|t| t.state == TrialState::Running as i32) {
+            for t in run.trials.iter_mut().filter(|t| t.state == TrialState::Running) {
                 for &job in &t.jobs {
-                    if self
-                        .jobs
-                        .get(&job)
-                        .is_some_and(|j| j.record.state == JobState::Running as i32)
-                    {
+                    if self.jobs.get(&job).is_some_and(|j| j.record.state == JobState::Running) {
                         self.cancel(job)?;
                     }
                 }
-                t.state = TrialState::Cancelled as i32;
+                t.state = TrialState::Cancelled;
                 self.journal().upsert_trial(t)?;
             }
-            if run.record.state == SweepState::Running as i32 {
-                run.record.state = SweepState::Cancelled as i32;
+            if run.record.state == SweepState::Running {
+                run.record.state = SweepState::Cancelled;
                 run.record.error = "cancelled by the user".into();
                 run.record.finished = now();
                 self.journal().update_sweep(&run.record)?;
@@ -186,7 +182,7 @@ impl Scheduler {
         let running: Vec<u64> = self
             .sweeps
             .iter()
-            .filter(|(_, r)| r.record.state == SweepState::Running as i32)
+            .filter(|(_, r)| r.record.state == SweepState::Running)
             .map(|(id, _)| *id)
             .collect();
         for id in running {
@@ -204,8 +200,7 @@ impl Scheduler {
         self.start_trials(run, planner)?;
         if run.running() == 0 && (run.exhausted || run.trials.len() >= run.sweep.num_trials) {
             let any_value = run.trials.iter().any(|t| t.value.is_some());
-            run.record.state =
-                if any_value { SweepState::Done as i32 } else { SweepState::Failed as i32 };
+            run.record.state = if any_value { SweepState::Done } else { SweepState::Failed };
             if !any_value {
                 run.record.error = "no trial produced the objective".into();
             }
@@ -245,25 +240,25 @@ impl Scheduler {
         let seeds = run.sweep.settings.seeds as usize;
         for i in 0..run.trials.len() {
             let t = &run.trials[i];
-            if t.state != TrialState::Running as i32 || t.jobs.len() < seeds {
+            if t.state != TrialState::Running || t.jobs.len() < seeds {
                 continue;
             }
             let jobs = current_jobs(t, seeds).to_vec();
-            let states: Vec<i32> = jobs
+            let states: Vec<JobState> = jobs
                 .iter()
-                .map(|j| self.jobs.get(j).map_or(JobState::Failed as i32, |x| x.record.state))
+                .map(|j| self.jobs.get(j).map_or(JobState::Failed, |x| x.record.state))
                 .collect();
-            if states.contains(&(JobState::Running as i32)) {
+            if states.contains(&JobState::Running) {
                 continue;
             }
             let mut t = t.clone();
-            if let Some(pos) = states.iter().position(|&s| s != JobState::Done as i32) {
+            if let Some(pos) = states.iter().position(|&s| s != JobState::Done) {
                 let job = jobs[pos];
                 let why = self.jobs.get(&job).map(|j| j.record.error.clone()).unwrap_or_default();
-                t.state = if states[pos] == JobState::Cancelled as i32 {
-                    TrialState::Cancelled as i32
+                t.state = if states[pos] == JobState::Cancelled {
+                    TrialState::Cancelled
                 } else {
-                    TrialState::Failed as i32
+                    TrialState::Failed
                 };
                 t.error = format!("job {job}: {why}");
             } else {
@@ -282,9 +277,9 @@ impl Scheduler {
                 }
                 if values.len() == jobs.len() {
                     t.value = Some(values.iter().sum::<f64>() / values.len() as f64);
-                    t.state = TrialState::Done as i32;
+                    t.state = TrialState::Done;
                 } else {
-                    t.state = TrialState::Failed as i32;
+                    t.state = TrialState::Failed;
                 }
             }
             self.journal().upsert_trial(&t)?;
@@ -332,7 +327,7 @@ impl Scheduler {
         for k in run.decided..reports.len() {
             let r = reports[k];
             let t = &run.trials[r.trial];
-            if t.state != TrialState::Running as i32
+            if t.state != TrialState::Running
                 || current_task.get(&r.trial) != Some(&run.report_tasks[k])
             {
                 continue;
@@ -347,11 +342,7 @@ impl Scheduler {
             if d == Decision::Stop {
                 let mut t = t.clone();
                 for &job in &t.jobs {
-                    if self
-                        .jobs
-                        .get(&job)
-                        .is_some_and(|j| j.record.state == JobState::Running as i32)
-                    {
+                    if self.jobs.get(&job).is_some_and(|j| j.record.state == JobState::Running) {
                         self.cancel(job)?;
                     }
                 }
@@ -360,7 +351,7 @@ impl Scheduler {
                     .filter(|x| x.trial == r.trial)
                     .map(|x| x.value)
                     .min_by(|a, b| o.mode.loss(*a).total_cmp(&o.mode.loss(*b)));
-                t.state = TrialState::Stopped as i32;
+                t.state = TrialState::Stopped;
                 t.value = best;
                 t.error = format!("stopped early at step {} ({})", r.step, r.value);
                 self.journal().upsert_trial(&t)?;
@@ -409,14 +400,14 @@ impl Scheduler {
         else {
             return Ok(None);
         };
-        if src.record.state != hdmi_shared::api::TaskState::Running as i32 {
+        if src.record.state != hdmi_shared::api::TaskState::Running {
             return Ok(None);
         }
         let (src_task, src_out) = (src.record.id, src.record.out.clone());
         let Some(ckpt) = self.journal().latest_checkpoint(src_task)? else { return Ok(None) };
         let mut t = trials[r.trial].clone();
         if let Some(&old) = t.jobs.last()
-            && self.jobs.get(&old).is_some_and(|j| j.record.state == JobState::Running as i32)
+            && self.jobs.get(&old).is_some_and(|j| j.record.state == JobState::Running)
         {
             self.cancel(old)?;
         }
@@ -447,7 +438,7 @@ impl Scheduler {
         let job = match submitted {
             Ok(job) => job,
             Err(e) => {
-                t.state = TrialState::Failed as i32;
+                t.state = TrialState::Failed;
                 t.error = format!("exploit at step {}: {e}", r.step);
                 self.journal().upsert_trial(&t)?;
                 trials[r.trial] = t;
@@ -479,7 +470,7 @@ impl Scheduler {
         let settings = run.sweep.settings.clone();
         // First complete any trial whose submission was interrupted.
         for i in 0..run.trials.len() {
-            if run.trials[i].state == TrialState::Running as i32
+            if run.trials[i].state == TrialState::Running
                 && run.trials[i].jobs.len() < settings.seeds as usize
             {
                 let mut t = run.trials[i].clone();
@@ -509,7 +500,7 @@ impl Scheduler {
                 index: index as u64,
                 point: serde_json::to_value(&point).unwrap_or_default(),
                 jobs: Vec::new(),
-                state: TrialState::Running as i32,
+                state: TrialState::Running,
                 value: None,
                 error: String::new(),
             };
@@ -543,7 +534,7 @@ impl Scheduler {
             match outcome {
                 Ok(job) => t.jobs.push(job),
                 Err(e) => {
-                    t.state = TrialState::Failed as i32;
+                    t.state = TrialState::Failed;
                     t.error = e;
                     break;
                 }
@@ -598,7 +589,7 @@ impl Scheduler {
         for job in run.trials.iter().flat_map(|t| &t.jobs) {
             for task in self.jobs.get(job).map(|j| j.tasks.as_slice()).unwrap_or_default() {
                 let Some(task) = self.tasks.get(task) else { continue };
-                if task.record.state != hdmi_shared::api::TaskState::Done as i32 {
+                if task.record.state != hdmi_shared::api::TaskState::Done {
                     continue;
                 }
                 if task.record.cached {
