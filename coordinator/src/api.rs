@@ -14,7 +14,8 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 
 use crate::scheduler::{Event, Scheduler, SubmitError};
-use crate::server::Shared;
+use crate::state::Shared;
+use crate::sweep::driver::SweepDriver;
 
 /// Checks `authorization: Bearer TOKEN` when a token is configured.
 #[allow(clippy::result_large_err)]
@@ -137,13 +138,14 @@ impl Coordinator for Api {
             .await
             .map_err(internal)?
             .map_err(|e| Status::invalid_argument(e.to_string()))?;
-        let mut s = self.shared.lock();
+        let mut guard = self.shared.lock();
+        let s = &mut guard.scheduler;
         let id = s.submit(&req.config_toml, &plan).map_err(|e| match e {
             SubmitError::Config(e) => Status::invalid_argument(e.to_string()),
             SubmitError::Internal(e) => internal(e),
         })?;
-        let view = job_view(&s, id);
-        drop(s);
+        let view = job_view(s, id);
+        drop(guard);
         self.shared.work.notify_waiters();
         view.map(Response::new).ok_or_else(|| Status::internal("job vanished"))
     }
@@ -153,7 +155,7 @@ impl Coordinator for Api {
         req: Request<api::GetJobRequest>,
     ) -> Result<Response<api::Job>, Status> {
         let id = require_id(req.into_inner().job_id, "job_id")?;
-        job_view(&self.shared.lock(), id)
+        job_view(&self.shared.lock().scheduler, id)
             .map(Response::new)
             .ok_or_else(|| Status::not_found(format!("no job {id}")))
     }
@@ -162,8 +164,9 @@ impl Coordinator for Api {
         &self,
         _: Request<api::ListJobsRequest>,
     ) -> Result<Response<api::ListJobsResponse>, Status> {
-        let s = self.shared.lock();
-        let jobs = s.jobs.keys().filter_map(|&id| job_view(&s, id)).collect();
+        let guard = self.shared.lock();
+        let s = &guard.scheduler;
+        let jobs = s.jobs.keys().filter_map(|&id| job_view(s, id)).collect();
         Ok(Response::new(api::ListJobsResponse { jobs }))
     }
 
@@ -172,12 +175,13 @@ impl Coordinator for Api {
         req: Request<api::CancelJobRequest>,
     ) -> Result<Response<api::Job>, Status> {
         let id = require_id(req.into_inner().job_id, "job_id")?;
-        let mut s = self.shared.lock();
+        let mut guard = self.shared.lock();
+        let s = &mut guard.scheduler;
         if !s.jobs.contains_key(&id) {
             return Err(Status::not_found(format!("no job {id}")));
         }
         s.cancel(id).map_err(internal)?;
-        job_view(&s, id).map(Response::new).ok_or_else(|| Status::internal("job vanished"))
+        job_view(s, id).map(Response::new).ok_or_else(|| Status::internal("job vanished"))
     }
 
     type WatchJobStream = EventStream;
@@ -189,7 +193,8 @@ impl Coordinator for Api {
         let req = req.into_inner();
         let id = require_id(req.job_id, "job_id")?;
         let (mut live, backlog) = {
-            let s = self.shared.lock();
+            let guard = self.shared.lock();
+            let s = &guard.scheduler;
             if !s.jobs.contains_key(&id) {
                 return Err(Status::not_found(format!("no job {id}")));
             }
@@ -236,7 +241,8 @@ impl Coordinator for Api {
         &self,
         _: Request<api::ListWorkersRequest>,
     ) -> Result<Response<api::ListWorkersResponse>, Status> {
-        let s = self.shared.lock();
+        let guard = self.shared.lock();
+        let s = &guard.scheduler;
         let workers = s
             .agents
             .values()
@@ -280,9 +286,12 @@ impl Coordinator for Api {
             )));
         }
         let out = {
-            let s = self.shared.lock();
-            let task =
-                s.tasks.get(&id).ok_or_else(|| Status::not_found(format!("no task {id}")))?;
+            let guard = self.shared.lock();
+            let task = guard
+                .scheduler
+                .tasks
+                .get(&id)
+                .ok_or_else(|| Status::not_found(format!("no task {id}")))?;
             if task.record.state != TaskState::Done {
                 return Err(Status::failed_precondition(format!("task {id} is not done")));
             }
@@ -441,7 +450,7 @@ impl Coordinator for Api {
 
 /// A sweep as the API shows it; trials' checkpoints only `with_checkpoints` (GetSweep: they
 /// take journal queries per trial).
-pub fn sweep_view(s: &Scheduler, id: u64, with_checkpoints: bool) -> Option<api::Sweep> {
+pub fn sweep_view(s: &SweepDriver, id: u64, with_checkpoints: bool) -> Option<api::Sweep> {
     let run = s.sweeps.get(&id)?;
     let o = &run.sweep.settings.objective;
     let (cached, executed) = s.sweep_task_counts(id);

@@ -21,8 +21,8 @@ use axum::routing::get;
 use hdmi_shared::api::TaskState;
 use serde_json::{Value, json};
 
-use crate::scheduler::Scheduler;
-use crate::server::Shared;
+use crate::state::Shared;
+use crate::sweep::driver::SweepDriver;
 
 const DASHBOARD: &str = include_str!("dashboard.html");
 
@@ -78,7 +78,8 @@ async fn dashboard(State(h): State<Arc<Http>>, headers: HeaderMap, Query(p): Par
 }
 
 /// The dashboard's data: jobs (newest first) with their DAGs, sweeps with trials, workers.
-pub fn overview_json(s: &Scheduler) -> Value {
+pub fn overview_json(driver: &SweepDriver) -> Value {
+    let s = &driver.scheduler;
     let jobs: Vec<Value> = s
         .jobs
         .values()
@@ -104,7 +105,7 @@ pub fn overview_json(s: &Scheduler) -> Value {
             })
         })
         .collect();
-    let sweeps: Vec<Value> = s
+    let sweeps: Vec<Value> = driver
         .sweeps
         .values()
         .rev()
@@ -159,7 +160,8 @@ async fn job_metrics(
     if let Err(r) = authorize(&h, &headers, &p) {
         return r;
     }
-    let s = h.shared.lock();
+    let guard = h.shared.lock();
+    let s = &guard.scheduler;
     let Some(job) = s.jobs.get(&id) else {
         return (StatusCode::NOT_FOUND, format!("no job {id}\n")).into_response();
     };
@@ -182,7 +184,8 @@ async fn job_metrics(
 }
 
 /// The Prometheus text exposition of the scheduler's state.
-pub fn prometheus_text(s: &Scheduler) -> String {
+pub fn prometheus_text(driver: &SweepDriver) -> String {
+    let s = &driver.scheduler;
     let mut out = String::new();
     let mut gauge = |name: &str, help: &str, rows: Vec<(String, f64)>| {
         out += &format!("# HELP {name} {help}\n# TYPE {name} gauge\n");
@@ -231,7 +234,7 @@ pub fn prometheus_text(s: &Scheduler) -> String {
         jobs.into_iter().map(|(k, v)| (format!("{{state=\"{k}\"}}"), v)).collect(),
     );
     let mut sweeps: BTreeMap<&str, f64> = BTreeMap::new();
-    for r in s.sweeps.values() {
+    for r in driver.sweeps.values() {
         *sweeps.entry(r.record.state.name()).or_default() += 1.0;
     }
     gauge(

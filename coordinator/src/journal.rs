@@ -3,12 +3,18 @@
 //! a restarted coordinator rebuilds its state from these tables alone.
 
 use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
 
 use rusqlite::{Connection, OptionalExtension, params};
 
 use hdmi_shared::api::{JobState, SweepState, TaskState, TrialState};
 
 use crate::error::{Error, Result};
+
+/// Seconds since the epoch.
+pub fn now() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
 
 /// Reads column `idx` as a state enum (stored as its proto number), refusing numbers it does not
 /// know.
@@ -749,7 +755,7 @@ impl Journal {
                     e.source_step as i64,
                     json(&e.point),
                     e.job as i64,
-                    crate::scheduler::now()
+                    now()
                 ],
             )
             .map_err(sql(&self.path))?;

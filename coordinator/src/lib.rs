@@ -7,6 +7,7 @@
 //! - [`journal`]: the SQLite (WAL) journal;
 //! - [`scheduler`]: the state machine of jobs, tasks, attempts and agents; retries; the cache;
 //! - [`api`]: the gRPC service (auth, validation, streaming);
+//! - [`state`]: the state the API, the dashboard and the control services share;
 //! - [`server`]: the coordinator process (gRPC + zenoh control services);
 //! - [`http`]: the dashboard, its JSON and the Prometheus endpoint;
 //! - [`tensorboard`]: per-task TensorBoard event files of every reported metric;
@@ -49,6 +50,7 @@ pub mod journal;
 pub mod launcher;
 pub mod scheduler;
 pub mod server;
+pub mod state;
 pub mod sweep;
 pub mod tensorboard;
 pub mod tls;

@@ -10,7 +10,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 use hdmi_shared::api::{JobState, TaskState};
 use hdmi_shared::runtime::{AgentInfo, Assignment, InputArtifact, Report, ReportAck, TaskEvent};
@@ -19,12 +19,7 @@ use tokio::sync::broadcast;
 
 use crate::dag::{ConfigError, Dag, JobPlan};
 use crate::error::{Error, Result};
-use crate::journal::{JobRecord, Journal, TaskRecord};
-
-/// Seconds since the epoch.
-pub fn now() -> f64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
-}
+use crate::journal::{JobRecord, Journal, TaskRecord, now};
 
 /// How failed attempts are retried.
 #[derive(Clone, Copy, Debug)]
@@ -111,7 +106,8 @@ pub struct Scheduler {
     /// Agents by id.
     pub agents: BTreeMap<String, Agent>,
     /// Sweeps by id.
-    pub sweeps: BTreeMap<u64, crate::sweep::driver::SweepRun>,
+    /// Jobs that share their fair share with others, by job: the group (a sweep) they count in.
+    share_groups: BTreeMap<u64, u64>,
     tensorboard: crate::tensorboard::EventFiles,
     events: broadcast::Sender<Event>,
 }
@@ -139,11 +135,10 @@ impl Scheduler {
             jobs: BTreeMap::new(),
             tasks: BTreeMap::new(),
             agents: BTreeMap::new(),
-            sweeps: BTreeMap::new(),
+            share_groups: BTreeMap::new(),
             tensorboard: Default::default(),
             events,
         };
-        s.sweeps = crate::sweep::driver::load(&s.journal)?;
         for record in s.journal.jobs()? {
             s.jobs.insert(record.id, Job { record, tasks: Vec::new() });
         }
@@ -164,6 +159,12 @@ impl Scheduler {
     /// The run root (journal, artifacts, job folders).
     pub fn root(&self) -> &Path {
         &self.root
+    }
+
+    /// Counts `job` in fair-share group `group` (a sweep's trials share one share, rather than
+    /// each trial job having its own).
+    pub fn share_group(&mut self, job: u64, group: u64) {
+        self.share_groups.insert(job, group);
     }
 
     /// The journal, for read-only queries.
@@ -309,13 +310,7 @@ impl Scheduler {
             .collect();
         // Fair sharing: the job (or, for a sweep's trials, the sweep) with the fewest running
         // tasks goes first; among equals, the oldest task.
-        let mut sweep_of: BTreeMap<u64, u64> = BTreeMap::new();
-        for (id, run) in &self.sweeps {
-            for job in run.trials.iter().flat_map(|t| &t.jobs) {
-                sweep_of.insert(*job, *id);
-            }
-        }
-        let group = |job: u64| sweep_of.get(&job).map_or((0u8, job), |s| (1u8, *s));
+        let group = |job: u64| self.share_groups.get(&job).map_or((0u8, job), |g| (1u8, *g));
         let mut running: BTreeMap<(u8, u64), usize> = BTreeMap::new();
         for task in self.tasks.values().filter(|t| t.record.state == TaskState::Running) {
             *running.entry(group(task.record.job_id)).or_default() += 1;

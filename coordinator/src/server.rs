@@ -3,7 +3,7 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use hdmi_shared::api::coordinator_server::CoordinatorServer;
@@ -12,12 +12,12 @@ use hdmi_shared::runtime::{
     topic,
 };
 use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity};
-use tokio::sync::Notify;
 
 use crate::api::{Api, check_token};
 use crate::dag::Planner;
 use crate::error::{Error, Result};
 use crate::scheduler::{RetryPolicy, Scheduler};
+use crate::state::Shared;
 use crate::tls::ServerTls;
 
 /// How to run a coordinator.
@@ -41,22 +41,6 @@ pub struct CoordinatorOptions {
     pub policy: RetryPolicy,
 }
 
-/// State shared by the API and the control services.
-pub struct Shared {
-    scheduler: Mutex<Scheduler>,
-    pub(crate) planner: Arc<dyn Planner>,
-    /// Woken when tasks may have become ready.
-    pub(crate) work: Notify,
-    instance: String,
-}
-
-impl Shared {
-    /// Locks the scheduler (a panic elsewhere does not poison the coordinator).
-    pub fn lock(&self) -> MutexGuard<'_, Scheduler> {
-        self.scheduler.lock().unwrap_or_else(|p| p.into_inner())
-    }
-}
-
 /// Runs a coordinator until `stop` resolves.
 pub async fn serve(
     opts: CoordinatorOptions,
@@ -68,12 +52,7 @@ pub async fn serve(
         None => None,
     };
     let scheduler = Scheduler::open(&opts.root, opts.policy)?;
-    let shared = Arc::new(Shared {
-        scheduler: Mutex::new(scheduler),
-        planner,
-        work: Notify::new(),
-        instance: format!("{}-{}", std::process::id(), crate::scheduler::now()),
-    });
+    let shared = Arc::new(Shared::new(scheduler, planner)?);
     let bus = Bus::open(&BusOptions {
         listen: vec![opts.zenoh.clone()],
         router: true,
@@ -156,7 +135,7 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             let s = s.clone();
             async move {
                 let id = info.id.clone();
-                s.lock().register(info).map_err(|e| e.to_string())?;
+                s.lock().scheduler.register(info).map_err(|e| e.to_string())?;
                 eprintln!("coordinator: agent {id} registered");
                 s.work.notify_waiters();
                 Ok(Registered { coordinator: s.instance.clone() })
@@ -171,7 +150,9 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
                 let deadline = Instant::now() + Duration::from_millis(req.wait_ms.min(5000));
                 loop {
                     let notified = s.work.notified();
-                    if let Some(task) = s.lock().next(&req.agent).map_err(|e| e.to_string())? {
+                    if let Some(task) =
+                        s.lock().scheduler.next(&req.agent).map_err(|e| e.to_string())?
+                    {
                         return Ok(Some(task));
                     }
                     let left = deadline.saturating_duration_since(Instant::now());
@@ -195,9 +176,9 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
                         | hdmi_shared::runtime::TaskEvent::Failed(_)
                 );
                 let ack = {
-                    let mut sched = s.lock();
-                    let ack = sched.report(report).map_err(|e| e.to_string())?;
-                    if let Err(e) = sched.advance_sweeps(s.planner.as_ref()) {
+                    let mut driver = s.lock();
+                    let ack = driver.scheduler.report(report).map_err(|e| e.to_string())?;
+                    if let Err(e) = driver.advance_sweeps(s.planner.as_ref()) {
                         eprintln!("coordinator: sweeps: {e}");
                     }
                     ack
@@ -213,7 +194,7 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
     let checkpoint = bus
         .create_service(&topic(CHECKPOINT), move |task_id: u64| {
             let s = s.clone();
-            async move { s.lock().checkpoint(task_id).map_err(|e| e.to_string()) }
+            async move { s.lock().scheduler.checkpoint(task_id).map_err(|e| e.to_string()) }
         })
         .await?;
     let s = shared.clone();
@@ -221,8 +202,10 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
         .create_service(&topic(AGENTS), move |(): ()| {
             let s = s.clone();
             async move {
-                let s = s.lock();
-                Ok(s.agents
+                let driver = s.lock();
+                Ok(driver
+                    .scheduler
+                    .agents
                     .values()
                     .filter(|a| a.alive)
                     .map(|a| a.info.clone())
@@ -251,7 +234,7 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             if !alive {
                 eprintln!("coordinator: agent {agent} is gone");
             }
-            if let Err(e) = s.lock().set_alive(&agent, alive) {
+            if let Err(e) = s.lock().scheduler.set_alive(&agent, alive) {
                 eprintln!("coordinator: {e}");
             }
             s.work.notify_waiters();

@@ -9,7 +9,6 @@
 //! suffix `-dense`, with the dense reward exp(−distance).
 
 use crate::error::{Error, Result};
-use crate::ref_scores::{self, RefScores};
 
 /// One grid cell.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -451,27 +450,6 @@ impl Maze {
     pub fn cells_in_tiles(&self, lo: usize, hi: usize) -> Vec<(usize, usize)> {
         let in_range = |c: usize| (lo..=hi).contains(&self.tile_of_col(c));
         self.target_cells.iter().copied().filter(|&(_, c)| in_range(c)).collect()
-    }
-
-    /// D4RL's published reference scores, for the maps D4RL has.
-    pub fn d4rl_scores(&self) -> Option<RefScores> {
-        ref_scores::published(&self.name)
-    }
-
-    /// Our measured reference scores (`hdmi env ref-scores`), kept in code.
-    pub fn our_scores(&self) -> Option<RefScores> {
-        ref_scores::measured(&self.name)
-    }
-
-    /// The scores that normalize returns: D4RL's published values for D4RL's v1 maps, ours
-    /// otherwise (DESIGN.md §4; `maze2d-open` uses ours, see [`MapSpec::d4rl_normalizes`]).
-    pub fn normalizing_scores(&self) -> Option<RefScores> {
-        if self.spec.d4rl_normalizes { self.d4rl_scores() } else { self.our_scores() }
-    }
-
-    /// D4RL's normalized score of `ret` ([`RefScores::normalize`]), or `None` when the map has no reference scores yet.
-    pub fn normalized_score(&self, ret: f64) -> Option<f64> {
-        self.normalizing_scores().map(|s| s.normalize(ret))
     }
 }
 

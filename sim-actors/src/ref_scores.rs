@@ -25,6 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::controller::WaypointController;
 use crate::env::{CompiledMaze, Maze2dEnv, seeded_rng};
+use crate::maps::Maze;
 
 /// The two scores that normalize a return (REF_MIN: the random policy's mean return; REF_MAX:
 /// D4RL's controller recipe's).
@@ -77,6 +78,29 @@ pub const MEASURED: &[(&str, f64, f64, f64)] = &[
     ("maze2d-large-2-dense", 28.76, 705.07, 1265.26),
 ];
 
+impl Maze {
+    /// D4RL's published reference scores, for the maps D4RL has.
+    pub fn d4rl_scores(&self) -> Option<RefScores> {
+        published(&self.name)
+    }
+
+    /// Our measured reference scores (`hdmi env ref-scores`), kept in code.
+    pub fn our_scores(&self) -> Option<RefScores> {
+        measured(&self.name)
+    }
+
+    /// The scores that normalize returns: D4RL's published values for D4RL's v1 maps, ours
+    /// otherwise (DESIGN.md §4; `maze2d-open` uses ours, see [`crate::maps::MapSpec::d4rl_normalizes`]).
+    pub fn normalizing_scores(&self) -> Option<RefScores> {
+        if self.spec.d4rl_normalizes { self.d4rl_scores() } else { self.our_scores() }
+    }
+
+    /// D4RL's normalized score of `ret` ([`RefScores::normalize`]), or `None` when the map has no reference scores yet.
+    pub fn normalized_score(&self, ret: f64) -> Option<f64> {
+        self.normalizing_scores().map(|s| s.normalize(ret))
+    }
+}
+
 /// The reference returns that normalize a map's scores: D4RL's published values where they apply
 /// to this env (the v1 maps), else ours (`maze2d-open`, the tiled maps).
 pub fn normalizing(name: &str) -> Option<RefScores> {
@@ -98,7 +122,6 @@ pub fn measured_expert(name: &str) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::maps::Maze;
 
     fn measured_now(name: &str) -> Measurement {
         measure(&CompiledMaze::by_name(name).unwrap(), 100, 0)

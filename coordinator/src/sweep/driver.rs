@@ -4,8 +4,8 @@
 //!
 //! The journal holds the whole state: the sweep file, and one row per trial (its point, its jobs,
 //! its state and objective). The searcher and the trial scheduler are pure functions of that
-//! history (see [`super`]), so [`Scheduler::open`] only reloads the rows and the next
-//! [`Scheduler::advance_sweeps`] carries on: finished trials are never rerun, and a trial whose
+//! history (see [`super`]), so [`SweepDriver::open`] only reloads the rows and the next
+//! [`SweepDriver::advance_sweeps`] carries on: finished trials are never rerun, and a trial whose
 //! jobs were still running keeps them (the jobs themselves resume like any other).
 //!
 //! A trial row is written (with no jobs) before its jobs are submitted and updated after, so a
@@ -28,8 +28,9 @@ use super::stopping::{Decision, Report, SchedulerConfig};
 use super::{Point, Sweep, search, set_path};
 use crate::dag::{ConfigError, Planner};
 use crate::error::Result;
+use crate::journal::now;
 use crate::journal::{ExploitRecord, Journal, SweepRecord, TrialRecord};
-use crate::scheduler::{Scheduler, SubmitError, now};
+use crate::scheduler::{Scheduler, SubmitError};
 
 /// A sweep in memory.
 #[derive(Clone, Debug)]
@@ -123,7 +124,34 @@ fn job_name(sweep: &str, index: u64, seed: Option<i64>) -> String {
     }
 }
 
-impl Scheduler {
+/// The sweeps of a coordinator, run on top of its scheduler, which the driver owns: trials are
+/// the scheduler's jobs, and the driver tells it which jobs share a sweep (fair share, see
+/// [`Scheduler::share_group`]).
+pub struct SweepDriver {
+    /// The scheduler the trials' jobs run on.
+    pub scheduler: Scheduler,
+    /// The sweeps, by id.
+    pub sweeps: BTreeMap<u64, SweepRun>,
+}
+
+impl SweepDriver {
+    /// The sweeps journaled in `scheduler`'s journal, resumed on it.
+    pub fn open(scheduler: Scheduler) -> Result<Self> {
+        let sweeps = load(scheduler.journal())?;
+        let mut driver = Self { scheduler, sweeps };
+        driver.share_groups();
+        Ok(driver)
+    }
+
+    /// Tells the scheduler which jobs belong to which sweep.
+    fn share_groups(&mut self) {
+        for (&id, run) in &self.sweeps {
+            for &job in run.trials.iter().flat_map(|t| &t.jobs) {
+                self.scheduler.share_group(job, id);
+            }
+        }
+    }
+
     /// Validates and journals a sweep (its base inline), then starts its first trials.
     pub fn submit_sweep(
         &mut self,
@@ -142,7 +170,8 @@ impl Scheduler {
             created: now(),
             finished: 0.0,
         };
-        record.id = self.journal().insert_sweep(&record).map_err(SubmitError::Internal)?;
+        record.id =
+            self.scheduler.journal().insert_sweep(&record).map_err(SubmitError::Internal)?;
         let id = record.id;
         self.sweeps.insert(id, SweepRun::new(record, sweep, Vec::new()));
         self.advance_sweeps(planner).map_err(SubmitError::Internal)?;
@@ -157,18 +186,23 @@ impl Scheduler {
         let result = (|| {
             for t in run.trials.iter_mut().filter(|t| t.state == TrialState::Running) {
                 for &job in &t.jobs {
-                    if self.jobs.get(&job).is_some_and(|j| j.record.state == JobState::Running) {
-                        self.cancel(job)?;
+                    if self
+                        .scheduler
+                        .jobs
+                        .get(&job)
+                        .is_some_and(|j| j.record.state == JobState::Running)
+                    {
+                        self.scheduler.cancel(job)?;
                     }
                 }
                 t.state = TrialState::Cancelled;
-                self.journal().upsert_trial(t)?;
+                self.scheduler.journal().upsert_trial(t)?;
             }
             if run.record.state == SweepState::Running {
                 run.record.state = SweepState::Cancelled;
                 run.record.error = "cancelled by the user".into();
                 run.record.finished = now();
-                self.journal().update_sweep(&run.record)?;
+                self.scheduler.journal().update_sweep(&run.record)?;
             }
             Ok(())
         })();
@@ -189,6 +223,7 @@ impl Scheduler {
             let Some(mut run) = self.sweeps.remove(&id) else { continue };
             let result = self.advance_one(&mut run, planner);
             self.sweeps.insert(id, run);
+            self.share_groups();
             result?;
         }
         Ok(())
@@ -205,7 +240,7 @@ impl Scheduler {
                 run.record.error = "no trial produced the objective".into();
             }
             run.record.finished = now();
-            self.journal().update_sweep(&run.record)?;
+            self.scheduler.journal().update_sweep(&run.record)?;
         }
         Ok(())
     }
@@ -224,15 +259,21 @@ impl Scheduler {
         {
             return Ok(Some(v));
         }
-        Ok(self.journal().metric_series(&[task.record.id], &o.metric)?.last().map(|r| r.3))
+        Ok(self
+            .scheduler
+            .journal()
+            .metric_series(&[task.record.id], &o.metric)?
+            .last()
+            .map(|r| r.3))
     }
 
     fn task_named(&self, job: u64, name: &str) -> Option<&crate::scheduler::Task> {
-        self.jobs
+        self.scheduler
+            .jobs
             .get(&job)?
             .tasks
             .iter()
-            .filter_map(|id| self.tasks.get(id))
+            .filter_map(|id| self.scheduler.tasks.get(id))
             .find(|t| t.record.name == name)
     }
 
@@ -246,7 +287,7 @@ impl Scheduler {
             let jobs = current_jobs(t, seeds).to_vec();
             let states: Vec<JobState> = jobs
                 .iter()
-                .map(|j| self.jobs.get(j).map_or(JobState::Failed, |x| x.record.state))
+                .map(|j| self.scheduler.jobs.get(j).map_or(JobState::Failed, |x| x.record.state))
                 .collect();
             if states.contains(&JobState::Running) {
                 continue;
@@ -254,7 +295,12 @@ impl Scheduler {
             let mut t = t.clone();
             if let Some(pos) = states.iter().position(|&s| s != JobState::Done) {
                 let job = jobs[pos];
-                let why = self.jobs.get(&job).map(|j| j.record.error.clone()).unwrap_or_default();
+                let why = self
+                    .scheduler
+                    .jobs
+                    .get(&job)
+                    .map(|j| j.record.error.clone())
+                    .unwrap_or_default();
                 t.state = if states[pos] == JobState::Cancelled {
                     TrialState::Cancelled
                 } else {
@@ -282,7 +328,7 @@ impl Scheduler {
                     t.state = TrialState::Failed;
                 }
             }
-            self.journal().upsert_trial(&t)?;
+            self.scheduler.journal().upsert_trial(&t)?;
             run.trials[i] = t;
         }
         Ok(())
@@ -312,7 +358,7 @@ impl Scheduler {
         // last one read are all that is new.
         let ids: Vec<u64> = task_trial.keys().copied().collect();
         for (row, task, step, value) in
-            self.journal().metric_series_after(&ids, &o.metric, run.last_row)?
+            self.scheduler.journal().metric_series_after(&ids, &o.metric, run.last_row)?
         {
             run.reports.push(Report { trial: task_trial[&task], step, value });
             run.report_tasks.push(task);
@@ -342,8 +388,13 @@ impl Scheduler {
             if d == Decision::Stop {
                 let mut t = t.clone();
                 for &job in &t.jobs {
-                    if self.jobs.get(&job).is_some_and(|j| j.record.state == JobState::Running) {
-                        self.cancel(job)?;
+                    if self
+                        .scheduler
+                        .jobs
+                        .get(&job)
+                        .is_some_and(|j| j.record.state == JobState::Running)
+                    {
+                        self.scheduler.cancel(job)?;
                     }
                 }
                 let best = reports[..=k]
@@ -354,7 +405,7 @@ impl Scheduler {
                 t.state = TrialState::Stopped;
                 t.value = best;
                 t.error = format!("stopped early at step {} ({})", r.step, r.value);
-                self.journal().upsert_trial(&t)?;
+                self.scheduler.journal().upsert_trial(&t)?;
                 run.trials[r.trial] = t;
             } else if let Decision::Exploit { source, point } = d
                 && let Some(job) = self.exploit(
@@ -404,12 +455,14 @@ impl Scheduler {
             return Ok(None);
         }
         let (src_task, src_out) = (src.record.id, src.record.out.clone());
-        let Some(ckpt) = self.journal().latest_checkpoint(src_task)? else { return Ok(None) };
+        let Some(ckpt) = self.scheduler.journal().latest_checkpoint(src_task)? else {
+            return Ok(None);
+        };
         let mut t = trials[r.trial].clone();
         if let Some(&old) = t.jobs.last()
-            && self.jobs.get(&old).is_some_and(|j| j.record.state == JobState::Running)
+            && self.scheduler.jobs.get(&old).is_some_and(|j| j.record.state == JobState::Running)
         {
-            self.cancel(old)?;
+            self.scheduler.cancel(old)?;
         }
         let name = format!("{}-x{}", job_name(&sweep.settings.name, t.index, None), t.jobs.len());
         let warm = WarmStart {
@@ -428,7 +481,7 @@ impl Scheduler {
                     })?;
                     task.spec[WarmStart::SPEC_FIELD] = warm;
                 }
-                self.submit(&text, &plan).map_err(|e| match e {
+                self.scheduler.submit(&text, &plan).map_err(|e| match e {
                     SubmitError::Config(c) => c,
                     SubmitError::Internal(e) => {
                         ConfigError { field: String::new(), message: e.to_string() }
@@ -440,15 +493,15 @@ impl Scheduler {
             Err(e) => {
                 t.state = TrialState::Failed;
                 t.error = format!("exploit at step {}: {e}", r.step);
-                self.journal().upsert_trial(&t)?;
+                self.scheduler.journal().upsert_trial(&t)?;
                 trials[r.trial] = t;
                 return Ok(None);
             }
         };
         t.point = serde_json::to_value(point).unwrap_or_default();
         t.jobs.push(job);
-        self.journal().upsert_trial(&t)?;
-        self.journal().insert_exploit(&ExploitRecord {
+        self.scheduler.journal().upsert_trial(&t)?;
+        self.scheduler.journal().insert_exploit(&ExploitRecord {
             sweep_id,
             trial: t.index,
             step: r.step,
@@ -504,7 +557,7 @@ impl Scheduler {
                 value: None,
                 error: String::new(),
             };
-            self.journal().upsert_trial(&t)?;
+            self.scheduler.journal().upsert_trial(&t)?;
             self.submit_trial_jobs(&run.sweep, &mut t, planner)?;
             run.trials.push(t);
         }
@@ -525,7 +578,7 @@ impl Scheduler {
             let name = job_name(&sweep.settings.name, t.index, (seeds > 1).then_some(seed));
             let planned = plan_trial_job(sweep, &point, seed, &name, planner);
             let outcome = match planned {
-                Ok((text, plan)) => self.submit(&text, &plan).map_err(|e| match e {
+                Ok((text, plan)) => self.scheduler.submit(&text, &plan).map_err(|e| match e {
                     SubmitError::Config(c) => c.to_string(),
                     SubmitError::Internal(e) => e.to_string(),
                 }),
@@ -539,9 +592,9 @@ impl Scheduler {
                     break;
                 }
             }
-            self.journal().upsert_trial(t)?;
+            self.scheduler.journal().upsert_trial(t)?;
         }
-        self.journal().upsert_trial(t)
+        self.scheduler.journal().upsert_trial(t)
     }
 
     /// The checkpoints behind a settled trial's value, one per current job: the objective task's
@@ -556,19 +609,19 @@ impl Scheduler {
         }
         for &job in current_jobs(t, run.sweep.settings.seeds as usize) {
             let Some(task) = self.task_named(job, &o.task) else { continue };
-            let series = self.journal().metric_series(&[task.record.id], &o.metric)?;
+            let series = self.scheduler.journal().metric_series(&[task.record.id], &o.metric)?;
             let best = series
                 .iter()
                 .min_by(|a, b| o.mode.loss(a.3).total_cmp(&o.mode.loss(b.3)))
                 .map_or(u64::MAX, |r| r.2);
-            if let Some(c) = self.journal().checkpoint_for_step(task.record.id, best)? {
+            if let Some(c) = self.scheduler.journal().checkpoint_for_step(task.record.id, best)? {
                 out.push(task.record.out.join(c.path).display().to_string());
                 continue;
             }
-            let tasks = self.jobs.get(&job).map(|j| j.tasks.clone()).unwrap_or_default();
+            let tasks = self.scheduler.jobs.get(&job).map(|j| j.tasks.clone()).unwrap_or_default();
             for id in tasks {
                 if let (Some(c), Some(task)) =
-                    (self.journal().latest_checkpoint(id)?, self.tasks.get(&id))
+                    (self.scheduler.journal().latest_checkpoint(id)?, self.scheduler.tasks.get(&id))
                 {
                     out.push(task.record.out.join(c.path).display().to_string());
                 }
@@ -579,7 +632,7 @@ impl Scheduler {
 
     /// A sweep's PBT exploit steps.
     pub fn sweep_exploits(&self, id: u64) -> Result<Vec<ExploitRecord>> {
-        self.journal().exploits(id)
+        self.scheduler.journal().exploits(id)
     }
 
     /// Tasks of the sweep's jobs done from the cache and done by running: (cached, executed).
@@ -587,8 +640,9 @@ impl Scheduler {
         let Some(run) = self.sweeps.get(&id) else { return (0, 0) };
         let mut counts = (0, 0);
         for job in run.trials.iter().flat_map(|t| &t.jobs) {
-            for task in self.jobs.get(job).map(|j| j.tasks.as_slice()).unwrap_or_default() {
-                let Some(task) = self.tasks.get(task) else { continue };
+            for task in self.scheduler.jobs.get(job).map(|j| j.tasks.as_slice()).unwrap_or_default()
+            {
+                let Some(task) = self.scheduler.tasks.get(task) else { continue };
                 if task.record.state != hdmi_shared::api::TaskState::Done {
                     continue;
                 }

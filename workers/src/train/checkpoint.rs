@@ -14,7 +14,7 @@ use serde_json::Value;
 use tch::{Tensor, nn};
 
 use super::data::file_sha256;
-use super::trainer::Learner;
+use super::learner::Learner;
 use crate::error::{Error, Result};
 
 /// The live weights.

@@ -8,7 +8,8 @@ use tch::{Device, Kind, Tensor, nn};
 
 use super::config::TrainConfig;
 use super::data::{Dataset, WindowDataset};
-use super::trainer::{Learner, Loaded, Loss, step_seed};
+use super::learner::{Learner, Loss};
+use super::trainer::{Loaded, step_seed};
 use crate::diffusion::{Inpaint, Schedule, training_loss};
 use crate::error::Result;
 use crate::models::{Dit, DitConfig, InverseDynamics, InverseDynamicsConfig};

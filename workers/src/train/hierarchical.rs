@@ -39,7 +39,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn};
 
 use super::config::{DiffusionConfig, LoopConfig, ModelConfig, RunConfig, TrainerConfig};
-use super::trainer::{Learner, Loss};
+use super::learner::{Learner, Loss};
 use crate::diffusion::{Inpaint, Schedule, training_loss};
 use crate::error::{Error, Result, invalid};
 use crate::hierarchy::store;

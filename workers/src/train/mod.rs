@@ -6,10 +6,12 @@ pub mod config;
 pub mod data;
 pub mod flat;
 pub mod hierarchical;
+pub mod learner;
 pub mod trainer;
 
 pub use config::{LoopConfig, RunConfig, SegmentationConfig, TrainConfig, TrainerConfig};
 pub use data::{Batch, Dataset, WindowDataset};
 pub use flat::{Flat, FlatMeta, FlatNets};
 pub use hierarchical::{InverseLearner, Level, LevelConfig, LevelDiffuser};
-pub use trainer::{Learner, Loaded, Loss, StepLosses, Trainer, load_ema};
+pub use learner::{Learner, Loss};
+pub use trainer::{Loaded, StepLosses, Trainer, load_ema};
