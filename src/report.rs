@@ -48,13 +48,9 @@ const PUBLISHED_SOURCE: &str = "HDMI paper (ICML 2023), Table 5: Diffuser, DD an
 /// The name of the report in its task folder.
 pub const REPORT_MD: &str = "report.md";
 
-/// The `report` task kind: its inputs are every other task of the job.
-pub struct Report;
-
-impl TaskKind for Report {
-    const KIND: &'static str = "report";
-    type Spec = ReportSpec;
-    type Summary = ReportSummary;
+hdmi_shared::task_kinds! {
+    /// The `report` task kind: its inputs are every other task of the job.
+    Report = "report" { spec: ReportSpec, summary: ReportSummary }
 }
 
 /// A `report` task's spec.

@@ -571,7 +571,7 @@ impl Scheduler {
             j.update_task(&record)?;
             j.end_attempt(id, attempt, outcome, error, t)
         })?;
-        let state = TaskState::try_from(record.state).unwrap_or(TaskState::Failed);
+        let state = record.state;
         self.emit(
             job_id,
             &record.name,
@@ -808,7 +808,7 @@ mod tests {
     }
 
     fn state_of(s: &Scheduler, id: u64) -> TaskState {
-        TaskState::try_from(s.tasks[&id].record.state).unwrap_or(TaskState::Failed)
+        s.tasks[&id].record.state
     }
 
     #[test]

@@ -29,6 +29,28 @@ pub trait TaskKind {
     type Summary: Serialize + DeserializeOwned;
 }
 
+/// Declares task kinds: for each, a unit struct (with its doc) and its [`TaskKind`] impl.
+///
+/// ```ignore
+/// hdmi_shared::task_kinds! {
+///     /// `dataset`: an offline dataset, generated or loaded.
+///     Dataset = "dataset" { spec: DatasetSpec, summary: DatasetSummary }
+/// }
+/// ```
+#[macro_export]
+macro_rules! task_kinds {
+    ($($(#[$doc:meta])* $kind:ident = $name:literal { spec: $spec:ty, summary: $summary:ty })*) => {$(
+        $(#[$doc])*
+        pub struct $kind;
+
+        impl $crate::task::TaskKind for $kind {
+            const KIND: &'static str = $name;
+            type Spec = $spec;
+            type Summary = $summary;
+        }
+    )*};
+}
+
 /// The names tasks of a job find each other by: a task reads input `names::DATASET` from the
 /// task of that name. The job planner names its tasks with these, the executors look their
 /// inputs up with them.

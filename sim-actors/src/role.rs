@@ -21,22 +21,11 @@ use crate::{CompiledMaze, GeneratorConfig, generate};
 /// Task kinds of [`SimExecutor`].
 pub const KINDS: [&str; 2] = [Dataset::KIND, Reference::KIND];
 
-/// The `dataset` task kind: an offline dataset, generated or loaded.
-pub struct Dataset;
-
-impl TaskKind for Dataset {
-    const KIND: &'static str = "dataset";
-    type Spec = DatasetSpec;
-    type Summary = DatasetSummary;
-}
-
-/// The `reference` task kind: the reference policies' returns on a map.
-pub struct Reference;
-
-impl TaskKind for Reference {
-    const KIND: &'static str = "reference";
-    type Spec = ReferenceSpec;
-    type Summary = ReferenceSummary;
+hdmi_shared::task_kinds! {
+    /// The `dataset` task kind: an offline dataset, generated or loaded.
+    Dataset = "dataset" { spec: DatasetSpec, summary: DatasetSummary }
+    /// The `reference` task kind: the reference policies' returns on a map.
+    Reference = "reference" { spec: ReferenceSpec, summary: ReferenceSummary }
 }
 
 /// A `reference` task's spec.

@@ -14,64 +14,25 @@ use crate::evaluate::{EvalSpec, Protocol};
 use crate::hierarchy::ExtractConfig;
 use crate::train::{LevelConfig, TrainConfig};
 
-/// `cluster`: the dataset's trajectories clustered by their endpoints (input `dataset`).
-pub struct Cluster;
-/// `critic`: the distance critic of SoRB extraction (input `dataset`); resumes.
-pub struct Critic;
-/// `subgoals`: one shard of the clusters' subgoal search (inputs `dataset`, `cluster`, and
-/// `critic` for SoRB).
-pub struct Subgoals;
-/// `assemble`: the hierarchical dataset from the subgoal shards (inputs `dataset`,
-/// `subgoals-*`).
-pub struct Assemble;
-/// `train`: a flat model (input `dataset`); resumes.
-pub struct Train;
-/// `train-level`: one of HDMI's levels (input `assemble`); resumes.
-pub struct TrainLevel;
-/// `evaluate`: episodes of a planner on a sim actor (inputs: the planner's trainers).
-pub struct Evaluate;
-/// `sleep`: a trivial task, for scheduler benchmarks and tests.
-pub struct Sleep;
-
-impl TaskKind for Cluster {
-    const KIND: &'static str = "cluster";
-    type Spec = ExtractSpec;
-    type Summary = ClusterSummary;
-}
-impl TaskKind for Critic {
-    const KIND: &'static str = "critic";
-    type Spec = ExtractSpec;
-    type Summary = CriticSummary;
-}
-impl TaskKind for Subgoals {
-    const KIND: &'static str = "subgoals";
-    type Spec = ExtractSpec;
-    type Summary = SubgoalsSummary;
-}
-impl TaskKind for Assemble {
-    const KIND: &'static str = "assemble";
-    type Spec = ExtractSpec;
-    type Summary = AssembleSummary;
-}
-impl TaskKind for Train {
-    const KIND: &'static str = "train";
-    type Spec = TrainSpec;
-    type Summary = TrainSummary;
-}
-impl TaskKind for TrainLevel {
-    const KIND: &'static str = "train-level";
-    type Spec = LevelSpec;
-    type Summary = TrainSummary;
-}
-impl TaskKind for Evaluate {
-    const KIND: &'static str = "evaluate";
-    type Spec = EvalSpec;
-    type Summary = EvalSummary;
-}
-impl TaskKind for Sleep {
-    const KIND: &'static str = "sleep";
-    type Spec = SleepSpec;
-    type Summary = SleepSummary;
+hdmi_shared::task_kinds! {
+    /// `cluster`: the dataset's trajectories clustered by their endpoints (input `dataset`).
+    Cluster = "cluster" { spec: ExtractSpec, summary: ClusterSummary }
+    /// `critic`: the distance critic of SoRB extraction (input `dataset`); resumes.
+    Critic = "critic" { spec: ExtractSpec, summary: CriticSummary }
+    /// `subgoals`: one shard of the clusters' subgoal search (inputs `dataset`, `cluster`, and
+    /// `critic` for SoRB).
+    Subgoals = "subgoals" { spec: ExtractSpec, summary: SubgoalsSummary }
+    /// `assemble`: the hierarchical dataset from the subgoal shards (inputs `dataset`,
+    /// `subgoals-*`).
+    Assemble = "assemble" { spec: ExtractSpec, summary: AssembleSummary }
+    /// `train`: a flat model (input `dataset`); resumes.
+    Train = "train" { spec: TrainSpec, summary: TrainSummary }
+    /// `train-level`: one of HDMI's levels (input `assemble`); resumes.
+    TrainLevel = "train-level" { spec: LevelSpec, summary: TrainSummary }
+    /// `evaluate`: episodes of a planner on a sim actor (inputs: the planner's trainers).
+    Evaluate = "evaluate" { spec: EvalSpec, summary: EvalSummary }
+    /// `sleep`: a trivial task, for scheduler benchmarks and tests.
+    Sleep = "sleep" { spec: SleepSpec, summary: SleepSummary }
 }
 
 /// Task kinds of [`crate::role::WorkerExecutor`].
