@@ -8,7 +8,12 @@
 //! - `cli::runtime`: `hdmi run`, `hdmi coordinator | worker | sim-actor`, `hdmi job ...`,
 //!   `hdmi launch slurm | kubernetes` (the distributed runtime);
 //! - `cli::certs`: `hdmi certs` (a CA and node certificates for cluster TLS);
-//! - `job`: job configs and the planner that turns them into task DAGs;
+//! - `cli::sweep`: `hdmi sweep submit | list | status | best | cancel` (hyperparameter sweeps);
+//! - `cli::top`: `hdmi top` (a terminal view of a coordinator);
+//! - `cli::checkpoint`: `hdmi checkpoint fetch` (a task's checkpoint, verified);
+//! - `job`: job configs (`job::config`), their validation into a typed job (`job::validate`) and
+//!   the planner that turns them into task DAGs (`job::plan`);
+//! - `report`: the `report` task kind (report.md, report.json, figures), run by workers;
 //! - `figures`: PNG figures (Maze2D maps with trajectories and subgoals);
 //! - `progress`: progress reporting for long commands (a bar on a terminal, periodic lines otherwise).
 

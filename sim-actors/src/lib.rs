@@ -8,9 +8,10 @@
 //! - [`vec_env`]: N envs stepped together on persistent threads into flat buffers, with auto-reset;
 //! - [`controller`]: D4RL's waypoint controller (Q-iteration + PD);
 //! - [`dataset`]: D4RL-style dataset generation;
-//! - [`ref_scores`]: REF_MIN / REF_MAX / re-planning expert, published and measured.
-//!
-//! Later issues add the sim-actor role here (serving batched steps over iceoryx2 and zenoh).
+//! - [`ref_scores`]: REF_MIN / REF_MAX / re-planning expert, published and measured;
+//! - [`remote`]: the batched-step service sim actors serve over iceoryx2 and zenoh;
+//! - [`role`]: the sim actor's task kinds (`dataset`, `reference`) and their executor;
+//! - [`error`]: the crate's error type.
 
 pub mod controller;
 pub mod dataset;

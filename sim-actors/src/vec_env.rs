@@ -1,7 +1,7 @@
 //! N Maze2D envs stepped in one call on several cores, with auto-reset and flat buffers.
 //!
 //! The buffers are contiguous `f32` (and `u8` for flags), row-major with one row per env, allocated
-//! once: a later issue hands them to iceoryx2 as they are. [`VecEnv::step`] reads `actions`, writes
+//! once: the step service ([`crate::remote`]) hands them to iceoryx2 as they are. [`VecEnv::step`] reads `actions`, writes
 //! `observations`, `rewards` and `dones`, and allocates nothing. An env whose episode hits the time
 //! limit is reset in the same call: its `dones` flag is 1, `final_observations` holds the last
 //! observation of the finished episode and `observations` the first of the new one.

@@ -5,6 +5,8 @@
 use serde::{Deserialize, Serialize};
 use tch::{Tensor, nn::VarStore};
 
+use crate::error::{Error, Result};
+
 /// Adam's settings.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -104,19 +106,20 @@ impl Adam {
     }
 
     /// Restores a state from [`Adam::state`]; fails naming the first missing or mis-shaped tensor.
-    pub fn load_state(&mut self, tensors: &[(String, Tensor)], step: i64) -> Result<(), String> {
+    pub fn load_state(&mut self, tensors: &[(String, Tensor)], step: i64) -> Result<()> {
         let find = |key: &str| tensors.iter().find(|(n, _)| n == key).map(|(_, t)| t);
         for ((name, p), (m, v)) in self.params.iter().zip(self.m.iter_mut().zip(self.v.iter_mut()))
         {
             for (prefix, slot) in [("m", &mut *m), ("v", &mut *v)] {
                 let key = format!("{prefix}.{name}");
-                let t = find(&key).ok_or_else(|| format!("optimizer state has no `{key}`"))?;
+                let t = find(&key)
+                    .ok_or_else(|| Error::Shape(format!("optimizer state has no `{key}`")))?;
                 if t.size() != p.size() {
-                    return Err(format!(
+                    return Err(Error::Shape(format!(
                         "optimizer state `{key}` has shape {:?}, the parameter {:?}",
                         t.size(),
                         p.size()
-                    ));
+                    )));
                 }
                 tch::no_grad(|| slot.copy_(t));
             }

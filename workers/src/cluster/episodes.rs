@@ -11,6 +11,7 @@
 use hdmi_shared::{D4rlDataset, Episode, EpisodeEnd, Segmentation};
 
 use super::kmeans::{KMeans, KMeansConfig};
+use crate::error::{Result, invalid};
 
 /// The clusters of a dataset's episodes.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -75,13 +76,14 @@ pub fn cluster_episodes(
     splice: usize,
     min_len: usize,
     seed: u64,
-) -> Result<EpisodeClusters, String> {
+) -> Result<EpisodeClusters> {
     let episodes: Vec<Episode> = splice_episodes(&data.episodes(Segmentation::Flags), splice)
         .into_iter()
         .filter(|e| e.len() >= min_len.max(1))
         .collect();
     if episodes.is_empty() {
-        return Err(format!("the dataset has no episode of at least {min_len} rows to cluster"));
+        let why = format!("the dataset has no episode of at least {min_len} rows to cluster");
+        return Err(invalid("min_episode_len", why));
     }
     let s = data.observations.width;
     let features: Vec<f32> = episodes
@@ -194,6 +196,6 @@ mod tests {
         assert_eq!(cluster_count(10, 1000), 1);
         assert_eq!(cluster_count(0, 1000), 1);
         let err = cluster_episodes(&corner_walks(4), 100, 1, 50, 0).unwrap_err();
-        assert!(err.contains("at least 50 rows"), "{err}");
+        assert!(err.to_string().contains("at least 50 rows"), "{err}");
     }
 }

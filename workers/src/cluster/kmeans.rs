@@ -16,6 +16,8 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::error::{Error, Result, invalid};
+
 /// Settings of [`KMeans::fit`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -81,16 +83,16 @@ fn nearest(centers: &[f32], dim: usize, x: &[f32]) -> (usize, f32) {
 
 impl KMeans {
     /// Clusters `data` (n rows of `dim` values). Fails if there are fewer rows than clusters.
-    pub fn fit(data: &[f32], dim: usize, cfg: &KMeansConfig) -> Result<Self, String> {
+    pub fn fit(data: &[f32], dim: usize, cfg: &KMeansConfig) -> Result<Self> {
         if dim == 0 || !data.len().is_multiple_of(dim) {
-            return Err(format!("{} values do not make rows of {dim}", data.len()));
+            return Err(Error::Shape(format!("{} values do not make rows of {dim}", data.len())));
         }
         let n = data.len() / dim;
         if cfg.k == 0 || cfg.k > n {
-            return Err(format!("cannot make {} clusters of {n} points", cfg.k));
+            return Err(invalid("k", format!("cannot make {} clusters of {n} points", cfg.k)));
         }
         if cfg.batch_size == 0 || cfg.max_iter == 0 {
-            return Err("batch_size and max_iter must be at least 1".into());
+            return Err(invalid("batch_size", "batch_size and max_iter must be at least 1"));
         }
         let row = |i: usize| &data[i * dim..(i + 1) * dim];
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
@@ -295,11 +297,13 @@ mod tests {
         assert!(
             KMeans::fit(&[0.0; 6], 4, &KMeansConfig::paper(1, 0))
                 .unwrap_err()
+                .to_string()
                 .contains("rows of 4")
         );
         assert!(
             KMeans::fit(&[0.0; 8], 4, &KMeansConfig::paper(3, 0))
                 .unwrap_err()
+                .to_string()
                 .contains("3 clusters of 2")
         );
         let same = vec![1.0f32; 40];

@@ -7,6 +7,8 @@
 
 use rayon::prelude::*;
 
+use crate::error::{Error, Result};
+
 /// Intermediate nodes per block: 64 rows of a 1000-node matrix are 256 KB, inside a core's L2.
 const BLOCK: usize = 64;
 
@@ -20,17 +22,20 @@ pub struct DistanceMatrix {
 impl DistanceMatrix {
     /// Wraps row-major edge weights of `n` nodes (`f32::INFINITY` = no edge). The diagonal is set
     /// to 0. Fails if the size is not n² or a weight is negative or NaN.
-    pub fn from_weights(n: usize, weights: Vec<f32>) -> Result<Self, String> {
+    pub fn from_weights(n: usize, weights: Vec<f32>) -> Result<Self> {
         if weights.len() != n * n {
-            return Err(format!("{} weights do not make a {n} × {n} matrix", weights.len()));
+            return Err(Error::Shape(format!(
+                "{} weights do not make a {n} × {n} matrix",
+                weights.len()
+            )));
         }
         if let Some(i) = weights.iter().position(|w| w.is_nan() || *w < 0.0) {
-            return Err(format!(
+            return Err(Error::Shape(format!(
                 "weight ({}, {}) = {} is not a distance ≥ 0",
                 i / n,
                 i % n,
                 weights[i]
-            ));
+            )));
         }
         let mut d = weights;
         for i in 0..n {
@@ -293,12 +298,23 @@ mod tests {
 
     #[test]
     fn bad_weights_are_refused() {
-        assert!(DistanceMatrix::from_weights(2, vec![0.0; 3]).unwrap_err().contains("2 × 2"));
+        assert!(
+            DistanceMatrix::from_weights(2, vec![0.0; 3])
+                .unwrap_err()
+                .to_string()
+                .contains("2 × 2")
+        );
         assert!(
             DistanceMatrix::from_weights(2, vec![0.0, -1.0, 0.0, 0.0])
                 .unwrap_err()
+                .to_string()
                 .contains("(0, 1)")
         );
-        assert!(DistanceMatrix::from_weights(1, vec![f32::NAN]).unwrap_err().contains("(0, 0)"));
+        assert!(
+            DistanceMatrix::from_weights(1, vec![f32::NAN])
+                .unwrap_err()
+                .to_string()
+                .contains("(0, 0)")
+        );
     }
 }

@@ -12,6 +12,7 @@
 //! corridor), the one farthest from the current goal wins, so subgoals are as sparse as Δ_g allows.
 
 use super::floyd_warshall::DistanceMatrix;
+use crate::error::{Error, Result};
 
 /// Relative tolerance when comparing path totals.
 const TIE: f32 = 1e-5;
@@ -25,15 +26,15 @@ pub fn subgoal_sequence(
     direct: f32,
     max_dist: f32,
     cap: usize,
-) -> Result<Vec<usize>, String> {
+) -> Result<Vec<usize>> {
     let n = w.len();
     if apsp.len() != n || from_start.len() != n || to_terminal.len() != n {
-        return Err(format!(
+        return Err(Error::Shape(format!(
             "sizes disagree: {n} nodes, {} shortest paths, {} start and {} terminal distances",
             apsp.len(),
             from_start.len(),
             to_terminal.len()
-        ));
+        )));
     }
     let cut = |d: f32| if d < max_dist { d } else { f32::INFINITY };
     // h[u] = min_v D(u, v) + d(v, s_T): the rest of the way from node u (cached for the cluster).
@@ -50,10 +51,10 @@ pub fn subgoal_sequence(
         let total = |u: usize| if sequence.contains(&u) { f32::INFINITY } else { from[u] + h[u] };
         let best = (0..n).map(total).fold(f32::INFINITY, f32::min);
         if best == f32::INFINITY {
-            return Err(format!(
+            return Err(Error::Search(format!(
                 "no path to the terminal state through the graph (every route has a leg ≥ MaxDist = {max_dist}) after {} subgoals",
                 sequence.len()
-            ));
+            )));
         }
         let u = (0..n)
             .filter(|&u| total(u) <= best * (1.0 + TIE) + TIE)
@@ -89,7 +90,7 @@ pub fn widening_search(
     max_dist: f32,
     cap: usize,
     widenings: usize,
-) -> Result<Widened, String> {
+) -> Result<Widened> {
     let n = from_start.len();
     let mut max_dist = max_dist;
     for attempt in 0..=widenings {
@@ -105,10 +106,13 @@ pub fn widening_search(
         apsp.floyd_warshall();
         match subgoal_sequence(&graph, &apsp, from_start, to_terminal, direct, max_dist, cap) {
             Ok(sequence) => return Ok(Widened { sequence, graph, max_dist }),
-            Err(e) if attempt == widenings => {
-                return Err(format!("{e}; also with MaxDist doubled {widenings} times"));
+            Err(Error::Search(e)) if attempt == widenings => {
+                return Err(Error::Search(format!(
+                    "{e}; also with MaxDist doubled {widenings} times"
+                )));
             }
-            Err(_) => max_dist *= 2.0,
+            Err(Error::Search(_)) => max_dist *= 2.0,
+            Err(other) => return Err(other),
         }
     }
     unreachable!("the last attempt returns")
@@ -132,7 +136,7 @@ mod tests {
         (w, apsp)
     }
 
-    fn run(n: usize, max_dist: f32, start: f32, terminal: f32) -> Result<Vec<usize>, String> {
+    fn run(n: usize, max_dist: f32, start: f32, terminal: f32) -> Result<Vec<usize>> {
         let (w, apsp) = line(n, max_dist);
         let from: Vec<f32> = (0..n).map(|i| (i as f32 - start).abs()).collect();
         let to: Vec<f32> = (0..n).map(|i| (terminal - i as f32).abs()).collect();
@@ -190,17 +194,24 @@ mod tests {
         assert_eq!(w.max_dist, 6.5);
         // Too few doublings: the error says so.
         let e = widening_search(&pairwise, &from, &to, 10.0, 1.5, 10, 1).err().unwrap();
-        assert!(e.contains("no path") && e.contains("doubled 1 times"), "{e}");
+        assert!(
+            e.to_string().contains("no path") && e.to_string().contains("doubled 1 times"),
+            "{e}"
+        );
     }
 
     #[test]
     fn an_all_infinite_graph_is_an_error() {
         let w = DistanceMatrix::from_weights(3, vec![f32::INFINITY; 9]).unwrap();
         let err = subgoal_sequence(&w, &w, &[9.0; 3], &[9.0; 3], 20.0, 5.0, 10).unwrap_err();
-        assert!(err.contains("no path") && err.contains("MaxDist = 5"), "{err}");
+        assert!(
+            err.to_string().contains("no path") && err.to_string().contains("MaxDist = 5"),
+            "{err}"
+        );
         assert!(
             subgoal_sequence(&w, &w, &[1.0; 2], &[1.0; 3], 20.0, 5.0, 10)
                 .unwrap_err()
+                .to_string()
                 .contains("sizes disagree")
         );
     }

@@ -15,7 +15,7 @@ use super::store::{self, Arrays, ClusterStats, Manifest};
 use super::{ExtractConfig, Extractor, baselines};
 use crate::cluster::{EpisodeClusters, cluster_episodes};
 use crate::critic::{Critic, DistanceCritic, GoalSampling, GoalTransitions};
-use crate::error::{Result, invalid};
+use crate::error::{Error, Result, invalid};
 use crate::graph::segments::{ShortSegments, anchor_subgoals, segment_positions, segments};
 use crate::graph::subgoals::{Widened, widening_search};
 use crate::train::{Trainer, checkpoint};
@@ -97,7 +97,7 @@ pub fn extract(
 pub fn cluster_stage(cfg: &ExtractConfig, data: &D4rlDataset) -> Result<EpisodeClusters> {
     let c = &cfg.cluster;
     cluster_episodes(data, c.target_size, c.splice, c.min_episode_len, cfg.run.seed)
-        .map_err(|e| invalid("cluster", e))
+        .map_err(|e| invalid("cluster", e.to_string()))
 }
 
 /// The clusters file of a cluster task's output folder.
@@ -239,7 +239,7 @@ pub fn subgoal_stage(
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.run.seed);
             rng.set_stream(c as u64 + 1);
             let plan = plan_cluster(critic, data, &episodes, &start, &terminal, cfg, &mut rng)
-                .map_err(|e| invalid(&format!("cluster {c}"), e))?;
+                .map_err(|e| invalid(&format!("cluster {c}"), e.to_string()))?;
             plan_stats = (plan.nodes, plan.edges, plan.components);
             widened_max_dist = (plan.max_dist != cfg.search.max_dist).then_some(plan.max_dist);
             subgoal_count = (plan.subgoals.len() / s) as f64;
@@ -473,11 +473,11 @@ pub fn plan_cluster(
     terminal: &[f32],
     cfg: &ExtractConfig,
     rng: &mut ChaCha8Rng,
-) -> std::result::Result<ClusterPlan, String> {
+) -> Result<ClusterPlan> {
     let s = data.observations.width;
     let rows: Vec<usize> = episodes.iter().flat_map(|e| e.start..e.end).collect();
     if rows.is_empty() {
-        return Err("the cluster is empty: it has no trajectory to search".into());
+        return Err(Error::Search("the cluster is empty: it has no trajectory to search".into()));
     }
     let n = cfg.search.buffer_size.min(rows.len());
     let mut picked: Vec<usize> = sample(rng, rows.len(), n).into_iter().map(|i| rows[i]).collect();

@@ -1,5 +1,14 @@
 //! Training: the shared trainer (EMA, metrics, checkpoints, exact resume) behind the [`Learner`]
-//! trait, the shared config sections, the window dataset, the flat model's learner, and HDMI's three learners.
+//! trait, the shared config sections, the window dataset, the flat model's learner, and HDMI's
+//! three learners.
+//!
+//! - [`learner`]: what a trainable component is ([`Learner`], [`Loss`]);
+//! - [`trainer`]: the [`Trainer`] and loading a trained model ([`load_ema`]);
+//! - [`checkpoint`]: checkpoint folders (safetensors, manifest with every file's sha256);
+//! - [`config`]: the config sections every learner shares, and the flat model's config;
+//! - [`data`]: the window dataset over D4RL episodes;
+//! - [`flat`]: the flat model's learner;
+//! - [`hierarchical`]: HDMI's goal, trajectory and inverse-dynamics learners.
 
 pub mod checkpoint;
 pub mod config;

@@ -1,5 +1,5 @@
-//! The one trainer of every learned component (the flat model, the distance critic, and the
-//! hierarchical diffusers to come): a [`Learner`] says what its networks are and what one
+//! The one trainer of every learned component (the flat model, the distance critic, HDMI's
+//! three levels): a [`Learner`] says what its networks are and what one
 //! micro-batch's loss is; the [`Trainer`] owns the live and EMA copies of the networks, [`Adam`],
 //! gradient accumulation, the EMA rule, JSONL metrics, checkpoints and exact resume.
 //!
@@ -123,7 +123,7 @@ impl<L: Learner> Trainer<L> {
             checkpoint::read_verified(&dir.join(checkpoint::OPTIMIZER_FILE), &manifest, dir)?;
         t.opt
             .load_state(&opt_state, manifest.optimizer_steps)
-            .map_err(|e| checkpoint::corrupt(dir, &e))?;
+            .map_err(|e| checkpoint::corrupt(dir, &e.to_string()))?;
         t.step = manifest.step;
         Ok(t)
     }
