@@ -15,11 +15,13 @@
 //!   the planner that turns them into task DAGs (`job::plan`);
 //! - `report`: the `report` task kind (report.md, report.json, figures), run by workers;
 //! - `figures`: PNG figures (Maze2D maps with trajectories and subgoals);
+//! - `logging`: where the libraries' log events go (`HDMI_LOG`, `HDMI_LOG_FORMAT=json`);
 //! - `progress`: progress reporting for long commands (a bar on a terminal, periodic lines otherwise).
 
 mod cli;
 mod figures;
 mod job;
+mod logging;
 mod progress;
 mod report;
 
@@ -87,6 +89,7 @@ fn main() -> ExitCode {
         Ok(cli) => cli,
         Err(e) => return cli::report_usage_error(e),
     };
+    logging::init();
     let result = match cli.command {
         Command::Env(cmd) => cli::env::run(cmd),
         Command::Dataset(cmd) => cli::dataset::run(cmd),

@@ -587,3 +587,49 @@ fn ctrl_c_cancels_hdmi_run_stops_its_processes_and_leaves_the_journal_consistent
         .unwrap();
     assert_eq!(open_attempts, 0);
 }
+
+/// With `HDMI_LOG_FORMAT=json` the coordinator's log events are JSON lines (level, target,
+/// message), and a bad `HDMI_LOG` filter is reported once and replaced by the default rather than
+/// stopping the process or silencing it.
+#[test]
+fn log_events_are_json_lines_when_asked_and_a_bad_filter_falls_back_to_the_default() {
+    use std::io::{BufRead, BufReader};
+    let root = tempfile::tempdir().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_hdmi"))
+        .args(["coordinator", "--root"])
+        .arg(root.path())
+        .args(["--grpc", "127.0.0.1:0", "--zenoh"])
+        .arg(format!("tcp/127.0.0.1:{}", common::free_port()))
+        .env("HDMI_LOG_FORMAT", "json")
+        .env("HDMI_LOG", "hdmi=[")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                return;
+            }
+        }
+    });
+    let mut lines = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !lines.iter().any(|l: &String| l.contains("gRPC on")) {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match rx.recv_timeout(left) {
+            Ok(line) => lines.push(line),
+            Err(e) => panic!("no `gRPC on` line ({e}): {lines:#?}"),
+        }
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(lines[0].contains("HDMI_LOG=\"hdmi=[\" is not a log filter"), "{lines:#?}");
+    let event: Value = serde_json::from_str(lines.last().unwrap()).unwrap();
+    assert_eq!(event["level"], "INFO", "{event}");
+    assert_eq!(event["target"], "hdmi_coordinator::server", "{event}");
+    assert!(event["fields"]["message"].as_str().unwrap().starts_with("gRPC on http://127.0.0.1:"));
+}

@@ -428,7 +428,7 @@ impl Scheduler {
                     name: &name,
                 };
                 if let Err(e) = self.tensorboard.scalar(task, &metric, step, value, t) {
-                    eprintln!("coordinator: TensorBoard file of {name}: {e}");
+                    tracing::warn!("TensorBoard file of {name}: {e}");
                 }
                 self.emit(
                     job_id,

@@ -79,8 +79,8 @@ pub async fn serve(
     let listener = tokio::net::TcpListener::bind(opts.grpc)
         .await
         .map_err(|e| Error::Serve(format!("cannot listen on {} for gRPC: {e}", opts.grpc)))?;
-    eprintln!(
-        "coordinator: gRPC on {}://{}, agents on {}, journal {}",
+    tracing::info!(
+        "gRPC on {}://{}, agents on {}, journal {}",
         if tls.is_some() { "https" } else { "http" },
         listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
         opts.zenoh,
@@ -91,8 +91,8 @@ pub async fn serve(
             let l = tokio::net::TcpListener::bind(addr)
                 .await
                 .map_err(|e| Error::Serve(format!("cannot listen on {addr} for HTTP: {e}")))?;
-            eprintln!(
-                "coordinator: dashboard on {}://{}/ (Prometheus: /metrics)",
+            tracing::info!(
+                "dashboard on {}://{}/ (Prometheus: /metrics)",
                 if tls.is_some() { "https" } else { "http" },
                 l.local_addr().map(|a| a.to_string()).unwrap_or_default()
             );
@@ -104,7 +104,7 @@ pub async fn serve(
                     None => axum::serve(l, app).await,
                 };
                 if let Err(e) = served {
-                    eprintln!("coordinator: HTTP server: {e}");
+                    tracing::error!("HTTP server: {e}");
                 }
             })))
         }
@@ -136,7 +136,7 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             async move {
                 let id = info.id.clone();
                 s.lock().scheduler.register(info).map_err(|e| e.to_string())?;
-                eprintln!("coordinator: agent {id} registered");
+                tracing::info!("agent {id} registered");
                 s.work.notify_waiters();
                 Ok(Registered { coordinator: s.instance.clone() })
             }
@@ -179,7 +179,7 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
                     let mut driver = s.lock();
                     let ack = driver.scheduler.report(report).map_err(|e| e.to_string())?;
                     if let Err(e) = driver.advance_sweeps(s.planner.as_ref()) {
-                        eprintln!("coordinator: sweeps: {e}");
+                        tracing::error!("sweeps: {e}");
                     }
                     ack
                 };
@@ -220,7 +220,7 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             tokio::time::sleep(Duration::from_secs(1)).await;
             let mut sched = s.lock();
             if let Err(e) = sched.advance_sweeps(s.planner.as_ref()) {
-                eprintln!("coordinator: sweeps: {e}");
+                tracing::error!("sweeps: {e}");
             }
             drop(sched);
             s.work.notify_waiters();
@@ -232,10 +232,10 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
         while let Some((key, alive)) = watch.recv().await {
             let agent = key.rsplit('/').next().unwrap_or_default().to_owned();
             if !alive {
-                eprintln!("coordinator: agent {agent} is gone");
+                tracing::info!("agent {agent} is gone");
             }
             if let Err(e) = s.lock().scheduler.set_alive(&agent, alive) {
-                eprintln!("coordinator: {e}");
+                tracing::error!("{e}");
             }
             s.work.notify_waiters();
         }

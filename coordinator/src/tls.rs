@@ -97,7 +97,7 @@ impl TlsListener {
                     Ok(c) => c,
                     Err(e) => {
                         // Out of file descriptors and the like: back off, keep serving.
-                        eprintln!("coordinator: HTTPS accept: {e}");
+                        tracing::warn!("HTTPS accept: {e}");
                         tokio::time::sleep(Duration::from_millis(100)).await;
                         continue;
                     }
@@ -108,8 +108,8 @@ impl TlsListener {
                         Ok(Ok(tls)) => {
                             tx.send((tls, peer)).await.ok();
                         }
-                        Ok(Err(e)) => eprintln!("coordinator: TLS handshake with {peer}: {e}"),
-                        Err(_) => eprintln!("coordinator: TLS handshake with {peer} timed out"),
+                        Ok(Err(e)) => tracing::warn!("TLS handshake with {peer}: {e}"),
+                        Err(_) => tracing::warn!("TLS handshake with {peer} timed out"),
                     }
                 });
             }

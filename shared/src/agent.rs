@@ -122,7 +122,7 @@ pub async fn run_agent(
     let _alive = bus.create_liveliness(&topic(ALIVE).join(&info.id)?).await?;
     let files = crate::exchange::serve_files(&bus, &info.id).await?;
     register(&bus, &info).await;
-    eprintln!(
+    tracing::info!(
         "{} {} connected to {} (kinds: {}; {} slot(s))",
         info.role.as_str(),
         info.id,
@@ -202,7 +202,7 @@ pub async fn run_agent(
                             slot_freed.notify_one();
                         });
                     if let Err(e) = spawned {
-                        eprintln!("warning: cannot start a task thread: {e}");
+                        tracing::error!("cannot start a task thread: {e}");
                     }
                 }
                 Ok(None) => {}
@@ -233,7 +233,7 @@ async fn register(bus: &Bus, info: &AgentInfo) {
             Ok(_) => return,
             Err(e) => {
                 if !warned {
-                    eprintln!("waiting for the coordinator: {e}");
+                    tracing::warn!("waiting for the coordinator: {e}");
                     warned = true;
                 }
                 tokio::time::sleep(Duration::from_millis(300)).await;

@@ -124,7 +124,7 @@ pub async fn serve_files(bus: &Bus, agent: &str) -> Result<FileServer> {
     }) {
         Ok(s) => Some(s),
         Err(e) => {
-            eprintln!("warning: no shared-memory file service ({e}); same-host peers use zenoh");
+            tracing::warn!("no shared-memory file service ({e}); same-host peers use zenoh");
             None
         }
     };

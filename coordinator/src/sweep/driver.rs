@@ -93,7 +93,7 @@ pub fn load(journal: &Journal) -> Result<BTreeMap<u64, SweepRun>> {
         let sweep = match Sweep::from_text(&record.sweep, "the journaled sweep") {
             Ok(s) => s,
             Err(e) => {
-                eprintln!("coordinator: sweep {}: {e}", record.id);
+                tracing::error!("sweep {}: {e}", record.id);
                 continue;
             }
         };
@@ -511,9 +511,11 @@ impl SweepDriver {
             point: t.point.clone(),
             job,
         })?;
-        eprintln!(
-            "coordinator: sweep {} trial {} exploits trial {source} (checkpoint at step {}) as job {job}",
-            sweep_id, t.index, ckpt.step
+        tracing::info!(
+            "sweep {} trial {} exploits trial {source} (checkpoint at step {}) as job {job}",
+            sweep_id,
+            t.index,
+            ckpt.step
         );
         trials[r.trial] = t;
         Ok(Some(job))

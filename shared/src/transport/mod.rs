@@ -437,7 +437,7 @@ impl Bus {
                 }
                 Err(e) => {
                     if !warned {
-                        eprintln!("waiting for {}: {e}", endpoints());
+                        tracing::warn!("waiting for {}: {e}", endpoints());
                         warned = true;
                     }
                     tokio::time::sleep(Duration::from_millis(300)).await;
@@ -583,7 +583,7 @@ impl Bus {
                         Err(message) => query.reply_err(message).await,
                     };
                     if let Err(e) = sent {
-                        eprintln!("warning: `{name}`: reply not sent: {e}");
+                        tracing::warn!("`{name}`: reply not sent: {e}");
                     }
                 });
             }

@@ -203,14 +203,14 @@ impl ShmServer {
                             continue;
                         }
                         Err(e) => {
-                            eprintln!("warning: `{topic}`: receive failed: {e:?}");
+                            tracing::warn!("`{topic}`: receive failed: {e:?}");
                             std::thread::sleep(Duration::from_millis(10));
                             continue;
                         }
                     };
                     last = Instant::now();
                     let reply = handler.handle(request.payload()).unwrap_or_else(|e| {
-                        eprintln!("warning: `{topic}`: {e}");
+                        tracing::warn!("`{topic}`: {e}");
                         Reply::bytes(Vec::new())
                     });
                     let sent = request
@@ -224,7 +224,7 @@ impl ShmServer {
                             slice.send().map(|_| ()).map_err(|e| format!("send: {e:?}"))
                         });
                     if let Err(e) = sent {
-                        eprintln!("warning: `{topic}`: reply not sent: {e}");
+                        tracing::warn!("`{topic}`: reply not sent: {e}");
                     }
                 }
             })

@@ -313,7 +313,7 @@ pub fn subgoal_stage(
         });
         if let Some(d) = widened_max_dist {
             let at = cfg.search.max_dist;
-            eprintln!("cluster {c}: no route with legs under MaxDist {at}; searched at {d}");
+            tracing::warn!("cluster {c}: no route with legs under MaxDist {at}; searched at {d}");
         }
     }
     progress.advance(mine.len() as u64);
