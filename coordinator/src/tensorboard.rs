@@ -3,9 +3,8 @@
 //! --logdir runs/` shows every job's curves.
 //!
 //! The format is TFRecord (length, masked CRC-32C of the length, data, masked CRC-32C of the
-//! data) around `tensorflow.Event` protos, hand-encoded: `wall_time` (1, double), `step` (2,
-//! int64), `file_version` (3, string) or `summary` (5) holding one `Summary.Value` with `tag`
-//! (1) and `simple_value` (2, float).
+//! data) around `tensorflow.Event` protos, encoded by prost from the few messages and fields
+//! TensorBoard's scalars read, declared here rather than generated from TensorFlow's protos.
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -27,44 +26,68 @@ fn masked(crc: u32) -> u32 {
     crc.rotate_right(15).wrapping_add(0xa282_ead8)
 }
 
-fn varint(out: &mut Vec<u8>, mut v: u64) {
-    while v >= 0x80 {
-        out.push((v as u8) | 0x80);
-        v >>= 7;
-    }
-    out.push(v as u8);
+/// `tensorflow.Event`, the fields TensorBoard's scalars read (tensorflow/core/util/event.proto).
+#[derive(Clone, PartialEq, prost::Message)]
+struct Event {
+    /// Seconds since the epoch.
+    #[prost(double, tag = "1")]
+    wall_time: f64,
+    /// The training step.
+    #[prost(int64, tag = "2")]
+    step: i64,
+    /// A file-version header or a summary.
+    #[prost(oneof = "EventBody", tags = "3, 5")]
+    what: Option<EventBody>,
 }
 
-fn length_delimited(out: &mut Vec<u8>, tag: u8, bytes: &[u8]) {
-    out.push(tag);
-    varint(out, bytes.len() as u64);
-    out.extend_from_slice(bytes);
+/// `Event.what`.
+#[derive(Clone, PartialEq, prost::Oneof)]
+enum EventBody {
+    /// The file's first event: `brain.Event:2`.
+    #[prost(string, tag = "3")]
+    FileVersion(String),
+    /// Scalars.
+    #[prost(message, tag = "5")]
+    Summary(Summary),
 }
 
-/// One `Event` proto: a file-version header, or a scalar.
-fn event(wall_time: f64, step: i64, body: EventBody<'_>) -> Vec<u8> {
-    let mut e = vec![0x09];
-    e.extend_from_slice(&wall_time.to_le_bytes());
-    e.push(0x10);
-    varint(&mut e, step as u64);
-    match body {
-        EventBody::Version => length_delimited(&mut e, 0x1a, b"brain.Event:2"),
-        EventBody::Scalar { tag, value } => {
-            let mut v = Vec::new();
-            length_delimited(&mut v, 0x0a, tag.as_bytes());
-            v.push(0x15);
-            v.extend_from_slice(&value.to_le_bytes());
-            let mut summary = Vec::new();
-            length_delimited(&mut summary, 0x0a, &v);
-            length_delimited(&mut e, 0x2a, &summary);
-        }
-    }
-    e
+/// `tensorflow.Summary`.
+#[derive(Clone, PartialEq, prost::Message)]
+struct Summary {
+    /// Its values.
+    #[prost(message, repeated, tag = "1")]
+    value: Vec<SummaryValue>,
 }
 
-enum EventBody<'a> {
-    Version,
-    Scalar { tag: &'a str, value: f32 },
+/// `tensorflow.Summary.Value` with a `simple_value`.
+#[derive(Clone, PartialEq, prost::Message)]
+struct SummaryValue {
+    /// The scalar's name.
+    #[prost(string, tag = "1")]
+    tag: String,
+    /// `simple_value` (a oneof in TensorFlow's proto, so a 0 is written too).
+    #[prost(oneof = "SummaryValueKind", tags = "2")]
+    value: Option<SummaryValueKind>,
+}
+
+/// `Summary.Value.value`.
+#[derive(Clone, PartialEq, prost::Oneof)]
+enum SummaryValueKind {
+    /// A float scalar.
+    #[prost(float, tag = "2")]
+    SimpleValue(f32),
+}
+
+/// One encoded `Event`: a file-version header, or a scalar.
+fn event(wall_time: f64, step: i64, what: EventBody) -> Vec<u8> {
+    prost::Message::encode_to_vec(&Event { wall_time, step, what: Some(what) })
+}
+
+/// A scalar's event body.
+fn scalar(tag: &str, value: f32) -> EventBody {
+    let value =
+        SummaryValue { tag: tag.to_owned(), value: Some(SummaryValueKind::SimpleValue(value)) };
+    EventBody::Summary(Summary { value: vec![value] })
 }
 
 /// A TFRecord framing of `data`.
@@ -113,11 +136,12 @@ impl EventFiles {
                 let name = format!("events.out.tfevents.{}.hdmi.{}", wall_time as u64, task.id);
                 let mut f =
                     std::fs::OpenOptions::new().create(true).append(true).open(dir.join(name))?;
-                f.write_all(&record(&event(wall_time, 0, EventBody::Version)))?;
+                let version = EventBody::FileVersion("brain.Event:2".into());
+                f.write_all(&record(&event(wall_time, 0, version)))?;
                 v.insert(f)
             }
         };
-        let data = event(wall_time, step as i64, EventBody::Scalar { tag, value: value as f32 });
+        let data = event(wall_time, step as i64, scalar(tag, value as f32));
         f.write_all(&record(&data))
     }
 
@@ -136,6 +160,19 @@ mod tests {
         // The CRC-32C catalogue's check value for "123456789".
         assert_eq!(crc32c(b"123456789"), 0xe306_9283);
         assert_eq!(crc32c(b""), 0);
+    }
+
+    #[test]
+    fn a_scalar_event_is_the_protobuf_tensorflow_defines() {
+        // Event{wall_time: 1.5, step: 3, summary{value{tag: "loss", simple_value: 0}}}, by hand:
+        // field 1 fixed64, field 2 varint, field 5 length-delimited; the 0 is written (oneof).
+        let mut want = vec![0x09];
+        want.extend_from_slice(&1.5f64.to_le_bytes());
+        want.extend_from_slice(&[0x10, 3, 0x2a, 13, 0x0a, 11, 0x0a, 4]);
+        want.extend_from_slice(b"loss");
+        want.push(0x15);
+        want.extend_from_slice(&0f32.to_le_bytes());
+        assert_eq!(event(1.5, 3, scalar("loss", 0.0)), want);
     }
 
     #[test]
