@@ -5,8 +5,11 @@
 //! - `cli::dataset`: `hdmi dataset generate | info | replay`;
 //! - `cli::train`: `hdmi train` and `hdmi sample` (the flat diffusion model);
 //! - `cli::subgoals`: `hdmi subgoals extract | show` (the hierarchical dataset);
-//! - `cli::runtime`: `hdmi run`, `hdmi coordinator | worker | sim-actor`, `hdmi job ...`,
-//!   `hdmi launch slurm | kubernetes` (the distributed runtime);
+//! - `cli::roles`: `hdmi coordinator | worker | sim-actor` (the distributed runtime's roles);
+//! - `cli::run`: `hdmi run` (an embedded coordinator and local agents, one job);
+//! - `cli::job`: `hdmi job submit | list | status | watch | cancel`;
+//! - `cli::launch`: `hdmi launch slurm | kubernetes`;
+//! - `cli::client`: the coordinator API's client, shared by `job`, `sweep` and `top`;
 //! - `cli::certs`: `hdmi certs` (a CA and node certificates for cluster TLS);
 //! - `cli::sweep`: `hdmi sweep submit | list | status | best | cancel` (hyperparameter sweeps);
 //! - `cli::top`: `hdmi top` (a terminal view of a coordinator);
@@ -53,21 +56,21 @@ enum Command {
     #[command(subcommand)]
     Subgoals(cli::subgoals::SubgoalsCommand),
     /// Run a job on this machine: an embedded coordinator, local workers and sim actors.
-    Run(cli::runtime::RunArgs),
+    Run(cli::run::RunArgs),
     /// Jobs on a running coordinator (the gRPC API's client).
     #[command(subcommand)]
-    Job(cli::runtime::JobCommand),
+    Job(cli::job::JobCommand),
     /// Hyperparameter sweeps on a running coordinator: submit, status, best trial.
     #[command(subcommand)]
     Sweep(cli::sweep::SweepCommand),
     /// A terminal view of a coordinator's agents, jobs and sweeps, redrawn every second.
     Top(cli::top::TopArgs),
     /// Serve the coordinator: gRPC API, journal, scheduler.
-    Coordinator(cli::runtime::CoordinatorArgs),
+    Coordinator(cli::roles::CoordinatorArgs),
     /// Serve as a worker (models, training, graph search) of a coordinator.
-    Worker(cli::runtime::AgentArgs),
+    Worker(cli::roles::AgentArgs),
     /// Serve as a sim actor (MuJoCo datasets and rollouts) of a coordinator.
-    SimActor(cli::runtime::AgentArgs),
+    SimActor(cli::roles::AgentArgs),
     /// Checkpoints of running jobs: fetch one from the agent that wrote it, verified.
     #[command(subcommand)]
     Checkpoint(CheckpointCommand),
@@ -75,7 +78,7 @@ enum Command {
     Certs(cli::certs::CertsArgs),
     /// Start workers and sim actors on a cluster (Slurm script, Kubernetes manifests).
     #[command(subcommand)]
-    Launch(cli::runtime::LaunchCommand),
+    Launch(cli::launch::LaunchCommand),
 }
 
 #[derive(Subcommand)]
@@ -96,14 +99,14 @@ fn main() -> ExitCode {
         Command::Train(args) => cli::train::train(args),
         Command::Sample(args) => cli::train::sample(args),
         Command::Subgoals(cmd) => cli::subgoals::run(cmd),
-        Command::Run(args) => cli::runtime::run(args),
-        Command::Job(cmd) => cli::runtime::job(cmd),
+        Command::Run(args) => cli::run::run(args),
+        Command::Job(cmd) => cli::job::job(cmd),
         Command::Sweep(cmd) => cli::sweep::run(cmd),
         Command::Top(args) => cli::top::run(args),
-        Command::Coordinator(args) => cli::runtime::coordinator(args),
-        Command::Worker(args) => cli::runtime::agent(hdmi_shared::runtime::Role::Worker, args),
-        Command::SimActor(args) => cli::runtime::agent(hdmi_shared::runtime::Role::SimActor, args),
-        Command::Launch(cmd) => cli::runtime::launch(cmd),
+        Command::Coordinator(args) => cli::roles::coordinator(args),
+        Command::Worker(args) => cli::roles::agent(hdmi_shared::runtime::Role::Worker, args),
+        Command::SimActor(args) => cli::roles::agent(hdmi_shared::runtime::Role::SimActor, args),
+        Command::Launch(cmd) => cli::launch::launch(cmd),
         Command::Certs(args) => cli::certs::run(args),
         Command::Checkpoint(CheckpointCommand::Fetch(args)) => cli::checkpoint::fetch(args),
     };

@@ -28,7 +28,7 @@ pub struct FetchArgs {
     #[arg(long)]
     json: bool,
     #[command(flatten)]
-    security: crate::cli::runtime::ZenohClientSecurity,
+    security: crate::cli::roles::ZenohClientSecurity,
 }
 
 /// Fetches and verifies the checkpoint.

@@ -2,15 +2,21 @@
 
 pub mod certs;
 pub mod checkpoint;
+pub mod client;
 pub mod dataset;
 pub mod env;
-pub mod runtime;
+pub mod job;
+pub mod launch;
+pub mod roles;
+pub mod run;
 pub mod subgoals;
 pub mod sweep;
 pub mod top;
 pub mod train;
 
 use std::process::ExitCode;
+
+use anyhow::{Context, Result};
 
 /// Prints a command-line error as one line (clap's own layout spreads it over several) and exits 2;
 /// `--help` and `--version` print as usual.
@@ -42,5 +48,23 @@ pub fn at_least_one(s: &str) -> Result<u64, String> {
         Ok(0) => Err("must be at least 1".to_owned()),
         Ok(n) => Ok(n),
         Err(_) => Err(format!("`{s}` is not a whole number")),
+    }
+}
+
+/// The async runtime of a command: two threads (a 2-core laptop).
+pub(crate) fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+pub(crate) async fn shutdown_signal() {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
     }
 }

@@ -8,7 +8,8 @@ use clap::Subcommand;
 use hdmi_coordinator::sweep::Sweep;
 use hdmi_shared::api::{self, SweepState, TrialState};
 
-use super::runtime::{ApiArgs, Client, runtime, status};
+use super::client::{ApiArgs, Client, status};
+use super::runtime;
 
 /// `hdmi sweep ...`.
 #[derive(Subcommand)]

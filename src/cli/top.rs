@@ -6,7 +6,8 @@ use anyhow::Result;
 use clap::Args;
 use hdmi_shared::api::{self, JobState, SweepState, TaskState};
 
-use super::runtime::{ApiArgs, Client, runtime, status};
+use super::client::{ApiArgs, Client, status};
+use super::runtime;
 
 /// `hdmi top`.
 #[derive(Args)]

@@ -1,0 +1,128 @@
+//! `hdmi run`: an embedded coordinator, local worker and sim-actor processes on loopback, one job.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use hdmi_coordinator::launcher::{AgentFleet, AgentSecurity, LocalLauncher};
+use hdmi_coordinator::{CoordinatorOptions, RetryPolicy};
+use hdmi_shared::api::JobState;
+use hdmi_shared::transport::{Endpoint, LinkSecurity};
+
+use super::client::{ApiArgs, Client};
+use super::job::{print_job, print_report, watch};
+use super::{runtime, shutdown_signal};
+
+/// `hdmi run`.
+#[derive(Args)]
+pub struct RunArgs {
+    /// The job config (TOML).
+    config: PathBuf,
+    /// Run root: journal.sqlite, artifacts/, jobs/ (reused across runs: finished tasks are cached).
+    #[arg(long, default_value = "runs")]
+    root: PathBuf,
+    /// Serve the dashboard and Prometheus metrics (HTTP) on this address; the URL printed carries
+    /// the run's token.
+    #[arg(long)]
+    http: Option<SocketAddr>,
+}
+
+fn free_port() -> Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// `hdmi run`: an embedded coordinator, local agents, one job.
+pub fn run(args: RunArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&args.config)
+        .with_context(|| format!("cannot read {}", args.config.display()))?;
+    let origin = args.config.display().to_string();
+    let cfg =
+        crate::job::parse(&text, &origin).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?.config;
+    let grpc: SocketAddr = format!("127.0.0.1:{}", free_port()?).parse()?;
+    let zenoh = Endpoint::parse(&format!("tcp/127.0.0.1:{}", free_port()?))?;
+    // The embedded coordinator's API listens on loopback only, behind a one-run token.
+    let mut secret = [0u8; 16];
+    std::io::Read::read_exact(&mut std::fs::File::open("/dev/urandom")?, &mut secret)
+        .context("cannot read /dev/urandom for the API token")?;
+    let token = Some(hdmi_shared::fs::hex(&secret));
+    let rt = runtime()?;
+    rt.block_on(async move {
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let opts = CoordinatorOptions {
+            root: args.root.clone(),
+            grpc,
+            zenoh: zenoh.clone(),
+            zenoh_security: LinkSecurity::default(),
+            tls: None,
+            token: token.clone(),
+            http: args.http,
+            policy: RetryPolicy {
+                max_attempts: cfg.runtime.max_attempts,
+                ..RetryPolicy::default()
+            },
+        };
+        if let (Some(addr), Some(t)) = (args.http, &token) {
+            eprintln!("dashboard: http://{addr}/?token={t}");
+        }
+        let server =
+            tokio::spawn(hdmi_coordinator::serve(opts, Arc::new(crate::job::JobPlanner), async {
+                let _ = stop_rx.await;
+            }));
+        let fleet = AgentFleet {
+            coordinator: zenoh.to_string(),
+            workers: cfg.runtime.workers,
+            sim_actors: cfg.runtime.sim_actors,
+            worker_slots: cfg.runtime.worker_slots,
+            threads: cfg.runtime.threads,
+            security: AgentSecurity::default(),
+        };
+        let exe = std::env::current_exe().context("cannot find the hdmi binary")?;
+        let launcher = LocalLauncher::start(exe, fleet, args.root.join("logs"))
+            .context("cannot start the local workers")?;
+        let launcher = Arc::new(std::sync::Mutex::new(launcher));
+        let supervisor = {
+            let l = launcher.clone();
+            tokio::spawn(async move {
+                loop {
+                    tokio::time::sleep(Duration::from_millis(500)).await;
+                    let restarted = l.lock().unwrap_or_else(|p| p.into_inner()).supervise();
+                    if let Ok(ids) = restarted {
+                        for id in ids {
+                            eprintln!("restarted {id}, which had exited");
+                        }
+                    }
+                }
+            })
+        };
+        let outcome = async {
+            let api = ApiArgs { api: format!("http://{grpc}"), token: token.clone(), api_ca: None };
+            let mut client = Client::connect(&api, Duration::from_secs(30)).await?;
+            let job = client.submit(&text, &origin).await?;
+            let id = job.id;
+            let mut watcher = Client::connect(&api, Duration::from_secs(5)).await?;
+            tokio::select! {
+                job = watch(&mut watcher, id, false) => job,
+                () = shutdown_signal() => {
+                    eprintln!("interrupted: cancelling job {id}");
+                    let job = client.cancel(id).await?;
+                    print_job(&job);
+                    bail!("job {id} cancelled");
+                }
+            }
+        }
+        .await;
+        supervisor.abort();
+        launcher.lock().unwrap_or_else(|p| p.into_inner()).stop(Duration::from_secs(3));
+        let _ = stop_tx.send(());
+        let _ = server.await;
+        let job = outcome?;
+        if job.state != JobState::Done as i32 {
+            bail!("job {} {}: {}", job.id, JobState::name_of(job.state), job.error);
+        }
+        print_report(&job);
+        Ok(())
+    })
+}
