@@ -910,4 +910,29 @@ mod tests {
         let tasks = Journal::open(&path).and_then(|j| j.tasks()).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(tasks[1].follows, ["a"]);
     }
+
+    #[test]
+    fn states_read_back_as_their_enums_and_an_unknown_state_is_refused_naming_its_column() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.path().join("journal.sqlite");
+        let journal = Journal::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        let job = JobRecord {
+            id: 0,
+            name: "j".into(),
+            config: String::new(),
+            plan: serde_json::json!({}),
+            out: "/tmp/j".into(),
+            state: JobState::Cancelled,
+            error: String::new(),
+            created: 0.0,
+            finished: 0.0,
+        };
+        journal.insert_job(&job).unwrap_or_else(|e| panic!("{e}"));
+        let jobs = journal.jobs().unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(jobs[0].state, JobState::Cancelled);
+        // A state number this build does not know (a newer coordinator's, or a corrupt row).
+        journal.conn.execute("UPDATE jobs SET state = 99", []).unwrap_or_else(|e| panic!("{e}"));
+        let e = journal.jobs().unwrap_err().to_string();
+        assert!(e.contains("column 5 holds state 99, which this coordinator does not know"), "{e}");
+    }
 }
