@@ -50,7 +50,7 @@ pub const REPORT_MD: &str = "report.md";
 
 hdmi_shared::task_kinds! {
     /// The `report` task kind: its inputs are every other task of the job.
-    Report = "report" { spec: ReportSpec, summary: ReportSummary }
+    Report = "report" { version: 0, spec: ReportSpec, summary: ReportSummary }
 }
 
 /// A `report` task's spec.
@@ -62,6 +62,28 @@ pub struct ReportSpec {
     /// The job's resolved config, quoted in the report.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub config: Option<Value>,
+    /// The code version of every other task of the job, by task name.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub tasks: BTreeMap<String, TaskCode>,
+}
+
+/// Which code a task's result comes from: its kind and the kind's version
+/// ([`TaskKind::VERSION`], part of its content address).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskCode {
+    /// The task's kind.
+    pub kind: String,
+    /// The kind's code version.
+    pub version: u32,
+}
+
+/// The code this binary was built from, as `report.json` records it.
+fn build_code_version() -> Value {
+    json!({
+        "commit": env!("HDMI_GIT_COMMIT"),
+        "dirty": env!("HDMI_GIT_DIRTY") == "true",
+    })
 }
 
 /// A `report` task's summary.
@@ -289,6 +311,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
         "env": env,
         "dataset": dataset,
         "config": spec.config,
+        "code": { "report": build_code_version(), "tasks": spec.tasks },
         "stages": stages,
         "scores": table,
         "published": { "source": PUBLISHED_SOURCE, "rows": published },
@@ -356,6 +379,13 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
     let mut s = String::new();
     // A job may hold only a baseline (configs/*-diffuser-laptop.toml): the title names the job.
     let _ = writeln!(s, "# {name} on {env}\n");
+    let code = &report["code"]["report"];
+    let dirty = if code["dirty"] == true { ", with uncommitted changes" } else { "" };
+    let _ = writeln!(
+        s,
+        "Code: commit `{}`{dirty}; each task's kind version is in `report.json` (`code.tasks`).\n",
+        code["commit"].as_str().unwrap_or("unknown")
+    );
     let _ = writeln!(s, "## Scores\n");
     let published = if PUBLISHED.iter().any(|p| p.1 == env) {
         format!(" Published rows: {PUBLISHED_SOURCE}.")

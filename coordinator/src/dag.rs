@@ -47,6 +47,10 @@ pub struct TaskSpec {
     pub name: String,
     /// Which executor runs it.
     pub kind: String,
+    /// The version of its kind's code ([`hdmi_shared::task::TaskKind::VERSION`]): part of the
+    /// content address, so a bumped kind re-runs instead of reading a cached result.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub version: u32,
     /// The task's config: with its inputs' keys, it is the content address.
     pub spec: serde_json::Value,
     /// Names of the tasks whose outputs it reads.
@@ -69,8 +73,19 @@ impl TaskSpec {
             field: String::new(),
             message: format!("task `{name}`: its {} spec does not serialize: {e}", K::KIND),
         })?;
-        Ok(Self { name, kind: K::KIND.to_owned(), spec, deps: deps.to_vec(), follows: Vec::new() })
+        Ok(Self {
+            name,
+            kind: K::KIND.to_owned(),
+            version: K::VERSION,
+            spec,
+            deps: deps.to_vec(),
+            follows: Vec::new(),
+        })
     }
+}
+
+fn is_zero(v: &u32) -> bool {
+    *v == 0
 }
 
 /// A planned job.
@@ -134,7 +149,7 @@ impl Dag {
             let mut inputs: Vec<(&str, &str)> =
                 t.deps.iter().map(|d| (d.as_str(), keys[d].as_str())).collect();
             inputs.sort();
-            let key = content_key(&t.kind, &t.spec, &inputs);
+            let key = content_key(&t.kind, t.version, &t.spec, &inputs);
             keys.insert(t.name.clone(), key.clone());
             ordered_keys.push(key);
         }
@@ -147,12 +162,21 @@ impl Dag {
     }
 }
 
-/// The content address of a task: sha256 over its kind, its canonical spec (serde_json sorts
-/// object keys) and its inputs' names and addresses. Equal addresses compute equal outputs.
-pub fn content_key(kind: &str, spec: &serde_json::Value, inputs: &[(&str, &str)]) -> String {
+/// The content address of a task: sha256 over its kind, its kind's code version (when not 0), its
+/// canonical spec (serde_json sorts object keys) and its inputs' names and addresses. Equal
+/// addresses compute equal outputs.
+pub fn content_key(
+    kind: &str,
+    version: u32,
+    spec: &serde_json::Value,
+    inputs: &[(&str, &str)],
+) -> String {
     let mut h = Sha256::new();
     h.update(b"hdmi-task-v1\0");
     h.update(kind.as_bytes());
+    if version > 0 {
+        h.update(format!("@{version}").as_bytes());
+    }
     h.update(b"\0");
     h.update(serde_json::to_string(spec).unwrap_or_default().as_bytes());
     for (name, key) in inputs {
@@ -173,6 +197,7 @@ mod tests {
         TaskSpec {
             name: name.into(),
             kind: "noop".into(),
+            version: 0,
             spec: json!({"n": name}),
             deps: deps.iter().map(|d| (*d).to_owned()).collect(),
             follows: Vec::new(),
@@ -219,8 +244,25 @@ mod tests {
         assert_eq!(Dag::new(&plan(following)).unwrap().keys, a.keys, "following is not content");
         // Object key order does not matter.
         assert_eq!(
-            content_key("k", &json!({"x": 1, "y": 2}), &[]),
-            content_key("k", &serde_json::from_str(r#"{"y":2,"x":1}"#).unwrap(), &[])
+            content_key("k", 0, &json!({"x": 1, "y": 2}), &[]),
+            content_key("k", 0, &serde_json::from_str(r#"{"y":2,"x":1}"#).unwrap(), &[])
         );
+    }
+
+    #[test]
+    fn a_bumped_kind_changes_its_tasks_and_their_dependents_keys_only() {
+        // a → b → c, and d beside them; b's kind is bumped.
+        let tasks = || vec![task("a", &[]), task("b", &["a"]), task("c", &["b"]), task("d", &[])];
+        let before = Dag::new(&plan(tasks())).unwrap();
+        let mut bumped = tasks();
+        bumped[1].version = 1;
+        let after = Dag::new(&plan(bumped)).unwrap();
+        let key = |dag: &Dag, name: &str| {
+            dag.keys[dag.tasks.iter().position(|t| t.name == name).unwrap()].clone()
+        };
+        for (name, changes) in [("a", false), ("b", true), ("c", true), ("d", false)] {
+            assert_eq!(key(&before, name) != key(&after, name), changes, "{name}");
+        }
+        assert_ne!(content_key("k", 1, &json!({}), &[]), content_key("k", 2, &json!({}), &[]));
     }
 }

@@ -783,6 +783,7 @@ mod tests {
                 .map(|i| TaskSpec {
                     name: format!("sleep-{i}"),
                     kind: "sleep".into(),
+                    version: 0,
                     spec: json!({ "ms": 0, "index": i, "job": name }),
                     deps: Vec::new(),
                     follows: Vec::new(),
@@ -860,5 +861,43 @@ mod tests {
         let attempts = s.journal.attempts(follower).unwrap_or_else(|e| panic!("{e}"));
         let outcomes: Vec<&str> = attempts.iter().map(|a| a.outcome.as_str()).collect();
         assert_eq!(outcomes, ["requeued", "done"]);
+    }
+
+    /// Runs every task of `plan` to completion on agent `w`; returns the names of the tasks
+    /// that ran (the others were served from the cache).
+    fn run_to_end(s: &mut Scheduler, plan: &JobPlan) -> Vec<String> {
+        let job = s.submit("", plan).unwrap_or_else(|_| panic!("submit"));
+        let mut ran = Vec::new();
+        // A call that serves tasks from the cache may return none while their dependents are
+        // left ready: ask again until the job is done.
+        for _ in 0..4 * plan.tasks.len() {
+            if s.jobs[&job].record.state == JobState::Done {
+                return ran;
+            }
+            let Some(task) = s.next("w").unwrap_or_else(|e| panic!("{e}")) else { continue };
+            std::fs::create_dir_all(&task.out).unwrap_or_else(|e| panic!("{e}"));
+            let event = TaskEvent::Done(json!({}));
+            let report = Report { agent: "w".into(), task_id: task.task_id, attempt: 1, event };
+            s.report(report).unwrap_or_else(|e| panic!("{e}"));
+            ran.push(task.name);
+        }
+        panic!("job {job} is not done: it ran {ran:?}");
+    }
+
+    #[test]
+    fn a_bumped_kind_reruns_its_tasks_and_their_dependents_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let mut s =
+            Scheduler::open(dir.path(), RetryPolicy::default()).unwrap_or_else(|e| panic!("{e}"));
+        s.register(AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 1))
+            .unwrap_or_else(|e| panic!("{e}"));
+        // sleep-0 → sleep-1 → sleep-2, and sleep-3 beside them.
+        let mut plan = sleeps("j", 4);
+        plan.tasks[1].deps = vec!["sleep-0".into()];
+        plan.tasks[2].deps = vec!["sleep-1".into()];
+        assert_eq!(run_to_end(&mut s, &plan).len(), 4);
+        assert!(run_to_end(&mut s, &plan).is_empty(), "the same code is served from the cache");
+        plan.tasks[1].version = 1;
+        assert_eq!(run_to_end(&mut s, &plan), ["sleep-1", "sleep-2"]);
     }
 }

@@ -10,7 +10,9 @@
 //!
 //! A spec's JSON is part of its task's content address (`hdmi_coordinator::dag::content_key`):
 //! a field added to a spec type must be skipped when unset, or every cached artifact of that kind
-//! is recomputed.
+//! is recomputed. So is the kind's [`TaskKind::VERSION`]: bump it when a change to the kind's code
+//! changes what it computes from the same spec and inputs, and the cache re-runs that kind's tasks
+//! and their dependents, and nothing else.
 
 use std::path::{Path, PathBuf};
 
@@ -23,6 +25,10 @@ use crate::runtime::{Assignment, InputArtifact};
 pub trait TaskKind {
     /// The kind's name: agents register for it, the coordinator routes on it.
     const KIND: &'static str;
+    /// The version of the kind's code: bumped whenever the kind's results change for the same
+    /// spec and inputs (a fixed bug, a new formulation). Part of the content address; 0 leaves
+    /// the address as it was before kinds had versions.
+    const VERSION: u32;
     /// The task's config as the planner writes it.
     type Spec: Serialize + DeserializeOwned;
     /// What the task reports when it is done (its consumers' input).
@@ -34,17 +40,20 @@ pub trait TaskKind {
 /// ```ignore
 /// hdmi_shared::task_kinds! {
 ///     /// `dataset`: an offline dataset, generated or loaded.
-///     Dataset = "dataset" { spec: DatasetSpec, summary: DatasetSummary }
+///     Dataset = "dataset" { version: 0, spec: DatasetSpec, summary: DatasetSummary }
 /// }
 /// ```
 #[macro_export]
 macro_rules! task_kinds {
-    ($($(#[$doc:meta])* $kind:ident = $name:literal { spec: $spec:ty, summary: $summary:ty })*) => {$(
+    ($($(#[$doc:meta])* $kind:ident = $name:literal {
+        version: $version:literal, spec: $spec:ty, summary: $summary:ty $(,)?
+    })*) => {$(
         $(#[$doc])*
         pub struct $kind;
 
         impl $crate::task::TaskKind for $kind {
             const KIND: &'static str = $name;
+            const VERSION: u32 = $version;
             type Spec = $spec;
             type Summary = $summary;
         }
@@ -247,6 +256,7 @@ mod tests {
     }
     impl TaskKind for Probe {
         const KIND: &'static str = "probe";
+        const VERSION: u32 = 0;
         type Spec = ProbeSpec;
         type Summary = DatasetSummary;
     }

@@ -23,9 +23,9 @@ pub const KINDS: [&str; 2] = [Dataset::KIND, Reference::KIND];
 
 hdmi_shared::task_kinds! {
     /// The `dataset` task kind: an offline dataset, generated or loaded.
-    Dataset = "dataset" { spec: DatasetSpec, summary: DatasetSummary }
+    Dataset = "dataset" { version: 0, spec: DatasetSpec, summary: DatasetSummary }
     /// The `reference` task kind: the reference policies' returns on a map.
-    Reference = "reference" { spec: ReferenceSpec, summary: ReferenceSummary }
+    Reference = "reference" { version: 0, spec: ReferenceSpec, summary: ReferenceSummary }
 }
 
 /// A `reference` task's spec.

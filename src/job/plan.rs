@@ -13,7 +13,7 @@ use hdmi_workers::train::Level;
 
 use super::config::EvaluateConfig;
 use super::validate::{Job, field, parse};
-use crate::report::{Report, ReportSpec};
+use crate::report::{Report, ReportSpec, TaskCode};
 
 /// Plans a validated job.
 pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
@@ -219,7 +219,14 @@ fn plan_evaluation(
     let reference = ReferenceSpec { env, episodes: e.reference_episodes, seed: e.seed };
     tasks.push(TaskSpec::new::<Reference>(names::REFERENCE, &reference, &[])?);
     report_deps.push(names::REFERENCE.into());
-    let report = ReportSpec { name: cfg.name.clone(), config: Some(resolved.clone()) };
+    let report = ReportSpec {
+        name: cfg.name.clone(),
+        config: Some(resolved.clone()),
+        tasks: tasks
+            .iter()
+            .map(|t| (t.name.clone(), TaskCode { kind: t.kind.clone(), version: t.version }))
+            .collect(),
+    };
     tasks.push(TaskSpec::new::<Report>(names::REPORT, &report, &report_deps)?);
     Ok(())
 }

@@ -79,9 +79,12 @@ fn shipped_job_configs() -> Vec<(String, String)> {
 }
 
 /// The content address of every task of every shipped job config, as recorded in
-/// `tests/data/content_keys.json` by the code before task specs were typed (commit
-/// ccee25c): a change to how specs are built or serialized must not change what a task
-/// computes, or every user's cache would silently miss.
+/// `tests/data/content_keys.json`: a change to how specs are built or serialized must not change
+/// what a task computes, or every user's cache would silently miss. The keys were first recorded
+/// by the code before task specs were typed (commit ccee25c); they change on purpose only when a
+/// kind's `VERSION` is bumped or a spec gains content, and are then recorded again with
+/// `HDMI_RECORD_CONTENT_KEYS=1 cargo test -p hdmi shipped_job_configs_keep` (review the diff:
+/// only the bumped kinds' tasks and their dependents may change).
 #[test]
 fn shipped_job_configs_keep_their_content_keys() {
     let path =
@@ -89,16 +92,26 @@ fn shipped_job_configs_keep_their_content_keys() {
     let recorded: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     let configs = shipped_job_configs();
-    assert_eq!(configs.len(), recorded["configs"].as_object().unwrap().len());
-    for (name, text) in configs {
+    let mut now = serde_json::Map::new();
+    for (name, text) in &configs {
         let dag =
-            hdmi_coordinator::dag::Dag::new(&plan(&parse(&text, &name).unwrap()).unwrap()).unwrap();
+            hdmi_coordinator::dag::Dag::new(&plan(&parse(text, name).unwrap()).unwrap()).unwrap();
         let keys: BTreeMap<String, String> =
             dag.tasks.iter().map(|t| t.name.clone()).zip(dag.keys).collect();
-        let want: BTreeMap<String, String> =
-            serde_json::from_value(recorded["configs"][&name].clone())
-                .unwrap_or_else(|e| panic!("{name} is not recorded: {e}"));
-        assert_eq!(keys, want, "{name}");
+        now.insert(name.clone(), serde_json::to_value(keys).unwrap());
+    }
+    if std::env::var_os("HDMI_RECORD_CONTENT_KEYS").is_some() {
+        let mut record = recorded.clone();
+        record["configs"] = serde_json::Value::Object(now);
+        let text = serde_json::to_string_pretty(&record).unwrap() + "\n";
+        std::fs::write(&path, text).unwrap();
+        return;
+    }
+    assert_eq!(configs.len(), recorded["configs"].as_object().unwrap().len());
+    for (name, keys) in now {
+        let want = &recorded["configs"][&name];
+        assert!(!want.is_null(), "{name} is not recorded");
+        assert_eq!(&keys, want, "{name}");
     }
 }
 

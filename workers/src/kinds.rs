@@ -16,23 +16,26 @@ use crate::train::{LevelConfig, TrainConfig};
 
 hdmi_shared::task_kinds! {
     /// `cluster`: the dataset's trajectories clustered by their endpoints (input `dataset`).
-    Cluster = "cluster" { spec: ExtractSpec, summary: ClusterSummary }
+    Cluster = "cluster" { version: 0, spec: ExtractSpec, summary: ClusterSummary }
     /// `critic`: the distance critic of SoRB extraction (input `dataset`); resumes.
-    Critic = "critic" { spec: ExtractSpec, summary: CriticSummary }
+    Critic = "critic" { version: 0, spec: ExtractSpec, summary: CriticSummary }
     /// `subgoals`: one shard of the clusters' subgoal search (inputs `dataset`, `cluster`, and
     /// `critic` for SoRB).
-    Subgoals = "subgoals" { spec: ExtractSpec, summary: SubgoalsSummary }
+    /// Version 1: parts record each segment's env steps (`segment_steps`).
+    Subgoals = "subgoals" { version: 1, spec: ExtractSpec, summary: SubgoalsSummary }
     /// `assemble`: the hierarchical dataset from the subgoal shards (inputs `dataset`,
     /// `subgoals-*`).
-    Assemble = "assemble" { spec: ExtractSpec, summary: AssembleSummary }
+    /// Version 1: the dataset records each segment's env steps (`segment_steps`).
+    Assemble = "assemble" { version: 1, spec: ExtractSpec, summary: AssembleSummary }
     /// `train`: a flat model (input `dataset`); resumes.
-    Train = "train" { spec: TrainSpec, summary: TrainSummary }
+    Train = "train" { version: 0, spec: TrainSpec, summary: TrainSummary }
     /// `train-level`: one of HDMI's levels (input `assemble`); resumes.
-    TrainLevel = "train-level" { spec: LevelSpec, summary: TrainSummary }
+    /// Version 1: the trajectory diffuser plans each segment's stride.
+    TrainLevel = "train-level" { version: 1, spec: LevelSpec, summary: TrainSummary }
     /// `evaluate`: episodes of a planner on a sim actor (inputs: the planner's trainers).
-    Evaluate = "evaluate" { spec: EvalSpec, summary: EvalSummary }
+    Evaluate = "evaluate" { version: 0, spec: EvalSpec, summary: EvalSummary }
     /// `sleep`: a trivial task, for scheduler benchmarks and tests.
-    Sleep = "sleep" { spec: SleepSpec, summary: SleepSummary }
+    Sleep = "sleep" { version: 0, spec: SleepSpec, summary: SleepSummary }
 }
 
 /// Task kinds of [`crate::role::WorkerExecutor`].

@@ -7,7 +7,8 @@
 //!   reached subgoals inpainted as a prefix (receding-horizon control: each replan after a subgoal
 //!   is reached has one free position fewer) and the goal inpainted last; the trajectory diffuser
 //!   samples the states to the next subgoal with the recent state history inpainted as a prefix and
-//!   the subgoal last; the action comes from the inverse dynamics on (s_t, ŝ_{t+1}), from
+//!   the subgoal last (with its stride channel, the plan is read back in env time: one state per
+//!   env step, so its second state is ŝ_{t+1}; see [`in_env_steps`]); the action comes from the inverse dynamics on (s_t, ŝ_{t+1}), from
 //!   Diffuser's tracking rule (`action = "track"`) or from D4RL's waypoint controller toward the
 //!   planned position (`"waypoint"`). Once at the goal it holds it at rest (`hold_goal`), as
 //!   Diffuser does after its plan has run out.
@@ -279,7 +280,10 @@ struct EnvState {
     goal_age: usize,
     /// h_s: states since the last subgoal.
     history: Vec<Vec<f32>>,
-    /// The current state plan (M × S) and how many history states it had as prefix.
+    /// The trajectory diffuser's last sample (M × its width), for warm starts.
+    traj_sample: Vec<f32>,
+    /// The current state plan (M × S, or one state per env step with the stride channel) and how
+    /// many history states it had as prefix.
     traj_plan: Vec<f32>,
     traj_prefix: usize,
     traj_age: usize,
@@ -297,6 +301,8 @@ pub struct HdmiPlanner {
     inverse: InverseDynamics,
     states: Normalizer,
     actions: Normalizer,
+    /// The trajectory diffuser's stride channel (see [`in_env_steps`]).
+    stride: Option<Normalizer>,
     device: Device,
     s: i64,
     seed: u64,
@@ -325,6 +331,17 @@ impl HdmiPlanner {
         check(&trajectory.meta, Level::Trajectory, "trajectory checkpoint")?;
         let InverseMeta { state_normalizer, action_normalizer, .. } = inverse.meta.clone();
         let s = goal.meta.dit.x_dim;
+        let stride = trajectory.meta.stride_normalizer.clone();
+        let width = trajectory.meta.dit.x_dim;
+        if width != s + i64::from(stride.is_some()) {
+            let why = format!("has {width} values per state, the goal diffuser {s}");
+            return Err(invalid("trajectory checkpoint", why));
+        }
+        if stride.is_some() && cfg.history != 1 {
+            // A history is one env step apart; the plan's states are a stride apart.
+            let why = "must be 1 with a trajectory diffuser that plans its stride";
+            return Err(invalid("history", why));
+        }
         if cfg.goal_dims as i64 > s {
             let why = format!("{} is more than the state's {s} values", cfg.goal_dims);
             return Err(invalid("goal_dims", why));
@@ -341,6 +358,7 @@ impl HdmiPlanner {
             inverse: inverse.model.nets.inverse_dynamics,
             states: state_normalizer,
             actions: action_normalizer,
+            stride,
             device,
             s,
             seed,
@@ -399,7 +417,7 @@ impl HdmiPlanner {
                 c
             })
             .collect();
-        let previous = self.previous(&rows, |e| &e.goal_plan);
+        let previous = self.previous(&rows, self.s, |e| &e.goal_plan);
         let plans = self.goal.plan(
             &rows,
             &constraints,
@@ -424,8 +442,14 @@ impl HdmiPlanner {
         }
     }
 
-    /// The previous plans of `rows` as one tensor, if every one has a plan to warm-start from.
-    fn previous(&self, rows: &[usize], plan: impl Fn(&EnvState) -> &Vec<f32>) -> Option<Tensor> {
+    /// The previous plans of `rows` (`width` values per position) as one tensor, if every one has
+    /// a plan to warm-start from.
+    fn previous(
+        &self,
+        rows: &[usize],
+        width: i64,
+        plan: impl Fn(&EnvState) -> &Vec<f32>,
+    ) -> Option<Tensor> {
         let mut v = Vec::new();
         for &r in rows {
             let p = plan(&self.envs[r]);
@@ -434,8 +458,7 @@ impl HdmiPlanner {
             }
             v.extend_from_slice(p);
         }
-        let s = self.s;
-        Some(Tensor::from_slice(&v).view([rows.len() as i64, -1, s]).to_device(self.device))
+        Some(Tensor::from_slice(&v).view([rows.len() as i64, -1, width]).to_device(self.device))
     }
 
     fn plan_trajectories(&mut self, rows: &[usize]) {
@@ -453,7 +476,8 @@ impl HdmiPlanner {
             c.push((m - 1, self.goal_entries(self.next_subgoal(e))));
             constraints.push(c);
         }
-        let previous = self.previous(rows, |e| &e.traj_plan);
+        let width = self.s + i64::from(self.stride.is_some());
+        let previous = self.previous(rows, width, |e| &e.traj_sample);
         let plans = self.trajectory.plan(
             rows,
             &constraints,
@@ -461,12 +485,18 @@ impl HdmiPlanner {
             None,
             previous.as_ref(),
             &mut self.noise,
-            self.s,
+            width,
             self.device,
         );
         for (j, &r) in rows.iter().enumerate() {
+            let sample = row(&plans, j as i64);
+            let plan = match &self.stride {
+                Some(stride) => in_env_steps(&sample, self.s as usize, stride),
+                None => sample.clone(),
+            };
             let e = &mut self.envs[r];
-            e.traj_plan = row(&plans, j as i64);
+            e.traj_sample = sample;
+            e.traj_plan = plan;
             e.traj_prefix = constraints[j].len() - 1;
             e.traj_age = 0;
             e.trace.plans[1] += 1;
@@ -522,6 +552,35 @@ fn lookahead_index(
         })
         .unwrap_or(n - 1)
 }
+
+/// A sampled state plan with its stride channel (M × (S + 1), normalized) read back in env time:
+/// one state per env step (K + 1 × S). The stride (env steps between consecutive plan states) is
+/// the plan's mean channel value, unnormalized and exponentiated; the plan spans
+/// K = round((M − 1) · stride) env steps (at least 1, at most [`MAX_PLAN_STEPS`]), and state k is
+/// the plan interpolated at index k (M − 1) / K, so the first and last states are the plan's own.
+pub fn in_env_steps(sample: &[f32], s: usize, stride: &Normalizer) -> Vec<f32> {
+    let w = s + 1;
+    let m = sample.len() / w;
+    let mut channel: Vec<f32> = sample.chunks_exact(w).map(|x| x[s]).collect();
+    stride.unnormalize(&mut channel);
+    let ln_stride = channel.iter().sum::<f32>() / m.max(1) as f32;
+    let span = (m.saturating_sub(1) as f32 * ln_stride.exp()).round();
+    let k = if span.is_finite() { (span as usize).clamp(1, MAX_PLAN_STEPS) } else { 1 };
+    let mut plan = Vec::with_capacity((k + 1) * s);
+    for i in 0..=k {
+        let u = i as f32 * m.saturating_sub(1) as f32 / k as f32;
+        let lo = (u.floor() as usize).min(m - 1);
+        let hi = (lo + 1).min(m - 1);
+        let frac = u - lo as f32;
+        let (a, b) = (&sample[lo * w..lo * w + s], &sample[hi * w..hi * w + s]);
+        plan.extend(a.iter().zip(b).map(|(x, y)| x + frac * (y - x)));
+    }
+    plan
+}
+
+/// The most env steps a plan read back by [`in_env_steps`] spans (a model's stride far out of
+/// its data must not make a plan of millions of states).
+pub const MAX_PLAN_STEPS: usize = 2000;
 
 /// A goal state: the position with zero velocity.
 fn goal_state(goal: &[f32], s: usize) -> Vec<f32> {
@@ -588,6 +647,7 @@ impl Policy for HdmiPlanner {
                 e.reached.push(sub);
                 e.history.clear();
                 e.traj_plan.clear();
+                e.traj_sample.clear();
                 e.replan_goal = true;
             }
         }
@@ -602,8 +662,8 @@ impl Policy for HdmiPlanner {
         for &i in &goal_rows {
             self.envs[i].replan_goal = false;
             self.envs[i].traj_plan.clear();
+            self.envs[i].traj_sample.clear();
         }
-        let m = self.trajectory.length as usize;
         let every = self.cfg.trajectory.replan_every;
         for (e, o) in self.envs.iter_mut().zip(&obs) {
             e.history.push(o.clone());
@@ -616,7 +676,7 @@ impl Policy for HdmiPlanner {
                 !e.holding
                     && (e.traj_plan.is_empty()
                         || (every > 0 && e.traj_age >= every)
-                        || next + 1 >= m)
+                        || next + 1 >= e.traj_plan.len() / s)
             })
             .collect();
         self.plan_trajectories(&traj_rows);
@@ -628,7 +688,7 @@ impl Policy for HdmiPlanner {
                 next.extend_from_slice(&e.goal);
                 continue;
             }
-            let mut at = (e.traj_prefix + e.traj_age).min(m - 1);
+            let mut at = (e.traj_prefix + e.traj_age).min(e.traj_plan.len() / s - 1);
             if lookahead > 0.0 {
                 let p = [observations[i * s], observations[i * s + 1]];
                 let position = |x: &[f32]| self.position(x);

@@ -52,7 +52,8 @@ fn dataset(dir: &Path) {
 }
 
 /// A hierarchical dataset with one goal sequence of N = 6 subgoals along each route, labelled
-/// with its return, and segments of M = 8 states between consecutive subgoals.
+/// with its return, and segments of M = 8 states between consecutive subgoals (spanning 7 to 21
+/// env steps).
 fn dataset_of(dir: &Path, routes: &[(Vec<[f32; 2]>, f32)]) {
     let (n, m) = (6, 8);
     let mut a =
@@ -69,6 +70,8 @@ fn dataset_of(dir: &Path, routes: &[(Vec<[f32; 2]>, f32)]) {
             a.segment_actions.extend((1..m).flat_map(|_| [q[0] - p[0], q[1] - p[1]]));
             a.segment_goal.push(g as i64);
             a.segment_index.push(i as i64);
+            // Segments spanning 7, 14 or 21 env steps: strides of 1, 2 or 3.
+            a.segment_steps.push(7 * (1 + (g as i64 + i as i64) % 3));
         }
     }
     for i in 0..200 {
@@ -109,13 +112,21 @@ fn level(dir: &Path, level: Level) -> LevelConfig {
 }
 
 fn try_planner(dir: &Path, cfg: HdmiPlannerConfig) -> hdmi_workers::Result<HdmiPlanner> {
+    seeded_planner(dir, cfg, 7)
+}
+
+fn seeded_planner(
+    dir: &Path,
+    cfg: HdmiPlannerConfig,
+    seed: u64,
+) -> hdmi_workers::Result<HdmiPlanner> {
     let load = |l: Level| checkpoint::latest(&dir.join(l.as_str())).unwrap();
     HdmiPlanner::new(
         cfg,
         load_ema::<LevelDiffuser>(&load(Level::Goal), None).unwrap(),
         load_ema::<LevelDiffuser>(&load(Level::Trajectory), None).unwrap(),
         load_ema::<InverseLearner>(&load(Level::InverseDynamics), None).unwrap(),
-        7,
+        seed,
     )
 }
 
@@ -429,4 +440,73 @@ fn a_return_conditioned_goal_level_plans_the_route_its_return_target_asks_for() 
     // The middle subgoal lies nearer the asked route's than the other route's.
     assert!(dist(asked_high[2], high[2]) < dist(asked_high[2], low[2]), "{asked_high:?}");
     assert!(dist(asked_low[2], low[2]) < dist(asked_low[2], high[2]), "{asked_low:?}");
+}
+
+#[test]
+fn a_stride_plan_is_read_back_one_env_step_per_state() {
+    use hdmi_workers::normalizer::{Normalizer, NormalizerKind};
+    // Two state values per plan row plus the stride channel, whose normalizer maps strides of
+    // 1/4 to 4 env steps onto [−1, 1].
+    let stride = Normalizer::fit(NormalizerKind::Limits, &[0.25f32.ln(), 4f32.ln()], 1);
+    let mut ln2 = [2f32.ln()];
+    stride.normalize(&mut ln2);
+    // M = 3 plan states, 2 env steps apart: 4 env steps in all, 5 states one step apart.
+    let sample = [0.0, 10.0, ln2[0], 2.0, 12.0, ln2[0], 6.0, 20.0, ln2[0]];
+    let plan = hdmi_workers::planner::in_env_steps(&sample, 2, &stride);
+    let expected = [0.0, 10.0, 1.0, 11.0, 2.0, 12.0, 4.0, 16.0, 6.0, 20.0];
+    assert!(close(&plan, &expected, 1e-4), "{plan:?}");
+    // A stride under one env step: the plan's 2 intervals span 1 env step, the whole plan.
+    let mut ln_quarter = [0.25f32.ln()];
+    stride.normalize(&mut ln_quarter);
+    let short = [0.0, 10.0, ln_quarter[0], 2.0, 12.0, ln_quarter[0], 6.0, 20.0, ln_quarter[0]];
+    let plan = hdmi_workers::planner::in_env_steps(&short, 2, &stride);
+    assert!(close(&plan, &[0.0, 10.0, 6.0, 20.0], 1e-4), "{plan:?}");
+}
+
+#[test]
+fn the_trajectory_level_plans_its_stride_and_its_plan_is_in_env_steps() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    let load = |l: Level| checkpoint::latest(&dir.path().join(l.as_str())).unwrap();
+    let traj = load_ema::<LevelDiffuser>(&load(Level::Trajectory), None).unwrap();
+    assert_eq!(traj.meta.dit.x_dim, S as i64 + 1, "the states and the stride channel");
+    assert!(traj.meta.stride_normalizer.is_some());
+    let cfg = HdmiPlannerConfig { goal: ddim(), trajectory: ddim(), ..Default::default() };
+    let mut p = planner(dir.path(), cfg);
+    p.reset(&OBS, &GOALS).unwrap();
+    p.act(&OBS).unwrap();
+    for i in 0..3 {
+        let (_, traj_plan, _) = p.plans(i);
+        let k = traj_plan.len() / S;
+        // Strides of 1 to 3 over 7 intervals: 7 to 21 env steps (a barely trained model may
+        // stray past them, not to another order).
+        assert!((3..=60).contains(&k), "env {i}: {k} states");
+    }
+    // A history longer than the current state is refused with a stride channel.
+    let cfg = HdmiPlannerConfig { history: 3, ..Default::default() };
+    let e = try_planner(dir.path(), cfg).err().unwrap();
+    assert!(e.to_string().contains("history"), "{e}");
+}
+
+#[test]
+fn actions_depend_on_the_plan_under_every_rule() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    // The same state and goal, planned with two seeds: the plans differ, so must the actions,
+    // whichever rule turns plans into actions.
+    let (obs, goal) = ([1.5, 1.5, 0.1, -0.1], [2.8, 2.8]);
+    for action in [ActionRule::InverseDynamics, ActionRule::Track, ActionRule::Waypoint] {
+        let cfg =
+            HdmiPlannerConfig { goal: ddim(), trajectory: ddim(), action, ..Default::default() };
+        let (mut plans, mut actions) = (Vec::new(), Vec::new());
+        for seed in [1, 2] {
+            let mut p = seeded_planner(dir.path(), cfg.clone(), seed).unwrap();
+            p.reset(&obs, &goal).unwrap();
+            actions.push(p.act(&obs).unwrap());
+            plans.push(p.plans(0).1);
+        }
+        assert!(!close(&plans[0], &plans[1], 1e-3), "{action:?}: the plans agree");
+        let a = &actions;
+        assert!(!close(&a[0], &a[1], 1e-6), "{action:?}: {a:?} do not follow the plans");
+    }
 }

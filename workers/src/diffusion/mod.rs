@@ -66,6 +66,15 @@ impl Inpaint {
         self
     }
 
+    /// Constrains the first `w` values of position `pos` of every sequence to the rows of
+    /// `values` (B, w), leaving the rest of the position free.
+    pub fn fix_leading(self, pos: i64, values: &Tensor) -> Self {
+        let w = values.size()[1];
+        let _ = self.mask.select(1, pos).narrow(1, 0, w).fill_(1.0);
+        self.values.select(1, pos).narrow(1, 0, w).copy_(values);
+        self
+    }
+
     /// Constrains the first `h` positions to `prefix` (B, h, S).
     pub fn fix_prefix(self, prefix: &Tensor) -> Self {
         let h = prefix.size()[1];

@@ -382,6 +382,7 @@ pub fn assemble(
         arrays.segment_actions.extend_from_slice(&a.segment_actions);
         arrays.segment_goal.extend(a.segment_goal.iter().map(|g| g + offset));
         arrays.segment_index.extend_from_slice(&a.segment_index);
+        arrays.segment_steps.extend_from_slice(&a.segment_steps);
         arrays.transitions_states.extend_from_slice(&a.transitions_states);
         arrays.transitions_actions.extend_from_slice(&a.transitions_actions);
         arrays.transitions_next_states.extend_from_slice(&a.transitions_next_states);
@@ -556,6 +557,7 @@ fn add_segments(
         arrays.segments.extend_from_slice(&seg);
         arrays.segment_goal.push(g);
         arrays.segment_index.push(i as i64 + 1);
+        arrays.segment_steps.push(steps[i] as i64);
     }
 }
 

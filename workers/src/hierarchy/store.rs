@@ -12,6 +12,8 @@
 //!   the goal sequence); `segment_actions` (P, M − 1, A): the dataset's action at the raw state
 //!   each of a segment's first M − 1 states was interpolated from, so that the inverse dynamics
 //!   can learn F(τ_s[j], τ_s[j + 1]) → a at the trajectory diffuser's own resolution;
+//!   `segment_steps` (P,) i64: the env steps the segment spans before it was brought to M states
+//!   (its consecutive states are `segment_steps / (M − 1)` env steps apart);
 //! - `transitions_states`, `transitions_actions`, `transitions_next_states` (R, S | A | S): the
 //!   within-episode (s_t, a_t, s_{t+1}) triples for the inverse dynamics.
 
@@ -29,7 +31,7 @@ pub const ARRAYS_FILE: &str = "hierarchy.safetensors";
 /// The manifest.
 pub const MANIFEST_FILE: &str = "manifest.json";
 /// The manifest format this code writes and reads.
-pub const FORMAT: u32 = 2;
+pub const FORMAT: u32 = 3;
 
 /// What one cluster (or, for the baselines, all episodes together) gave.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -106,6 +108,8 @@ pub struct Arrays {
     pub segment_goal: Vec<i64>,
     /// (P,).
     pub segment_index: Vec<i64>,
+    /// (P,).
+    pub segment_steps: Vec<i64>,
     /// (R, S).
     pub transitions_states: Vec<f32>,
     /// (R, A).
@@ -135,6 +139,11 @@ impl Arrays {
     pub fn segment(&self, p: usize) -> &[f32] {
         let w = self.segment_len * self.state_dim;
         &self.segments[p * w..(p + 1) * w]
+    }
+
+    /// Env steps between consecutive states of segment `p` (its raw length over M − 1).
+    pub fn segment_stride(&self, p: usize) -> f32 {
+        self.segment_steps[p] as f32 / (self.segment_len.max(2) - 1) as f32
     }
 
     /// Segment `p`'s actions: (M − 1, A) values.
@@ -172,6 +181,7 @@ pub fn write(dir: &Path, arrays: &Arrays, mut manifest: Manifest) -> Result<()> 
         ("segment_actions", f(&arrays.segment_actions, &[p, arrays.segment_len as i64 - 1, a])),
         ("segment_goal", i(&arrays.segment_goal)),
         ("segment_index", i(&arrays.segment_index)),
+        ("segment_steps", i(&arrays.segment_steps)),
         ("transitions_states", f(&arrays.transitions_states, &[r, s])),
         ("transitions_actions", f(&arrays.transitions_actions, &[r, a])),
         ("transitions_next_states", f(&arrays.transitions_next_states, &[r, s])),
@@ -256,12 +266,15 @@ pub fn read(dir: &Path, source_sha256: Option<&str>) -> Result<(Arrays, Manifest
         segment_actions: floats(&get("segment_actions", 3)?)?,
         segment_goal: ints(&get("segment_goal", 1)?)?,
         segment_index: ints(&get("segment_index", 1)?)?,
+        segment_steps: ints(&get("segment_steps", 1)?)?,
         transitions_states: floats(&get("transitions_states", 2)?)?,
         transitions_actions: floats(&actions)?,
         transitions_next_states: floats(&get("transitions_next_states", 2)?)?,
     };
     if arrays.goal_lengths.len() * arrays.goal_len * arrays.state_dim != arrays.goal_sequences.len()
         || arrays.segment_goal.len() != arrays.segment_index.len()
+        || arrays.segment_goal.len() != arrays.segment_steps.len()
+        || arrays.segment_steps.iter().any(|&n| n < 1)
         || arrays.segment_actions.len()
             != arrays.segment_count() * arrays.segment_len.saturating_sub(1) * arrays.action_dim
         || arrays.segment_goal.iter().any(|&g| g < 0 || g as usize >= arrays.goals())

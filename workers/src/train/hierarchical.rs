@@ -5,8 +5,10 @@
 //!   it unconditionally, with the first and last positions inpainted; reward maximizing (Alg. 2)
 //!   conditions it on the return label y, dropped with probability p_u for classifier-free
 //!   guidance (`condition.returns`, `condition.drop_prob`);
-//! - the **trajectory diffuser**: a DiT over the segments τ_s (M, S) that lead from one subgoal to
-//!   the next, first and last state inpainted (Alg. 2 with p_u = 1: no condition);
+//! - the **trajectory diffuser**: a DiT over the segments τ_s (M, S + 1) that lead from one subgoal
+//!   to the next, first and last state inpainted (Alg. 2 with p_u = 1: no condition). Each state
+//!   carries one more value, the segment's **stride**: ln of the env steps between its consecutive
+//!   states (see below);
 //! - the **inverse dynamics** F(s_t, s_{t+1}) → a_t.
 //!
 //! Two choices the paper leaves open:
@@ -21,12 +23,21 @@
 //!   state is an example too, as is every window of the shared sequences (where the inner windows
 //!   of a cluster's trajectories would all repeat). A window of j states is padded to N with its
 //!   last one, as the shared sequences are.
-//! - The inverse dynamics' pairs. A segment τ_s resamples a stretch of 1 to 150 env steps to M
-//!   states, so consecutive plan states are not one env step apart. F learns from the dataset's
-//!   one-step transitions by default (`data.inverse_pairs = "transitions"`, as Decision Diffuser
-//!   trains it); `"segments"` trains it on the segments' consecutive states, the pairs Alg. 5
-//!   feeds it. On maze2d-umaze the second is far worse: the same state pair stands for 0.05 to 8
-//!   env steps, and the final loss is 0.18 against 0.002 (normalized actions).
+//! - How a plan's states relate to env steps. The paper writes a segment as M consecutive states
+//!   ending at its subgoal (g_i ≡ s_{i·M}, §3.1), so that Alg. 5 can read the next env state
+//!   ŝ_{t+1} off the plan and F(s_t, ŝ_{t+1}) can be the one-step inverse dynamics. The extracted
+//!   subgoals are not M env steps apart: a segment resamples a stretch of 1 to 150 env steps to M
+//!   states, and F applied to two consecutive plan states (0.05 to 8 env steps apart) asked for
+//!   the wrong action (maze2d-umaze single-task 2.4, against 73.2 for a rule that ignores the
+//!   spacing). So the trajectory diffuser also generates the stride: the ends are inpainted in
+//!   their state values only, the stride is left to the model (a long way to the subgoal plans a
+//!   long stride), and the planner reads the plan back in env time (state k at plan index
+//!   k / stride, interpolated), whose second state is ŝ_{t+1}, one env step ahead, which is what
+//!   F learned from the dataset's one-step transitions (`data.inverse_pairs = "transitions"`, as
+//!   Decision Diffuser trains it). `"segments"` trains F on the segments' consecutive states
+//!   instead, the pairs Alg. 5 feeds it when plans are read as they are sampled; on
+//!   maze2d-umaze the same state pair stands for 0.05 to 8 env steps, and the final loss is
+//!   0.18 against 0.002 (normalized actions).
 //!
 //! All three normalize states and actions with normalizers fitted on the dataset's transitions,
 //! so their checkpoints agree on units.
@@ -194,7 +205,7 @@ impl LevelConfig {
 
 /// A level's training examples, normalized.
 pub struct LevelData {
-    /// (count, L, S) sequences (diffusers), or (count, S) states (inverse dynamics).
+    /// (count, L, width) sequences (diffusers), or (count, S) states (inverse dynamics).
     values: Vec<f32>,
     /// (count,) return labels (goal diffuser).
     returns: Vec<f32>,
@@ -204,10 +215,35 @@ pub struct LevelData {
     count: usize,
     length: usize,
     state_dim: usize,
+    /// Values per position of `values`: S, or S + 1 with the stride channel.
+    width: usize,
     action_dim: usize,
     state_normalizer: Normalizer,
     action_normalizer: Normalizer,
+    /// The trajectory diffuser's stride channel (ln env steps per plan state), normalized by this.
+    stride_normalizer: Option<Normalizer>,
     sha256: String,
+}
+
+/// Normalized segments (P × M × S) with each state's stride appended (P × M × (S + 1)): ln of the
+/// env steps between the segment's consecutive states, normalized by the returned normalizer.
+fn with_stride_channel(
+    a: &store::Arrays,
+    segments: &[f32],
+    kind: NormalizerKind,
+) -> (Vec<f32>, Normalizer) {
+    let (s, m) = (a.state_dim, a.segment_len);
+    let mut strides: Vec<f32> = (0..a.segment_count()).map(|p| a.segment_stride(p).ln()).collect();
+    let normalizer = Normalizer::fit(kind, &strides, 1);
+    normalizer.normalize(&mut strides);
+    let mut out = Vec::with_capacity(segments.len() + strides.len() * m);
+    for (seg, stride) in segments.chunks_exact(m * s).zip(&strides) {
+        for state in seg.chunks_exact(s) {
+            out.extend_from_slice(state);
+            out.push(*stride);
+        }
+    }
+    (out, normalizer)
 }
 
 /// The goal diffuser's examples from the arrays (see the module docs): (values, returns, count),
@@ -322,6 +358,11 @@ impl LevelData {
         state_normalizer.normalize(&mut values);
         state_normalizer.normalize(&mut next_states);
         action_normalizer.normalize(&mut actions);
+        let mut stride_normalizer = None;
+        if cfg.level == Level::Trajectory {
+            let (with_strides, normalizer) = with_stride_channel(&a, &values, kind);
+            (values, stride_normalizer) = (with_strides, Some(normalizer));
+        }
         Ok(Self {
             values,
             returns,
@@ -330,9 +371,11 @@ impl LevelData {
             count,
             length,
             state_dim: s,
+            width: s + usize::from(stride_normalizer.is_some()),
             action_dim: act,
             state_normalizer,
             action_normalizer,
+            stride_normalizer,
             sha256: manifest.arrays_sha256,
         })
     }
@@ -372,6 +415,11 @@ pub struct DiffuserMeta {
     pub dit: DitConfig,
     /// State normalizer fitted on the dataset's transitions.
     pub state_normalizer: Normalizer,
+    /// The trajectory diffuser's stride channel: each state's last value is ln of the env steps
+    /// between consecutive plan states, normalized by this (absent: no stride channel, the
+    /// trajectory diffusers trained before it existed, and the goal diffuser).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stride_normalizer: Option<Normalizer>,
 }
 
 /// The goal or trajectory diffuser's training.
@@ -406,8 +454,9 @@ impl Learner for LevelDiffuser {
     fn meta(&self) -> DiffuserMeta {
         DiffuserMeta {
             level: self.cfg.level,
-            dit: self.cfg.dit(self.data.state_dim as i64, self.data.length as i64),
+            dit: self.cfg.dit(self.data.width as i64, self.data.length as i64),
             state_normalizer: self.data.state_normalizer.clone(),
+            stride_normalizer: self.data.stride_normalizer.clone(),
         }
     }
 
@@ -429,12 +478,13 @@ impl Learner for LevelDiffuser {
         let d = &self.data;
         let b = self.cfg.train.batch_size;
         let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..d.count)).collect();
-        let (l, s) = (d.length as i64, d.state_dim as i64);
-        let x0 = d.rows(&picks, &d.values, d.length * d.state_dim, device).view([b, l, s]);
-        let inpaint = Inpaint::none([b, l, s])
+        let (l, w, s) = (d.length as i64, d.width as i64, d.state_dim as i64);
+        let x0 = d.rows(&picks, &d.values, d.length * d.width, device).view([b, l, w]);
+        // The ends' state values; the stride channel is left to the model, as in planning.
+        let inpaint = Inpaint::none([b, l, w])
             .to_device(device)
-            .fix_position(0, &x0.select(1, 0))
-            .fix_position(l - 1, &x0.select(1, l - 1));
+            .fix_leading(0, &x0.select(1, 0).narrow(1, 0, s))
+            .fix_leading(l - 1, &x0.select(1, l - 1).narrow(1, 0, s));
         let y =
             self.cfg.condition.returns.then(|| d.rows(&picks, &d.returns, 1, device).view([b, 1]));
         let parts = training_loss(
@@ -564,6 +614,7 @@ mod tests {
             segment_actions: vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
             segment_goal: vec![0, 0, 0],
             segment_index: vec![1, 2, 2],
+            segment_steps: vec![4, 1, 8],
             ..store::Arrays::default()
         }
     }
@@ -605,5 +656,22 @@ mod tests {
         a.transitions_actions = vec![-1.0, -2.0];
         let (s, n, acts, count) = inverse_examples(&a, InversePairs::Transitions);
         assert_eq!((s, n, acts, count), (vec![1.0, 2.0], vec![2.0, 3.0], vec![-1.0, -2.0], 2));
+    }
+
+    #[test]
+    fn trajectory_examples_carry_each_segments_stride_in_env_steps() {
+        let a = arrays();
+        let (values, normalizer) = with_stride_channel(&a, &a.segments, NormalizerKind::Limits);
+        // Segments of M = 3 states spanning 4, 1 and 8 env steps: 2, 0.5 and 4 env steps per
+        // plan interval.
+        let mut channel: Vec<f32> = values.chunks_exact(2).map(|x| x[1]).collect();
+        normalizer.unnormalize(&mut channel);
+        for (got, want) in channel.chunks_exact(3).zip([2.0f32, 0.5, 4.0]) {
+            for g in got {
+                assert!((g.exp() - want).abs() < 1e-5, "{} against {want}", g.exp());
+            }
+        }
+        let states: Vec<f32> = values.chunks_exact(2).map(|x| x[0]).collect();
+        assert_eq!(states, a.segments, "the states themselves are untouched");
     }
 }
