@@ -93,8 +93,8 @@ pub struct ReportSummary {
     pub report: std::path::PathBuf,
     /// The score table's rows, as `report.json` has them.
     pub scores: Vec<Value>,
-    /// Each row's mean score by `ROW/PROTOCOL`: what a sweep's objective names
-    /// (`HDMI/single_task`).
+    /// Each row's mean score by `ROW/PROTOCOL` (validation and reference rows; the test rows'
+    /// by `test/ROW/PROTOCOL`): what a sweep's objective names (`HDMI/single_task`).
     pub metrics: BTreeMap<String, f64>,
 }
 
@@ -127,6 +127,8 @@ impl Executor for ReportExecutor {
 struct Row {
     label: String,
     protocol: String,
+    /// `test`, `validation`, or `reference` (the reference policies' own episodes).
+    split: String,
     /// Over all its episodes, every planning seed's.
     mean: f64,
     stderr: f64,
@@ -162,15 +164,21 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
             "cached_output": art.out,
         }));
     }
-    // Scores: evaluation shards grouped by (label, protocol), then by planning seed.
+    // Scores: evaluation shards grouped by (split, label, protocol), then by planning seed; the
+    // test split first.
     type BySeed = BTreeMap<u64, Vec<f64>>;
-    let mut groups: BTreeMap<(String, String), BySeed> = BTreeMap::new();
+    let mut groups: BTreeMap<(u8, String, String), BySeed> = BTreeMap::new();
     let mut speed = Vec::new();
     let mut env = String::new();
-    for (name, art) in task.inputs.iter().filter(|(n, _)| n.starts_with("evaluate-")) {
+    let evaluations = task.inputs.iter().filter(|(n, _)| {
+        n.starts_with(names::EVALUATE_PREFIX) || n.starts_with(names::VALIDATE_PREFIX)
+    });
+    for (name, art) in evaluations {
         let s = &art.summary;
         let label = s.get("label").and_then(Value::as_str).unwrap_or(name).to_owned();
         let protocol = s.get("protocol").and_then(Value::as_str).unwrap_or("?").to_owned();
+        // Test rows sort first; summaries written before splits existed are validation.
+        let order = u8::from(s.get("split").and_then(Value::as_str) != Some("test"));
         env = s.get("env").and_then(Value::as_str).unwrap_or_default().to_owned();
         let scores: Vec<f64> = s
             .get("scores")
@@ -178,7 +186,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
             .map(|a| a.iter().filter_map(Value::as_f64).collect())
             .unwrap_or_default();
         let seed = s.get("planning_seed").and_then(Value::as_u64).unwrap_or(0);
-        groups.entry((label, protocol)).or_default().entry(seed).or_default().extend(scores);
+        groups.entry((order, label, protocol)).or_default().entry(seed).or_default().extend(scores);
         speed.push(json!({
             "task": name,
             "env_steps_per_second": s.get("env_steps_per_second"),
@@ -189,11 +197,12 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     }
     let mut rows: Vec<Row> = groups
         .into_iter()
-        .map(|((label, protocol), by_seed)| {
+        .map(|((order, label, protocol), by_seed)| {
             let scores: Vec<f64> = by_seed.values().flatten().copied().collect();
             let seed_means = by_seed.values().map(|s| mean_stderr(s).0).collect();
             let (mean, stderr) = mean_stderr(&scores);
-            Row { label, protocol, mean, stderr, episodes: scores.len(), seed_means }
+            let split = if order == 0 { "test" } else { "validation" }.to_owned();
+            Row { label, protocol, split, mean, stderr, episodes: scores.len(), seed_means }
         })
         .collect();
     let mut reference = Value::Null;
@@ -215,6 +224,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
                 rows.push(Row {
                     label: label.into(),
                     protocol: "single_task".into(),
+                    split: "reference".into(),
                     mean: refs.normalize(mean),
                     stderr: refs.normalize_spread(se),
                     episodes: st.get("episodes").and_then(Value::as_u64).unwrap_or(0) as usize,
@@ -230,7 +240,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     let progress: Vec<Value> = task
         .inputs
         .iter()
-        .filter(|(n, _)| n.starts_with("progress-"))
+        .filter(|(n, _)| n.starts_with(names::PROGRESS_PREFIX))
         .map(|(name, art)| {
             let s = &art.summary;
             json!({ "task": name, "label": s["label"], "protocol": s["protocol"], "episodes": s["episodes"], "curve": s["curve"] })
@@ -292,7 +302,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     let table: Vec<Value> = rows
         .iter()
         .map(|r| {
-            let mut row = json!({ "row": r.label, "protocol": r.protocol, "mean": r.mean, "stderr": r.stderr, "episodes": r.episodes });
+            let mut row = json!({ "row": r.label, "protocol": r.protocol, "split": r.split, "mean": r.mean, "stderr": r.stderr, "episodes": r.episodes });
             if r.seed_means.len() > 1 {
                 let (mean, stderr) = mean_stderr(&r.seed_means);
                 row["planning_seeds"] = json!({ "means": r.seed_means, "mean": mean, "stderr": stderr });
@@ -331,10 +341,21 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     )?;
     let md = markdown(&spec_name, &env, &report, &rows);
     hdmi_shared::fs::write_atomic(&out.join(REPORT_MD), md.as_bytes())?;
-    // The rows' means by `ROW/PROTOCOL`: what a sweep's objective names (`HDMI/single_task`).
-    let metrics = rows.iter().map(|r| (format!("{}/{}", r.label, r.protocol), r.mean)).collect();
+    // The rows' means by `ROW/PROTOCOL` (validation and reference rows) and
+    // `test/ROW/PROTOCOL`: what a sweep's objective names (`HDMI/single_task`, never a test row).
+    let metrics = rows
+        .iter()
+        .map(|r| {
+            let prefix = if r.split == "test" { TEST_METRIC_PREFIX } else { "" };
+            (format!("{prefix}{}/{}", r.label, r.protocol), r.mean)
+        })
+        .collect();
     Ok(ReportSummary { report: out.join(REPORT_MD), scores: table, metrics })
 }
+
+/// How a report metric of a test-split row begins (`test/HDMI/single_task`): sweeps refuse to
+/// read it.
+pub const TEST_METRIC_PREFIX: &str = "test/";
 
 /// The evaluation task whose first episodes the maze figure draws: HDMI's first single-task
 /// shard if the job has one, else the first main row's (flat, then Diffuser-style), else any
@@ -351,26 +372,50 @@ fn episodes_to_draw(task: &Assignment) -> Option<&str> {
     let rank = |name: &str| PREFERRED.iter().position(|p| *p == name).unwrap_or(PREFERRED.len());
     task.inputs
         .iter()
-        .filter(|(n, a)| n.starts_with("evaluate-") && a.summary["episodes_file"].is_string())
+        .filter(|(n, a)| {
+            n.starts_with(names::EVALUATE_PREFIX) && a.summary["episodes_file"].is_string()
+        })
         .min_by_key(|(n, _)| rank(n))
         .map(|(n, _)| n.as_str())
 }
 
-/// The score table as Markdown lines.
-pub fn score_table(env: &str, rows: &[(String, String, f64, f64, usize)]) -> String {
+/// A score table as Markdown lines: each row over its planning seeds (when it has several) and
+/// over its pooled episodes, then (with `published`) the published rows for `env`.
+fn score_table(env: &str, rows: &[&Row], published: bool) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "| Protocol | Row | {env} | Episodes |");
-    let _ = writeln!(s, "|---|---|---|---|");
-    for (label, protocol, mean, se, n) in rows {
-        let _ = writeln!(s, "| {protocol} | {label} | {} | {n} |", fmt_score(*mean, *se));
+    let _ = writeln!(
+        s,
+        "| Protocol | Row | Over planning seeds | Seeds' means | Episodes pooled | Episodes |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    for r in rows {
+        let (over_seeds, means) = if r.seed_means.len() > 1 {
+            let (mean, stderr) = mean_stderr(&r.seed_means);
+            let means: Vec<String> = r.seed_means.iter().map(|m| format!("{m:.1}")).collect();
+            (fmt_score(mean, stderr), means.join(", "))
+        } else {
+            ("—".into(), "—".into())
+        };
+        let pooled = fmt_score(r.mean, r.stderr);
+        let _ = writeln!(
+            s,
+            "| {} | {} | {over_seeds} | {means} | {pooled} | {} |",
+            r.protocol, r.label, r.episodes
+        );
     }
-    for (protocol, map, v) in PUBLISHED.iter().filter(|p| p.1 == env) {
-        for (name, (m, e)) in
-            ["Diffuser (published)", "DD (published)", "HDMI (published)"].iter().zip(v)
-        {
-            let _ = writeln!(s, "| {protocol} | {name} | {} | — |", fmt_score(*m, *e));
+    if published {
+        for (protocol, _, v) in PUBLISHED.iter().filter(|p| p.1 == env) {
+            for (name, (m, e)) in [
+                "Diffuser (published; plans once, tracking rule)",
+                "DD (published; inverse dynamics)",
+                "HDMI (published; Alg. 5, inverse dynamics)",
+            ]
+            .iter()
+            .zip(v)
+            {
+                let _ = writeln!(s, "| {protocol} | {name} | {} | — | — | — |", fmt_score(*m, *e));
+            }
         }
-        let _ = map;
     }
     s
 }
@@ -386,42 +431,31 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
         "Code: commit `{}`{dirty}; each task's kind version is in `report.json` (`code.tasks`).\n",
         code["commit"].as_str().unwrap_or("unknown")
     );
-    let _ = writeln!(s, "## Scores\n");
     let published = if PUBLISHED.iter().any(|p| p.1 == env) {
-        format!(" Published rows: {PUBLISHED_SOURCE}.")
+        format!(" Published rows: {PUBLISHED_SOURCE}, each beside the rows made the same way.")
     } else {
         String::new()
     };
     let _ = writeln!(
         s,
-        "100 × D4RL-normalized return, mean ± standard error over episodes.{published} Reference \
-         rows are measured on this env.\n"
+        "## Scores: test split\n\n100 × D4RL-normalized return on the test episodes, which \
+         nothing is tuned on. Each row's action rule is in its name or in the config. With \
+         several planning seeds: the mean ± standard error over the seeds' means (the paper's \
+         measure), and beside it over all their episodes pooled.{published} Reference rows (the \
+         random policy, D4RL's controller recipe, the re-planning expert) are measured on this \
+         env over their own episodes.\n"
     );
-    let tuples: Vec<_> = rows
-        .iter()
-        .map(|r| (r.label.clone(), r.protocol.clone(), r.mean, r.stderr, r.episodes))
-        .collect();
-    s.push_str(&score_table(env, &tuples));
-    let seeded: Vec<&Row> = rows.iter().filter(|r| r.seed_means.len() > 1).collect();
-    if !seeded.is_empty() {
+    let test: Vec<&Row> = rows.iter().filter(|r| r.split != "validation").collect();
+    s.push_str(&score_table(env, &test, true));
+    let validation: Vec<&Row> = rows.iter().filter(|r| r.split == "validation").collect();
+    if !validation.is_empty() {
         let _ = writeln!(
             s,
-            "\n## Over planning seeds\n\nThe rows above pool every planning seed's episodes; \
-             here each seed's mean score, and the mean ± standard error over those means (the \
-             paper's tables' measure).\n\n| Protocol | Row | Seeds' means | Over seeds |\n|---|---|---|---|"
+            "\n## Scores: validation split\n\nThe same rows on the validation episodes: what \
+             tuning and sweeps read (metrics `ROW/PROTOCOL`; the test rows' are \
+             `test/ROW/PROTOCOL`).\n"
         );
-        for r in seeded {
-            let means: Vec<String> = r.seed_means.iter().map(|m| format!("{m:.1}")).collect();
-            let (mean, stderr) = mean_stderr(&r.seed_means);
-            let _ = writeln!(
-                s,
-                "| {} | {} | {} | {} |",
-                r.protocol,
-                r.label,
-                means.join(", "),
-                fmt_score(mean, stderr)
-            );
-        }
+        s.push_str(&score_table(env, &validation, false));
     }
     for p in report["progress"].as_array().into_iter().flatten() {
         let _ = writeln!(
@@ -503,23 +537,39 @@ mod tests {
     use super::*;
     use hdmi_shared::runtime::InputArtifact;
 
-    fn evaluation(label: &str, seed: Option<u64>, scores: &[f64]) -> InputArtifact {
+    fn evaluation(label: &str, seed: Option<u64>, split: &str, scores: &[f64]) -> InputArtifact {
         let mut summary = json!({ "label": label, "env": "maze2d-umaze", "protocol": "single_task", "scores": scores });
         if let Some(seed) = seed {
             summary["planning_seed"] = json!(seed);
+        }
+        if !split.is_empty() {
+            summary["split"] = json!(split);
         }
         InputArtifact { task_id: 1, out: "/nonexistent".into(), key: String::new(), summary }
     }
 
     #[test]
-    fn rows_pool_the_planning_seeds_and_give_the_spread_of_their_means() {
+    fn rows_pool_the_planning_seeds_give_the_spread_of_their_means_and_keep_splits_apart() {
         let dir = tempfile::tempdir().unwrap();
         let inputs = BTreeMap::from([
-            ("evaluate-hdmi-single-0".to_owned(), evaluation("HDMI", Some(0), &[10.0, 20.0])),
-            ("evaluate-hdmi-single-1".to_owned(), evaluation("HDMI", Some(0), &[30.0])),
-            ("evaluate-hdmi-single-2".to_owned(), evaluation("HDMI", Some(1), &[40.0, 50.0])),
-            // A summary written before planning seeds: one seed.
-            ("evaluate-flat-single-0".to_owned(), evaluation("Flat diffuser", None, &[1.0, 3.0])),
+            (
+                "evaluate-hdmi-single-0".to_owned(),
+                evaluation("HDMI", Some(0), "test", &[10.0, 20.0]),
+            ),
+            ("evaluate-hdmi-single-1".to_owned(), evaluation("HDMI", Some(0), "test", &[30.0])),
+            (
+                "evaluate-hdmi-single-2".to_owned(),
+                evaluation("HDMI", Some(1), "test", &[40.0, 50.0]),
+            ),
+            // A summary written before planning seeds and splits: one seed, validation episodes.
+            (
+                "validate-flat-single-0".to_owned(),
+                evaluation("Flat diffuser", None, "", &[1.0, 3.0]),
+            ),
+            (
+                "validate-hdmi-single-0".to_owned(),
+                evaluation("HDMI", Some(0), "validation", &[7.0]),
+            ),
         ]);
         let task = Assignment {
             task_id: 2,
@@ -532,8 +582,15 @@ mod tests {
             out: dir.path().to_owned(),
         };
         let summary = write(&task).unwrap();
-        let row = |label: &str| summary.scores.iter().find(|r| r["row"] == label).unwrap().clone();
-        let hdmi = row("HDMI");
+        let row = |label: &str, split: &str| {
+            summary
+                .scores
+                .iter()
+                .find(|r| r["row"] == label && r["split"] == split)
+                .unwrap()
+                .clone()
+        };
+        let hdmi = row("HDMI", "test");
         assert_eq!((hdmi["episodes"].clone(), hdmi["mean"].clone()), (json!(5), json!(30.0)));
         // Seed means 20 and 45: their mean 32.5, and for two values the standard error is half
         // their difference.
@@ -541,13 +598,19 @@ mod tests {
             hdmi["planning_seeds"],
             json!({ "means": [20.0, 45.0], "mean": 32.5, "stderr": 12.5 })
         );
-        let flat = row("Flat diffuser");
+        assert_eq!(row("HDMI", "validation")["mean"], json!(7.0));
+        let flat = row("Flat diffuser", "validation");
         assert_eq!(flat["mean"], json!(2.0));
         assert!(flat.get("planning_seeds").is_none(), "{flat}");
+        // Sweeps read validation rows by `ROW/PROTOCOL`; test rows are apart.
+        assert_eq!(summary.metrics["HDMI/single_task"], 7.0);
+        assert_eq!(summary.metrics["test/HDMI/single_task"], 30.0);
         let md = std::fs::read_to_string(dir.path().join(REPORT_MD)).unwrap();
-        let (_, seeds) = md.split_once("## Over planning seeds").unwrap();
-        let seeds = seeds.split("\n## ").next().unwrap();
-        assert!(seeds.contains("| single_task | HDMI | 20.0, 45.0 | 32.5 ± 12.5 |"), "{md}");
-        assert!(!seeds.contains("Flat diffuser"), "{md}");
+        let (_, test) = md.split_once("## Scores: test split").unwrap();
+        let (test, validation) = test.split_once("## Scores: validation split").unwrap();
+        assert!(test.contains("| single_task | HDMI | 32.5 ± 12.5 | 20.0, 45.0 | 30.0 ± "), "{md}");
+        assert!(!test.contains("Flat diffuser"), "{md}");
+        assert!(validation.contains("| single_task | HDMI | — | — | 7.0 ± "), "{md}");
+        assert!(validation.contains("| single_task | Flat diffuser |"), "{md}");
     }
 }

@@ -38,6 +38,14 @@ impl std::fmt::Display for ConfigError {
 pub trait Planner: Send + Sync + 'static {
     /// Validates `config_toml` (from `origin`, for messages) and plans its tasks.
     fn plan(&self, config_toml: &str, origin: &str) -> Result<JobPlan, ConfigError>;
+
+    /// Refuses a sweep objective (task `task`'s metric `metric` in `plan`) that would tune on
+    /// episodes kept for reporting; the error names the objective's field. Nothing is refused
+    /// by default.
+    fn check_objective(&self, plan: &JobPlan, task: &str, metric: &str) -> Result<(), ConfigError> {
+        let _ = (plan, task, metric);
+        Ok(())
+    }
 }
 
 /// One task of a plan.

@@ -90,6 +90,12 @@ pub mod names {
     pub const REFERENCE: &str = "reference";
     /// The job's report.
     pub const REPORT: &str = "report";
+    /// Prefix of the test split's evaluation tasks (`evaluate-hdmi-single-0`, …).
+    pub const EVALUATE_PREFIX: &str = "evaluate-";
+    /// Prefix of the validation split's evaluation tasks (`validate-hdmi-single-0`, …).
+    pub const VALIDATE_PREFIX: &str = "validate-";
+    /// Prefix of the evaluations that follow training (`progress-hdmi`, …).
+    pub const PROGRESS_PREFIX: &str = "progress-";
 
     /// Subgoal-search shard `i`.
     pub fn subgoals(i: u32) -> String {

@@ -57,11 +57,14 @@ pub struct HdmiSection {
     pub inverse_dynamics: toml::Table,
 }
 
-/// How the trained policies are evaluated.
+/// How the trained policies are evaluated. `[evaluate]`'s own episodes are the **test** split,
+/// the scores a report leads with (tasks `evaluate-*`); `[evaluate.validation]` adds the same rows
+/// on **validation** episodes (tasks `validate-*`), which progress evaluations and sweep
+/// objectives read. The two never share an episode seed (`hdmi_workers::evaluate::Split`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EvaluateConfig {
-    /// Episodes per row, protocol and planning seed.
+    /// Test episodes per row, protocol and planning seed.
     pub episodes: usize,
     /// Evaluation tasks per row, protocol and planning seed (the episodes split across them and
     /// the sim actors).
@@ -100,6 +103,9 @@ pub struct EvaluateConfig {
     /// row's trainers and evaluates their checkpoints as they appear.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub progress: Option<ProgressConfig>,
+    /// The rows again on validation episodes (`[evaluate.validation]`), for tuning and sweeps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation: Option<ValidationConfig>,
     /// More rows over the same trained models, each with its own planner knobs
     /// (`[evaluate.variants.hdmi.NAME]`, `[evaluate.variants.flat.NAME]`,
     /// `[evaluate.variants.diffuser.NAME]`): rows `HDMI (NAME)`, `Flat diffuser (NAME)` and
@@ -142,6 +148,20 @@ impl Variants {
             .chain(diffuser)
             .map(|(kind, name, p)| (format!("evaluate.variants.{kind}.{name}"), name.as_str(), p))
     }
+}
+
+/// `[evaluate.validation]`: every row on validation episodes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ValidationConfig {
+    /// Validation episodes per row, protocol and planning seed.
+    pub episodes: usize,
+    /// Planning seeds.
+    #[serde(default = "one_usize")]
+    pub planning_seeds: usize,
+    /// Evaluation tasks per row, protocol and planning seed (default: `[evaluate]`'s).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shards: Option<usize>,
 }
 
 /// Evaluation during training: what sweeps' early stopping acts on (`task = "progress-hdmi"`,

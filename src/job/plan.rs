@@ -1,9 +1,9 @@
 //! A validated job's task DAG, and the [`JobPlanner`] the coordinator plans submissions with.
 
 use hdmi_coordinator::{ConfigError, JobPlan, Planner, TaskSpec};
-use hdmi_shared::task::names;
+use hdmi_shared::task::{TaskKind, names};
 use hdmi_sim::role::{Dataset, DatasetSpec, Reference, ReferenceSpec};
-use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Protocol, model_inputs};
+use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Protocol, Split, model_inputs};
 use hdmi_workers::hierarchy::{ExtractConfig, Extractor, store};
 use hdmi_workers::kinds::{
     Assemble, Cluster, Critic, Evaluate, ExtractSpec, LevelSpec, ShardSpec, Sleep, SleepSpec,
@@ -13,7 +13,7 @@ use hdmi_workers::train::Level;
 
 use super::config::EvaluateConfig;
 use super::validate::{Job, field, parse};
-use crate::report::{Report, ReportSpec, TaskCode};
+use crate::report::{Report, ReportSpec, TEST_METRIC_PREFIX, TaskCode};
 
 /// Plans a validated job.
 pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
@@ -112,6 +112,42 @@ impl Planner for JobPlanner {
     fn plan(&self, config_toml: &str, origin: &str) -> Result<JobPlan, ConfigError> {
         plan(&parse(config_toml, origin)?)
     }
+
+    /// A sweep never tunes on the test split: its objective may not be a test evaluation, nor a
+    /// report's test row (`test/ROW/PROTOCOL`), and a report's row needs the validation split.
+    fn check_objective(&self, plan: &JobPlan, task: &str, metric: &str) -> Result<(), ConfigError> {
+        let Some(t) = plan.tasks.iter().find(|t| t.name == task) else { return Ok(()) };
+        if t.kind == Evaluate::KIND {
+            let spec: EvalSpec = serde_json::from_value(t.spec.clone())
+                .map_err(|e| field("sweep.objective.task", format!("`{task}`: {e}")))?;
+            if spec.split == Split::Test {
+                let why = format!(
+                    "`{task}` evaluates the test split, which nothing may be tuned on: name a \
+                     validation evaluation (`{}*`, from [evaluate.validation]) or a `{}*` task",
+                    names::VALIDATE_PREFIX,
+                    names::PROGRESS_PREFIX
+                );
+                return Err(field("sweep.objective.task", why));
+            }
+        } else if t.kind == Report::KIND {
+            if metric.starts_with(TEST_METRIC_PREFIX) {
+                let why = format!(
+                    "`{metric}` is a test-split row, which nothing may be tuned on: name its \
+                     validation row `{}`",
+                    &metric[TEST_METRIC_PREFIX.len()..]
+                );
+                return Err(field("sweep.objective.metric", why));
+            }
+            if !plan.tasks.iter().any(|t| t.name.starts_with(names::VALIDATE_PREFIX)) {
+                let why = format!(
+                    "`{metric}` reads the report's validation rows, and the base job evaluates \
+                     no validation split: add [evaluate.validation]"
+                );
+                return Err(field("sweep.objective.metric", why));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The evaluation tasks of every row and protocol, the reference rows, and the report.
@@ -163,6 +199,7 @@ fn plan_evaluation(
                 label: label.clone(),
                 env: env.clone(),
                 protocol: p.protocol,
+                split: Split::Validation,
                 episodes: p.episodes,
                 first_episode: 0,
                 seed: e.seed,
@@ -174,44 +211,56 @@ fn plan_evaluation(
                 planner: planner.clone(),
                 every: Some(p.every),
             };
-            let name = format!("progress-{slug}");
+            let name = format!("{}{slug}", names::PROGRESS_PREFIX);
             let mut follower = TaskSpec::new::<Evaluate>(&name, &spec, &deps)?;
             follower.follows = deps.clone();
             tasks.push(follower);
             report_deps.push(name);
         }
-        for protocol in &e.protocols {
-            let p = match protocol {
-                Protocol::SingleTask => "single",
-                Protocol::Multi2d => "multi2d",
-            };
-            // Task `evaluate-{slug}-{p}-{i}` runs shard i % shards of planning seed i / shards;
-            // episode indices run on over the seeds, so every episode has its own seed.
-            let mut first = 0;
-            for seed in 0..e.planning_seeds {
-                for shard in 0..e.shards {
-                    let i = seed * e.shards + shard;
-                    let episodes =
-                        e.episodes / e.shards + usize::from(shard < e.episodes % e.shards);
-                    let spec = EvalSpec {
-                        label: label.clone(),
-                        env: env.clone(),
-                        protocol: *protocol,
-                        episodes,
-                        first_episode: first,
-                        seed: e.seed,
-                        planning_seed: seed,
-                        ref_min: refs.min,
-                        ref_max: refs.max,
-                        time_limit: Some(time_limit),
-                        record_paths: if i == 0 { e.record_paths } else { 0 },
-                        planner: planner.clone(),
-                        every: None,
-                    };
-                    first += episodes;
-                    let name = format!("evaluate-{slug}-{p}-{i}");
-                    tasks.push(TaskSpec::new::<Evaluate>(&name, &spec, &deps)?);
-                    report_deps.push(name);
+        // The test split (tasks `evaluate-*`) and, when asked for, the validation split
+        // (`validate-*`): (split, task-name prefix, episodes per seed, planning seeds, shards).
+        let test = (Split::Test, names::EVALUATE_PREFIX, e.episodes, e.planning_seeds, e.shards);
+        let mut splits = vec![test];
+        if let Some(v) = &e.validation {
+            let shards = v.shards.unwrap_or(e.shards);
+            let prefix = names::VALIDATE_PREFIX;
+            splits.push((Split::Validation, prefix, v.episodes, v.planning_seeds, shards));
+        }
+        for (split, prefix, per_seed, planning_seeds, shards) in splits {
+            for protocol in &e.protocols {
+                let p = match protocol {
+                    Protocol::SingleTask => "single",
+                    Protocol::Multi2d => "multi2d",
+                };
+                // Task `{prefix}{slug}-{p}-{i}` runs shard i % shards of planning seed
+                // i / shards; episode indices run on over the seeds, so every episode has its
+                // own seed.
+                let mut first = 0;
+                for seed in 0..planning_seeds {
+                    for shard in 0..shards {
+                        let i = seed * shards + shard;
+                        let episodes = per_seed / shards + usize::from(shard < per_seed % shards);
+                        let spec = EvalSpec {
+                            label: label.clone(),
+                            env: env.clone(),
+                            protocol: *protocol,
+                            split,
+                            episodes,
+                            first_episode: first,
+                            seed: e.seed,
+                            planning_seed: seed,
+                            ref_min: refs.min,
+                            ref_max: refs.max,
+                            time_limit: Some(time_limit),
+                            record_paths: if i == 0 { e.record_paths } else { 0 },
+                            planner: planner.clone(),
+                            every: None,
+                        };
+                        first += episodes;
+                        let name = format!("{prefix}{slug}-{p}-{i}");
+                        tasks.push(TaskSpec::new::<Evaluate>(&name, &spec, &deps)?);
+                        report_deps.push(name);
+                    }
                 }
             }
         }

@@ -368,3 +368,62 @@ fn the_diffuser_style_baseline_trains_its_own_flat_model_and_plans_once() {
     let e = err(&format!("{no_diffuser}{variant}"));
     assert_eq!(e.field, "evaluate.variants.diffuser.inverse", "{e}");
 }
+
+/// The laptop umaze config with both splits.
+fn umaze_laptop() -> String {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/umaze-laptop.toml");
+    std::fs::read_to_string(path).unwrap()
+}
+
+#[test]
+fn test_and_validation_episodes_never_share_a_seed() {
+    use hdmi_workers::evaluate::{EvalSpec, Split};
+    let p = plan(&parse(&umaze_laptop(), "umaze-laptop.toml").unwrap()).unwrap();
+    let mut seeds: BTreeMap<Split, Vec<std::ops::Range<u64>>> = BTreeMap::new();
+    for t in p.tasks.iter().filter(|t| t.kind == "evaluate") {
+        let spec: EvalSpec = serde_json::from_value(t.spec.clone()).unwrap();
+        let prefix = if spec.split == Split::Test { "evaluate-" } else { "validate-" };
+        assert!(t.name.starts_with(prefix), "{} is a {:?} evaluation", t.name, spec.split);
+        // A task's envs draw from its episode seed, one stream per env (episode).
+        let first = spec.split.episode_seed(spec.seed, spec.first_episode);
+        seeds.entry(spec.split).or_default().push(first..first + spec.episodes as u64);
+    }
+    let (test, validation) = (&seeds[&Split::Test], &seeds[&Split::Validation]);
+    assert!(!test.is_empty() && !validation.is_empty());
+    for t in test {
+        for v in validation {
+            assert!(t.end <= v.start || v.end <= t.start, "test {t:?} meets validation {v:?}");
+        }
+    }
+    // A seed so large that validation episodes would run into the test split's is refused.
+    let text = umaze_laptop().replacen("[evaluate]\n", "[evaluate]\nseed = 4294967290\n", 1);
+    assert_eq!(parse(&text, "t").unwrap_err().field, "evaluate.seed");
+}
+
+#[test]
+fn a_sweep_that_would_tune_on_the_test_split_is_refused() {
+    use hdmi_coordinator::sweep::Sweep;
+    // A sweep file beside a copy of its base, as in configs/.
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("umaze-laptop.toml"), umaze_laptop()).unwrap();
+    let sweep = |objective: &str| {
+        let text = format!(
+            "[sweep]\nname = \"s\"\nbase = \"umaze-laptop.toml\"\nnum_trials = 1\n\
+             [sweep.objective]\n{objective}\nmode = \"max\"\n\
+             [params]\n\"hdmi.goal.train.adam.lr\" = {{ choice = [2e-4] }}\n"
+        );
+        let path = dir.path().join("sweep-s.toml");
+        std::fs::write(&path, &text).unwrap();
+        let inlined = Sweep::inline_file(&path).unwrap();
+        Sweep::from_text(&inlined, "s.toml").unwrap().check(&JobPlanner, "s.toml")
+    };
+    let e = sweep("task = \"evaluate-hdmi-single-0\"\nmetric = \"score\"").unwrap_err();
+    assert_eq!(e.field, "sweep.objective.task", "{e}");
+    assert!(e.message.contains("test split"), "{e}");
+    let e = sweep("task = \"report\"\nmetric = \"test/HDMI/single_task\"").unwrap_err();
+    assert_eq!(e.field, "sweep.objective.metric", "{e}");
+    assert!(e.message.contains("`HDMI/single_task`"), "{e}");
+    // The validation split is what sweeps read.
+    sweep("task = \"report\"\nmetric = \"HDMI/single_task\"").unwrap();
+    sweep("task = \"validate-hdmi-single-0\"\nmetric = \"score\"").unwrap();
+}

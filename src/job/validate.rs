@@ -220,6 +220,32 @@ pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
         if e.planning_seeds == 0 {
             return Err(field("evaluate.planning_seeds", "must be at least 1"));
         }
+        if let Some(v) = &e.validation {
+            if v.episodes == 0 {
+                return Err(field("evaluate.validation.episodes", "must be at least 1"));
+            }
+            if v.planning_seeds == 0 {
+                return Err(field("evaluate.validation.planning_seeds", "must be at least 1"));
+            }
+            let shards = v.shards.unwrap_or(e.shards);
+            if shards == 0 || shards > v.episodes {
+                let why = "must be between 1 and evaluate.validation.episodes";
+                return Err(field("evaluate.validation.shards", why));
+            }
+        }
+        // Validation seeds (the seed plus an episode index) stay under the test split's.
+        let validation_episodes = [
+            e.validation.as_ref().map_or(0, |v| v.episodes * v.planning_seeds),
+            e.progress.as_ref().map_or(0, |p| p.episodes),
+        ];
+        let last = e.seed.saturating_add(validation_episodes.into_iter().max().unwrap_or(0) as u64);
+        if last >= hdmi_workers::evaluate::TEST_SEED_OFFSET {
+            let why = format!(
+                "with its validation episodes it must stay under {} (the test split's seeds)",
+                hdmi_workers::evaluate::TEST_SEED_OFFSET
+            );
+            return Err(field("evaluate.seed", why));
+        }
         if e.protocols.is_empty() {
             return Err(field("evaluate.protocols", "name at least one protocol"));
         }

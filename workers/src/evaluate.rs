@@ -43,6 +43,48 @@ pub enum Protocol {
     Multi2d,
 }
 
+/// Which episodes an evaluation draws. **Validation** episodes are what progress evaluations,
+/// sweep objectives and any tuning read; **test** episodes report scores, and nothing is tuned on
+/// them. The two never share an episode seed: a test evaluation's seeds are offset by
+/// [`TEST_SEED_OFFSET`], past every validation seed (the job planner keeps validation seeds
+/// under it).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Split {
+    /// For tuning (the evaluations made before splits existed were these).
+    #[default]
+    Validation,
+    /// For reporting.
+    Test,
+}
+
+/// Added to every test episode's seed: validation seeds stay below it.
+pub const TEST_SEED_OFFSET: u64 = 1 << 32;
+
+impl Split {
+    /// The name in configs and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Validation => "validation",
+            Self::Test => "test",
+        }
+    }
+
+    /// The seed an evaluation task's envs and planner draw from: its evaluation seed plus its
+    /// first episode's index, past [`TEST_SEED_OFFSET`] for the test split.
+    pub fn episode_seed(self, seed: u64, first_episode: usize) -> u64 {
+        let base = seed.wrapping_add(first_episode as u64);
+        match self {
+            Self::Validation => base,
+            Self::Test => base.wrapping_add(TEST_SEED_OFFSET),
+        }
+    }
+
+    fn is_validation(&self) -> bool {
+        *self == Self::Validation
+    }
+}
+
 /// Which planner, with its knobs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
@@ -66,12 +108,16 @@ pub struct EvalSpec {
     pub env: String,
     /// Goal protocol.
     pub protocol: Protocol,
+    /// Validation or test episodes (left out of the spec for validation, as specs were written
+    /// before splits existed).
+    #[serde(default, skip_serializing_if = "Split::is_validation")]
+    pub split: Split,
     /// Episodes in this task.
     pub episodes: usize,
     /// Index of this task's first episode in the evaluation (for records).
     pub first_episode: usize,
-    /// Seed of the envs and the planner (the task's envs and planner draw from `seed +
-    /// first_episode`, one stream per env).
+    /// Seed of the envs and the planner (the task's envs and planner draw from
+    /// [`Split::episode_seed`], one stream per env).
     pub seed: u64,
     /// The planning seed whose episodes these are (the report groups by it; see the job's
     /// `evaluate.planning_seeds`).
@@ -319,6 +365,7 @@ fn summarize(task: &Assignment, spec: &EvalSpec, run: &Episodes) -> Result<EvalS
         label: spec.label.clone(),
         env: spec.env.clone(),
         protocol: spec.protocol,
+        split: spec.split,
         planning_seed: spec.planning_seed,
         episodes: spec.episodes,
         steps: t,
@@ -343,7 +390,7 @@ pub fn run(task: &Assignment, ctx: &TaskContext) -> Result<EvalSummary, TaskErro
         return Err(err("evaluate.episodes must be at least 1"));
     }
     std::fs::create_dir_all(&task.out).map_err(TaskError::io(&task.out))?;
-    let seed = spec.seed.wrapping_add(spec.first_episode as u64);
+    let seed = spec.split.episode_seed(spec.seed, spec.first_episode);
     if let Some(every) = spec.every {
         return follow(task, ctx, &spec, every, seed);
     }

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use hdmi_shared::task::{TaskKind, WarmStart};
 use serde::{Deserialize, Serialize};
 
-use crate::evaluate::{EvalSpec, Protocol};
+use crate::evaluate::{EvalSpec, Protocol, Split};
 use crate::hierarchy::ExtractConfig;
 use crate::train::{LevelConfig, TrainConfig};
 
@@ -205,6 +205,9 @@ pub struct EvalSummary {
     pub env: String,
     /// Goal protocol.
     pub protocol: Protocol,
+    /// Validation or test episodes.
+    #[serde(default)]
+    pub split: Split,
     /// The planning seed of its episodes.
     #[serde(default)]
     pub planning_seed: usize,
@@ -353,6 +356,7 @@ mod tests {
             label: "HDMI".into(),
             env: "maze2d-umaze".into(),
             protocol: Protocol::SingleTask,
+            split: Split::Test,
             planning_seed: 1,
             episodes: 2,
             steps: 300,

@@ -335,6 +335,8 @@ impl Sweep {
         let plan = planner
             .plan(&text, origin)
             .map_err(|e| field("base", format!("the base job config is invalid: {e}")))?;
+        let o = &self.settings.objective;
+        planner.check_objective(&plan, &o.task, &o.metric)?;
         if self.settings.scheduler.is_pbt() {
             let o = &self.settings.objective;
             match plan.tasks.iter().find(|t| t.name == o.task).map(|t| t.kind.as_str()) {
