@@ -491,7 +491,7 @@ fn hdmi_run_drives_the_shipped_smoke_job_with_local_processes() {
         "| single_task | Flat diffuser |",
         "| multi2d | Diffuser-style |",
         "| single_task | Re-planning expert |",
-        "| single_task | HDMI (published) | 120.1 ± 2.5 |",
+        "| single_task | HDMI (published; Alg. 5, inverse dynamics) | 120.1 ± 2.5 |",
     ] {
         assert!(md.contains(row) && stdout.contains(row), "{row}: {md}");
     }
@@ -524,6 +524,24 @@ fn hdmi_run_drives_the_shipped_smoke_job_with_local_processes() {
         assert!(first.get(key).is_some(), "{key}: {first}");
     }
     assert!(local_agents("local-worker-").is_empty(), "local workers outlived hdmi run");
+    // The code version is recorded: the build's commit and every task's kind version.
+    assert!(json["code"]["report"]["commit"].is_string(), "{}", json["code"]);
+    assert_eq!(json["code"]["tasks"]["train-goal"]["kind"], "train-level", "{}", json["code"]);
+    // Run again from nothing: every score is the same to the last digit (training, extraction
+    // and evaluation are seeded, whichever process and thread ran them).
+    let again = tempfile::tempdir().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_hdmi"))
+        .args(["run", config.to_str().unwrap(), "--root"])
+        .arg(again.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rerun: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(again.path().join("jobs/0001-smoke-umaze/tasks/report/report.json"))
+            .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(rerun["scores"], json["scores"], "a second run scored differently");
 }
 
 #[test]

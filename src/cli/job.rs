@@ -191,13 +191,16 @@ pub(crate) fn print_job(job: &api::Job) {
     println!("  run folder: {}", job.out);
 }
 
-/// Prints the report's score tables (the scores, and their spread over planning seeds when
-/// there are several) and its path, when the job made one.
+/// Prints the report's score tables (the test split's, then the validation split's, each with
+/// its heading) and its path, when the job made one.
 pub(crate) fn print_report(job: &api::Job) {
     let path = std::path::Path::new(&job.out).join("tasks/report").join(crate::report::REPORT_MD);
     let Ok(text) = std::fs::read_to_string(&path) else { return };
     let mut in_table = false;
     for line in text.lines() {
+        if line.starts_with("## Scores") {
+            println!("\n{}", line.trim_start_matches("## "));
+        }
         if line.starts_with("| Protocol") {
             in_table = true;
             println!();
