@@ -37,7 +37,8 @@ use crate::train::{Flat, InverseLearner, Loaded};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ActionRule {
-    /// a = F(s_t, ŝ_{t+1}) (the paper).
+    /// a = F(s_t, ŝ_{t+1}) (the paper), or F(s_t, ŝ_{t+k}) with an inverse dynamics trained to
+    /// reach k env steps (its checkpoint's `gap`).
     InverseDynamics,
     /// Diffuser's Maze2D controller: a = (p̂ − p) + (v̂ − v) toward the planned next state.
     Track,
@@ -47,6 +48,27 @@ pub enum ActionRule {
     /// reads no planned velocity, so it works with plans whose velocities do not match their
     /// motion (states resampled in time, or a plan that starts out of its data).
     Waypoint,
+}
+
+/// Which of HDMI's levels plan: both (the method), or one replaced by the simplest stand-in, for
+/// the reference rows that show what each learned level contributes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Levels {
+    /// The goal and the trajectory diffusers.
+    #[default]
+    Both,
+    /// No goal level: the next subgoal is the goal itself.
+    NoGoal,
+    /// No trajectory level: the plan to the next subgoal is the straight line in state space
+    /// (M states; with a stride channel, read in env time at the middle of the data's strides).
+    NoTrajectory,
+}
+
+impl Levels {
+    fn is_both(&self) -> bool {
+        *self == Self::Both
+    }
 }
 
 /// How one level samples and how often it re-plans.
@@ -86,6 +108,9 @@ pub struct HdmiPlannerConfig {
     pub return_target: f32,
     /// How the action follows the plan.
     pub action: ActionRule,
+    /// Which levels plan (reference rows replace one by a stand-in).
+    #[serde(default, skip_serializing_if = "Levels::is_both")]
+    pub levels: Levels,
     /// The goal (last in the subgoal plan) and the next subgoal (last in the state plan) are
     /// inpainted in their first `goal_dims` values only (0: the whole state, as Alg. 3/5 and
     /// Diffuser, whose goal is the position at rest). On Maze2D, 2 fixes positions and leaves
@@ -115,6 +140,7 @@ impl Default for HdmiPlannerConfig {
             history: 1,
             return_target: 1.0,
             action: ActionRule::InverseDynamics,
+            levels: Levels::Both,
             goal_dims: 0,
             lookahead: 0.0,
             hold_goal: true,
@@ -303,6 +329,8 @@ pub struct HdmiPlanner {
     actions: Normalizer,
     /// The trajectory diffuser's stride channel (see [`in_env_steps`]).
     stride: Option<Normalizer>,
+    /// The env steps the inverse dynamics reaches: its target is the plan's state that far on.
+    inverse_gap: usize,
     device: Device,
     s: i64,
     seed: u64,
@@ -329,7 +357,7 @@ impl HdmiPlanner {
         };
         check(&goal.meta, Level::Goal, "goal checkpoint")?;
         check(&trajectory.meta, Level::Trajectory, "trajectory checkpoint")?;
-        let InverseMeta { state_normalizer, action_normalizer, .. } = inverse.meta.clone();
+        let InverseMeta { state_normalizer, action_normalizer, gap, .. } = inverse.meta.clone();
         let s = goal.meta.dit.x_dim;
         let stride = trajectory.meta.stride_normalizer.clone();
         let width = trajectory.meta.dit.x_dim;
@@ -359,6 +387,7 @@ impl HdmiPlanner {
             states: state_normalizer,
             actions: action_normalizer,
             stride,
+            inverse_gap: gap.max(1),
             device,
             s,
             seed,
@@ -477,6 +506,17 @@ impl HdmiPlanner {
             constraints.push(c);
         }
         let width = self.s + i64::from(self.stride.is_some());
+        if self.cfg.levels == Levels::NoTrajectory {
+            for (&r, c) in rows.iter().zip(&constraints) {
+                let line = self.straight_line(&c[c.len() - 2].1, &c[c.len() - 1].1, m as usize);
+                let e = &mut self.envs[r];
+                e.traj_sample = line.0;
+                e.traj_plan = line.1;
+                e.traj_prefix = 1;
+                e.traj_age = 0;
+            }
+            return;
+        }
         let previous = self.previous(rows, width, |e| &e.traj_sample);
         let plans = self.trajectory.plan(
             rows,
@@ -501,6 +541,29 @@ impl HdmiPlanner {
             e.traj_age = 0;
             e.trace.plans[1] += 1;
         }
+    }
+
+    /// The stand-in for the trajectory level: `m` states on the straight line from `from` to `to`
+    /// (normalized; `to`'s free values are `from`'s), as (sample, plan): with a stride channel
+    /// the sample carries the channel's middle value and the plan is read in env time.
+    fn straight_line(&self, from: &[f32], to: &[f32], m: usize) -> (Vec<f32>, Vec<f32>) {
+        let with_stride = self.stride.is_some();
+        let mut sample = Vec::with_capacity(m * (from.len() + usize::from(with_stride)));
+        for j in 0..m {
+            let u = j as f32 / (m - 1).max(1) as f32;
+            for (a, b) in from.iter().zip(to) {
+                let b = if b.is_nan() { *a } else { *b };
+                sample.push(a + u * (b - a));
+            }
+            if with_stride {
+                sample.push(0.0);
+            }
+        }
+        let plan = match &self.stride {
+            Some(stride) => in_env_steps(&sample, from.len(), stride),
+            None => sample.clone(),
+        };
+        (sample, plan)
     }
 
     /// Env `i`'s current plans in the dataset's units: the subgoal sequence (N × S) and the
@@ -652,10 +715,11 @@ impl Policy for HdmiPlanner {
             }
         }
         let every = self.cfg.goal.replan_every;
+        let goal_level = self.cfg.levels != Levels::NoGoal;
         let goal_rows: Vec<usize> = (0..b)
             .filter(|&i| {
                 let e = &self.envs[i];
-                !e.holding && (e.replan_goal || (every > 0 && e.goal_age >= every))
+                goal_level && !e.holding && (e.replan_goal || (every > 0 && e.goal_age >= every))
             })
             .collect();
         self.plan_goals(&goal_rows);
@@ -688,7 +752,9 @@ impl Policy for HdmiPlanner {
                 next.extend_from_slice(&e.goal);
                 continue;
             }
-            let mut at = (e.traj_prefix + e.traj_age).min(e.traj_plan.len() / s - 1);
+            let reach =
+                if self.cfg.action == ActionRule::InverseDynamics { self.inverse_gap } else { 1 };
+            let mut at = (e.traj_prefix + e.traj_age + reach - 1).min(e.traj_plan.len() / s - 1);
             if lookahead > 0.0 {
                 let p = [observations[i * s], observations[i * s + 1]];
                 let position = |x: &[f32]| self.position(x);

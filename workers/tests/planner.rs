@@ -11,7 +11,9 @@ use std::path::Path;
 
 use hdmi_workers::diffusion::{Method, SamplerConfig};
 use hdmi_workers::hierarchy::store::{self, Arrays, Manifest};
-use hdmi_workers::planner::{ActionRule, HdmiPlanner, HdmiPlannerConfig, LevelSampling, Policy};
+use hdmi_workers::planner::{
+    ActionRule, HdmiPlanner, HdmiPlannerConfig, LevelSampling, Levels, Policy,
+};
 use hdmi_workers::train::config::{LoopConfig, RunConfig};
 use hdmi_workers::train::hierarchical::{Level, LevelDataConfig};
 use hdmi_workers::train::{
@@ -102,6 +104,7 @@ fn level(dir: &Path, level: Level) -> LevelConfig {
             path: dir.join("hierarchy"),
             normalizer: hdmi_workers::normalizer::NormalizerKind::Limits,
             inverse_pairs: Default::default(),
+            inverse_gap: 1,
         },
         level,
         model: Default::default(),
@@ -509,4 +512,54 @@ fn actions_depend_on_the_plan_under_every_rule() {
         let a = &actions;
         assert!(!close(&a[0], &a[1], 1e-6), "{action:?}: {a:?} do not follow the plans");
     }
+}
+
+#[test]
+fn without_a_goal_level_the_subgoal_is_the_goal() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    let cfg = HdmiPlannerConfig {
+        goal: ddim(),
+        trajectory: ddim(),
+        levels: Levels::NoGoal,
+        ..Default::default()
+    };
+    let mut p = planner(dir.path(), cfg);
+    p.reset(&OBS, &GOALS).unwrap();
+    p.act(&OBS).unwrap();
+    for i in 0..3 {
+        let (goal_plan, traj_plan, _) = p.plans(i);
+        assert!(goal_plan.is_empty(), "env {i} planned subgoals");
+        let m = traj_plan.len() / S;
+        let goal = [GOALS[2 * i], GOALS[2 * i + 1], 0.0, 0.0];
+        assert!(close(&traj_plan[(m - 1) * S..], &goal, 1e-4), "env {i}: {traj_plan:?}");
+    }
+    assert_eq!(p.trace(0).plans[0], 0, "the goal diffuser never ran");
+}
+
+#[test]
+fn without_a_trajectory_level_the_plan_is_the_straight_line_to_the_subgoal() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    let cfg = HdmiPlannerConfig {
+        goal: ddim(),
+        trajectory: ddim(),
+        levels: Levels::NoTrajectory,
+        ..Default::default()
+    };
+    let mut p = planner(dir.path(), cfg);
+    p.reset(&OBS, &GOALS).unwrap();
+    p.act(&OBS).unwrap();
+    for i in 0..3 {
+        let (goal_plan, plan, fixed) = p.plans(i);
+        let (from, to) = (&OBS[i * S..(i + 1) * S], &goal_plan[fixed * S..(fixed + 1) * S]);
+        let k = plan.len() / S - 1;
+        assert!(k >= 1);
+        for (j, state) in plan.chunks_exact(S).enumerate() {
+            let u = j as f32 / k as f32;
+            let want: Vec<f32> = from.iter().zip(to).map(|(a, b)| a + u * (b - a)).collect();
+            assert!(close(state, &want, 1e-3), "env {i} state {j}: {state:?} against {want:?}");
+        }
+    }
+    assert_eq!(p.trace(0).plans[1], 0, "the trajectory diffuser never ran");
 }

@@ -92,6 +92,18 @@ pub struct LevelDataConfig {
     /// The inverse dynamics' (s, s′) → a pairs (the other levels ignore it).
     #[serde(default)]
     pub inverse_pairs: InversePairs,
+    /// The inverse dynamics' reach: F(s_t, s_{t+gap}) → a_t over the dataset's transitions
+    /// (1: the next env step, as Alg. 5 writes it; the other levels ignore it).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub inverse_gap: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 /// Which state pairs the inverse dynamics learns its actions from.
@@ -176,6 +188,13 @@ impl LevelConfig {
         }
         if !(0.0..=1.0).contains(&self.condition.drop_prob) {
             return Err(invalid("condition.drop_prob", "must be in [0, 1]"));
+        }
+        if self.data.inverse_gap == 0 {
+            return Err(invalid("data.inverse_gap", "must be at least 1 env step"));
+        }
+        if self.data.inverse_gap > 1 && self.data.inverse_pairs == InversePairs::Segments {
+            let why = "reaches over transitions only (data.inverse_pairs = \"transitions\")";
+            return Err(invalid("data.inverse_gap", why));
         }
         if self.condition.returns && self.level != Level::Goal {
             return Err(invalid("condition.returns", "only the goal diffuser is conditioned"));
@@ -301,13 +320,35 @@ fn trajectory_runs(a: &store::Arrays) -> Vec<std::ops::Range<usize>> {
     runs
 }
 
-/// The inverse dynamics' examples: (states, next states, actions, count).
+/// The inverse dynamics' examples: (states, next states, actions, count). With transitions and
+/// a `gap` over 1, each example is (s_t, s_{t+gap}, a_t) within one run of consecutive
+/// transitions (a run ends where a transition's next state is not the next one's state).
 fn inverse_examples(
     a: &store::Arrays,
     pairs: InversePairs,
+    gap: usize,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>, usize) {
     let (s, act, m) = (a.state_dim, a.action_dim, a.segment_len);
     match pairs {
+        InversePairs::Transitions if gap > 1 => {
+            let rows = a.transitions_actions.len() / act.max(1);
+            let state = |i: usize| &a.transitions_states[i * s..(i + 1) * s];
+            let next = |i: usize| &a.transitions_next_states[i * s..(i + 1) * s];
+            // run_end[i]: the last row of the run that row i belongs to.
+            let mut run_end = vec![0; rows];
+            for i in (0..rows).rev() {
+                let continues = i + 1 < rows && next(i) == state(i + 1);
+                run_end[i] = if continues { run_end[i + 1] } else { i };
+            }
+            let (mut states, mut far, mut actions) = (Vec::new(), Vec::new(), Vec::new());
+            for i in (0..rows).filter(|&i| i + gap - 1 <= run_end[i]) {
+                states.extend_from_slice(state(i));
+                far.extend_from_slice(next(i + gap - 1));
+                actions.extend_from_slice(&a.transitions_actions[i * act..(i + 1) * act]);
+            }
+            let count = actions.len() / act.max(1);
+            (states, far, actions, count)
+        }
         InversePairs::Transitions => (
             a.transitions_states.clone(),
             a.transitions_next_states.clone(),
@@ -343,7 +384,8 @@ impl LevelData {
             }
             Level::Trajectory => (a.segments.clone(), Vec::new(), a.segment_count(), a.segment_len),
             Level::InverseDynamics => {
-                let (v, n, acts, c) = inverse_examples(&a, cfg.data.inverse_pairs);
+                let gap = cfg.data.inverse_gap;
+                let (v, n, acts, c) = inverse_examples(&a, cfg.data.inverse_pairs, gap);
                 (next_states, actions) = (n, acts);
                 (v, Vec::new(), c, 1)
             }
@@ -517,6 +559,9 @@ pub struct InverseMeta {
     pub state_normalizer: Normalizer,
     /// Action normalizer.
     pub action_normalizer: Normalizer,
+    /// F's reach in env steps: it maps (s_t, s_{t+gap}) to a_t.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub gap: usize,
 }
 
 /// The inverse dynamics' training.
@@ -557,6 +602,7 @@ impl Learner for InverseLearner {
             },
             state_normalizer: self.data.state_normalizer.clone(),
             action_normalizer: self.data.action_normalizer.clone(),
+            gap: self.cfg.data.inverse_gap,
         }
     }
 
@@ -646,7 +692,7 @@ mod tests {
     #[test]
     fn inverse_pairs_are_consecutive_segment_states_or_transitions() {
         let mut a = arrays();
-        let (s, n, acts, count) = inverse_examples(&a, InversePairs::Segments);
+        let (s, n, acts, count) = inverse_examples(&a, InversePairs::Segments, 1);
         assert_eq!(count, 6);
         assert_eq!(s, [10.0, 11.0, 2.0, 2.5, 20.0, 21.0]);
         assert_eq!(n, [11.0, 2.0, 2.5, 13.0, 21.0, 23.0]);
@@ -654,8 +700,17 @@ mod tests {
         a.transitions_states = vec![1.0, 2.0];
         a.transitions_next_states = vec![2.0, 3.0];
         a.transitions_actions = vec![-1.0, -2.0];
-        let (s, n, acts, count) = inverse_examples(&a, InversePairs::Transitions);
+        let (s, n, acts, count) = inverse_examples(&a, InversePairs::Transitions, 1);
         assert_eq!((s, n, acts, count), (vec![1.0, 2.0], vec![2.0, 3.0], vec![-1.0, -2.0], 2));
+        // Two runs, 1 → 2 → 3 → 4 and 10 → 11 → 12: over 2 steps, (1, 3), (2, 4) and (10, 12).
+        a.transitions_states = vec![1.0, 2.0, 3.0, 10.0, 11.0];
+        a.transitions_next_states = vec![2.0, 3.0, 4.0, 11.0, 12.0];
+        a.transitions_actions = vec![-1.0, -2.0, -3.0, -10.0, -11.0];
+        let (s, n, acts, count) = inverse_examples(&a, InversePairs::Transitions, 2);
+        assert_eq!(
+            (s, n, acts, count),
+            (vec![1.0, 2.0, 10.0], vec![3.0, 4.0, 12.0], vec![-1.0, -2.0, -10.0], 3)
+        );
     }
 
     #[test]
