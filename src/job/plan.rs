@@ -130,11 +130,10 @@ impl Planner for JobPlanner {
                 return Err(field("sweep.objective.task", why));
             }
         } else if t.kind == Report::KIND {
-            if metric.starts_with(TEST_METRIC_PREFIX) {
+            if let Some(row) = metric.strip_prefix(TEST_METRIC_PREFIX) {
                 let why = format!(
                     "`{metric}` is a test-split row, which nothing may be tuned on: name its \
-                     validation row `{}`",
-                    &metric[TEST_METRIC_PREFIX.len()..]
+                     validation row `{row}`"
                 );
                 return Err(field("sweep.objective.metric", why));
             }
