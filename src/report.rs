@@ -14,6 +14,7 @@
 //! The worker role runs it ([`ReportExecutor`] wraps the worker's executor), because the report
 //! needs the maps and the figures, which live in this binary.
 
+use std::cmp::Reverse;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -22,7 +23,7 @@ use std::sync::Arc;
 use hdmi_shared::agent::{Executor, TaskContext};
 use hdmi_shared::runtime::Assignment;
 use hdmi_shared::task::{TaskError, TaskKind, names};
-use hdmi_workers::evaluate::{EpisodeRecord, mean_stderr};
+use hdmi_workers::evaluate::{EpisodeRecord, Split, mean_stderr};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
@@ -127,8 +128,9 @@ impl Executor for ReportExecutor {
 struct Row {
     label: String,
     protocol: String,
-    /// `test`, `validation`, or `reference` (the reference policies' own episodes).
-    split: String,
+    /// Test or validation episodes; none for the reference rows (the reference policies' own
+    /// episodes).
+    split: Option<Split>,
     /// Over all its episodes, every planning seed's.
     mean: f64,
     stderr: f64,
@@ -167,7 +169,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     // Scores: evaluation shards grouped by (split, label, protocol), then by planning seed; the
     // test split first.
     type BySeed = BTreeMap<u64, Vec<f64>>;
-    let mut groups: BTreeMap<(u8, String, String), BySeed> = BTreeMap::new();
+    let mut groups: BTreeMap<(Reverse<Split>, String, String), BySeed> = BTreeMap::new();
     let mut speed = Vec::new();
     let mut env = String::new();
     let evaluations = task.inputs.iter().filter(|(n, _)| {
@@ -177,8 +179,9 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
         let s = &art.summary;
         let label = s.get("label").and_then(Value::as_str).unwrap_or(name).to_owned();
         let protocol = s.get("protocol").and_then(Value::as_str).unwrap_or("?").to_owned();
-        // Test rows sort first; summaries written before splits existed are validation.
-        let order = u8::from(s.get("split").and_then(Value::as_str) != Some("test"));
+        // Summaries written before splits existed are validation episodes.
+        let split: Split =
+            s.get("split").and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default();
         env = s.get("env").and_then(Value::as_str).unwrap_or_default().to_owned();
         let scores: Vec<f64> = s
             .get("scores")
@@ -186,7 +189,8 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
             .map(|a| a.iter().filter_map(Value::as_f64).collect())
             .unwrap_or_default();
         let seed = s.get("planning_seed").and_then(Value::as_u64).unwrap_or(0);
-        groups.entry((order, label, protocol)).or_default().entry(seed).or_default().extend(scores);
+        let group = (Reverse(split), label, protocol);
+        groups.entry(group).or_default().entry(seed).or_default().extend(scores);
         speed.push(json!({
             "task": name,
             "env_steps_per_second": s.get("env_steps_per_second"),
@@ -197,11 +201,11 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     }
     let mut rows: Vec<Row> = groups
         .into_iter()
-        .map(|((order, label, protocol), by_seed)| {
+        .map(|((Reverse(split), label, protocol), by_seed)| {
             let scores: Vec<f64> = by_seed.values().flatten().copied().collect();
             let seed_means = by_seed.values().map(|s| mean_stderr(s).0).collect();
             let (mean, stderr) = mean_stderr(&scores);
-            let split = if order == 0 { "test" } else { "validation" }.to_owned();
+            let split = Some(split);
             Row { label, protocol, split, mean, stderr, episodes: scores.len(), seed_means }
         })
         .collect();
@@ -224,7 +228,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
                 rows.push(Row {
                     label: label.into(),
                     protocol: "single_task".into(),
-                    split: "reference".into(),
+                    split: None,
                     mean: refs.normalize(mean),
                     stderr: refs.normalize_spread(se),
                     episodes: st.get("episodes").and_then(Value::as_u64).unwrap_or(0) as usize,
@@ -302,7 +306,8 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     let table: Vec<Value> = rows
         .iter()
         .map(|r| {
-            let mut row = json!({ "row": r.label, "protocol": r.protocol, "split": r.split, "mean": r.mean, "stderr": r.stderr, "episodes": r.episodes });
+            let split = r.split.map_or("reference", Split::name);
+            let mut row = json!({ "row": r.label, "protocol": r.protocol, "split": split, "mean": r.mean, "stderr": r.stderr, "episodes": r.episodes });
             if r.seed_means.len() > 1 {
                 let (mean, stderr) = mean_stderr(&r.seed_means);
                 row["planning_seeds"] = json!({ "means": r.seed_means, "mean": mean, "stderr": stderr });
@@ -346,7 +351,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     let metrics = rows
         .iter()
         .map(|r| {
-            let prefix = if r.split == "test" { TEST_METRIC_PREFIX } else { "" };
+            let prefix = if r.split == Some(Split::Test) { TEST_METRIC_PREFIX } else { "" };
             (format!("{prefix}{}/{}", r.label, r.protocol), r.mean)
         })
         .collect();
@@ -445,9 +450,10 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
          random policy, D4RL's controller recipe, the re-planning expert) are measured on this \
          env over their own episodes.\n"
     );
-    let test: Vec<&Row> = rows.iter().filter(|r| r.split != "validation").collect();
+    let test: Vec<&Row> = rows.iter().filter(|r| r.split != Some(Split::Validation)).collect();
     s.push_str(&score_table(env, &test, true));
-    let validation: Vec<&Row> = rows.iter().filter(|r| r.split == "validation").collect();
+    let validation: Vec<&Row> =
+        rows.iter().filter(|r| r.split == Some(Split::Validation)).collect();
     if !validation.is_empty() {
         let _ = writeln!(
             s,

@@ -8,8 +8,9 @@
 //!   is reached has one free position fewer) and the goal inpainted last; the trajectory diffuser
 //!   samples the states to the next subgoal with the recent state history inpainted as a prefix and
 //!   the subgoal last (with its stride channel, the plan is read back in env time: one state per
-//!   env step, so its second state is ŝ_{t+1}; see [`in_env_steps`]); the action comes from the inverse dynamics on (s_t, ŝ_{t+1}), from
-//!   Diffuser's tracking rule (`action = "track"`) or from D4RL's waypoint controller toward the
+//!   env step, so its second state is ŝ_{t+1}; see [`in_env_steps`]); the action comes from the
+//!   inverse dynamics on (s_t, ŝ_{t+k}), k the env steps it was trained to reach (1 as Alg. 5
+//!   writes it), from Diffuser's tracking rule (`action = "track"`) or from D4RL's waypoint controller toward the
 //!   planned position (`"waypoint"`). Once at the goal it holds it at rest (`hold_goal`), as
 //!   Diffuser does after its plan has run out.
 //! - [`FlatPlanner`]: one diffuser over the whole horizon, start and goal inpainted (Diffuser's
