@@ -57,13 +57,15 @@ fn a_small_sweep_of_the_tiny_maze_job_completes_and_shares_its_upstream_tasks() 
     c.worker("w1");
     c.sim_actor("sim0");
     let base = std::fs::canonicalize("configs/smoke-umaze.toml").unwrap();
+    // The objective is a validation row, so the base gains a validation split.
     let file = write(
         &c,
         "sweep.toml",
         &format!(
             "[sweep]\nname = \"goal-lr\"\nbase = \"{}\"\nmax_concurrent = 2\n\
              [sweep.objective]\nmetric = \"HDMI/single_task\"\n[sweep.search]\nalgorithm = \"grid\"\n\
-             [params]\n\"hdmi.goal.train.adam.lr\" = {{ grid = [1e-4, 3e-4, 1e-3, 3e-3] }}\n",
+             [params]\n\"hdmi.goal.train.adam.lr\" = {{ grid = [1e-4, 3e-4, 1e-3, 3e-3] }}\n\
+             [base.evaluate.validation]\nepisodes = 2\n",
             base.display()
         ),
     );
