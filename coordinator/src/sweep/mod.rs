@@ -14,7 +14,7 @@
 //! seeds = 1                   # jobs per trial, the objective is their mean
 //! [sweep.objective]
 //! task = "report"            # the task whose summary (or metric events) carry the objective
-//! metric = "HDMI/single_task" # the report's row: mean normalized score
+//! metric = "HDMI/single_task" # the report's validation row: the base needs [evaluate.validation]
 //! mode = "max"
 //! [sweep.search]
 //! algorithm = "tpe"           # grid | random | tpe
