@@ -137,6 +137,8 @@ struct Row {
     episodes: usize,
     /// The mean score of each planning seed, in seed order (none for the reference rows).
     seed_means: Vec<f64>,
+    /// Episodes that reached the goal (none counted for the reference rows).
+    reached: Option<u64>,
 }
 
 fn read_jsonl(path: &Path) -> Vec<Value> {
@@ -169,7 +171,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     // Scores: evaluation shards grouped by (split, label, protocol), then by planning seed; the
     // test split first.
     type BySeed = BTreeMap<u64, Vec<f64>>;
-    let mut groups: BTreeMap<(Reverse<Split>, String, String), BySeed> = BTreeMap::new();
+    let mut groups: BTreeMap<(Reverse<Split>, String, String), (BySeed, u64)> = BTreeMap::new();
     let mut speed = Vec::new();
     let mut env = String::new();
     let evaluations = task.inputs.iter().filter(|(n, _)| {
@@ -189,8 +191,9 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
             .map(|a| a.iter().filter_map(Value::as_f64).collect())
             .unwrap_or_default();
         let seed = s.get("planning_seed").and_then(Value::as_u64).unwrap_or(0);
-        let group = (Reverse(split), label, protocol);
-        groups.entry(group).or_default().entry(seed).or_default().extend(scores);
+        let group = groups.entry((Reverse(split), label, protocol)).or_default();
+        group.0.entry(seed).or_default().extend(scores);
+        group.1 += s.get("reached_goal").and_then(Value::as_u64).unwrap_or(0);
         speed.push(json!({
             "task": name,
             "env_steps_per_second": s.get("env_steps_per_second"),
@@ -201,12 +204,12 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     }
     let mut rows: Vec<Row> = groups
         .into_iter()
-        .map(|((Reverse(split), label, protocol), by_seed)| {
+        .map(|((Reverse(split), label, protocol), (by_seed, reached))| {
             let scores: Vec<f64> = by_seed.values().flatten().copied().collect();
             let seed_means = by_seed.values().map(|s| mean_stderr(s).0).collect();
             let (mean, stderr) = mean_stderr(&scores);
-            let split = Some(split);
-            Row { label, protocol, split, mean, stderr, episodes: scores.len(), seed_means }
+            let (split, reached, episodes) = (Some(split), Some(reached), scores.len());
+            Row { label, protocol, split, mean, stderr, episodes, seed_means, reached }
         })
         .collect();
     let mut reference = Value::Null;
@@ -233,6 +236,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
                     stderr: refs.normalize_spread(se),
                     episodes: st.get("episodes").and_then(Value::as_u64).unwrap_or(0) as usize,
                     seed_means: Vec::new(),
+                    reached: None,
                 });
             }
         }
@@ -308,6 +312,9 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
         .map(|r| {
             let split = r.split.map_or("reference", Split::name);
             let mut row = json!({ "row": r.label, "protocol": r.protocol, "split": split, "mean": r.mean, "stderr": r.stderr, "episodes": r.episodes });
+            if let Some(reached) = r.reached {
+                row["reached_goal"] = json!(reached);
+            }
             if r.seed_means.len() > 1 {
                 let (mean, stderr) = mean_stderr(&r.seed_means);
                 row["planning_seeds"] = json!({ "means": r.seed_means, "mean": mean, "stderr": stderr });
@@ -390,9 +397,9 @@ fn score_table(env: &str, rows: &[&Row], published: bool) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "| Protocol | Row | Over planning seeds | Seeds' means | Episodes pooled | Episodes |"
+        "| Protocol | Row | Over planning seeds | Seeds' means | Episodes pooled | Episodes | Reached the goal |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
     for r in rows {
         let (over_seeds, means) = if r.seed_means.len() > 1 {
             let (mean, stderr) = mean_stderr(&r.seed_means);
@@ -402,9 +409,10 @@ fn score_table(env: &str, rows: &[&Row], published: bool) -> String {
             ("—".into(), "—".into())
         };
         let pooled = fmt_score(r.mean, r.stderr);
+        let reached = r.reached.map_or("—".to_owned(), |n| n.to_string());
         let _ = writeln!(
             s,
-            "| {} | {} | {over_seeds} | {means} | {pooled} | {} |",
+            "| {} | {} | {over_seeds} | {means} | {pooled} | {} | {reached} |",
             r.protocol, r.label, r.episodes
         );
     }
@@ -418,7 +426,8 @@ fn score_table(env: &str, rows: &[&Row], published: bool) -> String {
             .iter()
             .zip(v)
             {
-                let _ = writeln!(s, "| {protocol} | {name} | {} | — | — | — |", fmt_score(*m, *e));
+                let score = fmt_score(*m, *e);
+                let _ = writeln!(s, "| {protocol} | {name} | {score} | — | — | — | — |");
             }
         }
     }

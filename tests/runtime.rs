@@ -502,6 +502,15 @@ fn hdmi_run_drives_the_shipped_smoke_job_with_local_processes() {
         scores.iter().find(|r| r["row"] == "HDMI" && r["protocol"] == "single_task").unwrap();
     assert_eq!(hdmi["episodes"], 4);
     assert!(hdmi["mean"].as_f64().unwrap().is_finite());
+    // The reference rows: the oracle's shortest path reaches the goal in every episode, and
+    // scores above the same pipeline with untrained networks.
+    let row = |name: &str| {
+        let found = scores.iter().find(|r| r["row"] == name && r["protocol"] == "single_task");
+        found.unwrap_or_else(|| panic!("no row {name}: {scores:?}"))
+    };
+    let (oracle, untrained) = (row("HDMI (oracle_waypoint)"), row("HDMI (untrained)"));
+    assert_eq!(oracle["reached_goal"], 4, "{oracle}");
+    assert!(oracle["mean"].as_f64().unwrap() > untrained["mean"].as_f64().unwrap() + 50.0);
     let curves: Vec<&str> = json["learning_curves"]
         .as_array()
         .unwrap()

@@ -9,6 +9,7 @@ use hdmi_workers::kinds::{
     Assemble, Cluster, Critic, Evaluate, ExtractSpec, LevelSpec, ShardSpec, Sleep, SleepSpec,
     Subgoals, Train, TrainLevel, TrainSpec,
 };
+use hdmi_workers::planner::Levels;
 use hdmi_workers::train::Level;
 
 use super::config::EvaluateConfig;
@@ -160,8 +161,14 @@ fn plan_evaluation(
     let env = job.eval_env().ok_or_else(|| field("dataset.env", "evaluation needs the map"))?;
     let refs = hdmi_sim::ref_scores::normalizing(&env)
         .ok_or_else(|| field("dataset.env", format!("{env} has no reference scores")))?;
-    let time_limit =
-        hdmi_sim::Maze::by_name(&env).map_err(|e| field("dataset.env", e.to_string()))?.time_limit;
+    let maze = hdmi_sim::Maze::by_name(&env).map_err(|e| field("dataset.env", e.to_string()))?;
+    let time_limit = maze.time_limit;
+    // The grid the oracle rows search (no other row reads it).
+    let grid: Vec<String> = maze.grid.to_text().lines().map(str::to_owned).collect();
+    let maze_of = |planner: &PlannerSpec| match planner {
+        PlannerSpec::Hdmi(p) if p.levels == Levels::Oracle => grid.clone(),
+        _ => Vec::new(),
+    };
     // (label, task-name slug, planner, deps, is a variant) per row.
     let mut rows: Vec<(String, String, PlannerSpec, Vec<String>, bool)> = Vec::new();
     let row = |planner: &PlannerSpec, variant: Option<&str>| {
@@ -208,6 +215,7 @@ fn plan_evaluation(
                 time_limit: Some(time_limit),
                 record_paths: 0,
                 planner: planner.clone(),
+                maze: maze_of(&planner),
                 every: Some(p.every),
             };
             let name = format!("{}{slug}", names::PROGRESS_PREFIX);
@@ -253,6 +261,7 @@ fn plan_evaluation(
                             time_limit: Some(time_limit),
                             record_paths: if i == 0 { e.record_paths } else { 0 },
                             planner: planner.clone(),
+                            maze: maze_of(&planner),
                             every: None,
                         };
                         first += episodes;

@@ -427,3 +427,26 @@ fn a_sweep_that_would_tune_on_the_test_split_is_refused() {
     sweep("task = \"report\"\nmetric = \"HDMI/single_task\"").unwrap();
     sweep("task = \"validate-hdmi-single-0\"\nmetric = \"score\"").unwrap();
 }
+
+#[test]
+fn oracle_rows_carry_the_maze_and_load_only_what_their_rule_reads() {
+    use hdmi_workers::planner::{Levels, Weights};
+    let p = plan(&parse(&umaze_laptop(), "umaze-laptop.toml").unwrap()).unwrap();
+    let task = |name: &str| p.tasks.iter().find(|t| t.name == name).unwrap();
+    let spec =
+        |name: &str| -> EvalSpec { serde_json::from_value(task(name).spec.clone()).unwrap() };
+    // Under the inverse dynamics the oracle loads F alone; under a controller, nothing.
+    assert_eq!(task("evaluate-hdmi-oracle-single-0").deps, ["train-inverse"]);
+    assert!(task("evaluate-hdmi-oracle_track-single-0").deps.is_empty());
+    let oracle = spec("evaluate-hdmi-oracle_waypoint-multi2d-3");
+    let PlannerSpec::Hdmi(cfg) = &oracle.planner else { panic!("{:?}", oracle.planner) };
+    assert_eq!((cfg.levels, cfg.action), (Levels::Oracle, ActionRule::Waypoint));
+    // D4RL's U-maze, walls round it.
+    assert_eq!(oracle.maze, ["#####", "#GOO#", "###O#", "#OOO#", "#####"]);
+    // No other row carries it; the untrained rows load every level, with initial weights.
+    assert!(spec("evaluate-hdmi-single-0").maze.is_empty());
+    let untrained = spec("evaluate-hdmi-untrained_track-single-0");
+    let PlannerSpec::Hdmi(cfg) = &untrained.planner else { panic!("{:?}", untrained.planner) };
+    assert_eq!((cfg.weights, cfg.action), (Weights::Initial, ActionRule::Track));
+    assert_eq!(task("evaluate-hdmi-untrained_track-single-0").deps.len(), 3);
+}

@@ -29,9 +29,13 @@ use hdmi_shared::transport::Route;
 use serde::{Deserialize, Serialize};
 
 use crate::kinds::{CurvePoint, EvalSummary, Evaluate, ScoreMetric, TrainSummary};
-use crate::planner::{FlatPlanner, FlatPlannerConfig, HdmiPlanner, HdmiPlannerConfig, Policy};
+use crate::oracle::{MazeCells, OraclePlanner};
+use crate::planner::{
+    ActionRule, FlatPlanner, FlatPlannerConfig, HdmiPlanner, HdmiPlannerConfig, Levels, Policy,
+    Weights,
+};
 use crate::task_io::Pin;
-use crate::train::{Flat, InverseLearner, LevelDiffuser, load_ema};
+use crate::train::{Flat, InverseLearner, Learner, LevelDiffuser, Loaded, load_ema, load_initial};
 
 /// Goal protocol.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -137,6 +141,10 @@ pub struct EvalSpec {
     pub record_paths: usize,
     /// The planner.
     pub planner: PlannerSpec,
+    /// The map's grid, one row of D4RL characters per entry (`#` a wall): what the oracle planner
+    /// (`levels = "oracle"`) searches; empty for every other planner.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub maze: Vec<String>,
     /// Follow mode: evaluate the models while they train, every `every` training steps (the
     /// job's DAG must let the task follow its model inputs: start while they run); unset,
     /// evaluate their final checkpoints once.
@@ -189,6 +197,10 @@ fn err(e: impl std::fmt::Display) -> TaskError {
 /// The inputs whose checkpoints make up the planner's models.
 pub fn model_inputs(planner: &PlannerSpec) -> &'static [&'static str] {
     match planner {
+        PlannerSpec::Hdmi(p) if p.levels == Levels::Oracle => match p.action {
+            ActionRule::InverseDynamics => &[names::TRAIN_INVERSE],
+            _ => &[],
+        },
         PlannerSpec::Hdmi(_) => &names::HDMI_TRAINERS,
         PlannerSpec::Flat(_) => &[names::TRAIN],
         PlannerSpec::Diffuser(_) => &[names::TRAIN_DIFFUSER],
@@ -214,14 +226,22 @@ fn fetch(
 /// The planner over the models in `dirs` (one checkpoint folder per [`model_inputs`] entry).
 fn load_policy(spec: &EvalSpec, dirs: &[PathBuf], seed: u64) -> Result<Box<dyn Policy>, TaskError> {
     Ok(match (&spec.planner, dirs) {
+        (PlannerSpec::Hdmi(cfg), inverse) if cfg.levels == Levels::Oracle => {
+            let maze = MazeCells::parse(&spec.maze).map_err(err)?;
+            let inverse = match inverse {
+                [dir] => Some(load::<InverseLearner>(dir, cfg.weights)?),
+                _ => None,
+            };
+            Box::new(OraclePlanner::new(cfg.clone(), maze, inverse).map_err(err)?)
+        }
         (PlannerSpec::Hdmi(cfg), [goal, traj, inv]) => {
-            let goal = load_ema::<LevelDiffuser>(goal, None).map_err(err)?;
-            let traj = load_ema::<LevelDiffuser>(traj, None).map_err(err)?;
-            let inv = load_ema::<InverseLearner>(inv, None).map_err(err)?;
+            let goal = load::<LevelDiffuser>(goal, cfg.weights)?;
+            let traj = load::<LevelDiffuser>(traj, cfg.weights)?;
+            let inv = load::<InverseLearner>(inv, cfg.weights)?;
             Box::new(HdmiPlanner::new(cfg.clone(), goal, traj, inv, seed).map_err(err)?)
         }
         (PlannerSpec::Flat(cfg) | PlannerSpec::Diffuser(cfg), [model]) => {
-            let model = load_ema::<Flat>(model, None).map_err(err)?;
+            let model = load::<Flat>(model, cfg.weights)?;
             Box::new(FlatPlanner::new(cfg.clone(), model, seed).map_err(err)?)
         }
         _ => {
@@ -232,6 +252,15 @@ fn load_policy(spec: &EvalSpec, dirs: &[PathBuf], seed: u64) -> Result<Box<dyn P
             )));
         }
     })
+}
+
+/// A checkpoint's networks with the `weights` asked for.
+fn load<L: Learner>(dir: &Path, weights: Weights) -> Result<Loaded<L>, TaskError> {
+    match weights {
+        Weights::Trained => load_ema::<L>(dir, None),
+        Weights::Initial => load_initial::<L>(dir, None),
+    }
+    .map_err(err)
 }
 
 fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, TaskError> {

@@ -32,6 +32,7 @@ pub mod kinds;
 pub mod models;
 pub mod normalizer;
 pub mod optim;
+pub mod oracle;
 pub mod planner;
 pub mod role;
 mod task_io;

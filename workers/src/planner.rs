@@ -64,11 +64,40 @@ pub enum Levels {
     /// No trajectory level: the plan to the next subgoal is the straight line in state space
     /// (M states; with a stride channel, read in env time at the middle of the data's strides).
     NoTrajectory,
+    /// Neither: the shortest path over the maze's free cells, walked at `oracle_speed`
+    /// ([`crate::oracle`]), the ceiling of the action rule. Reads only the inverse dynamics.
+    Oracle,
 }
 
 impl Levels {
     fn is_both(&self) -> bool {
         *self == Self::Both
+    }
+}
+
+fn oracle_speed() -> f32 {
+    3.0
+}
+
+fn is_oracle_speed(v: &f32) -> bool {
+    *v == oracle_speed()
+}
+
+/// Which weights a planner's networks carry.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Weights {
+    /// The checkpoints' (EMA) weights.
+    #[default]
+    Trained,
+    /// The weights each trainer started from: its networks built with libtorch seeded as at its
+    /// step 0, with the checkpoint's normalizers (see [`crate::train::load_initial`]).
+    Initial,
+}
+
+impl Weights {
+    fn is_trained(&self) -> bool {
+        *self == Self::Trained
     }
 }
 
@@ -112,6 +141,14 @@ pub struct HdmiPlannerConfig {
     /// Which levels plan (reference rows replace one by a stand-in).
     #[serde(default, skip_serializing_if = "Levels::is_both")]
     pub levels: Levels,
+    /// With `levels = "oracle"`: the speed (units per second) at which the oracle walks its path
+    /// (the maze2d-umaze data's median speed is 3.2).
+    #[serde(default = "oracle_speed", skip_serializing_if = "is_oracle_speed")]
+    pub oracle_speed: f32,
+    /// The networks' weights: trained, or as their trainers initialized them (the reference rows
+    /// of untrained models: the same pipeline at step 0).
+    #[serde(default, skip_serializing_if = "Weights::is_trained")]
+    pub weights: Weights,
     /// The goal (last in the subgoal plan) and the next subgoal (last in the state plan) are
     /// inpainted in their first `goal_dims` values only (0: the whole state, as Alg. 3/5 and
     /// Diffuser, whose goal is the position at rest). On Maze2D, 2 fixes positions and leaves
@@ -142,6 +179,8 @@ impl Default for HdmiPlannerConfig {
             return_target: 1.0,
             action: ActionRule::InverseDynamics,
             levels: Levels::Both,
+            oracle_speed: oracle_speed(),
+            weights: Weights::Trained,
             goal_dims: 0,
             lookahead: 0.0,
             hold_goal: true,
@@ -165,6 +204,9 @@ impl HdmiPlannerConfig {
         }
         if self.subgoal_radius.is_nan() || self.subgoal_radius <= 0.0 {
             return Err(invalid("subgoal_radius", "must be positive"));
+        }
+        if !self.oracle_speed.is_finite() || self.oracle_speed <= 0.0 {
+            return Err(invalid("oracle_speed", "must be a positive speed"));
         }
         validate_lookahead(self.action, self.lookahead)
     }
@@ -349,6 +391,11 @@ impl HdmiPlanner {
         seed: u64,
     ) -> Result<Self> {
         cfg.validate()?;
+        if cfg.levels == Levels::Oracle {
+            let why =
+                "is planned by the oracle planner (hdmi_workers::oracle), not by HDMI's levels";
+            return Err(invalid("levels = \"oracle\"", why));
+        }
         let check = |m: &DiffuserMeta, want: Level, field: &str| {
             if m.level == want {
                 Ok(())
@@ -600,7 +647,7 @@ fn validate_lookahead(action: ActionRule, lookahead: f32) -> Result<()> {
 
 /// The index of the plan's first state from `from` on whose position (its first two values, in
 /// the agent's units via `position`) is at least `distance` from `p`; the last state if none is.
-fn lookahead_index(
+pub(crate) fn lookahead_index(
     plan: &[f32],
     s: usize,
     from: usize,
@@ -811,7 +858,12 @@ pub fn waypoint(observations: &[f32], targets: &[f32], s: usize) -> Vec<f32> {
 
 /// The actions of a controller rule toward `targets` (the inverse dynamics is a network, not a
 /// rule: its callers run it themselves).
-fn follow(rule: ActionRule, observations: &[f32], targets: &[f32], s: usize) -> Vec<f32> {
+pub(crate) fn follow(
+    rule: ActionRule,
+    observations: &[f32],
+    targets: &[f32],
+    s: usize,
+) -> Vec<f32> {
     match rule {
         ActionRule::Waypoint => waypoint(observations, targets, s),
         _ => track(observations, targets, s),
@@ -829,6 +881,9 @@ pub struct FlatPlannerConfig {
     /// As [`HdmiPlannerConfig::lookahead`].
     #[serde(default, skip_serializing_if = "is_zero_f32")]
     pub lookahead: f32,
+    /// As [`HdmiPlannerConfig::weights`].
+    #[serde(default, skip_serializing_if = "Weights::is_trained")]
+    pub weights: Weights,
 }
 
 impl Default for FlatPlannerConfig {
@@ -837,6 +892,7 @@ impl Default for FlatPlannerConfig {
             plan: LevelSampling { replan_every: 0, ..LevelSampling::default() },
             action: ActionRule::Track,
             lookahead: 0.0,
+            weights: Weights::Trained,
         }
     }
 }

@@ -381,3 +381,24 @@ fn the_segmentation_is_configured_by_kind_and_left_out_of_configs_that_keep_the_
         .to_string();
     assert!(e.contains("segmentation") && e.contains("unknown variant `goals`"), "{e}");
 }
+
+#[test]
+fn the_initial_weights_of_a_checkpoint_are_its_trainers_step_zero() {
+    use hdmi_workers::train::{load_ema, load_initial};
+    let _rng = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    // A run's step-0 checkpoint, and another run of the same config trained 6 steps.
+    let fresh = trainer(config(&dir.path().join("fresh"), 6), data()).unwrap();
+    let step0 = fresh.save_checkpoint().unwrap();
+    let mut trained = trainer(config(&dir.path().join("trained"), 6), data()).unwrap();
+    let last = trained.run(|_| {}).unwrap();
+    let initial = load_initial::<Flat>(&last, None).unwrap();
+    let (at0, at6) =
+        (load_ema::<Flat>(&step0, None).unwrap(), load_ema::<Flat>(&last, None).unwrap());
+    let (initial, at0, at6) =
+        (initial.model.vs.variables(), at0.model.vs.variables(), at6.model.vs.variables());
+    for (name, t) in &initial {
+        assert!(t.equal(&at0[name]), "{name}: not the trainer's step-0 weights");
+    }
+    assert!(initial.iter().any(|(n, t)| !t.equal(&at6[n])), "the trained weights moved");
+}

@@ -23,4 +23,4 @@ pub use data::{Batch, Dataset, WindowDataset};
 pub use flat::{Flat, FlatMeta, FlatNets};
 pub use hierarchical::{InverseLearner, Level, LevelConfig, LevelDiffuser};
 pub use learner::{Learner, Loss};
-pub use trainer::{Loaded, StepLosses, Trainer, load_ema};
+pub use trainer::{Loaded, StepLosses, Trainer, load_ema, load_initial};

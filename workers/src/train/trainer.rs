@@ -310,13 +310,33 @@ pub struct Loaded<L: Learner> {
 /// Loads the EMA networks of a checkpoint of kind `L::KIND` onto `device` (`None`: the device
 /// the checkpoint was trained on).
 pub fn load_ema<L: Learner>(dir: &Path, device: Option<Device>) -> Result<Loaded<L>> {
+    let (manifest, config, meta, device) = open_checkpoint::<L>(dir, device)?;
+    let model = Copy::new::<L>(&meta, device)?;
+    checkpoint::load_into(&model.vs, &dir.join(checkpoint::EMA_FILE), &manifest, dir)?;
+    Ok(Loaded { model, manifest, config, meta })
+}
+
+/// A checkpoint's networks as its trainer started them, untrained: built with libtorch seeded as
+/// [`Trainer::new`] seeds it (the networks of step 0), with the checkpoint's manifest, config and
+/// meta (its normalizers, from the data). The seed is libtorch's global one: no other network
+/// may be built in the process at the same time.
+pub fn load_initial<L: Learner>(dir: &Path, device: Option<Device>) -> Result<Loaded<L>> {
+    let (manifest, config, meta, device) = open_checkpoint::<L>(dir, device)?;
+    tch::manual_seed(step_seed(config.run().seed, 0));
+    let model = Copy::new::<L>(&meta, device)?;
+    Ok(Loaded { model, manifest, config, meta })
+}
+
+/// A checkpoint's manifest, config and meta, and the device to load it on.
+fn open_checkpoint<L: Learner>(
+    dir: &Path,
+    device: Option<Device>,
+) -> Result<(Manifest, L::Config, L::Meta, Device)> {
     let manifest = checkpoint::read_manifest(dir)?;
     let (config, meta) = checkpoint::typed::<L>(&manifest, dir)?;
     let device = match device {
         Some(d) => d,
         None => crate::open_device(&config.run().device)?,
     };
-    let model = Copy::new::<L>(&meta, device)?;
-    checkpoint::load_into(&model.vs, &dir.join(checkpoint::EMA_FILE), &manifest, dir)?;
-    Ok(Loaded { model, manifest, config, meta })
+    Ok((manifest, config, meta, device))
 }
