@@ -1,18 +1,21 @@
-//! Figures as PNG files, drawn with `plotters` into an RGB bitmap (no text: the build has no font
-//! features, since these machines have no system fonts).
+//! Figures as PNG files, drawn with `plotters` into an RGB bitmap, their text in DejaVu Sans
+//! compiled into the binary (these machines have no system fonts).
 //!
-//! - [`MazeFigure`]: a Maze2D map with trajectories and subgoal sequences (the HDMI paper's Fig. 8);
+//! - [`MazeFigure`]: a Maze2D map with trajectories and subgoal sequences (the HDMI paper's Fig. 8),
+//!   with a title, the cells' row and column indices and a legend;
 //! - [`PALETTE`]: the fixed colours that layers pick by index;
 //! - `render_png`: the one place that opens a bitmap, runs a drawing and writes the file, for every
 //!   figure kind;
-//! - [`CurveFigure`]: learning curves on a log axis.
+//! - [`CurveFigure`]: learning curves on a log axis, with a title, labelled axes and a legend.
 
 use std::path::Path;
+use std::sync::OnceLock;
 
-use anyhow::{Context, bail};
+use anyhow::{Context, anyhow, bail};
 use hdmi_sim::maps::Grid;
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 /// Layer colours, picked by index modulo the length: the "tab10" set without its grey, which
 /// would read as a wall.
@@ -62,10 +65,31 @@ fn render_png(
         std::fs::create_dir_all(parent)
             .with_context(|| format!("creating the folder {} for a figure", parent.display()))?;
     }
+    register_font()?;
     let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
     draw(&root)
         .and_then(|()| root.present())
         .with_context(|| format!("writing the figure {}", path.display()))
+}
+
+/// The font family every figure's text is set in.
+const FONT: &str = "sans-serif";
+
+/// Registers DejaVu Sans as [`FONT`] (once per process).
+fn register_font() -> anyhow::Result<()> {
+    static REGISTERED: OnceLock<Result<(), String>> = OnceLock::new();
+    REGISTERED
+        .get_or_init(|| {
+            plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular())
+                .map_err(|_| "the compiled-in DejaVu Sans font does not parse".to_owned())
+        })
+        .clone()
+        .map_err(|e| anyhow!(e))
+}
+
+/// Text of `size` pixels anchored at its `h`orizontal and `v`ertical position.
+fn text_style(size: u32, h: HPos, v: VPos) -> TextStyle<'static> {
+    TextStyle::from((FONT, size).into_font()).color(&BLACK).pos(Pos::new(h, v))
 }
 
 /// A polyline in maze units with its palette index.
@@ -75,26 +99,46 @@ struct Layer {
     colour: usize,
 }
 
+/// Pixels left of the maze (the row indices).
+const MAZE_LEFT: u32 = 48;
+/// Pixels above the maze (the title, then the column indices).
+const MAZE_TOP: u32 = 64;
+/// Pixels below the maze (the legend).
+const MAZE_BOTTOM: u32 = 56;
+
 /// A Maze2D map (walls dark grey, floor white, [`CELL_PX`] pixels per cell, row 0 at the top and
-/// column 0 at the left, so `x` grows downward and `y` rightward) with trajectories and subgoal
-/// sequences drawn over it. Trajectories are drawn first and subgoals over them, each kind in the
-/// order added.
+/// column 0 at the left, so `x` grows downward and `y` rightward, each row and column labelled
+/// with its index) with trajectories and subgoal sequences drawn over it, a title above and a
+/// legend below. Trajectories are drawn first and subgoals over them, each kind in the order
+/// added.
 #[derive(Clone, Debug)]
 pub struct MazeFigure {
     grid: Grid,
+    title: String,
+    /// The legend's names of the thin lines and of the dotted ones.
+    labels: [String; 2],
     trajectories: Vec<Layer>,
     subgoals: Vec<Layer>,
 }
 
 impl MazeFigure {
-    /// An empty figure of the map `grid`.
-    pub fn new(grid: &Grid) -> Self {
-        Self { grid: grid.clone(), trajectories: Vec::new(), subgoals: Vec::new() }
+    /// An empty figure of the map `grid`, titled `title`, its legend naming the thin lines
+    /// `paths` and the dotted ones `plans`.
+    pub fn new(grid: &Grid, title: &str, paths: &str, plans: &str) -> Self {
+        Self {
+            grid: grid.clone(),
+            title: title.to_owned(),
+            labels: [paths.to_owned(), plans.to_owned()],
+            trajectories: Vec::new(),
+            subgoals: Vec::new(),
+        }
     }
 
-    /// The image size in pixels, (width, height) = (cols, rows) × [`CELL_PX`].
+    /// The image size in pixels: the maze, (cols, rows) × [`CELL_PX`], and the margins round it.
     pub fn size(&self) -> (u32, u32) {
-        (self.grid.cols() as u32 * CELL_PX, self.grid.rows() as u32 * CELL_PX)
+        let (w, h) = (self.grid.cols() as u32 * CELL_PX, self.grid.rows() as u32 * CELL_PX);
+        // Wide enough for the legend on a small map.
+        ((MAZE_LEFT + w + 16).max(560), MAZE_TOP + h + MAZE_BOTTOM)
     }
 
     /// A trajectory: positions `(x, y)` in maze units, drawn as a thin polyline in `colour` (an
@@ -117,21 +161,39 @@ impl MazeFigure {
     }
 
     /// The pixel `(column, row)` of the maze position `(x, y)`: cell `(r, c)` covers
-    /// `[r − 0.5, r + 0.5] × [c − 0.5, c + 0.5]`.
+    /// `[r − 0.5, r + 0.5] × [c − 0.5, c + 0.5]`, the maze's top left corner at
+    /// ([`MAZE_LEFT`], [`MAZE_TOP`]).
     fn pixel([x, y]: [f32; 2]) -> (i32, i32) {
         let px = CELL_PX as f32;
-        (((y + 0.5) * px).round() as i32, ((x + 0.5) * px).round() as i32)
+        let u = MAZE_LEFT as f32 + (y + 0.5) * px;
+        let v = MAZE_TOP as f32 + (x + 0.5) * px;
+        (u.round() as i32, v.round() as i32)
     }
 
     fn draw(&self, area: &DrawingArea<BitMapBackend<'_>, Shift>) -> DrawResult {
         let px = CELL_PX as i32;
-        area.fill(&FREE)?;
+        let (left, top) = (MAZE_LEFT as i32, MAZE_TOP as i32);
+        area.fill(&WHITE)?;
+        let (width, _) = self.size();
+        let title = text_style(20, HPos::Center, VPos::Top);
+        area.draw(&Text::new(self.title.clone(), (width as i32 / 2, 6), title))?;
+        // Row indices (x) down the left, column indices (y) along the top, in maze units.
+        let index = text_style(14, HPos::Center, VPos::Center);
+        for r in 0..self.grid.rows() as i32 {
+            let at = (left / 2 + 6, top + r * px + px / 2);
+            area.draw(&Text::new(r.to_string(), at, index.clone()))?;
+        }
+        for c in 0..self.grid.cols() as i32 {
+            let at = (left + c * px + px / 2, top - 12);
+            area.draw(&Text::new(c.to_string(), at, index.clone()))?;
+        }
+        let axis = text_style(14, HPos::Left, VPos::Center);
+        area.draw(&Text::new("x ↓  y →", (4, top - 12), axis.clone()))?;
         for (r, c, cell) in self.grid.cells() {
-            if !cell.is_free() {
-                let (x0, y0) = (c as i32 * px, r as i32 * px);
-                // A filled rectangle leaves out its far corner's row and column.
-                area.draw(&Rectangle::new([(x0, y0), (x0 + px, y0 + px)], WALL.filled()))?;
-            }
+            let (x0, y0) = (left + c as i32 * px, top + r as i32 * px);
+            let colour = if cell.is_free() { FREE } else { WALL };
+            // A filled rectangle leaves out its far corner's row and column.
+            area.draw(&Rectangle::new([(x0, y0), (x0 + px, y0 + px)], colour.filled()))?;
         }
 
         for layer in &self.trajectories {
@@ -164,32 +226,67 @@ impl MazeFigure {
                 area.draw(&Circle::new(end, 2 * dot, colour.stroke_width(3)))?;
             }
         }
+        // The legend, in black: what each mark is (the colours tell episodes apart).
+        let y = top + self.grid.rows() as i32 * px + 18;
+        let ink = BLACK.stroke_width(2);
+        area.draw(&PathElement::new(vec![(8, y), (36, y)], ink))?;
+        area.draw(&Text::new(self.labels[0].clone(), (42, y), axis.clone()))?;
+        area.draw(&PathElement::new(vec![(170, y), (198, y)], BLACK.stroke_width(5)))?;
+        area.draw(&Rectangle::new([(166, y - 5), (176, y + 5)], BLACK.filled()))?;
+        area.draw(&Circle::new((198, y), 5, BLACK.filled()))?;
+        area.draw(&Circle::new((198, y), 10, BLACK.stroke_width(2)))?;
+        let plan = format!("{}: ■ its start, ◎ its end", self.labels[1]);
+        area.draw(&Text::new(plan, (214, y), axis.clone()))?;
+        let note = "units: maze cells (x the row, y the column); colours tell the lines apart";
+        area.draw(&Text::new(note, (8, y + 22), axis))?;
         Ok(())
     }
 }
 
-/// Learning curves: one line per series of (step, value) points, value on a log₁₀ axis, each
-/// series scaled into the same frame (no text: see the module docs; the report names the colours).
+/// Learning curves: one line per named series of (step, value) points, on a log₁₀ value axis,
+/// with a title, labelled axes and a legend.
 pub struct CurveFigure {
-    series: Vec<(Vec<(f64, f64)>, usize)>,
+    title: String,
+    y_label: String,
+    series: Vec<Series>,
+}
+
+/// `v` to two significant digits, in scientific notation outside [0.01, 10⁴).
+fn significant(v: f64) -> String {
+    if (0.01..1e4).contains(&v.abs()) {
+        let decimals = (1 - v.abs().log10().floor() as i32).max(0) as usize;
+        format!("{v:.decimals$}")
+    } else {
+        format!("{v:.1e}")
+    }
+}
+
+/// One named line of a [`CurveFigure`] (values in log₁₀).
+struct Series {
+    name: String,
+    points: Vec<(f64, f64)>,
+    colour: usize,
 }
 
 impl CurveFigure {
-    /// An empty figure.
-    pub fn new() -> Self {
-        Self { series: Vec::new() }
+    /// An empty figure titled `title`, its value axis labelled `y_label`.
+    pub fn new(title: &str, y_label: &str) -> Self {
+        Self { title: title.to_owned(), y_label: y_label.to_owned(), series: Vec::new() }
     }
 
-    /// Adds a series in palette colour `colour`; non-positive values are left out.
-    pub fn series(&mut self, points: &[(f64, f64)], colour: usize) -> &mut Self {
-        let kept = points.iter().filter(|p| p.1 > 0.0).map(|&(x, y)| (x, y.log10())).collect();
-        self.series.push((kept, colour));
+    /// Adds a series called `name` in palette colour `colour`; non-positive values are left out
+    /// (a log axis has no place for them).
+    pub fn series(&mut self, name: &str, points: &[(f64, f64)], colour: usize) -> &mut Self {
+        let kept = points.iter().filter(|p| p.1 > 0.0 && p.1.is_finite());
+        let points = kept.map(|&(x, y)| (x, y.log10())).collect();
+        self.series.push(Series { name: name.to_owned(), points, colour });
         self
     }
 
-    /// Writes the PNG (640 × 400).
+    /// Writes the PNG (800 × 500). The value axis runs in log₁₀ of the values, its ticks labelled
+    /// with the values themselves.
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
-        let all = self.series.iter().flat_map(|s| s.0.iter());
+        let all = self.series.iter().flat_map(|s| s.points.iter());
         let (mut x1, mut y0, mut y1) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
         for &(x, y) in all {
             x1 = x1.max(x);
@@ -199,27 +296,41 @@ impl CurveFigure {
         if !y0.is_finite() {
             bail!("{}: no positive values to plot", path.display());
         }
-        let pad = ((y1 - y0) * 0.05).max(1e-3);
-        render_png(path, (640, 400), |area| {
+        let pad = ((y1 - y0) * 0.05).max(0.05);
+        let (lo, hi) = (y0 - pad, y1 + pad);
+        render_png(path, (800, 500), |area| {
             area.fill(&WHITE)?;
             let mut chart = ChartBuilder::on(area)
+                .caption(&self.title, (FONT, 22))
                 .margin(16)
-                .build_cartesian_2d(0.0..x1, (y0 - pad)..(y1 + pad))?;
+                .x_label_area_size(44)
+                .y_label_area_size(72)
+                .build_cartesian_2d(0.0..x1, lo..hi)?;
             chart
-                .plotting_area()
-                .draw(&Rectangle::new([(0.0, y0 - pad), (x1, y1 + pad)], BLACK.stroke_width(1)))?;
-            for (points, colour) in &self.series {
-                let style = palette(*colour).stroke_width(2);
-                chart.draw_series(std::iter::once(PathElement::new(points.clone(), style)))?;
+                .configure_mesh()
+                .x_desc("training step")
+                .y_desc(self.y_label.as_str())
+                .label_style((FONT, 14))
+                .axis_desc_style((FONT, 16))
+                .x_label_formatter(&|x| format!("{x:.0}"))
+                .y_label_formatter(&|y| significant(10f64.powf(*y)))
+                .draw()?;
+            for s in &self.series {
+                let style = palette(s.colour).stroke_width(2);
+                chart
+                    .draw_series(LineSeries::new(s.points.iter().copied(), style))?
+                    .label(s.name.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], style));
             }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .label_font((FONT, 14))
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()?;
             Ok(())
         })
-    }
-}
-
-impl Default for CurveFigure {
-    fn default() -> Self {
-        Self::new()
     }
 }
 
@@ -272,13 +383,13 @@ mod tests {
         let maze = Maze::by_name("maze2d-umaze")?;
         let dir = tempfile::tempdir()?;
         let path = dir.path().join("nested/folder/umaze.png");
-        let mut figure = MazeFigure::new(&maze.grid);
+        let mut figure = MazeFigure::new(&maze.grid, "maze2d-umaze", "paths", "plans");
         figure.trajectory(&TRAJECTORY, 0).subgoals(&SUBGOALS, 3);
         figure.save(&path)?;
 
         let img = Decoded::read(&path)?;
-        let (cols, rows) = (maze.grid.cols() as u32, maze.grid.rows() as u32);
-        assert_eq!((img.width, img.height), (cols * CELL_PX, rows * CELL_PX));
+        let rows = maze.grid.rows() as u32;
+        assert_eq!(img.height, MAZE_TOP + rows * CELL_PX + MAZE_BOTTOM);
         assert_eq!(figure.size(), (img.width, img.height));
 
         // (2, 1) is a wall; (1, 1) is free and far from every layer.
@@ -306,9 +417,17 @@ mod tests {
     #[test]
     fn x_grows_downward_and_y_rightward() {
         let px = CELL_PX as i32;
-        assert_eq!(MazeFigure::pixel([0.0, 0.0]), (px / 2, px / 2));
-        assert_eq!(MazeFigure::pixel([2.0, 1.0]), (px + px / 2, 2 * px + px / 2));
-        assert_eq!(MazeFigure::pixel([-0.5, -0.5]), (0, 0));
+        let (l, t) = (MAZE_LEFT as i32, MAZE_TOP as i32);
+        assert_eq!(MazeFigure::pixel([0.0, 0.0]), (l + px / 2, t + px / 2));
+        assert_eq!(MazeFigure::pixel([2.0, 1.0]), (l + px + px / 2, t + 2 * px + px / 2));
+        assert_eq!(MazeFigure::pixel([-0.5, -0.5]), (l, t));
+    }
+
+    #[test]
+    fn tick_labels_keep_two_significant_digits() {
+        let labels: Vec<String> =
+            [0.0316, 0.1, 0.5, 3.162, 42.0, 0.00316, 2e5].map(significant).into();
+        assert_eq!(labels, ["0.032", "0.10", "0.50", "3.2", "42", "3.2e-3", "2.0e5"]);
     }
 
     #[test]
@@ -320,7 +439,7 @@ mod tests {
     fn save_rejects_other_formats_and_names_the_path() -> anyhow::Result<()> {
         let maze = Maze::by_name("maze2d-umaze")?;
         let dir = tempfile::tempdir()?;
-        let figure = MazeFigure::new(&maze.grid);
+        let figure = MazeFigure::new(&maze.grid, "maze2d-umaze", "paths", "plans");
 
         let jpg = dir.path().join("umaze.jpg");
         let err = figure.save(&jpg).err().map(|e| format!("{e:#}")).unwrap_or_default();

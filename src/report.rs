@@ -256,7 +256,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
         .collect();
     // Learning curves.
     let mut curves = Vec::new();
-    let mut figure = CurveFigure::new();
+    let mut figure = CurveFigure::new(&format!("{spec_name}: training losses"), "loss (log scale)");
     let order = [
         names::TRAIN_GOAL,
         names::TRAIN_TRAJECTORY,
@@ -274,7 +274,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
         if points.is_empty() {
             continue;
         }
-        figure.series(&points, colour);
+        figure.series(name, &points, colour);
         let last = points.last().map_or(f64::NAN, |p| p.1);
         curves.push(
             json!({ "task": name, "colour": colour, "points": points.len(), "final_loss": last }),
@@ -289,7 +289,12 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     if let Ok(maze) = hdmi_sim::maps::Maze::by_name(&env) {
         let first = episodes_from.and_then(|n| task.inputs[n].summary["episodes_file"].as_str());
         if let Some(file) = first {
-            let mut fig = MazeFigure::new(&maze.grid);
+            let from = episodes_from.map(|n| &task.inputs[n].summary);
+            let what = |key: &str| from.and_then(|s| s[key].as_str()).unwrap_or("?").to_owned();
+            let title =
+                format!("{env}: {} ({}), the first test episodes", what("label"), what("protocol"));
+            let mut fig =
+                MazeFigure::new(&maze.grid, &title, "executed path", "first subgoal plan");
             for (i, rec) in read_jsonl(Path::new(file)).iter().enumerate() {
                 let Ok(r) = serde_json::from_value::<EpisodeRecord>(rec.clone()) else { continue };
                 if r.path.is_empty() {
@@ -520,14 +525,11 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
         );
     }
     let _ = writeln!(s, "\n## Figures\n");
-    let colours = ["blue", "orange", "green", "red", "purple"];
     for c in report["learning_curves"].as_array().into_iter().flatten() {
-        let i = c["colour"].as_u64().unwrap_or(0) as usize;
         let _ = writeln!(
             s,
-            "- learning curve of `{}` in {} (log₁₀ loss; final {:.4})",
+            "- learning curve of `{}` (final loss {:.4})",
             c["task"].as_str().unwrap_or("?"),
-            colours.get(i).unwrap_or(&"?"),
             c["final_loss"].as_f64().unwrap_or(f64::NAN)
         );
     }

@@ -160,7 +160,9 @@ fn show(args: ShowArgs) -> Result<()> {
     let maze = hdmi_sim::maps::Maze::by_name(&map)?;
     let s = arrays.state_dim;
     let xy = |rows: &[f32]| rows.chunks(s).map(|r| [r[0], r[1]]).collect::<Vec<_>>();
-    let mut figure = MazeFigure::new(&maze.grid);
+    let title = format!("{map}: subgoal sequence {}", args.sequence);
+    let mut figure =
+        MazeFigure::new(&maze.grid, &title, "dataset segments toward it", "the subgoal sequence");
     // Trajectories: runs of this sequence's segments; a run ends where the subgoal index stops
     // increasing.
     let mut drawn = 0;
