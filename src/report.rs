@@ -24,6 +24,7 @@ use hdmi_shared::agent::{Executor, TaskContext};
 use hdmi_shared::runtime::Assignment;
 use hdmi_shared::task::{TaskError, TaskKind, names};
 use hdmi_workers::evaluate::{EpisodeRecord, Split, mean_stderr};
+use hdmi_workers::planner::AimCounts;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
@@ -139,6 +140,9 @@ struct Row {
     seed_means: Vec<f64>,
     /// Episodes that reached the goal (none counted for the reference rows).
     reached: Option<u64>,
+    /// Over its episodes, the steps whose action followed a plan and those that aimed at the
+    /// plan's inpainted end (its subgoal or goal) rather than a planned state.
+    aims: AimCounts,
 }
 
 fn read_jsonl(path: &Path) -> Vec<Value> {
@@ -171,7 +175,8 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     // Scores: evaluation shards grouped by (split, label, protocol), then by planning seed; the
     // test split first.
     type BySeed = BTreeMap<u64, Vec<f64>>;
-    let mut groups: BTreeMap<(Reverse<Split>, String, String), (BySeed, u64)> = BTreeMap::new();
+    type Group = (BySeed, u64, AimCounts);
+    let mut groups: BTreeMap<(Reverse<Split>, String, String), Group> = BTreeMap::new();
     let mut speed = Vec::new();
     let mut env = String::new();
     let evaluations = task.inputs.iter().filter(|(n, _)| {
@@ -194,6 +199,11 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
         let group = groups.entry((Reverse(split), label, protocol)).or_default();
         group.0.entry(seed).or_default().extend(scores);
         group.1 += s.get("reached_goal").and_then(Value::as_u64).unwrap_or(0);
+        // Summaries written before aims were counted have none.
+        let aims: AimCounts =
+            s.get("aims").and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default();
+        group.2.decisions += aims.decisions;
+        group.2.at_end += aims.at_end;
         speed.push(json!({
             "task": name,
             "env_steps_per_second": s.get("env_steps_per_second"),
@@ -204,12 +214,12 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     }
     let mut rows: Vec<Row> = groups
         .into_iter()
-        .map(|((Reverse(split), label, protocol), (by_seed, reached))| {
+        .map(|((Reverse(split), label, protocol), (by_seed, reached, aims))| {
             let scores: Vec<f64> = by_seed.values().flatten().copied().collect();
             let seed_means = by_seed.values().map(|s| mean_stderr(s).0).collect();
             let (mean, stderr) = mean_stderr(&scores);
             let (split, reached, episodes) = (Some(split), Some(reached), scores.len());
-            Row { label, protocol, split, mean, stderr, episodes, seed_means, reached }
+            Row { label, protocol, split, mean, stderr, episodes, seed_means, reached, aims }
         })
         .collect();
     let mut reference = Value::Null;
@@ -237,6 +247,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
                     episodes: st.get("episodes").and_then(Value::as_u64).unwrap_or(0) as usize,
                     seed_means: Vec::new(),
                     reached: None,
+                    aims: AimCounts::default(),
                 });
             }
         }
@@ -320,6 +331,9 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
             if let Some(reached) = r.reached {
                 row["reached_goal"] = json!(reached);
             }
+            if r.aims.decisions > 0 {
+                row["aims"] = json!(r.aims);
+            }
             if r.seed_means.len() > 1 {
                 let (mean, stderr) = mean_stderr(&r.seed_means);
                 row["planning_seeds"] = json!({ "means": r.seed_means, "mean": mean, "stderr": stderr });
@@ -402,9 +416,9 @@ fn score_table(env: &str, rows: &[&Row], published: bool) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "| Protocol | Row | Over planning seeds | Seeds' means | Episodes pooled | Episodes | Reached the goal |"
+        "| Protocol | Row | Over planning seeds | Seeds' means | Episodes pooled | Episodes | Reached the goal | Aimed at the plan's end |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
     for r in rows {
         let (over_seeds, means) = if r.seed_means.len() > 1 {
             let (mean, stderr) = mean_stderr(&r.seed_means);
@@ -415,9 +429,15 @@ fn score_table(env: &str, rows: &[&Row], published: bool) -> String {
         };
         let pooled = fmt_score(r.mean, r.stderr);
         let reached = r.reached.map_or("—".to_owned(), |n| n.to_string());
+        let aims = match r.aims {
+            AimCounts { decisions: 0, .. } => "—".to_owned(),
+            AimCounts { decisions, at_end } => {
+                format!("{:.0} %", 100.0 * at_end as f64 / decisions as f64)
+            }
+        };
         let _ = writeln!(
             s,
-            "| {} | {} | {over_seeds} | {means} | {pooled} | {} | {reached} |",
+            "| {} | {} | {over_seeds} | {means} | {pooled} | {} | {reached} | {aims} |",
             r.protocol, r.label, r.episodes
         );
     }
@@ -432,7 +452,7 @@ fn score_table(env: &str, rows: &[&Row], published: bool) -> String {
             .zip(v)
             {
                 let score = fmt_score(*m, *e);
-                let _ = writeln!(s, "| {protocol} | {name} | {score} | — | — | — | — |");
+                let _ = writeln!(s, "| {protocol} | {name} | {score} | — | — | — | — | — |");
             }
         }
     }
@@ -462,7 +482,9 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
          several planning seeds: the mean ± standard error over the seeds' means (the paper's \
          measure), and beside it over all their episodes pooled.{published} Reference rows (the \
          random policy, D4RL's controller recipe, the re-planning expert) are measured on this \
-         env over their own episodes.\n"
+         env over their own episodes. \"Aimed at the plan's end\": the share of a row's \
+         plan-following steps whose aim point was its plan's inpainted end (the subgoal, or for \
+         the flat rows the goal) rather than a state its model planned.\n"
     );
     let test: Vec<&Row> = rows.iter().filter(|r| r.split != Some(Split::Validation)).collect();
     s.push_str(&score_table(env, &test, true));

@@ -511,6 +511,10 @@ fn hdmi_run_drives_the_shipped_smoke_job_with_local_processes() {
     let (oracle, untrained) = (row("HDMI (oracle_waypoint)"), row("HDMI (untrained)"));
     assert_eq!(oracle["reached_goal"], 4, "{oracle}");
     assert!(oracle["mean"].as_f64().unwrap() > untrained["mean"].as_f64().unwrap() + 50.0);
+    // How often the flat baseline aimed at its inpainted goal: counted over its steps.
+    let aims = &row("Flat diffuser")["aims"];
+    assert!(aims["decisions"].as_u64().unwrap() >= aims["at_end"].as_u64().unwrap(), "{aims}");
+    assert!(aims["decisions"].as_u64().unwrap() > 0, "{aims}");
     let curves: Vec<&str> = json["learning_curves"]
         .as_array()
         .unwrap()

@@ -31,8 +31,8 @@ use serde::{Deserialize, Serialize};
 use crate::kinds::{CurvePoint, EvalSummary, Evaluate, ScoreMetric, TrainSummary};
 use crate::oracle::{MazeCells, OraclePlanner};
 use crate::planner::{
-    ActionRule, FlatPlanner, FlatPlannerConfig, HdmiPlanner, HdmiPlannerConfig, Levels, Policy,
-    Weights,
+    ActionRule, AimCounts, FlatPlanner, FlatPlannerConfig, HdmiPlanner, HdmiPlannerConfig, Levels,
+    Policy, Weights,
 };
 use crate::task_io::Pin;
 use crate::train::{Flat, InverseLearner, Learner, LevelDiffuser, Loaded, load_ema, load_initial};
@@ -291,6 +291,7 @@ struct Episodes {
     steps: usize,
     seconds: f64,
     reached_goal: usize,
+    aims: AimCounts,
     sim_actor: String,
     route: Route,
 }
@@ -363,9 +364,12 @@ fn run_episodes(
     let seconds = started.elapsed().as_secs_f64();
     let refs = spec.ref_scores();
     let score = |r: f64| refs.normalize(r);
+    let mut aims = AimCounts::default();
     let records: Vec<EpisodeRecord> = (0..b)
         .map(|i| {
             let trace = policy.trace(i);
+            aims.decisions += trace.aims.decisions;
+            aims.at_end += trace.aims.at_end;
             EpisodeRecord {
                 episode: spec.first_episode + i,
                 start: opened.observations[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
@@ -380,7 +384,7 @@ fn run_episodes(
         })
         .collect();
     let reached_goal = first_reward.iter().filter(|r| r.is_some()).count();
-    Ok(Episodes { records, steps: t, seconds, reached_goal, sim_actor: sim.id, route })
+    Ok(Episodes { records, steps: t, seconds, reached_goal, aims, sim_actor: sim.id, route })
 }
 
 /// Writes `episodes.jsonl` and returns the task's summary of `run`.
@@ -402,6 +406,7 @@ fn summarize(task: &Assignment, spec: &EvalSpec, run: &Episodes) -> Result<EvalS
         stderr,
         scores,
         reached_goal: run.reached_goal,
+        aims: run.aims,
         sim_actor: run.sim_actor.clone(),
         route: if run.route == Route::SharedMemory { "iceoryx2" } else { "zenoh" }.to_owned(),
         env_steps_per_second: (t * spec.episodes) as f64 / seconds,

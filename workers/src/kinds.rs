@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::evaluate::{EvalSpec, Protocol, Split};
 use crate::hierarchy::ExtractConfig;
+use crate::planner::AimCounts;
 use crate::train::{LevelConfig, TrainConfig};
 
 hdmi_shared::task_kinds! {
@@ -223,6 +224,10 @@ pub struct EvalSummary {
     pub scores: Vec<f64>,
     /// Episodes that reached the goal.
     pub reached_goal: usize,
+    /// Over its episodes: the steps whose action followed a plan, and those that aimed at the
+    /// plan's inpainted end (unset in summaries written before it was counted).
+    #[serde(default)]
+    pub aims: AimCounts,
     /// The sim actor that stepped them.
     pub sim_actor: String,
     /// `iceoryx2` or `zenoh`.
@@ -364,6 +369,7 @@ mod tests {
             stderr: 5.0,
             scores: vec![45.0, 55.0],
             reached_goal: 2,
+            aims: AimCounts { decisions: 30, at_end: 3 },
             sim_actor: "sim-a".into(),
             route: "iceoryx2".into(),
             env_steps_per_second: 1e4,

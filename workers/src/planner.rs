@@ -221,6 +221,27 @@ pub struct Trace {
     pub reached: Vec<[f32; 2]>,
     /// Goal-level and trajectory-level samplings.
     pub plans: [usize; 2],
+    /// Steps whose action followed a plan (not holding the goal), and of those, the steps whose
+    /// aim point was the plan's inpainted end (the subgoal or goal, or past the plan's end)
+    /// rather than a state the model planned.
+    #[serde(default)]
+    pub aims: AimCounts,
+}
+
+/// How often a planner's aim point was a planned state, and how often its plan's inpainted end.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct AimCounts {
+    /// Steps whose action followed a plan.
+    pub decisions: usize,
+    /// Of those, the steps that aimed at the plan's inpainted end.
+    pub at_end: usize,
+}
+
+impl AimCounts {
+    fn count(&mut self, at_end: bool) {
+        self.decisions += 1;
+        self.at_end += usize::from(at_end);
+    }
 }
 
 /// A batched policy: one call advances every env.
@@ -794,6 +815,8 @@ impl Policy for HdmiPlanner {
         self.plan_trajectories(&traj_rows);
         // The planned next state of each env, then the action toward it.
         let mut next = Vec::with_capacity(b * s);
+        // For each env following its plan (not holding), whether it aims at the plan's end.
+        let mut aims_at_end = Vec::with_capacity(b);
         let lookahead = self.cfg.lookahead;
         for (i, e) in self.envs.iter().enumerate() {
             if e.holding {
@@ -802,16 +825,20 @@ impl Policy for HdmiPlanner {
             }
             let reach =
                 if self.cfg.action == ActionRule::InverseDynamics { self.inverse_gap } else { 1 };
-            let mut at = (e.traj_prefix + e.traj_age + reach - 1).min(e.traj_plan.len() / s - 1);
+            let end = e.traj_plan.len() / s - 1;
+            let mut at = (e.traj_prefix + e.traj_age + reach - 1).min(end);
             if lookahead > 0.0 {
                 let p = [observations[i * s], observations[i * s + 1]];
                 let position = |x: &[f32]| self.position(x);
                 at = lookahead_index(&e.traj_plan, s, at, p, lookahead, position);
             }
             next.extend_from_slice(&e.traj_plan[at * s..(at + 1) * s]);
+            aims_at_end.push(at == end);
         }
-        for e in self.envs.iter_mut().filter(|e| !e.holding) {
+        let following = self.envs.iter_mut().filter(|e| !e.holding);
+        for (e, at_end) in following.zip(aims_at_end) {
             e.traj_age += 1;
+            e.trace.aims.count(at_end);
         }
         let now: Vec<f32> = obs.concat();
         match self.cfg.action {
@@ -1019,6 +1046,7 @@ impl Policy for FlatPlanner {
                 let at = [observations[i * s], observations[i * s + 1]];
                 t = lookahead_index(p, s, t, at, self.cfg.lookahead, |x| [x[0], x[1]]);
             }
+            self.traces[i].aims.count(t >= h - 1);
             if t < h {
                 targets.extend_from_slice(&p[t * s..(t + 1) * s]);
             } else {

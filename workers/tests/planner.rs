@@ -563,3 +563,29 @@ fn without_a_trajectory_level_the_plan_is_the_straight_line_to_the_subgoal() {
     }
     assert_eq!(p.trace(0).plans[1], 0, "the trajectory diffuser never ran");
 }
+
+#[test]
+fn the_trace_counts_the_steps_that_aim_at_the_plans_inpainted_end() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    let (obs, goal) = ([1.5, 1.5, 0.1, -0.1], [2.8, 2.8]);
+    // Re-planned every step, the next planned state is never the plan's end; with a lookahead
+    // longer than any plan, every step aims at the end (the subgoal).
+    for (lookahead, at_end) in [(0.0, 0), (100.0, 3)] {
+        let action = ActionRule::Waypoint;
+        let cfg = HdmiPlannerConfig {
+            goal: ddim(),
+            trajectory: ddim(),
+            action,
+            lookahead,
+            ..Default::default()
+        };
+        let mut p = planner(dir.path(), cfg);
+        p.reset(&obs, &goal).unwrap();
+        for _ in 0..3 {
+            p.act(&obs).unwrap();
+        }
+        let aims = p.trace(0).aims;
+        assert_eq!((aims.decisions, aims.at_end), (3, at_end), "lookahead {lookahead}");
+    }
+}
