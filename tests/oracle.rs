@@ -2,6 +2,8 @@
 //! controller rules, its shortest path over the free cells reaches the goal from every start cell
 //! of D4RL's maps.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test
+
 use hdmi_sim::{CompiledMaze, Maze2dEnv};
 use hdmi_workers::oracle::{MazeCells, OraclePlanner};
 use hdmi_workers::planner::{ActionRule, HdmiPlannerConfig, Levels, Policy};

@@ -153,8 +153,7 @@ pub fn walk(route: &[[f32; 2]], speed: f32, steps: usize) -> Vec<f32> {
     for k in 0..=steps {
         let mut travel = if k == 0 { 0.0 } else { ds };
         // Move `travel` on from where state k − 1 stood.
-        loop {
-            let Some((a, b)) = route.get(leg).zip(route.get(leg + 1)) else { break };
+        while let Some((a, b)) = route.get(leg).zip(route.get(leg + 1)) {
             let len = (b[0] - a[0]).hypot(b[1] - a[1]);
             if along + travel <= len {
                 along += travel;
