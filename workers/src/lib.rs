@@ -16,6 +16,8 @@
 //! - [`error`]: the crate's error type.
 //!
 //! - [`planner`]: HDMI's batched hierarchical planner (Alg. 3/5) and the flat baseline planner;
+//! - [`oracle`]: the reference rows' oracle planner, the shortest path over the maze's free cells
+//!   fed to an action rule;
 //! - [`evaluate`]: the `evaluate` task (a planner on the worker, episodes on a sim actor);
 //! - [`kinds`]: the worker's task kinds: names, specs and summaries;
 //! - `task_io`: how tasks read their inputs and publish their checkpoints;
