@@ -91,6 +91,43 @@ impl Grid {
         self.cells[row * self.cols + col] = cell;
     }
 
+    /// The fewest moves (to a neighbouring free cell, four neighbours) from `from` to every cell,
+    /// row-major; `None` for walls and cells it cannot reach.
+    pub fn moves_from(&self, from: (usize, usize)) -> Vec<Option<usize>> {
+        let mut moves = vec![None; self.cells.len()];
+        if !self.get(from.0 as i64, from.1 as i64).is_free() {
+            return moves;
+        }
+        moves[from.0 * self.cols + from.1] = Some(0);
+        let mut queue = std::collections::VecDeque::from([from]);
+        while let Some((r, c)) = queue.pop_front() {
+            let here = moves[r * self.cols + c].unwrap_or(0);
+            for (dr, dc) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
+                let (nr, nc) = (r as i64 + dr, c as i64 + dc);
+                if self.get(nr, nc).is_free() {
+                    let i = nr as usize * self.cols + nc as usize;
+                    if moves[i].is_none() {
+                        moves[i] = Some(here + 1);
+                        queue.push_back((nr as usize, nc as usize));
+                    }
+                }
+            }
+        }
+        moves
+    }
+
+    /// Whether a straight run of free cells (one row or one column) joins `a` and `b`.
+    pub fn straight_corridor(&self, a: (usize, usize), b: (usize, usize)) -> bool {
+        let free = |r: usize, c: usize| self.get(r as i64, c as i64).is_free();
+        if a.0 == b.0 {
+            (a.1.min(b.1)..=a.1.max(b.1)).all(|c| free(a.0, c))
+        } else if a.1 == b.1 {
+            (a.0.min(b.0)..=a.0.max(b.0)).all(|r| free(r, a.1))
+        } else {
+            false
+        }
+    }
+
     /// All cells in row-major order with their coordinates.
     pub fn cells(&self) -> impl Iterator<Item = (usize, usize, Cell)> + '_ {
         self.cells.iter().enumerate().map(|(i, &cell)| (i / self.cols, i % self.cols, cell))
@@ -265,6 +302,10 @@ pub struct MapSpec {
     pub tiles: usize,
     /// Episode length limit of the base layout (multiplied by `tiles`).
     pub base_time_limit: usize,
+    /// Bumped whenever the map's definition (its grid, goal or start cells) changes: the specs
+    /// of the tasks that run on it carry it, so their content keys change with the map. 0 for
+    /// D4RL's maps; 1 for the long-horizon maps since their goal moved far from the start tile.
+    pub revision: u32,
     /// Whether D4RL's published reference scores normalize this map's returns. False for
     /// `maze2d-open`: its published values come from D4RL's v0 env and cannot be reproduced by the
     /// v1 semantics every map here follows (see `ref_scores`).
@@ -279,6 +320,7 @@ pub const MAPS: &[MapSpec] = &[
         layout: Layout::Open,
         tiles: 1,
         base_time_limit: 150,
+        revision: 0,
         d4rl_normalizes: false,
     },
     MapSpec {
@@ -287,6 +329,7 @@ pub const MAPS: &[MapSpec] = &[
         layout: Layout::UMaze,
         tiles: 1,
         base_time_limit: 300,
+        revision: 0,
         d4rl_normalizes: true,
     },
     MapSpec {
@@ -295,6 +338,7 @@ pub const MAPS: &[MapSpec] = &[
         layout: Layout::Medium,
         tiles: 1,
         base_time_limit: 600,
+        revision: 0,
         d4rl_normalizes: true,
     },
     MapSpec {
@@ -303,6 +347,7 @@ pub const MAPS: &[MapSpec] = &[
         layout: Layout::Large,
         tiles: 1,
         base_time_limit: 800,
+        revision: 0,
         d4rl_normalizes: true,
     },
     MapSpec {
@@ -311,6 +356,7 @@ pub const MAPS: &[MapSpec] = &[
         layout: Layout::UMazeEval,
         tiles: 1,
         base_time_limit: 300,
+        revision: 0,
         d4rl_normalizes: true,
     },
     MapSpec {
@@ -319,6 +365,7 @@ pub const MAPS: &[MapSpec] = &[
         layout: Layout::MediumEval,
         tiles: 1,
         base_time_limit: 600,
+        revision: 0,
         d4rl_normalizes: true,
     },
     MapSpec {
@@ -327,6 +374,7 @@ pub const MAPS: &[MapSpec] = &[
         layout: Layout::LargeEval,
         tiles: 1,
         base_time_limit: 800,
+        revision: 0,
         d4rl_normalizes: true,
     },
     MapSpec {
@@ -335,6 +383,7 @@ pub const MAPS: &[MapSpec] = &[
         layout: Layout::UMaze,
         tiles: 3,
         base_time_limit: 300,
+        revision: 1,
         d4rl_normalizes: false,
     },
     MapSpec {
@@ -343,6 +392,7 @@ pub const MAPS: &[MapSpec] = &[
         layout: Layout::Medium,
         tiles: 2,
         base_time_limit: 600,
+        revision: 1,
         d4rl_normalizes: false,
     },
     MapSpec {
@@ -351,6 +401,7 @@ pub const MAPS: &[MapSpec] = &[
         layout: Layout::Large,
         tiles: 2,
         base_time_limit: 800,
+        revision: 1,
         d4rl_normalizes: false,
     },
 ];
@@ -408,7 +459,7 @@ impl Maze {
 
     fn from_spec(spec: MapSpec, reward: RewardKind) -> Self {
         let base = Grid::parse(spec.layout.lines()).expect("built-in layouts parse");
-        let grid = if spec.tiles > 1 { base.tiled(spec.tiles) } else { base };
+        let grid = if spec.tiles > 1 { far_goal(base.tiled(spec.tiles), &base) } else { base };
         let goal = grid.goal_cells()[0];
         let name = match reward {
             RewardKind::Sparse => spec.name.to_owned(),
@@ -453,6 +504,41 @@ impl Maze {
     }
 }
 
+/// The long-horizon map `tiled` (tiles of `base`, the last one holding its `G`) with its goal
+/// moved where DESIGN.md §4 asks: to the last tile's free cell farthest, on average, from the
+/// start region (the first tile's free cells, a shared border column counting to the tile on its
+/// right), among the cells no straight corridor joins to a start cell; the first such cell in
+/// row-major order on a tie. The mirrored goal lies next to a seam, a few moves from the start.
+fn far_goal(mut tiled: Grid, base: &Grid) -> Grid {
+    let stride = base.cols - 1;
+    let tiles = (tiled.cols - 1) / stride;
+    let free: Vec<(usize, usize)> =
+        tiled.cells().filter(|c| c.2.is_free()).map(|(r, c, _)| (r, c)).collect();
+    let starts: Vec<(usize, usize)> = free.iter().copied().filter(|&(_, c)| c < stride).collect();
+    let mut best: Option<((usize, usize), usize)> = None;
+    for &cell in free.iter().filter(|&&(_, c)| c > (tiles - 1) * stride) {
+        if starts.iter().any(|&s| tiled.straight_corridor(s, cell)) {
+            continue;
+        }
+        let moves = tiled.moves_from(cell);
+        let Some(total) =
+            starts.iter().map(|&(r, c)| moves[r * tiled.cols + c]).sum::<Option<usize>>()
+        else {
+            continue;
+        };
+        if best.is_none_or(|(_, b)| total > b) {
+            best = Some((cell, total));
+        }
+    }
+    if let Some(((r, c), _)) = best {
+        for (gr, gc) in tiled.goal_cells() {
+            tiled.set(gr, gc, Cell::Empty);
+        }
+        tiled.set(r, c, Cell::Goal);
+    }
+    tiled
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -487,15 +573,17 @@ mod tests {
     #[test]
     fn umaze_3_tiles_mirror_and_open_the_shared_walls() {
         let m = Maze::by_name("maze2d-umaze-3").unwrap();
+        // The goal: the last tile's cell farthest from the first tile with no straight corridor
+        // to it (the mirrored goal (1, 9) has one, along row 1).
         let expected = "\
 #############
-#OOOOOOOOGOO#
-###OOO#####O#
+#OOOOOOOOOOO#
+###OOO#####G#
 #OOOOOOOOOOO#
 #############
 ";
         assert_eq!(m.grid.to_text(), expected);
-        assert_eq!(m.goal, (1, 9));
+        assert_eq!(m.goal, (2, 11));
         assert_eq!(m.time_limit, 900);
         // Resets start in the first tile only (columns 0..4).
         assert!(m.reset_cells.iter().all(|&(_, c)| c < 4));
@@ -518,6 +606,34 @@ mod tests {
         let m = Maze::by_name("maze2d-medium-2").unwrap();
         assert_eq!((m.grid.rows(), m.grid.cols()), (8, 15));
         assert_eq!(m.time_limit, 1200);
+    }
+
+    #[test]
+    fn long_horizon_maps_are_twice_as_long_with_no_straight_corridor_to_the_goal() {
+        // The mean fewest moves from a reset cell to the goal cell (DESIGN.md §4).
+        let mean_moves = |m: &Maze| {
+            let moves = m.grid.moves_from(m.goal);
+            let total: usize =
+                m.reset_cells.iter().map(|&(r, c)| moves[r * m.grid.cols() + c].unwrap()).sum();
+            total as f64 / m.reset_cells.len() as f64
+        };
+        for (long, base, expected) in [
+            ("maze2d-umaze-3", "maze2d-umaze", 10.0),
+            ("maze2d-medium-2", "maze2d-medium", 13.88),
+            ("maze2d-large-2", "maze2d-large", 25.65),
+        ] {
+            let (m, b) = (Maze::by_name(long).unwrap(), Maze::by_name(base).unwrap());
+            let (ours, theirs) = (mean_moves(&m), mean_moves(&b));
+            assert!(ours >= 2.0 * theirs, "{long}: {ours} moves against {base}'s {theirs}");
+            assert!((ours - expected).abs() < 0.01, "{long}: {ours}");
+            for &start in &m.reset_cells {
+                assert!(!m.grid.straight_corridor(start, m.goal), "{long}: from {start:?}");
+            }
+            assert_eq!(m.grid.goal_cells(), [m.goal], "{long}: one goal");
+        }
+        // The base maps: every free cell starts; D4RL's medium is 6.35 moves on average.
+        let medium = Maze::by_name("maze2d-medium").unwrap();
+        assert!((mean_moves(&medium) - 6.35).abs() < 0.01);
     }
 
     #[test]

@@ -19,6 +19,10 @@
 //! published 0.01 / 20.66 are not reproduced by either semantics (ours: 8.7 / 121.8 on v1, 5.1 / 121.6
 //! with v0 resets; an open room lets the controller reach the goal in ~30 of its 150 steps), so its
 //! returns are normalized with our values.
+//!
+//! The long-horizon maps (revision 1: their goal far from the start tile, DESIGN.md §4) are
+//! normalized by the random policy and the re-planning expert (see [`normalizing`]): there D4RL's
+//! recipe, whose controller plans once, scores about as the random policy does.
 
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -63,9 +67,9 @@ pub const MEASURED: &[(&str, f64, f64, f64)] = &[
     ("maze2d-eval-umaze", 34.33, 153.55, 223.18),
     ("maze2d-eval-medium", 13.02, 230.52, 433.52),
     ("maze2d-eval-large", 8.94, 340.98, 571.36),
-    ("maze2d-umaze-3", 7.24, 767.51, 696.17),
-    ("maze2d-medium-2", 9.05, 552.61, 974.24),
-    ("maze2d-large-2", 7.66, 640.55, 1250.84),
+    ("maze2d-umaze-3", 6.72, 6.72, 645.66),
+    ("maze2d-medium-2", 0.00, 476.07, 809.30),
+    ("maze2d-large-2", 0.00, 8.69, 885.21),
     ("maze2d-open-dense", 36.51, 127.42, 115.20),
     ("maze2d-umaze-dense", 67.07, 197.79, 235.08),
     ("maze2d-medium-dense", 37.53, 280.98, 439.75),
@@ -73,9 +77,9 @@ pub const MEASURED: &[(&str, f64, f64, f64)] = &[
     ("maze2d-eval-umaze-dense", 73.85, 187.37, 234.21),
     ("maze2d-eval-medium-dense", 34.63, 260.39, 445.32),
     ("maze2d-eval-large-dense", 42.41, 366.40, 592.00),
-    ("maze2d-umaze-3-dense", 37.44, 775.66, 707.65),
-    ("maze2d-medium-2-dense", 35.86, 563.81, 989.53),
-    ("maze2d-large-2-dense", 28.76, 705.07, 1265.26),
+    ("maze2d-umaze-3-dense", 32.37, 9.46, 664.75),
+    ("maze2d-medium-2-dense", 2.12, 488.41, 835.04),
+    ("maze2d-large-2-dense", 0.44, 10.03, 909.95),
 ];
 
 impl Maze {
@@ -92,7 +96,7 @@ impl Maze {
     /// The scores that normalize returns: D4RL's published values for D4RL's v1 maps, ours
     /// otherwise (DESIGN.md §4; `maze2d-open` uses ours, see [`crate::maps::MapSpec::d4rl_normalizes`]).
     pub fn normalizing_scores(&self) -> Option<RefScores> {
-        if self.spec.d4rl_normalizes { self.d4rl_scores() } else { self.our_scores() }
+        normalizing(&self.name)
     }
 
     /// D4RL's normalized score of `ret` ([`RefScores::normalize`]), or `None` when the map has no reference scores yet.
@@ -102,11 +106,22 @@ impl Maze {
 }
 
 /// The reference returns that normalize a map's scores: D4RL's published values where they apply
-/// to this env (the v1 maps), else ours (`maze2d-open`, the tiled maps).
+/// to this env (the v1 maps), else ours: on `maze2d-open` D4RL's recipe, and on the long-horizon
+/// maps the random policy and the **re-planning expert**. D4RL's recipe reuses one controller that
+/// plans only in its first episode; from any other start it drives at the goal through the walls,
+/// which on a map whose goal is far round corners scores no better than random (6.72 against
+/// 6.72 on `maze2d-umaze-3`, 8.69 against 0 on `maze2d-large-2`): no scale to normalize by.
 pub fn normalizing(name: &str) -> Option<RefScores> {
     let base = name.strip_suffix("-dense").unwrap_or(name);
-    let d4rl = crate::maps::MAPS.iter().any(|m| m.name == base && m.d4rl_normalizes);
-    if d4rl { published(name) } else { measured(name) }
+    let spec = crate::maps::MAPS.iter().find(|m| m.name == base)?;
+    if spec.d4rl_normalizes {
+        published(name)
+    } else if spec.tiles > 1 {
+        let (min, max) = (measured(name)?.min, measured_expert(name)?);
+        Some(RefScores { min, max })
+    } else {
+        measured(name)
+    }
 }
 
 /// Our measured REF_MIN / REF_MAX.

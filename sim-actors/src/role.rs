@@ -16,7 +16,7 @@ use hdmi_shared::task::{DatasetSummary, TaskError, TaskKind};
 use serde::{Deserialize, Serialize};
 
 use crate::ref_scores::ReturnStats;
-use crate::{CompiledMaze, GeneratorConfig, generate};
+use crate::{CompiledMaze, GeneratorConfig, Maze, generate};
 
 /// Task kinds of [`SimExecutor`].
 pub const KINDS: [&str; 2] = [Dataset::KIND, Reference::KIND];
@@ -34,6 +34,9 @@ hdmi_shared::task_kinds! {
 pub struct ReferenceSpec {
     /// Map name.
     pub env: String,
+    /// The revision of the map's definition the task was planned for ([`crate::maps::MapSpec::revision`]).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub map_revision: u32,
     /// Episodes per policy.
     pub episodes: usize,
     /// Seed.
@@ -76,6 +79,9 @@ pub enum DatasetSpec {
     Generate {
         /// Map name.
         env: String,
+        /// The revision of the map's definition the task was planned for ([`crate::maps::MapSpec::revision`]).
+        #[serde(default, skip_serializing_if = "is_zero")]
+        map_revision: u32,
         /// Rows.
         steps: u64,
         /// Seed.
@@ -118,8 +124,8 @@ impl Executor for SimExecutor {
 fn dataset(task: &Assignment, ctx: &TaskContext) -> Result<DatasetSummary, TaskError> {
     let started = std::time::Instant::now();
     match task.spec_of::<Dataset>()? {
-        DatasetSpec::Generate { env, steps, seed, action_noise } => {
-            let compiled = CompiledMaze::by_name(&env).map_err(TaskError::failed)?;
+        DatasetSpec::Generate { env, map_revision, steps, seed, action_noise } => {
+            let compiled = compiled_at(&env, map_revision)?;
             let cfg = GeneratorConfig {
                 steps: steps as usize,
                 seed,
@@ -162,12 +168,30 @@ fn dataset(task: &Assignment, ctx: &TaskContext) -> Result<DatasetSummary, TaskE
     }
 }
 
+/// Map `env` compiled, if its definition is the `revision` the task was planned for (a task
+/// planned by another hdmi version would otherwise run on another map under the same key).
+fn compiled_at(env: &str, revision: u32) -> Result<CompiledMaze, TaskError> {
+    let maze = Maze::by_name(env).map_err(TaskError::failed)?;
+    if maze.spec.revision != revision {
+        return Err(TaskError::Failed(format!(
+            "the task was planned for revision {revision} of {env}; this sim actor has revision {} \
+             (another hdmi version)",
+            maze.spec.revision
+        )));
+    }
+    CompiledMaze::new(maze).map_err(TaskError::failed)
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
+}
+
 fn reference(task: &Assignment, ctx: &TaskContext) -> Result<ReferenceSummary, TaskError> {
     let spec = task.spec_of::<Reference>()?;
     if spec.episodes == 0 {
         return Err(TaskError::Failed("reference.episodes must be at least 1".into()));
     }
-    let compiled = CompiledMaze::by_name(&spec.env).map_err(TaskError::failed)?;
+    let compiled = compiled_at(&spec.env, spec.map_revision)?;
     let refs = crate::ref_scores::normalizing(&spec.env).ok_or_else(|| {
         TaskError::Failed(format!("{} has no reference scores to normalize with", spec.env))
     })?;
@@ -196,6 +220,7 @@ mod tests {
     fn sim_task_contracts_round_trip() {
         let spec = DatasetSpec::Generate {
             env: "maze2d-umaze".into(),
+            map_revision: 0,
             steps: 10,
             seed: 1,
             action_noise: 0.5,
@@ -207,7 +232,8 @@ mod tests {
                 "env": "maze2d-umaze", "steps": 10, "seed": 1, "action_noise": 0.5 } })
         );
         assert_eq!(serde_json::from_value::<DatasetSpec>(json).unwrap(), spec);
-        let spec = ReferenceSpec { env: "maze2d-umaze".into(), episodes: 3, seed: 2 };
+        let spec =
+            ReferenceSpec { env: "maze2d-umaze".into(), map_revision: 0, episodes: 3, seed: 2 };
         let json = serde_json::to_value(&spec).unwrap();
         assert_eq!(json, serde_json::json!({ "env": "maze2d-umaze", "episodes": 3, "seed": 2 }));
         assert_eq!(serde_json::from_value::<ReferenceSpec>(json).unwrap(), spec);
@@ -224,5 +250,21 @@ mod tests {
         let back: ReferenceSummary =
             serde_json::from_value(serde_json::to_value(&summary).unwrap()).unwrap();
         assert_eq!(back, summary);
+    }
+
+    /// A task planned for another definition of its map is refused, naming both revisions.
+    #[test]
+    fn a_task_for_another_revision_of_its_map_is_refused() {
+        assert!(compiled_at("maze2d-umaze-3", 1).is_ok());
+        let err = compiled_at("maze2d-umaze-3", 0).err().unwrap().to_string();
+        assert!(
+            err.contains("revision 0 of maze2d-umaze-3") && err.contains("revision 1"),
+            "{err}"
+        );
+        // A D4RL map is revision 0, which the spec leaves out.
+        let spec =
+            ReferenceSpec { env: "maze2d-umaze".into(), map_revision: 0, episodes: 3, seed: 2 };
+        assert!(serde_json::to_value(&spec).unwrap().get("map_revision").is_none());
+        assert!(compiled_at("maze2d-umaze", 0).is_ok());
     }
 }

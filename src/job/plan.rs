@@ -16,6 +16,12 @@ use super::config::EvaluateConfig;
 use super::validate::{Job, field, parse};
 use crate::report::{Report, ReportSpec, TEST_METRIC_PREFIX, TaskCode};
 
+/// The revision of map `env`'s definition, which the specs of tasks on it carry.
+fn map_revision(env: &str) -> Result<u32, ConfigError> {
+    let maze = hdmi_sim::Maze::by_name(env).map_err(|e| field("dataset.env", e.to_string()))?;
+    Ok(maze.spec.revision)
+}
+
 /// Plans a validated job.
 pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
     let cfg = &job.config;
@@ -24,6 +30,7 @@ pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
         let spec = match (&d.env, d.steps, &d.path) {
             (Some(env), Some(steps), _) => DatasetSpec::Generate {
                 env: env.clone(),
+                map_revision: map_revision(env)?,
                 steps,
                 seed: d.seed,
                 action_noise: d.action_noise,
@@ -216,6 +223,7 @@ fn plan_evaluation(
                 record_paths: 0,
                 planner: planner.clone(),
                 maze: maze_of(&planner),
+                map_revision: maze.spec.revision,
                 every: Some(p.every),
             };
             let name = format!("{}{slug}", names::PROGRESS_PREFIX);
@@ -262,6 +270,7 @@ fn plan_evaluation(
                             record_paths: if i == 0 { e.record_paths } else { 0 },
                             planner: planner.clone(),
                             maze: maze_of(&planner),
+                            map_revision: maze.spec.revision,
                             every: None,
                         };
                         first += episodes;
@@ -273,7 +282,9 @@ fn plan_evaluation(
             }
         }
     }
-    let reference = ReferenceSpec { env, episodes: e.reference_episodes, seed: e.seed };
+    let map_revision = maze.spec.revision;
+    let reference =
+        ReferenceSpec { env, map_revision, episodes: e.reference_episodes, seed: e.seed };
     tasks.push(TaskSpec::new::<Reference>(names::REFERENCE, &reference, &[])?);
     report_deps.push(names::REFERENCE.into());
     let report = ReportSpec {

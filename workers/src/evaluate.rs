@@ -145,6 +145,10 @@ pub struct EvalSpec {
     /// (`levels = "oracle"`) searches; empty for every other planner.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub maze: Vec<String>,
+    /// The revision of the map's definition the task was planned for (`hdmi_sim`'s
+    /// `MapSpec::revision`): its content key changes with the map.
+    #[serde(default, skip_serializing_if = "is_zero_u32")]
+    pub map_revision: u32,
     /// Follow mode: evaluate the models while they train, every `every` training steps (the
     /// job's DAG must let the task follow its model inputs: start while they run); unset,
     /// evaluate their final checkpoints once.
@@ -160,6 +164,10 @@ impl EvalSpec {
 }
 
 fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
+fn is_zero_u32(n: &u32) -> bool {
     *n == 0
 }
 
