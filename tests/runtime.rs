@@ -211,7 +211,7 @@ fn the_api_requires_its_token_names_bad_fields_streams_events_in_order_and_serve
     assert_eq!(events.first().unwrap()["job_state"], "running");
 
     // Server reflection lists the service, to clients of either version (Python's
-    // grpcio-reflection speaks only v1alpha).
+    // grpcio-reflection speaks only v1alpha), behind the API's token.
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let channel = rt.block_on(async {
         let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{}", c.grpc));
@@ -222,7 +222,7 @@ fn the_api_requires_its_token_names_bad_fields_streams_events_in_order_and_serve
     });
     // The two versions' messages are the same, in modules of their own.
     macro_rules! list_services {
-        ($version:ident) => {
+        ($version:ident, $token:expr) => {
             rt.block_on(async {
                 use tonic_reflection::pb::$version::ServerReflectionRequest;
                 use tonic_reflection::pb::$version::server_reflection_client::ServerReflectionClient;
@@ -232,25 +232,40 @@ fn the_api_requires_its_token_names_bad_fields_streams_events_in_order_and_serve
                     host: String::new(),
                     message_request: Some(MessageRequest::ListServices(String::new())),
                 };
-                let mut client = ServerReflectionClient::new(channel.clone());
+                let token: Option<&str> = $token;
+                let bearer: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>> =
+                    token.map(|t| format!("Bearer {t}").parse().unwrap());
+                let mut client = ServerReflectionClient::with_interceptor(
+                    channel.clone(),
+                    move |mut req: tonic::Request<()>| {
+                        if let Some(b) = &bearer {
+                            req.metadata_mut().insert("authorization", b.clone());
+                        }
+                        Ok(req)
+                    },
+                );
                 let call = client.server_reflection_info(tokio_stream::iter(vec![req]));
-                let mut stream = tokio::time::timeout(Duration::from_secs(10), call)
-                    .await
-                    .unwrap()
-                    .unwrap()
-                    .into_inner();
+                let answer = tokio::time::timeout(Duration::from_secs(10), call).await.unwrap();
+                let mut stream = match answer {
+                    Ok(stream) => stream.into_inner(),
+                    Err(status) => return Err(status),
+                };
                 match stream.message().await.unwrap().unwrap().message_response {
                     Some(MessageResponse::ListServicesResponse(l)) => {
-                        l.service.into_iter().map(|s| s.name).collect::<Vec<_>>()
+                        Ok(l.service.into_iter().map(|s| s.name).collect::<Vec<_>>())
                     }
                     other => panic!("{other:?}"),
                 }
             })
         };
     }
-    let (v1, v1alpha) = (list_services!(v1), list_services!(v1alpha));
+    let v1 = list_services!(v1, Some("s3cret")).unwrap();
+    let v1alpha = list_services!(v1alpha, Some("s3cret")).unwrap();
     for services in [v1, v1alpha] {
         assert!(services.contains(&"hdmi.v1.Coordinator".to_owned()), "{services:?}");
+    }
+    for refused in [list_services!(v1, None), list_services!(v1alpha, Some("guess"))] {
+        assert_eq!(refused.unwrap_err().code(), tonic::Code::Unauthenticated);
     }
     drop(c.agents.remove("t4-worker"));
 }

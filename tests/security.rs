@@ -194,5 +194,11 @@ fn a_coordinator_reachable_from_other_hosts_must_authenticate() {
     let zenoh = format!("tcp/0.0.0.0:{}", free_port());
     let e = run(&["--token", "t", "--zenoh", &zenoh]);
     assert!(e.contains(&zenoh) && e.contains("--zenoh-users") && e.contains("tls/"), "{e}");
+    // An empty token (HDMI_TOKEN= in a script) would let every caller in: refused, on an
+    // exposed listener and on loopback alike.
+    for listen in [grpc.as_str(), "127.0.0.1:0"] {
+        let e = run(&["--grpc", listen, "--token", ""]);
+        assert!(e.contains("the API token is empty"), "{listen}: {e}");
+    }
     assert!(!dir.path().join("journal.sqlite").exists(), "a refused coordinator wrote its journal");
 }

@@ -19,6 +19,7 @@ use crate::error::{Error, Result};
 use crate::scheduler::{RetryPolicy, Scheduler};
 use crate::state::Shared;
 use crate::tls::ServerTls;
+use tonic::service::interceptor::InterceptedService;
 
 /// How to run a coordinator.
 #[derive(Clone)]
@@ -47,6 +48,13 @@ pub async fn serve(
     planner: Arc<dyn Planner>,
     stop: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
+    if opts.token.as_deref().is_some_and(|t| t.trim().is_empty()) {
+        // `Bearer ` + nothing would match it: an empty token lets every caller in.
+        return Err(Error::Serve(
+            "the API token is empty (--token \"\" or HDMI_TOKEN=): give a token, or unset it"
+                .into(),
+        ));
+    }
     let tls = match &opts.tls {
         Some((cert, key)) => Some(ServerTls::load(cert, key)?),
         None => None,
@@ -63,11 +71,12 @@ pub async fn serve(
     let _services = control_services(&bus, shared.clone()).await?;
 
     let token = opts.token.clone();
-    let api = CoordinatorServer::with_interceptor(Api { shared: shared.clone() }, move |req| {
-        check_token(&token, req)
-    });
-    // Reflection in both versions: gRPC's tools moved to v1, but clients such as Python's
-    // grpcio-reflection still speak only v1alpha.
+    let authenticated = move |req| check_token(&token, req);
+    let api =
+        CoordinatorServer::with_interceptor(Api { shared: shared.clone() }, authenticated.clone());
+    // Reflection in both versions (gRPC's tools moved to v1, but clients such as Python's
+    // grpcio-reflection still speak only v1alpha), behind the same token as the API: it lists
+    // nothing secret, but a coordinator with a token answers nobody without it.
     let reflection = || {
         tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(hdmi_shared::api::FILE_DESCRIPTOR_SET)
@@ -76,6 +85,8 @@ pub async fn serve(
         reflection().build_v1().map_err(|e| Error::Serve(format!("reflection: {e}")))?;
     let reflection_v1alpha =
         reflection().build_v1alpha().map_err(|e| Error::Serve(format!("reflection: {e}")))?;
+    let reflection_v1 = InterceptedService::new(reflection_v1, authenticated.clone());
+    let reflection_v1alpha = InterceptedService::new(reflection_v1alpha, authenticated);
     let listener = tokio::net::TcpListener::bind(opts.grpc)
         .await
         .map_err(|e| Error::Serve(format!("cannot listen on {} for gRPC: {e}", opts.grpc)))?;
