@@ -499,4 +499,10 @@ fn launch_writes_a_slurm_script_and_kubernetes_jobs_for_the_coordinator() {
     let err = fails(&["launch", "slurm", "--coordinator", "tls/1.2.3.4:5", "--out", out]);
     assert!(err.contains("--zenoh-ca"), "{err}");
     ok(&["launch", "slurm", "--coordinator", "tcp/1.2.3.4:5", "--insecure", "--out", out]);
+    // A header field with a newline would add a directive of its own: refused, nothing written.
+    std::fs::remove_file(&script).unwrap();
+    let base = ["launch", "slurm", "--coordinator", "tcp/1.2.3.4:5", "--insecure", "--out", out];
+    let err = fails(&[&base[..], &["--job-name", "x\n#SBATCH --uid=0"]].concat());
+    assert!(err.contains("--job-name") && err.contains("'\\n'"), "{err}");
+    assert!(!script.exists(), "a refused script was written");
 }

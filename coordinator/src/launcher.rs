@@ -179,8 +179,48 @@ pub struct SlurmOptions {
     pub log_dir: String,
 }
 
+impl SlurmOptions {
+    /// Checks the fields that become `#SBATCH` header lines: a newline or other control
+    /// character would end the line and add a directive (or a command) of its own, and a space
+    /// ends the value where sbatch reads it. Errors name the option and the problem.
+    pub fn validate(&self) -> Result<(), String> {
+        let name_like = |c: char| c.is_ascii_alphanumeric() || "._-".contains(c);
+        let fields: [(&str, &str, &dyn Fn(char) -> bool, &str); 4] = [
+            ("--job-name", &self.job_name, &name_like, "letters, digits, '.', '_' and '-'"),
+            (
+                "--partition",
+                self.partition.as_deref().unwrap_or("p"),
+                &|c| name_like(c) || c == ',',
+                "letters, digits, '.', '_', '-' and ','",
+            ),
+            (
+                "--time",
+                &self.time,
+                &|c| c.is_ascii_digit() || ":-".contains(c),
+                "digits, ':' and '-'",
+            ),
+            (
+                "--log-dir",
+                &self.log_dir,
+                &|c| !c.is_control() && !c.is_whitespace(),
+                "no spaces or control characters",
+            ),
+        ];
+        for (option, value, allowed, what) in fields {
+            if value.is_empty() {
+                return Err(format!("{option} is empty"));
+            }
+            if let Some(c) = value.chars().find(|&c| !allowed(c)) {
+                return Err(format!("{option} {value:?} holds {c:?}: it may hold {what}"));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The `sbatch` script: one allocation, one `srun` step for the workers and one for the sim
-/// actors, each starting its agents with `--id` from the Slurm task id.
+/// actors, each starting its agents with `--id` from the Slurm task id. The options must pass
+/// [`SlurmOptions::validate`].
 pub fn slurm_script(fleet: &AgentFleet, o: &SlurmOptions) -> String {
     let tasks = fleet.workers + fleet.sim_actors;
     let mut s = String::from("#!/bin/bash\n");
@@ -434,6 +474,31 @@ mod tests {
             ]
         );
         assert!(args("sim-actor").contains("--id\nslurm-77-sim-3\n"), "{}", args("sim-actor"));
+    }
+
+    #[test]
+    fn slurm_header_fields_cannot_add_lines_of_their_own() {
+        let ok = SlurmOptions {
+            job_name: "hdmi-umaze".into(),
+            partition: Some("gpu,cpu".into()),
+            time: "1-04:00:00".into(),
+            gpus_per_worker: 0,
+            program: "/opt/hdmi/bin/hdmi".into(),
+            log_dir: "/scratch/logs".into(),
+        };
+        assert_eq!(ok.validate(), Ok(()));
+        let injected = "x\n#SBATCH --uid=0";
+        for (o, option) in [
+            (SlurmOptions { job_name: injected.into(), ..ok.clone() }, "--job-name"),
+            (SlurmOptions { partition: Some(injected.into()), ..ok.clone() }, "--partition"),
+            (SlurmOptions { time: "04:00:00\nrm".into(), ..ok.clone() }, "--time"),
+            (SlurmOptions { log_dir: "/logs\nsrun evil".into(), ..ok.clone() }, "--log-dir"),
+            (SlurmOptions { log_dir: "/my logs".into(), ..ok.clone() }, "--log-dir"),
+            (SlurmOptions { job_name: String::new(), ..ok.clone() }, "--job-name"),
+        ] {
+            let e = o.validate().unwrap_err();
+            assert!(e.starts_with(option), "{option}: {e}");
+        }
     }
 
     #[test]

@@ -135,10 +135,10 @@ pub fn launch(cmd: LaunchCommand) -> Result<()> {
             out,
             submit,
         } => {
-            let script = hdmi_coordinator::launcher::slurm_script(
-                &fleet.fleet()?,
-                &SlurmOptions { job_name, partition, time, gpus_per_worker, program, log_dir },
-            );
+            let options =
+                SlurmOptions { job_name, partition, time, gpus_per_worker, program, log_dir };
+            options.validate().map_err(anyhow::Error::msg)?;
+            let script = hdmi_coordinator::launcher::slurm_script(&fleet.fleet()?, &options);
             if let Some(dir) = out.parent() {
                 std::fs::create_dir_all(dir)
                     .with_context(|| format!("cannot create {}", dir.display()))?;
@@ -147,6 +147,10 @@ pub fn launch(cmd: LaunchCommand) -> Result<()> {
                 .with_context(|| format!("cannot write {}", out.display()))?;
             println!("{}", out.display());
             if submit {
+                // Slurm does not create the --output folder: a job whose folder is missing dies
+                // at once, with no output file to say why.
+                std::fs::create_dir_all(&options.log_dir)
+                    .with_context(|| format!("cannot create the log folder {}", options.log_dir))?;
                 let status = std::process::Command::new("sbatch")
                     .arg(&out)
                     .status()
