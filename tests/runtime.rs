@@ -267,6 +267,18 @@ fn the_api_requires_its_token_names_bad_fields_streams_events_in_order_and_serve
     for refused in [list_services!(v1, None), list_services!(v1alpha, Some("guess"))] {
         assert_eq!(refused.unwrap_err().code(), tonic::Code::Unauthenticated);
     }
+    // An agent whose id would rewrite a terminal (here: clear the screen) is refused before it
+    // connects, saying why; the coordinator refuses its registration too (AgentInfo::validate).
+    let out = Command::new(env!("CARGO_BIN_EXE_hdmi"))
+        .args(["worker", "--coordinator", &c.zenoh_listen, "--id", "evil\u{1b}[2J"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("agent id") && err.contains("not allowed"),
+        "{err}"
+    );
+    assert!(!c.ok(&["job", "workers"]).contains('\u{1b}'));
     drop(c.agents.remove("t4-worker"));
 }
 

@@ -145,6 +145,7 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
         .create_service(&topic(REGISTER), move |info: AgentInfo| {
             let s = s.clone();
             async move {
+                info.validate()?;
                 let id = info.id.clone();
                 s.lock().scheduler.register(info).map_err(|e| e.to_string())?;
                 tracing::info!("agent {id} registered");

@@ -116,6 +116,12 @@ pub async fn run_agent(
     executor: Arc<dyn Executor>,
     stop: impl std::future::Future<Output = ()>,
 ) -> Result<()> {
+    // The coordinator refuses such an agent; refuse it here too, where the user sees why.
+    opts.info.validate().map_err(|reason| crate::transport::TransportError::Invalid {
+        what: "agent description",
+        value: format!("{:?}", opts.info.id),
+        reason,
+    })?;
     let bus = Bus::open(&BusOptions::client(opts.coordinator.clone(), opts.security.clone(), None))
         .await?;
     let info = opts.info.clone();

@@ -82,6 +82,37 @@ pub struct AgentInfo {
 }
 
 impl AgentInfo {
+    /// Checks the strings that reach logs, terminals and the dashboard: the id and every kind are
+    /// names (letters, digits and `._:@-`, at most 128 characters), the host name and devices
+    /// printable (no control characters, which could rewrite a terminal), at most 255. Errors name
+    /// the field.
+    pub fn validate(&self) -> Result<(), String> {
+        let name = |c: char| c.is_ascii_alphanumeric() || "._:@-".contains(c);
+        let printable = |c: char| !c.is_control();
+        let mut fields = vec![("id", self.id.as_str(), 128, &name as &dyn Fn(char) -> bool)];
+        fields.push(("hostname", &self.hostname, 255, &printable));
+        fields.extend(
+            self.kinds.iter().map(|k| ("kinds", k.as_str(), 128, &name as &dyn Fn(char) -> bool)),
+        );
+        fields.extend(
+            self.devices
+                .iter()
+                .map(|d| ("devices", d.as_str(), 255, &printable as &dyn Fn(char) -> bool)),
+        );
+        for (field, value, max, allowed) in fields {
+            if value.is_empty() && field != "hostname" {
+                return Err(format!("agent {field}: empty"));
+            }
+            if value.chars().count() > max {
+                return Err(format!("agent {field}: longer than {max} characters"));
+            }
+            if let Some(c) = value.chars().find(|&c| !allowed(c)) {
+                return Err(format!("agent {field} {:?}: {c:?} is not allowed", value));
+            }
+        }
+        Ok(())
+    }
+
     /// Describes this process.
     pub fn current(id: Option<String>, role: Role, kinds: Vec<String>, slots: u32) -> Self {
         let hostname = std::fs::read_to_string("/proc/sys/kernel/hostname")
@@ -246,4 +277,36 @@ pub struct CheckpointLocation {
     /// The task is done: this is its last checkpoint.
     #[serde(default)]
     pub finished: bool,
+}
+
+#[cfg(test)]
+mod agent_info_tests {
+    use super::*;
+
+    #[test]
+    fn agent_strings_that_could_rewrite_a_terminal_are_refused() {
+        let ok = AgentInfo::current(
+            Some("worker-node1-7".into()),
+            Role::Worker,
+            vec!["train".into()],
+            1,
+        );
+        assert_eq!(ok.validate(), Ok(()));
+        let clear_screen = "worker\u{1b}[2J".to_owned();
+        let cases = [
+            (AgentInfo { id: clear_screen.clone(), ..ok.clone() }, "agent id"),
+            (AgentInfo { hostname: "node\r\n1".into(), ..ok.clone() }, "agent hostname"),
+            (AgentInfo { kinds: vec![clear_screen], ..ok.clone() }, "agent kinds"),
+            (AgentInfo { id: "w".repeat(129), ..ok.clone() }, "agent id"),
+            (AgentInfo { id: String::new(), ..ok.clone() }, "agent id"),
+        ];
+        for (info, field) in cases {
+            let e = info.validate().unwrap_err();
+            assert!(e.starts_with(field), "{field}: {e}");
+            assert!(
+                !e.contains('\u{1b}') && !e.contains('\r'),
+                "the error itself is escaped: {e:?}"
+            );
+        }
+    }
 }
