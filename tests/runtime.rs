@@ -192,6 +192,11 @@ fn the_api_requires_its_token_names_bad_fields_streams_events_in_order_and_serve
     assert!(err.contains("`sleep.snooze`: unknown field `snooze`"), "{err}");
     let err = String::from_utf8_lossy(&c.api(&["job", "status", "0"]).stderr).into_owned();
     assert!(err.contains("invalid argument: `job_id`"), "{err}");
+    // A dataset that never ends (a device) is refused, not read: the coordinator answers.
+    std::fs::write(&bad, "name = \"bad\"\n[dataset]\npath = \"/dev/zero\"\n[train]\n").unwrap();
+    let err = String::from_utf8_lossy(&c.api(&["job", "submit", bad.to_str().unwrap()]).stderr)
+        .into_owned();
+    assert!(err.contains("`dataset.path`") && err.contains("not a regular file"), "{err}");
 
     c.worker("t4-worker");
     let job = c.submit("name = \"sleepy\"\n[sleep]\ntasks = 3\nms = 50\n");

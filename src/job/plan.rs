@@ -16,6 +16,43 @@ use super::config::EvaluateConfig;
 use super::validate::{Job, field, parse};
 use crate::report::{Report, ReportSpec, TEST_METRIC_PREFIX, TaskCode};
 
+/// The largest dataset file a job may name (D4RL's largest Maze2D file is about 0.5 GiB).
+pub const MAX_DATASET_BYTES: u64 = 64 << 30;
+
+/// The sha256 of the dataset file at `path`: only a regular file of at most
+/// [`MAX_DATASET_BYTES`] (a device such as `/dev/zero` would never end), and computed once per
+/// (path, size, modification time) in this process, since every trial of a sweep plans its job
+/// again.
+fn dataset_sha256(path: &std::path::Path) -> Result<String, String> {
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+    type Key = (std::path::PathBuf, u64, std::time::SystemTime);
+    static HASHES: Mutex<Option<HashMap<Key, String>>> = Mutex::new(None);
+    let shown = path.display();
+    let meta = std::fs::metadata(path).map_err(|e| format!("{shown}: {e}"))?;
+    if !meta.is_file() {
+        return Err(format!("{shown} is not a regular file"));
+    }
+    if meta.len() > MAX_DATASET_BYTES {
+        let gib = MAX_DATASET_BYTES >> 30;
+        return Err(format!(
+            "{shown} holds {} bytes, more than the {gib} GiB a dataset may",
+            meta.len()
+        ));
+    }
+    let key = (path.to_owned(), meta.len(), meta.modified().map_err(|e| format!("{shown}: {e}"))?);
+    let cached = |m: &mut Option<HashMap<Key, String>>| {
+        m.get_or_insert_with(HashMap::new).get(&key).cloned()
+    };
+    if let Some(hash) = cached(&mut HASHES.lock().unwrap_or_else(|e| e.into_inner())) {
+        return Ok(hash);
+    }
+    let hash = hdmi_shared::fs::file_sha256(path).map_err(|e| format!("{shown}: {e}"))?;
+    let mut hashes = HASHES.lock().unwrap_or_else(|e| e.into_inner());
+    hashes.get_or_insert_with(HashMap::new).insert(key, hash.clone());
+    Ok(hash)
+}
+
 /// The revision of map `env`'s definition, which the specs of tasks on it carry.
 fn map_revision(env: &str) -> Result<u32, ConfigError> {
     let maze = hdmi_sim::Maze::by_name(env).map_err(|e| field("dataset.env", e.to_string()))?;
@@ -38,8 +75,7 @@ pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
             (_, _, Some(path)) => {
                 let path = std::fs::canonicalize(path)
                     .map_err(|e| field("dataset.path", format!("{}: {e}", path.display())))?;
-                let sha256 = hdmi_shared::fs::file_sha256(&path)
-                    .map_err(|e| field("dataset.path", format!("{}: {e}", path.display())))?;
+                let sha256 = dataset_sha256(&path).map_err(|e| field("dataset.path", e))?;
                 DatasetSpec::Load { path, sha256 }
             }
             _ => return Err(field("dataset", "give either env and steps or path")),

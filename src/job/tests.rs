@@ -450,3 +450,27 @@ fn oracle_rows_carry_the_maze_and_load_only_what_their_rule_reads() {
     assert_eq!((cfg.weights, cfg.action), (Weights::Initial, ActionRule::Track));
     assert_eq!(task("evaluate-hdmi-untrained_track-single-0").deps.len(), 3);
 }
+
+#[test]
+fn a_dataset_path_must_be_a_regular_file_and_is_hashed_once_per_version() {
+    let job = |path: &str| format!("name = \"j\"\n[dataset]\npath = \"{path}\"\n[train]\n");
+    // A device never ends: refused before a byte is read.
+    let e = plan(&parse(&job("/dev/zero"), "t").unwrap()).unwrap_err();
+    assert_eq!(e.field, "dataset.path", "{e}");
+    assert!(e.message.contains("not a regular file"), "{e}");
+    // A file: its hash, again from the cache, and a new one once the file changes.
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("d.hdf5");
+    std::fs::write(&file, b"first").unwrap();
+    let sha = |text: &str| {
+        let p = plan(&parse(text, "t").unwrap()).unwrap();
+        let data = p.tasks.iter().find(|t| t.name == "dataset").unwrap();
+        data.spec["load"]["sha256"].as_str().unwrap().to_owned()
+    };
+    let text = job(file.to_str().unwrap());
+    let first = sha(&text);
+    assert_eq!(first, hdmi_shared::fs::file_sha256(&file).unwrap());
+    assert_eq!(sha(&text), first);
+    std::fs::write(&file, b"second, longer").unwrap();
+    assert_ne!(sha(&text), first, "a changed file kept its old hash");
+}
