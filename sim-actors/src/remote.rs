@@ -18,6 +18,9 @@ use crate::{CompiledMaze, VecEnv};
 
 type Job = (Vec<u8>, mpsc::Sender<Vec<u8>>);
 
+/// The most envs one session may hold (each is a MuJoCo model's data: about 30 KB).
+pub const MAX_BATCH: usize = 4096;
+
 /// The sessions and the requests they answer.
 struct Sessions {
     envs: std::collections::BTreeMap<u64, VecEnv>,
@@ -48,8 +51,13 @@ impl Sessions {
     }
 
     fn open(&mut self, open: &OpenRequest) -> Vec<u8> {
-        if open.batch == 0 {
-            return answer_error("batch must be at least 1");
+        if open.batch == 0 || open.batch > MAX_BATCH {
+            return answer_error(&format!("batch {} is not in 1..={MAX_BATCH}", open.batch));
+        }
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        if open.threads > cores {
+            let why = format!("threads {} is more than this host's {cores} cores", open.threads);
+            return answer_error(&why);
         }
         if self.envs.len() >= MAX_SESSIONS && !self.envs.contains_key(&open.session) {
             return answer_error(&format!("this sim actor already holds {MAX_SESSIONS} sessions"));
@@ -202,6 +210,22 @@ mod tests {
         assert_eq!(out.unwrap().len(), 2 * STEP_WIDTH);
         let e = unframe(&topic, &sessions.answer(&step(7, [3, 2], &[0.0; 6]))).unwrap_err();
         assert!(e.to_string().contains("the session needs [2, 2]"), "{e}");
+        // A batch or a thread count past what a host can hold is refused, naming the bound.
+        let huge = OpenRequest {
+            batch: MAX_BATCH + 1,
+            ..serde_json::from_slice(&open(9, false)[1..]).unwrap()
+        };
+        let e = unframe(
+            &topic,
+            &sessions.answer(&Op::Open.request(serde_json::to_vec(&huge).unwrap())),
+        );
+        assert!(e.unwrap_err().to_string().contains("is not in 1..=4096"));
+        let busy = OpenRequest { batch: 1, threads: 100_000, ..huge };
+        let e = unframe(
+            &topic,
+            &sessions.answer(&Op::Open.request(serde_json::to_vec(&busy).unwrap())),
+        );
+        assert!(e.unwrap_err().to_string().contains("threads 100000 is more than"));
         let mut close = vec![2u8];
         close.extend(7u64.to_le_bytes());
         assert!(unframe(&topic, &sessions.answer(&close)).unwrap().is_empty());
