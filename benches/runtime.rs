@@ -379,6 +379,7 @@ fn main() {
     let steps = 2000;
     let open = OpenRequest {
         session: 1,
+        key: 0x5eed,
         env: "maze2d-umaze".into(),
         batch,
         seed: 0,

@@ -412,6 +412,7 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
         .unwrap();
     let open = OpenRequest {
         session: 1,
+        key: 0x5eed,
         env: "maze2d-umaze".into(),
         batch: 8,
         seed: 3,

@@ -185,36 +185,32 @@ impl SlurmOptions {
     /// ends the value where sbatch reads it. Errors name the option and the problem.
     pub fn validate(&self) -> Result<(), String> {
         let name_like = |c: char| c.is_ascii_alphanumeric() || "._-".contains(c);
-        let fields: [(&str, &str, &dyn Fn(char) -> bool, &str); 4] = [
-            ("--job-name", &self.job_name, &name_like, "letters, digits, '.', '_' and '-'"),
-            (
-                "--partition",
-                self.partition.as_deref().unwrap_or("p"),
-                &|c| name_like(c) || c == ',',
-                "letters, digits, '.', '_', '-' and ','",
-            ),
-            (
-                "--time",
-                &self.time,
-                &|c| c.is_ascii_digit() || ":-".contains(c),
-                "digits, ':' and '-'",
-            ),
-            (
-                "--log-dir",
-                &self.log_dir,
-                &|c| !c.is_control() && !c.is_whitespace(),
-                "no spaces or control characters",
-            ),
-        ];
-        for (option, value, allowed, what) in fields {
-            if value.is_empty() {
-                return Err(format!("{option} is empty"));
-            }
-            if let Some(c) = value.chars().find(|&c| !allowed(c)) {
-                return Err(format!("{option} {value:?} holds {c:?}: it may hold {what}"));
-            }
+        header_field("--job-name", &self.job_name, name_like, "letters, digits, '.', '_' and '-'")?;
+        if let Some(p) = &self.partition {
+            let allowed = |c: char| name_like(c) || c == ',';
+            header_field("--partition", p, allowed, "letters, digits, '.', '_', '-' and ','")?;
         }
-        Ok(())
+        let time = |c: char| c.is_ascii_digit() || ":-".contains(c);
+        header_field("--time", &self.time, time, "digits, ':' and '-'")?;
+        let path = |c: char| !c.is_control() && !c.is_whitespace();
+        header_field("--log-dir", &self.log_dir, path, "no spaces or control characters")
+    }
+}
+
+/// `value` of the header `option` if non-empty and made only of `allowed` characters (`what`
+/// says which, for the error).
+fn header_field(
+    option: &str,
+    value: &str,
+    allowed: impl Fn(char) -> bool,
+    what: &str,
+) -> Result<(), String> {
+    if value.is_empty() {
+        return Err(format!("{option} is empty"));
+    }
+    match value.chars().find(|&c| !allowed(c)) {
+        Some(c) => Err(format!("{option} {value:?} holds {c:?}: it may hold {what}")),
+        None => Ok(()),
     }
 }
 

@@ -5,9 +5,12 @@
 //! bytes either way), requests start with an op byte ([`Op`]):
 //! - [`Op::Open`] + JSON [`OpenRequest`] (re)creates a session and answers a bulk f32 array
 //!   (B, 6): each env's first observation (4) and its target (2);
-//! - [`Op::Step`] + the session (u64 LE) + a bulk f32 array of actions (B, 2) steps it and answers
-//!   a bulk f32 array (B, 6): observation (4), reward, done;
-//! - [`Op::Close`] + the session (u64 LE) closes it.
+//! - [`Op::Step`] + the session (u64 LE) + its key (u64 LE) + a bulk f32 array of actions (B, 2)
+//!   steps it and answers a bulk f32 array (B, 6): observation (4), reward, done;
+//! - [`Op::Close`] + the session (u64 LE) + its key (u64 LE) closes it.
+//!
+//! The key is a secret the opening client draws ([`OpenRequest::key`]): a session answers only
+//! requests that carry it, so no other client can step, close or replace it by guessing its id.
 //!
 //! Answers start with a status byte (0 ok, 1 error + message).
 
@@ -39,8 +42,10 @@ pub const MAX_SESSIONS: usize = 64;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OpenRequest {
-    /// The session's name (replaces a session of the same name).
+    /// The session's name (replaces a session of the same name and key).
     pub session: u64,
+    /// The session's secret, drawn at random by the client: steps and closes must carry it.
+    pub key: u64,
     /// Map name.
     pub env: String,
     /// Envs in the batch.
@@ -126,6 +131,7 @@ pub struct SimClient {
     link: SimLink,
     topic: Topic,
     session: u64,
+    key: u64,
     batch: usize,
     timeout: Duration,
 }
@@ -188,6 +194,7 @@ impl SimClient {
             link,
             topic,
             session: open.session,
+            key: open.key,
             batch: open.batch,
             timeout: Duration::from_secs(10),
         };
@@ -229,7 +236,8 @@ impl SimClient {
     /// Steps every env with its row of `actions` (B, 2).
     pub fn step(&mut self, actions: &[f32]) -> Result<StepBatch> {
         let actions = encode_f32(&[self.batch as u64, ACT_DIM as u64], actions);
-        let request = Op::Step.request(self.session.to_le_bytes().into_iter().chain(actions));
+        let head = self.session.to_le_bytes().into_iter().chain(self.key.to_le_bytes());
+        let request = Op::Step.request(head.chain(actions));
         let values = self.call(&request)?;
         let mut b = StepBatch {
             observations: Vec::with_capacity(self.batch * OBS_DIM),
@@ -247,6 +255,7 @@ impl SimClient {
 
 impl Drop for SimClient {
     fn drop(&mut self) {
-        let _ = self.call(&Op::Close.request(self.session.to_le_bytes()));
+        let head = self.session.to_le_bytes().into_iter().chain(self.key.to_le_bytes());
+        let _ = self.call(&Op::Close.request(head));
     }
 }

@@ -7,6 +7,7 @@
 //! thread through a channel it drains between shared-memory requests.
 
 use std::sync::mpsc;
+use std::time::{Duration, Instant};
 
 use hdmi_shared::transport::bulk::{decode_f32, encode_f32};
 use hdmi_shared::transport::shm::{Reply, ShmHandler, ShmServer};
@@ -21,9 +22,17 @@ type Job = (Vec<u8>, mpsc::Sender<Vec<u8>>);
 /// The most envs one session may hold (each is a MuJoCo model's data: about 30 KB).
 pub const MAX_BATCH: usize = 4096;
 
+/// How long a session goes unused before another client's open may replace it (an evaluation
+/// steps its session every few milliseconds while it lives).
+const ABANDONED_AFTER: Duration = Duration::from_secs(30);
+
 /// The sessions and the requests they answer.
 struct Sessions {
-    envs: std::collections::BTreeMap<u64, VecEnv>,
+    /// Each session's key, when it was last used, and its envs.
+    envs: std::collections::BTreeMap<u64, (u64, Instant, VecEnv)>,
+    /// How long a session must go unused before another key may replace it (its client is
+    /// presumed gone: a retried evaluation reopens its task's session).
+    abandoned_after: Duration,
     /// Requests from the zenoh side.
     jobs: mpsc::Receiver<Job>,
 }
@@ -35,22 +44,44 @@ impl Sessions {
                 Ok(open) => self.open(&open),
                 Err(e) => answer_error(&format!("malformed open request: {e}")),
             },
-            Some((Op::Step, rest)) => match session_id(rest) {
-                Some((id, bulk)) => self.step(id, bulk),
-                None => answer_error("a step request needs a session id"),
+            Some((Op::Step, rest)) => match self.held(rest) {
+                Ok((id, bulk)) => self.step(id, bulk),
+                Err(e) => answer_error(&e),
             },
-            Some((Op::Close, rest)) => match session_id(rest) {
-                Some((id, _)) => {
+            Some((Op::Close, rest)) => match self.held(rest) {
+                Ok((id, _)) => {
                     self.envs.remove(&id);
                     answer_ok(Vec::new())
                 }
-                None => answer_error("a close request needs a session id"),
+                Err(e) => answer_error(&e),
             },
             _ => answer_error("unknown op"),
         }
     }
 
+    /// The session a step or close request names, if it carries that session's key, and the
+    /// rest of the request. The same answer for an unknown session and a wrong key: a guesser
+    /// learns nothing of which ids are open.
+    fn held<'a>(&self, request: &'a [u8]) -> Result<(u64, &'a [u8]), String> {
+        let Some((id, rest)) = session_id(request) else {
+            return Err("the request needs a session id and its key".into());
+        };
+        let Some((key, rest)) = session_id(rest) else {
+            return Err("the request needs a session id and its key".into());
+        };
+        match self.envs.get(&id) {
+            Some((held, _, _)) if *held == key => Ok((id, rest)),
+            _ => Err(format!("no session {id} with this key: open it first")),
+        }
+    }
+
     fn open(&mut self, open: &OpenRequest) -> Vec<u8> {
+        let held = |(key, used, _): &(u64, Instant, VecEnv)| {
+            *key != open.key && used.elapsed() < self.abandoned_after
+        };
+        if self.envs.get(&open.session).is_some_and(held) {
+            return answer_error(&format!("session {} is held by another client", open.session));
+        }
         if open.batch == 0 || open.batch > MAX_BATCH {
             return answer_error(&format!("batch {} is not in 1..={MAX_BATCH}", open.batch));
         }
@@ -77,14 +108,15 @@ impl Sessions {
             out.extend_from_slice(obs);
             out.extend_from_slice(&[t[0] as f32, t[1] as f32]);
         }
-        self.envs.insert(open.session, env);
+        self.envs.insert(open.session, (open.key, Instant::now(), env));
         answer_ok(encode_f32(&[open.batch as u64, STEP_WIDTH as u64], &out))
     }
 
     fn step(&mut self, id: u64, bulk: &[u8]) -> Vec<u8> {
-        let Some(env) = self.envs.get_mut(&id) else {
-            return answer_error(&format!("no session {id}: open it first"));
+        let Some((_, used, env)) = self.envs.get_mut(&id) else {
+            return answer_error(&format!("no session {id} with this key: open it first"));
         };
+        *used = Instant::now();
         let (shape, actions) = match decode_f32(bulk) {
             Ok(v) => v,
             Err(e) => return answer_error(&e.to_string()),
@@ -147,6 +179,7 @@ pub async fn serve_steps(
     let bus = Bus::open(&BusOptions::client(coordinator.clone(), security.clone(), None)).await?;
     let shm = ShmServer::create_with(&topic, 4096, move || Sessions {
         envs: Default::default(),
+        abandoned_after: ABANDONED_AFTER,
         jobs: rx,
     })?;
     let ztx = std::sync::Mutex::new(tx);
@@ -174,19 +207,25 @@ mod tests {
     #[test]
     fn sessions_open_step_close_and_name_bad_requests() {
         let (tx, rx) = mpsc::channel::<Job>();
-        let mut sessions = Sessions { envs: Default::default(), jobs: rx };
+        let abandoned_after = Duration::from_secs(3600);
+        let mut sessions = Sessions { envs: Default::default(), abandoned_after, jobs: rx };
         let topic = hdmi_shared::transport::Topic::new("t").unwrap();
-        let step = |id: u64, shape: [u64; 2], actions: &[f32]| {
+        // Sessions 7 and 8 hold keys 70 and 80.
+        let step_with = |id: u64, key: u64, shape: [u64; 2], actions: &[f32]| {
             let mut r = vec![1u8];
             r.extend(id.to_le_bytes());
+            r.extend(key.to_le_bytes());
             r.extend(encode_f32(&shape, actions));
             r
         };
+        let step =
+            |id: u64, shape: [u64; 2], actions: &[f32]| step_with(id, id * 10, shape, actions);
         let e = unframe(&topic, &sessions.answer(&step(7, [2, 2], &[0.0; 4]))).unwrap_err();
         assert!(e.to_string().contains("no session 7"), "{e}");
         let open = |session: u64, random_targets: bool| {
             let o = OpenRequest {
                 session,
+                key: session * 10,
                 env: "maze2d-umaze".into(),
                 batch: 2,
                 seed: 1,
@@ -226,8 +265,38 @@ mod tests {
             &sessions.answer(&Op::Open.request(serde_json::to_vec(&busy).unwrap())),
         );
         assert!(e.unwrap_err().to_string().contains("threads 100000 is more than"));
+        // Another client, without the key: it cannot step, replace or close the session, and it
+        // learns nothing from the error that an unknown id would not tell it.
+        let e = unframe(&topic, &sessions.answer(&step_with(7, 71, [2, 2], &[0.0; 4])));
+        assert_eq!(
+            e.unwrap_err().to_string(),
+            unframe(&topic, &sessions.answer(&step(5, [2, 2], &[0.0; 4])))
+                .unwrap_err()
+                .to_string()
+                .replace("session 5", "session 7")
+        );
+        let intruder =
+            OpenRequest { key: 1, ..serde_json::from_slice(&open(7, false)[1..]).unwrap() };
+        let e = unframe(
+            &topic,
+            &sessions.answer(&Op::Open.request(serde_json::to_vec(&intruder).unwrap())),
+        );
+        assert!(e.unwrap_err().to_string().contains("session 7 is held by another client"));
+        // Once unused for long enough, its client is presumed gone: a retry may take it over.
+        sessions.abandoned_after = Duration::ZERO;
+        let retry = OpenRequest { key: 70, ..intruder.clone() };
+        let req = |o: &OpenRequest| Op::Open.request(serde_json::to_vec(o).unwrap());
+        assert!(unframe(&topic, &sessions.answer(&req(&intruder))).is_ok());
+        assert!(unframe(&topic, &sessions.answer(&req(&retry))).is_ok());
+        sessions.abandoned_after = Duration::from_secs(3600);
         let mut close = vec![2u8];
         close.extend(7u64.to_le_bytes());
+        close.extend(71u64.to_le_bytes());
+        assert!(unframe(&topic, &sessions.answer(&close)).is_err());
+        assert_eq!(sessions.envs.len(), 2);
+        let mut close = vec![2u8];
+        close.extend(7u64.to_le_bytes());
+        close.extend(70u64.to_le_bytes());
         assert!(unframe(&topic, &sessions.answer(&close)).unwrap().is_empty());
         assert_eq!(sessions.envs.keys().copied().collect::<Vec<_>>(), [8]);
         // Zenoh-side requests are answered when the server thread is idle.

@@ -318,6 +318,7 @@ fn run_episodes(
     let (bus, rt) = ctx.bus();
     let open = OpenRequest {
         session: task.task_id,
+        key: rand::random(),
         env: spec.env.clone(),
         batch: spec.episodes,
         seed,
