@@ -257,16 +257,46 @@ fn parse(text: &str) -> serde_json::Value {
     serde_json::from_str(text).unwrap_or(serde_json::Value::Null)
 }
 
+/// How a journal write reaches the disk.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Durability {
+    /// SQLite `synchronous = FULL`: a transaction is on disk when its write returns, so a
+    /// power loss loses no acknowledged state transition (the default).
+    #[default]
+    Full,
+    /// `synchronous = NORMAL`: in WAL mode a power loss may undo the last transactions (never
+    /// corrupt the file); fewer fsyncs, for run roots on slow disks.
+    Normal,
+}
+
+impl std::str::FromStr for Durability {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "full" => Ok(Self::Full),
+            "normal" => Ok(Self::Normal),
+            other => Err(format!("`{other}` is not full or normal")),
+        }
+    }
+}
+
 impl Journal {
-    /// Opens (creating if needed) the journal at `path`, in WAL mode.
-    pub fn open(path: &Path) -> Result<Self> {
+    /// Opens (creating if needed) the journal at `path`, in WAL mode, writing as `durability`
+    /// says.
+    pub fn open(path: &Path, durability: Durability) -> Result<Self> {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)
                 .map_err(|e| Error::Journal { path: path.to_owned(), reason: e.to_string() })?;
         }
         let conn = Connection::open(path).map_err(sql(path))?;
         conn.pragma_update(None, "journal_mode", "WAL").map_err(sql(path))?;
-        conn.pragma_update(None, "synchronous", "NORMAL").map_err(sql(path))?;
+        let synchronous = match durability {
+            Durability::Full => "FULL",
+            Durability::Normal => "NORMAL",
+        };
+        conn.pragma_update(None, "synchronous", synchronous).map_err(sql(path))?;
         conn.pragma_update(None, "foreign_keys", "ON").map_err(sql(path))?;
         conn.busy_timeout(std::time::Duration::from_secs(5)).map_err(sql(path))?;
         conn.execute_batch(SCHEMA).map_err(sql(path))?;
@@ -896,7 +926,7 @@ mod tests {
         )
         .unwrap_or_else(|e| panic!("{e}"));
         drop(old);
-        let journal = Journal::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        let journal = Journal::open(&path, Durability::Full).unwrap_or_else(|e| panic!("{e}"));
         let tasks = journal.tasks().unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(tasks.len(), 1);
         assert_eq!((tasks[0].name.as_str(), tasks[0].follows.len()), ("a", 0));
@@ -907,15 +937,35 @@ mod tests {
         journal.insert_task(&follower).unwrap_or_else(|e| panic!("{e}"));
         drop(journal);
         // Opening again leaves the migrated table as it is.
-        let tasks = Journal::open(&path).and_then(|j| j.tasks()).unwrap_or_else(|e| panic!("{e}"));
+        let tasks = Journal::open(&path, Durability::Full)
+            .and_then(|j| j.tasks())
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(tasks[1].follows, ["a"]);
+    }
+
+    #[test]
+    fn journal_writes_reach_the_disk_as_their_durability_says() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.path().join("journal.sqlite");
+        // SQLite's codes: 1 NORMAL, 2 FULL.
+        for (durability, code) in [(Durability::Full, 2), (Durability::Normal, 1)] {
+            let journal = Journal::open(&path, durability).unwrap_or_else(|e| panic!("{e}"));
+            let synchronous: i64 = journal
+                .conn
+                .query_row("PRAGMA synchronous", [], |r| r.get(0))
+                .unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(synchronous, code, "{durability:?}");
+        }
+        assert_eq!(Durability::default(), Durability::Full);
+        assert_eq!("normal".parse::<Durability>(), Ok(Durability::Normal));
+        assert!("fast".parse::<Durability>().unwrap_err().contains("`fast`"));
     }
 
     #[test]
     fn states_read_back_as_their_enums_and_an_unknown_state_is_refused_naming_its_column() {
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
         let path = dir.path().join("journal.sqlite");
-        let journal = Journal::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        let journal = Journal::open(&path, Durability::Full).unwrap_or_else(|e| panic!("{e}"));
         let job = JobRecord {
             id: 0,
             name: "j".into(),

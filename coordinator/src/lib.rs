@@ -57,5 +57,6 @@ pub mod tls;
 
 pub use dag::{ConfigError, JobPlan, Planner, TaskSpec};
 pub use error::{Error, Result};
+pub use journal::Durability;
 pub use scheduler::RetryPolicy;
 pub use server::{CoordinatorOptions, serve};

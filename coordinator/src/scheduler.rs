@@ -19,7 +19,7 @@ use tokio::sync::broadcast;
 
 use crate::dag::{ConfigError, Dag, JobPlan};
 use crate::error::{Error, Result};
-use crate::journal::{JobRecord, Journal, TaskRecord, now};
+use crate::journal::{Durability, JobRecord, Journal, TaskRecord, now};
 
 /// How failed attempts are retried.
 #[derive(Clone, Copy, Debug)]
@@ -120,13 +120,13 @@ impl Scheduler {
     /// Opens the journal under `root` (`journal.sqlite`) and rebuilds the state: finished tasks
     /// stay finished; running ones wait [`RetryPolicy::reattach_grace`] for their agent, then are
     /// re-queued.
-    pub fn open(root: &Path, policy: RetryPolicy) -> Result<Self> {
+    pub fn open(root: &Path, policy: RetryPolicy, durability: Durability) -> Result<Self> {
         std::fs::create_dir_all(root.join("artifacts"))
             .map_err(|e| Error::Io { path: root.join("artifacts"), reason: e.to_string() })?;
         // Absolute, so that the journal's paths hold whatever the cwd of a later restart.
         let root = &std::fs::canonicalize(root)
             .map_err(|e| Error::Io { path: root.to_owned(), reason: e.to_string() })?;
-        let journal = Journal::open(&root.join("journal.sqlite"))?;
+        let journal = Journal::open(&root.join("journal.sqlite"), durability)?;
         let (events, _) = broadcast::channel(4096);
         let mut s = Self {
             journal,
@@ -795,8 +795,8 @@ mod tests {
     #[test]
     fn workers_are_shared_fairly_between_jobs() {
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-        let mut s =
-            Scheduler::open(dir.path(), RetryPolicy::default()).unwrap_or_else(|e| panic!("{e}"));
+        let mut s = Scheduler::open(dir.path(), RetryPolicy::default(), Durability::Full)
+            .unwrap_or_else(|e| panic!("{e}"));
         let a = s.submit("", &sleeps("a", 4)).unwrap_or_else(|_| panic!("submit a"));
         let b = s.submit("", &sleeps("b", 4)).unwrap_or_else(|_| panic!("submit b"));
         s.register(AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 4))
@@ -816,7 +816,8 @@ mod tests {
     fn a_follower_starts_with_its_inputs_and_waits_again_when_one_is_requeued() {
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
         let policy = RetryPolicy { backoff: Duration::ZERO, ..RetryPolicy::default() };
-        let mut s = Scheduler::open(dir.path(), policy).unwrap_or_else(|e| panic!("{e}"));
+        let mut s =
+            Scheduler::open(dir.path(), policy, Durability::Full).unwrap_or_else(|e| panic!("{e}"));
         let mut plan = sleeps("j", 2);
         plan.tasks[1].deps = vec!["sleep-0".into()];
         plan.tasks[1].follows = vec!["sleep-0".into()];
@@ -887,8 +888,8 @@ mod tests {
     #[test]
     fn a_bumped_kind_reruns_its_tasks_and_their_dependents_and_nothing_else() {
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-        let mut s =
-            Scheduler::open(dir.path(), RetryPolicy::default()).unwrap_or_else(|e| panic!("{e}"));
+        let mut s = Scheduler::open(dir.path(), RetryPolicy::default(), Durability::Full)
+            .unwrap_or_else(|e| panic!("{e}"));
         s.register(AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 1))
             .unwrap_or_else(|e| panic!("{e}"));
         // sleep-0 → sleep-1 → sleep-2, and sleep-3 beside them.

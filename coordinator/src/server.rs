@@ -16,6 +16,7 @@ use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity};
 use crate::api::{Api, check_token};
 use crate::dag::Planner;
 use crate::error::{Error, Result};
+use crate::journal::Durability;
 use crate::scheduler::{RetryPolicy, Scheduler};
 use crate::state::Shared;
 use crate::tls::ServerTls;
@@ -40,6 +41,8 @@ pub struct CoordinatorOptions {
     pub http: Option<SocketAddr>,
     /// Retries.
     pub policy: RetryPolicy,
+    /// How journal writes reach the disk.
+    pub durability: Durability,
 }
 
 /// Runs a coordinator until `stop` resolves.
@@ -59,7 +62,7 @@ pub async fn serve(
         Some((cert, key)) => Some(ServerTls::load(cert, key)?),
         None => None,
     };
-    let scheduler = Scheduler::open(&opts.root, opts.policy)?;
+    let scheduler = Scheduler::open(&opts.root, opts.policy, opts.durability)?;
     let shared = Arc::new(Shared::new(scheduler, planner)?);
     let bus = Bus::open(&BusOptions {
         listen: vec![opts.zenoh.clone()],

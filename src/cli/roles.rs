@@ -7,7 +7,7 @@ use std::sync::Arc;
 use anyhow::{Result, bail};
 use clap::Args;
 use hdmi_coordinator::launcher::AgentSecurity;
-use hdmi_coordinator::{CoordinatorOptions, RetryPolicy};
+use hdmi_coordinator::{CoordinatorOptions, Durability, RetryPolicy};
 use hdmi_shared::agent::{AgentOptions, run_agent};
 use hdmi_shared::runtime::{AgentInfo, Role};
 use hdmi_shared::transport::{Endpoint, LinkSecurity};
@@ -32,6 +32,10 @@ pub struct CoordinatorArgs {
     /// Attempts per task before its job fails.
     #[arg(long, default_value_t = 3)]
     max_attempts: u32,
+    /// How journal writes reach the disk: `full` (each transition on disk before it is
+    /// acknowledged) or `normal` (fewer fsyncs; a power loss may undo the last transitions).
+    #[arg(long, default_value = "full")]
+    journal_sync: Durability,
     /// Serve the dashboard and Prometheus metrics (HTTP) on this address.
     #[arg(long)]
     http: Option<SocketAddr>,
@@ -159,6 +163,7 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
         token: args.token,
         http: args.http,
         policy: RetryPolicy { max_attempts: args.max_attempts.max(1), ..RetryPolicy::default() },
+        durability: args.journal_sync,
     };
     runtime()?.block_on(hdmi_coordinator::serve(
         opts,

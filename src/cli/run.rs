@@ -8,7 +8,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use hdmi_coordinator::launcher::{AgentFleet, AgentSecurity, LocalLauncher};
-use hdmi_coordinator::{CoordinatorOptions, RetryPolicy};
+use hdmi_coordinator::{CoordinatorOptions, Durability, RetryPolicy};
 use hdmi_shared::api::JobState;
 use hdmi_shared::transport::{Endpoint, LinkSecurity};
 
@@ -63,6 +63,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                 max_attempts: cfg.runtime.max_attempts,
                 ..RetryPolicy::default()
             },
+            durability: Durability::Full,
         };
         if let (Some(addr), Some(t)) = (args.http, &token) {
             eprintln!("dashboard: http://{addr}/?token={t}");
