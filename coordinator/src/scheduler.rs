@@ -337,17 +337,20 @@ impl Scheduler {
 
     fn start(&mut self, id: u64, agent: &str) -> Result<Assignment> {
         let t = now();
-        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
-        task.record.attempts += 1;
-        task.record.state = TaskState::Running;
-        task.record.worker = agent.to_owned();
-        task.record.error.clear();
-        task.orphaned_until = None;
-        let record = task.record.clone();
+        let task = self.tasks.get(&id).ok_or(Error::UnknownTask(id))?;
+        let mut record = task.record.clone();
+        record.attempts += 1;
+        record.state = TaskState::Running;
+        record.worker = agent.to_owned();
+        record.error.clear();
+        // Journal first: if the write fails, memory still says what the journal says.
         self.journal.transaction(|j| {
             j.update_task(&record)?;
             j.start_attempt(id, record.attempts, agent, t)
         })?;
+        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
+        task.record = record.clone();
+        task.orphaned_until = None;
         if let Some(a) = self.agents.get_mut(agent) {
             a.running.insert(id);
         }
@@ -467,16 +470,19 @@ impl Scheduler {
 
     fn finish(&mut self, id: u64, summary: serde_json::Value) -> Result<()> {
         let t = now();
-        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
-        task.record.state = TaskState::Done;
-        task.record.summary = summary.clone();
-        task.progress.0 = task.progress.1;
-        let record = task.record.clone();
+        let task = self.tasks.get(&id).ok_or(Error::UnknownTask(id))?;
+        let mut record = task.record.clone();
+        record.state = TaskState::Done;
+        record.summary = summary.clone();
+        // Journal first: if the write fails, memory still says what the journal says.
         self.journal.transaction(|j| {
             j.update_task(&record)?;
             j.end_attempt(id, record.attempts, "done", "", t)?;
             j.insert_artifact(&record.key, id, &record.out, &summary, t)
         })?;
+        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
+        task.record = record.clone();
+        task.progress.0 = task.progress.1;
         if let Some(a) = self.agents.get_mut(&record.worker) {
             a.running.remove(&id);
         }
@@ -486,13 +492,15 @@ impl Scheduler {
     }
 
     fn finish_cached(&mut self, id: u64, out: PathBuf, summary: serde_json::Value) -> Result<()> {
-        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
-        task.record.state = TaskState::Done;
-        task.record.cached = true;
-        task.record.out = out;
-        task.record.summary = summary;
-        let record = task.record.clone();
+        let task = self.tasks.get(&id).ok_or(Error::UnknownTask(id))?;
+        let mut record = task.record.clone();
+        record.state = TaskState::Done;
+        record.cached = true;
+        record.out = out;
+        record.summary = summary;
         self.journal.update_task(&record)?;
+        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
+        task.record = record.clone();
         link_task(&self.jobs[&record.job_id].record.out, &record.name, &record.out);
         self.emit(
             record.job_id,
@@ -810,6 +818,29 @@ mod tests {
 
     fn state_of(s: &Scheduler, id: u64) -> TaskState {
         s.tasks[&id].record.state
+    }
+
+    #[test]
+    fn a_start_the_journal_cannot_record_leaves_the_task_as_the_journal_has_it() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let mut s = Scheduler::open(dir.path(), RetryPolicy::default(), Durability::Full)
+            .unwrap_or_else(|e| panic!("{e}"));
+        s.submit("", &sleeps("j", 1)).unwrap_or_else(|_| panic!("submit"));
+        s.register(AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 1))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let id = *s.tasks.keys().next().unwrap_or_else(|| panic!("no task"));
+        // Another process holds the journal's write lock (past the 5 s busy timeout).
+        let other = rusqlite::Connection::open(dir.path().join("journal.sqlite"))
+            .unwrap_or_else(|e| panic!("{e}"));
+        other.execute_batch("BEGIN IMMEDIATE").unwrap_or_else(|e| panic!("{e}"));
+        assert!(s.next("w").is_err(), "a start was handed out that the journal never recorded");
+        assert_eq!(state_of(&s, id), TaskState::Ready);
+        assert_eq!(s.tasks[&id].record.attempts, 0);
+        assert!(s.agents["w"].running.is_empty());
+        other.execute_batch("COMMIT").unwrap_or_else(|e| panic!("{e}"));
+        let task = s.next("w").unwrap_or_else(|e| panic!("{e}")).unwrap_or_else(|| panic!("none"));
+        assert_eq!((task.task_id, task.attempt), (id, 1));
+        assert_eq!(state_of(&s, id), TaskState::Running);
     }
 
     #[test]
