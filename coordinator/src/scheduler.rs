@@ -33,6 +33,9 @@ pub struct RetryPolicy {
     /// After a coordinator restart, how long a running task waits for its agent to come back
     /// before it is re-queued.
     pub reattach_grace: Duration,
+    /// How long an assignment may go unacknowledged by its agent before it counts as lost (its
+    /// reply never reached the agent) and the task returns to the queue.
+    pub ack_lease: Duration,
 }
 
 impl Default for RetryPolicy {
@@ -42,6 +45,7 @@ impl Default for RetryPolicy {
             backoff: Duration::from_secs(1),
             max_backoff: Duration::from_secs(30),
             reattach_grace: Duration::from_secs(8),
+            ack_lease: Duration::from_secs(30),
         }
     }
 }
@@ -83,6 +87,8 @@ pub struct Task {
     pub progress: (f64, f64, String),
     /// After a restart: the time by which its agent must be back.
     pub orphaned_until: Option<f64>,
+    /// Started and not yet acknowledged by its agent: the time by which it must be.
+    pub unacked_until: Option<f64>,
 }
 
 /// A job in memory.
@@ -150,7 +156,12 @@ impl Scheduler {
             }
             s.tasks.insert(
                 record.id,
-                Task { record, progress: (0.0, 0.0, String::new()), orphaned_until },
+                Task {
+                    record,
+                    progress: (0.0, 0.0, String::new()),
+                    orphaned_until,
+                    unacked_until: None,
+                },
             );
         }
         Ok(s)
@@ -247,7 +258,12 @@ impl Scheduler {
             ids.push(id);
             self.tasks.insert(
                 id,
-                Task { record, progress: (0.0, 0.0, String::new()), orphaned_until: None },
+                Task {
+                    record,
+                    progress: (0.0, 0.0, String::new()),
+                    orphaned_until: None,
+                    unacked_until: None,
+                },
             );
         }
         self.jobs.insert(job_id, Job { record: job, tasks: ids });
@@ -287,6 +303,12 @@ impl Scheduler {
 
     /// Hands a ready task to `agent`, or returns `None`. Also resolves cache hits on the way.
     pub fn next(&mut self, agent: &str) -> Result<Option<Assignment>> {
+        if !self.agents.contains_key(agent) {
+            return Err(Error::UnknownAgent(agent.to_owned()));
+        }
+        // First free the slots of lost assignments (this agent's among them).
+        self.expire_orphans()?;
+        self.expire_unacknowledged()?;
         let Some(a) = self.agents.get(agent) else {
             return Err(Error::UnknownAgent(agent.to_owned()));
         };
@@ -294,7 +316,6 @@ impl Scheduler {
             return Ok(None);
         }
         let kinds: BTreeSet<String> = a.info.kinds.iter().cloned().collect();
-        self.expire_orphans()?;
         let t = now();
         let busy_keys: BTreeSet<String> = self
             .tasks
@@ -351,6 +372,7 @@ impl Scheduler {
         let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
         task.record = record.clone();
         task.orphaned_until = None;
+        task.unacked_until = Some(t + self.policy.ack_lease.as_secs_f64());
         if let Some(a) = self.agents.get_mut(agent) {
             a.running.insert(id);
         }
@@ -411,7 +433,12 @@ impl Scheduler {
         }
         let (job_id, name) = (task.record.job_id, task.record.name.clone());
         let t = now();
+        // Any report of the current attempt acknowledges the assignment.
+        if let Some(task) = self.tasks.get_mut(&report.task_id) {
+            task.unacked_until = None;
+        }
         match report.event {
+            TaskEvent::Started => {}
             TaskEvent::Progress { done, total, message } => {
                 let body =
                     json!({ "progress": { "done": done, "total": total, "message": message } });
@@ -720,6 +747,30 @@ impl Scheduler {
         Ok(())
     }
 
+    /// Assignments their agents never acknowledged within [`RetryPolicy::ack_lease`] are lost
+    /// (the reply did not reach the agent, which asked again): their tasks return to the queue.
+    pub fn expire_unacknowledged(&mut self) -> Result<()> {
+        let t = now();
+        let expired: Vec<(u64, String)> = self
+            .tasks
+            .values()
+            .filter(|task| task.record.state == TaskState::Running)
+            .filter(|task| task.unacked_until.is_some_and(|until| until <= t))
+            .map(|task| (task.record.id, task.record.worker.clone()))
+            .collect();
+        for (id, agent) in expired {
+            if let Some(task) = self.tasks.get_mut(&id) {
+                task.unacked_until = None;
+            }
+            if let Some(a) = self.agents.get_mut(&agent) {
+                a.running.remove(&id);
+            }
+            let why = format!("agent {agent} never acknowledged the assignment");
+            self.attempt_ended(id, "lost", &why)?;
+        }
+        Ok(())
+    }
+
     /// Where the latest checkpoint of `task_id` is (its agent must be known to name the host).
     pub fn checkpoint(
         &self,
@@ -818,6 +869,41 @@ mod tests {
 
     fn state_of(s: &Scheduler, id: u64) -> TaskState {
         s.tasks[&id].record.state
+    }
+
+    #[test]
+    fn an_assignment_its_agent_never_acknowledges_returns_to_the_queue() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let policy = RetryPolicy { backoff: Duration::ZERO, ..RetryPolicy::default() };
+        let mut s =
+            Scheduler::open(dir.path(), policy, Durability::Full).unwrap_or_else(|e| panic!("{e}"));
+        s.submit("", &sleeps("j", 2)).unwrap_or_else(|_| panic!("submit"));
+        s.register(AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 2))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let next = |s: &mut Scheduler| {
+            s.next("w").unwrap_or_else(|e| panic!("{e}")).unwrap_or_else(|| panic!("none"))
+        };
+        // The first reply is lost; the second assignment is acknowledged.
+        let (lost, kept) = (next(&mut s), next(&mut s));
+        let ack = |task: &Assignment| Report {
+            agent: "w".into(),
+            task_id: task.task_id,
+            attempt: task.attempt,
+            event: TaskEvent::Started,
+        };
+        s.report(ack(&kept)).unwrap_or_else(|e| panic!("{e}"));
+        assert!(s.tasks[&kept.task_id].unacked_until.is_none());
+        // Past the lease (as if its 30 s were over), the next request finds the lost one back in
+        // the queue, on attempt 2.
+        for task in s.tasks.values_mut().filter(|t| t.unacked_until.is_some()) {
+            task.unacked_until = Some(0.0);
+        }
+        let again = next(&mut s);
+        assert_eq!((again.task_id, again.attempt), (lost.task_id, 2));
+        assert_eq!(state_of(&s, kept.task_id), TaskState::Running);
+        assert_eq!(s.agents["w"].running.len(), 2);
+        // The first attempt's late reports are refused: it is no longer current.
+        assert!(s.report(ack(&lost)).unwrap_or_else(|e| panic!("{e}")).cancel);
     }
 
     #[test]

@@ -175,6 +175,9 @@ pub async fn run_agent(
                         bus: bus.clone(),
                         runtime: tokio::runtime::Handle::current(),
                     };
+                    // Acknowledge at once: an assignment whose reply was lost on the way is
+                    // requeued by the coordinator when no acknowledgement comes.
+                    ctx.send(TaskEvent::Started);
                     let executor = executor.clone();
                     let busy = busy.clone();
                     let slot_freed = slot_freed.clone();

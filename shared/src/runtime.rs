@@ -202,6 +202,9 @@ pub struct Assignment {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TaskEvent {
+    /// The agent received the assignment and started it: its acknowledgement, without which the
+    /// coordinator takes the assignment for lost after a lease.
+    Started,
     /// Work done so far.
     Progress {
         /// Units done.
