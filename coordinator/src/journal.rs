@@ -543,7 +543,10 @@ impl Journal {
             .map_err(sql(&self.path))
     }
 
-    /// Records an artifact (a done task's output, by content address).
+    /// Records an artifact (a done task's output, by content address). An artifact already
+    /// recorded under `key` is replaced only when its folder is gone (the cache could not serve
+    /// it, so the task ran again); one whose folder still holds it stays, and the new output is
+    /// not recorded: a key never names two different outputs. Returns whether it was recorded.
     pub fn insert_artifact(
         &self,
         key: &str,
@@ -551,15 +554,22 @@ impl Journal {
         out: &Path,
         summary: &serde_json::Value,
         now: f64,
-    ) -> Result<()> {
+    ) -> Result<bool> {
+        if let Some((_, existing, _)) = self.artifact(key)?
+            && existing != out
+            && existing.exists()
+        {
+            return Ok(false);
+        }
         self.conn
             .execute(
-                "INSERT OR REPLACE INTO artifacts (key, task_id, out, summary, created)
-                 VALUES (?1, ?2, ?3, ?4, ?5)",
+                "INSERT INTO artifacts (key, task_id, out, summary, created)
+                 VALUES (?1, ?2, ?3, ?4, ?5)
+                 ON CONFLICT (key) DO UPDATE SET task_id = ?2, out = ?3, summary = ?4, created = ?5",
                 params![key, task_id as i64, out.to_string_lossy(), json(summary), now],
             )
             .map_err(sql(&self.path))?;
-        Ok(())
+        Ok(true)
     }
 
     /// The artifact with content address `key`: (producing task, out folder, summary).
@@ -941,6 +951,27 @@ mod tests {
             .and_then(|j| j.tasks())
             .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(tasks[1].follows, ["a"]);
+    }
+
+    #[test]
+    fn an_artifact_is_replaced_only_when_its_folder_is_gone() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let journal = Journal::open(&dir.path().join("journal.sqlite"), Durability::Full)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let (first, second) = (dir.path().join("first"), dir.path().join("second"));
+        std::fs::create_dir(&first).unwrap_or_else(|e| panic!("{e}"));
+        let put = |out: &Path| {
+            journal
+                .insert_artifact("k", 1, out, &serde_json::json!({}), 0.0)
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let stored = || journal.artifact("k").unwrap_or_else(|e| panic!("{e}")).map(|a| a.1);
+        assert!(put(&first));
+        assert!(!put(&second), "a live artifact was replaced by another output");
+        assert_eq!(stored(), Some(first.clone()));
+        std::fs::remove_dir(&first).unwrap_or_else(|e| panic!("{e}"));
+        assert!(put(&second));
+        assert_eq!(stored(), Some(second));
     }
 
     #[test]

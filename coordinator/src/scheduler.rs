@@ -505,7 +505,13 @@ impl Scheduler {
         self.journal.transaction(|j| {
             j.update_task(&record)?;
             j.end_attempt(id, record.attempts, "done", "", t)?;
-            j.insert_artifact(&record.key, id, &record.out, &summary, t)
+            if !j.insert_artifact(&record.key, id, &record.out, &summary, t)? {
+                tracing::warn!(
+                    "{}: the cache keeps the artifact it holds under its key",
+                    record.name
+                );
+            }
+            Ok(())
         })?;
         let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
         task.record = record.clone();
