@@ -138,7 +138,7 @@ impl MazeFigure {
     pub fn size(&self) -> (u32, u32) {
         let (w, h) = (self.grid.cols() as u32 * CELL_PX, self.grid.rows() as u32 * CELL_PX);
         // Wide enough for the legend on a small map.
-        ((MAZE_LEFT + w + 16).max(560), MAZE_TOP + h + MAZE_BOTTOM)
+        ((MAZE_LEFT + w + 16).max(640), MAZE_TOP + h + MAZE_BOTTOM)
     }
 
     /// A trajectory: positions `(x, y)` in maze units, drawn as a thin polyline in `colour` (an
