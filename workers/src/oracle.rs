@@ -1,7 +1,8 @@
 //! The oracle planner of the reference rows (issue 23 §3): instead of HDMI's two learned levels,
 //! the shortest path over the maze's free cells, laid out in env time and fed to the same action
-//! rule as the row it stands beside. Its score is the ceiling of that rule: what the rule makes of
-//! a plan that is always right.
+//! rule as the row it stands beside: what the rule makes of a route that is always right. It is no
+//! ceiling in time: it walks at one speed, and a learned plan that runs faster down a corridor
+//! scores more (BENCHMARKS.md, the reference rows).
 //!
 //! Every step it searches the grid (breadth-first, four neighbours) from the agent's cell to the
 //! goal's, runs a polyline from the agent through the geometric centres of the cells on the way to

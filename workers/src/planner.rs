@@ -65,7 +65,8 @@ pub enum Levels {
     /// (M states; with a stride channel, read in env time at the middle of the data's strides).
     NoTrajectory,
     /// Neither: the shortest path over the maze's free cells, walked at `oracle_speed`
-    /// ([`crate::oracle`]), the ceiling of the action rule. Reads only the inverse dynamics.
+    /// ([`crate::oracle`]): what the action rule makes of a route that is always right. Reads
+    /// only the inverse dynamics.
     Oracle,
 }
 
