@@ -34,7 +34,8 @@ hdmi_shared::task_kinds! {
     /// Version 1: the trajectory diffuser plans each segment's stride.
     TrainLevel = "train-level" { version: 1, spec: LevelSpec, summary: TrainSummary }
     /// `evaluate`: episodes of a planner on a sim actor (inputs: the planner's trainers).
-    Evaluate = "evaluate" { version: 0, spec: EvalSpec, summary: EvalSummary }
+    /// Version 1: the summary counts the steps that aimed at the plan's inpainted end (`aims`).
+    Evaluate = "evaluate" { version: 1, spec: EvalSpec, summary: EvalSummary }
     /// `sleep`: a trivial task, for scheduler benchmarks and tests.
     Sleep = "sleep" { version: 0, spec: SleepSpec, summary: SleepSummary }
 }
