@@ -160,6 +160,34 @@ fn a_coordinator_killed_mid_job_resumes_from_its_journal_without_rerunning_finis
     }
 }
 
+#[test]
+fn an_agent_restarted_while_the_coordinator_was_down_gets_its_lost_task_again() {
+    let _serial = serial();
+    let mut c = Cluster::new(None);
+    c.worker("t9-worker");
+    c.sim_actor("t9-sim");
+    let job = c.submit(&format!("name = \"reregister\"\n{DATASET}{}", train_section(1200, 100)));
+    c.wait_until(job, "training past step 200", Duration::from_secs(300), |s| {
+        let t = Cluster::task(s, "train");
+        t["state"] == "running" && t["progress"][0].as_f64().unwrap_or(0.0) >= 200.0
+    });
+    c.coordinator.as_mut().unwrap().kill9();
+    c.agents.get_mut("t9-worker").unwrap().kill9();
+    // The same agent id comes back as a new process, running nothing: the journal's "running on
+    // t9-worker" is no longer true, and registering says so.
+    c.worker("t9-worker");
+    c.start_coordinator();
+    let s = c.wait_done(job, Duration::from_secs(300));
+    let id = Cluster::task(&s, "train")["id"].as_u64().unwrap();
+    let db = c.journal();
+    let a = attempts(&db, id);
+    assert_eq!(a.len(), 2, "{a:?}");
+    assert_eq!((a[0].1.as_str(), a[0].2.as_str()), ("t9-worker", "lost"));
+    assert_eq!((a[1].1.as_str(), a[1].2.as_str()), ("t9-worker", "done"));
+    let resumed = summary(&db, id)["resumed_from"].as_u64().unwrap();
+    assert!(resumed >= 200, "the retry resumed from step {resumed}");
+}
+
 fn hdmi_now() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64()
 }

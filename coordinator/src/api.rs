@@ -17,6 +17,9 @@ use crate::scheduler::{Event, Scheduler, SubmitError};
 use crate::state::Shared;
 use crate::sweep::driver::SweepDriver;
 
+/// Events a watcher reads from the journal at a time while it catches up.
+const BACKLOG_PAGE: usize = 1000;
+
 /// Checks `authorization: Bearer TOKEN` when a token is configured.
 #[allow(clippy::result_large_err)]
 pub fn check_token(token: &Option<String>, req: Request<()>) -> Result<Request<()>, Status> {
@@ -192,26 +195,42 @@ impl Coordinator for Api {
     ) -> Result<Response<EventStream>, Status> {
         let req = req.into_inner();
         let id = require_id(req.job_id, "job_id")?;
-        let (mut live, backlog) = {
+        let (mut live, journal) = {
             let guard = self.shared.lock();
             let s = &guard.scheduler;
             if !s.jobs.contains_key(&id) {
                 return Err(Status::not_found(format!("no job {id}")));
             }
             // Subscribe before reading the backlog, so that no event falls between the two.
-            let live = s.subscribe();
-            (live, s.journal().events(id, req.after_seq).map_err(internal)?)
+            (s.subscribe(), s.journal().path().to_owned())
         };
         let (tx, rx) = tokio::sync::mpsc::channel(256);
         tokio::spawn(async move {
             let mut last = req.after_seq;
-            for (seq, unix, task, body) in backlog {
-                last = seq;
-                if tx.send(Ok(event_view(seq, unix, &task, &body))).await.is_err() {
-                    return;
+            // The backlog a page at a time, from a reader of its own, outside the lock.
+            loop {
+                let journal = journal.clone();
+                let page =
+                    match crate::journal::read(journal, move |j| j.events(id, last, BACKLOG_PAGE))
+                        .await
+                    {
+                        Ok(page) => page,
+                        Err(e) => {
+                            let _ = tx.send(Err(internal(e))).await;
+                            return;
+                        }
+                    };
+                let full = page.len() == BACKLOG_PAGE;
+                for (seq, unix, task, body) in page {
+                    last = seq;
+                    if tx.send(Ok(event_view(seq, unix, &task, &body))).await.is_err()
+                        || is_final(&body)
+                    {
+                        return;
+                    }
                 }
-                if is_final(&body) {
-                    return;
+                if !full {
+                    break;
                 }
             }
             loop {

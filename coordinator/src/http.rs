@@ -21,6 +21,7 @@ use axum::routing::get;
 use hdmi_shared::api::TaskState;
 use serde_json::{Value, json};
 
+use crate::journal::Journal;
 use crate::state::Shared;
 use crate::sweep::driver::SweepDriver;
 
@@ -160,31 +161,42 @@ async fn job_metrics(
     if let Err(r) = authorize(&h, &headers, &p) {
         return r;
     }
-    let guard = h.shared.lock();
-    let s = &guard.scheduler;
-    let Some(job) = s.jobs.get(&id) else {
-        return (StatusCode::NOT_FOUND, format!("no job {id}\n")).into_response();
-    };
-    let mut out = serde_json::Map::new();
-    for tid in &job.tasks {
-        let Some(task) = s.tasks.get(tid) else { continue };
-        let rows = match s.journal().metrics(*tid) {
-            Ok(r) => r,
-            Err(e) => return (StatusCode::INTERNAL_SERVER_ERROR, format!("{e}\n")).into_response(),
+    let (tasks, journal) = {
+        let guard = h.shared.lock();
+        let s = &guard.scheduler;
+        let Some(job) = s.jobs.get(&id) else {
+            return (StatusCode::NOT_FOUND, format!("no job {id}\n")).into_response();
         };
-        let mut series: BTreeMap<String, Vec<[f64; 2]>> = BTreeMap::new();
-        for (step, name, value) in rows {
-            series.entry(name).or_default().push([step as f64, value]);
+        let tasks: Vec<(u64, String)> = job
+            .tasks
+            .iter()
+            .filter_map(|tid| s.tasks.get(tid).map(|t| (*tid, t.record.name.clone())))
+            .collect();
+        (tasks, s.journal().path().to_owned())
+    };
+    // The series from a reader of the journal's own, outside the scheduler's lock.
+    let read = crate::journal::read(journal, move |j| {
+        let mut out = serde_json::Map::new();
+        for (tid, name) in tasks {
+            let mut series: BTreeMap<String, Vec<[f64; 2]>> = BTreeMap::new();
+            for (step, metric, value) in j.metrics(tid)? {
+                series.entry(metric).or_default().push([step as f64, value]);
+            }
+            if !series.is_empty() {
+                out.insert(name, json!(series));
+            }
         }
-        if !series.is_empty() {
-            out.insert(task.record.name.clone(), json!(series));
-        }
+        Ok(out)
+    });
+    match read.await {
+        Ok(out) => axum::Json(Value::Object(out)).into_response(),
+        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, format!("{e}\n")).into_response(),
     }
-    axum::Json(Value::Object(out)).into_response()
 }
 
-/// The Prometheus text exposition of the scheduler's state.
-pub fn prometheus_text(driver: &SweepDriver) -> String {
+/// The Prometheus text exposition of the scheduler's state, less the running tasks' speeds,
+/// which [`speeds_text`] reads from the journal: those tasks as (task id, labels).
+pub fn prometheus_text(driver: &SweepDriver) -> (String, Vec<(u64, String)>) {
     let s = &driver.scheduler;
     let mut out = String::new();
     let mut gauge = |name: &str, help: &str, rows: Vec<(String, f64)>| {
@@ -242,31 +254,48 @@ pub fn prometheus_text(driver: &SweepDriver) -> String {
         "Sweeps by state.",
         sweeps.into_iter().map(|(k, v)| (format!("{{state=\"{k}\"}}"), v)).collect(),
     );
-    let mut speeds = Vec::new();
-    for t in s.tasks.values().filter(|t| t.record.state == TaskState::Running) {
-        let last = s
-            .journal()
-            .metrics(t.record.id)
-            .ok()
-            .and_then(|m| m.into_iter().rev().find(|(_, n, _)| n == "steps_per_s"));
-        if let Some((_, _, v)) = last {
-            speeds.push((format!("{{job=\"{}\",task=\"{}\"}}", t.record.job_id, t.record.name), v));
-        }
-    }
-    gauge("hdmi_task_steps_per_second", "Training steps per second of running tasks.", speeds);
+    let running = s
+        .tasks
+        .values()
+        .filter(|t| t.record.state == TaskState::Running)
+        .map(|t| {
+            (t.record.id, format!("{{job=\"{}\",task=\"{}\"}}", t.record.job_id, t.record.name))
+        })
+        .collect();
     let (sent, received) = hdmi_shared::transport::traffic();
     out +=
         "# HELP hdmi_transport_bytes_total Bytes this coordinator sent and received over zenoh.\n";
     out += "# TYPE hdmi_transport_bytes_total counter\n";
     out += &format!("hdmi_transport_bytes_total{{direction=\"sent\"}} {sent}\n");
     out += &format!("hdmi_transport_bytes_total{{direction=\"received\"}} {received}\n");
-    out
+    (out, running)
+}
+
+/// The speeds gauge: the last `steps_per_s` of each running task, (task id, labels).
+fn speeds_text(j: &Journal, running: &[(u64, String)]) -> crate::Result<String> {
+    let mut out = String::from(
+        "# HELP hdmi_task_steps_per_second Training steps per second of running tasks.\n\
+         # TYPE hdmi_task_steps_per_second gauge\n",
+    );
+    for (task, labels) in running {
+        if let Some(v) = j.last_metric(*task, "steps_per_s")? {
+            out += &format!("hdmi_task_steps_per_second{labels} {v}\n");
+        }
+    }
+    Ok(out)
 }
 
 async fn prometheus(State(h): State<Arc<Http>>, headers: HeaderMap, Query(p): Params) -> Response {
     if let Err(r) = authorize(&h, &headers, &p) {
         return r;
     }
-    let text = prometheus_text(&h.shared.lock());
+    let ((mut text, running), journal) = {
+        let guard = h.shared.lock();
+        (prometheus_text(&guard), guard.scheduler.journal().path().to_owned())
+    };
+    match crate::journal::read(journal, move |j| speeds_text(j, &running)).await {
+        Ok(speeds) => text += &speeds,
+        Err(e) => return (StatusCode::INTERNAL_SERVER_ERROR, format!("{e}\n")).into_response(),
+    }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response()
 }

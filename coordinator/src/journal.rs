@@ -2,6 +2,7 @@
 //! events in SQLite (WAL). Every state change is written here before it is acknowledged to anyone;
 //! a restarted coordinator rebuilds its state from these tables alone.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -282,6 +283,18 @@ impl std::str::FromStr for Durability {
     }
 }
 
+/// Runs `read` on a reader of its own ([`Journal::reader`]) of the journal at `path`, on a
+/// blocking thread: what the API and the dashboard read at length, outside the scheduler's lock.
+pub async fn read<T: Send + 'static>(
+    path: PathBuf,
+    read: impl FnOnce(&Journal) -> Result<T> + Send + 'static,
+) -> Result<T> {
+    let at = path.clone();
+    tokio::task::spawn_blocking(move || read(&Journal::reader(&path)?))
+        .await
+        .map_err(|e| Error::Journal { path: at, reason: format!("the reading thread: {e}") })?
+}
+
 impl Journal {
     /// Opens (creating if needed) the journal at `path`, in WAL mode, writing as `durability`
     /// says.
@@ -302,6 +315,39 @@ impl Journal {
         conn.execute_batch(SCHEMA).map_err(sql(path))?;
         migrate(&conn).map_err(sql(path))?;
         Ok(Self { conn, path: path.to_owned() })
+    }
+
+    /// Opens an existing journal to read only: a second connection beside the scheduler's, so
+    /// that long reads (event backlogs, metric series) take neither its lock nor its writes'
+    /// time (WAL readers see the last commit and block no writer).
+    pub fn reader(path: &Path) -> Result<Self> {
+        let flags =
+            rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY | rusqlite::OpenFlags::SQLITE_OPEN_NO_MUTEX;
+        let conn = Connection::open_with_flags(path, flags).map_err(sql(path))?;
+        conn.busy_timeout(std::time::Duration::from_secs(5)).map_err(sql(path))?;
+        Ok(Self { conn, path: path.to_owned() })
+    }
+
+    /// Removes the progress events of finished jobs (done, failed or cancelled) that ended more
+    /// than `older_than` seconds before `now`, keeping each task's last one; returns how many
+    /// went. States, logs, metrics and checkpoints stay.
+    pub fn compact_progress(&mut self, older_than: f64, now: f64) -> Result<u64> {
+        let finished = [JobState::Done as i32, JobState::Failed as i32, JobState::Cancelled as i32];
+        self.transaction(|j| {
+            let removed = j
+                .conn
+                .execute(
+                    "DELETE FROM events WHERE json_extract(body, '$.progress') IS NOT NULL
+                       AND job_id IN (SELECT id FROM jobs WHERE state IN (?1, ?2, ?3)
+                                      AND finished > 0 AND finished < ?4)
+                       AND seq NOT IN (SELECT MAX(seq) FROM events
+                                       WHERE json_extract(body, '$.progress') IS NOT NULL
+                                       GROUP BY job_id, task)",
+                    params![finished[0], finished[1], finished[2], now - older_than],
+                )
+                .map_err(sql(&j.path))?;
+            Ok(removed as u64)
+        })
     }
 
     /// The journal's file.
@@ -572,6 +618,20 @@ impl Journal {
         Ok(true)
     }
 
+    /// How many attempts of each task ended `requeued` (an input went back to the queue).
+    pub fn requeued_attempts(&self) -> Result<BTreeMap<u64, u32>> {
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT task_id, COUNT(*) FROM attempts WHERE outcome = 'requeued' GROUP BY task_id",
+            )
+            .map_err(sql(&self.path))?;
+        let rows = stmt
+            .query_map([], |r| Ok((r.get::<_, i64>(0)? as u64, r.get::<_, i64>(1)? as u32)))
+            .map_err(sql(&self.path))?;
+        rows.collect::<rusqlite::Result<_>>().map_err(sql(&self.path))
+    }
+
     /// The artifact with content address `key`: (producing task, out folder, summary).
     pub fn artifact(&self, key: &str) -> Result<Option<(u64, PathBuf, serde_json::Value)>> {
         self.conn
@@ -607,18 +667,23 @@ impl Journal {
         Ok(self.conn.last_insert_rowid() as u64)
     }
 
-    /// A job's events after `after_seq`: (seq, unix, task, body).
+    /// A job's events after `after_seq`, at most `limit` of them: (seq, unix, task, body).
     pub fn events(
         &self,
         job_id: u64,
         after_seq: u64,
+        limit: usize,
     ) -> Result<Vec<(u64, f64, String, serde_json::Value)>> {
         let mut stmt = self
             .conn
-            .prepare("SELECT seq, unix, task, body FROM events WHERE job_id = ?1 AND seq > ?2 ORDER BY seq")
+            .prepare(
+                "SELECT seq, unix, task, body FROM events WHERE job_id = ?1 AND seq > ?2
+                 ORDER BY seq LIMIT ?3",
+            )
             .map_err(sql(&self.path))?;
+        let limit = i64::try_from(limit).unwrap_or(i64::MAX);
         let rows = stmt
-            .query_map(params![job_id as i64, after_seq as i64], |r| {
+            .query_map(params![job_id as i64, after_seq as i64, limit], |r| {
                 Ok((
                     r.get::<_, i64>(0)? as u64,
                     r.get::<_, f64>(1)?,
@@ -893,6 +958,19 @@ impl Journal {
         Ok(out)
     }
 
+    /// A task's last value of metric `name`.
+    pub fn last_metric(&self, task_id: u64, name: &str) -> Result<Option<f64>> {
+        self.conn
+            .query_row(
+                "SELECT value FROM metrics WHERE task_id = ?1 AND name = ?2
+                 ORDER BY step DESC, rowid DESC LIMIT 1",
+                params![task_id as i64, name],
+                |r| r.get(0),
+            )
+            .optional()
+            .map_err(sql(&self.path))
+    }
+
     /// A task's metrics: (step, name, value).
     pub fn metrics(&self, task_id: u64) -> Result<Vec<(u64, String, f64)>> {
         let mut stmt = self
@@ -1015,5 +1093,81 @@ mod tests {
         journal.conn.execute("UPDATE jobs SET state = 99", []).unwrap_or_else(|e| panic!("{e}"));
         let e = journal.jobs().unwrap_err().to_string();
         assert!(e.contains("column 5 holds state 99, which this coordinator does not know"), "{e}");
+    }
+
+    #[test]
+    fn compaction_drops_old_finished_jobs_progress_but_each_tasks_last_and_everything_else() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.path().join("journal.sqlite");
+        let mut journal = Journal::open(&path, Durability::Full).unwrap_or_else(|e| panic!("{e}"));
+        let job = |state, finished| JobRecord {
+            id: 0,
+            name: "j".into(),
+            config: String::new(),
+            plan: serde_json::json!({}),
+            out: "/tmp/j".into(),
+            state,
+            error: String::new(),
+            created: 0.0,
+            finished,
+        };
+        let day = 86_400.0;
+        let old =
+            journal.insert_job(&job(JobState::Done, 1.0 * day)).unwrap_or_else(|e| panic!("{e}"));
+        let recent =
+            journal.insert_job(&job(JobState::Done, 9.5 * day)).unwrap_or_else(|e| panic!("{e}"));
+        let running =
+            journal.insert_job(&job(JobState::Running, 0.0)).unwrap_or_else(|e| panic!("{e}"));
+        let progress =
+            |n: u32| serde_json::json!({ "progress": { "done": n, "total": 9, "message": "" } });
+        for id in [old, recent, running] {
+            for task in ["a", "b"] {
+                journal
+                    .insert_event(id, task, &serde_json::json!({ "state": 3 }), 0.0)
+                    .unwrap_or_else(|e| panic!("{e}"));
+                for n in 0..5 {
+                    journal
+                        .insert_event(id, task, &progress(n), 0.0)
+                        .unwrap_or_else(|e| panic!("{e}"));
+                }
+                journal
+                    .insert_event(id, task, &serde_json::json!({ "log": "x" }), 0.0)
+                    .unwrap_or_else(|e| panic!("{e}"));
+            }
+        }
+        // At day 10, a week's retention: only the first job is old enough.
+        let removed =
+            journal.compact_progress(7.0 * day, 10.0 * day).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(removed, 8, "4 of each task's 5 progress events");
+        let reader = Journal::reader(&path).unwrap_or_else(|e| panic!("{e}"));
+        let events = |id| reader.events(id, 0, usize::MAX).unwrap_or_else(|e| panic!("{e}"));
+        let kept: Vec<(String, serde_json::Value)> =
+            events(old).into_iter().map(|(_, _, task, body)| (task, body)).collect();
+        for task in ["a", "b"] {
+            let of_task: Vec<&serde_json::Value> =
+                kept.iter().filter(|(t, _)| t == task).map(|(_, b)| b).collect();
+            assert_eq!(
+                of_task,
+                [
+                    &serde_json::json!({ "state": 3 }),
+                    &progress(4),
+                    &serde_json::json!({ "log": "x" })
+                ]
+            );
+        }
+        assert_eq!(events(recent).len(), 14);
+        assert_eq!(events(running).len(), 14);
+        // Paging: the backlog in pages of 5 is the whole of it, in order.
+        let (mut after, mut paged) = (0, Vec::new());
+        loop {
+            let page = reader.events(recent, after, 5).unwrap_or_else(|e| panic!("{e}"));
+            let Some(last) = page.last() else { break };
+            after = last.0;
+            paged.extend(page.into_iter().map(|e| e.0));
+        }
+        let all: Vec<u64> = events(recent).into_iter().map(|e| e.0).collect();
+        assert_eq!(paged, all);
+        // The reader reads only.
+        assert!(reader.insert_event(recent, "a", &progress(0), 0.0).is_err());
     }
 }

@@ -13,7 +13,9 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use hdmi_shared::api::{JobState, TaskState};
-use hdmi_shared::runtime::{AgentInfo, Assignment, InputArtifact, Report, ReportAck, TaskEvent};
+use hdmi_shared::runtime::{
+    AgentInfo, Assignment, InputArtifact, Report, ReportAck, RunningAttempt, TaskEvent,
+};
 use serde_json::json;
 use tokio::sync::broadcast;
 
@@ -89,6 +91,9 @@ pub struct Task {
     pub orphaned_until: Option<f64>,
     /// Started and not yet acknowledged by its agent: the time by which it must be.
     pub unacked_until: Option<f64>,
+    /// Attempts that ended because an input went back to the queue: they do not count against
+    /// [`RetryPolicy::max_attempts`].
+    pub requeued: u32,
 }
 
 /// A job in memory.
@@ -149,8 +154,10 @@ impl Scheduler {
             s.jobs.insert(record.id, Job { record, tasks: Vec::new() });
         }
         let grace = now() + policy.reattach_grace.as_secs_f64();
+        let requeued = s.journal.requeued_attempts()?;
         for record in s.journal.tasks()? {
             let orphaned_until = (record.state == TaskState::Running).then_some(grace);
+            let requeued = requeued.get(&record.id).copied().unwrap_or(0);
             if let Some(job) = s.jobs.get_mut(&record.job_id) {
                 job.tasks.push(record.id);
             }
@@ -161,6 +168,7 @@ impl Scheduler {
                     progress: (0.0, 0.0, String::new()),
                     orphaned_until,
                     unacked_until: None,
+                    requeued,
                 },
             );
         }
@@ -248,10 +256,11 @@ impl Scheduler {
                     };
                     ids.push((j.insert_task(&record)?, record));
                 }
+                // Inside the transaction: a run folder that cannot be written leaves no job.
+                write_run_folder(&job.out, &plan.resolved, config_toml)?;
                 Ok((id, ids))
             })
             .map_err(SubmitError::Internal)?;
-        write_run_folder(&job.out, &plan.resolved, config_toml).map_err(SubmitError::Internal)?;
         let mut ids = Vec::new();
         for (id, mut record) in task_ids {
             record.id = id;
@@ -263,6 +272,7 @@ impl Scheduler {
                     progress: (0.0, 0.0, String::new()),
                     orphaned_until: None,
                     unacked_until: None,
+                    requeued: 0,
                 },
             );
         }
@@ -273,17 +283,35 @@ impl Scheduler {
     }
 
     /// An agent registered (again).
-    pub fn register(&mut self, info: AgentInfo) -> Result<()> {
+    ///
+    /// `running` is what the agent says it runs. Reconciled with the journal: an attempt the
+    /// journal gives this agent that it does not list (it restarted, or never got the assignment)
+    /// is lost and retried; the agent's own that the journal gives it are kept; the ones it lists
+    /// that are not (another attempt runs, or the task ended) are returned: the agent stops them.
+    pub fn register(&mut self, info: AgentInfo, running: &[RunningAttempt]) -> Result<Vec<u64>> {
         let t = now();
         self.journal.upsert_agent(&info.id, &serde_json::to_value(&info).unwrap_or_default(), t)?;
-        let running: BTreeSet<u64> = self
-            .tasks
-            .values()
-            .filter(|task| task.record.state == TaskState::Running && task.record.worker == info.id)
-            .map(|task| task.record.id)
-            .collect();
-        self.agents.insert(info.id.clone(), Agent { info, alive: true, last_seen: t, running });
-        Ok(())
+        let (mut kept, mut lost) = (BTreeSet::new(), Vec::new());
+        for task in self.tasks.values_mut() {
+            if task.record.state != TaskState::Running || task.record.worker != info.id {
+                continue;
+            }
+            let here = RunningAttempt { task_id: task.record.id, attempt: task.record.attempts };
+            if running.contains(&here) {
+                kept.insert(here.task_id);
+                task.orphaned_until = None;
+                task.unacked_until = None;
+            } else {
+                lost.push(here.task_id);
+            }
+        }
+        let cancel = running.iter().map(|r| r.task_id).filter(|id| !kept.contains(id)).collect();
+        let id = info.id.clone();
+        self.agents.insert(id.clone(), Agent { info, alive: true, last_seen: t, running: kept });
+        for task in lost {
+            self.attempt_ended(task, "lost", &format!("agent {id} registered without it"))?;
+        }
+        Ok(cancel)
     }
 
     /// An agent's liveliness changed. A dead agent's tasks are lost: they are retried.
@@ -584,18 +612,18 @@ impl Scheduler {
     fn attempt_ended(&mut self, id: u64, outcome: &str, error: &str) -> Result<()> {
         let t = now();
         let policy = self.policy;
-        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
-        if task.record.state != TaskState::Running {
+        let mut record = self.tasks.get(&id).ok_or(Error::UnknownTask(id))?.record.clone();
+        if record.state != TaskState::Running {
             return Ok(());
         }
-        let job_id = task.record.job_id;
+        let job_id = record.job_id;
         let job_running =
             self.jobs.get(&job_id).is_some_and(|j| j.record.state == JobState::Running);
-        let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
-        let attempt = task.record.attempts;
-        task.record.error = error.to_owned();
-        let retry = job_running && attempt < policy.max_attempts;
-        task.record.state = if !job_running {
+        let attempt = record.attempts;
+        record.error = error.to_owned();
+        let counted = attempt - self.tasks[&id].requeued.min(attempt);
+        let retry = job_running && counted < policy.max_attempts;
+        record.state = if !job_running {
             TaskState::Cancelled
         } else if retry {
             TaskState::Ready
@@ -604,14 +632,15 @@ impl Scheduler {
         };
         if retry {
             let backoff = policy.backoff.as_secs_f64() * 2f64.powi(attempt as i32 - 1);
-            task.record.not_before = t + backoff.min(policy.max_backoff.as_secs_f64());
+            record.not_before = t + backoff.min(policy.max_backoff.as_secs_f64());
         }
-        task.record.worker.clear();
-        let record = task.record.clone();
+        record.worker.clear();
+        // Journal first: if the write fails, memory still says what the journal says.
         self.journal.transaction(|j| {
             j.update_task(&record)?;
             j.end_attempt(id, attempt, outcome, error, t)
         })?;
+        self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?.record = record.clone();
         let state = record.state;
         self.emit(
             job_id,
@@ -646,11 +675,11 @@ impl Scheduler {
             .collect();
         let t = now();
         for id in followers {
-            let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
-            let was_running = task.record.state == TaskState::Running;
-            let worker = std::mem::take(&mut task.record.worker);
-            task.record.state = TaskState::Waiting;
-            let record = task.record.clone();
+            let mut record = self.tasks.get(&id).ok_or(Error::UnknownTask(id))?.record.clone();
+            let was_running = record.state == TaskState::Running;
+            let worker = std::mem::take(&mut record.worker);
+            record.state = TaskState::Waiting;
+            // Journal first: if the write fails, memory still says what the journal says.
             self.journal.transaction(|j| {
                 j.update_task(&record)?;
                 if was_running {
@@ -664,6 +693,9 @@ impl Scheduler {
                 }
                 Ok(())
             })?;
+            let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
+            task.record = record.clone();
+            task.requeued += u32::from(was_running);
             if let Some(a) = self.agents.get_mut(&worker) {
                 a.running.remove(&id);
             }
@@ -864,8 +896,11 @@ mod tests {
             .unwrap_or_else(|e| panic!("{e}"));
         let a = s.submit("", &sleeps("a", 4)).unwrap_or_else(|_| panic!("submit a"));
         let b = s.submit("", &sleeps("b", 4)).unwrap_or_else(|_| panic!("submit b"));
-        s.register(AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 4))
-            .unwrap_or_else(|e| panic!("{e}"));
+        s.register(
+            AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 4),
+            &[],
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
         let order: Vec<u64> = (0..4)
             .map(|_| s.next("w").unwrap_or_else(|e| panic!("{e}")).map_or(0, |t| t.job_id))
             .collect();
@@ -884,8 +919,11 @@ mod tests {
         let mut s =
             Scheduler::open(dir.path(), policy, Durability::Full).unwrap_or_else(|e| panic!("{e}"));
         s.submit("", &sleeps("j", 2)).unwrap_or_else(|_| panic!("submit"));
-        s.register(AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 2))
-            .unwrap_or_else(|e| panic!("{e}"));
+        s.register(
+            AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 2),
+            &[],
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
         let next = |s: &mut Scheduler| {
             s.next("w").unwrap_or_else(|e| panic!("{e}")).unwrap_or_else(|| panic!("none"))
         };
@@ -913,13 +951,85 @@ mod tests {
     }
 
     #[test]
+    fn a_re_registering_agent_keeps_what_it_runs_loses_what_it_does_not_and_stops_the_rest() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let policy = RetryPolicy { backoff: Duration::ZERO, ..RetryPolicy::default() };
+        let open = || {
+            Scheduler::open(dir.path(), policy, Durability::Full).unwrap_or_else(|e| panic!("{e}"))
+        };
+        let worker = || AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 3);
+        let mut s = open();
+        s.submit("", &sleeps("j", 3)).unwrap_or_else(|_| panic!("submit"));
+        s.register(worker(), &[]).unwrap_or_else(|e| panic!("{e}"));
+        let mut given: Vec<RunningAttempt> = (0..3)
+            .map(|_| {
+                let t =
+                    s.next("w").unwrap_or_else(|e| panic!("{e}")).unwrap_or_else(|| panic!("none"));
+                RunningAttempt { task_id: t.task_id, attempt: t.attempt }
+            })
+            .collect();
+        given.sort();
+        let (kept, forgotten, stale) = (given[0], given[1], given[2]);
+        // The coordinator restarts; the agent comes back running the first task, not the second
+        // (it restarted too, say), and the third under an attempt that is not the journal's.
+        drop(s);
+        let mut s = open();
+        let claimed = [kept, RunningAttempt { attempt: stale.attempt + 1, ..stale }];
+        let cancel = s.register(worker(), &claimed).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(cancel, [stale.task_id], "the agent stops the attempt that is not current");
+        assert_eq!(state_of(&s, kept.task_id), TaskState::Running);
+        assert!(s.tasks[&kept.task_id].orphaned_until.is_none());
+        for lost in [forgotten, stale] {
+            assert_eq!(state_of(&s, lost.task_id), TaskState::Ready, "task {}", lost.task_id);
+        }
+        assert_eq!(s.agents["w"].running, BTreeSet::from([kept.task_id]));
+        // Both lost tasks run again, as second attempts.
+        let mut again: Vec<(u64, u32)> = (0..2)
+            .map(|_| {
+                let t =
+                    s.next("w").unwrap_or_else(|e| panic!("{e}")).unwrap_or_else(|| panic!("none"));
+                (t.task_id, t.attempt)
+            })
+            .collect();
+        again.sort();
+        assert_eq!(again, [(forgotten.task_id, 2), (stale.task_id, 2)]);
+    }
+
+    #[test]
+    fn a_job_whose_run_folder_cannot_be_written_leaves_neither_journal_nor_memory_changed() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let mut s = Scheduler::open(dir.path(), RetryPolicy::default(), Durability::Full)
+            .unwrap_or_else(|e| panic!("{e}"));
+        // A plain file where the jobs folder goes.
+        let jobs = dir.path().join("jobs");
+        let _ = std::fs::remove_dir_all(&jobs);
+        std::fs::write(&jobs, b"not a folder").unwrap_or_else(|e| panic!("{e}"));
+        assert!(s.submit("", &sleeps("j", 2)).is_err());
+        assert!(s.jobs.is_empty() && s.tasks.is_empty());
+        let db = rusqlite::Connection::open(dir.path().join("journal.sqlite"))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let count = |table: &str| -> i64 {
+            db.query_row(&format!("SELECT COUNT(*) FROM {table}"), [], |r| r.get(0))
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        assert_eq!((count("jobs"), count("tasks")), (0, 0));
+        std::fs::remove_file(&jobs).unwrap_or_else(|e| panic!("{e}"));
+        let id = s.submit("", &sleeps("j", 2)).unwrap_or_else(|_| panic!("submit"));
+        assert_eq!((count("jobs"), count("tasks")), (1, 2));
+        assert!(s.jobs[&id].record.out.join("config.json").exists());
+    }
+
+    #[test]
     fn a_start_the_journal_cannot_record_leaves_the_task_as_the_journal_has_it() {
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
         let mut s = Scheduler::open(dir.path(), RetryPolicy::default(), Durability::Full)
             .unwrap_or_else(|e| panic!("{e}"));
         s.submit("", &sleeps("j", 1)).unwrap_or_else(|_| panic!("submit"));
-        s.register(AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 1))
-            .unwrap_or_else(|e| panic!("{e}"));
+        s.register(
+            AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 1),
+            &[],
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
         let id = *s.tasks.keys().next().unwrap_or_else(|| panic!("no task"));
         // Another process holds the journal's write lock (past the 5 s busy timeout).
         let other = rusqlite::Connection::open(dir.path().join("journal.sqlite"))
@@ -950,7 +1060,7 @@ mod tests {
         s.submit("", &plan).unwrap_or_else(|_| panic!("submit"));
         for w in ["w1", "w2", "w3"] {
             let info = AgentInfo::current(Some(w.into()), Role::Worker, vec!["sleep".into()], 1);
-            s.register(info).unwrap_or_else(|e| panic!("{e}"));
+            s.register(info, &[]).unwrap_or_else(|e| panic!("{e}"));
         }
         let next = |s: &mut Scheduler, w: &str| {
             s.next(w).unwrap_or_else(|e| panic!("{e}")).map(|t| t.name)
@@ -987,6 +1097,49 @@ mod tests {
         assert_eq!(outcomes, ["requeued", "done"]);
     }
 
+    #[test]
+    fn attempts_ended_by_a_requeued_input_do_not_use_up_the_followers_retries() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let policy =
+            RetryPolicy { backoff: Duration::ZERO, max_attempts: 3, ..RetryPolicy::default() };
+        let open = || {
+            Scheduler::open(dir.path(), policy, Durability::Full).unwrap_or_else(|e| panic!("{e}"))
+        };
+        let mut s = open();
+        let mut plan = sleeps("j", 2);
+        plan.tasks[1].deps = vec!["sleep-0".into()];
+        plan.tasks[1].follows = vec!["sleep-0".into()];
+        s.submit("", &plan).unwrap_or_else(|_| panic!("submit"));
+        let register = |s: &mut Scheduler, w: &str| {
+            let info = AgentInfo::current(Some(w.into()), Role::Worker, vec!["sleep".into()], 1);
+            s.register(info, &[]).unwrap_or_else(|e| panic!("{e}"));
+        };
+        register(&mut s, "input");
+        register(&mut s, "follower");
+        let next = |s: &mut Scheduler, w: &str| {
+            s.next(w).unwrap_or_else(|e| panic!("{e}")).map(|t| (t.name, t.attempt))
+        };
+        // The input's agent dies twice while the follower runs: two requeued follower attempts.
+        for attempt in 1..=2 {
+            assert_eq!(next(&mut s, "input"), Some(("sleep-0".into(), attempt)));
+            assert_eq!(next(&mut s, "follower"), Some(("sleep-1".into(), attempt)));
+            s.set_alive("input", false).unwrap_or_else(|e| panic!("{e}"));
+            register(&mut s, "input");
+        }
+        assert_eq!(next(&mut s, "input"), Some(("sleep-0".into(), 3)));
+        assert_eq!(next(&mut s, "follower"), Some(("sleep-1".into(), 3)));
+        // Its third attempt is its first failure of its own: retried, not the job's end; the
+        // count of requeued attempts survives a coordinator restart.
+        drop(s);
+        let mut s = open();
+        let follower = s.task_by_name(1, "sleep-1").map_or(0, |t| t.record.id);
+        assert_eq!(s.tasks[&follower].requeued, 2);
+        // The follower's agent comes back without it (it restarted): the attempt is lost.
+        register(&mut s, "follower");
+        assert_eq!(state_of(&s, follower), TaskState::Ready);
+        assert_eq!(s.jobs[&1].record.state, JobState::Running);
+    }
+
     /// Runs every task of `plan` to completion on agent `w`; returns the names of the tasks
     /// that ran (the others were served from the cache).
     fn run_to_end(s: &mut Scheduler, plan: &JobPlan) -> Vec<String> {
@@ -1013,8 +1166,11 @@ mod tests {
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
         let mut s = Scheduler::open(dir.path(), RetryPolicy::default(), Durability::Full)
             .unwrap_or_else(|e| panic!("{e}"));
-        s.register(AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 1))
-            .unwrap_or_else(|e| panic!("{e}"));
+        s.register(
+            AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 1),
+            &[],
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
         // sleep-0 → sleep-1 → sleep-2, and sleep-3 beside them.
         let mut plan = sleeps("j", 4);
         plan.tasks[1].deps = vec!["sleep-0".into()];

@@ -8,8 +8,8 @@ use std::time::{Duration, Instant};
 
 use hdmi_shared::api::coordinator_server::CoordinatorServer;
 use hdmi_shared::runtime::{
-    AGENTS, ALIVE, AgentInfo, CHECKPOINT, NEXT, NextRequest, REGISTER, REPORT, Registered, Report,
-    topic,
+    AGENTS, ALIVE, CHECKPOINT, NEXT, NextRequest, REGISTER, REPORT, Registered, Registration,
+    Report, topic,
 };
 use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity};
 
@@ -114,7 +114,7 @@ pub async fn serve(
             let tls = tls.clone();
             Some(AbortOnDrop(tokio::spawn(async move {
                 let served = match tls {
-                    Some(tls) => axum::serve(tls.listener(l), app).await,
+                    Some(tls) => tls.serve(l, app).await,
                     None => axum::serve(l, app).await,
                 };
                 if let Err(e) = served {
@@ -145,15 +145,16 @@ pub async fn serve(
 async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
     let s = shared.clone();
     let register = bus
-        .create_service(&topic(REGISTER), move |info: AgentInfo| {
+        .create_service(&topic(REGISTER), move |r: Registration| {
             let s = s.clone();
             async move {
-                info.validate()?;
-                let id = info.id.clone();
-                s.lock().scheduler.register(info).map_err(|e| e.to_string())?;
+                r.info.validate()?;
+                let id = r.info.id.clone();
+                let cancel =
+                    s.lock().scheduler.register(r.info, &r.running).map_err(|e| e.to_string())?;
                 tracing::info!("agent {id} registered");
                 s.work.notify_waiters();
-                Ok(Registered { coordinator: s.instance.clone() })
+                Ok(Registered { coordinator: s.instance.clone(), cancel })
             }
         })
         .await?;

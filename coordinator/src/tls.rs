@@ -1,5 +1,5 @@
 //! TLS for the coordinator's user-facing listeners (DESIGN.md §2, security): the gRPC API
-//! through tonic's rustls, the dashboard through a [`TlsListener`] for axum. One certificate
+//! through tonic's rustls, the dashboard through axum-server's rustls acceptor. One certificate
 //! and key, PEM files, checked when the coordinator starts so that a bad file is named before
 //! anything listens.
 
@@ -9,9 +9,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::mpsc;
-use tokio_rustls::TlsAcceptor;
+use axum_server::tls_rustls::{RustlsAcceptor, RustlsConfig};
+use tokio::net::TcpListener;
 use tokio_rustls::rustls::pki_types::pem::PemObject;
 use tokio_rustls::rustls::pki_types::{CertificateDer, PrivateKeyDer};
 use tokio_rustls::rustls::{self, ServerConfig};
@@ -26,7 +25,7 @@ const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 pub struct ServerTls {
     cert_pem: Vec<u8>,
     key_pem: Vec<u8>,
-    acceptor: TlsAcceptor,
+    config: Arc<ServerConfig>,
 }
 
 impl ServerTls {
@@ -64,7 +63,7 @@ impl ServerTls {
                 ))
             })?;
         config.alpn_protocols = vec![b"http/1.1".to_vec()];
-        Ok(Self { cert_pem, key_pem, acceptor: TlsAcceptor::from(Arc::new(config)) })
+        Ok(Self { cert_pem, key_pem, config: Arc::new(config) })
     }
 
     /// The gRPC server's TLS settings.
@@ -73,70 +72,18 @@ impl ServerTls {
             .identity(tonic::transport::Identity::from_pem(&self.cert_pem, &self.key_pem))
     }
 
-    /// Wraps `listener` so that axum serves HTTPS on it.
-    pub fn listener(&self, listener: TcpListener) -> TlsListener {
-        TlsListener::spawn(listener, self.acceptor.clone())
-    }
-}
-
-/// An axum listener yielding TLS streams. Handshakes run in their own tasks (a slow client holds
-/// up no one) and are dropped after [`HANDSHAKE_TIMEOUT`]; a failed one is logged and skipped.
-pub struct TlsListener {
-    ready: mpsc::Receiver<(tokio_rustls::server::TlsStream<TcpStream>, SocketAddr)>,
-    local: SocketAddr,
-    accepting: tokio::task::JoinHandle<()>,
-}
-
-impl TlsListener {
-    fn spawn(listener: TcpListener, acceptor: TlsAcceptor) -> Self {
-        let local = listener.local_addr().unwrap_or_else(|_| SocketAddr::from(([0, 0, 0, 0], 0)));
-        let (tx, ready) = mpsc::channel(64);
-        let accepting = tokio::spawn(async move {
-            loop {
-                let (tcp, peer) = match listener.accept().await {
-                    Ok(c) => c,
-                    Err(e) => {
-                        // Out of file descriptors and the like: back off, keep serving.
-                        tracing::warn!("HTTPS accept: {e}");
-                        tokio::time::sleep(Duration::from_millis(100)).await;
-                        continue;
-                    }
-                };
-                let (acceptor, tx) = (acceptor.clone(), tx.clone());
-                tokio::spawn(async move {
-                    match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(tcp)).await {
-                        Ok(Ok(tls)) => {
-                            tx.send((tls, peer)).await.ok();
-                        }
-                        Ok(Err(e)) => tracing::warn!("TLS handshake with {peer}: {e}"),
-                        Err(_) => tracing::warn!("TLS handshake with {peer} timed out"),
-                    }
-                });
-            }
-        });
-        Self { ready, local, accepting }
-    }
-}
-
-impl Drop for TlsListener {
-    fn drop(&mut self) {
-        self.accepting.abort();
-    }
-}
-
-impl axum::serve::Listener for TlsListener {
-    type Io = tokio_rustls::server::TlsStream<TcpStream>;
-    type Addr = SocketAddr;
-
-    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
-        match self.ready.recv().await {
-            Some(conn) => conn,
-            // The accept loop is gone (only when dropped): nothing more will come.
-            None => std::future::pending().await,
-        }
-    }
-
-    fn local_addr(&self) -> io::Result<Self::Addr> {
-        Ok(self.local)
+    /// Serves `app` over HTTPS on `listener` through axum-server's rustls acceptor: each handshake
+    /// runs in its connection's task (a slow client holds up no one) and is dropped after
+    /// [`HANDSHAKE_TIMEOUT`]; a failed accept or handshake is logged and serving goes on.
+    pub async fn serve(&self, listener: TcpListener, app: axum::Router) -> io::Result<()> {
+        let config = RustlsConfig::from_config(self.config.clone());
+        axum_server::Server::<SocketAddr>::from_listener(listener)
+            .acceptor(RustlsAcceptor::new(config).handshake_timeout(HANDSHAKE_TIMEOUT))
+            .accept_error_handler(|peer: Option<&SocketAddr>, e: &io::Error| match peer {
+                Some(peer) => tracing::warn!("HTTPS connection from {peer}: {e}"),
+                None => tracing::warn!("HTTPS accept: {e}"),
+            })
+            .serve(app.into_make_service())
+            .await
     }
 }

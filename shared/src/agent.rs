@@ -10,14 +10,14 @@ use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 
 use crate::runtime::{
-    ALIVE, AgentInfo, Assignment, NEXT, NextRequest, REGISTER, REPORT, Registered, Report,
-    ReportAck, TaskEvent, topic,
+    ALIVE, AgentInfo, Assignment, NEXT, NextRequest, REGISTER, REPORT, Registered, Registration,
+    Report, ReportAck, RunningAttempt, TaskEvent, topic,
 };
 use crate::task::TaskError;
 use crate::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Result, Topic};
 
-/// The cancellation flags of the running tasks, by task id.
-type Cancels = Arc<Mutex<Vec<(u64, Arc<AtomicBool>)>>>;
+/// The attempts running here, each with the flag that cancels it.
+type Cancels = Arc<Mutex<Vec<(RunningAttempt, Arc<AtomicBool>)>>>;
 
 /// Runs tasks of the kinds it names.
 pub trait Executor: Send + Sync + 'static {
@@ -127,7 +127,8 @@ pub async fn run_agent(
     let info = opts.info.clone();
     let _alive = bus.create_liveliness(&topic(ALIVE).join(&info.id)?).await?;
     let files = crate::exchange::serve_files(&bus, &info.id).await?;
-    register(&bus, &info).await;
+    let cancels: Cancels = Arc::default();
+    register(&bus, &info, &cancels).await;
     tracing::info!(
         "{} {} connected to {} (kinds: {}; {} slot(s))",
         info.role.as_str(),
@@ -138,7 +139,6 @@ pub async fn run_agent(
     );
 
     let (events_tx, events_rx) = mpsc::unbounded_channel::<Report>();
-    let cancels: Cancels = Arc::default();
     let forwarder =
         tokio::spawn(forward_reports(bus.clone(), info.clone(), events_rx, cancels.clone()));
     let busy = Arc::new(AtomicU32::new(0));
@@ -161,10 +161,10 @@ pub async fn run_agent(
                     busy.fetch_add(1, Ordering::SeqCst);
                     files.served.allow(&task.out);
                     let cancel = Arc::new(AtomicBool::new(false));
-                    cancels
-                        .lock()
-                        .unwrap_or_else(|p| p.into_inner())
-                        .push((task.task_id, cancel.clone()));
+                    cancels.lock().unwrap_or_else(|p| p.into_inner()).push((
+                        RunningAttempt { task_id: task.task_id, attempt: task.attempt },
+                        cancel.clone(),
+                    ));
                     let ctx = TaskContext {
                         task_id: task.task_id,
                         attempt: task.attempt,
@@ -206,7 +206,7 @@ pub async fn run_agent(
                             cancels
                                 .lock()
                                 .unwrap_or_else(|p| p.into_inner())
-                                .retain(|(id, _)| *id != task.task_id);
+                                .retain(|(running, _)| running.task_id != task.task_id);
                             busy.fetch_sub(1, Ordering::SeqCst);
                             slot_freed.notify_one();
                         });
@@ -218,7 +218,7 @@ pub async fn run_agent(
                 Err(crate::transport::TransportError::Remote { message, .. })
                     if message.contains("unknown agent") =>
                 {
-                    register(&bus, &info).await;
+                    register(&bus, &info, &cancels).await;
                 }
                 Err(_) => tokio::time::sleep(Duration::from_millis(500)).await,
             }
@@ -233,13 +233,20 @@ pub async fn run_agent(
     Ok(())
 }
 
-/// Registers, retrying until the coordinator answers.
-async fn register(bus: &Bus, info: &AgentInfo) {
+/// Registers with the attempts running here, retrying until the coordinator answers, and stops
+/// those it says are no longer ours.
+async fn register(bus: &Bus, info: &AgentInfo, cancels: &Cancels) {
     let register = topic(REGISTER);
     let mut warned = false;
     loop {
-        match bus.request::<_, Registered>(&register, info, Duration::from_secs(3)).await {
-            Ok(_) => return,
+        let running =
+            cancels.lock().unwrap_or_else(|p| p.into_inner()).iter().map(|(r, _)| *r).collect();
+        let registration = Registration { info: info.clone(), running };
+        match bus.request::<_, Registered>(&register, &registration, Duration::from_secs(3)).await {
+            Ok(registered) => {
+                cancel(cancels, &registered.cancel);
+                return;
+            }
             Err(e) => {
                 if !warned {
                     tracing::warn!("waiting for the coordinator: {e}");
@@ -247,6 +254,16 @@ async fn register(bus: &Bus, info: &AgentInfo) {
                 }
                 tokio::time::sleep(Duration::from_millis(300)).await;
             }
+        }
+    }
+}
+
+/// Raises the cancel flags of `tasks`.
+fn cancel(cancels: &Cancels, tasks: &[u64]) {
+    for (running, flag) in cancels.lock().unwrap_or_else(|p| p.into_inner()).iter() {
+        if tasks.contains(&running.task_id) {
+            tracing::warn!("task {} is no longer ours: stopping it", running.task_id);
+            flag.store(true, Ordering::Relaxed);
         }
     }
 }
@@ -264,15 +281,11 @@ async fn forward_reports(
             match bus.request::<_, ReportAck>(&report, &event, Duration::from_secs(5)).await {
                 Ok(ack) => {
                     if ack.unknown_agent {
-                        register(&bus, &info).await;
+                        register(&bus, &info, &cancels).await;
                         continue;
                     }
                     if ack.cancel {
-                        for (id, flag) in cancels.lock().unwrap_or_else(|p| p.into_inner()).iter() {
-                            if *id == event.task_id {
-                                flag.store(true, Ordering::Relaxed);
-                            }
-                        }
+                        cancel(&cancels, &[event.task_id]);
                     }
                     break;
                 }

@@ -264,7 +264,8 @@ impl D4rlDataset {
             let _ = std::fs::remove_file(&tmp);
             return result;
         }
-        std::fs::rename(&tmp, path).map_err(|reason| Error::Io { path: path.to_owned(), reason })
+        crate::fs::rename_durably(&tmp, path)
+            .map_err(|reason| Error::Io { path: path.to_owned(), reason })
     }
 
     fn write_hdf5_at(&self, tmp: &Path, path: &Path) -> Result<()> {

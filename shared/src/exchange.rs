@@ -284,10 +284,10 @@ pub async fn fetch_checkpoint(
         reason: format!("not a checkpoint manifest: {e}"),
     })?;
     let name = format!("step-{:09}", loc.step);
-    let tmp = parent.join(format!(".{name}.tmp"));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-    std::fs::write(tmp.join(CHECKPOINT_MANIFEST), &bytes).map_err(|e| io(&tmp, e))?;
+    let staging = crate::fs::Staging::new(parent.join(format!(".{name}.tmp")));
+    let tmp = staging.path();
+    std::fs::create_dir_all(tmp).map_err(|e| io(tmp, e))?;
+    std::fs::write(tmp.join(CHECKPOINT_MANIFEST), &bytes).map_err(|e| io(tmp, e))?;
     let mut files =
         vec![(CHECKPOINT_MANIFEST.to_owned(), bytes.len(), loc.manifest_sha256.clone())];
     for (file, sha) in &listing.files {
@@ -299,11 +299,11 @@ pub async fn fetch_checkpoint(
         }
         let (data, _) =
             fetch_verified(bus, &loc.agent, &loc.host, &loc.dir.join(file), sha, timeout).await?;
-        std::fs::write(tmp.join(file), &data).map_err(|e| io(&tmp, e))?;
+        std::fs::write(tmp.join(file), &data).map_err(|e| io(tmp, e))?;
         files.push((file.clone(), data.len(), sha.clone()));
     }
     let dir = parent.join(&name);
     let _ = std::fs::remove_dir_all(&dir);
-    std::fs::rename(&tmp, &dir).map_err(|e| io(&dir, e))?;
+    staging.commit(&dir).map_err(|e| io(&dir, e))?;
     Ok(FetchedCheckpoint { dir, step: loc.step, route, files })
 }

@@ -3,7 +3,7 @@
 //!
 //! | topic | who serves | request → reply |
 //! |---|---|---|
-//! | [`REGISTER`] | coordinator | [`AgentInfo`] → [`Registered`] |
+//! | [`REGISTER`] | coordinator | [`Registration`] → [`Registered`] |
 //! | [`NEXT`] | coordinator | [`NextRequest`] → `Option<`[`Assignment`]`>` (a long poll) |
 //! | [`REPORT`] | coordinator | [`Report`] → [`ReportAck`], sent after the journal write |
 //! | [`CHECKPOINT`] | coordinator | task id (`u64`) → `Option<`[`CheckpointLocation`]`>` |
@@ -148,11 +148,35 @@ pub fn free_memory_bytes() -> u64 {
         .unwrap_or(0)
 }
 
+/// What an agent registers with: who it is, and the task attempts it is running now (none when
+/// it has just started; those it kept running when it comes back to a restarted coordinator).
+/// The coordinator reconciles them with its journal: an attempt the journal gives this agent but
+/// the agent does not list is lost and retried; one the agent lists but the journal does not give
+/// it is cancelled ([`Registered::cancel`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Registration {
+    /// Who we are.
+    pub info: AgentInfo,
+    /// The attempts running here.
+    pub running: Vec<RunningAttempt>,
+}
+
+/// One task attempt an agent is running.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+pub struct RunningAttempt {
+    /// The task.
+    pub task_id: u64,
+    /// Its attempt number.
+    pub attempt: u32,
+}
+
 /// The reply to a registration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Registered {
     /// The coordinator instance (changes on restart).
     pub coordinator: String,
+    /// Tasks of [`Registration::running`] that are no longer this agent's: stop them.
+    pub cancel: Vec<u64>,
 }
 
 /// A free slot asks for work.

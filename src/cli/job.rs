@@ -8,6 +8,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
+use hdmi_coordinator::Durability;
+use hdmi_coordinator::journal::Journal;
 use hdmi_shared::api::{self, JobState, TaskState, job_event};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 
@@ -70,6 +72,17 @@ pub enum JobCommand {
         json: bool,
         #[command(flatten)]
         api: ApiArgs,
+    },
+    /// Retention: remove the progress events of jobs that ended more than --older-than-days
+    /// ago from a run root's journal, keeping each task's last (states, logs, metrics and
+    /// checkpoints stay). Safe while the coordinator runs.
+    Compact {
+        /// The run root (the coordinator's --root).
+        #[arg(long)]
+        root: PathBuf,
+        /// Only jobs that ended at least this many days ago.
+        #[arg(long, default_value_t = 7.0)]
+        older_than_days: f64,
     },
 }
 
@@ -338,6 +351,21 @@ pub fn job(cmd: JobCommand) -> Result<()> {
                         );
                     }
                 }
+            }
+            JobCommand::Compact { root, older_than_days } => {
+                if !older_than_days.is_finite() || older_than_days < 0.0 {
+                    bail!("--older-than-days must be a number of days, 0 or more");
+                }
+                let path = root.join("journal.sqlite");
+                if !path.is_file() {
+                    bail!("{} has no journal (journal.sqlite): is it a run root?", root.display());
+                }
+                let mut journal = Journal::open(&path, Durability::Full)?;
+                let removed = journal.compact_progress(
+                    older_than_days * 86_400.0,
+                    hdmi_coordinator::journal::now(),
+                )?;
+                println!("removed {removed} progress events from {}", path.display());
             }
         }
         Ok(())

@@ -106,7 +106,7 @@ impl WorkerExecutor {
             Critic::KIND => {
                 let (data, d) = dataset(task)?;
                 let (cfg, _) = self.extract_config::<Critic>(task, &d.path)?;
-                let resumed_from = checkpoint::latest(&task.out)
+                let resumed_from = checkpoint::latest_intact(&task.out)
                     .and_then(|c| checkpoint::read_manifest(&c).ok())
                     .map_or(0, |m| m.step);
                 extract::critic_stage(&cfg, &data, &d.sha256, &task.out, &mut progress)?;
@@ -228,9 +228,10 @@ fn run_trainer<L: Learner>(
     let config = task.out.join("config.json");
     hdmi_shared::fs::write_atomic(&config, resolved.as_bytes()).map_err(TaskError::io(&config))?;
     let train = learner.config().train();
-    // The task's own checkpoints first (a retry), then the warm start, else from scratch.
+    // The task's own newest whole checkpoint first (a retry), then the warm start, else from
+    // scratch.
     let warm_started_from = warm_start.map(|w| WarmStartedFrom { task: w.task, step: w.step });
-    let (mut trainer, resumed_from) = match (checkpoint::latest(&task.out), warm_start) {
+    let (mut trainer, resumed_from) = match (checkpoint::latest_intact(&task.out), warm_start) {
         (Some(dir), _) => {
             let t = Trainer::resume(learner, &dir)?;
             ctx.log(format!("resuming from the checkpoint at step {}", t.step()));

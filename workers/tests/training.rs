@@ -272,6 +272,50 @@ fn corrupt_or_mismatched_checkpoints_say_what_is_wrong() {
     assert!(resume_error(cfg(), data(), &copy).contains("manifest.json:"));
 }
 
+#[test]
+fn a_corrupt_newest_checkpoint_is_set_aside_and_the_one_before_resumes() {
+    let _rng = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let newest = trainer(config(&run, 12), data()).unwrap().run(|_| {}).unwrap();
+    assert!(newest.ends_with("step-000000012"), "{}", newest.display());
+    // The newest checkpoint's weights cut short, as a full disk or a crash mid-copy leaves them.
+    let model = newest.join(MODEL_FILE);
+    let whole = std::fs::read(&model).unwrap();
+    let cut = &whole[..whole.len() / 2];
+    std::fs::write(&model, cut).unwrap();
+
+    let good = checkpoint::latest_intact(&run).unwrap();
+    assert!(good.ends_with("step-000000006"), "{}", good.display());
+    assert_eq!(checkpoint::latest(&run).unwrap(), good, "the corrupt one is out of sight");
+    // Set aside, not deleted.
+    let aside = run.join("checkpoints").join("corrupt-step-000000012");
+    assert_eq!(std::fs::read(aside.join(MODEL_FILE)).unwrap(), cut);
+    let resumed = Trainer::resume(Flat::new(config(&run, 12), data()).unwrap(), &good).unwrap();
+    assert_eq!(resumed.step(), 6);
+
+    // With no whole checkpoint left, there is nothing to resume from.
+    std::fs::write(good.join(MANIFEST_FILE), "{ not json").unwrap();
+    assert_eq!(checkpoint::latest_intact(&run), None);
+    assert!(run.join("checkpoints").join("corrupt-step-000000006").join(MODEL_FILE).exists());
+}
+
+#[test]
+fn a_checkpoint_that_cannot_be_written_fails_and_leaves_no_temporary() {
+    let _rng = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    // A plain file where the step-6 checkpoint folder goes: the write cannot put it in place.
+    let checkpoints = run.join("checkpoints");
+    std::fs::create_dir_all(&checkpoints).unwrap();
+    std::fs::write(checkpoints.join("step-000000006"), b"not a checkpoint").unwrap();
+    assert!(trainer(config(&run, 6), data()).unwrap().run(|_| {}).is_err());
+    let names: Vec<_> =
+        std::fs::read_dir(&checkpoints).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(names, ["step-000000006"], "no temporary folder left");
+    assert_eq!(std::fs::read(checkpoints.join("step-000000006")).unwrap(), b"not a checkpoint");
+}
+
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for e in std::fs::read_dir(from).unwrap() {

@@ -156,7 +156,7 @@ pub fn critic_stage(
     )?;
     let steps = ccfg.train.steps;
     let learner = Critic::new(ccfg, transitions)?;
-    let mut trainer = match checkpoint::latest(out) {
+    let mut trainer = match checkpoint::latest_intact(out) {
         Some(dir) => Trainer::resume(learner, &dir)?,
         None => Trainer::new(learner)?,
     };

@@ -20,6 +20,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use hdmi_shared::fs::Staging;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
@@ -186,15 +187,13 @@ pub fn write(dir: &Path, arrays: &Arrays, mut manifest: Manifest) -> Result<()> 
         ("transitions_actions", f(&arrays.transitions_actions, &[r, a])),
         ("transitions_next_states", f(&arrays.transitions_next_states, &[r, s])),
     ];
-    let tmp = dir.join(format!(".{ARRAYS_FILE}.tmp"));
-    Tensor::write_safetensors(&tensors, &tmp)?;
-    manifest.arrays_sha256 = file_sha256(&tmp).map_err(io(&tmp))?;
-    std::fs::rename(&tmp, dir.join(ARRAYS_FILE)).map_err(io(dir))?;
+    let tmp = Staging::new(dir.join(format!(".{ARRAYS_FILE}.tmp")));
+    Tensor::write_safetensors(&tensors, tmp.path())?;
+    manifest.arrays_sha256 = file_sha256(tmp.path()).map_err(io(tmp.path()))?;
+    tmp.commit(&dir.join(ARRAYS_FILE)).map_err(io(dir))?;
     let text = serde_json::to_string_pretty(&manifest).map_err(|e| bad(dir, e.to_string()))?;
-    let tmp = dir.join(format!(".{MANIFEST_FILE}.tmp"));
-    std::fs::write(&tmp, text + "\n").map_err(io(&tmp))?;
-    std::fs::rename(&tmp, dir.join(MANIFEST_FILE)).map_err(io(dir))?;
-    Ok(())
+    hdmi_shared::fs::write_atomic(&dir.join(MANIFEST_FILE), (text + "\n").as_bytes())
+        .map_err(io(dir))
 }
 
 /// Reads the manifest of the dataset in `dir`.

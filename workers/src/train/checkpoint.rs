@@ -13,6 +13,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use tch::{Tensor, nn};
 
+use hdmi_shared::fs::Staging;
+
 use super::data::file_sha256;
 use super::learner::Learner;
 use crate::error::{Error, Result};
@@ -94,11 +96,9 @@ pub fn write<L: Learner>(root: &Path, c: Contents<L>) -> Result<PathBuf> {
     std::fs::create_dir_all(root).map_err(io(root))?;
     let name = format!("step-{:09}", c.step);
     let dir = root.join(&name);
-    let tmp = root.join(format!(".tmp-{name}-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let staging = Staging::new(root.join(format!(".tmp-{name}-{}", std::process::id())));
+    let tmp = staging.path();
+    std::fs::create_dir_all(tmp).map_err(io(tmp))?;
     c.model.save(tmp.join(MODEL_FILE))?;
     c.ema.save(tmp.join(EMA_FILE))?;
     Tensor::write_safetensors(c.optimizer, tmp.join(OPTIMIZER_FILE))?;
@@ -107,7 +107,7 @@ pub fn write<L: Learner>(root: &Path, c: Contents<L>) -> Result<PathBuf> {
         let path = tmp.join(f);
         files.insert(f.to_owned(), file_sha256(&path).map_err(io(&path))?);
     }
-    let to_json = |e: serde_json::Error| corrupt(&tmp, &e.to_string());
+    let to_json = |e: serde_json::Error| corrupt(tmp, &e.to_string());
     let manifest = Manifest {
         format: FORMAT,
         kind: L::KIND.to_owned(),
@@ -118,23 +118,91 @@ pub fn write<L: Learner>(root: &Path, c: Contents<L>) -> Result<PathBuf> {
         optimizer_steps: c.optimizer_steps,
         files,
     };
-    let text =
-        serde_json::to_string_pretty(&manifest).map_err(|e| corrupt(&tmp, &e.to_string()))?;
-    std::fs::write(tmp.join(MANIFEST_FILE), text + "\n").map_err(io(&tmp))?;
+    let text = serde_json::to_string_pretty(&manifest).map_err(to_json)?;
+    std::fs::write(tmp.join(MANIFEST_FILE), text + "\n").map_err(io(tmp))?;
     if dir.exists() {
         std::fs::remove_dir_all(&dir).map_err(io(&dir))?;
     }
-    std::fs::rename(&tmp, &dir).map_err(io(&dir))?;
+    staging.commit(&dir).map_err(io(&dir))?;
     Ok(dir)
+}
+
+/// A run folder's checkpoints (`run/checkpoints/step-*`), oldest first.
+fn checkpoints(run: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(run.join("checkpoints")) else {
+        return Vec::new();
+    };
+    let mut all: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step-")))
+        .collect();
+    all.sort();
+    all
 }
 
 /// The newest checkpoint under a run folder (`run/checkpoints/step-*`), if any.
 pub fn latest(run: &Path) -> Option<PathBuf> {
-    let entries = std::fs::read_dir(run.join("checkpoints")).ok()?;
-    entries
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step-")))
-        .max()
+    checkpoints(run).pop()
+}
+
+/// The newest checkpoint under a run folder that is whole: its manifest reads and every file it
+/// lists matches its sha256. A newer one that is not (a bad disk, a file cut short) is moved aside
+/// as `checkpoints/corrupt-step-N`, kept and logged, so that a retry resumes from the previous good
+/// checkpoint instead of failing on the same bad one at every attempt.
+pub fn latest_intact(run: &Path) -> Option<PathBuf> {
+    let mut all = checkpoints(run);
+    while let Some(dir) = all.pop() {
+        match verify(&dir) {
+            Ok(_) => return Some(dir),
+            Err(e) => set_aside(&dir, &e),
+        }
+    }
+    None
+}
+
+/// Reads `dir`'s manifest and checks every file it lists against its sha256.
+pub fn verify(dir: &Path) -> Result<Manifest> {
+    let m = read_manifest(dir)?;
+    for (name, expected) in &m.files {
+        check_sha256(&dir.join(name), expected, dir)?;
+    }
+    Ok(m)
+}
+
+/// Fails unless the file at `path` (in checkpoint `dir`) has sha256 `expected`.
+fn check_sha256(path: &Path, expected: &str, dir: &Path) -> Result<()> {
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+    let actual =
+        file_sha256(path).map_err(|e| corrupt(dir, &format!("cannot read {name}: {e}")))?;
+    if actual != expected {
+        return Err(corrupt(
+            dir,
+            &format!("{name} has sha256 {actual}, the manifest says {expected}"),
+        ));
+    }
+    Ok(())
+}
+
+/// Renames a corrupt checkpoint out of [`latest`]'s sight, beside the good ones.
+fn set_aside(dir: &Path, problem: &Error) {
+    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("step");
+    let parent = dir.parent().unwrap_or(dir);
+    let free = (0..)
+        .map(|i| match i {
+            0 => parent.join(format!("corrupt-{name}")),
+            i => parent.join(format!("corrupt-{name}-{i}")),
+        })
+        .find(|p| !p.exists())
+        .unwrap_or_else(|| parent.join(format!("corrupt-{name}")));
+    match std::fs::rename(dir, &free) {
+        Ok(()) => tracing::warn!(
+            "{problem}; moved it to {} and resuming from an older checkpoint",
+            free.display()
+        ),
+        Err(e) => tracing::warn!(
+            "{problem}; could not move it aside ({e}), resuming from an older checkpoint"
+        ),
+    }
 }
 
 /// Reads and parses `dir/manifest.json`.
@@ -237,14 +305,7 @@ pub fn read_verified(path: &Path, m: &Manifest, dir: &Path) -> Result<Vec<(Strin
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
     let expected =
         m.files.get(name).ok_or_else(|| corrupt(dir, &format!("the manifest lists no {name}")))?;
-    let actual =
-        file_sha256(path).map_err(|e| corrupt(dir, &format!("cannot read {name}: {e}")))?;
-    if &actual != expected {
-        return Err(corrupt(
-            dir,
-            &format!("{name} has sha256 {actual}, the manifest says {expected}"),
-        ));
-    }
+    check_sha256(path, expected, dir)?;
     Tensor::read_safetensors(path).map_err(|e| corrupt(dir, &format!("{name}: {e}")))
 }
 
