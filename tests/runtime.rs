@@ -188,6 +188,105 @@ fn an_agent_restarted_while_the_coordinator_was_down_gets_its_lost_task_again() 
     assert!(resumed >= 200, "the retry resumed from step {resumed}");
 }
 
+#[test]
+fn a_worker_stopped_past_its_lease_never_writes_beside_its_retry() {
+    let _serial = serial();
+    let mut c = Cluster::new(None);
+    c.worker("t10-worker-a");
+    c.worker("t10-worker-b");
+    c.sim_actor("t10-sim");
+    let job = c.submit(&format!("name = \"stopped\"\n{DATASET}{}", train_section(1500, 100)));
+    let s = c.wait_until(job, "training past step 200", Duration::from_secs(300), |s| {
+        let t = Cluster::task(s, "train");
+        t["state"] == "running" && t["progress"][0].as_f64().unwrap_or(0.0) >= 200.0
+    });
+    let victim = Cluster::task(&s, "train")["worker"].as_str().unwrap().to_owned();
+    // Stopped past its liveliness lease: declared dead, its attempt lost, the task retried on
+    // the other worker of this host while the first attempt's process still holds the folder.
+    c.agents[&victim].signal(libc::SIGSTOP);
+    let stopped = Instant::now();
+    c.wait_until(job, "the retry", Duration::from_secs(60), |s| {
+        Cluster::task(s, "train")["attempts"].as_u64().unwrap_or(0) >= 2
+    });
+    std::thread::sleep(Duration::from_secs(15).saturating_sub(stopped.elapsed()));
+    c.agents[&victim].signal(libc::SIGCONT);
+    let s = c.wait_done(job, Duration::from_secs(300));
+    let id = Cluster::task(&s, "train")["id"].as_u64().unwrap();
+    let db = c.journal();
+    let a = attempts(&db, id);
+    assert_eq!(a.len(), 2, "{a:?}");
+    assert_eq!((a[0].1.as_str(), a[0].2.as_str()), (victim.as_str(), "lost"));
+    assert_eq!(a[1].2, "done");
+    assert_ne!(a[1].1, victim);
+    // The retry waited for the stopped attempt to let go of the folder before it wrote a thing.
+    let logs: Vec<String> = db
+        .prepare("SELECT body FROM events WHERE job_id = ?1 AND task = 'train' ORDER BY seq")
+        .unwrap()
+        .query_map([job as i64], |r| r.get::<_, String>(0))
+        .unwrap()
+        .map(|r| r.unwrap())
+        .filter(|b| b.contains("\"log\""))
+        .collect();
+    let waited = logs.iter().position(|l| l.contains("waiting for an earlier attempt"));
+    let resumed = logs.iter().position(|l| l.contains("resuming from the checkpoint"));
+    assert!(matches!((waited, resumed), (Some(w), Some(r)) if w < r), "{logs:#?}");
+    assert_eq!(summary(&db, id)["step"], 1500);
+}
+
+/// (job, started, ended) of every attempt of the tasks of `jobs`.
+fn slot_times(db: &rusqlite::Connection, jobs: &[u64]) -> Vec<(u64, f64, f64)> {
+    let mut stmt = db
+        .prepare(
+            "SELECT t.job_id, a.started, a.ended FROM attempts a JOIN tasks t ON t.id = a.task_id",
+        )
+        .unwrap();
+    stmt.query_map([], |r| Ok((r.get::<_, i64>(0)? as u64, r.get(1)?, r.get(2)?)))
+        .unwrap()
+        .map(|r| r.unwrap())
+        .filter(|(job, _, _)| jobs.contains(job))
+        .collect()
+}
+
+#[test]
+fn two_jobs_submitted_together_share_the_workers_and_a_priority_goes_first() {
+    let _serial = serial();
+    let mut c = Cluster::new(None);
+    c.worker("t11-worker-a");
+    c.worker("t11-worker-b");
+    // Two jobs of 12 tasks of 300 ms (values differ, so the cache serves neither from the other).
+    let sleeps = |name: &str, value: f64, priority: i32| {
+        format!(
+            "name = \"{name}\"\npriority = {priority}\n[sleep]\ntasks = 12\nms = 300\nvalue = {value}\n"
+        )
+    };
+    let (a, b) = (c.submit(&sleeps("share-a", 1.0, 0)), c.submit(&sleeps("share-b", 2.0, 0)));
+    c.wait_done(a, Duration::from_secs(120));
+    c.wait_done(b, Duration::from_secs(120));
+    let times = slot_times(&c.journal(), &[a, b]);
+    // While both have work (from the later job's first start to the earlier job's end), each
+    // holds at least 40 % of the slot-time.
+    let of = |job| times.iter().filter(move |t| t.0 == job);
+    let start = |job| of(job).map(|t| t.1).fold(f64::MAX, f64::min);
+    let end = |job| of(job).map(|t| t.2).fold(0.0, f64::max);
+    let (from, until) = (start(a).max(start(b)), end(a).min(end(b)));
+    let held = |job| -> f64 { of(job).map(|t| (t.2.min(until) - t.1.max(from)).max(0.0)).sum() };
+    let (held_a, held_b) = (held(a), held(b));
+    let share_a = held_a / (held_a + held_b);
+    assert!((0.4..=0.6).contains(&share_a), "job a held {held_a:.2} s, job b {held_b:.2} s");
+
+    // A job of priority 1 submitted after a job of priority 0: once its first task runs, none
+    // of the earlier job's starts before all of its own have.
+    let low = c.submit(&sleeps("prio-low", 3.0, 0));
+    let high = c.submit(&sleeps("prio-high", 4.0, 1));
+    c.wait_done(low, Duration::from_secs(120));
+    c.wait_done(high, Duration::from_secs(120));
+    let times = slot_times(&c.journal(), &[low, high]);
+    let first_high = times.iter().filter(|t| t.0 == high).map(|t| t.1).fold(f64::MAX, f64::min);
+    let last_high = times.iter().filter(|t| t.0 == high).map(|t| t.1).fold(0.0, f64::max);
+    let low_between = times.iter().filter(|t| t.0 == low && t.1 > first_high && t.1 < last_high);
+    assert_eq!(low_between.count(), 0, "{times:?}");
+}
+
 fn hdmi_now() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64()
 }

@@ -105,6 +105,13 @@ pub struct JobPlan {
     pub resolved: serde_json::Value,
     /// Its tasks, in any order.
     pub tasks: Vec<TaskSpec>,
+    /// Scheduling priority: a higher one's ready tasks start first.
+    #[serde(default, skip_serializing_if = "is_zero_priority")]
+    pub priority: i32,
+}
+
+fn is_zero_priority(v: &i32) -> bool {
+    *v == 0
 }
 
 /// A checked plan: tasks in a topological order, with their content addresses.
@@ -213,7 +220,7 @@ mod tests {
     }
 
     fn plan(tasks: Vec<TaskSpec>) -> JobPlan {
-        JobPlan { name: "j".into(), resolved: json!({}), tasks }
+        JobPlan { name: "j".into(), resolved: json!({}), tasks, priority: 0 }
     }
 
     #[test]

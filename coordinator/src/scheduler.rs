@@ -103,6 +103,8 @@ pub struct Job {
     pub record: JobRecord,
     /// Its task ids, in topological order.
     pub tasks: Vec<u64>,
+    /// Its plan's priority.
+    pub priority: i32,
 }
 
 /// The coordinator's state.
@@ -151,7 +153,9 @@ impl Scheduler {
             events,
         };
         for record in s.journal.jobs()? {
-            s.jobs.insert(record.id, Job { record, tasks: Vec::new() });
+            let priority = record.plan.get("priority").and_then(serde_json::Value::as_i64);
+            let priority = priority.and_then(|p| i32::try_from(p).ok()).unwrap_or(0);
+            s.jobs.insert(record.id, Job { record, tasks: Vec::new(), priority });
         }
         let grace = now() + policy.reattach_grace.as_secs_f64();
         let requeued = s.journal.requeued_attempts()?;
@@ -276,7 +280,7 @@ impl Scheduler {
                 },
             );
         }
-        self.jobs.insert(job_id, Job { record: job, tasks: ids });
+        self.jobs.insert(job_id, Job { record: job, tasks: ids, priority: plan.priority });
         self.emit(job_id, "", json!({ "job_state": JobState::Running as i32 }))
             .map_err(SubmitError::Internal)?;
         Ok(job_id)
@@ -357,8 +361,9 @@ impl Scheduler {
             .filter(|task| task.record.state == TaskState::Ready && task.record.not_before <= t)
             .map(|task| task.record.id)
             .collect();
-        // Fair sharing: the job (or, for a sweep's trials, the sweep) with the fewest running
-        // tasks goes first; among equals, the oldest task.
+        // The highest priority first. Among equal priorities, fair sharing: the job (or, for a
+        // sweep's trials, the sweep) with the fewest running tasks goes first; among equals, the
+        // oldest task.
         let group = |job: u64| self.share_groups.get(&job).map_or((0u8, job), |g| (1u8, *g));
         let mut running: BTreeMap<(u8, u64), usize> = BTreeMap::new();
         for task in self.tasks.values().filter(|t| t.record.state == TaskState::Running) {
@@ -366,7 +371,8 @@ impl Scheduler {
         }
         candidates.sort_by_key(|id| {
             let job = self.tasks[id].record.job_id;
-            (running.get(&group(job)).copied().unwrap_or(0), *id)
+            let priority = self.jobs.get(&job).map_or(0, |j| j.priority);
+            (std::cmp::Reverse(priority), running.get(&group(job)).copied().unwrap_or(0), *id)
         });
         for id in candidates {
             let record = self.tasks[&id].record.clone();
@@ -886,6 +892,7 @@ mod tests {
                     follows: Vec::new(),
                 })
                 .collect(),
+            priority: 0,
         }
     }
 
@@ -906,6 +913,30 @@ mod tests {
             .collect();
         // The older job does not take every slot: each start goes to the job running fewer.
         assert_eq!(order, [a, b, a, b]);
+    }
+
+    #[test]
+    fn a_higher_priority_job_starts_first_and_keeps_its_priority_over_a_restart() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let open = || {
+            Scheduler::open(dir.path(), RetryPolicy::default(), Durability::Full)
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let mut s = open();
+        let low = s.submit("", &sleeps("low", 3)).unwrap_or_else(|_| panic!("submit low"));
+        let urgent = JobPlan { priority: 5, ..sleeps("urgent", 2) };
+        let high = s.submit("", &urgent).unwrap_or_else(|_| panic!("submit high"));
+        drop(s);
+        let mut s = open();
+        s.register(
+            AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 5),
+            &[],
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let order: Vec<u64> = (0..5)
+            .map(|_| s.next("w").unwrap_or_else(|e| panic!("{e}")).map_or(0, |t| t.job_id))
+            .collect();
+        assert_eq!(order, [high, high, low, low, low]);
     }
 
     fn state_of(s: &Scheduler, id: u64) -> TaskState {

@@ -3,6 +3,7 @@
 //! run each on its own OS thread through an [`Executor`], and forward its events — each one
 //! retried until the coordinator acknowledges it, so a coordinator restart loses nothing.
 
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -33,11 +34,43 @@ pub trait Executor: Send + Sync + 'static {
     ) -> std::result::Result<serde_json::Value, TaskError>;
 }
 
+/// Reports queued for the coordinator at most; a task that reports faster than they leave (a
+/// coordinator out of reach) waits.
+const REPORT_QUEUE: usize = 1024;
+
+/// The agent's tasks' reports on their way to the coordinator: bounded, so that a coordinator out
+/// of reach holds up the tasks that report, backing off, rather than filling the agent's memory.
+#[derive(Clone)]
+struct ReportQueue(mpsc::Sender<Report>);
+
+impl ReportQueue {
+    fn new(capacity: usize) -> (Self, mpsc::Receiver<Report>) {
+        let (tx, rx) = mpsc::channel(capacity);
+        (Self(tx), rx)
+    }
+
+    /// Queues `report`, waiting while the queue is full (10 ms, doubling up to 1 s); it is
+    /// dropped only when the agent has stopped (the queue is closed). Called from task threads.
+    fn push(&self, mut report: Report) {
+        let mut wait = Duration::from_millis(10);
+        loop {
+            match self.0.try_send(report) {
+                Ok(()) | Err(mpsc::error::TrySendError::Closed(_)) => return,
+                Err(mpsc::error::TrySendError::Full(r)) => {
+                    report = r;
+                    std::thread::sleep(wait);
+                    wait = (wait * 2).min(Duration::from_secs(1));
+                }
+            }
+        }
+    }
+}
+
 /// A running task's line to the coordinator.
 pub struct TaskContext {
     task_id: u64,
     attempt: u32,
-    events: mpsc::UnboundedSender<Report>,
+    events: ReportQueue,
     agent: String,
     cancel: Arc<AtomicBool>,
     last_progress: Mutex<Option<Instant>>,
@@ -47,7 +80,7 @@ pub struct TaskContext {
 
 impl TaskContext {
     fn send(&self, event: TaskEvent) {
-        let _ = self.events.send(Report {
+        self.events.push(Report {
             agent: self.agent.clone(),
             task_id: self.task_id,
             attempt: self.attempt,
@@ -138,7 +171,7 @@ pub async fn run_agent(
         info.slots
     );
 
-    let (events_tx, events_rx) = mpsc::unbounded_channel::<Report>();
+    let (events_tx, events_rx) = ReportQueue::new(REPORT_QUEUE);
     let forwarder =
         tokio::spawn(forward_reports(bus.clone(), info.clone(), events_rx, cancels.clone()));
     let busy = Arc::new(AtomicU32::new(0));
@@ -175,9 +208,6 @@ pub async fn run_agent(
                         bus: bus.clone(),
                         runtime: tokio::runtime::Handle::current(),
                     };
-                    // Acknowledge at once: an assignment whose reply was lost on the way is
-                    // requeued by the coordinator when no acknowledgement comes.
-                    ctx.send(TaskEvent::Started);
                     let executor = executor.clone();
                     let busy = busy.clone();
                     let slot_freed = slot_freed.clone();
@@ -185,7 +215,10 @@ pub async fn run_agent(
                     let spawned = std::thread::Builder::new()
                         .name(format!("task-{}", task.task_id))
                         .spawn(move || {
-                            let outcome =
+                            // Acknowledge at once: an assignment whose reply was lost on the way
+                            // is requeued by the coordinator when no acknowledgement comes.
+                            ctx.send(TaskEvent::Started);
+                            let outcome = hold_output(&task.out, &ctx).and_then(|_held| {
                                 std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                                     executor.run(&task, &ctx)
                                 }))
@@ -198,7 +231,8 @@ pub async fn run_agent(
                                         })
                                         .unwrap_or_else(|| "unknown panic".into());
                                     Err(TaskError::Failed(format!("the task panicked: {what}")))
-                                });
+                                })
+                            });
                             ctx.send(match outcome {
                                 Ok(summary) => TaskEvent::Done(summary),
                                 Err(e) => TaskEvent::Failed(e.to_string()),
@@ -231,6 +265,45 @@ pub async fn run_agent(
     forwarder.abort();
     bus.close().await.ok();
     Ok(())
+}
+
+/// Takes a task's output folder for this attempt: an exclusive lock on `.NAME.lock` beside it,
+/// which the kernel drops when the attempt's process ends. Another attempt of the task on this
+/// host (one whose agent was declared dead but still runs, say after a SIGSTOP) holds it until
+/// it stops, which it does at its next report, refused as stale; meanwhile this one waits, so
+/// that two attempts never write one folder at once. (Across hosts each writes its own copy, and
+/// only the current attempt's announcements are taken.)
+fn hold_output(out: &Path, ctx: &TaskContext) -> std::result::Result<std::fs::File, TaskError> {
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let parent = out.parent().unwrap_or(out);
+    let path = parent.join(format!(".{name}.lock"));
+    std::fs::create_dir_all(parent).map_err(TaskError::io(parent))?;
+    let lock = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(TaskError::io(&path))?;
+    let mut waiting = false;
+    loop {
+        match lock.try_lock() {
+            Ok(()) => return Ok(lock),
+            Err(std::fs::TryLockError::WouldBlock) => {
+                if !waiting {
+                    ctx.log(format!(
+                        "waiting for an earlier attempt, still running on this host, to release {}",
+                        out.display()
+                    ));
+                    waiting = true;
+                }
+                if ctx.cancelled() {
+                    return Err(TaskError::Cancelled);
+                }
+                std::thread::sleep(Duration::from_millis(200));
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(TaskError::io(&path)(e)),
+        }
+    }
 }
 
 /// Registers with the attempts running here, retrying until the coordinator answers, and stops
@@ -272,7 +345,7 @@ fn cancel(cancels: &Cancels, tasks: &[u64]) {
 async fn forward_reports(
     bus: Bus,
     info: AgentInfo,
-    mut events: mpsc::UnboundedReceiver<Report>,
+    mut events: mpsc::Receiver<Report>,
     cancels: Cancels,
 ) {
     let report: Topic = topic(REPORT);
@@ -292,5 +365,52 @@ async fn forward_reports(
                 Err(_) => tokio::time::sleep(Duration::from_millis(300)).await,
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicUsize;
+
+    fn report(step: u64) -> Report {
+        Report {
+            agent: "w".into(),
+            task_id: 1,
+            attempt: 1,
+            event: TaskEvent::Metric { step, name: "loss".into(), value: 0.0 },
+        }
+    }
+
+    #[test]
+    fn a_full_report_queue_holds_up_its_task_and_loses_nothing() {
+        let (queue, mut rx) = ReportQueue::new(2);
+        let pushed = Arc::new(AtomicUsize::new(0));
+        let task = {
+            let pushed = pushed.clone();
+            std::thread::spawn(move || {
+                for step in 0..5 {
+                    queue.push(report(step));
+                    pushed.fetch_add(1, Ordering::SeqCst);
+                }
+            })
+        };
+        // Nobody drains: the task waits after filling the queue.
+        std::thread::sleep(Duration::from_millis(300));
+        assert_eq!(pushed.load(Ordering::SeqCst), 2);
+        let mut steps = Vec::new();
+        while steps.len() < 5 {
+            match rx.try_recv() {
+                Ok(Report { event: TaskEvent::Metric { step, .. }, .. }) => steps.push(step),
+                Ok(other) => panic!("unexpected {other:?}"),
+                Err(_) => std::thread::sleep(Duration::from_millis(5)),
+            }
+        }
+        task.join().unwrap_or_else(|_| panic!("the task thread panicked"));
+        assert_eq!(steps, [0, 1, 2, 3, 4], "every report, in order");
+        // Once the agent has stopped, a report is dropped rather than waited on forever.
+        let (queue, rx) = ReportQueue::new(1);
+        drop(rx);
+        queue.push(report(9));
     }
 }

@@ -14,6 +14,10 @@ use serde::{Deserialize, Serialize};
 pub struct JobConfig {
     /// Job name: letters, digits, `-`, `_`.
     pub name: String,
+    /// Scheduling priority (default 0): while a job of higher priority has ready tasks, they
+    /// start before any of a lower one's; equal priorities share the slots (see the scheduler).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub priority: i32,
     /// Local runtime sizing.
     #[serde(default)]
     pub runtime: RuntimeConfig,
@@ -224,6 +228,10 @@ pub struct RuntimeConfig {
     /// Attempts per task before the job fails.
     #[serde(default = "three")]
     pub max_attempts: u32,
+}
+
+fn is_zero(v: &i32) -> bool {
+    *v == 0
 }
 
 fn one() -> u32 {

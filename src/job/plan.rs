@@ -136,7 +136,7 @@ pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
             tasks.push(TaskSpec::new::<Sleep>(format!("sleep-{index}"), &spec, &[])?);
         }
     }
-    Ok(JobPlan { name: cfg.name.clone(), resolved, tasks })
+    Ok(JobPlan { name: cfg.name.clone(), resolved, tasks, priority: cfg.priority })
 }
 
 /// The training task of each level.

@@ -26,9 +26,13 @@ pub struct Proc(pub Child);
 
 impl Proc {
     pub fn kill9(&mut self) {
-        // SAFETY: kill(2) on our own child's pid.
-        unsafe { libc::kill(self.0.id() as i32, libc::SIGKILL) };
+        self.signal(libc::SIGKILL);
         let _ = self.0.wait();
+    }
+
+    pub fn signal(&self, signal: i32) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(self.0.id() as i32, signal) };
     }
 }
 
