@@ -5,7 +5,8 @@
 #
 # What it installs (all from package registries, by package name):
 #   - Debian packages: libhdf5-dev (HDF5 datasets), protobuf-compiler (gRPC codegen), pkg-config,
-#     chromium (the dashboard test's headless browser).
+#     chromium (the dashboard test's headless browser); for the test command (HDMI_SETUP_TESTS=1)
+#     also slurm-wlm and munge (the Slurm launcher's test).
 #   - A Python venv at $HDMI_DEPS/venv with:
 #       mujoco==3.17.0  -> its wheel ships libmujoco.so.3.17.0, linked by mujoco-rs, and the Python
 #                          bindings used by the independent reference tests;
@@ -38,6 +39,12 @@ command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
 # The TLS tests check certificates with openssl and fetch the HTTPS dashboard with curl.
 command -v openssl >/dev/null 2>&1 || need_apt+=(openssl)
 command -v curl >/dev/null 2>&1 || need_apt+=(curl)
+# The test command only (ops/run-tests sets HDMI_SETUP_TESTS=1): a single-node Slurm for the
+# `hdmi launch slurm --submit` test (ops/slurm/single-node.sh starts it).
+if [ "${HDMI_SETUP_TESTS:-0}" = 1 ]; then
+  command -v slurmctld >/dev/null 2>&1 || need_apt+=(slurm-wlm)
+  command -v munged >/dev/null 2>&1 || need_apt+=(munge)
+fi
 if [ ${#need_apt[@]} -gt 0 ]; then
   sudo=""
   [ "$(id -u)" -eq 0 ] || sudo="sudo"
