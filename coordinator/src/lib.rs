@@ -4,7 +4,7 @@
 //! supplies the HDMI pipeline's planner).
 //!
 //! - [`dag`]: plans, their checking and ordering (petgraph), content addresses;
-//! - [`journal`]: the SQLite (WAL) journal;
+//! - [`journal`]: the SQLite (WAL) journal, and its readers for long reads outside the lock;
 //! - [`scheduler`]: the state machine of jobs, tasks, attempts and agents; retries; the cache;
 //! - [`api`]: the gRPC service (auth, validation, streaming);
 //! - [`state`]: the state the API, the dashboard and the control services share;
@@ -37,7 +37,10 @@
 //! - Extraction tasks' content addresses cover the whole extraction config, so changing, e.g., the
 //!   search settings also recomputes the clusters and the critic (safe, sometimes wasteful).
 //! - A task's output folder is its content address under the run root; a retry reuses it and
-//!   resumes from the checkpoints there. Checkpoints are announced to the coordinator (journaled
+//!   resumes from the newest whole checkpoint there. On one host, an attempt holds the folder
+//!   with a lock beside it (`shared::agent`), so a retry never writes beside a stale attempt
+//!   that still runs; across hosts each writes its own copy and only the current attempt's
+//!   announcements are taken. Checkpoints are announced to the coordinator (journaled
 //!   with the sha256 of their manifest) and pulled by consumers from the agent that wrote them.
 //! - Job configs are parsed by the binary's planner ([`Planner`]), which knows the pipeline's
 //!   config types: this crate never links libtorch or MuJoCo.

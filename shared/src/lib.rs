@@ -11,7 +11,10 @@
 //! - [`runtime`]: the coordinator ↔ agent control protocol (registration, task pull, reports).
 //! - [`exchange`]: task files (checkpoints) between agents, shared memory or zenoh by host, sha256-checked.
 //! - [`sim`]: the sim actors' batched-step protocol and its client.
-//! - [`agent`]: the loop `hdmi worker` and `hdmi sim-actor` run around an executor.
+//! - [`agent`]: the loop `hdmi worker` and `hdmi sim-actor` run around an executor (a bounded
+//!   report queue; one attempt per output folder per host).
+//! - [`fs`]: file hashes, and writes that are atomic and durable (temporary, sync, rename, sync
+//!   the folder), leaving nothing behind when they fail.
 //! - [`score`]: D4RL's normalized score ([`score::RefScores`]).
 //! - [`task`]: task contracts: kinds with typed specs and summaries, the names tasks find each
 //!   other by, the task error.
