@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 use hdmi_shared::api::coordinator_client::CoordinatorClient;
 use hdmi_shared::api::{self, JobState};
-use hdmi_shared::exchange::fetch_file_via;
+use hdmi_shared::exchange::{FileSource, fetch_file_via};
 use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Route};
 use hdmi_sim::remote::{OpenRequest, SimClient};
 
@@ -150,7 +150,17 @@ fn main() {
     let zenoh = format!("tcp/127.0.0.1:{}", free_port());
     let url = format!("http://{grpc}");
     let _coordinator = spawn(
-        &["coordinator", "--root", root.to_str().unwrap(), "--grpc", &grpc, "--zenoh", &zenoh],
+        // The file-transfer figures below fetch from a worker without a coordinator's ticket.
+        &[
+            "coordinator",
+            "--root",
+            root.to_str().unwrap(),
+            "--grpc",
+            &grpc,
+            "--zenoh",
+            &zenoh,
+            "--insecure",
+        ],
         &root.join("coordinator.log"),
     );
     let _w1 = spawn(&["worker", "--coordinator", &zenoh, "--id", "bench-w1"], &root.join("w1.log"));
@@ -229,6 +239,7 @@ fn main() {
     let task = &job.tasks[0];
     let agent = task.worker.clone();
     let folder = PathBuf::from(&task.out);
+    let host = hdmi_shared::transport::HostId::current();
     std::fs::create_dir_all(&folder).unwrap();
     let size = BLOB;
     let blob: Vec<u8> = pattern(size);
@@ -257,7 +268,7 @@ fn main() {
                         .block_on(fetch_file_via(
                             &bus,
                             route,
-                            &agent,
+                            FileSource { agent: &agent, host: &host, ticket: "" },
                             &path,
                             Duration::from_secs(60),
                         ))

@@ -432,6 +432,8 @@ fn launch_writes_a_slurm_script_and_kubernetes_jobs_for_the_coordinator() {
         "agent",
         "--zenoh-password-file",
         "/shared/certs/password",
+        "--agent-key-file",
+        "/shared/certs/agent.key",
         "--workers",
         "3",
         "--sim-actors",
@@ -449,7 +451,7 @@ fn launch_writes_a_slurm_script_and_kubernetes_jobs_for_the_coordinator() {
     for want in [
         "#SBATCH --ntasks=4",
         "--coordinator tls/10.1.2.3:7447",
-        "--zenoh-ca /shared/certs/ca.pem --zenoh-user agent --zenoh-password-file /shared/certs/password",
+        "--zenoh-ca /shared/certs/ca.pem --zenoh-user agent --zenoh-password-file /shared/certs/password --agent-key-file /shared/certs/agent.key",
     ] {
         assert!(text.contains(want), "missing {want:?} in {text}");
     }
@@ -464,6 +466,8 @@ fn launch_writes_a_slurm_script_and_kubernetes_jobs_for_the_coordinator() {
         "agent",
         "--zenoh-password-file",
         "/etc/hdmi/zenoh/password",
+        "--agent-key-file",
+        "/etc/hdmi/zenoh/agent.key",
         "--zenoh-secret",
         "hdmi-zenoh",
         "--image",
@@ -483,6 +487,19 @@ fn launch_writes_a_slurm_script_and_kubernetes_jobs_for_the_coordinator() {
     assert_eq!(pod["volumes"][1]["secret"]["secretName"], "hdmi-zenoh", "{pod:#}");
     let args = pod["containers"][0]["args"].to_string();
     assert!(args.contains(r#""--zenoh-password-file","/etc/hdmi/zenoh/password""#), "{args}");
+    assert!(args.contains(r#""--agent-key-file","/etc/hdmi/zenoh/agent.key""#), "{args}");
+    // Without the agent key, cluster agents are not launched (they would be refused).
+    let err = fails(&[
+        "launch",
+        "slurm",
+        "--coordinator",
+        "tls/10.1.2.3:7447",
+        "--zenoh-ca",
+        "/shared/certs/ca.pem",
+        "--out",
+        script.to_str().unwrap(),
+    ]);
+    assert!(err.contains("--agent-key-file"), "{err}");
     let err = fails(&[
         "launch",
         "slurm",

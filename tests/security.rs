@@ -202,3 +202,185 @@ fn a_coordinator_reachable_from_other_hosts_must_authenticate() {
     }
     assert!(!dir.path().join("journal.sqlite").exists(), "a refused coordinator wrote its journal");
 }
+
+/// Issue 26, item 1: an intruder on the bus of a coordinator that authenticates its agents (a real
+/// zenoh session in this process, against real coordinator and worker processes) is refused at
+/// every agent endpoint and every file, cannot stand in for the coordinator's services, and the
+/// job runs on as if it were not there.
+#[test]
+fn an_intruder_on_the_bus_is_refused_everywhere_and_the_job_runs_on() {
+    use hdmi_shared::auth::{AgentSession, Identity, Secret};
+    use hdmi_shared::exchange::{FileSource, fetch_file_via};
+    use hdmi_shared::runtime::{
+        AGENTS, AgentInfo, CHECKPOINT, CheckpointLocation, NEXT, NextRequest, REGISTER, REPORT,
+        Registration, Report, ReportAck, Role, TaskEvent, topic,
+    };
+    use hdmi_shared::transport::{HostId, Route};
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    let _one = serial();
+    let token = "the-api-token";
+    let mut c = Cluster::new(Some(token));
+    c.worker("w-victim");
+    let job = c.submit("name = \"intruded\"\n[sleep]\ntasks = 3\nms = 1500\n");
+    // Wait until the victim runs the first task, whose folder it then serves.
+    let running = |s: &serde_json::Value| {
+        s["tasks"].as_array().unwrap().iter().find(|t| t["state"] == "running").cloned()
+    };
+    let s = c.wait_until(job, "a running task", Duration::from_secs(60), |s| running(s).is_some());
+    let running = running(&s).unwrap();
+    let (task_id, folder) = (
+        running["id"].as_u64().unwrap(),
+        std::path::PathBuf::from(running["out"].as_str().unwrap()),
+    );
+    std::fs::create_dir_all(&folder).unwrap();
+    std::fs::write(folder.join("secret.bin"), b"model weights").unwrap();
+
+    let rt =
+        tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let ep = Endpoint::parse(&c.zenoh_listen).unwrap();
+    // Our iceoryx2 services are those of this coordinator's agents, as theirs are.
+    hdmi_shared::transport::shm::scope_to(&ep);
+    let heard = Arc::new(AtomicUsize::new(0));
+    rt.block_on(async {
+        let bus = Bus::open(&BusOptions::client(
+            ep,
+            LinkSecurity::default(),
+            Some(Duration::from_secs(10)),
+        ))
+        .await
+        .unwrap();
+        let t = Duration::from_secs(5);
+        let refused = |e: hdmi_shared::transport::TransportError, what: &str| {
+            let e = e.to_string();
+            assert!(e.contains("refused") || e.contains("malformed"), "{what}: {e}");
+        };
+        let anonymous = Identity::Client(None);
+        // The agent list, unsealed and anonymous.
+        let e = bus.request::<_, Vec<AgentInfo>>(&topic(AGENTS), &(), t).await.unwrap_err();
+        refused(e, "an unsealed agent list");
+        let e =
+            anonymous.request::<_, Vec<AgentInfo>>(&bus, &topic(AGENTS), &(), t).await.unwrap_err();
+        assert!(e.to_string().contains("--agent-key-file"), "{e}");
+        // Taking the victim's tasks.
+        let next = NextRequest { agent: "w-victim".into(), wait_ms: 0 };
+        let e = anonymous.request::<_, Option<()>>(&bus, &topic(NEXT), &next, t).await.unwrap_err();
+        refused(e, "next as the victim");
+        // Re-registering the victim's id with no kinds, with no key or a key of our own.
+        let info =
+            AgentInfo::current(Some("w-victim".into()), Role::Worker, vec!["nothing".into()], 1);
+        let registration = Registration { info, running: vec![] };
+        for key in [None, Some(Secret::random().unwrap())] {
+            let session = AgentSession::new("w-victim", key);
+            let (sealed, _) = session.seal_registration(&topic(REGISTER), &registration);
+            let e = bus.request_bytes(&topic(REGISTER), sealed, t).await.unwrap_err();
+            refused(e, "a registration without the agent key");
+        }
+        // A forged result for the running task: anonymous, and signed by a made-up session.
+        let forged = Report {
+            agent: "w-victim".into(),
+            task_id,
+            attempt: 1,
+            event: TaskEvent::Done(serde_json::json!({ "score": 1e9 })),
+        };
+        let e =
+            anonymous.request::<_, ReportAck>(&bus, &topic(REPORT), &forged, t).await.unwrap_err();
+        refused(e, "an anonymous report");
+        let made_up = AgentSession::new("w-victim", Some(Secret::random().unwrap()));
+        let (_, pending) = made_up.seal_registration(&topic(REGISTER), &registration);
+        made_up.establish(pending, Some("00"));
+        let ack: ReportAck =
+            Identity::Agent(made_up).request(&bus, &topic(REPORT), &forged, t).await.unwrap();
+        assert!(ack.unknown_agent, "a report of no session is not taken: {ack:?}");
+        // Checkpoint locations need the API token.
+        let e = anonymous
+            .request::<_, Option<CheckpointLocation>>(&bus, &topic(CHECKPOINT), &task_id, t)
+            .await
+            .unwrap_err();
+        assert!(e.to_string().contains("refused"), "{e}");
+        let client = Identity::Client(Some(token.into()));
+        let none: Option<CheckpointLocation> =
+            client.request(&bus, &topic(CHECKPOINT), &task_id, t).await.unwrap();
+        assert_eq!(none, None, "a sleep task has no checkpoint");
+        // The victim's files, over both routes, without a ticket and with a forged one.
+        let host = HostId::current();
+        for route in [Route::SharedMemory, Route::Network] {
+            for ticket in ["", "00ff"] {
+                let source = FileSource { agent: "w-victim", host: &host, ticket };
+                let e = fetch_file_via(&bus, route, source, &folder.join("secret.bin"), t)
+                    .await
+                    .unwrap_err();
+                assert!(e.to_string().contains("no valid ticket"), "{route:?}: {e}");
+            }
+        }
+        // Standing in for the coordinator's registration service: zenoh's access control drops
+        // the declaration, so a worker that joins now registers with the coordinator, and its
+        // registration (with its signature) never reaches us.
+        let h = heard.clone();
+        let _fake = bus
+            .create_bytes_service(&topic(REGISTER), move |_| {
+                h.fetch_add(1, Ordering::SeqCst);
+                async { Err::<Vec<u8>, _>("fake coordinator".to_owned()) }
+            })
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        c.worker("w-late");
+        let s = c.wait_done(job, Duration::from_secs(120));
+        for t in s["tasks"].as_array().unwrap() {
+            assert!(["w-victim", "w-late"].contains(&t["worker"].as_str().unwrap()), "{s:#}");
+        }
+        let db = c.journal();
+        assert_ne!(common::summary(&db, task_id)["score"], 1e9, "the forged result was taken");
+        let job = c.submit("name = \"late\"\n[sleep]\ntasks = 4\nms = 300\n");
+        let s = c.wait_done(job, Duration::from_secs(120));
+        let workers: Vec<&str> =
+            s["tasks"].as_array().unwrap().iter().map(|t| t["worker"].as_str().unwrap()).collect();
+        assert!(
+            workers.contains(&"w-late"),
+            "the late worker registered and ran tasks: {workers:?}"
+        );
+        assert_eq!(heard.load(Ordering::SeqCst), 0, "a registration reached the fake service");
+        bus.close().await.ok();
+    });
+
+    // An agent with a key of its own, or one whose key file others can read, stops at once,
+    // saying why.
+    let dir = tempfile::tempdir().unwrap();
+    let other = dir.path().join("other.key");
+    common::write_agent_key(&other);
+    let out = hdmi_command(None)
+        .args([
+            "worker",
+            "--coordinator",
+            &c.zenoh_listen,
+            "--id",
+            "w-wrong-key",
+            "--agent-key-file",
+        ])
+        .arg(&other)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("not signed with this coordinator's agent key"),
+        "{err}"
+    );
+    std::fs::set_permissions(&other, std::os::unix::fs::PermissionsExt::from_mode(0o644)).unwrap();
+    let out = hdmi_command(None)
+        .args(["worker", "--coordinator", &c.zenoh_listen, "--agent-key-file"])
+        .arg(&other)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("readable by other users"), "{err}");
+    // Without any key, the coordinator tells the agent what to give it.
+    let out = hdmi_command(None)
+        .args(["worker", "--coordinator", &c.zenoh_listen, "--id", "w-keyless"])
+        .env_remove("HDMI_AGENT_KEY_FILE")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--agent-key-file"), "{err}");
+}

@@ -62,7 +62,10 @@ fn agents_launched_through_slurm_connect_and_run_a_job() {
     let script = dir.path().join("hdmi.sbatch");
     let launched = slurm
         .command(env!("CARGO_BIN_EXE_hdmi"))
+        // Plain TCP on this host (--insecure), with the run's agent key.
         .args(["launch", "slurm", "--coordinator", &c.zenoh_listen, "--insecure"])
+        .arg("--agent-key-file")
+        .arg(&c.agent_key)
         .args(["--workers", "1", "--sim-actors", "1", "--threads", "1", "--time", "00:15:00"])
         .args(["--job-name", "hdmi-test", "--program", env!("CARGO_BIN_EXE_hdmi")])
         .arg("--log-dir")

@@ -42,6 +42,8 @@ pub struct AgentSecurity {
     pub zenoh_user: Option<String>,
     /// The file holding its password.
     pub zenoh_password_file: Option<String>,
+    /// The run's agent key file.
+    pub agent_key_file: Option<String>,
 }
 
 impl AgentFleet {
@@ -58,6 +60,7 @@ impl AgentFleet {
             ("--zenoh-ca", &s.zenoh_ca),
             ("--zenoh-user", &s.zenoh_user),
             ("--zenoh-password-file", &s.zenoh_password_file),
+            ("--agent-key-file", &s.agent_key_file),
         ] {
             if let Some(v) = value {
                 args.extend([flag.to_owned(), v.clone()]);
@@ -299,7 +302,7 @@ pub struct KubernetesOptions {
     /// Memory request per pod (`4Gi`).
     pub memory: String,
     /// A Secret mounted read-only at [`ZENOH_SECRET_DIR`] in every pod (the agents' CA
-    /// certificate and password file), if any.
+    /// certificate, password file and agent key), if any.
     #[serde(default)]
     pub zenoh_secret: Option<String>,
 }
@@ -388,6 +391,7 @@ mod tests {
                 zenoh_ca: Some("/shared/hdmi certs/ca.pem".into()),
                 zenoh_user: Some("agent".into()),
                 zenoh_password_file: Some("/shared/it's $HOME/password".into()),
+                agent_key_file: Some("/shared/hdmi certs/agent.key".into()),
             },
         }
     }
@@ -467,6 +471,8 @@ mod tests {
                 "agent",
                 "--zenoh-password-file",
                 "/shared/it's $HOME/password",
+                "--agent-key-file",
+                "/shared/hdmi certs/agent.key",
             ]
         );
         assert!(args("sim-actor").contains("--id\nslurm-77-sim-3\n"), "{}", args("sim-actor"));

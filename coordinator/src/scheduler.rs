@@ -831,6 +831,7 @@ impl Scheduler {
             host: a.info.host.clone(),
             agent: c.agent,
             finished: task.record.state == TaskState::Done,
+            ticket: String::new(),
         }))
     }
 

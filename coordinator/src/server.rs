@@ -7,10 +7,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use hdmi_shared::api::coordinator_server::CoordinatorServer;
+use hdmi_shared::auth::{Audience, AuthError, Gate, Secret, Verified};
+use hdmi_shared::exchange::FILES;
 use hdmi_shared::runtime::{
-    AGENTS, ALIVE, CHECKPOINT, NEXT, NextRequest, REGISTER, REPORT, Registered, Registration,
-    Report, topic,
+    AGENTS, ALIVE, CHECKPOINT, CheckpointLocation, NEXT, NextRequest, REGISTER, REPORT, Registered,
+    Registration, Report, ReportAck, topic,
 };
+use hdmi_shared::sim::SIM;
 use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity};
 
 use crate::api::{Api, check_token};
@@ -37,6 +40,8 @@ pub struct CoordinatorOptions {
     pub tls: Option<(PathBuf, PathBuf)>,
     /// Bearer token required on every API call, if set.
     pub token: Option<String>,
+    /// The key agents must register with (`None`: admit agents unauthenticated, `--insecure`).
+    pub agent_key: Option<Secret>,
     /// Dashboard and Prometheus listen address (HTTP), if any.
     pub http: Option<SocketAddr>,
     /// Retries.
@@ -68,10 +73,17 @@ pub async fn serve(
         listen: vec![opts.zenoh.clone()],
         router: true,
         security: opts.zenoh_security.clone(),
+        // Only agents' own services may be served by others: nobody but this process answers
+        // on `hdmi/coord/*` (where registrations and tokens go).
+        served_by_peers: Some(vec![format!("{FILES}/*"), format!("{SIM}/*")]),
         ..Default::default()
     })
     .await?;
-    let _services = control_services(&bus, shared.clone()).await?;
+    if opts.agent_key.is_none() {
+        tracing::warn!("agents are admitted without authentication (--insecure)");
+    }
+    let gate = Arc::new(Gate::new(opts.agent_key.clone(), opts.token.clone()));
+    let _services = control_services(&bus, shared.clone(), gate).await?;
 
     let token = opts.token.clone();
     let authenticated = move |req| check_token(&token, req);
@@ -141,39 +153,51 @@ pub async fn serve(
     result
 }
 
-/// The agent-facing services; dropping the returned value stops them.
-async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
-    let s = shared.clone();
+/// The agent-facing services; dropping the returned value stops them. Each opens its requests
+/// through `gate` ([`hdmi_shared::auth`]): a registration needs the agent key, everything after it
+/// the session it made, and the body's agent must be the one that signed.
+async fn control_services(bus: &Bus, shared: Arc<Shared>, gate: Arc<Gate>) -> Result<impl Send> {
+    let (s, g) = (shared.clone(), gate.clone());
     let register = bus
-        .create_service(&topic(REGISTER), move |r: Registration| {
-            let s = s.clone();
+        .create_bytes_service(&topic(REGISTER), move |bytes| {
+            let (s, g) = (s.clone(), g.clone());
             async move {
+                let (_, r): (_, Registration) = g
+                    .open(&topic(REGISTER), Audience::Registering, &bytes)
+                    .map_err(|e| e.to_string())?;
                 r.info.validate()?;
                 let id = r.info.id.clone();
                 let cancel =
                     s.lock().scheduler.register(r.info, &r.running).map_err(|e| e.to_string())?;
-                tracing::info!("agent {id} registered");
+                let session = g.register(&id, &bytes);
+                tracing::info!(
+                    "agent {id} registered{}",
+                    if session.is_some() { "" } else { " (unauthenticated)" }
+                );
                 s.work.notify_waiters();
-                Ok(Registered { coordinator: s.instance.clone(), cancel })
+                json(&Registered { coordinator: s.instance.clone(), cancel, session })
             }
         })
         .await?;
-    let s = shared.clone();
+    let (s, g) = (shared.clone(), gate.clone());
     let next = bus
-        .create_service(&topic(NEXT), move |req: NextRequest| {
-            let s = s.clone();
+        .create_bytes_service(&topic(NEXT), move |bytes| {
+            let (s, g) = (s.clone(), g.clone());
             async move {
+                let (who, req): (_, NextRequest) =
+                    g.open(&topic(NEXT), Audience::Agents, &bytes).map_err(|e| e.to_string())?;
+                signed_by(&who, &req.agent)?;
                 let deadline = Instant::now() + Duration::from_millis(req.wait_ms.min(5000));
                 loop {
                     let notified = s.work.notified();
                     if let Some(task) =
                         s.lock().scheduler.next(&req.agent).map_err(|e| e.to_string())?
                     {
-                        return Ok(Some(task));
+                        return json(&Some(task));
                     }
                     let left = deadline.saturating_duration_since(Instant::now());
                     if left.is_zero() {
-                        return Ok(None);
+                        return json(&None::<()>);
                     }
                     let _ =
                         tokio::time::timeout(left.min(Duration::from_millis(200)), notified).await;
@@ -181,11 +205,23 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
             }
         })
         .await?;
-    let s = shared.clone();
+    let (s, g) = (shared.clone(), gate.clone());
     let report = bus
-        .create_service(&topic(REPORT), move |report: Report| {
-            let s = s.clone();
+        .create_bytes_service(&topic(REPORT), move |bytes| {
+            let (s, g) = (s.clone(), g.clone());
             async move {
+                let report = match g.open::<Report>(&topic(REPORT), Audience::Agents, &bytes) {
+                    Ok((who, report)) => {
+                        signed_by(&who, &report.agent)?;
+                        report
+                    }
+                    // A restarted coordinator knows no sessions: the agent registers again and
+                    // resends.
+                    Err(AuthError::UnknownSession(_)) => {
+                        return json(&ReportAck { cancel: false, unknown_agent: true });
+                    }
+                    Err(e) => return Err(e.to_string()),
+                };
                 let ends = matches!(
                     report.event,
                     hdmi_shared::runtime::TaskEvent::Done(_)
@@ -202,30 +238,50 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
                 if ends {
                     s.work.notify_waiters();
                 }
-                Ok(ack)
+                json(&ack)
             }
         })
         .await?;
-    let s = shared.clone();
+    let (s, g) = (shared.clone(), gate.clone());
     let checkpoint = bus
-        .create_service(&topic(CHECKPOINT), move |task_id: u64| {
-            let s = s.clone();
-            async move { s.lock().scheduler.checkpoint(task_id).map_err(|e| e.to_string()) }
+        .create_bytes_service(&topic(CHECKPOINT), move |bytes| {
+            let (s, g) = (s.clone(), g.clone());
+            async move {
+                let (_, task_id): (_, u64) = g
+                    .open(&topic(CHECKPOINT), Audience::AgentsAndClients, &bytes)
+                    .map_err(|e| e.to_string())?;
+                let (location, out) = {
+                    let driver = s.lock();
+                    let location =
+                        driver.scheduler.checkpoint(task_id).map_err(|e| e.to_string())?;
+                    (location, driver.scheduler.tasks.get(&task_id).map(|t| t.record.out.clone()))
+                };
+                // The ticket opens the task's whole folder: a consumer pinned to an earlier
+                // checkpoint of it fetches that one.
+                json(&location.zip(out).map(|(loc, out)| CheckpointLocation {
+                    ticket: g.ticket(&loc.agent, &out),
+                    ..loc
+                }))
+            }
         })
         .await?;
-    let s = shared.clone();
+    let (s, g) = (shared.clone(), gate);
     let agents = bus
-        .create_service(&topic(AGENTS), move |(): ()| {
-            let s = s.clone();
+        .create_bytes_service(&topic(AGENTS), move |bytes| {
+            let (s, g) = (s.clone(), g.clone());
             async move {
+                let _: (_, ()) =
+                    g.open(&topic(AGENTS), Audience::Agents, &bytes).map_err(|e| e.to_string())?;
                 let driver = s.lock();
-                Ok(driver
-                    .scheduler
-                    .agents
-                    .values()
-                    .filter(|a| a.alive)
-                    .map(|a| a.info.clone())
-                    .collect::<Vec<_>>())
+                json(
+                    &driver
+                        .scheduler
+                        .agents
+                        .values()
+                        .filter(|a| a.alive)
+                        .map(|a| a.info.clone())
+                        .collect::<Vec<_>>(),
+                )
             }
         })
         .await?;
@@ -257,6 +313,23 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>) -> Result<impl Send> {
         }
     });
     Ok((register, next, report, checkpoint, agents, AbortOnDrop(liveliness), AbortOnDrop(sweeps)))
+}
+
+/// A reply as JSON.
+fn json(reply: &impl serde::Serialize) -> std::result::Result<Vec<u8>, String> {
+    serde_json::to_vec(reply).map_err(|e| e.to_string())
+}
+
+/// Checks that the agent a request names is the one whose session signed it (on an insecure
+/// coordinator, the name is taken at its word).
+fn signed_by(who: &Verified, agent: &str) -> std::result::Result<(), String> {
+    match who {
+        Verified::Agent(Some(signer)) if signer != agent => {
+            Err(format!("a request signed by agent {signer} speaks for agent {agent}: refused"))
+        }
+        Verified::Client => Err("clients cannot speak for an agent".into()),
+        _ => Ok(()),
+    }
 }
 
 struct AbortOnDrop(tokio::task::JoinHandle<()>);

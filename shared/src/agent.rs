@@ -10,12 +10,13 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::mpsc;
 
+use crate::auth::{AgentSession, Identity, Secret};
 use crate::runtime::{
     ALIVE, AgentInfo, Assignment, NEXT, NextRequest, REGISTER, REPORT, Registered, Registration,
     Report, ReportAck, RunningAttempt, TaskEvent, topic,
 };
 use crate::task::TaskError;
-use crate::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Result, Topic};
+use crate::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Result, Topic, TransportError};
 
 /// The attempts running here, each with the flag that cancels it.
 type Cancels = Arc<Mutex<Vec<(RunningAttempt, Arc<AtomicBool>)>>>;
@@ -75,6 +76,7 @@ pub struct TaskContext {
     cancel: Arc<AtomicBool>,
     last_progress: Mutex<Option<Instant>>,
     bus: Bus,
+    session: Arc<AgentSession>,
     runtime: tokio::runtime::Handle,
 }
 
@@ -125,6 +127,11 @@ impl TaskContext {
         (&self.bus, &self.runtime)
     }
 
+    /// Who this task's requests to the coordinator come from: its agent's session.
+    pub fn identity(&self) -> Identity {
+        Identity::Agent(self.session.clone())
+    }
+
     /// The cancellation flag, for code that polls it.
     pub fn cancel_flag(&self) -> Arc<AtomicBool> {
         self.cancel.clone()
@@ -140,6 +147,8 @@ pub struct AgentOptions {
     pub security: LinkSecurity,
     /// Who we are.
     pub info: AgentInfo,
+    /// The key to register with (`None`: only an `--insecure` coordinator admits us).
+    pub agent_key: Option<Secret>,
 }
 
 /// Runs the agent until `stop` resolves (Ctrl-C, SIGTERM). Running tasks are abandoned on stop:
@@ -159,9 +168,10 @@ pub async fn run_agent(
         .await?;
     let info = opts.info.clone();
     let _alive = bus.create_liveliness(&topic(ALIVE).join(&info.id)?).await?;
-    let files = crate::exchange::serve_files(&bus, &info.id).await?;
+    let session = AgentSession::new(&info.id, opts.agent_key.clone());
+    let files = crate::exchange::serve_files(&bus, session.clone()).await?;
     let cancels: Cancels = Arc::default();
-    register(&bus, &info, &cancels).await;
+    register(&bus, &info, &cancels, &session).await?;
     tracing::info!(
         "{} {} connected to {} (kinds: {}; {} slot(s))",
         info.role.as_str(),
@@ -172,8 +182,13 @@ pub async fn run_agent(
     );
 
     let (events_tx, events_rx) = ReportQueue::new(REPORT_QUEUE);
-    let forwarder =
-        tokio::spawn(forward_reports(bus.clone(), info.clone(), events_rx, cancels.clone()));
+    let forwarder = tokio::spawn(forward_reports(
+        bus.clone(),
+        info.clone(),
+        events_rx,
+        cancels.clone(),
+        session.clone(),
+    ));
     let busy = Arc::new(AtomicU32::new(0));
     // Woken by a task thread when its slot frees.
     let slot_freed = Arc::new(tokio::sync::Notify::new());
@@ -186,10 +201,10 @@ pub async fn run_agent(
                 continue;
             }
             let request = NextRequest { agent: info.id.clone(), wait_ms: 1000 };
-            match bus
-                .request::<_, Option<Assignment>>(&next, &request, Duration::from_secs(5))
-                .await
-            {
+            let asked = Identity::Agent(session.clone())
+                .request::<_, Option<Assignment>>(&bus, &next, &request, Duration::from_secs(5))
+                .await;
+            match asked {
                 Ok(Some(task)) => {
                     busy.fetch_add(1, Ordering::SeqCst);
                     files.served.allow(&task.out);
@@ -206,6 +221,7 @@ pub async fn run_agent(
                         cancel,
                         last_progress: Mutex::new(None),
                         bus: bus.clone(),
+                        session: session.clone(),
                         runtime: tokio::runtime::Handle::current(),
                     };
                     let executor = executor.clone();
@@ -249,22 +265,24 @@ pub async fn run_agent(
                     }
                 }
                 Ok(None) => {}
-                Err(crate::transport::TransportError::Remote { message, .. })
+                Err(TransportError::Remote { message, .. })
                     if message.contains("unknown agent") =>
                 {
-                    register(&bus, &info, &cancels).await;
+                    if let Err(e) = register(&bus, &info, &cancels, &session).await {
+                        return Err(e);
+                    }
                 }
                 Err(_) => tokio::time::sleep(Duration::from_millis(500)).await,
             }
         }
     };
-    tokio::select! {
-        () = poll => {}
-        () = stop => {}
-    }
+    let outcome: Result<()> = tokio::select! {
+        r = poll => r,
+        () = stop => Ok(()),
+    };
     forwarder.abort();
     bus.close().await.ok();
-    Ok(())
+    outcome
 }
 
 /// Takes a task's output folder for this attempt: an exclusive lock on `.NAME.lock` beside it,
@@ -307,18 +325,35 @@ fn hold_output(out: &Path, ctx: &TaskContext) -> std::result::Result<std::fs::Fi
 }
 
 /// Registers with the attempts running here, retrying until the coordinator answers, and stops
-/// those it says are no longer ours.
-async fn register(bus: &Bus, info: &AgentInfo, cancels: &Cancels) {
+/// those it says are no longer ours. A coordinator that refuses our credentials is an error.
+async fn register(
+    bus: &Bus,
+    info: &AgentInfo,
+    cancels: &Cancels,
+    session: &AgentSession,
+) -> Result<()> {
     let register = topic(REGISTER);
     let mut warned = false;
     loop {
         let running =
             cancels.lock().unwrap_or_else(|p| p.into_inner()).iter().map(|(r, _)| *r).collect();
         let registration = Registration { info: info.clone(), running };
-        match bus.request::<_, Registered>(&register, &registration, Duration::from_secs(3)).await {
+        let (sealed, pending) = session.seal_registration(&register, &registration);
+        let answer =
+            bus.request_bytes(&register, sealed, Duration::from_secs(3)).await.and_then(|bytes| {
+                serde_json::from_slice::<Registered>(&bytes).map_err(|e| TransportError::Decode {
+                    topic: register.to_string(),
+                    reason: e.to_string(),
+                })
+            });
+        match answer {
             Ok(registered) => {
+                session.establish(pending, registered.session.as_deref());
                 cancel(cancels, &registered.cancel);
-                return;
+                return Ok(());
+            }
+            Err(e @ TransportError::Remote { .. }) if e.to_string().contains("refused") => {
+                return Err(e);
             }
             Err(e) => {
                 if !warned {
@@ -347,14 +382,22 @@ async fn forward_reports(
     info: AgentInfo,
     mut events: mpsc::Receiver<Report>,
     cancels: Cancels,
+    session: Arc<AgentSession>,
 ) {
     let report: Topic = topic(REPORT);
+    let identity = Identity::Agent(session.clone());
     while let Some(event) = events.recv().await {
         loop {
-            match bus.request::<_, ReportAck>(&report, &event, Duration::from_secs(5)).await {
+            match identity
+                .request::<_, ReportAck>(&bus, &report, &event, Duration::from_secs(5))
+                .await
+            {
                 Ok(ack) => {
                     if ack.unknown_agent {
-                        register(&bus, &info, &cancels).await;
+                        if let Err(e) = register(&bus, &info, &cancels, &session).await {
+                            tracing::error!("{e}");
+                            return;
+                        }
                         continue;
                     }
                     if ack.cancel {

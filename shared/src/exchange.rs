@@ -3,10 +3,15 @@
 //!
 //! - iceoryx2 ([`shm`](crate::transport::shm)) for consumers on the same host: the file is read
 //!   from disk straight into the loaned shared-memory response;
-//! - a zenoh queryable for consumers elsewhere.
+//! - a zenoh queryable for consumers elsewhere, in pieces of at most [`CHUNK`] bytes and
+//!   [`CONCURRENT_READS`] requests at once, so that serving never holds a whole large file.
 //!
 //! A consumer picks the route by the producer's [`HostId`] ([`Route::for_peer`]) and checks every
 //! file's sha256 against what the producer announced before using it.
+//!
+//! A request names the file and carries the ticket the coordinator issued for its task's folder
+//! ([`crate::auth`]): an agent hands out a file only from the folder of a task it ran, and only
+//! against a ticket for that folder made with its current session.
 //!
 //! Replies start with one status byte: 0 and the file's bytes, or 1 and an error message.
 
@@ -17,6 +22,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+use crate::auth::{AgentSession, Identity};
 use crate::transport::shm::{Reply, ShmClient, ShmServer};
 use crate::transport::{Bus, HostId, Result, Route, Service, Topic, TransportError};
 
@@ -31,31 +37,68 @@ pub fn files_topic(agent: &str) -> Result<Topic> {
 #[derive(Serialize, Deserialize)]
 struct FileRequest {
     path: PathBuf,
+    /// The ticket for the file's folder.
+    #[serde(default)]
+    ticket: String,
+    /// Where the piece asked for starts (zenoh replies carry at most [`CHUNK`] bytes).
+    #[serde(default)]
+    offset: u64,
 }
 
-/// The folders an agent serves.
-#[derive(Clone, Default)]
-pub struct Served(Arc<Mutex<Vec<PathBuf>>>);
+/// The most bytes of a file one zenoh reply carries: a consumer asks piece by piece, so that
+/// serving a large file never holds more than this in memory per request.
+pub const CHUNK: usize = 8 << 20;
+
+/// File requests one agent serves over zenoh at once; more wait their turn (at most
+/// `CONCURRENT_READS` × [`CHUNK`] bytes in flight).
+pub const CONCURRENT_READS: usize = 4;
+
+/// Reads the piece of `path` at `offset`: the file's length, then at most [`CHUNK`] bytes.
+fn read_piece(path: &Path, offset: u64) -> std::io::Result<(u64, Vec<u8>)> {
+    use std::io::{Seek, SeekFrom};
+    let mut file = std::fs::File::open(path)?;
+    let len = file.metadata()?.len();
+    file.seek(SeekFrom::Start(offset.min(len)))?;
+    let want = (len.saturating_sub(offset) as usize).min(CHUNK);
+    let mut piece = vec![0u8; want];
+    file.read_exact(&mut piece)?;
+    Ok((len, piece))
+}
+
+/// The folders an agent serves, and the session that checks tickets.
+#[derive(Clone)]
+pub struct Served {
+    dirs: Arc<Mutex<Vec<PathBuf>>>,
+    session: Arc<AgentSession>,
+}
 
 impl Served {
     /// Serves the files under `dir` from now on.
     pub fn allow(&self, dir: &Path) {
-        let mut v = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let mut v = self.dirs.lock().unwrap_or_else(|p| p.into_inner());
         if !v.iter().any(|d| d == dir) {
             v.push(dir.to_owned());
         }
     }
 
-    fn check(&self, path: &Path) -> std::result::Result<(), String> {
+    fn check(&self, req: &FileRequest) -> std::result::Result<(), String> {
+        let path = &req.path;
         let clean = path
             .components()
             .all(|c| matches!(c, std::path::Component::Normal(_) | std::path::Component::RootDir));
-        let v = self.0.lock().unwrap_or_else(|p| p.into_inner());
-        if clean && path.is_absolute() && v.iter().any(|d| path.starts_with(d)) {
-            Ok(())
-        } else {
-            Err(format!("{} is not in a task folder this agent serves", path.display()))
+        let v = self.dirs.lock().unwrap_or_else(|p| p.into_inner());
+        let folder = v.iter().find(|d| clean && path.is_absolute() && path.starts_with(d));
+        let Some(folder) = folder else {
+            return Err(format!("{} is not in a task folder this agent serves", path.display()));
+        };
+        if !self.session.admits_files(folder, &req.ticket) {
+            return Err(format!(
+                "{}: no valid ticket for {} (ask the coordinator where the checkpoint is)",
+                path.display(),
+                folder.display()
+            ));
         }
+        Ok(())
     }
 }
 
@@ -73,25 +116,29 @@ fn frame_error(message: &str) -> Vec<u8> {
     v
 }
 
-/// Serves this agent's task folders.
-pub async fn serve_files(bus: &Bus, agent: &str) -> Result<FileServer> {
-    let topic = files_topic(agent)?;
-    let served = Served::default();
+/// Serves this agent's task folders, against tickets of `session`.
+pub async fn serve_files(bus: &Bus, session: Arc<AgentSession>) -> Result<FileServer> {
+    let topic = files_topic(session.agent())?;
+    let served = Served { dirs: Arc::default(), session };
     let s = served.clone();
+    let reads = Arc::new(tokio::sync::Semaphore::new(CONCURRENT_READS));
     let zenoh = bus
         .create_bytes_service(&topic, move |bytes| {
-            let s = s.clone();
+            let (s, reads) = (s.clone(), reads.clone());
             async move {
                 let req: FileRequest = serde_json::from_slice(&bytes)
                     .map_err(|e| format!("malformed request: {e}"))?;
+                let _turn = reads.acquire_owned().await.map_err(|e| e.to_string())?;
                 Ok(tokio::task::spawn_blocking(move || {
-                    match s.check(&req.path).and_then(|()| {
-                        std::fs::read(&req.path).map_err(|e| format!("{}: {e}", req.path.display()))
+                    match s.check(&req).and_then(|()| {
+                        read_piece(&req.path, req.offset)
+                            .map_err(|e| format!("{}: {e}", req.path.display()))
                     }) {
-                        Ok(data) => {
-                            let mut v = Vec::with_capacity(data.len() + 1);
+                        Ok((len, piece)) => {
+                            let mut v = Vec::with_capacity(piece.len() + 9);
                             v.push(0);
-                            v.extend_from_slice(&data);
+                            v.extend_from_slice(&len.to_le_bytes());
+                            v.extend_from_slice(&piece);
                             v
                         }
                         Err(e) => frame_error(&e),
@@ -106,7 +153,7 @@ pub async fn serve_files(bus: &Bus, agent: &str) -> Result<FileServer> {
     let shm = match ShmServer::create(&topic, 1 << 20, move |req| {
         let req: FileRequest =
             serde_json::from_slice(req).map_err(|e| format!("malformed request: {e}"))?;
-        let opened = s.check(&req.path).and_then(|()| {
+        let opened = s.check(&req).and_then(|()| {
             std::fs::File::open(&req.path)
                 .and_then(|f| f.metadata().map(|m| (f, m.len() as usize)))
                 .map_err(|e| format!("{}: {e}", req.path.display()))
@@ -144,30 +191,47 @@ fn unframe(topic: &Topic, bytes: &[u8]) -> Result<Vec<u8>> {
     }
 }
 
-/// Fetches `path` from `agent` (on `host`): over shared memory when it is this host, else zenoh.
-/// Returns the bytes and the route they took.
+/// Where a file is: the agent that serves it, its host, and the ticket for its folder.
+#[derive(Clone, Copy)]
+pub struct FileSource<'a> {
+    /// The serving agent.
+    pub agent: &'a str,
+    /// Its host.
+    pub host: &'a HostId,
+    /// The coordinator's ticket for the folder.
+    pub ticket: &'a str,
+}
+
+/// Fetches `path` from `source`: over shared memory when it is this host, else zenoh. Returns
+/// the bytes and the route they took.
 pub async fn fetch_file(
     bus: &Bus,
-    agent: &str,
-    host: &HostId,
+    source: FileSource<'_>,
     path: &Path,
     timeout: Duration,
 ) -> Result<(Vec<u8>, Route)> {
-    let route = Route::for_peer(host);
-    Ok((fetch_file_via(bus, route, agent, path, timeout).await?, route))
+    let route = Route::for_peer(source.host);
+    Ok((fetch_file_via(bus, route, source, path, timeout).await?, route))
 }
 
-/// Fetches `path` from `agent` by the given route (benchmarks compare the two).
+/// Fetches `path` from `source` by the given route (benchmarks compare the two).
 pub async fn fetch_file_via(
     bus: &Bus,
     route: Route,
-    agent: &str,
+    source: FileSource<'_>,
     path: &Path,
     timeout: Duration,
 ) -> Result<Vec<u8>> {
-    let topic = files_topic(agent)?;
-    let request = serde_json::to_vec(&FileRequest { path: path.to_owned() })
-        .map_err(|e| TransportError::Backend { topic: topic.to_string(), reason: e.to_string() })?;
+    let topic = files_topic(source.agent)?;
+    let ask = |offset: u64| {
+        serde_json::to_vec(&FileRequest {
+            path: path.to_owned(),
+            ticket: source.ticket.to_owned(),
+            offset,
+        })
+        .map_err(|e| TransportError::Backend { topic: topic.to_string(), reason: e.to_string() })
+    };
+    let request = ask(0)?;
     match route {
         Route::SharedMemory => {
             let t = topic.clone();
@@ -183,21 +247,48 @@ pub async fn fetch_file_via(
                 reason: e.to_string(),
             })?
         }
-        Route::Network => unframe(&topic, &bus.request_bytes(&topic, request, timeout).await?),
+        Route::Network => {
+            // Piece by piece: each reply is the file's length and the next piece.
+            let mut data = Vec::new();
+            loop {
+                let reply = bus.request_bytes(&topic, ask(data.len() as u64)?, timeout).await?;
+                let framed = unframe(&topic, &reply)?;
+                let short = || TransportError::Decode {
+                    topic: topic.to_string(),
+                    reason: "a file reply shorter than its header".into(),
+                };
+                let (len, piece) = framed.split_at_checked(8).ok_or_else(short)?;
+                let len = u64::from_le_bytes(len.try_into().map_err(|_| short())?) as usize;
+                data.extend_from_slice(piece);
+                if data.len() >= len {
+                    data.truncate(len);
+                    return Ok(data);
+                }
+                if piece.is_empty() {
+                    return Err(TransportError::Decode {
+                        topic: topic.to_string(),
+                        reason: format!(
+                            "{} shrank to {} bytes while being read",
+                            path.display(),
+                            data.len()
+                        ),
+                    });
+                }
+            }
+        }
     }
 }
 
 /// [`fetch_file`], then checks the bytes' sha256.
 pub async fn fetch_verified(
     bus: &Bus,
-    agent: &str,
-    host: &HostId,
+    source: FileSource<'_>,
     path: &Path,
     sha256: &str,
     timeout: Duration,
 ) -> Result<(Vec<u8>, Route)> {
     use sha2::{Digest, Sha256};
-    let (bytes, route) = fetch_file(bus, agent, host, path, timeout).await?;
+    let (bytes, route) = fetch_file(bus, source, path, timeout).await?;
     let actual = crate::fs::hex(&Sha256::digest(&bytes));
     if actual != sha256 {
         return Err(TransportError::Decode {
@@ -225,18 +316,20 @@ pub struct FetchedCheckpoint {
     pub files: Vec<(String, usize, String)>,
 }
 
-/// Asks the coordinator where task `task_id`'s latest checkpoint is, retrying for up to `patience`
-/// while it has none (or the coordinator does not answer).
+/// Asks the coordinator, as `identity`, where task `task_id`'s latest checkpoint is, retrying for
+/// up to `patience` while it has none (or the coordinator does not answer).
 pub async fn locate_checkpoint(
     bus: &Bus,
+    identity: &Identity,
     task_id: u64,
     patience: Duration,
 ) -> Result<crate::runtime::CheckpointLocation> {
     use crate::runtime::{CHECKPOINT, CheckpointLocation, topic};
     let deadline = std::time::Instant::now() + patience;
     loop {
-        let answer = bus
+        let answer = identity
             .request::<_, Option<CheckpointLocation>>(
+                bus,
                 &topic(CHECKPOINT),
                 &task_id,
                 Duration::from_secs(2),
@@ -248,6 +341,10 @@ pub async fn locate_checkpoint(
                 topic: CHECKPOINT.into(),
                 message: format!("task {task_id} has no checkpoint yet"),
             },
+            // A refusal does not pass with time.
+            Err(e @ TransportError::Remote { .. }) if e.to_string().contains("refused") => {
+                return Err(e);
+            }
             Err(e) => e,
         };
         if std::time::Instant::now() >= deadline {
@@ -272,9 +369,9 @@ pub async fn fetch_checkpoint(
         reason: e.to_string(),
     };
     let manifest_path = loc.dir.join(CHECKPOINT_MANIFEST);
+    let source = FileSource { agent: &loc.agent, host: &loc.host, ticket: &loc.ticket };
     let (bytes, route) =
-        fetch_verified(bus, &loc.agent, &loc.host, &manifest_path, &loc.manifest_sha256, timeout)
-            .await?;
+        fetch_verified(bus, source, &manifest_path, &loc.manifest_sha256, timeout).await?;
     #[derive(Deserialize)]
     struct Listing {
         files: std::collections::BTreeMap<String, String>,
@@ -297,8 +394,7 @@ pub async fn fetch_checkpoint(
                 reason: format!("the manifest lists `{file}`, which is not a plain file name"),
             });
         }
-        let (data, _) =
-            fetch_verified(bus, &loc.agent, &loc.host, &loc.dir.join(file), sha, timeout).await?;
+        let (data, _) = fetch_verified(bus, source, &loc.dir.join(file), sha, timeout).await?;
         std::fs::write(tmp.join(file), &data).map_err(|e| io(tmp, e))?;
         files.push((file.clone(), data.len(), sha.clone()));
     }
@@ -306,4 +402,71 @@ pub async fn fetch_checkpoint(
     let _ = std::fs::remove_dir_all(&dir);
     staging.commit(&dir).map_err(|e| io(&dir, e))?;
     Ok(FetchedCheckpoint { dir, step: loc.step, route, files })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::auth::{Audience, Gate, Secret};
+    use crate::transport::{BusOptions, Endpoint};
+
+    /// A file of several pieces crosses zenoh whole, only against a ticket of the serving
+    /// agent's session, and a file outside its task folders never does.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn files_cross_zenoh_in_pieces_and_only_against_a_ticket() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let ep = Endpoint::parse(&format!("127.0.0.1:{port}")).unwrap();
+        let router =
+            Bus::open(&BusOptions { listen: vec![ep.clone()], router: true, ..Default::default() })
+                .await
+                .unwrap();
+        let client =
+            Bus::open(&BusOptions { connect: vec![ep], ..Default::default() }).await.unwrap();
+        // The serving agent's session, registered with a gate as the coordinator does.
+        let key = Secret::random().unwrap();
+        let gate = Gate::new(Some(key.clone()), None);
+        let session = AgentSession::new("exchange-test-agent", Some(key));
+        let register = Topic::new("hdmi/coord/register").unwrap();
+        let (sealed, pending) = session.seal_registration(&register, &());
+        gate.open::<()>(&register, Audience::Registering, &sealed).unwrap();
+        session.establish(pending, gate.register("exchange-test-agent", &sealed).as_deref());
+        let server = serve_files(&router, session).await.unwrap();
+
+        let dir = tempfile::tempdir().unwrap();
+        let folder = dir.path().join("task-1");
+        std::fs::create_dir_all(&folder).unwrap();
+        let data: Vec<u8> = (0..2 * CHUNK + 12345).map(|i| (i * 31 % 251) as u8).collect();
+        let path = folder.join("weights.bin");
+        std::fs::write(&path, &data).unwrap();
+        server.served.allow(&folder);
+        let ticket = gate.ticket("exchange-test-agent", &folder);
+        let host = HostId("another-host/net".into());
+        let source = FileSource { agent: "exchange-test-agent", host: &host, ticket: &ticket };
+        let timeout = Duration::from_secs(10);
+        let mut got = Err(TransportError::NoReply { topic: String::new(), timeout });
+        for _ in 0..50 {
+            got = fetch_file_via(&client, Route::Network, source, &path, timeout).await;
+            if got.is_ok() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        assert!(got.unwrap() == data, "the pieces make the file");
+        let empty = folder.join("empty");
+        std::fs::write(&empty, b"").unwrap();
+        assert_eq!(
+            fetch_file_via(&client, Route::Network, source, &empty, timeout).await.unwrap(),
+            b""
+        );
+        for (ticket, file, why) in [
+            ("", path.clone(), "no valid ticket"),
+            (ticket.as_str(), dir.path().join("outside"), "not in a task folder"),
+            (ticket.as_str(), folder.join("../task-1/weights.bin"), "not in a task folder"),
+        ] {
+            let source = FileSource { ticket, ..source };
+            let e =
+                fetch_file_via(&client, Route::Network, source, &file, timeout).await.unwrap_err();
+            assert!(e.to_string().contains(why), "{file:?}: {e}");
+        }
+    }
 }

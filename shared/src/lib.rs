@@ -8,6 +8,8 @@
 //! - [`api`]: the coordinator's gRPC API, generated from `shared/proto/hdmi.proto`.
 //! - [`transport`]: the one transport API (zenoh [`transport::Bus`] for control and cross-host
 //!   bytes, iceoryx2 [`transport::shm`] for same-host bulk bytes), topics, bulk arrays.
+//! - [`auth`]: who speaks on the bus: the agent key, agent sessions, sealed requests, file
+//!   tickets, and the coordinator's [`auth::Gate`].
 //! - [`runtime`]: the coordinator ↔ agent control protocol (registration, task pull, reports).
 //! - [`exchange`]: task files (checkpoints) between agents, shared memory or zenoh by host, sha256-checked.
 //! - [`sim`]: the sim actors' batched-step protocol and its client.
@@ -21,6 +23,7 @@
 
 pub mod agent;
 pub mod api;
+pub mod auth;
 pub mod d4rl;
 pub mod error;
 pub mod exchange;

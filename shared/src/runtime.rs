@@ -12,6 +12,10 @@
 //!
 //! Agents pull work: a free slot asks [`NEXT`]; the coordinator answers with a task whose kind the
 //! agent runs, or with nothing after `wait_ms`.
+//!
+//! Every request to a `hdmi/coord/*` service travels sealed ([`crate::auth::Sealed`]): a
+//! registration signed with the run's agent key, every later request with the session it made,
+//! [`CHECKPOINT`] also with the API token (`hdmi checkpoint fetch`).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -177,6 +181,10 @@ pub struct Registered {
     pub coordinator: String,
     /// Tasks of [`Registration::running`] that are no longer this agent's: stop them.
     pub cancel: Vec<u64>,
+    /// The coordinator's half of the session key ([`crate::auth`]); none from an `--insecure`
+    /// coordinator.
+    #[serde(default)]
+    pub session: Option<String>,
 }
 
 /// A free slot asks for work.
@@ -304,6 +312,10 @@ pub struct CheckpointLocation {
     /// The task is done: this is its last checkpoint.
     #[serde(default)]
     pub finished: bool,
+    /// What lets the asker fetch the folder's files from the agent ([`crate::auth`]); empty from
+    /// an `--insecure` coordinator.
+    #[serde(default)]
+    pub ticket: String,
 }
 
 #[cfg(test)]

@@ -30,9 +30,12 @@ pub const ACT_DIM: usize = 2;
 /// Values per env in a step answer: observation, reward, done.
 pub const STEP_WIDTH: usize = OBS_DIM + 2;
 
+/// Parent topic of the sim actors' step services.
+pub const SIM: &str = "hdmi/sim";
+
 /// The step service topic of a sim actor.
 pub fn sim_topic(agent: &str) -> Result<Topic> {
-    Topic::new("hdmi/sim")?.join(agent)
+    Topic::new(SIM)?.join(agent)
 }
 
 /// At most this many sessions live at once on one sim actor.

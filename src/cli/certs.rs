@@ -104,7 +104,8 @@ fn write_new(path: &Path, text: &str, private: bool) -> Result<()> {
 
 /// `hdmi certs`.
 pub fn run(args: CertsArgs) -> Result<()> {
-    let files = ["ca.pem", "ca.key", "node.pem", "node.key"].map(|f| args.out.join(f));
+    let files = ["ca.pem", "ca.key", "node.pem", "node.key", hdmi_shared::auth::AGENT_KEY_FILE]
+        .map(|f| args.out.join(f));
     if let Some(existing) = files.iter().find(|f| f.exists()) {
         bail!(
             "{} exists: choose another --out (certificates are never overwritten)",
@@ -114,11 +115,13 @@ pub fn run(args: CertsArgs) -> Result<()> {
     let set = generate(&args.hosts, args.days)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
-    let [ca_pem, ca_key, node_pem, node_key] = &files;
+    let [ca_pem, ca_key, node_pem, node_key, agent_key] = &files;
     write_new(ca_pem, &set.ca_pem, false)?;
     write_new(ca_key, &set.ca_key, true)?;
     write_new(node_pem, &set.node_pem, false)?;
     write_new(node_key, &set.node_key, true)?;
+    let key = hdmi_shared::auth::Secret::random().context("cannot read /dev/urandom")?;
+    write_new(agent_key, &format!("{}\n", key.hex()), true)?;
     println!(
         "CA:   {} (give it to agents: --zenoh-ca; to API clients: --api-ca)",
         ca_pem.display()
@@ -127,6 +130,10 @@ pub fn run(args: CertsArgs) -> Result<()> {
         "node: {} and {} (the coordinator: --zenoh-cert/--zenoh-key, --api-cert/--api-key)",
         node_pem.display(),
         node_key.display()
+    );
+    println!(
+        "agent key: {} (the coordinator and every agent: --agent-key-file)",
+        agent_key.display()
     );
     Ok(())
 }

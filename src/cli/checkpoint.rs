@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use clap::Args;
+use hdmi_shared::auth::Identity;
 use hdmi_shared::exchange::{fetch_checkpoint, locate_checkpoint};
 use hdmi_shared::transport::{Bus, BusOptions, Endpoint, Route};
 use serde_json::json;
@@ -27,6 +28,10 @@ pub struct FetchArgs {
     /// Print JSON (route, bytes, sha256 per file).
     #[arg(long)]
     json: bool,
+    /// The coordinator's API token (or set HDMI_TOKEN): a coordinator that authenticates its
+    /// agents hands checkpoints only to them and to holders of its token.
+    #[arg(long, env = "HDMI_TOKEN", hide_env_values = true)]
+    token: Option<String>,
     #[command(flatten)]
     security: crate::cli::roles::ZenohClientSecurity,
 }
@@ -42,7 +47,8 @@ pub fn fetch(args: FetchArgs) -> Result<()> {
             args.security.link(),
             Some(Duration::from_secs(30)),
         )).await?;
-        let loc = locate_checkpoint(&bus, args.task, Duration::from_secs(10)).await?;
+        let identity = Identity::Client(args.token.clone());
+        let loc = locate_checkpoint(&bus, &identity, args.task, Duration::from_secs(10)).await?;
         let got = fetch_checkpoint(&bus, &loc, &args.out, Duration::from_secs(30))
             .await
             .with_context(|| format!("fetching the checkpoint in {}", loc.dir.display()))?;

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use hdmi_coordinator::launcher::{AgentFleet, KubernetesOptions, SlurmOptions};
+use hdmi_coordinator::launcher::{AgentFleet, AgentSecurity, KubernetesOptions, SlurmOptions};
 use hdmi_shared::transport::Endpoint;
 
 use super::roles::ZenohClientSecurity;
@@ -91,8 +91,12 @@ pub struct FleetArgs {
     /// How agents authenticate to the coordinator: paths as the nodes see them.
     #[command(flatten)]
     security: ZenohClientSecurity,
-    /// Launch agents that reach the coordinator over plain TCP with no user and password
-    /// (refused otherwise: cluster links use TLS or user/password).
+    /// The run's agent key, as the nodes see it (the coordinator's --agent-key-file; `hdmi
+    /// certs` makes one).
+    #[arg(long)]
+    agent_key_file: Option<PathBuf>,
+    /// Launch agents that reach the coordinator over plain TCP with no user and password, or
+    /// without an agent key (refused otherwise).
     #[arg(long)]
     insecure: bool,
 }
@@ -106,7 +110,10 @@ impl FleetArgs {
             sim_actors: self.sim_actors,
             worker_slots: self.worker_slots,
             threads: self.threads,
-            security: self.security.agent_args(),
+            security: AgentSecurity {
+                agent_key_file: self.agent_key_file.as_ref().map(|p| p.display().to_string()),
+                ..self.security.agent_args()
+            },
         };
         if ep.is_tls() && self.security.zenoh_ca.is_none() {
             bail!("--coordinator {ep} is TLS: give the agents the CA certificate (--zenoh-ca)");
@@ -115,6 +122,13 @@ impl FleetArgs {
             bail!(
                 "cluster agents must reach the coordinator over TLS (a tls/ --coordinator) or log in \
                  (--zenoh-user, --zenoh-password-file); --insecure launches them without either"
+            );
+        }
+        if !self.insecure && self.agent_key_file.is_none() {
+            bail!(
+                "cluster agents register with the run's agent key: give its path as the nodes \
+                 see it (--agent-key-file; `hdmi certs` makes one); --insecure launches them \
+                 without one"
             );
         }
         Ok(fleet)

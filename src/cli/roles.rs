@@ -9,6 +9,7 @@ use clap::Args;
 use hdmi_coordinator::launcher::AgentSecurity;
 use hdmi_coordinator::{CoordinatorOptions, Durability, RetryPolicy};
 use hdmi_shared::agent::{AgentOptions, run_agent};
+use hdmi_shared::auth::{AGENT_KEY_FILE, Secret};
 use hdmi_shared::runtime::{AgentInfo, Role};
 use hdmi_shared::transport::{Endpoint, LinkSecurity};
 
@@ -48,8 +49,13 @@ pub struct CoordinatorArgs {
     api_key: Option<PathBuf>,
     #[command(flatten)]
     zenoh_security: ZenohListenSecurity,
+    /// The key agents must register with (64 hex digits, mode 600; `hdmi certs` makes one).
+    /// Default: RUN_ROOT/agent.key, made if missing.
+    #[arg(long, env = "HDMI_AGENT_KEY_FILE")]
+    agent_key_file: Option<PathBuf>,
     /// Listen beyond loopback without the cluster safeguards (refused otherwise): a token for
-    /// the API and dashboard, and TLS or a users file for zenoh.
+    /// the API and dashboard, and TLS or a users file for zenoh; and, unless --agent-key-file
+    /// is given, admit agents without authentication.
     #[arg(long)]
     insecure: bool,
 }
@@ -109,6 +115,7 @@ impl ZenohClientSecurity {
             zenoh_ca: path(&self.zenoh_ca),
             zenoh_user: self.zenoh_user.clone(),
             zenoh_password_file: path(&self.zenoh_password_file),
+            agent_key_file: None,
         }
     }
 }
@@ -130,6 +137,10 @@ pub struct AgentArgs {
     threads: u32,
     #[command(flatten)]
     security: ZenohClientSecurity,
+    /// The run's agent key (the coordinator's --agent-key-file; RUN_ROOT/agent.key by default
+    /// there). Without it, only an --insecure coordinator admits this agent.
+    #[arg(long, env = "HDMI_AGENT_KEY_FILE")]
+    agent_key_file: Option<PathBuf>,
 }
 
 /// `hdmi coordinator`.
@@ -154,6 +165,16 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
             );
         }
     }
+    let agent_key = match (&args.agent_key_file, args.insecure) {
+        (Some(file), _) => Some(Secret::load(file)?),
+        (None, true) => None,
+        (None, false) => {
+            let file = args.root.join(AGENT_KEY_FILE);
+            let key = if file.exists() { Secret::load(&file)? } else { Secret::create(&file)? };
+            eprintln!("agents register with the key in {} (--agent-key-file)", file.display());
+            Some(key)
+        }
+    };
     let opts = CoordinatorOptions {
         root: args.root,
         grpc: args.grpc,
@@ -161,6 +182,7 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
         zenoh_security: args.zenoh_security.link(),
         tls: args.api_cert.zip(args.api_key),
         token: args.token,
+        agent_key,
         http: args.http,
         policy: RetryPolicy { max_attempts: args.max_attempts.max(1), ..RetryPolicy::default() },
         durability: args.journal_sync,
@@ -193,6 +215,7 @@ pub fn agent(role: Role, args: AgentArgs) -> Result<()> {
         Role::SimActor => Arc::new(hdmi_sim::role::SimExecutor),
     };
     let info = AgentInfo::current(args.id, role, executor.kinds(), args.slots);
+    let agent_key = args.agent_key_file.as_deref().map(Secret::load).transpose()?;
     runtime()?.block_on(async move {
         // A sim actor also serves batched env steps (iceoryx2 on this host, zenoh elsewhere).
         let _steps = match role {
@@ -201,7 +224,8 @@ pub fn agent(role: Role, args: AgentArgs) -> Result<()> {
             }
             Role::Worker => None,
         };
-        run_agent(AgentOptions { coordinator, security, info }, executor, shutdown_signal()).await
+        let opts = AgentOptions { coordinator, security, info, agent_key };
+        run_agent(opts, executor, shutdown_signal()).await
     })?;
     Ok(())
 }

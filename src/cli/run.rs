@@ -48,6 +48,9 @@ pub fn run(args: RunArgs) -> Result<()> {
     std::io::Read::read_exact(&mut std::fs::File::open("/dev/urandom")?, &mut secret)
         .context("cannot read /dev/urandom for the API token")?;
     let token = Some(hdmi_shared::fs::hex(&secret));
+    // And its agents register with a one-run key.
+    let agent_key_file = args.root.join(hdmi_shared::auth::AGENT_KEY_FILE);
+    let agent_key = hdmi_shared::auth::Secret::create(&agent_key_file)?;
     let rt = runtime()?;
     rt.block_on(async move {
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
@@ -58,6 +61,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             zenoh_security: LinkSecurity::default(),
             tls: None,
             token: token.clone(),
+            agent_key: Some(agent_key),
             http: args.http,
             policy: RetryPolicy {
                 max_attempts: cfg.runtime.max_attempts,
@@ -78,7 +82,10 @@ pub fn run(args: RunArgs) -> Result<()> {
             sim_actors: cfg.runtime.sim_actors,
             worker_slots: cfg.runtime.worker_slots,
             threads: cfg.runtime.threads,
-            security: AgentSecurity::default(),
+            security: AgentSecurity {
+                agent_key_file: Some(agent_key_file.display().to_string()),
+                ..AgentSecurity::default()
+            },
         };
         let exe = std::env::current_exe().context("cannot find the hdmi binary")?;
         let launcher = LocalLauncher::start(exe, fleet, args.root.join("logs"))

@@ -57,6 +57,8 @@ pub struct Cluster {
     pub netns: Option<String>,
     /// TLS on every listener and a zenoh log-in for agents, when set.
     pub secure: Option<Secure>,
+    /// The agent key the coordinator and its agents are given.
+    pub agent_key: PathBuf,
 }
 
 /// A secured cluster's files: `hdmi certs` output in `dir`, and the one zenoh user.
@@ -105,6 +107,17 @@ pub fn hdmi_command(netns: Option<&str>) -> Command {
     }
 }
 
+/// Writes a new agent key (64 hex digits, mode 600), as `hdmi certs` does.
+pub fn write_agent_key(path: &Path) {
+    use std::os::unix::fs::PermissionsExt;
+    let mut bytes = [0u8; 32];
+    std::io::Read::read_exact(&mut std::fs::File::open("/dev/urandom").unwrap(), &mut bytes)
+        .unwrap();
+    let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+    std::fs::write(path, format!("{hex}\n")).unwrap();
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).unwrap();
+}
+
 impl Cluster {
     pub fn new(token: Option<&str>) -> Self {
         Self::with_zenoh(token, &format!("tcp/127.0.0.1:{}", free_port()), None)
@@ -126,7 +139,10 @@ impl Cluster {
             let certs = dir.path().join("certs");
             Secure::create(&certs)
         });
+        let agent_key = dir.path().join("agent.key");
+        write_agent_key(&agent_key);
         let mut c = Self {
+            agent_key,
             root: dir.path().join("runs"),
             _dir: dir,
             grpc: format!("127.0.0.1:{}", free_port()),
@@ -164,6 +180,7 @@ impl Cluster {
         if let Some(t) = &self.token {
             cmd.args(["--token", t]);
         }
+        cmd.arg("--agent-key-file").arg(&self.agent_key);
         if self.netns.is_some() && self.secure.is_none() {
             // The cross-namespace test's zenoh listens on a veth address, in the clear.
             cmd.arg("--insecure");
@@ -186,6 +203,7 @@ impl Cluster {
     pub fn agent(&mut self, role: &str, id: &str, endpoint: &str, netns: Option<&str>) {
         let mut cmd = hdmi_command(netns);
         cmd.args([role, "--coordinator", endpoint, "--id", id, "--threads", "1"]);
+        cmd.arg("--agent-key-file").arg(&self.agent_key);
         if let Some(s) = &self.secure {
             cmd.args(s.agent_args());
         }

@@ -275,8 +275,9 @@ fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, TaskErro
     let (bus, rt) = ctx.bus();
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
-        let agents: Vec<AgentInfo> =
-            rt.block_on(bus.request(&topic(AGENTS), &(), Duration::from_secs(5))).map_err(|e| {
+        let agents: Vec<AgentInfo> = rt
+            .block_on(ctx.identity().request(bus, &topic(AGENTS), &(), Duration::from_secs(5)))
+            .map_err(|e| {
                 TaskError::Failed(format!("asking the coordinator for sim actors: {e}"))
             })?;
         let mut sims: Vec<AgentInfo> =
@@ -475,7 +476,7 @@ fn input_state(task: &Assignment, ctx: &TaskContext, name: &str) -> Result<Input
         return Ok(InputState { step: Some(step), pin: None, finished: true });
     }
     let (bus, rt) = ctx.bus();
-    Ok(match rt.block_on(locate_checkpoint(bus, art.task_id, Duration::ZERO)) {
+    Ok(match rt.block_on(locate_checkpoint(bus, &ctx.identity(), art.task_id, Duration::ZERO)) {
         Ok(loc) => {
             let rel = loc.dir.strip_prefix(&art.out).unwrap_or(&loc.dir).to_owned();
             let pin = Some(Pinned { path: rel, sha256: loc.manifest_sha256 });

@@ -74,7 +74,8 @@ pub(crate) fn fetch_checkpoint_of(
     std::fs::create_dir_all(parent).map_err(TaskError::io(parent))?;
     let got = rt.block_on(async {
         // The coordinator names the agent serving the task's checkpoints (with its latest).
-        let mut loc = locate_checkpoint(bus, source, Duration::from_secs(5)).await?;
+        let mut loc =
+            locate_checkpoint(bus, &ctx.identity(), source, Duration::from_secs(5)).await?;
         if let Some(p) = pin {
             loc.dir = source_out.join(p.path);
             loc.step = p.step;

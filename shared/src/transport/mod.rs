@@ -361,6 +361,10 @@ pub struct BusOptions {
     pub patience: Option<Duration>,
     /// TLS and authentication.
     pub security: LinkSecurity,
+    /// For a router: the key expressions under which the sessions connected to it may serve
+    /// requests (declare queryables); a declaration anywhere else is dropped by zenoh's access
+    /// control, so that no peer can stand in for this process's own services. `None`: no limit.
+    pub served_by_peers: Option<Vec<String>>,
 }
 
 impl BusOptions {
@@ -422,6 +426,7 @@ impl Bus {
         ]
         .into_iter()
         .chain(opts.security.entries()?)
+        .chain(opts.served_by_peers.as_deref().map(|keys| ("access_control", access_control(keys))))
         {
             config.insert_json5(key, &value).map_err(open_err)?;
         }
@@ -624,6 +629,37 @@ impl Bus {
     pub fn close_blocking(&self) {
         let _ = self.session.close().wait();
     }
+}
+
+/// zenoh's access-control config that lets remote sessions declare queryables only under `keys`
+/// (everything else stays allowed: publications, subscriptions, queries, replies, liveliness).
+fn access_control(keys: &[String]) -> String {
+    let everything_else = [
+        "put",
+        "delete",
+        "declare_subscriber",
+        "query",
+        "reply",
+        "liveliness_token",
+        "declare_liveliness_subscriber",
+        "liveliness_query",
+    ];
+    serde_json::json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": [
+            { "id": "messages", "permission": "allow", "messages": everything_else,
+              "key_exprs": ["**"] },
+            { "id": "own-services", "permission": "allow", "flows": ["egress"],
+              "messages": ["declare_queryable"], "key_exprs": ["**"] },
+            { "id": "peer-services", "permission": "allow", "flows": ["ingress"],
+              "messages": ["declare_queryable"], "key_exprs": keys },
+        ],
+        "subjects": [{ "id": "every-session" }],
+        "policies": [{ "rules": ["messages", "own-services", "peer-services"],
+                       "subjects": ["every-session"] }],
+    })
+    .to_string()
 }
 
 static SENT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);

@@ -1,0 +1,741 @@
+//! Who speaks on the bus (DESIGN.md §2, security): the coordinator's agent-facing services admit
+//! only agents that hold the run's **agent key**, and each request says who sent it.
+//!
+//! - **The agent key** is a 32-byte secret in a file only its owner can read (`hdmi run` makes one
+//!   per run, as it makes its API token; a cluster puts one on the shared filesystem or in a
+//!   Secret). A coordinator given none refuses agents unless it runs `--insecure`.
+//! - **Registration** is signed with the agent key over a fresh nonce and a timestamp (a replayed
+//!   registration is refused). Its reply carries the coordinator's nonce; agent and coordinator
+//!   both derive the **session key** `HMAC(agent key, agent id, both nonces)`, which never
+//!   crosses the wire.
+//! - **Every later request** of that agent ([`NEXT`](crate::runtime::NEXT),
+//!   [`REPORT`](crate::runtime::REPORT), [`AGENTS`](crate::runtime::AGENTS),
+//!   [`CHECKPOINT`](crate::runtime::CHECKPOINT)) carries the agent id, a request number used once,
+//!   and an HMAC under the session key over the topic, the number and the request's bytes. The
+//!   coordinator checks that the body's agent is the signer, so a report is bound to
+//!   (session, task, attempt): the scheduler takes it only for the attempt it gave that agent.
+//! - **Files** an agent serves ([`exchange`](crate::exchange)) are handed out only against a
+//!   **ticket** for their task's folder: `HMAC(server's session key, folder)`, which the coordinator puts
+//!   into the [`CheckpointLocation`](crate::runtime::CheckpointLocation) it gives an agent
+//!   session or an API-token holder (`hdmi checkpoint fetch`).
+//!
+//! Every request travels as a [`Sealed`] envelope: the caller and the request's JSON text, so the
+//! MAC covers the exact bytes the receiver parses.
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use hmac::{Hmac, Mac};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use sha2::Sha256;
+
+use crate::transport::{Bus, Topic, TransportError};
+
+/// The agent key's file name in a run root (`hdmi coordinator`, `hdmi run`) and in the folder
+/// `hdmi certs` writes.
+pub const AGENT_KEY_FILE: &str = "agent.key";
+
+/// What a caller or a key file did wrong; each message names it.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum AuthError {
+    /// A key file cannot be used.
+    #[error("agent key file {path}: {reason}")]
+    KeyFile {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The caller gave no credential this service accepts.
+    #[error("`{topic}` refused: {reason}")]
+    Refused {
+        /// The service.
+        topic: String,
+        /// Why.
+        reason: String,
+    },
+    /// The caller's agent session is not (or no longer) known: it must register again.
+    #[error("unknown agent {0}: register again")]
+    UnknownSession(String),
+    /// The envelope or its body did not decode.
+    #[error("malformed request: {0}")]
+    Malformed(String),
+}
+
+/// A 32-byte secret (an agent key, a session key). Never printed.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Secret([u8; 32]);
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Secret(…)")
+    }
+}
+
+type HmacSha256 = Hmac<Sha256>;
+
+impl Secret {
+    /// A fresh secret from the kernel's random source.
+    pub fn random() -> std::io::Result<Self> {
+        let mut bytes = [0u8; 32];
+        std::io::Read::read_exact(&mut std::fs::File::open("/dev/urandom")?, &mut bytes)?;
+        Ok(Self(bytes))
+    }
+
+    /// Parses 64 hex digits.
+    pub fn from_hex(text: &str) -> Option<Self> {
+        let text = text.trim();
+        if text.len() != 64 || !text.is_ascii() {
+            return None;
+        }
+        let mut bytes = [0u8; 32];
+        for (i, b) in bytes.iter_mut().enumerate() {
+            *b = u8::from_str_radix(&text[2 * i..2 * i + 2], 16).ok()?;
+        }
+        Some(Self(bytes))
+    }
+
+    /// Lower-case hex.
+    pub fn hex(&self) -> String {
+        crate::fs::hex(&self.0)
+    }
+
+    /// Reads a key file: 64 hex digits, readable by its owner only (like an ssh key: a key that
+    /// others can read is no secret).
+    pub fn load(path: &Path) -> Result<Self, AuthError> {
+        let bad = |reason: String| AuthError::KeyFile { path: path.display().to_string(), reason };
+        let meta = std::fs::metadata(path).map_err(|e| bad(e.to_string()))?;
+        if !meta.is_file() {
+            return Err(bad("not a regular file".into()));
+        }
+        let mode = std::os::unix::fs::PermissionsExt::mode(&meta.permissions());
+        if mode & 0o077 != 0 {
+            return Err(bad(format!(
+                "readable by other users (mode {:o}): chmod 600 it",
+                mode & 0o777
+            )));
+        }
+        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+        Self::from_hex(&text)
+            .ok_or_else(|| bad("not 64 hex digits (`hdmi certs` makes one)".into()))
+    }
+
+    /// Makes a new key file (mode 600), replacing any there, and returns its key.
+    pub fn create(path: &Path) -> Result<Self, AuthError> {
+        use std::io::Write;
+        use std::os::unix::fs::OpenOptionsExt;
+        let bad = |e: std::io::Error| AuthError::KeyFile {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        };
+        let key = Self::random().map_err(bad)?;
+        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent).map_err(bad)?;
+        }
+        let _ = std::fs::remove_file(path);
+        let mut file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(path)
+            .map_err(bad)?;
+        writeln!(file, "{}", key.hex()).and_then(|()| file.sync_all()).map_err(bad)?;
+        Ok(key)
+    }
+
+    /// HMAC-SHA256 over `parts`, each prefixed by its length (so that no two lists of parts
+    /// give the same input).
+    fn mac(&self, parts: &[&[u8]]) -> HmacSha256 {
+        let mut mac = HmacSha256::new_from_slice(&self.0)
+            .unwrap_or_else(|_| unreachable!("HMAC takes keys of any length"));
+        for part in parts {
+            mac.update(&(part.len() as u64).to_le_bytes());
+            mac.update(part);
+        }
+        mac
+    }
+
+    fn sign(&self, parts: &[&[u8]]) -> String {
+        crate::fs::hex(&self.mac(parts).finalize().into_bytes())
+    }
+
+    /// Whether `tag` (hex) is the HMAC of `parts`, compared in constant time.
+    fn verify(&self, parts: &[&[u8]], tag: &str) -> bool {
+        match Self::from_hex(tag) {
+            Some(Secret(bytes)) => self.mac(parts).verify_slice(&bytes).is_ok(),
+            None => false,
+        }
+    }
+
+    fn derive(&self, parts: &[&[u8]]) -> Self {
+        let mut bytes = [0u8; 32];
+        bytes.copy_from_slice(&self.mac(parts).finalize().into_bytes());
+        Self(bytes)
+    }
+}
+
+/// Who sent a request, and the proof.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Caller {
+    /// Nobody in particular (accepted only by an `--insecure` coordinator).
+    Anonymous,
+    /// An agent registering: the HMAC under the agent key of the topic, a nonce, the time, and
+    /// the body.
+    Registering {
+        /// 32 random hex digits, used once.
+        nonce: String,
+        /// When it was signed, ms since the epoch.
+        issued_ms: u64,
+        /// The HMAC.
+        mac: String,
+    },
+    /// A registered agent: the HMAC under its session key of the topic, `seq` and the body.
+    Agent {
+        /// The agent id.
+        agent: String,
+        /// A number this session uses once.
+        seq: u64,
+        /// The HMAC.
+        mac: String,
+    },
+    /// A user's client, with the coordinator's API token.
+    Client {
+        /// The bearer token.
+        token: String,
+    },
+}
+
+/// A request as it travels: who sends it, and its JSON text.
+#[derive(Serialize, Deserialize)]
+pub struct Sealed {
+    /// The caller.
+    pub caller: Caller,
+    /// The request, JSON.
+    pub body: String,
+}
+
+fn now_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
+fn nonce() -> String {
+    Secret::random().map(|s| s.hex()[..32].to_owned()).unwrap_or_else(|_| {
+        // No /dev/urandom: the nonce only has to be unique, not secret.
+        format!("{:016x}{:016x}", now_ms(), std::process::id())
+    })
+}
+
+/// An agent's side of its session: the agent key it registers with, and the session key that
+/// registration derived. Shared by the agent loop, its tasks and its file server.
+pub struct AgentSession {
+    agent: String,
+    agent_key: Option<Secret>,
+    key: Mutex<Option<Secret>>,
+    seq: AtomicU64,
+}
+
+/// A registration's proof, kept until its reply comes back.
+pub struct Pending {
+    nonce: String,
+}
+
+impl AgentSession {
+    /// The session of `agent`; without an agent key it talks to `--insecure` coordinators only.
+    pub fn new(agent: &str, agent_key: Option<Secret>) -> Arc<Self> {
+        Arc::new(Self {
+            agent: agent.to_owned(),
+            agent_key,
+            key: Mutex::new(None),
+            seq: AtomicU64::new(1),
+        })
+    }
+
+    /// The agent id.
+    pub fn agent(&self) -> &str {
+        &self.agent
+    }
+
+    /// Seals a registration (signed with the agent key when there is one).
+    pub fn seal_registration<T: Serialize>(&self, topic: &Topic, body: &T) -> (Vec<u8>, Pending) {
+        let body = serde_json::to_string(body).unwrap_or_default();
+        let nonce = nonce();
+        let caller = match &self.agent_key {
+            Some(key) => {
+                let issued_ms = now_ms();
+                let mac = key.sign(&[
+                    topic.as_str().as_bytes(),
+                    nonce.as_bytes(),
+                    &issued_ms.to_le_bytes(),
+                    body.as_bytes(),
+                ]);
+                Caller::Registering { nonce: nonce.clone(), issued_ms, mac }
+            }
+            None => Caller::Anonymous,
+        };
+        (seal(caller, body), Pending { nonce })
+    }
+
+    /// Takes the coordinator's answer to a registration: its nonce (none from an insecure
+    /// coordinator) gives the session key.
+    pub fn establish(&self, pending: Pending, coordinator_nonce: Option<&str>) {
+        let key = match (&self.agent_key, coordinator_nonce) {
+            (Some(agent_key), Some(theirs)) => {
+                Some(session_key(agent_key, &self.agent, &pending.nonce, theirs))
+            }
+            _ => None,
+        };
+        *self.key.lock().unwrap_or_else(|p| p.into_inner()) = key;
+    }
+
+    /// Seals a request of this session.
+    pub fn seal<T: Serialize>(&self, topic: &Topic, body: &T) -> Vec<u8> {
+        let body = serde_json::to_string(body).unwrap_or_default();
+        let key = self.key.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let caller = match key {
+            Some(key) => {
+                let seq = self.seq.fetch_add(1, Ordering::Relaxed);
+                let mac =
+                    key.sign(&[topic.as_str().as_bytes(), &seq.to_le_bytes(), body.as_bytes()]);
+                Caller::Agent { agent: self.agent.clone(), seq, mac }
+            }
+            None => Caller::Anonymous,
+        };
+        seal(caller, body)
+    }
+
+    /// Whether `ticket` lets a peer fetch the files of `dir` from this agent. Without a session
+    /// key (an insecure coordinator) every request is let through, as before.
+    pub fn admits_files(&self, dir: &Path, ticket: &str) -> bool {
+        match &*self.key.lock().unwrap_or_else(|p| p.into_inner()) {
+            Some(key) => key.verify(&ticket_parts(dir), ticket),
+            None => self.agent_key.is_none(),
+        }
+    }
+}
+
+fn ticket_parts(dir: &Path) -> [&[u8]; 2] {
+    [b"files", dir.as_os_str().as_encoded_bytes()]
+}
+
+fn session_key(agent_key: &Secret, agent: &str, ours: &str, theirs: &str) -> Secret {
+    agent_key.derive(&[b"session", agent.as_bytes(), ours.as_bytes(), theirs.as_bytes()])
+}
+
+fn seal(caller: Caller, body: String) -> Vec<u8> {
+    serde_json::to_vec(&Sealed { caller, body }).unwrap_or_default()
+}
+
+/// How a process calls the coordinator's bus services.
+#[derive(Clone)]
+pub enum Identity {
+    /// An agent, through its session.
+    Agent(Arc<AgentSession>),
+    /// A user's client with the API token (or none, for an insecure coordinator).
+    Client(Option<String>),
+}
+
+impl Identity {
+    /// Seals `body` for `topic`.
+    pub fn seal<T: Serialize>(&self, topic: &Topic, body: &T) -> Vec<u8> {
+        match self {
+            Self::Agent(session) => session.seal(topic, body),
+            Self::Client(token) => seal(
+                token.clone().map_or(Caller::Anonymous, |token| Caller::Client { token }),
+                serde_json::to_string(body).unwrap_or_default(),
+            ),
+        }
+    }
+
+    /// Sends `body` sealed to the service on `topic` and decodes its (JSON) reply.
+    pub async fn request<Q: Serialize, R: DeserializeOwned>(
+        &self,
+        bus: &Bus,
+        topic: &Topic,
+        body: &Q,
+        timeout: Duration,
+    ) -> crate::transport::Result<R> {
+        let reply = bus.request_bytes(topic, self.seal(topic, body), timeout).await?;
+        serde_json::from_slice(&reply)
+            .map_err(|e| TransportError::Decode { topic: topic.to_string(), reason: e.to_string() })
+    }
+}
+
+/// Who a request verifiably came from.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Verified {
+    /// An agent, by its session (or by its word, on an insecure coordinator).
+    Agent(Option<String>),
+    /// A holder of the API token.
+    Client,
+    /// Nobody in particular, on an insecure coordinator.
+    Anonymous,
+}
+
+/// Which callers a service takes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Audience {
+    /// Registration: agents with the agent key.
+    Registering,
+    /// Registered agents' sessions.
+    Agents,
+    /// Registered agents' sessions, or clients with the API token.
+    AgentsAndClients,
+}
+
+/// Registrations older (or further ahead) than this are refused.
+const REGISTRATION_WINDOW_MS: u64 = 10 * 60 * 1000;
+/// Request numbers further than this below a session's highest are refused.
+const SEQ_WINDOW: u64 = 4096;
+
+struct CoordinatorSession {
+    key: Secret,
+    highest: u64,
+    seen: BTreeSet<u64>,
+}
+
+/// The coordinator's side: checks every request against the agent key, the sessions it has
+/// made and the API token.
+pub struct Gate {
+    agent_key: Option<Secret>,
+    api_token: Option<String>,
+    sessions: Mutex<HashMap<String, CoordinatorSession>>,
+    /// Registration nonces seen, with when they were issued.
+    nonces: Mutex<HashMap<String, u64>>,
+}
+
+impl Gate {
+    /// A gate that admits agents holding `agent_key` (`None`: an insecure coordinator, which
+    /// admits anybody) and clients holding `api_token` (`None`: any client, as the API does).
+    pub fn new(agent_key: Option<Secret>, api_token: Option<String>) -> Self {
+        Self { agent_key, api_token, sessions: Mutex::default(), nonces: Mutex::default() }
+    }
+
+    /// Whether agents must authenticate.
+    pub fn is_secure(&self) -> bool {
+        self.agent_key.is_some()
+    }
+
+    fn refused(topic: &Topic, reason: impl Into<String>) -> AuthError {
+        AuthError::Refused { topic: topic.to_string(), reason: reason.into() }
+    }
+
+    /// Opens a sealed request for a service of `audience`: checks the caller and decodes the
+    /// body. On a registration, also returns the session's nonce to send back (see
+    /// [`Gate::register`]).
+    pub fn open<T: DeserializeOwned>(
+        &self,
+        topic: &Topic,
+        audience: Audience,
+        bytes: &[u8],
+    ) -> Result<(Verified, T), AuthError> {
+        let sealed: Sealed =
+            serde_json::from_slice(bytes).map_err(|e| AuthError::Malformed(e.to_string()))?;
+        let body: T =
+            serde_json::from_str(&sealed.body).map_err(|e| AuthError::Malformed(e.to_string()))?;
+        let who = self.check(topic, audience, &sealed)?;
+        Ok((who, body))
+    }
+
+    fn check(
+        &self,
+        topic: &Topic,
+        audience: Audience,
+        sealed: &Sealed,
+    ) -> Result<Verified, AuthError> {
+        let Some(agent_key) = &self.agent_key else {
+            // Insecure: anybody, as they say.
+            return Ok(match &sealed.caller {
+                Caller::Agent { agent, .. } => Verified::Agent(Some(agent.clone())),
+                Caller::Client { .. } => Verified::Client,
+                Caller::Anonymous | Caller::Registering { .. } => Verified::Anonymous,
+            });
+        };
+        match (&sealed.caller, audience) {
+            (Caller::Registering { nonce, issued_ms, mac }, Audience::Registering) => {
+                let parts: [&[u8]; 4] = [
+                    topic.as_str().as_bytes(),
+                    nonce.as_bytes(),
+                    &issued_ms.to_le_bytes(),
+                    sealed.body.as_bytes(),
+                ];
+                if !agent_key.verify(&parts, mac) {
+                    return Err(Self::refused(
+                        topic,
+                        "the registration is not signed with this coordinator's agent key",
+                    ));
+                }
+                let now = now_ms();
+                if now.abs_diff(*issued_ms) > REGISTRATION_WINDOW_MS {
+                    return Err(Self::refused(
+                        topic,
+                        "the registration is more than 10 minutes old (or ahead): is the clock right?",
+                    ));
+                }
+                let mut nonces = self.nonces.lock().unwrap_or_else(|p| p.into_inner());
+                nonces.retain(|_, issued| now.abs_diff(*issued) <= REGISTRATION_WINDOW_MS);
+                if nonces.insert(nonce.clone(), *issued_ms).is_some() {
+                    return Err(Self::refused(
+                        topic,
+                        "this registration was seen before (a replay)",
+                    ));
+                }
+                Ok(Verified::Anonymous)
+            }
+            (Caller::Agent { agent, seq, mac }, Audience::Agents | Audience::AgentsAndClients) => {
+                let mut sessions = self.sessions.lock().unwrap_or_else(|p| p.into_inner());
+                let Some(session) = sessions.get_mut(agent) else {
+                    return Err(AuthError::UnknownSession(agent.clone()));
+                };
+                let parts: [&[u8]; 3] =
+                    [topic.as_str().as_bytes(), &seq.to_le_bytes(), sealed.body.as_bytes()];
+                if !session.key.verify(&parts, mac) {
+                    // Signed by another session of this id (an older one, before a
+                    // re-registration) or by nobody: either way, not this session.
+                    return Err(AuthError::UnknownSession(agent.clone()));
+                }
+                if *seq + SEQ_WINDOW <= session.highest || !session.seen.insert(*seq) {
+                    return Err(Self::refused(
+                        topic,
+                        format!("request {seq} of {agent} was seen before (a replay)"),
+                    ));
+                }
+                session.highest = session.highest.max(*seq);
+                let floor = session.highest.saturating_sub(SEQ_WINDOW);
+                session.seen = session.seen.split_off(&floor);
+                Ok(Verified::Agent(Some(agent.clone())))
+            }
+            // A coordinator without an API token serves its API to anybody: clients too.
+            (Caller::Anonymous | Caller::Client { .. }, Audience::AgentsAndClients)
+                if self.api_token.is_none() =>
+            {
+                Ok(Verified::Client)
+            }
+            (Caller::Client { token }, Audience::AgentsAndClients) => {
+                let matches = self.api_token.as_ref().is_some_and(|t| {
+                    // Constant time: compare the tokens' HMACs under the agent key.
+                    agent_key.sign(&[t.as_bytes()]) == agent_key.sign(&[token.as_bytes()])
+                });
+                if matches {
+                    Ok(Verified::Client)
+                } else {
+                    Err(Self::refused(topic, "wrong API token"))
+                }
+            }
+            (Caller::Anonymous, _) => Err(Self::refused(
+                topic,
+                "this coordinator authenticates its agents: start the agent with --agent-key-file \
+                 (the file `hdmi run` writes as RUN_ROOT/agent.key, or the coordinator's), or a \
+                 client with its API token",
+            )),
+            (_, _) => Err(Self::refused(topic, "this credential is not accepted here")),
+        }
+    }
+
+    /// Makes the session of `agent` after its registration passed [`Gate::open`]: returns the
+    /// coordinator's nonce for the reply (none on an insecure coordinator). A new session
+    /// replaces the agent's old one.
+    pub fn register(&self, agent: &str, bytes: &[u8]) -> Option<String> {
+        let agent_key = self.agent_key.as_ref()?;
+        let sealed: Sealed = serde_json::from_slice(bytes).ok()?;
+        let Caller::Registering { nonce: ours, .. } = &sealed.caller else { return None };
+        let theirs = nonce();
+        let key = session_key(agent_key, agent, ours, &theirs);
+        self.sessions.lock().unwrap_or_else(|p| p.into_inner()).insert(
+            agent.to_owned(),
+            CoordinatorSession { key, highest: 0, seen: BTreeSet::new() },
+        );
+        Some(theirs)
+    }
+
+    /// The ticket that lets its holder fetch the files of `dir` from `agent` (empty when `agent`
+    /// has no session, or on an insecure coordinator).
+    pub fn ticket(&self, agent: &str, dir: &Path) -> String {
+        self.sessions
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(agent)
+            .map(|s| s.key.sign(&ticket_parts(dir)))
+            .unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pair() -> (Gate, Arc<AgentSession>, Topic) {
+        let key = Secret::random().unwrap();
+        let gate = Gate::new(Some(key.clone()), Some("api-token".into()));
+        let session = AgentSession::new("w1", Some(key));
+        (gate, session, Topic::new("hdmi/coord/next").unwrap())
+    }
+
+    /// Registers `session` with `gate`, as the coordinator's register service does.
+    fn register(gate: &Gate, session: &AgentSession) {
+        let topic = Topic::new("hdmi/coord/register").unwrap();
+        let (bytes, pending) = session.seal_registration(&topic, &"w1");
+        let (who, body): (Verified, String) =
+            gate.open(&topic, Audience::Registering, &bytes).unwrap();
+        assert_eq!((who, body.as_str()), (Verified::Anonymous, "w1"));
+        let theirs = gate.register("w1", &bytes);
+        session.establish(pending, theirs.as_deref());
+    }
+
+    #[test]
+    fn hmac_matches_an_independent_implementation() {
+        // RFC 4231 test case 2 ("Jefe"), through the same HMAC, checks the crate; our framing
+        // (length-prefixed parts) is checked against a hand-built input.
+        let mut mac = HmacSha256::new_from_slice(b"Jefe").unwrap();
+        mac.update(b"what do ya want for nothing?");
+        assert_eq!(
+            crate::fs::hex(&mac.finalize().into_bytes()),
+            "5bdcc146bf60754e6a042426089575c75a003f089d2739839dec58b964ec3843"
+        );
+        let key = Secret([7; 32]);
+        let mut framed = Vec::new();
+        for part in [&b"ab"[..], b"c"] {
+            framed.extend_from_slice(&(part.len() as u64).to_le_bytes());
+            framed.extend_from_slice(part);
+        }
+        let mut direct = HmacSha256::new_from_slice(&[7; 32]).unwrap();
+        direct.update(&framed);
+        assert_eq!(key.sign(&[b"ab", b"c"]), crate::fs::hex(&direct.finalize().into_bytes()));
+        assert_ne!(key.sign(&[b"ab", b"c"]), key.sign(&[b"a", b"bc"]), "the parts are framed");
+    }
+
+    #[test]
+    fn a_registered_agent_is_verified_and_replays_and_forgeries_are_refused() {
+        let (gate, session, next) = pair();
+        // Before registering, the session signs nothing: the coordinator refuses it.
+        let e =
+            gate.open::<String>(&next, Audience::Agents, &session.seal(&next, &"x")).unwrap_err();
+        assert!(e.to_string().contains("--agent-key-file"), "{e}");
+        register(&gate, &session);
+        let bytes = session.seal(&next, &"hello");
+        let (who, body): (Verified, String) = gate.open(&next, Audience::Agents, &bytes).unwrap();
+        assert_eq!((who, body.as_str()), (Verified::Agent(Some("w1".into())), "hello"));
+        // The same bytes again: a replay.
+        let e = gate.open::<String>(&next, Audience::Agents, &bytes).unwrap_err();
+        assert!(e.to_string().contains("replay"), "{e}");
+        // The signature does not carry over to another topic or another body.
+        let report = Topic::new("hdmi/coord/report").unwrap();
+        assert!(matches!(
+            gate.open::<String>(&report, Audience::Agents, &session.seal(&next, &"a")),
+            Err(AuthError::UnknownSession(_))
+        ));
+        let mut sealed: Sealed = serde_json::from_slice(&session.seal(&next, &"a")).unwrap();
+        sealed.body = "\"b\"".into();
+        let forged = serde_json::to_vec(&sealed).unwrap();
+        assert!(gate.open::<String>(&next, Audience::Agents, &forged).is_err());
+        // Another agent's id with this session's signature.
+        let Caller::Agent { seq, mac, .. } = sealed.caller else { panic!("an agent caller") };
+        let other =
+            Sealed { caller: Caller::Agent { agent: "w2".into(), seq, mac }, body: "\"a\"".into() };
+        assert!(
+            gate.open::<String>(&next, Audience::Agents, &serde_json::to_vec(&other).unwrap())
+                .is_err()
+        );
+        // A client's token is no agent session, and a wrong token is refused.
+        let client = Identity::Client(Some("api-token".into()));
+        assert!(gate.open::<String>(&next, Audience::Agents, &client.seal(&next, &"a")).is_err());
+        let (who, _) = gate
+            .open::<String>(&next, Audience::AgentsAndClients, &client.seal(&next, &"a"))
+            .unwrap();
+        assert_eq!(who, Verified::Client);
+        let wrong = Identity::Client(Some("guess".into()));
+        let e = gate.open::<String>(&next, Audience::AgentsAndClients, &wrong.seal(&next, &"a"));
+        assert!(e.unwrap_err().to_string().contains("wrong API token"));
+        // Without an API token, the coordinator's clients need none (its API needs none
+        // either); agents still need their session.
+        let open = Gate::new(Some(Secret::random().unwrap()), None);
+        let anybody = Identity::Client(None);
+        let (who, _) = open
+            .open::<String>(&next, Audience::AgentsAndClients, &anybody.seal(&next, &"a"))
+            .unwrap();
+        assert_eq!(who, Verified::Client);
+        assert!(open.open::<String>(&next, Audience::Agents, &anybody.seal(&next, &"a")).is_err());
+    }
+
+    #[test]
+    fn registrations_need_the_agent_key_and_are_used_once() {
+        let (gate, _, _) = pair();
+        let topic = Topic::new("hdmi/coord/register").unwrap();
+        let stranger = AgentSession::new("w1", Some(Secret::random().unwrap()));
+        let (bytes, _) = stranger.seal_registration(&topic, &"w1");
+        let e = gate.open::<String>(&topic, Audience::Registering, &bytes).unwrap_err();
+        assert!(e.to_string().contains("not signed with this coordinator's agent key"), "{e}");
+        let keyless = AgentSession::new("w1", None);
+        let (bytes, _) = keyless.seal_registration(&topic, &"w1");
+        assert!(gate.open::<String>(&topic, Audience::Registering, &bytes).is_err());
+        let key = Secret::random().unwrap();
+        let gate = Gate::new(Some(key.clone()), None);
+        let good = AgentSession::new("w1", Some(key));
+        let (bytes, _) = good.seal_registration(&topic, &"w1");
+        assert!(gate.open::<String>(&topic, Audience::Registering, &bytes).is_ok());
+        let e = gate.open::<String>(&topic, Audience::Registering, &bytes).unwrap_err();
+        assert!(e.to_string().contains("replay"), "{e}");
+    }
+
+    #[test]
+    fn a_new_registration_retires_the_old_session_and_tickets_follow_the_session() {
+        let (gate, session, next) = pair();
+        register(&gate, &session);
+        let dir = Path::new("/runs/artifacts/train-1/checkpoints/step-000000100");
+        let ticket = gate.ticket("w1", dir);
+        assert!(session.admits_files(dir, &ticket));
+        assert!(!session.admits_files(Path::new("/etc"), &ticket), "a ticket names one folder");
+        assert!(!session.admits_files(dir, ""));
+        assert_eq!(gate.ticket("nobody", dir), "");
+        let old = session.seal(&next, &"a");
+        register(&gate, &session);
+        assert!(matches!(
+            gate.open::<String>(&next, Audience::Agents, &old),
+            Err(AuthError::UnknownSession(_))
+        ));
+        assert!(!session.admits_files(dir, &ticket), "the old session's tickets are void");
+        assert!(session.admits_files(dir, &gate.ticket("w1", dir)));
+    }
+
+    #[test]
+    fn an_insecure_coordinator_admits_anybody_and_keyless_agents_serve_anybody() {
+        let gate = Gate::new(None, None);
+        let next = Topic::new("hdmi/coord/next").unwrap();
+        let keyless = AgentSession::new("w1", None);
+        let (who, _) =
+            gate.open::<String>(&next, Audience::Agents, &keyless.seal(&next, &"a")).unwrap();
+        assert_eq!(who, Verified::Anonymous);
+        assert!(keyless.admits_files(Path::new("/x"), ""));
+        // An agent with a key, told no session by an insecure coordinator, serves no one
+        // without a ticket rather than everyone.
+        let keyed = AgentSession::new("w1", Some(Secret::random().unwrap()));
+        let (_, pending) = keyed.seal_registration(&next, &"a");
+        keyed.establish(pending, None);
+        assert!(!keyed.admits_files(Path::new("/x"), ""));
+    }
+
+    #[test]
+    fn key_files_are_private_and_well_formed() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("agent.key");
+        let key = Secret::create(&path).unwrap();
+        assert_eq!(Secret::load(&path).unwrap(), key);
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o644)).unwrap();
+        let e = Secret::load(&path).unwrap_err().to_string();
+        assert!(e.contains("readable by other users") && e.contains("chmod 600"), "{e}");
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+        std::fs::write(&path, "abc\n").unwrap();
+        let e = Secret::load(&path).unwrap_err().to_string();
+        assert!(e.contains("not 64 hex digits"), "{e}");
+        let e = Secret::load(&dir.path().join("missing")).unwrap_err().to_string();
+        assert!(e.contains("missing"), "{e}");
+        assert_eq!(format!("{key:?}"), "Secret(…)", "never printed");
+    }
+}
