@@ -268,9 +268,7 @@ pub async fn run_agent(
                 Err(TransportError::Remote { message, .. })
                     if message.contains("unknown agent") =>
                 {
-                    if let Err(e) = register(&bus, &info, &cancels, &session).await {
-                        return Err(e);
-                    }
+                    register(&bus, &info, &cancels, &session).await?;
                 }
                 Err(_) => tokio::time::sleep(Duration::from_millis(500)).await,
             }

@@ -311,11 +311,12 @@ impl AgentSession {
     }
 
     /// Whether `ticket` lets a peer fetch the files of `dir` from this agent. Without a session
-    /// key (an insecure coordinator) every request is let through, as before.
+    /// key (an insecure coordinator, which issues no tickets) every request is let through, as
+    /// before; an agent serves no folder before it has registered and run a task.
     pub fn admits_files(&self, dir: &Path, ticket: &str) -> bool {
         match &*self.key.lock().unwrap_or_else(|p| p.into_inner()) {
             Some(key) => key.verify(&ticket_parts(dir), ticket),
-            None => self.agent_key.is_none(),
+            None => true,
         }
     }
 }
@@ -712,12 +713,12 @@ mod tests {
             gate.open::<String>(&next, Audience::Agents, &keyless.seal(&next, &"a")).unwrap();
         assert_eq!(who, Verified::Anonymous);
         assert!(keyless.admits_files(Path::new("/x"), ""));
-        // An agent with a key, told no session by an insecure coordinator, serves no one
-        // without a ticket rather than everyone.
+        // An agent with a key, told no session by an insecure coordinator (which issues no
+        // tickets), serves as a keyless one does.
         let keyed = AgentSession::new("w1", Some(Secret::random().unwrap()));
         let (_, pending) = keyed.seal_registration(&next, &"a");
         keyed.establish(pending, None);
-        assert!(!keyed.admits_files(Path::new("/x"), ""));
+        assert!(keyed.admits_files(Path::new("/x"), ""));
     }
 
     #[test]
