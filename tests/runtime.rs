@@ -160,6 +160,44 @@ fn a_coordinator_killed_mid_job_resumes_from_its_journal_without_rerunning_finis
     }
 }
 
+/// Issue 26, item 9: a cached folder is checked against the seal its agent wrote before another
+/// job reuses it. Changed after the fact, or never sealed, it is set aside (not deleted) and its
+/// task runs again; a sound one is served from the cache.
+#[test]
+fn a_cached_folder_changed_after_its_task_is_set_aside_and_the_task_runs_again() {
+    let _serial = serial();
+    let mut c = Cluster::new(None);
+    c.worker("t9-worker");
+    let config = "name = \"sealed\"\n[sleep]\ntasks = 3\nms = 50\n";
+    let first = c.wait_done(c.submit(config), Duration::from_secs(60));
+    let out = |name: &str| PathBuf::from(Cluster::task(&first, name)["out"].as_str().unwrap());
+    let seal = hdmi_shared::artifact::MANIFEST;
+    assert!(out("sleep-0").join(seal).exists(), "the worker sealed the folder");
+    // Restarted, the coordinator has checked nothing; meanwhile one folder changes and another
+    // loses its seal.
+    c.coordinator.as_mut().unwrap().kill9();
+    std::fs::write(out("sleep-1").join(seal), "{\"files\": {\"weights.bin\": \"00\"}}").unwrap();
+    std::fs::write(out("sleep-1").join("weights.bin"), b"tampered").unwrap();
+    std::fs::remove_file(out("sleep-2").join(seal)).unwrap();
+    c.start_coordinator();
+    let second = c.wait_done(c.submit(config), Duration::from_secs(60));
+    let cached = |name: &str| Cluster::task(&second, name)["cached"].as_bool();
+    assert_eq!(cached("sleep-0"), Some(true), "{second:#}");
+    assert_eq!((cached("sleep-1"), cached("sleep-2")), (Some(false), Some(false)), "{second:#}");
+    for name in ["sleep-1", "sleep-2"] {
+        assert!(out(name).join(seal).exists(), "{name} ran again into a clean, sealed folder");
+    }
+    let parent = out("sleep-1").parent().unwrap().to_owned();
+    let aside: Vec<String> = std::fs::read_dir(&parent)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".unverified-"))
+        .collect();
+    assert_eq!(aside.len(), 2, "both broken folders set aside: {aside:?}");
+    assert!(c.logs().contains("is not reused"), "the coordinator says why");
+}
+
 #[test]
 fn an_agent_restarted_while_the_coordinator_was_down_gets_its_lost_task_again() {
     let _serial = serial();

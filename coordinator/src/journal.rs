@@ -618,6 +618,14 @@ impl Journal {
         Ok(true)
     }
 
+    /// Drops artifact `key` from the cache (its folder failed its check).
+    pub fn delete_artifact(&self, key: &str) -> Result<()> {
+        self.conn
+            .execute("DELETE FROM artifacts WHERE key = ?1", params![key])
+            .map_err(sql(&self.path))?;
+        Ok(())
+    }
+
     /// How many attempts of each task ended `requeued` (an input went back to the queue).
     pub fn requeued_attempts(&self) -> Result<BTreeMap<u64, u32>> {
         let mut stmt = self

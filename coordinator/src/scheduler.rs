@@ -4,8 +4,10 @@
 //!
 //! Task life: `waiting` (inputs not done) → `ready` → `running` (an attempt on an agent) →
 //! `done` | `failed` | `cancelled`. A ready task whose content address already has an artifact
-//! is done at once (`cached`), and one whose address is being computed by another task waits for
-//! it. A lost or failed attempt is retried up to [`RetryPolicy::max_attempts`] with exponential
+//! is done at once (`cached`), once this coordinator has checked the artifact's folder against
+//! its seal ([`hdmi_shared::artifact`]; off the lock: [`Scheduler::unverified_artifacts`], then
+//! [`Scheduler::artifact_checked`]); one whose address is being computed by another task waits
+//! for it. A lost or failed attempt is retried up to [`RetryPolicy::max_attempts`] with exponential
 //! backoff; the retry reuses the task's output folder, where its last checkpoint is.
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -121,8 +123,27 @@ pub struct Scheduler {
     /// Sweeps by id.
     /// Jobs that share their fair share with others, by job: the group (a sweep) they count in.
     share_groups: BTreeMap<u64, u64>,
+    /// Artifact keys whose folders this coordinator checked, or saw made.
+    verified: BTreeSet<String>,
+    /// Artifacts a ready task would reuse, waiting to be checked: key → folder.
+    unverified: BTreeMap<String, PathBuf>,
     tensorboard: crate::tensorboard::EventFiles,
     events: broadcast::Sender<Event>,
+}
+
+/// Checks a cached artifact's folder against its seal, off the scheduler's lock; a folder that
+/// fails is set aside as `NAME.unverified-TIME` (nothing is deleted), so that its task runs
+/// again into a clean one. Feed the outcome to [`Scheduler::artifact_checked`].
+pub fn check_artifact(out: &Path) -> std::result::Result<(), String> {
+    let outcome = hdmi_shared::artifact::verify(out);
+    if outcome.is_err() {
+        let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let aside = out.with_file_name(format!("{name}.unverified-{}", now() as u64));
+        if let Err(e) = hdmi_shared::fs::rename_durably(out, &aside) {
+            tracing::error!("cannot set {} aside: {e}", out.display());
+        }
+    }
+    outcome
 }
 
 fn state_body(state: TaskState) -> serde_json::Value {
@@ -149,6 +170,8 @@ impl Scheduler {
             tasks: BTreeMap::new(),
             agents: BTreeMap::new(),
             share_groups: BTreeMap::new(),
+            verified: BTreeSet::new(),
+            unverified: BTreeMap::new(),
             tensorboard: Default::default(),
             events,
         };
@@ -379,7 +402,12 @@ impl Scheduler {
             if let Some((_, out, summary)) = self.journal.artifact(&record.key)?
                 && out.exists()
             {
-                self.finish_cached(id, out, summary)?;
+                if self.verified.contains(&record.key) {
+                    self.finish_cached(id, out, summary)?;
+                } else {
+                    // Waits (ready) until the folder is checked.
+                    self.unverified.insert(record.key.clone(), out);
+                }
                 continue;
             }
             if busy_keys.contains(&record.key) || !kinds.contains(&record.kind) {
@@ -388,6 +416,32 @@ impl Scheduler {
             return self.start(id, agent).map(Some);
         }
         Ok(None)
+    }
+
+    /// The artifacts ready tasks wait to reuse, to check against their seals (off the lock).
+    pub fn unverified_artifacts(&self) -> Vec<(String, PathBuf)> {
+        self.unverified.iter().map(|(k, o)| (k.clone(), o.clone())).collect()
+    }
+
+    /// Takes the outcome of checking artifact `key`'s folder: a sound one is served from now on;
+    /// a broken one (already set aside by the checker) leaves the cache, so that its tasks run
+    /// again.
+    pub fn artifact_checked(
+        &mut self,
+        key: &str,
+        outcome: std::result::Result<(), String>,
+    ) -> Result<()> {
+        let Some(out) = self.unverified.remove(key) else { return Ok(()) };
+        match outcome {
+            Ok(()) => {
+                self.verified.insert(key.to_owned());
+            }
+            Err(problem) => {
+                tracing::warn!("the cached artifact in {} is not reused: {problem}", out.display());
+                self.journal.delete_artifact(key)?;
+            }
+        }
+        Ok(())
     }
 
     fn start(&mut self, id: u64, agent: &str) -> Result<Assignment> {
@@ -547,6 +601,8 @@ impl Scheduler {
             }
             Ok(())
         })?;
+        // Its agent sealed the folder as it finished.
+        self.verified.insert(record.key.clone());
         let task = self.tasks.get_mut(&id).ok_or(Error::UnknownTask(id))?;
         task.record = record.clone();
         task.progress.0 = task.progress.1;
@@ -1172,6 +1228,15 @@ mod tests {
         assert_eq!(s.jobs[&1].record.state, JobState::Running);
     }
 
+    /// Checks the artifacts ready tasks wait for, as the coordinator's checker does (without a
+    /// lock to leave here).
+    fn check_artifacts(s: &mut Scheduler) {
+        for (key, out) in s.unverified_artifacts() {
+            let outcome = check_artifact(&out);
+            s.artifact_checked(&key, outcome).unwrap_or_else(|e| panic!("{e}"));
+        }
+    }
+
     /// Runs every task of `plan` to completion on agent `w`; returns the names of the tasks
     /// that ran (the others were served from the cache).
     fn run_to_end(s: &mut Scheduler, plan: &JobPlan) -> Vec<String> {
@@ -1183,8 +1248,11 @@ mod tests {
             if s.jobs[&job].record.state == JobState::Done {
                 return ran;
             }
-            let Some(task) = s.next("w").unwrap_or_else(|e| panic!("{e}")) else { continue };
-            std::fs::create_dir_all(&task.out).unwrap_or_else(|e| panic!("{e}"));
+            let Some(task) = s.next("w").unwrap_or_else(|e| panic!("{e}")) else {
+                check_artifacts(s);
+                continue;
+            };
+            hdmi_shared::artifact::seal(&task.out).unwrap_or_else(|e| panic!("{e}"));
             let event = TaskEvent::Done(json!({}));
             let report = Report { agent: "w".into(), task_id: task.task_id, attempt: 1, event };
             s.report(report).unwrap_or_else(|e| panic!("{e}"));
@@ -1211,5 +1279,49 @@ mod tests {
         assert!(run_to_end(&mut s, &plan).is_empty(), "the same code is served from the cache");
         plan.tasks[1].version = 1;
         assert_eq!(run_to_end(&mut s, &plan), ["sleep-1", "sleep-2"]);
+    }
+
+    #[test]
+    fn a_cached_folder_that_no_longer_matches_its_seal_is_not_reused() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let open = || {
+            Scheduler::open(dir.path(), RetryPolicy::default(), Durability::Full)
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let worker = || AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 1);
+        let mut s = open();
+        s.register(worker(), &[]).unwrap_or_else(|e| panic!("{e}"));
+        let plan = sleeps("j", 3);
+        assert_eq!(run_to_end(&mut s, &plan).len(), 3);
+        let out = |s: &Scheduler, name: &str| {
+            s.tasks.values().find(|t| t.record.name == name).map(|t| t.record.out.clone())
+        };
+        let (changed, unsealed) = (out(&s, "sleep-1"), out(&s, "sleep-2"));
+        let (changed, unsealed) = (changed.unwrap_or_default(), unsealed.unwrap_or_default());
+        std::fs::write(changed.join("result.bin"), b"written after the seal")
+            .unwrap_or_else(|e| panic!("{e}"));
+        hdmi_shared::artifact::seal(&changed).unwrap_or_else(|e| panic!("{e}"));
+        std::fs::write(changed.join("result.bin"), b"changed after the seal")
+            .unwrap_or_else(|e| panic!("{e}"));
+        std::fs::remove_file(unsealed.join(hdmi_shared::artifact::MANIFEST))
+            .unwrap_or_else(|e| panic!("{e}"));
+        // A restarted coordinator has checked nothing yet: the two broken folders run again, the
+        // sound one is served from the cache once checked.
+        drop(s);
+        let mut s = open();
+        s.register(worker(), &[]).unwrap_or_else(|e| panic!("{e}"));
+        let mut ran = run_to_end(&mut s, &plan);
+        ran.sort();
+        assert_eq!(ran, ["sleep-1", "sleep-2"]);
+        let name =
+            changed.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let aside: Vec<_> = std::fs::read_dir(changed.parent().unwrap_or(&changed))
+            .unwrap_or_else(|e| panic!("{e}"))
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.to_string_lossy().contains(&format!("{name}.unverified-")))
+            .collect();
+        assert!(aside.len() == 1 && aside[0].join("result.bin").exists(), "set aside, not lost");
+        assert!(run_to_end(&mut s, &plan).is_empty(), "the new folders are served");
     }
 }

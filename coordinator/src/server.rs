@@ -20,7 +20,7 @@ use crate::api::{Api, check_token};
 use crate::dag::Planner;
 use crate::error::{Error, Result};
 use crate::journal::Durability;
-use crate::scheduler::{RetryPolicy, Scheduler};
+use crate::scheduler::{RetryPolicy, Scheduler, check_artifact};
 use crate::state::Shared;
 use crate::tls::ServerTls;
 use tonic::service::interceptor::InterceptedService;
@@ -285,6 +285,24 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>, gate: Arc<Gate>) -> Re
             }
         })
         .await?;
+    // Cached artifacts are checked against their seals before any task reuses them, off the
+    // lock (a large dataset takes a while to hash).
+    let s = shared.clone();
+    let checker = tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            let pending = s.lock().scheduler.unverified_artifacts();
+            for (key, out) in pending {
+                let outcome = tokio::task::spawn_blocking(move || check_artifact(&out))
+                    .await
+                    .unwrap_or_else(|e| Err(e.to_string()));
+                if let Err(e) = s.lock().scheduler.artifact_checked(&key, outcome) {
+                    tracing::error!("{e}");
+                }
+                s.work.notify_waiters();
+            }
+        }
+    });
     // Sweeps also advance on a clock: after a restart, or when a trial ends without a report.
     let s = shared.clone();
     let sweeps = tokio::spawn(async move {
@@ -312,7 +330,12 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>, gate: Arc<Gate>) -> Re
             s.work.notify_waiters();
         }
     });
-    Ok((register, next, report, checkpoint, agents, AbortOnDrop(liveliness), AbortOnDrop(sweeps)))
+    Ok((
+        (register, next, report, checkpoint, agents),
+        AbortOnDrop(liveliness),
+        AbortOnDrop(sweeps),
+        AbortOnDrop(checker),
+    ))
 }
 
 /// A reply as JSON.

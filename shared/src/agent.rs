@@ -236,7 +236,12 @@ pub async fn run_agent(
                             ctx.send(TaskEvent::Started);
                             let outcome = hold_output(&task.out, &ctx).and_then(|_held| {
                                 std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                                    executor.run(&task, &ctx)
+                                    executor.run(&task, &ctx).and_then(|summary| {
+                                        // Sealed while the folder is still ours alone.
+                                        crate::artifact::seal(&task.out)
+                                            .map_err(TaskError::io(&task.out))?;
+                                        Ok(summary)
+                                    })
                                 }))
                                 .unwrap_or_else(|panic| {
                                     let what = panic

@@ -8,6 +8,8 @@
 //! - [`api`]: the coordinator's gRPC API, generated from `shared/proto/hdmi.proto`.
 //! - [`transport`]: the one transport API (zenoh [`transport::Bus`] for control and cross-host
 //!   bytes, iceoryx2 [`transport::shm`] for same-host bulk bytes), topics, bulk arrays.
+//! - [`artifact`]: a finished task's output folder sealed with a manifest, and checked against it
+//!   before the cache serves it again.
 //! - [`auth`]: who speaks on the bus: the agent key, agent sessions, sealed requests, file
 //!   tickets, and the coordinator's [`auth::Gate`].
 //! - [`runtime`]: the coordinator ↔ agent control protocol (registration, task pull, reports).
@@ -23,6 +25,7 @@
 
 pub mod agent;
 pub mod api;
+pub mod artifact;
 pub mod auth;
 pub mod d4rl;
 pub mod error;

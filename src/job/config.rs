@@ -298,6 +298,10 @@ pub struct SleepConfig {
     /// Steps of the sleep (at least 1).
     #[serde(default = "one_step")]
     pub steps: u64,
+    /// Each writes and announces a checkpoint of one file this large, MiB (0: none): what the
+    /// checkpoint-exchange benchmarks fetch.
+    #[serde(default)]
+    pub checkpoint_mib: u32,
 }
 
 fn one_step() -> u64 {

@@ -132,7 +132,13 @@ pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
     }
     if let Some(s) = &cfg.sleep {
         for index in 0..s.tasks {
-            let spec = SleepSpec { ms: s.ms, index, value: s.value, steps: s.steps };
+            let spec = SleepSpec {
+                ms: s.ms,
+                index,
+                value: s.value,
+                steps: s.steps,
+                checkpoint_mib: s.checkpoint_mib,
+            };
             tasks.push(TaskSpec::new::<Sleep>(format!("sleep-{index}"), &spec, &[])?);
         }
     }

@@ -116,6 +116,14 @@ pub struct SleepSpec {
     /// Steps of the sleep.
     #[serde(default = "one_step")]
     pub steps: u64,
+    /// A checkpoint of one file this large to write and announce, MiB (0: none; left out of
+    /// the spec then, so that older sleep tasks keep their content keys).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub checkpoint_mib: u32,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 fn one_step() -> u64 {
@@ -335,8 +343,11 @@ mod tests {
         }))
         .unwrap();
         round_trip(&LevelSpec { level, warm_start: None });
-        let sleep = SleepSpec { ms: 5, index: 2, value: 1.5, steps: 3 };
+        let sleep = SleepSpec { ms: 5, index: 2, value: 1.5, steps: 3, checkpoint_mib: 0 };
+        // Without a checkpoint the spec is what it was before `checkpoint_mib` (same content key).
         assert_eq!(round_trip(&sleep), json!({ "ms": 5, "index": 2, "value": 1.5, "steps": 3 }));
+        let sleep = SleepSpec { checkpoint_mib: 64, ..sleep };
+        assert_eq!(round_trip(&sleep)["checkpoint_mib"], json!(64));
     }
 
     #[test]

@@ -12,7 +12,7 @@
 //! | `train` | `dataset` | the flat model's run: metrics, checkpoints; resumes |
 //! | `train-level` | `assemble` | one HDMI level's run (goal, trajectory, inverse dynamics); resumes |
 //! | `evaluate` | the model's training tasks | episodes on a sim actor ([`crate::evaluate`]) |
-//! | `sleep` | — | nothing: a trivial task, for scheduler benchmarks and tests |
+//! | `sleep` | — | nothing (or a checkpoint of one file, `checkpoint_mib`): a trivial task, for scheduler benchmarks and tests |
 //!
 //! A dataset input's summary is a [`hdmi_shared::task::DatasetSummary`] (the sim actor's
 //! `dataset` task). Specs carry the stage's config with `run.out` and `data.path` left empty: the
@@ -88,6 +88,10 @@ impl WorkerExecutor {
                     }
                     std::thread::sleep(std::time::Duration::from_millis(s.ms / steps));
                     ctx.metric(step, "value", s.value * step as f64 / steps as f64);
+                }
+                if s.checkpoint_mib > 0 {
+                    let dir = write_blob_checkpoint(&task.out, s.checkpoint_mib)?;
+                    announce_checkpoint(ctx, &task.out, &dir, 1);
                 }
                 timed(started, SleepSummary { metrics: SleepMetrics { value: s.value } })
             }
@@ -280,4 +284,20 @@ impl Executor for WorkerExecutor {
     fn run(&self, task: &Assignment, ctx: &TaskContext) -> Result<serde_json::Value, TaskError> {
         self.run_task(task, ctx)
     }
+}
+
+/// A sleep task's checkpoint: `blob.bin` of `mib` MiB of a fixed pattern, and the manifest that
+/// lists it, in `OUT/checkpoints/step-000000001`.
+fn write_blob_checkpoint(out: &std::path::Path, mib: u32) -> Result<std::path::PathBuf, TaskError> {
+    let dir = out.join("checkpoints").join("step-000000001");
+    std::fs::create_dir_all(&dir).map_err(TaskError::io(&dir))?;
+    let blob: Vec<u8> =
+        (0..(mib as usize) << 20).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
+    let path = dir.join("blob.bin");
+    hdmi_shared::fs::write_atomic(&path, &blob).map_err(TaskError::io(&path))?;
+    let sha = hdmi_shared::fs::file_sha256(&path).map_err(TaskError::io(&path))?;
+    let manifest = dir.join(checkpoint::MANIFEST_FILE);
+    let text = serde_json::json!({ "files": { "blob.bin": sha } }).to_string();
+    hdmi_shared::fs::write_atomic(&manifest, text.as_bytes()).map_err(TaskError::io(&manifest))?;
+    Ok(dir)
 }
