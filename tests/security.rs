@@ -133,6 +133,60 @@ fn a_secured_cluster_runs_jobs_and_refuses_impostors() {
     let bad_log = std::fs::read_to_string(c.root.join("logs/w-bad.log")).unwrap();
     assert!(bad_log.contains("waiting for"), "the impostor did not report its refusal: {bad_log}");
 
+    // A client user (`--zenoh-client-users viewer`) holding even the agent key cannot act as an
+    // agent: zenoh's access control drops its registration, while the same registration from
+    // the agents' user is answered. It may still ask where a checkpoint is.
+    {
+        use hdmi_shared::auth::{AgentSession, Identity, Secret};
+        use hdmi_shared::runtime::{
+            AgentInfo, CHECKPOINT, CheckpointLocation, REGISTER, Registered, Registration, Role,
+            topic,
+        };
+        let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap();
+        let ep = Endpoint::parse(&c.zenoh_listen).unwrap();
+        let key = Secret::load(&c.agent_key).unwrap();
+        let as_user = |user: &str, password: &str| {
+            let security = LinkSecurity {
+                tls_ca: Some(s.dir.join("ca.pem")),
+                credentials: Some((user.to_owned(), s.dir.join(password))),
+                ..LinkSecurity::default()
+            };
+            rt.block_on(Bus::open(&BusOptions::client(
+                ep.clone(),
+                security,
+                Some(Duration::from_secs(10)),
+            )))
+            .unwrap()
+        };
+        let register = |bus: &Bus, id: &str| {
+            let info = AgentInfo::current(Some(id.into()), Role::Worker, vec!["sleep".into()], 1);
+            let session = AgentSession::new(id, Some(key.clone()));
+            let (sealed, _) = session
+                .seal_registration(&topic(REGISTER), &Registration { info, running: vec![] });
+            rt.block_on(bus.request_bytes(&topic(REGISTER), sealed, Duration::from_secs(3)))
+        };
+        let viewer = as_user("viewer", "viewer-password");
+        let agent = as_user(&s.user, "password");
+        let answer = (0..20).find_map(|_| {
+            std::thread::sleep(Duration::from_millis(200));
+            register(&agent, "w-by-hand").ok()
+        });
+        let registered: Registered = serde_json::from_slice(&answer.unwrap()).unwrap();
+        assert!(registered.session.is_some());
+        let e = register(&viewer, "w-by-viewer").unwrap_err();
+        assert!(
+            matches!(e, hdmi_shared::transport::TransportError::NoReply { .. }),
+            "the viewer's registration reached the coordinator: {e}"
+        );
+        let client = Identity::Client(Some(token.to_owned()));
+        let located: Option<CheckpointLocation> = rt
+            .block_on(client.request(&viewer, &topic(CHECKPOINT), &1u64, Duration::from_secs(5)))
+            .unwrap();
+        assert_eq!(located, None, "a sleep task has no checkpoint");
+        rt.block_on(viewer.close()).ok();
+        rt.block_on(agent.close()).ok();
+    }
+
     // The API: TLS only, and only with the right CA.
     let run = |url: &str, ca: Option<String>| {
         let mut cmd = hdmi_command(None);

@@ -14,7 +14,7 @@ use hdmi_shared::runtime::{
     Registration, Report, ReportAck, topic,
 };
 use hdmi_shared::sim::SIM;
-use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity};
+use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity, PeerRights};
 
 use crate::api::{Api, check_token};
 use crate::dag::Planner;
@@ -36,6 +36,9 @@ pub struct CoordinatorOptions {
     pub zenoh: Endpoint,
     /// The zenoh listener's TLS identity and the users it accepts.
     pub zenoh_security: LinkSecurity,
+    /// Users of the users file who log in as clients (`hdmi checkpoint fetch`), without the
+    /// rights of agents.
+    pub zenoh_clients: Vec<String>,
     /// The certificate and key the API and the dashboard serve TLS with, if any.
     pub tls: Option<(PathBuf, PathBuf)>,
     /// Bearer token required on every API call, if set.
@@ -69,13 +72,30 @@ pub async fn serve(
     };
     let scheduler = Scheduler::open(&opts.root, opts.policy, opts.durability)?;
     let shared = Arc::new(Shared::new(scheduler, planner)?);
+    let agent_users = match (&opts.zenoh_security.users_file, opts.zenoh_clients.is_empty()) {
+        (Some(file), false) => hdmi_shared::transport::users_in(file)?
+            .into_iter()
+            .filter(|u| !opts.zenoh_clients.contains(u))
+            .collect(),
+        _ => Vec::new(),
+    };
     let bus = Bus::open(&BusOptions {
         listen: vec![opts.zenoh.clone()],
         router: true,
         security: opts.zenoh_security.clone(),
-        // Only agents' own services may be served by others: nobody but this process answers
-        // on `hdmi/coord/*` (where registrations and tokens go).
-        served_by_peers: Some(vec![format!("{FILES}/*"), format!("{SIM}/*")]),
+        rights: Some(PeerRights {
+            // Only agents' own services may be served by others: nobody but this process
+            // answers on `hdmi/coord/*` (where registrations and tokens go).
+            served_by_peers: vec![format!("{FILES}/*"), format!("{SIM}/*")],
+            clients: opts.zenoh_clients.clone(),
+            agents: agent_users,
+            // Clients may ask where a checkpoint is and fetch it, nothing an agent asks.
+            agents_only: [REGISTER, NEXT, REPORT, AGENTS]
+                .into_iter()
+                .map(str::to_owned)
+                .chain([format!("{SIM}/**")])
+                .collect(),
+        }),
         ..Default::default()
     })
     .await?;

@@ -418,18 +418,12 @@ impl Gate {
         Self { agent_key, api_token, sessions: Mutex::default(), nonces: Mutex::default() }
     }
 
-    /// Whether agents must authenticate.
-    pub fn is_secure(&self) -> bool {
-        self.agent_key.is_some()
-    }
-
     fn refused(topic: &Topic, reason: impl Into<String>) -> AuthError {
         AuthError::Refused { topic: topic.to_string(), reason: reason.into() }
     }
 
-    /// Opens a sealed request for a service of `audience`: checks the caller and decodes the
-    /// body. On a registration, also returns the session's nonce to send back (see
-    /// [`Gate::register`]).
+    /// Opens a sealed request for a service of `audience`: checks the caller, then decodes the
+    /// body. A registration that passes makes its session with [`Gate::register`].
     pub fn open<T: DeserializeOwned>(
         &self,
         topic: &Topic,
@@ -438,9 +432,9 @@ impl Gate {
     ) -> Result<(Verified, T), AuthError> {
         let sealed: Sealed =
             serde_json::from_slice(bytes).map_err(|e| AuthError::Malformed(e.to_string()))?;
+        let who = self.check(topic, audience, &sealed)?;
         let body: T =
             serde_json::from_str(&sealed.body).map_err(|e| AuthError::Malformed(e.to_string()))?;
-        let who = self.check(topic, audience, &sealed)?;
         Ok((who, body))
     }
 

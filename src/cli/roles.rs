@@ -73,9 +73,28 @@ pub struct ZenohListenSecurity {
     /// `user:password` lines: agents must log in as one of them.
     #[arg(long, env = "HDMI_ZENOH_USERS")]
     zenoh_users: Option<PathBuf>,
+    /// Users of --zenoh-users who log in as clients (`hdmi checkpoint fetch`), comma-separated:
+    /// they may fetch checkpoints but not register, ask for tasks, report, serve or step sims.
+    #[arg(long, env = "HDMI_ZENOH_CLIENT_USERS", value_delimiter = ',', requires = "zenoh_users")]
+    zenoh_client_users: Vec<String>,
 }
 
 impl ZenohListenSecurity {
+    /// The client users, each checked to be in the users file.
+    fn clients(&self) -> Result<Vec<String>> {
+        let Some(file) = &self.zenoh_users else { return Ok(Vec::new()) };
+        if self.zenoh_client_users.is_empty() {
+            return Ok(Vec::new());
+        }
+        let users = hdmi_shared::transport::users_in(file)?;
+        for client in &self.zenoh_client_users {
+            if !users.contains(client) {
+                bail!("--zenoh-client-users {client}: no such user in {}", file.display());
+            }
+        }
+        Ok(self.zenoh_client_users.clone())
+    }
+
     fn link(&self) -> LinkSecurity {
         LinkSecurity {
             tls_identity: self.zenoh_cert.clone().zip(self.zenoh_key.clone()),
@@ -180,6 +199,7 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
         grpc: args.grpc,
         zenoh,
         zenoh_security: args.zenoh_security.link(),
+        zenoh_clients: args.zenoh_security.clients()?,
         tls: args.api_cert.zip(args.api_key),
         token: args.token,
         agent_key,

@@ -59,6 +59,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             grpc,
             zenoh: zenoh.clone(),
             zenoh_security: LinkSecurity::default(),
+            zenoh_clients: Vec::new(),
             tls: None,
             token: token.clone(),
             agent_key: Some(agent_key),

@@ -61,7 +61,8 @@ pub struct Cluster {
     pub agent_key: PathBuf,
 }
 
-/// A secured cluster's files: `hdmi certs` output in `dir`, and the one zenoh user.
+/// A secured cluster's files: `hdmi certs` output in `dir`, the agents' zenoh user, and a
+/// client user (`viewer`, password file `viewer-password`).
 pub struct Secure {
     pub dir: PathBuf,
     pub user: String,
@@ -73,9 +74,14 @@ impl Secure {
     pub fn create(dir: &Path) -> Self {
         let out = hdmi_command(None).args(["certs", "--out"]).arg(dir).output().unwrap();
         assert!(out.status.success(), "hdmi certs: {}", String::from_utf8_lossy(&out.stderr));
-        std::fs::write(dir.join("users"), "agent:correct horse\nother:battery staple\n").unwrap();
+        std::fs::write(
+            dir.join("users"),
+            "agent:correct horse\nother:battery staple\nviewer:look only\n",
+        )
+        .unwrap();
         let password_file = dir.join("password");
         std::fs::write(&password_file, "correct horse\n").unwrap();
+        std::fs::write(dir.join("viewer-password"), "look only\n").unwrap();
         Self { dir: dir.to_path_buf(), user: "agent".into(), password_file }
     }
 
@@ -189,6 +195,8 @@ impl Cluster {
             let (cert, key) = (s.file("node.pem"), s.file("node.key"));
             cmd.args(["--api-cert", &cert, "--api-key", &key, "--zenoh-cert", &cert]);
             cmd.args(["--zenoh-key", &key, "--zenoh-users", &s.file("users")]);
+            // `viewer` logs in as a client: no agent rights.
+            cmd.args(["--zenoh-client-users", "viewer"]);
         }
         let log = self.log("coordinator");
         cmd.stdout(log.try_clone().unwrap()).stderr(log).stdin(Stdio::null());

@@ -18,7 +18,7 @@ pub mod shm;
 
 use std::fmt;
 use std::future::Future;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -260,6 +260,16 @@ pub struct LinkSecurity {
     pub users_file: Option<PathBuf>,
 }
 
+/// The user names of a `user:password` users file.
+pub fn users_in(file: &Path) -> Result<Vec<String>> {
+    let text = std::fs::read_to_string(file).map_err(|e| TransportError::Invalid {
+        what: "users file",
+        value: file.display().to_string(),
+        reason: e.to_string(),
+    })?;
+    Ok(text.lines().filter_map(|l| l.split_once(':').map(|(u, _)| u.to_owned())).collect())
+}
+
 impl LinkSecurity {
     /// Checks that what `opts` needs is given and every named file is readable.
     pub fn check(&self, opts: &BusOptions) -> Result<()> {
@@ -361,10 +371,26 @@ pub struct BusOptions {
     pub patience: Option<Duration>,
     /// TLS and authentication.
     pub security: LinkSecurity,
-    /// For a router: the key expressions under which the sessions connected to it may serve
-    /// requests (declare queryables); a declaration anywhere else is dropped by zenoh's access
-    /// control, so that no peer can stand in for this process's own services. `None`: no limit.
-    pub served_by_peers: Option<Vec<String>>,
+    /// For a router: what the sessions connected to it may do, enforced by zenoh's access
+    /// control. `None`: anything.
+    pub rights: Option<PeerRights>,
+}
+
+/// What the sessions connected to a router may do (zenoh's access control; a message that
+/// breaks a rule is dropped).
+#[derive(Clone, Debug, Default)]
+pub struct PeerRights {
+    /// The key expressions under which any session may serve requests (declare queryables):
+    /// nobody can stand in for the router's own services elsewhere.
+    pub served_by_peers: Vec<String>,
+    /// Users (of the router's users file) who log in as clients: they serve nothing, declare no
+    /// liveliness token, and do not query `agents_only`.
+    pub clients: Vec<String>,
+    /// With `clients`, the file's other users (agents). zenoh takes a message a session's
+    /// subjects allow under any one of them, so clients and agents are disjoint subjects.
+    pub agents: Vec<String>,
+    /// The key expressions clients may not query.
+    pub agents_only: Vec<String>,
 }
 
 impl BusOptions {
@@ -426,7 +452,7 @@ impl Bus {
         ]
         .into_iter()
         .chain(opts.security.entries()?)
-        .chain(opts.served_by_peers.as_deref().map(|keys| ("access_control", access_control(keys))))
+        .chain(opts.rights.as_ref().map(|rights| ("access_control", access_control(rights))))
         {
             config.insert_json5(key, &value).map_err(open_err)?;
         }
@@ -631,9 +657,10 @@ impl Bus {
     }
 }
 
-/// zenoh's access-control config that lets remote sessions declare queryables only under `keys`
-/// (everything else stays allowed: publications, subscriptions, queries, replies, liveliness).
-fn access_control(keys: &[String]) -> String {
+/// zenoh's access-control config for `rights`: remote sessions declare queryables only under
+/// `served_by_peers` (everything else stays allowed: publications, subscriptions, queries,
+/// replies, liveliness); clients lose the rights of agents (a deny wins over an allow).
+fn access_control(rights: &PeerRights) -> String {
     let everything_else = [
         "put",
         "delete",
@@ -644,20 +671,44 @@ fn access_control(keys: &[String]) -> String {
         "declare_liveliness_subscriber",
         "liveliness_query",
     ];
+    let mut rules = vec![
+        serde_json::json!({ "id": "messages", "permission": "allow", "messages": everything_else,
+                            "key_exprs": ["**"] }),
+        serde_json::json!({ "id": "own-services", "permission": "allow", "flows": ["egress"],
+                            "messages": ["declare_queryable"], "key_exprs": ["**"] }),
+        serde_json::json!({ "id": "peer-services", "permission": "allow", "flows": ["ingress"],
+                            "messages": ["declare_queryable"],
+                            "key_exprs": rights.served_by_peers }),
+    ];
+    let allowed = ["messages", "own-services", "peer-services"];
+    let (subjects, policies) = if rights.clients.is_empty() {
+        let subjects = vec![serde_json::json!({ "id": "every-session" })];
+        (subjects, vec![serde_json::json!({ "rules": allowed, "subjects": ["every-session"] })])
+    } else {
+        // Within one subject a deny wins over an allow; across subjects, any allow wins.
+        rules.push(serde_json::json!({ "id": "clients-serve-nothing", "permission": "deny",
+            "flows": ["ingress"], "messages": ["declare_queryable", "liveliness_token"],
+            "key_exprs": ["**"] }));
+        rules.push(serde_json::json!({ "id": "agents-only", "permission": "deny",
+            "flows": ["ingress"], "messages": ["query"], "key_exprs": rights.agents_only }));
+        let mut subjects =
+            vec![serde_json::json!({ "id": "clients", "usernames": rights.clients })];
+        let mut client_rules = allowed.to_vec();
+        client_rules.extend(["clients-serve-nothing", "agents-only"]);
+        let mut policies =
+            vec![serde_json::json!({ "rules": client_rules, "subjects": ["clients"] })];
+        if !rights.agents.is_empty() {
+            subjects.push(serde_json::json!({ "id": "agents", "usernames": rights.agents }));
+            policies.push(serde_json::json!({ "rules": allowed, "subjects": ["agents"] }));
+        }
+        (subjects, policies)
+    };
     serde_json::json!({
         "enabled": true,
         "default_permission": "deny",
-        "rules": [
-            { "id": "messages", "permission": "allow", "messages": everything_else,
-              "key_exprs": ["**"] },
-            { "id": "own-services", "permission": "allow", "flows": ["egress"],
-              "messages": ["declare_queryable"], "key_exprs": ["**"] },
-            { "id": "peer-services", "permission": "allow", "flows": ["ingress"],
-              "messages": ["declare_queryable"], "key_exprs": keys },
-        ],
-        "subjects": [{ "id": "every-session" }],
-        "policies": [{ "rules": ["messages", "own-services", "peer-services"],
-                       "subjects": ["every-session"] }],
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
     })
     .to_string()
 }
