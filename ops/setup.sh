@@ -11,9 +11,12 @@
 #       mujoco==3.17.0  -> its wheel ships libmujoco.so.3.17.0, linked by mujoco-rs, and the Python
 #                          bindings used by the independent reference tests;
 #       h5py, numpy     -> the reference checks that our HDF5 files read like D4RL's;
+#       gymnasium==1.4.0 + imageio (which its MuJoCo envs import) -> its wheel ships the locomotion model files (hopper.xml, half_cheetah.xml,
+#                          walker2d.xml), and its v4 envs are the independent reference for ours;
 #       tensorboard     -> its event reader checks the coordinator's TensorBoard files;
 #       torch==2.13.0 + nvidia-cuda-runtime + nvidia-cuda-cupti, all --no-deps -> libtorch for tch
 #                          (CPU recipe: the wheel's libtorch_cpu.so needs only those two CUDA libraries).
+#   - $HDMI_DEPS/mjcf -> gymnasium's envs/mujoco/assets (the locomotion envs load their models there);
 #   - $HDMI_DEPS/lib: symlinks libmujoco.so -> the wheel's libmujoco.so.3.17.0;
 #     $HDMI_DEPS/libtorch -> the wheel's torch folder (include/ and lib/, what tch's LIBTORCH wants).
 #   - $HDMI_DEPS/env.sh: the environment cargo needs (sourced by ops/run-tests and ops/run-main; the
@@ -68,6 +71,10 @@ if ! "$py" -c 'import mujoco, h5py, numpy; assert mujoco.__version__ == "3.17.0"
   log "installing mujoco==3.17.0, h5py, numpy"
   pip_install mujoco==3.17.0 h5py numpy
 fi
+if ! "$py" -c 'import gymnasium.envs.mujoco.hopper_v4; assert gymnasium.__version__ == "1.4.0"' 2>/dev/null; then
+  log "installing gymnasium==1.4.0 and imageio (the locomotion model files and reference envs)"
+  pip_install gymnasium==1.4.0 imageio
+fi
 if ! "$py" -c 'import tensorboard.backend.event_processing.event_accumulator' 2>/dev/null; then
   log "installing tensorboard (its event reader checks our event files)"
   pip_install tensorboard
@@ -85,6 +92,9 @@ mkdir -p "$deps/lib"
 ln -sfn "$mujoco_so" "$deps/lib/libmujoco.so"
 ln -sfn "$mujoco_so" "$deps/lib/libmujoco.so.3.17.0"
 ln -sfn "$site/torch" "$deps/libtorch"
+mjcf="$site/gymnasium/envs/mujoco/assets"
+[ -f "$mjcf/hopper.xml" ] || { log "missing $mjcf/hopper.xml after installing gymnasium"; exit 1; }
+ln -sfn "$mjcf" "$deps/mjcf"
 
 # --- environment for cargo -----------------------------------------------------------------------
 cat >"$deps/env.sh.tmp" <<ENV
@@ -93,6 +103,7 @@ export HDMI_DEPS="$deps"
 export MUJOCO_DYNAMIC_LINK_DIR="$deps/lib"
 export LIBTORCH="$deps/libtorch"
 export HDMI_PYTHON="$py"
+export HDMI_MJCF_DIR="$deps/mjcf"
 # 2-core laptops: libtorch and rayon use the cores that exist, not more.
 export OMP_NUM_THREADS="\${OMP_NUM_THREADS:-$(nproc)}"
 ENV

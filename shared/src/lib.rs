@@ -5,6 +5,7 @@
 //!   `terminals`, `timeouts`, `infos/*`): validated reading, atomic writing, episode segmentation.
 //! - [`error`]: the crate's error type; every message names the file, key or field at fault.
 //!
+//! - [`body`]: D4RL's locomotion bodies: sizes, rewards, healthy ranges, REF scores.
 //! - [`api`]: the coordinator's gRPC API, generated from `shared/proto/hdmi.proto`.
 //! - [`transport`]: the one transport API (zenoh [`transport::Bus`] for control and cross-host
 //!   bytes, iceoryx2 [`transport::shm`] for same-host bulk bytes), topics, bulk arrays.
@@ -27,6 +28,7 @@ pub mod agent;
 pub mod api;
 pub mod artifact;
 pub mod auth;
+pub mod body;
 pub mod d4rl;
 pub mod error;
 pub mod exchange;

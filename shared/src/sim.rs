@@ -4,9 +4,13 @@
 //! `hdmi/sim/<agent>`, over iceoryx2 to clients on the same host and zenoh to the others (the same
 //! bytes either way), requests start with an op byte ([`Op`]):
 //! - [`Op::Open`] + JSON [`OpenRequest`] (re)creates a session and answers a bulk f32 array
-//!   (B, 6): each env's first observation (4) and its target (2);
-//! - [`Op::Step`] + the session (u64 LE) + its key (u64 LE) + a bulk f32 array of actions (B, 2)
-//!   steps it and answers a bulk f32 array (B, 6): observation (4), reward, done;
+//!   (B, obs + target): each env's first observation and its target (Maze2D's goal position; none
+//!   for the locomotion bodies); the sizes are the env's [`EnvDims`];
+//! - [`Op::Step`] + the session (u64 LE) + its key (u64 LE) + a bulk f32 array of actions (B, act)
+//!   steps it and answers a bulk f32 array (B, 2·obs + 3): observation, reward, done (the episode
+//!   ended and the env was reset: the observation is the new episode's first), terminal (it ended
+//!   in a terminal state, not at the time limit), and the ended episode's last observation (zeros
+//!   where it did not end);
 //! - [`Op::Close`] + the session (u64 LE) + its key (u64 LE) closes it.
 //!
 //! The key is a secret the opening client draws ([`OpenRequest::key`]): a session answers only
@@ -18,6 +22,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+use crate::body::Body;
 use crate::transport::bulk::{decode_f32, encode_f32};
 use crate::transport::shm::ShmClient;
 use crate::transport::{Bus, Result, Route, Topic, TransportError};
@@ -27,8 +32,37 @@ pub const OBS_DIM: usize = 4;
 /// Maze2D action size.
 pub const ACT_DIM: usize = 2;
 
-/// Values per env in a step answer: observation, reward, done.
-pub const STEP_WIDTH: usize = OBS_DIM + 2;
+/// The sizes of one env of a session.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EnvDims {
+    /// Values per observation.
+    pub obs: usize,
+    /// Values per action.
+    pub act: usize,
+    /// Values per target (Maze2D's goal position; 0 for the locomotion bodies).
+    pub target: usize,
+}
+
+impl EnvDims {
+    /// The sizes of the env `name`: a locomotion body's, else a Maze2D map's (a name that is
+    /// neither is refused by the sim actor when the session opens).
+    pub fn of(name: &str) -> Self {
+        match Body::by_name(name) {
+            Some(body) => Self { obs: body.obs_dim(), act: body.act_dim(), target: 0 },
+            None => Self { obs: OBS_DIM, act: ACT_DIM, target: 2 },
+        }
+    }
+
+    /// Values per env in an open answer: the first observation, the target.
+    pub fn open_width(self) -> usize {
+        self.obs + self.target
+    }
+
+    /// Values per env in a step answer: observation, reward, done, terminal, final observation.
+    pub fn step_width(self) -> usize {
+        2 * self.obs + 3
+    }
+}
 
 /// Parent topic of the sim actors' step services.
 pub const SIM: &str = "hdmi/sim";
@@ -49,7 +83,7 @@ pub struct OpenRequest {
     pub session: u64,
     /// The session's secret, drawn at random by the client: steps and closes must carry it.
     pub key: u64,
-    /// Map name.
+    /// Env name: a Maze2D map or a locomotion body.
     pub env: String,
     /// Envs in the batch.
     pub batch: usize,
@@ -58,7 +92,8 @@ pub struct OpenRequest {
     /// Threads stepping them.
     pub threads: usize,
     /// Draw each env's target at random (D4RL `set_target()`: Diffuser's Multi2D protocol)
-    /// instead of the map's fixed goal. The target is drawn once, when the session opens.
+    /// instead of the map's fixed goal. The target is drawn once, when the session opens. Maze2D
+    /// only.
     #[serde(default)]
     pub random_targets: bool,
 }
@@ -136,27 +171,32 @@ pub struct SimClient {
     session: u64,
     key: u64,
     batch: usize,
+    dims: EnvDims,
     timeout: Duration,
 }
 
 /// A session's first observations and targets.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Opened {
-    /// (B, 4).
+    /// (B, obs).
     pub observations: Vec<f32>,
-    /// (B, 2): each env's goal position.
+    /// (B, target): each env's goal position (Maze2D; empty for the locomotion bodies).
     pub targets: Vec<f32>,
 }
 
 /// One step's answer.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StepBatch {
-    /// (B, 4).
+    /// (B, obs): where an episode ended, the new episode's first observation.
     pub observations: Vec<f32>,
     /// (B,).
     pub rewards: Vec<f32>,
     /// (B,): the episode ended and the env was reset.
     pub dones: Vec<bool>,
+    /// (B,): the episode ended in a terminal state (not at the time limit).
+    pub terminals: Vec<bool>,
+    /// (B, obs): the ended episode's last observation (zeros where `dones` is false).
+    pub final_observations: Vec<f32>,
 }
 
 /// An answer's payload, or its error.
@@ -193,24 +233,42 @@ impl SimClient {
                 });
             }
         };
+        let dims = EnvDims::of(&open.env);
         let c = Self {
             link,
             topic,
             session: open.session,
             key: open.key,
             batch: open.batch,
+            dims,
             timeout: Duration::from_secs(10),
         };
         let values = c.call(&Op::Open.request(serde_json::to_vec(open).unwrap_or_default()))?;
+        c.check_len(&values, dims.open_width())?;
         let mut opened = Opened {
-            observations: Vec::with_capacity(open.batch * OBS_DIM),
-            targets: Vec::with_capacity(open.batch * 2),
+            observations: Vec::with_capacity(open.batch * dims.obs),
+            targets: Vec::with_capacity(open.batch * dims.target),
         };
-        for row in values.chunks_exact(STEP_WIDTH) {
-            opened.observations.extend_from_slice(&row[..OBS_DIM]);
-            opened.targets.extend_from_slice(&row[OBS_DIM..]);
+        for row in values.chunks_exact(dims.open_width()) {
+            opened.observations.extend_from_slice(&row[..dims.obs]);
+            opened.targets.extend_from_slice(&row[dims.obs..]);
         }
         Ok((c, opened))
+    }
+
+    /// Refuses an answer that is not `width` values for each env of the batch.
+    fn check_len(&self, values: &[f32], width: usize) -> Result<()> {
+        if values.len() == self.batch * width {
+            return Ok(());
+        }
+        Err(TransportError::Decode {
+            topic: self.topic.to_string(),
+            reason: format!(
+                "the answer holds {} values, not {} envs × {width}",
+                values.len(),
+                self.batch
+            ),
+        })
     }
 
     fn call(&self, request: &[u8]) -> Result<Vec<f32>> {
@@ -236,21 +294,32 @@ impl SimClient {
         self.batch
     }
 
-    /// Steps every env with its row of `actions` (B, 2).
+    /// The sizes of the session's envs.
+    pub fn dims(&self) -> EnvDims {
+        self.dims
+    }
+
+    /// Steps every env with its row of `actions` (B, act).
     pub fn step(&mut self, actions: &[f32]) -> Result<StepBatch> {
-        let actions = encode_f32(&[self.batch as u64, ACT_DIM as u64], actions);
+        let (n, obs) = (self.batch, self.dims.obs);
+        let actions = encode_f32(&[n as u64, self.dims.act as u64], actions);
         let head = self.session.to_le_bytes().into_iter().chain(self.key.to_le_bytes());
         let request = Op::Step.request(head.chain(actions));
         let values = self.call(&request)?;
+        self.check_len(&values, self.dims.step_width())?;
         let mut b = StepBatch {
-            observations: Vec::with_capacity(self.batch * OBS_DIM),
-            rewards: Vec::with_capacity(self.batch),
-            dones: Vec::with_capacity(self.batch),
+            observations: Vec::with_capacity(n * obs),
+            rewards: Vec::with_capacity(n),
+            dones: Vec::with_capacity(n),
+            terminals: Vec::with_capacity(n),
+            final_observations: Vec::with_capacity(n * obs),
         };
-        for row in values.chunks_exact(STEP_WIDTH) {
-            b.observations.extend_from_slice(&row[..OBS_DIM]);
-            b.rewards.push(row[OBS_DIM]);
-            b.dones.push(row[OBS_DIM + 1] > 0.5);
+        for row in values.chunks_exact(self.dims.step_width()) {
+            b.observations.extend_from_slice(&row[..obs]);
+            b.rewards.push(row[obs]);
+            b.dones.push(row[obs + 1] > 0.5);
+            b.terminals.push(row[obs + 2] > 0.5);
+            b.final_observations.extend_from_slice(&row[obs + 3..]);
         }
         Ok(b)
     }

@@ -22,6 +22,18 @@ pub enum Error {
         /// MuJoCo's message.
         message: String,
     },
+    /// A locomotion body's model file is not where it is looked for.
+    #[error(
+        "the {body} model file {path} is missing: run ops/setup.sh (it installs gymnasium, whose \
+         wheel ships the model, and links its envs/mujoco/assets as $HDMI_DEPS/mjcf), or set \
+         HDMI_MJCF_DIR to a folder holding gymnasium's model files"
+    )]
+    MissingModelFile {
+        /// The body.
+        body: &'static str,
+        /// Where it was looked for.
+        path: std::path::PathBuf,
+    },
     /// A setting out of its range.
     #[error("invalid {field}: {problem}")]
     InvalidArgument {

@@ -4,6 +4,7 @@
 //! - [`maps`]: the Maze2D character grids — D4RL's maps and the tiled long-horizon ones — with goals,
 //!   reset cells, time limits and reward kinds;
 //! - [`mjcf`]: the MJCF document a map compiles to (D4RL's `point_maze`);
+//! - [`locomotion`]: D4RL's Hopper, HalfCheetah and Walker2d on gymnasium's model files;
 //! - [`env`]: one Maze2D env with D4RL's step, reward and reset semantics;
 //! - [`vec_env`]: N envs stepped together on persistent threads into flat buffers, with auto-reset;
 //! - [`controller`]: D4RL's waypoint controller (Q-iteration + PD);
@@ -17,6 +18,7 @@ pub mod controller;
 pub mod dataset;
 pub mod env;
 pub mod error;
+pub mod locomotion;
 pub mod maps;
 pub mod mjcf;
 pub mod ref_scores;
@@ -28,5 +30,6 @@ pub use controller::WaypointController;
 pub use dataset::{GeneratorConfig, generate};
 pub use env::{CompiledMaze, Maze2dEnv};
 pub use error::{Error, Result};
+pub use locomotion::{Body, CompiledBody, LocomotionEnv};
 pub use maps::{Maze, RewardKind};
 pub use vec_env::VecEnv;

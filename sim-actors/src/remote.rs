@@ -15,7 +15,9 @@ use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Service};
 
 pub use hdmi_shared::sim::*;
 
-use crate::{CompiledMaze, VecEnv};
+use crate::locomotion::{Body, CompiledBody, LocomotionEnv};
+use crate::vec_env::Steppable;
+use crate::{CompiledMaze, Maze2dEnv, VecEnv};
 
 type Job = (Vec<u8>, mpsc::Sender<Vec<u8>>);
 
@@ -26,10 +28,79 @@ pub const MAX_BATCH: usize = 4096;
 /// steps its session every few milliseconds while it lives).
 const ABANDONED_AFTER: Duration = Duration::from_secs(30);
 
+/// A session's envs: a Maze2D map's or a locomotion body's.
+enum Batch {
+    Maze(VecEnv<Maze2dEnv>),
+    Body(VecEnv<LocomotionEnv>),
+}
+
+impl Batch {
+    /// Opens `open`'s envs; the answer is each env's first observation and target.
+    fn open(open: &OpenRequest) -> Result<(Self, Vec<f32>), String> {
+        let threads = open.threads.max(1);
+        if let Some(body) = Body::by_name(&open.env) {
+            if open.random_targets {
+                return Err(format!("random_targets is for Maze2D maps; {body} has no target"));
+            }
+            let compiled = CompiledBody::load(body).map_err(|e| e.to_string())?;
+            let env = VecEnv::locomotion(&compiled, open.batch, open.seed, threads);
+            let first = env.observations.clone();
+            return Ok((Batch::Body(env), first));
+        }
+        let compiled = CompiledMaze::by_name(&open.env).map_err(|e| e.to_string())?;
+        let mut env = VecEnv::with_threads(&compiled, open.batch, open.seed, threads);
+        let mut out = Vec::with_capacity(open.batch * (OBS_DIM + 2));
+        let first = env.observations.clone();
+        for (e, obs) in env.envs_mut().iter_mut().zip(first.chunks_exact(OBS_DIM)) {
+            if open.random_targets {
+                e.set_target(None);
+            }
+            let t = e.target();
+            out.extend_from_slice(obs);
+            out.extend_from_slice(&[t[0] as f32, t[1] as f32]);
+        }
+        Ok((Batch::Maze(env), out))
+    }
+
+    /// Steps with `actions` of `shape`; the answer's rows are [`EnvDims::step_width`] wide.
+    fn step(&mut self, shape: &[u64], actions: &[f32]) -> Result<Vec<f32>, String> {
+        match self {
+            Batch::Maze(env) => step_answer(env, shape, actions),
+            Batch::Body(env) => step_answer(env, shape, actions),
+        }
+    }
+}
+
+/// Steps `env` with `actions` (checked against its shape) and lays out the answer: per env the
+/// observation, reward, done, terminal and final observation.
+fn step_answer<E: Steppable>(
+    env: &mut VecEnv<E>,
+    shape: &[u64],
+    actions: &[f32],
+) -> Result<Vec<f32>, String> {
+    let (n, obs, act) = (env.len(), env.obs_dim(), env.act_dim());
+    if shape != [n as u64, act as u64] {
+        return Err(format!("actions of shape {shape:?}, the session needs [{n}, {act}]"));
+    }
+    env.actions.copy_from_slice(actions);
+    env.step();
+    let mut out = Vec::with_capacity(n * (2 * obs + 3));
+    for i in 0..n {
+        out.extend_from_slice(&env.observations[i * obs..(i + 1) * obs]);
+        out.extend_from_slice(&[env.rewards[i], env.dones[i].into(), env.terminals[i].into()]);
+        if env.dones[i] == 1 {
+            out.extend_from_slice(&env.final_observations[i * obs..(i + 1) * obs]);
+        } else {
+            out.extend(std::iter::repeat_n(0.0, obs));
+        }
+    }
+    Ok(out)
+}
+
 /// The sessions and the requests they answer.
 struct Sessions {
     /// Each session's key, when it was last used, and its envs.
-    envs: std::collections::BTreeMap<u64, (u64, Instant, VecEnv)>,
+    envs: std::collections::BTreeMap<u64, (u64, Instant, Batch)>,
     /// How long a session must go unused before another key may replace it (its client is
     /// presumed gone: a retried evaluation reopens its task's session).
     abandoned_after: Duration,
@@ -76,7 +147,7 @@ impl Sessions {
     }
 
     fn open(&mut self, open: &OpenRequest) -> Vec<u8> {
-        let held = |(key, used, _): &(u64, Instant, VecEnv)| {
+        let held = |(key, used, _): &(u64, Instant, Batch)| {
             *key != open.key && used.elapsed() < self.abandoned_after
         };
         if self.envs.get(&open.session).is_some_and(held) {
@@ -93,23 +164,13 @@ impl Sessions {
         if self.envs.len() >= MAX_SESSIONS && !self.envs.contains_key(&open.session) {
             return answer_error(&format!("this sim actor already holds {MAX_SESSIONS} sessions"));
         }
-        let compiled = match CompiledMaze::by_name(&open.env) {
-            Ok(c) => c,
-            Err(e) => return answer_error(&e.to_string()),
+        let (batch, out) = match Batch::open(open) {
+            Ok(opened) => opened,
+            Err(e) => return answer_error(&e),
         };
-        let mut env = VecEnv::with_threads(&compiled, open.batch, open.seed, open.threads.max(1));
-        let mut out = Vec::with_capacity(open.batch * STEP_WIDTH);
-        let first = env.observations.clone();
-        for (e, obs) in env.envs_mut().iter_mut().zip(first.chunks_exact(OBS_DIM)) {
-            if open.random_targets {
-                e.set_target(None);
-            }
-            let t = e.target();
-            out.extend_from_slice(obs);
-            out.extend_from_slice(&[t[0] as f32, t[1] as f32]);
-        }
-        self.envs.insert(open.session, (open.key, Instant::now(), env));
-        answer_ok(encode_f32(&[open.batch as u64, STEP_WIDTH as u64], &out))
+        let width = out.len() / open.batch;
+        self.envs.insert(open.session, (open.key, Instant::now(), batch));
+        answer_ok(encode_f32(&[open.batch as u64, width as u64], &out))
     }
 
     fn step(&mut self, id: u64, bulk: &[u8]) -> Vec<u8> {
@@ -121,21 +182,13 @@ impl Sessions {
             Ok(v) => v,
             Err(e) => return answer_error(&e.to_string()),
         };
-        if shape != [env.len() as u64, ACT_DIM as u64] {
-            return answer_error(&format!(
-                "actions of shape {shape:?}, the session needs [{}, {ACT_DIM}]",
-                env.len()
-            ));
+        match env.step(&shape, &actions) {
+            Ok(out) => {
+                let n = shape[0];
+                answer_ok(encode_f32(&[n, out.len() as u64 / n.max(1)], &out))
+            }
+            Err(e) => answer_error(&e),
         }
-        env.actions.copy_from_slice(&actions);
-        env.step();
-        let mut out = Vec::with_capacity(env.len() * STEP_WIDTH);
-        for i in 0..env.len() {
-            out.extend_from_slice(&env.observations[i * OBS_DIM..(i + 1) * OBS_DIM]);
-            out.push(env.rewards[i]);
-            out.push(f32::from(env.dones[i]));
-        }
-        answer_ok(encode_f32(&[env.len() as u64, STEP_WIDTH as u64], &out))
     }
 
     /// Answers the zenoh requests waiting (until the channel is empty or closed); returns how
@@ -236,8 +289,9 @@ mod tests {
             req.extend(serde_json::to_vec(&o).unwrap());
             req
         };
+        let maze = EnvDims::of("maze2d-umaze");
         let fixed = unframe(&topic, &sessions.answer(&open(7, false))).unwrap();
-        assert_eq!(fixed.len(), 2 * STEP_WIDTH);
+        assert_eq!(fixed.len(), 2 * maze.open_width());
         // umaze's fixed goal is cell (1, 1); the first observation is where the env was reset.
         let goal = CompiledMaze::by_name("maze2d-umaze").unwrap().maze.goal_xy();
         assert_eq!(&fixed[4..6], &[goal[0] as f32, goal[1] as f32]);
@@ -246,9 +300,43 @@ mod tests {
         let random = unframe(&topic, &sessions.answer(&open(8, true))).unwrap();
         assert_ne!(&random[4..6], &fixed[4..6], "a random target differs from the fixed goal");
         let out = unframe(&topic, &sessions.answer(&step(7, [2, 2], &[0.5, 0.0, 0.0, -0.5])));
-        assert_eq!(out.unwrap().len(), 2 * STEP_WIDTH);
+        assert_eq!(out.unwrap().len(), 2 * maze.step_width());
         let e = unframe(&topic, &sessions.answer(&step(7, [3, 2], &[0.0; 6]))).unwrap_err();
         assert!(e.to_string().contains("the session needs [2, 2]"), "{e}");
+        // A locomotion body: its own sizes, no target, and terminations flagged.
+        let hopper = OpenRequest {
+            env: "hopper".into(),
+            ..serde_json::from_slice(&open(6, false)[1..]).unwrap()
+        };
+        let req = |o: &OpenRequest| Op::Open.request(serde_json::to_vec(o).unwrap());
+        let dims = EnvDims::of("hopper");
+        let first = unframe(&topic, &sessions.answer(&req(&hopper))).unwrap();
+        assert_eq!((first.len(), dims.target), (2 * 11, 0));
+        let mut ended = false;
+        for _ in 0..200 {
+            let out = unframe(
+                &topic,
+                &sessions.answer(&step(6, [2, 3], &[1.0, -1.0, 1.0, 1.0, -1.0, 1.0])),
+            )
+            .unwrap();
+            assert_eq!(out.len(), 2 * dims.step_width());
+            let row = &out[..dims.step_width()];
+            if row[12] == 1.0 {
+                assert_eq!(row[13], 1.0, "a falling hopper ends in a terminal state");
+                assert!(row[14..].iter().any(|&v| v != 0.0), "the last observation is sent");
+                ended = true;
+                break;
+            }
+        }
+        assert!(ended, "the hopper falls within 200 steps of bang-bang actions");
+        let e = unframe(&topic, &sessions.answer(&step(6, [2, 2], &[0.0; 4]))).unwrap_err();
+        assert!(e.to_string().contains("the session needs [2, 3]"), "{e}");
+        let targets = OpenRequest { random_targets: true, ..hopper.clone() };
+        let e = unframe(&topic, &sessions.answer(&req(&targets))).unwrap_err();
+        assert!(e.to_string().contains("random_targets is for Maze2D maps"), "{e}");
+        let close6 =
+            [vec![2u8], 6u64.to_le_bytes().to_vec(), 60u64.to_le_bytes().to_vec()].concat();
+        assert!(unframe(&topic, &sessions.answer(&close6)).is_ok());
         // A batch or a thread count past what a host can hold is refused, naming the bound.
         let huge = OpenRequest {
             batch: MAX_BATCH + 1,
@@ -285,7 +373,6 @@ mod tests {
         // Once unused for long enough, its client is presumed gone: a retry may take it over.
         sessions.abandoned_after = Duration::ZERO;
         let retry = OpenRequest { key: 70, ..intruder.clone() };
-        let req = |o: &OpenRequest| Op::Open.request(serde_json::to_vec(o).unwrap());
         assert!(unframe(&topic, &sessions.answer(&req(&intruder))).is_ok());
         assert!(unframe(&topic, &sessions.answer(&req(&retry))).is_ok());
         sessions.abandoned_after = Duration::from_secs(3600);

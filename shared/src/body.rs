@@ -1,0 +1,203 @@
+//! D4RL's locomotion bodies (Hopper, HalfCheetah, Walker2d): the facts that the sim actors, which
+//! simulate them (`hdmi_sim::locomotion`), and the learners and datasets, which size networks and
+//! check files by them, agree on. Values are gym's v2/v3 classes that D4RL's v2 datasets were
+//! collected on (reference/locomotion.md §2), which gymnasium's v4 classes keep.
+
+use serde::{Deserialize, Serialize};
+
+/// Episodes end at this many steps (gym's `TimeLimit`, D4RL's `max_episode_steps`).
+pub const TIME_LIMIT: usize = 1000;
+
+/// Hopper and Walker2d clip each velocity to this in their observations.
+pub const OBS_SPEED_CLIP: f64 = 10.0;
+
+/// One of D4RL's locomotion bodies.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Body {
+    /// One-legged hopper: 11 observations, 3 actions.
+    Hopper,
+    /// Planar cheetah: 17 observations, 6 actions, never terminates.
+    #[serde(rename = "halfcheetah")]
+    HalfCheetah,
+    /// Planar biped: 17 observations, 6 actions.
+    Walker2d,
+}
+
+/// How a body's reset perturbs the model's initial state.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ResetNoise {
+    /// qpos and qvel each + U(−scale, scale) (Hopper, Walker2d).
+    Uniform(f64),
+    /// qpos + U(−scale, scale), qvel + scale·N(0, 1) (HalfCheetah).
+    UniformThenNormal(f64),
+}
+
+impl Body {
+    /// Every body, in D4RL's order.
+    pub const ALL: [Body; 3] = [Body::HalfCheetah, Body::Hopper, Body::Walker2d];
+
+    /// The env name (`hdmi env list`, dataset names `NAME-medium-v2`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Body::Hopper => "hopper",
+            Body::HalfCheetah => "halfcheetah",
+            Body::Walker2d => "walker2d",
+        }
+    }
+
+    /// The body of an env name (`hopper`, `halfcheetah`, `walker2d`).
+    pub fn by_name(name: &str) -> Option<Body> {
+        Self::ALL.into_iter().find(|b| b.name() == name)
+    }
+
+    /// gymnasium's model file.
+    pub fn model_file(self) -> &'static str {
+        match self {
+            Body::Hopper => "hopper.xml",
+            Body::HalfCheetah => "half_cheetah.xml",
+            Body::Walker2d => "walker2d.xml",
+        }
+    }
+
+    /// MuJoCo steps per env step (gym's `frame_skip`).
+    pub fn frame_skip(self) -> usize {
+        match self {
+            Body::Hopper | Body::Walker2d => 4,
+            Body::HalfCheetah => 5,
+        }
+    }
+
+    /// (nq, nv, nu) of the model file.
+    pub fn model_dims(self) -> (usize, usize, usize) {
+        match self {
+            Body::Hopper => (6, 6, 3),
+            Body::HalfCheetah | Body::Walker2d => (9, 9, 6),
+        }
+    }
+
+    /// Observation size: qpos without x, then qvel.
+    pub fn obs_dim(self) -> usize {
+        let (nq, nv, _) = self.model_dims();
+        nq - 1 + nv
+    }
+
+    /// Action size.
+    pub fn act_dim(self) -> usize {
+        self.model_dims().2
+    }
+
+    /// Weight of Σa² in the reward.
+    pub fn ctrl_cost_weight(self) -> f64 {
+        match self {
+            Body::Hopper | Body::Walker2d => 1e-3,
+            Body::HalfCheetah => 0.1,
+        }
+    }
+
+    /// Reward paid every step (gym v2/v3/v4 pay it whether or not the step is healthy, since an
+    /// unhealthy step ends the episode).
+    pub fn healthy_reward(self) -> f64 {
+        match self {
+            Body::Hopper | Body::Walker2d => 1.0,
+            Body::HalfCheetah => 0.0,
+        }
+    }
+
+    /// Whether observations clip velocities to ±[`OBS_SPEED_CLIP`].
+    pub fn clips_observed_velocity(self) -> bool {
+        matches!(self, Body::Hopper | Body::Walker2d)
+    }
+
+    /// The reset perturbation.
+    pub fn reset_noise(self) -> ResetNoise {
+        match self {
+            Body::Hopper | Body::Walker2d => ResetNoise::Uniform(5e-3),
+            Body::HalfCheetah => ResetNoise::UniformThenNormal(0.1),
+        }
+    }
+
+    /// Whether the state is inside the body's healthy range (gym v4's `is_healthy`; comparisons
+    /// written so that a NaN is unhealthy, as numpy's are).
+    pub fn is_healthy(self, qpos: &[f64], qvel: &[f64]) -> bool {
+        let (z, angle) = (qpos[1], qpos[2]);
+        match self {
+            Body::Hopper => {
+                let in_range = |v: &f64| -100.0 < *v && *v < 100.0;
+                qpos[2..].iter().all(in_range)
+                    && qvel.iter().all(in_range)
+                    && 0.7 < z
+                    && -0.2 < angle
+                    && angle < 0.2
+            }
+            Body::Walker2d => 0.8 < z && z < 2.0 && -1.0 < angle && angle < 1.0,
+            Body::HalfCheetah => true,
+        }
+    }
+
+    /// D4RL's published REF_MIN / REF_MAX (`d4rl/infos.py`), shared by every dataset of the body.
+    pub fn ref_scores(self) -> crate::score::RefScores {
+        let (min, max) = match self {
+            Body::Hopper => (-20.272305, 3234.3),
+            Body::HalfCheetah => (-280.178953, 12135.0),
+            Body::Walker2d => (1.629008, 4592.3),
+        };
+        crate::score::RefScores { min, max }
+    }
+}
+
+impl std::fmt::Display for Body {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn healthy_ranges_are_gyms_and_a_nan_is_unhealthy() {
+        // Hopper: qpos (x, z, θ, three joints), qvel (6).
+        let standing = [0.0, 1.25, 0.0, 0.0, 0.0, 0.0];
+        let still = [0.0; 6];
+        assert!(Body::Hopper.is_healthy(&standing, &still));
+        let low = [0.0, 0.7, 0.0, 0.0, 0.0, 0.0];
+        assert!(!Body::Hopper.is_healthy(&low, &still), "z must exceed 0.7");
+        let tilted = [0.0, 1.25, 0.2, 0.0, 0.0, 0.0];
+        assert!(!Body::Hopper.is_healthy(&tilted, &still), "|θ| must stay under 0.2");
+        let spinning = [0.0, 0.0, 0.0, 0.0, 0.0, 100.0];
+        assert!(!Body::Hopper.is_healthy(&standing, &spinning), "|s[2:]| must stay under 100");
+        let mut far = standing;
+        far[0] = 1e6;
+        assert!(Body::Hopper.is_healthy(&far, &still), "x is not checked");
+        let nan = [0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0];
+        assert!(!Body::Hopper.is_healthy(&nan, &still));
+        // Walker2d: 0.8 < z < 2 and |θ| < 1; its velocities are not checked.
+        let w = |z: f64, angle: f64| {
+            let mut q = [0.0; 9];
+            (q[1], q[2]) = (z, angle);
+            Body::Walker2d.is_healthy(&q, &[1e3; 9])
+        };
+        assert!(
+            w(1.25, 0.9) && !w(0.8, 0.0) && !w(2.0, 0.0) && !w(1.25, -1.0) && !w(f64::NAN, 0.0)
+        );
+        assert!(Body::HalfCheetah.is_healthy(&[f64::NAN; 9], &[f64::NAN; 9]));
+    }
+
+    #[test]
+    fn names_sizes_and_d4rl_ref_scores() {
+        let sizes: Vec<_> =
+            Body::ALL.iter().map(|b| (b.name(), b.obs_dim(), b.act_dim())).collect();
+        assert_eq!(sizes, [("halfcheetah", 17, 6), ("hopper", 11, 3), ("walker2d", 17, 6)]);
+        for b in Body::ALL {
+            assert_eq!(Body::by_name(b.name()), Some(b));
+            let json = serde_json::to_string(&b).unwrap();
+            assert_eq!(json, format!("\"{}\"", b.name()));
+            assert_eq!(b.ref_scores().normalize(b.ref_scores().max), 100.0);
+        }
+        assert_eq!(Body::by_name("ant"), None);
+        // d4rl/infos.py: hopper REF_MIN −20.272305, REF_MAX 3234.3.
+        assert!((Body::Hopper.ref_scores().normalize(1607.0138) - 50.0).abs() < 1e-3);
+    }
+}
