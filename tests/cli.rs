@@ -62,7 +62,8 @@ fn generated_datasets_replay_in_mujoco_python() {
         std::fs::write(&xml, ok(&["env", "xml", env])).unwrap();
         let list: serde_json::Value =
             serde_json::from_str(&ok(&["env", "list", "--json"])).unwrap();
-        let goal = &list.as_array().unwrap().iter().find(|m| m["name"] == env).unwrap()["goal"];
+        let maps = list["maps"].as_array().unwrap();
+        let goal = &maps.iter().find(|m| m["name"] == env).unwrap()["goal"];
         let rust = dir.path().join(format!("{env}.replay"));
         let replayed = ok(&[
             "dataset",
@@ -131,7 +132,30 @@ fn generate_then_info() {
 #[test]
 fn env_commands() {
     let list: serde_json::Value = serde_json::from_str(&ok(&["env", "list", "--json"])).unwrap();
-    assert_eq!(list.as_array().unwrap().len(), 20);
+    assert_eq!(list["maps"].as_array().unwrap().len(), 20);
+    let bodies: Vec<_> = list["locomotion"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| (b["name"].as_str().unwrap(), b["observations"].as_u64(), b["dt"].as_f64()))
+        .collect();
+    assert_eq!(
+        bodies,
+        [
+            ("halfcheetah", Some(17), Some(0.05)),
+            ("hopper", Some(11), Some(0.008)),
+            ("walker2d", Some(17), Some(0.008))
+        ]
+    );
+    assert_eq!(list["locomotion"][1]["d4rl"]["min"], -20.272305);
+    let hopper: serde_json::Value =
+        serde_json::from_str(&ok(&["env", "ref-scores", "hopper", "--episodes", "5", "--json"]))
+            .unwrap();
+    assert_eq!(
+        (hopper[0]["body"].as_str(), hopper[0]["random"]["episodes"].as_u64()),
+        (Some("hopper"), Some(5))
+    );
+    assert_eq!(hopper[0]["d4rl"]["max"], 3234.3);
     let xml = ok(&["env", "xml", "maze2d-umaze"]);
     assert!(
         xml.contains(r#"timestep="0.01""#)

@@ -275,6 +275,29 @@ impl LocomotionEnv {
     }
 }
 
+/// The undiscounted returns of `episodes` episodes of the uniform-random policy (actions
+/// U(−1, 1)), each to its end (a fall or the time limit): the random-policy anchor that D4RL's
+/// REF_MIN stands for.
+pub fn random_policy_returns(compiled: &CompiledBody, episodes: usize, seed: u64) -> Vec<f64> {
+    let mut env = LocomotionEnv::with_rng(compiled, crate::env::seeded_rng(seed, 0));
+    let mut actions = crate::env::seeded_rng(seed, 1);
+    let mut action = vec![0.0; compiled.body.act_dim()];
+    (0..episodes)
+        .map(|_| {
+            env.reset();
+            let mut total = 0.0;
+            loop {
+                action.iter_mut().for_each(|a| *a = actions.random_range(-1.0..1.0));
+                let t = env.step(&action);
+                total += t.reward;
+                if t.terminated || t.truncated {
+                    return total;
+                }
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -390,6 +413,17 @@ mod tests {
                 (std / vel_std - 1.0).abs() < 0.03,
                 "{body}: velocity std {std}, want {vel_std}"
             );
+        }
+    }
+
+    #[test]
+    fn random_play_scores_near_d4rl_ref_min() {
+        // The random policy stands still or falls: its normalized score is near 0 on every body.
+        for body in Body::ALL {
+            let returns = random_policy_returns(&compiled(body), 20, 0);
+            let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+            let score = body.ref_scores().normalize(mean);
+            assert!(score.abs() < 5.0, "{body}: random play scores {score:.2} ({mean:.1})");
         }
     }
 

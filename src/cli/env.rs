@@ -1,8 +1,9 @@
-//! `hdmi env …`: the Maze2D maps.
+//! `hdmi env …`: the Maze2D maps and the locomotion bodies.
 
 use anyhow::Result;
 use clap::Subcommand;
-use hdmi_sim::ref_scores::{self, Measurement, RefScores};
+use hdmi_sim::locomotion::{self, Body, CompiledBody};
+use hdmi_sim::ref_scores::{self, Measurement, RefScores, ReturnStats};
 use hdmi_sim::{CompiledMaze, Maze};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -10,7 +11,7 @@ use serde::Serialize;
 /// `hdmi env` subcommands.
 #[derive(Subcommand)]
 pub enum EnvCommand {
-    /// List the maps with sizes, time limits and reference scores.
+    /// List the maps and the locomotion bodies with sizes, time limits and reference scores.
     List {
         /// Print JSON instead of a table.
         #[arg(long)]
@@ -22,9 +23,9 @@ pub enum EnvCommand {
         name: String,
     },
     /// Measure REF_MIN (random policy), REF_MAX (D4RL's controller recipe) and the re-planning
-    /// expert, beside D4RL's published values.
+    /// expert of a map, or the random policy of a locomotion body, beside D4RL's published values.
     RefScores {
-        /// Map name, or `all` for every map.
+        /// Map or body name, or `all` for every map and body.
         name: String,
         /// Episodes per policy (D4RL: 100).
         #[arg(long, default_value_t = 100, value_parser = super::at_least_one)]
@@ -69,7 +70,42 @@ struct MapRow {
     ours_expert: Option<f64>,
 }
 
+/// A locomotion body in `hdmi env list`.
+#[derive(Serialize)]
+struct BodyRow {
+    name: &'static str,
+    model_file: &'static str,
+    observations: usize,
+    actions: usize,
+    /// Seconds per env step.
+    dt: f64,
+    time_limit: usize,
+    /// D4RL's published REF_MIN / REF_MAX.
+    d4rl: RefScores,
+}
+
+/// `hdmi env list --json`.
+#[derive(Serialize)]
+struct EnvList {
+    maps: Vec<MapRow>,
+    locomotion: Vec<BodyRow>,
+}
+
 fn list(json: bool) -> Result<()> {
+    let bodies = Body::ALL
+        .into_iter()
+        .map(|body| {
+            Ok(BodyRow {
+                name: body.name(),
+                model_file: body.model_file(),
+                observations: body.obs_dim(),
+                actions: body.act_dim(),
+                dt: CompiledBody::load(body)?.dt,
+                time_limit: locomotion::TIME_LIMIT,
+                d4rl: body.ref_scores(),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
     let rows: Vec<MapRow> = Maze::all()
         .into_iter()
         .map(|m| MapRow {
@@ -88,7 +124,7 @@ fn list(json: bool) -> Result<()> {
         })
         .collect();
     if json {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        println!("{}", serde_json::to_string_pretty(&EnvList { maps: rows, locomotion: bodies })?);
         return Ok(());
     }
     let fmt = |s: Option<RefScores>| {
@@ -121,7 +157,22 @@ fn list(json: bool) -> Result<()> {
         );
     }
     println!(
-        "\nScores normalize as 100 × (return − min) / (max − min): D4RL's values where D4RL has the map, ours otherwise."
+        "\n{:<26} {:>7} {:>7} {:>6} {:>6} {:>24}",
+        "locomotion body", "obs", "actions", "dt", "limit", "D4RL min / max"
+    );
+    for b in &bodies {
+        println!(
+            "{:<26} {:>7} {:>7} {:>6} {:>6} {:>24}",
+            b.name,
+            b.observations,
+            b.actions,
+            b.dt,
+            b.time_limit,
+            format!("{} / {}", b.d4rl.min, b.d4rl.max)
+        );
+    }
+    println!(
+        "\nScores normalize as 100 × (return − min) / (max − min): D4RL's values where D4RL has the map or body, ours otherwise."
     );
     Ok(())
 }
@@ -135,8 +186,41 @@ struct MeasuredRow {
     expert_normalized: Option<f64>,
 }
 
+/// A locomotion body's random policy in `hdmi env ref-scores`.
+#[derive(Serialize)]
+struct BodyMeasurement {
+    body: Body,
+    random: ReturnStats,
+    d4rl: RefScores,
+    /// The random policy's mean return on D4RL's scale.
+    random_normalized: f64,
+}
+
+fn measure_bodies(bodies: &[Body], episodes: usize, seed: u64) -> Result<Vec<BodyMeasurement>> {
+    bodies
+        .iter()
+        .map(|&body| {
+            let compiled = CompiledBody::load(body)?;
+            let random =
+                ReturnStats::of(&locomotion::random_policy_returns(&compiled, episodes, seed));
+            let d4rl = body.ref_scores();
+            Ok(BodyMeasurement {
+                body,
+                random,
+                d4rl,
+                random_normalized: d4rl.normalize(random.mean),
+            })
+        })
+        .collect()
+}
+
 fn measure(name: &str, episodes: usize, seed: u64, json: bool) -> Result<()> {
-    let mazes = if name == "all" { Maze::all() } else { vec![Maze::by_name(name)?] };
+    let (mazes, bodies) = match (name, Body::by_name(name)) {
+        ("all", _) => (Maze::all(), Body::ALL.to_vec()),
+        (_, Some(body)) => (Vec::new(), vec![body]),
+        _ => (vec![Maze::by_name(name)?], Vec::new()),
+    };
+    let bodies = measure_bodies(&bodies, episodes, seed)?;
     let mut progress = crate::progress::Progress::new("ref-scores", mazes.len() as u64, "maps");
     let done = std::sync::atomic::AtomicU64::new(0);
     let progress_lock = std::sync::Mutex::new(&mut progress);
@@ -162,7 +246,11 @@ fn measure(name: &str, episodes: usize, seed: u64, json: bool) -> Result<()> {
     progress.finish();
     let rows: Vec<MeasuredRow> = results.into_iter().collect::<Result<_>>()?;
     if json {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        // One array: the maps' rows, then the bodies' (told apart by `map` / `body`).
+        let mut all: Vec<serde_json::Value> =
+            rows.iter().map(serde_json::to_value).collect::<Result<_, _>>()?;
+        all.extend(bodies.iter().map(serde_json::to_value).collect::<Result<Vec<_>, _>>()?);
+        println!("{}", serde_json::to_string_pretty(&all)?);
         return Ok(());
     }
     println!("{episodes} episodes per policy, env seed {seed}; mean return ± standard error");
@@ -183,6 +271,22 @@ fn measure(name: &str, episodes: usize, seed: u64, json: bool) -> Result<()> {
             d(r.d4rl.map(|s| s.max)),
             pm(m.replanning_expert),
             d(r.expert_normalized),
+        );
+    }
+    if !bodies.is_empty() {
+        println!(
+            "\n{:<26} {:>20} {:>12} {:>12} {:>12}",
+            "body", "random policy ours", "D4RL min", "D4RL max", "normalized"
+        );
+    }
+    for b in &bodies {
+        println!(
+            "{:<26} {:>20} {:>12} {:>12} {:>12.2}",
+            b.body.name(),
+            format!("{:.2} ± {:.2}", b.random.mean, b.random.stderr),
+            b.d4rl.min,
+            b.d4rl.max,
+            b.random_normalized
         );
     }
     Ok(())
