@@ -612,6 +612,37 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
         let e = client.step(&[0.0; 3]).unwrap_err().to_string();
         assert!(e.contains("encode") || e.contains("needs") || e.contains("shape"), "{e}");
     }
+    // A locomotion body on both routes: its own sizes, and the episode ends (a fall) flagged as
+    // terminal with the fallen body's last observation, as a local vector env has them.
+    let hopper = OpenRequest { session: 2, env: "hopper".into(), ..open.clone() };
+    let body = hdmi_sim::locomotion::CompiledBody::load(hdmi_sim::Body::Hopper).unwrap();
+    let actions: Vec<Vec<f32>> =
+        (0..120).map(|t| (0..24).map(|i| (((t * 24 + i) as f32) * 0.61).sin()).collect()).collect();
+    for route in [Route::SharedMemory, Route::Network] {
+        let (mut client, first) =
+            SimClient::open(route, "t6-sim", Some((bus.clone(), rt.handle().clone())), &hopper)
+                .unwrap();
+        assert_eq!((client.dims().obs, client.dims().act, first.targets.len()), (11, 3, 0));
+        let mut local = hdmi_sim::VecEnv::locomotion(&body, 8, 3, 1);
+        assert_eq!(first.observations, local.observations, "{route:?}: reset observations");
+        let mut falls = 0;
+        for a in &actions {
+            let remote = client.step(a).unwrap();
+            local.actions.copy_from_slice(a);
+            local.step();
+            assert_eq!(remote.observations, local.observations, "{route:?}");
+            assert_eq!(remote.rewards, local.rewards, "{route:?}");
+            let flags = |v: &[u8]| v.iter().map(|&d| d == 1).collect::<Vec<_>>();
+            assert_eq!(remote.terminals, flags(&local.terminals), "{route:?}");
+            assert_eq!(remote.dones, flags(&local.dones), "{route:?}");
+            for (i, _) in remote.dones.iter().enumerate().filter(|(_, d)| **d) {
+                let row = i * 11..(i + 1) * 11;
+                assert_eq!(remote.final_observations[row.clone()], local.final_observations[row]);
+            }
+            falls += remote.terminals.iter().filter(|&&t| t).count();
+        }
+        assert!(falls >= 8, "{route:?}: every hopper falls in 120 steps ({falls} falls)");
+    }
     let deadline = Instant::now() + Duration::from_secs(20);
     while !other.logs().contains("sim-actor t6-sim connected to") {
         assert!(
