@@ -97,6 +97,66 @@ fn generated_datasets_replay_in_mujoco_python() {
     }
 }
 
+/// Users' real D4RL locomotion files: a file in D4RL's v2 layout written by h5py (metadata
+/// strings and policy weights included) is read, checked against its body, and its episode
+/// returns match numpy's statistics of the same file; foreign, inconsistent and truncated files
+/// are refused, each naming what is wrong.
+#[test]
+fn d4rl_locomotion_files_from_h5py_are_read_checked_and_summarized() {
+    let dir = tempfile::tempdir().unwrap();
+    let script =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference/write_d4rl_locomotion.py");
+    let write = |fault: &str| {
+        let path = dir.path().join(format!("hopper-{fault}.hdf5"));
+        let out = Command::new(python())
+            .arg(&script)
+            .args(["--body", "hopper", "--rows", "6000", "--fault", fault, "--out"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let numpy: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        (path.to_str().unwrap().to_owned(), numpy)
+    };
+    let (good, numpy) = write("none");
+    let info: serde_json::Value =
+        serde_json::from_str(&ok(&["dataset", "info", &good, "--env", "hopper", "--json"]))
+            .unwrap();
+    assert_eq!(info["body"], "hopper");
+    assert_eq!(info["returns"]["episodes"], numpy["episodes"]);
+    for scale in ["raw", "normalized"] {
+        for stat in ["mean", "std", "min", "p25", "median", "p75", "max"] {
+            let (ours, theirs) = (&info["returns"][scale][stat], &numpy[scale][stat]);
+            let (ours, theirs) = (ours.as_f64().unwrap(), theirs.as_f64().unwrap());
+            assert!(
+                (ours - theirs).abs() < 1e-6 * theirs.abs().max(1.0),
+                "{scale} {stat}: {ours} vs numpy {theirs}"
+            );
+        }
+    }
+    let keys: Vec<_> =
+        info["keys"].as_array().unwrap().iter().map(|k| k[0].as_str().unwrap()).collect();
+    assert!(
+        keys.contains(&"next_observations") && keys.contains(&"infos/action_log_probs"),
+        "{keys:?}"
+    );
+    let text = ok(&["dataset", "info", &good, "--env", "hopper"]);
+    assert!(text.contains("hopper episode returns over") && text.contains("normalized"), "{text}");
+
+    let (foreign, _) = write("foreign");
+    let e = fails(&["dataset", "info", &foreign, "--env", "hopper"]);
+    assert!(e.contains("`observations`") && e.contains("for hopper"), "{e}");
+    let (both, _) = write("both-flags");
+    let e = fails(&["dataset", "info", &both, "--env", "hopper"]);
+    assert!(e.contains("set in both `terminals` and `timeouts`"), "{e}");
+    let (no_next, _) = write("no-next");
+    let e = fails(&["dataset", "info", &no_next, "--env", "hopper"]);
+    assert!(e.contains("missing key `next_observations`"), "{e}");
+    let (truncated, _) = write("truncated");
+    let e = fails(&["dataset", "info", &truncated, "--env", "hopper"]);
+    assert!(e.contains(&truncated), "{e}");
+}
+
 #[test]
 fn generate_then_info() {
     let dir = tempfile::tempdir().unwrap();

@@ -22,6 +22,9 @@ use crate::error::{Error, Result};
 
 /// The keys every D4RL-layout file must have, as said in error messages.
 const REQUIRED_KEYS: &str = "observations, actions, rewards, terminals";
+/// The keys a locomotion file needs (D4RL's v2 layout; `infos/*` and `metadata/*` are optional).
+const LOCOMOTION_KEYS: &str =
+    "observations, actions, next_observations, rewards, terminals, timeouts";
 
 /// The first bytes of every HDF5 file without a user block.
 const HDF5_SIGNATURE: [u8; 8] = [0x89, b'H', b'D', b'F', b'\r', b'\n', 0x1a, b'\n'];
@@ -99,6 +102,11 @@ pub struct D4rlDataset {
     pub qpos: Option<Rows>,
     /// `infos/qvel` (N, nv): the simulator's generalized velocities at this row.
     pub qvel: Option<Rows>,
+    /// `next_observations` (N, S): the observation each row's action led to (D4RL's locomotion
+    /// files; at an episode's last row, that episode's final observation).
+    pub next_observations: Option<Rows>,
+    /// `infos/action_log_probs` (N,): the log-density of each action under the policy that took it.
+    pub action_log_probs: Option<Vec<f32>>,
 }
 
 /// How a dataset's stream of rows is cut into episodes.
@@ -174,9 +182,10 @@ impl D4rlDataset {
         if let Some(t) = &self.timeouts {
             lens.push(("timeouts", t.len()));
         }
-        for (key, rows) in
-            [("infos/goal", &self.goals), ("infos/qpos", &self.qpos), ("infos/qvel", &self.qvel)]
-        {
+        if let Some(p) = &self.action_log_probs {
+            lens.push(("infos/action_log_probs", p.len()));
+        }
+        for (key, rows) in self.optional_rows() {
             if let Some(r) = rows {
                 lens.push((key, r.len()));
             }
@@ -187,6 +196,63 @@ impl D4rlDataset {
                     "`{key}` has {len} rows, `rewards` has {n}"
                 )));
             }
+        }
+        Ok(())
+    }
+
+    /// The optional 2-D keys with their rows, in D4RL order.
+    fn optional_rows(&self) -> [(&'static str, &Option<Rows>); 4] {
+        [
+            ("next_observations", &self.next_observations),
+            ("infos/goal", &self.goals),
+            ("infos/qpos", &self.qpos),
+            ("infos/qvel", &self.qvel),
+        ]
+    }
+
+    /// Checks the dataset against a locomotion body, as D4RL's v2 files of that body are laid
+    /// out: `observations` and `next_observations` of the body's observation size, `actions` of
+    /// its action size, `infos/qpos` and `infos/qvel` (where present) of its joints, and
+    /// `timeouts` present and never set on a row whose `terminals` is set. `path` names the file
+    /// in the errors.
+    pub fn check_body(&self, body: crate::body::Body, path: &Path) -> Result<()> {
+        let (nq, nv, _) = body.model_dims();
+        let bad_shape = |key: &str, width: usize, rows: &Rows| Error::BadShape {
+            path: path.to_owned(),
+            key: key.to_owned(),
+            expected: format!("({}, {width}) for {body}", rows.len()),
+            found: vec![rows.len(), rows.width],
+        };
+        let missing = |key: &str| Error::MissingKey {
+            path: path.to_owned(),
+            key: key.to_owned(),
+            required: LOCOMOTION_KEYS,
+        };
+        let next = self.next_observations.as_ref().ok_or_else(|| missing("next_observations"))?;
+        for (key, rows, width) in [
+            ("observations", &self.observations, body.obs_dim()),
+            ("next_observations", next, body.obs_dim()),
+            ("actions", &self.actions, body.act_dim()),
+        ] {
+            if rows.width != width {
+                return Err(bad_shape(key, width, rows));
+            }
+        }
+        for (key, rows, width) in [("infos/qpos", &self.qpos, nq), ("infos/qvel", &self.qvel, nv)] {
+            if let Some(rows) = rows.as_ref().filter(|r| r.width != width) {
+                return Err(bad_shape(key, width, rows));
+            }
+        }
+        let timeouts = self.timeouts.as_ref().ok_or_else(|| missing("timeouts"))?;
+        if let Some(row) = self.terminals.iter().zip(timeouts).position(|(t, o)| *t && *o) {
+            return Err(Error::BadValue {
+                path: path.to_owned(),
+                key: "timeouts".into(),
+                problem: format!(
+                    "row {row} is set in both `terminals` and `timeouts` (a D4RL episode ends \
+                     one way: a terminal state or the time limit)"
+                ),
+            });
         }
         Ok(())
     }
@@ -275,7 +341,11 @@ impl D4rlDataset {
             move |e: hdf5::Error| Error::Hdf5 { path, key, message: e.to_string() }
         };
         let file = hdf5::File::create(tmp).map_err(h5(None))?;
-        let infos = if self.goals.is_some() || self.qpos.is_some() || self.qvel.is_some() {
+        let infos = if self.goals.is_some()
+            || self.qpos.is_some()
+            || self.qvel.is_some()
+            || self.action_log_probs.is_some()
+        {
             Some(file.create_group("infos").map_err(h5(Some("infos")))?)
         } else {
             None
@@ -296,11 +366,17 @@ impl D4rlDataset {
             ds.write_raw(rows.data.as_slice()).map_err(h5(Some(key)))
         };
         let write_vec = |key: &str, values: &[f32]| -> Result<()> {
-            let ds = file
+            let (group, name) = match key.strip_prefix("infos/") {
+                Some(name) => {
+                    (infos.as_ref().expect("infos group exists when an infos key is set"), name)
+                }
+                None => (&*file, key),
+            };
+            let ds = group
                 .new_dataset::<f32>()
                 .shape([values.len()])
                 .deflate(4)
-                .create(key)
+                .create(name)
                 .map_err(h5(Some(key)))?;
             ds.write_raw(values).map_err(h5(Some(key)))
         };
@@ -320,9 +396,10 @@ impl D4rlDataset {
         if let Some(t) = &self.timeouts {
             write_flags("timeouts", t)?;
         }
-        for (key, rows) in
-            [("infos/goal", &self.goals), ("infos/qpos", &self.qpos), ("infos/qvel", &self.qvel)]
-        {
+        if let Some(p) = &self.action_log_probs {
+            write_vec("infos/action_log_probs", p)?;
+        }
+        for (key, rows) in self.optional_rows() {
             if let Some(r) = rows {
                 write_rows(key, r)?;
             }
@@ -352,6 +429,10 @@ impl D4rlDataset {
         let goals = reader.optional("infos/goal", |key| reader.rows(key, Some(n)))?;
         let qpos = reader.optional("infos/qpos", |key| reader.rows(key, Some(n)))?;
         let qvel = reader.optional("infos/qvel", |key| reader.rows(key, Some(n)))?;
+        let next_observations =
+            reader.optional("next_observations", |key| reader.rows(key, Some(n)))?;
+        let action_log_probs =
+            reader.optional("infos/action_log_probs", |key| reader.column(key, n))?;
 
         for (key, rows) in [("observations", &observations), ("actions", &actions)] {
             if let Some(i) = rows.data.iter().position(|v| !v.is_finite()) {
@@ -359,8 +440,18 @@ impl D4rlDataset {
                 return Err(reader.bad_value(key, &format!("non-finite value at row {row}")));
             }
         }
-        let dataset =
-            Self { observations, actions, rewards, terminals, timeouts, goals, qpos, qvel };
+        let dataset = Self {
+            observations,
+            actions,
+            rewards,
+            terminals,
+            timeouts,
+            goals,
+            qpos,
+            qvel,
+            next_observations,
+            action_log_probs,
+        };
         dataset.check_consistent()?;
         Ok(dataset)
     }
@@ -371,16 +462,98 @@ impl D4rlDataset {
         if self.timeouts.is_some() {
             keys.push("timeouts");
         }
-        for (key, present) in [
-            ("infos/goal", self.goals.is_some()),
-            ("infos/qpos", self.qpos.is_some()),
-            ("infos/qvel", self.qvel.is_some()),
-        ] {
-            if present {
-                keys.push(key);
-            }
+        if self.action_log_probs.is_some() {
+            keys.push("infos/action_log_probs");
         }
+        keys.extend(self.optional_rows().into_iter().filter(|(_, r)| r.is_some()).map(|(k, _)| k));
         keys
+    }
+}
+
+/// The spread of a dataset's episode returns, raw and on D4RL's normalized scale.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct ReturnSpread {
+    /// Episodes that ended (a terminal state or a timeout); the unfinished tail is left out.
+    pub episodes: usize,
+    /// Mean, standard deviation, minimum, quartiles and maximum of the raw returns.
+    pub raw: Quantiles,
+    /// The same on the normalized scale.
+    pub normalized: Quantiles,
+}
+
+/// Mean, standard deviation and order statistics of some values.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Quantiles {
+    /// Mean.
+    pub mean: f64,
+    /// Standard deviation (n − 1).
+    pub std: f64,
+    /// Smallest.
+    pub min: f64,
+    /// 25th percentile.
+    pub p25: f64,
+    /// Median.
+    pub median: f64,
+    /// 75th percentile.
+    pub p75: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+impl Quantiles {
+    /// Of `values` (not empty); percentiles by linear interpolation, as numpy's default.
+    pub fn of(values: &[f64]) -> Self {
+        let mut v = values.to_vec();
+        v.sort_by(f64::total_cmp);
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+        let at = |q: f64| {
+            let pos = q * (n - 1.0);
+            let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+            v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
+        };
+        Self {
+            mean,
+            std: var.sqrt(),
+            min: v[0],
+            p25: at(0.25),
+            median: at(0.5),
+            p75: at(0.75),
+            max: v[v.len() - 1],
+        }
+    }
+
+    fn map(self, f: impl Fn(f64) -> f64) -> Self {
+        Self {
+            mean: f(self.mean),
+            std: self.std,
+            min: f(self.min),
+            p25: f(self.p25),
+            median: f(self.median),
+            p75: f(self.p75),
+            max: f(self.max),
+        }
+    }
+}
+
+impl D4rlDataset {
+    /// The undiscounted return of every episode that ended (by the stored flags), normalized
+    /// with `scores`; `None` when no episode ended.
+    pub fn episode_returns(&self, scores: crate::score::RefScores) -> Option<ReturnSpread> {
+        let returns: Vec<f64> = self
+            .episodes(Segmentation::Flags)
+            .iter()
+            .filter(|e| e.ended_by != EpisodeEnd::EndOfData)
+            .map(|e| self.rewards[e.start..e.end].iter().map(|&r| f64::from(r)).sum())
+            .collect();
+        if returns.is_empty() {
+            return None;
+        }
+        let raw = Quantiles::of(&returns);
+        let normalized = raw.map(|r| scores.normalize(r));
+        let normalized = Quantiles { std: scores.normalize_spread(raw.std), ..normalized };
+        Some(ReturnSpread { episodes: returns.len(), raw, normalized })
     }
 }
 
@@ -423,9 +596,10 @@ impl D4rlDataset {
         if self.timeouts.is_some() {
             keys.push(("timeouts".to_owned(), vec![self.len()]));
         }
-        for (key, rows) in
-            [("infos/goal", &self.goals), ("infos/qpos", &self.qpos), ("infos/qvel", &self.qvel)]
-        {
+        if self.action_log_probs.is_some() {
+            keys.push(("infos/action_log_probs".to_owned(), vec![self.len()]));
+        }
+        for (key, rows) in self.optional_rows() {
             if let Some(r) = rows {
                 keys.push((key.to_owned(), vec![r.len(), r.width]));
             }
@@ -660,6 +834,78 @@ mod tests {
         assert_eq!(eps[0], Episode { start: 0, end: 3, ended_by: EpisodeEnd::Timeout });
         assert_eq!(eps[1], Episode { start: 4, end: 9, ended_by: EpisodeEnd::EndOfData });
         assert_eq!(eps.len(), 2);
+    }
+
+    /// A Hopper-shaped dataset of `n` rows in D4RL's v2 layout, episodes of 4 rows ending by
+    /// turns in a terminal state and at the time limit.
+    fn hopper(n: usize) -> D4rlDataset {
+        let mut d = D4rlDataset {
+            observations: Rows::new(11),
+            actions: Rows::new(3),
+            next_observations: Some(Rows::new(11)),
+            qpos: Some(Rows::new(6)),
+            qvel: Some(Rows::new(6)),
+            timeouts: Some(Vec::new()),
+            action_log_probs: Some(Vec::new()),
+            ..Default::default()
+        };
+        for t in 0..n {
+            let x = t as f32 * 0.1;
+            d.observations.push(&[x; 11]);
+            d.next_observations.as_mut().unwrap().push(&[x + 0.1; 11]);
+            d.actions.push(&[x, -x, 0.5]);
+            d.rewards.push(1.0 + x);
+            d.terminals.push(t % 8 == 3);
+            d.timeouts.as_mut().unwrap().push(t % 8 == 7);
+            d.action_log_probs.as_mut().unwrap().push(-x);
+            d.qpos.as_mut().unwrap().push(&[x; 6]);
+            d.qvel.as_mut().unwrap().push(&[-x; 6]);
+        }
+        d
+    }
+
+    #[test]
+    fn locomotion_keys_round_trip_and_are_checked_against_the_body() {
+        use crate::body::Body;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("hopper.hdf5");
+        let d = hopper(16);
+        d.write_hdf5(&path).unwrap();
+        let back = D4rlDataset::read_hdf5(&path).unwrap();
+        assert_eq!(back, d);
+        assert!(back.keys().contains(&"next_observations"));
+        assert!(back.keys().contains(&"infos/action_log_probs"));
+        back.check_body(Body::Hopper, &path).unwrap();
+        let e = back.check_body(Body::Walker2d, &path).unwrap_err().to_string();
+        assert!(e.contains("`observations`") && e.contains("(16, 17) for walker2d"), "{e}");
+        let mut both = d.clone();
+        both.terminals[7] = true;
+        let e = both.check_body(Body::Hopper, &path).unwrap_err().to_string();
+        assert!(e.contains("row 7 is set in both"), "{e}");
+        let no_next = D4rlDataset { next_observations: None, ..d.clone() };
+        let e = no_next.check_body(Body::Hopper, &path).unwrap_err().to_string();
+        assert!(e.contains("missing key `next_observations`"), "{e}");
+        let mut short_qpos = d;
+        short_qpos.qpos = Some(Rows::from_vec(vec![0.0; 16 * 5], 5).unwrap());
+        let e = short_qpos.check_body(Body::Hopper, &path).unwrap_err().to_string();
+        assert!(e.contains("`infos/qpos`") && e.contains("(16, 6)"), "{e}");
+    }
+
+    #[test]
+    fn episode_returns_count_finished_episodes_and_normalize() {
+        // 18 rows: episodes of 4 rows ending at rows 3, 7, 11, 15, and an unfinished tail.
+        let d = hopper(18);
+        let scores = crate::score::RefScores { min: 0.0, max: 10.0 };
+        let r = d.episode_returns(scores).unwrap();
+        assert_eq!(r.episodes, 4);
+        // Episode k's rows t = 4k..4k+3 earn 1 + 0.1·t: 4 + 0.1·(16k + 6).
+        let returns = [4.6, 6.2, 7.8, 9.4];
+        assert!((r.raw.mean - 7.0).abs() < 1e-5 && (r.raw.min - returns[0]).abs() < 1e-5);
+        assert!((r.raw.median - 7.0).abs() < 1e-5 && (r.raw.p25 - 5.8).abs() < 1e-5);
+        assert!((r.normalized.max - 94.0).abs() < 1e-4);
+        // numpy: np.std([4.6, 6.2, 7.8, 9.4], ddof=1) = 2.0655911179772892.
+        assert!((r.raw.std - 2.065_591_117_977_289).abs() < 1e-5);
+        assert!((r.normalized.std - 20.655_911).abs() < 1e-4);
     }
 
     #[test]

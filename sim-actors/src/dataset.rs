@@ -106,6 +106,7 @@ pub fn generate(
         goals: Some(Rows::with_capacity(2, n)),
         qpos: Some(Rows::with_capacity(2, n)),
         qvel: Some(Rows::with_capacity(2, n)),
+        ..Default::default()
     };
     let (Some(timeouts), Some(goals), Some(qpos), Some(qvel)) =
         (data.timeouts.as_mut(), data.goals.as_mut(), data.qpos.as_mut(), data.qvel.as_mut())

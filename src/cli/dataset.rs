@@ -4,6 +4,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Subcommand, ValueEnum};
+use hdmi_shared::body::Body;
+use hdmi_shared::d4rl::ReturnSpread;
 use hdmi_shared::{D4rlDataset, Segmentation};
 use hdmi_sim::{CompiledMaze, GeneratorConfig, Maze};
 use serde::Serialize;
@@ -54,13 +56,26 @@ pub enum DatasetCommand {
         /// How to cut episodes: by the stored flags, or by Diffuser's maze2d rule (needs --env).
         #[arg(long, value_enum, default_value_t = SegmentationArg::Flags)]
         segmentation: SegmentationArg,
-        /// The map whose fixed goal Diffuser's segmentation uses.
+        /// The map whose fixed goal Diffuser's segmentation uses; or a locomotion body
+        /// (hopper, halfcheetah, walker2d): the file is checked against it, as D4RL's v2 files
+        /// are laid out, and its episode returns are shown on D4RL's normalized scale.
         #[arg(long)]
         env: Option<String>,
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
     },
+}
+
+/// `hdmi dataset info --json`: the summary, and with a locomotion body its episode returns.
+#[derive(Serialize)]
+struct Info {
+    #[serde(flatten)]
+    summary: hdmi_shared::d4rl::Summary,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    body: Option<Body>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    returns: Option<ReturnSpread>,
 }
 
 /// Episode segmentation, as a command-line choice.
@@ -119,31 +134,45 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             let started = std::time::Instant::now();
             data.write_hdf5(&out)?;
             eprintln!("wrote {} in {:.2} s", out.display(), started.elapsed().as_secs_f64());
-            print_summary(&out, &data, Segmentation::Flags)
+            let info =
+                Info { summary: data.summary(Segmentation::Flags, 0.5), body: None, returns: None };
+            print_summary(&out, &info)
         }
         DatasetCommand::Replay { file, env, rows, out } => {
             replay(&file, &env, rows as usize, out.as_deref())
         }
         DatasetCommand::Info { file, segmentation, env, json } => {
-            let segmentation = match (segmentation, env) {
-                (SegmentationArg::Flags, _) => Segmentation::Flags,
-                (SegmentationArg::Diffuser, Some(env)) => {
+            let body = env.as_deref().and_then(Body::by_name);
+            let segmentation = match (segmentation, env, body) {
+                (SegmentationArg::Flags, _, _) => Segmentation::Flags,
+                (SegmentationArg::Diffuser, Some(_), Some(body)) => anyhow::bail!(
+                    "--segmentation diffuser is Diffuser's Maze2D rule; {body} episodes end by their flags"
+                ),
+                (SegmentationArg::Diffuser, Some(env), None) => {
                     let goal = Maze::by_name(&env)?.goal_xy();
                     Segmentation::Diffuser {
                         goal: [goal[0] as f32, goal[1] as f32],
                         threshold: 0.5,
                     }
                 }
-                (SegmentationArg::Diffuser, None) => anyhow::bail!(
+                (SegmentationArg::Diffuser, None, _) => anyhow::bail!(
                     "--segmentation diffuser needs --env NAME (the map whose fixed goal it cuts at)"
                 ),
             };
             let data = D4rlDataset::read_hdf5(&file)?;
+            if let Some(body) = body {
+                data.check_body(body, &file)?;
+            }
+            let info = Info {
+                summary: data.summary(segmentation, 0.5),
+                body,
+                returns: body.and_then(|b| data.episode_returns(b.ref_scores())),
+            };
             if json {
-                println!("{}", serde_json::to_string_pretty(&data.summary(segmentation, 0.5))?);
+                println!("{}", serde_json::to_string_pretty(&info)?);
                 Ok(())
             } else {
-                print_summary(&file, &data, segmentation)
+                print_summary(&file, &info)
             }
         }
     }
@@ -182,8 +211,8 @@ fn sidecar(out: &Path) -> PathBuf {
     PathBuf::from(name)
 }
 
-fn print_summary(path: &Path, data: &D4rlDataset, segmentation: Segmentation) -> Result<()> {
-    let s = data.summary(segmentation, 0.5);
+fn print_summary(path: &Path, info: &Info) -> Result<()> {
+    let s = &info.summary;
     println!("{}: {} rows", path.display(), s.rows);
     for (key, shape) in &s.keys {
         println!("  {key:<14} {shape:?}");
@@ -204,5 +233,20 @@ fn print_summary(path: &Path, data: &D4rlDataset, segmentation: Segmentation) ->
         s.reward_sum,
         s.reward_sum / s.rows.max(1) as f64
     );
+    if let (Some(body), Some(r)) = (info.body, &info.returns) {
+        let scores = body.ref_scores();
+        println!(
+            "  {body} episode returns over {} finished episodes (D4RL REF_MIN {} / REF_MAX {}):",
+            r.episodes, scores.min, scores.max
+        );
+        for (scale, q) in [("raw", &r.raw), ("normalized", &r.normalized)] {
+            println!(
+                "    {scale:<10} mean {:.1} ± {:.1} (std)  min {:.1}  p25 {:.1}  median {:.1}  p75 {:.1}  max {:.1}",
+                q.mean, q.std, q.min, q.p25, q.median, q.p75, q.max
+            );
+        }
+    } else if info.body.is_some() {
+        println!("  no episode of the file ends: no returns to show");
+    }
     Ok(())
 }
