@@ -215,7 +215,7 @@ fn print_summary(path: &Path, info: &Info) -> Result<()> {
     let s = &info.summary;
     println!("{}: {} rows", path.display(), s.rows);
     for (key, shape) in &s.keys {
-        println!("  {key:<14} {shape:?}");
+        println!("  {key:<22} {shape:?}");
     }
     println!(
         "  episodes: {}  mean length {:.1} (min {}, max {})",

@@ -11,6 +11,7 @@
 //! - [`hierarchy`]: the extraction pipeline, the TS/RS/VS baselines and the hierarchical dataset;
 //! - [`normalizer`]: limits ([−1, 1]) and z-score normalizers, fitted on data, serializable;
 //! - [`optim`]: Adam with its state exposed for exact checkpoint resume;
+//! - [`sac`]: soft actor-critic as D4RL collected its locomotion data with, and its replay buffer;
 //! - [`train`]: the one trainer of every learner (EMA or target networks, metrics, checkpoints,
 //!   exact resume), the flat model's learner and its window dataset;
 //! - [`error`]: the crate's error type.
@@ -37,6 +38,7 @@ pub mod optim;
 pub mod oracle;
 pub mod planner;
 pub mod role;
+pub mod sac;
 mod task_io;
 pub mod train;
 

@@ -1,0 +1,159 @@
+//! SAC (workers/src/sac) against an independent numpy reference of its losses, and the update's
+//! own bookkeeping (target critics, α, determinism).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use hdmi_workers::sac::{Batch, ReplayBuffer, Sac, SacConfig};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Tensor};
+
+const OBS: i64 = 5;
+const ACT: i64 = 3;
+
+fn python() -> PathBuf {
+    let py = std::env::var_os("HDMI_PYTHON")
+        .expect("HDMI_PYTHON is set (run ops/setup.sh; .cargo/config.toml points at its venv)");
+    PathBuf::from(py)
+}
+
+fn small() -> SacConfig {
+    SacConfig { hidden: 32, batch_size: 16, buffer_size: 1000, ..SacConfig::default() }
+}
+
+fn learner(seed: u64) -> Sac {
+    tch::manual_seed(seed as i64);
+    Sac::new(small(), OBS, ACT, Device::Cpu, ChaCha8Rng::seed_from_u64(seed)).unwrap()
+}
+
+/// A buffer of random transitions, some terminal.
+fn buffer(seed: u64) -> ReplayBuffer {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut b = ReplayBuffer::new(1000, OBS as usize, ACT as usize);
+    for _ in 0..200 {
+        let mut v = |n: usize| (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<_>>();
+        let (obs, action, next) = (v(5), v(3), v(5));
+        let reward = obs[0] - 0.5 * action[1];
+        b.push(&obs, &action, reward, &next, next[4] > 0.7).unwrap();
+    }
+    b
+}
+
+fn tensor_json(t: &Tensor) -> serde_json::Value {
+    let values = Vec::<f64>::try_from(t.to_kind(Kind::Double).flatten(0, -1)).unwrap();
+    serde_json::json!({ "shape": t.size(), "values": values })
+}
+
+fn rows(t: &Tensor) -> serde_json::Value {
+    let values = Vec::<f64>::try_from(t.to_kind(Kind::Double).flatten(0, -1)).unwrap();
+    let size = t.size();
+    if size.len() == 1 {
+        return serde_json::json!(values);
+    }
+    serde_json::json!(values.chunks(size[1] as usize).collect::<Vec<_>>())
+}
+
+#[test]
+fn sac_losses_match_a_numpy_reference() {
+    let mut sac = learner(1);
+    let data = buffer(2);
+    // A few updates first, so that the targets differ from the critics and α from 1.
+    for k in 0..5 {
+        let idx: Vec<usize> = (0..16).map(|i| (i * 7 + k) % data.len()).collect();
+        sac.update(&data.batch(&idx, Device::Cpu)).unwrap();
+    }
+    let idx: Vec<usize> = (0..16).map(|i| i * 11 % data.len()).collect();
+    let batch = data.batch(&idx, Device::Cpu);
+    let eps = Tensor::randn([16, ACT], (Kind::Float, Device::Cpu));
+    let eps_next = Tensor::randn([16, ACT], (Kind::Float, Device::Cpu));
+    let ours = sac.measure(&batch, &eps, &eps_next);
+
+    let variables: serde_json::Map<String, serde_json::Value> =
+        sac.variables().iter().map(|(n, t)| (n.clone(), tensor_json(t))).collect();
+    let input = serde_json::json!({
+        "variables": variables,
+        "batch": {
+            "obs": rows(&batch.obs), "actions": rows(&batch.actions), "rewards": rows(&batch.rewards),
+            "next_obs": rows(&batch.next_obs), "terminals": rows(&batch.terminals),
+        },
+        "eps": rows(&eps), "eps_next": rows(&eps_next),
+        "gamma": sac.config().gamma, "target_entropy": -(ACT as f64),
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sac.json");
+    std::fs::write(&path, serde_json::to_vec(&input).unwrap()).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/reference/sac_numpy.py");
+    let out = Command::new(python()).arg(script).arg("--input").arg(&path).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let numpy: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let ours = serde_json::to_value(ours).unwrap();
+    assert!(numpy["alpha"].as_f64().unwrap() != 1.0, "α moved in the warm-up updates");
+    for key in ["critic", "actor", "alpha_loss", "alpha", "log_pi", "q"] {
+        let (a, b) = (ours[key].as_f64().unwrap(), numpy[key].as_f64().unwrap());
+        assert!((a - b).abs() <= 2e-5 * b.abs().max(1.0), "{key}: ours {a}, numpy {b}");
+    }
+}
+
+#[test]
+fn an_update_moves_the_targets_by_tau_and_is_a_function_of_the_seed() {
+    let data = buffer(3);
+    let run = |seed: u64| {
+        let mut sac = learner(seed);
+        let before: Vec<(String, Tensor)> =
+            sac.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
+        let idx = sac.draw_indices(data.len(), 16);
+        let losses = sac.update(&data.batch(&idx, Device::Cpu)).unwrap();
+        let after = sac.variables();
+        let find = |v: &[(String, Tensor)], name: &str| {
+            v.iter().find(|(n, _)| n == name).unwrap().1.shallow_clone()
+        };
+        // target ← (1 − τ)·target + τ·critic, with the critic as updated.
+        for (name, old) in before.iter().filter(|(n, _)| n.starts_with("target.")) {
+            let live = find(&after, name.trim_start_matches("target."));
+            let expected = old * (1.0 - 0.005) + live * 0.005;
+            let diff = (find(&after, name) - expected).abs().max().double_value(&[]);
+            assert!(diff < 1e-7, "{name}: {diff}");
+        }
+        // Only the entropy gap moves α: log π above −|A| means α falls, below means it rises.
+        let log_alpha = find(&after, "log_alpha").double_value(&[0]);
+        assert_eq!(log_alpha < 0.0, losses.log_pi > -(ACT as f64), "{losses:?}");
+        (
+            losses.critic,
+            Vec::<f32>::try_from(find(&after, "actor.l0.weight").flatten(0, -1)).unwrap(),
+        )
+    };
+    assert_eq!(run(4), run(4));
+    assert_ne!(run(4).1, run(5).1);
+}
+
+#[test]
+fn repeated_updates_fit_the_critics_to_a_fixed_batch() {
+    let mut sac = learner(6);
+    let data = buffer(7);
+    let idx: Vec<usize> = (0..16).collect();
+    let batch: Batch = data.batch(&idx, Device::Cpu);
+    let first = sac.update(&batch).unwrap().critic;
+    let mut last = first;
+    for _ in 0..300 {
+        last = sac.update(&batch).unwrap().critic;
+    }
+    assert!(last < 0.2 * first, "critic loss {first} → {last}");
+}
+
+#[test]
+fn bad_settings_and_shapes_are_named() {
+    let bad = SacConfig { gamma: 1.0, ..small() };
+    let e = Sac::new(bad, OBS, ACT, Device::Cpu, ChaCha8Rng::seed_from_u64(0)).err().unwrap();
+    assert!(e.to_string().contains("sac.gamma"), "{e}");
+    let bad = SacConfig { batch_size: 2000, ..small() };
+    let e = Sac::new(bad, OBS, ACT, Device::Cpu, ChaCha8Rng::seed_from_u64(0)).err().unwrap();
+    assert!(e.to_string().contains("sac.batch_size"), "{e}");
+    let mut sac = learner(0);
+    assert!(sac.act(&[0.0; 7], false).is_err());
+    let a = sac.act(&[0.1; 10], false).unwrap();
+    assert_eq!(a.len(), 6);
+    assert!(a.iter().all(|x| x.abs() < 1.0), "tanh keeps actions in (−1, 1): {a:?}");
+    let mean = sac.act(&[0.1; 10], true).unwrap();
+    assert_eq!(mean[..3], mean[3..], "the same state, the same mean action");
+}
