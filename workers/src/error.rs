@@ -42,6 +42,9 @@ pub enum Error {
     /// Inputs whose shapes do not fit the model.
     #[error("shape mismatch: {0}")]
     Shape(String),
+    /// Stepping the envs failed (the sim actor's step service refused or went away).
+    #[error("stepping the envs: {0}")]
+    Env(String),
     /// The subgoal search found no subgoals (no route through the graph, an empty cluster).
     #[error("{0}")]
     Search(String),

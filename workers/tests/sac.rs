@@ -157,3 +157,63 @@ fn bad_settings_and_shapes_are_named() {
     let mean = sac.act(&[0.1; 10], true).unwrap();
     assert_eq!(mean[..3], mean[3..], "the same state, the same mean action");
 }
+
+/// The locomotion vector env in process, as the sim actor's step service answers.
+struct InProcess(hdmi_sim::VecEnv<hdmi_sim::LocomotionEnv>);
+
+impl hdmi_workers::sac::online::Envs for InProcess {
+    fn batch(&self) -> usize {
+        self.0.len()
+    }
+
+    fn step(&mut self, actions: &[f32]) -> hdmi_workers::Result<hdmi_shared::sim::StepBatch> {
+        let v = &mut self.0;
+        v.actions.copy_from_slice(actions);
+        v.step();
+        let flag = |f: &[u8]| f.iter().map(|&x| x == 1).collect();
+        Ok(hdmi_shared::sim::StepBatch {
+            observations: v.observations.clone(),
+            rewards: v.rewards.clone(),
+            dones: flag(&v.dones),
+            terminals: flag(&v.terminals),
+            final_observations: v.final_observations.clone(),
+        })
+    }
+}
+
+/// SAC learns to hop: after 4000 transitions (from 4 hoppers, one update each) the mean-action
+/// policy's return on 8 fresh episodes is far above random play's (about 18) and above what the
+/// untrained policy's mean action gets on the same episodes.
+#[test]
+fn sac_learns_to_hop() {
+    use hdmi_sim::locomotion::{Body, CompiledBody};
+    use hdmi_workers::sac::online::{Online, evaluate};
+    hdmi_workers::set_threads(1);
+    let body = CompiledBody::load(Body::Hopper).unwrap();
+    let (o, a) = (Body::Hopper.obs_dim(), Body::Hopper.act_dim());
+    tch::manual_seed(0);
+    let cfg =
+        SacConfig { hidden: 64, batch_size: 128, buffer_size: 100_000, ..SacConfig::default() };
+    let sac = Sac::new(cfg, o as i64, a as i64, Device::Cpu, ChaCha8Rng::seed_from_u64(0)).unwrap();
+    let mut envs = InProcess(hdmi_sim::VecEnv::locomotion(&body, 4, 0, 1));
+    let mut online = Online::new(sac, envs.0.observations.clone(), o, a);
+    let score = |sac: &mut Sac| {
+        let mut eval = InProcess(hdmi_sim::VecEnv::locomotion(&body, 8, 99, 1));
+        let first = eval.0.observations.clone();
+        let r = evaluate(sac, &mut eval, first).unwrap();
+        r.iter().sum::<f64>() / r.len() as f64
+    };
+    let untrained = score(&mut online.sac);
+    while online.transitions() < 4000 {
+        online.step(&mut envs, 1000).unwrap();
+    }
+    let trained = score(&mut online.sac);
+    // Updates start with the step that fills the buffer to 1000: 4 per step from then on.
+    assert_eq!(online.sac.updates(), 4000 - 1000 + 4);
+    println!("untrained {untrained:.1}, trained {trained:.1}");
+    assert!(online.episodes.iter().all(|e| e.terminal || e.len == 1000));
+    assert!(
+        trained > 100.0 && trained > untrained + 50.0,
+        "untrained {untrained:.1}, trained {trained:.1}"
+    );
+}

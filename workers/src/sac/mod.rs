@@ -17,6 +17,7 @@
 //! function of its seed and its state can be checkpointed. `tests/reference/sac_numpy.py`
 //! recomputes the losses from the same weights, batch and noise in numpy.
 
+pub mod online;
 pub mod replay;
 
 use rand::Rng;
