@@ -8,6 +8,7 @@
 //! MuJoCo calls in the same order (reset, set state, forward, frame-skip steps), so they agree to the
 //! last bit in practice; the tolerance leaves room only for the summation order of the control cost.
 
+#![allow(clippy::unwrap_used)] // test helpers: a failed unwrap is a failed test
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

@@ -1,6 +1,8 @@
 //! SAC (workers/src/sac) against an independent numpy reference of its losses, and the update's
 //! own bookkeeping (target critics, α, determinism).
 
+#![allow(clippy::unwrap_used)] // test helpers: a failed unwrap is a failed test
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
