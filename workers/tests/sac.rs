@@ -219,3 +219,43 @@ fn sac_learns_to_hop() {
         "untrained {untrained:.1}, trained {trained:.1}"
     );
 }
+
+/// A learner saved and loaded mid-run continues exactly as one that never stopped: the same
+/// variables after the same updates, the same noise, the same losses.
+#[test]
+fn a_saved_learner_resumes_bit_for_bit() {
+    let data = buffer(8);
+    let run = |sac: &mut Sac, updates: usize| {
+        let mut losses = Vec::new();
+        for _ in 0..updates {
+            let idx = sac.draw_indices(data.len(), 16);
+            losses.push(sac.update(&data.batch(&idx, Device::Cpu)).unwrap().critic);
+        }
+        losses
+    };
+    let flat = |sac: &Sac| -> Vec<(String, Vec<f32>)> {
+        sac.variables()
+            .into_iter()
+            .map(|(n, t)| (n, Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()))
+            .collect()
+    };
+    let mut whole = learner(9);
+    let losses = run(&mut whole, 40);
+
+    let mut first = learner(9);
+    let mut resumed_losses = run(&mut first, 15);
+    let dir = tempfile::tempdir().unwrap();
+    first.save(dir.path()).unwrap();
+    drop(first);
+    let mut resumed = Sac::load(dir.path(), Device::Cpu).unwrap();
+    assert_eq!(resumed.updates(), 15);
+    resumed_losses.extend(run(&mut resumed, 25));
+    assert_eq!(resumed_losses, losses);
+    assert_eq!(flat(&resumed), flat(&whole));
+    assert_eq!(resumed.act(&[0.3; 5], false).unwrap(), whole.act(&[0.3; 5], false).unwrap());
+
+    // A damaged state is refused, naming the file.
+    std::fs::write(dir.path().join("sac.safetensors"), b"truncated").unwrap();
+    let e = Sac::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+    assert!(e.contains("sac.safetensors"), "{e}");
+}

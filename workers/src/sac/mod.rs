@@ -20,7 +20,9 @@
 pub mod online;
 pub mod replay;
 
-use rand::Rng;
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -32,6 +34,26 @@ use crate::error::{Error, Result};
 use crate::optim::{Adam, AdamConfig};
 
 pub use replay::ReplayBuffer;
+
+/// The learner's tensors in a saved state: every variable, and each optimizer's moments.
+pub const STATE_TENSORS: &str = "sac.safetensors";
+/// The learner's settings and counters in a saved state.
+pub const STATE_MANIFEST: &str = "sac.json";
+
+/// What [`STATE_MANIFEST`] holds beside the tensors.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct StateManifest {
+    config: SacConfig,
+    obs_dim: i64,
+    act_dim: i64,
+    updates: u64,
+    /// Each optimizer's step count: actor, critic, α.
+    adam_steps: [i64; 3],
+    /// The noise stream: its seed (hex), stream and position (as a decimal string: a u128).
+    rng_seed: String,
+    rng_stream: u64,
+    rng_word_pos: String,
+}
 
 /// log σ is clamped to this range (rlkit's `LOG_SIG_MIN`, `LOG_SIG_MAX`).
 pub const LOG_STD_RANGE: (f64, f64) = (-20.0, 2.0);
@@ -383,4 +405,109 @@ impl Sac {
     pub fn device(&self) -> Device {
         self.actor_vs.device()
     }
+
+    /// Writes the learner's whole state into the folder `dir` (which must exist): the variables,
+    /// the three optimizers' moments and steps, the update count and the noise stream's
+    /// position, so that [`Sac::load`] continues bit for bit.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let mut tensors = self.variables();
+        for (prefix, opt) in [
+            ("adam.actor.", &self.actor_opt),
+            ("adam.critic.", &self.critic_opt),
+            ("adam.alpha.", &self.alpha_opt),
+        ] {
+            tensors.extend(opt.state().0.into_iter().map(|(n, t)| (format!("{prefix}{n}"), t)));
+        }
+        Tensor::write_safetensors(&tensors, dir.join(STATE_TENSORS))?;
+        let manifest = StateManifest {
+            config: self.cfg.clone(),
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            updates: self.updates,
+            adam_steps: [
+                self.actor_opt.state().1,
+                self.critic_opt.state().1,
+                self.alpha_opt.state().1,
+            ],
+            rng_seed: self.rng.get_seed().iter().map(|b| format!("{b:02x}")).collect(),
+            rng_stream: self.rng.get_stream(),
+            rng_word_pos: self.rng.get_word_pos().to_string(),
+        };
+        let json =
+            serde_json::to_vec_pretty(&manifest).map_err(|e| io_error(dir, &e.to_string()))?;
+        std::fs::write(dir.join(STATE_MANIFEST), json).map_err(|e| io_error(dir, &e.to_string()))
+    }
+
+    /// A learner in the state [`Sac::save`] wrote into `dir`, on `device`; fails naming what is
+    /// missing or does not fit.
+    pub fn load(dir: &Path, device: Device) -> Result<Self> {
+        let corrupt = |problem: String| Error::Checkpoint { dir: dir.to_owned(), problem };
+        let text = std::fs::read(dir.join(STATE_MANIFEST))
+            .map_err(|e| corrupt(format!("{STATE_MANIFEST}: {e}")))?;
+        let m: StateManifest =
+            serde_json::from_slice(&text).map_err(|e| corrupt(format!("{STATE_MANIFEST}: {e}")))?;
+        let seed = decode_seed(&m.rng_seed)
+            .ok_or_else(|| corrupt(format!("rng_seed {:?} is not 32 hex bytes", m.rng_seed)))?;
+        let word_pos: u128 = m
+            .rng_word_pos
+            .parse()
+            .map_err(|_| corrupt(format!("rng_word_pos {:?} is not a number", m.rng_word_pos)))?;
+        let mut rng = ChaCha8Rng::from_seed(seed);
+        rng.set_stream(m.rng_stream);
+        rng.set_word_pos(word_pos);
+        let mut sac = Self::new(m.config, m.obs_dim, m.act_dim, device, rng)?;
+        let tensors = Tensor::read_safetensors(dir.join(STATE_TENSORS))
+            .map_err(|e| corrupt(format!("{STATE_TENSORS}: {e}")))?;
+        let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t);
+        tch::no_grad(|| {
+            for (name, mut var) in sac.variables() {
+                let saved = find(&name)
+                    .ok_or_else(|| corrupt(format!("{STATE_TENSORS} has no `{name}`")))?;
+                if saved.size() != var.size() {
+                    return Err(corrupt(format!(
+                        "`{name}` has shape {:?}, the learner {:?}",
+                        saved.size(),
+                        var.size()
+                    )));
+                }
+                var.copy_(saved);
+            }
+            Ok(())
+        })?;
+        for ((prefix, opt), step) in [
+            ("adam.actor.", &mut sac.actor_opt),
+            ("adam.critic.", &mut sac.critic_opt),
+            ("adam.alpha.", &mut sac.alpha_opt),
+        ]
+        .into_iter()
+        .zip(m.adam_steps)
+        {
+            let own: Vec<(String, Tensor)> = tensors
+                .iter()
+                .filter_map(|(n, t)| {
+                    n.strip_prefix(prefix).map(|n| (n.to_owned(), t.shallow_clone()))
+                })
+                .collect();
+            opt.load_state(&own, step).map_err(|e| corrupt(e.to_string()))?;
+        }
+        sac.updates = m.updates;
+        Ok(sac)
+    }
+}
+
+fn io_error(dir: &Path, reason: &str) -> Error {
+    Error::Io { path: dir.to_owned(), reason: reason.to_owned() }
+}
+
+/// 64 hex digits → 32 bytes.
+fn decode_seed(hex: &str) -> Option<[u8; 32]> {
+    let bytes = hex.as_bytes();
+    if bytes.len() != 64 {
+        return None;
+    }
+    let mut seed = [0u8; 32];
+    for (i, pair) in bytes.chunks_exact(2).enumerate() {
+        seed[i] = u8::from_str_radix(std::str::from_utf8(pair).ok()?, 16).ok()?;
+    }
+    Some(seed)
 }

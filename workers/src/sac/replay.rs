@@ -1,7 +1,9 @@
 //! SAC's replay buffer: the newest `capacity` transitions, row-major `f32`, overwritten oldest
 //! first once full (rlkit's `EnvReplayBuffer`).
 
-use tch::{Device, Tensor};
+use std::path::Path;
+
+use tch::{Device, Kind, Tensor};
 
 use super::Batch;
 use crate::error::{Error, Result};
@@ -136,6 +138,75 @@ impl ReplayBuffer {
     }
 }
 
+impl ReplayBuffer {
+    /// Writes the buffer to `path` (safetensors: its arrays, and its sizes and positions).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let floats = |v: &[f32]| Tensor::from_slice(v);
+        let counters = Tensor::from_slice(&[
+            self.capacity as i64,
+            self.obs_dim as i64,
+            self.act_dim as i64,
+            self.next as i64,
+            self.pushed as i64,
+        ]);
+        let tensors = [
+            ("obs", floats(&self.obs)),
+            ("actions", floats(&self.actions)),
+            ("rewards", floats(&self.rewards)),
+            ("next_obs", floats(&self.next_obs)),
+            ("terminals", floats(&self.terminals)),
+            ("counters", counters),
+        ];
+        Ok(Tensor::write_safetensors(&tensors, path)?)
+    }
+
+    /// The buffer [`ReplayBuffer::save`] wrote to `path`; fails naming what does not fit.
+    pub fn load(path: &Path) -> Result<Self> {
+        let bad = |problem: String| Error::Checkpoint { dir: path.to_owned(), problem };
+        let tensors = Tensor::read_safetensors(path).map_err(|e| bad(e.to_string()))?;
+        let get = |name: &str| {
+            tensors
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, t)| t.shallow_clone())
+                .ok_or_else(|| bad(format!("no `{name}`")))
+        };
+        let floats = |name: &str| -> Result<Vec<f32>> {
+            Ok(Vec::<f32>::try_from(get(name)?.to_kind(Kind::Float))?)
+        };
+        let c = Vec::<i64>::try_from(get("counters")?)?;
+        let [capacity, obs_dim, act_dim, next, pushed] = c[..] else {
+            return Err(bad(format!("`counters` holds {} values, not 5", c.len())));
+        };
+        let b = Self {
+            capacity: capacity as usize,
+            obs_dim: obs_dim as usize,
+            act_dim: act_dim as usize,
+            obs: floats("obs")?,
+            actions: floats("actions")?,
+            rewards: floats("rewards")?,
+            next_obs: floats("next_obs")?,
+            terminals: floats("terminals")?,
+            next: next as usize,
+            pushed: pushed as u64,
+        };
+        let n = b.rewards.len();
+        let fits = b.obs.len() == n * b.obs_dim
+            && b.next_obs.len() == n * b.obs_dim
+            && b.actions.len() == n * b.act_dim
+            && b.terminals.len() == n
+            && n <= b.capacity
+            && (b.next < b.capacity.max(1));
+        if !fits {
+            return Err(bad(format!(
+                "its arrays do not hold {n} transitions of {} / {}",
+                b.obs_dim, b.act_dim
+            )));
+        }
+        Ok(b)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -157,5 +228,11 @@ mod tests {
         assert_eq!(Vec::<f32>::try_from(batch.next_obs.flatten(0, -1)).unwrap(), [5.0; 4]);
         assert_eq!(Vec::<f32>::try_from(batch.terminals).unwrap(), [1.0, 1.0]);
         assert!(b.push(&[0.0], &[0.0], 0.0, &[0.0, 0.0], false).is_err());
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("replay.safetensors");
+        b.save(&path).unwrap();
+        assert_eq!(ReplayBuffer::load(&path).unwrap(), b);
+        std::fs::write(&path, b"not a buffer").unwrap();
+        assert!(ReplayBuffer::load(&path).is_err());
     }
 }
