@@ -654,6 +654,53 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
     }
 }
 
+/// Online SAC as a job: the learner on a worker, the hoppers on a sim actor, checkpoints that
+/// hold the learner, its optimizers and its replay buffer (each file's sha256 in a manifest),
+/// return curves and losses in the journal.
+#[test]
+fn hdmi_run_drives_online_sac_with_its_envs_on_a_sim_actor() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/smoke-sac-hopper.toml");
+    let out = Command::new(env!("CARGO_BIN_EXE_hdmi"))
+        .args(["run", config.to_str().unwrap(), "--root"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("smoke-sac-hopper — done"), "{stdout}");
+    let task = dir.path().join("jobs/0001-smoke-sac-hopper/tasks/sac");
+    let resolved: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(task.join("config.json")).unwrap()).unwrap();
+    assert_eq!(
+        (resolved["env"].as_str(), resolved["sac"]["gamma"].as_f64()),
+        (Some("hopper"), Some(0.99))
+    );
+    let checkpoint = task.join("checkpoints/step-000002000");
+    for file in
+        ["sac.safetensors", "sac.json", "replay.safetensors", "episodes.json", "manifest.json"]
+    {
+        assert!(checkpoint.join(file).is_file(), "{file} in {}", checkpoint.display());
+    }
+    let db = rusqlite::Connection::open(dir.path().join("journal.sqlite")).unwrap();
+    let summary: String =
+        db.query_row("SELECT summary FROM tasks WHERE name = 'sac'", [], |r| r.get(0)).unwrap();
+    let summary: serde_json::Value = serde_json::from_str(&summary).unwrap();
+    let s = &summary; // the summary, with the task's seconds beside it
+    assert_eq!(
+        (s["transitions"].as_u64(), s["updates"].as_u64()),
+        (Some(2000), Some(1502)),
+        "{summary}"
+    );
+    assert!(s["eval_return"].as_f64().unwrap().is_finite() && s["episodes"].as_u64().unwrap() > 2);
+    let count = |name: &str| -> i64 {
+        db.query_row("SELECT COUNT(*) FROM metrics WHERE name = ?1", [name], |r| r.get(0)).unwrap()
+    };
+    assert_eq!(count("eval_return"), 2, "evaluations at 1000 and at the end");
+    assert!(count("train_return") > 2 && count("critic_loss") >= 1);
+}
+
 /// The processes of this build's `hdmi` whose `--id` starts with `prefix`: the local agents of
 /// an `hdmi run` started by these tests (`hdmi run` starts them from its own binary), and not
 /// those of another `hdmi run` on this machine.

@@ -66,6 +66,8 @@ macro_rules! task_kinds {
 pub mod names {
     /// The dataset (generated or loaded).
     pub const DATASET: &str = "dataset";
+    /// Online SAC on a locomotion body.
+    pub const SAC: &str = "sac";
     /// Trajectory clustering.
     pub const CLUSTER: &str = "cluster";
     /// The distance critic (SoRB extraction only).

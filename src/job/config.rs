@@ -41,6 +41,9 @@ pub struct JobConfig {
     /// Evaluation and the report.
     #[serde(default)]
     pub evaluate: Option<EvaluateConfig>,
+    /// Online SAC on a locomotion body (the `sac` task: D4RL's data-collection policy).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sac: Option<hdmi_workers::sac::task::SacSpec>,
     /// Trivial tasks (scheduler benchmarks and tests).
     #[serde(default)]
     pub sleep: Option<SleepConfig>,

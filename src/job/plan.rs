@@ -6,8 +6,8 @@ use hdmi_sim::role::{Dataset, DatasetSpec, Reference, ReferenceSpec};
 use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Protocol, Split, model_inputs};
 use hdmi_workers::hierarchy::{ExtractConfig, Extractor, store};
 use hdmi_workers::kinds::{
-    Assemble, Cluster, Critic, Evaluate, ExtractSpec, LevelSpec, ShardSpec, Sleep, SleepSpec,
-    Subgoals, Train, TrainLevel, TrainSpec,
+    Assemble, Cluster, Critic, Evaluate, ExtractSpec, LevelSpec, OnlineSac, ShardSpec, Sleep,
+    SleepSpec, Subgoals, Train, TrainLevel, TrainSpec,
 };
 use hdmi_workers::planner::Levels;
 use hdmi_workers::train::Level;
@@ -129,6 +129,9 @@ pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
     let resolved = serde_json::to_value(cfg).map_err(|e| field("", e.to_string()))?;
     if let Some(e) = &cfg.evaluate {
         plan_evaluation(job, e, &resolved, &mut tasks)?;
+    }
+    if let Some(sac) = &cfg.sac {
+        tasks.push(TaskSpec::new::<OnlineSac>(names::SAC, sac, &[])?);
     }
     if let Some(s) = &cfg.sleep {
         for index in 0..s.tasks {

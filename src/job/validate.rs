@@ -293,8 +293,14 @@ pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
     {
         return Err(field("dataset", "is needed by [subgoals], [train] and [diffuser]"));
     }
-    if cfg.dataset.is_none() && cfg.sleep.is_none() {
-        return Err(field("", "the job has nothing to do: add [dataset] (and stages) or [sleep]"));
+    if let Some(sac) = &cfg.sac {
+        sac.validate().map_err(|e| field("sac", e.to_string()))?;
+    }
+    if cfg.dataset.is_none() && cfg.sleep.is_none() && cfg.sac.is_none() {
+        return Err(field(
+            "",
+            "the job has nothing to do: add [dataset] (and stages), [sac] or [sleep]",
+        ));
     }
     let extract = cfg.subgoals.as_ref().map(extract_config).transpose()?;
     let mut flat_models = Vec::new();

@@ -271,7 +271,8 @@ fn load<L: Learner>(dir: &Path, weights: Weights) -> Result<Loaded<L>, TaskError
     .map_err(err)
 }
 
-fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, TaskError> {
+/// A live sim actor for `task` (its id picks one of several), waiting up to 30 s for one.
+pub(crate) fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, TaskError> {
     let (bus, rt) = ctx.bus();
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {

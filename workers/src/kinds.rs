@@ -36,12 +36,14 @@ hdmi_shared::task_kinds! {
     /// `evaluate`: episodes of a planner on a sim actor (inputs: the planner's trainers).
     /// Version 1: the summary counts the steps that aimed at the plan's inpainted end (`aims`).
     Evaluate = "evaluate" { version: 1, spec: EvalSpec, summary: EvalSummary }
+    /// `sac`: online SAC on a locomotion body, its envs on a sim actor (no inputs); resumes.
+    OnlineSac = "sac" { version: 0, spec: crate::sac::task::SacSpec, summary: crate::sac::task::SacSummary }
     /// `sleep`: a trivial task, for scheduler benchmarks and tests.
     Sleep = "sleep" { version: 0, spec: SleepSpec, summary: SleepSummary }
 }
 
 /// Task kinds of [`crate::role::WorkerExecutor`].
-pub const KINDS: [&str; 8] = [
+pub const KINDS: [&str; 9] = [
     Cluster::KIND,
     Critic::KIND,
     Subgoals::KIND,
@@ -49,6 +51,7 @@ pub const KINDS: [&str; 8] = [
     Train::KIND,
     TrainLevel::KIND,
     Evaluate::KIND,
+    OnlineSac::KIND,
     Sleep::KIND,
 ];
 

@@ -31,8 +31,8 @@ use crate::hierarchy::extract::{self, Progress, Shard};
 use crate::hierarchy::{ExtractConfig, store};
 use crate::kinds::{
     Assemble, AssembleSummary, Cluster, ClusterSummary, Critic, CriticSummary, Evaluate,
-    ExtractSpec, KINDS, LevelSpec, Sleep, SleepMetrics, SleepSummary, Subgoals, SubgoalsSummary,
-    Timed, Train, TrainLevel, TrainSpec, TrainSummary, WarmStartedFrom,
+    ExtractSpec, KINDS, LevelSpec, OnlineSac, Sleep, SleepMetrics, SleepSummary, Subgoals,
+    SubgoalsSummary, Timed, Train, TrainLevel, TrainSpec, TrainSummary, WarmStartedFrom,
 };
 use crate::task_io::{Pin, StageProgress, announce_checkpoint, dataset, fetch_checkpoint_of};
 use crate::train::{
@@ -179,6 +179,10 @@ impl WorkerExecutor {
             Train::KIND => timed(started, self.train(task, ctx)?),
             TrainLevel::KIND => timed(started, self.train_level(task, ctx)?),
             Evaluate::KIND => timed(started, crate::evaluate::run(task, ctx)?),
+            OnlineSac::KIND => {
+                let spec = task.spec_of::<OnlineSac>()?;
+                timed(started, crate::sac::task::run(task, ctx, &spec)?)
+            }
             other => Err(TaskError::UnknownKind { executor: "worker", kind: other.into() }),
         }
     }

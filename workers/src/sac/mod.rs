@@ -19,6 +19,7 @@
 
 pub mod online;
 pub mod replay;
+pub mod task;
 
 use std::path::Path;
 

@@ -70,6 +70,20 @@ impl Online {
         }
     }
 
+    /// Continues from a saved learner, buffer and episode list, with the envs' first
+    /// observations `first_obs` (a resumed run reopens its envs: their episodes start afresh).
+    pub fn resume(
+        sac: Sac,
+        buffer: ReplayBuffer,
+        episodes: Vec<EpisodeStat>,
+        first_obs: Vec<f32>,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Self {
+        let n = first_obs.len() / obs_dim;
+        Self { sac, buffer, obs: first_obs, running: vec![(0.0, 0); n], episodes, obs_dim, act_dim }
+    }
+
     /// Transitions collected so far.
     pub fn transitions(&self) -> u64 {
         self.buffer.pushed()

@@ -1,0 +1,315 @@
+//! The `sac` task: online SAC with the learner on this worker and the envs on a sim actor (its
+//! step service, over iceoryx2 on one host and zenoh across hosts), evaluation episodes on a
+//! second session of the same sim actor, return curves as metrics, and checkpoints that a retry
+//! resumes from.
+//!
+//! A checkpoint (`checkpoints/step-N/`, N transitions collected) holds the learner's whole state
+//! (networks, optimizers, noise stream: [`super::Sac::save`]), the replay buffer and the finished
+//! episodes, and a manifest of every file's sha256. What it cannot hold is the envs' own state on
+//! the sim actor: a resumed run reopens its session, so its envs start fresh episodes there (the
+//! learner and its data continue exactly; the episodes in flight at the checkpoint are dropped).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use hdmi_shared::agent::TaskContext;
+use hdmi_shared::body::Body;
+use hdmi_shared::runtime::Assignment;
+use hdmi_shared::sim::{OpenRequest, SimClient};
+use hdmi_shared::task::TaskError;
+use hdmi_shared::transport::Route;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::online::{EpisodeStat, Online, evaluate};
+use super::{ReplayBuffer, Sac, SacConfig};
+use crate::error::invalid;
+
+/// The checkpoints' folder inside the task's.
+const CHECKPOINTS: &str = "checkpoints";
+/// The replay buffer in a checkpoint.
+const REPLAY_FILE: &str = "replay.safetensors";
+/// The finished episodes in a checkpoint.
+const EPISODES_FILE: &str = "episodes.json";
+/// The manifest of a checkpoint: its step and every file's sha256.
+const MANIFEST_FILE: &str = "manifest.json";
+
+/// The `sac` task's spec (a job's `[sac]` section).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SacSpec {
+    /// The body to learn.
+    pub env: Body,
+    /// Transitions to collect (D4RL's expert runs: 1M for Hopper and Walker2d, more for
+    /// HalfCheetah).
+    pub transitions: u64,
+    /// Envs stepped together on the sim actor (D4RL: 1); each collected transition is followed
+    /// by one update either way.
+    #[serde(default = "one")]
+    pub envs: usize,
+    /// Transitions collected before the first update (rlkit: 1000).
+    #[serde(default = "thousand")]
+    pub warmup: usize,
+    /// Seed of the networks, the noise and the envs.
+    #[serde(default)]
+    pub seed: u64,
+    /// Transitions between evaluations (0: only at the end).
+    #[serde(default)]
+    pub eval_every: u64,
+    /// Episodes per evaluation, one per env, under the policy's mean action.
+    #[serde(default = "ten")]
+    pub eval_episodes: usize,
+    /// Transitions between checkpoints.
+    #[serde(default = "ten_thousand")]
+    pub checkpoint_every: u64,
+    /// The learner's settings (D4RL's by default).
+    #[serde(default)]
+    pub sac: SacConfig,
+}
+
+fn one() -> usize {
+    1
+}
+fn ten() -> usize {
+    10
+}
+fn thousand() -> usize {
+    1000
+}
+fn ten_thousand() -> u64 {
+    10_000
+}
+
+impl SacSpec {
+    /// Checks every setting, naming the first one out of range.
+    pub fn validate(&self) -> crate::Result<()> {
+        self.sac.validate()?;
+        if self.transitions == 0 {
+            return Err(invalid("sac.transitions", "must be at least 1"));
+        }
+        if self.envs == 0 || self.envs > 256 {
+            return Err(invalid("sac.envs", format!("{} is not in 1..=256", self.envs)));
+        }
+        if self.eval_episodes == 0 || self.eval_episodes > 256 {
+            return Err(invalid(
+                "sac.eval_episodes",
+                format!("{} is not in 1..=256", self.eval_episodes),
+            ));
+        }
+        if self.checkpoint_every == 0 {
+            return Err(invalid("sac.checkpoint_every", "must be at least 1"));
+        }
+        Ok(())
+    }
+}
+
+/// The `sac` task's summary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SacSummary {
+    /// The body.
+    pub env: Body,
+    /// Transitions collected.
+    pub transitions: u64,
+    /// Updates taken.
+    pub updates: u64,
+    /// Training episodes finished.
+    pub episodes: usize,
+    /// The final evaluation's mean return (mean action, `eval_episodes` episodes).
+    pub eval_return: f64,
+    /// The same on D4RL's normalized scale.
+    pub eval_normalized: f64,
+    /// The checkpoint the run resumed from (transitions), if any.
+    pub resumed_from: Option<u64>,
+}
+
+/// What a checkpoint's [`MANIFEST_FILE`] holds.
+#[derive(Serialize, Deserialize)]
+struct Manifest {
+    transitions: u64,
+    files: Vec<(String, String)>,
+}
+
+fn failed(what: &str) -> impl Fn(crate::Error) -> TaskError + '_ {
+    move |e| TaskError::Failed(format!("{what}: {e}"))
+}
+
+/// Runs the task: resumes from its newest whole checkpoint, collects and learns until
+/// `transitions`, evaluates every `eval_every`, checkpoints every `checkpoint_every`.
+pub fn run(task: &Assignment, ctx: &TaskContext, spec: &SacSpec) -> Result<SacSummary, TaskError> {
+    spec.validate()?;
+    std::fs::create_dir_all(&task.out).map_err(TaskError::io(&task.out))?;
+    let resolved = serde_json::to_string_pretty(spec).map_err(TaskError::failed)?;
+    let config = task.out.join("config.json");
+    hdmi_shared::fs::write_atomic(&config, resolved.as_bytes()).map_err(TaskError::io(&config))?;
+    let (obs_dim, act_dim) = (spec.env.obs_dim(), spec.env.act_dim());
+    let sim = crate::evaluate::sim_actor(task, ctx)?;
+    let route = Route::for_peer(&sim.host);
+    let (bus, rt) = ctx.bus();
+    let open = |session: u64, batch: usize, seed: u64| {
+        let request = OpenRequest {
+            session,
+            key: rand::random(),
+            env: spec.env.name().to_owned(),
+            batch,
+            seed,
+            threads: 1,
+            random_targets: false,
+        };
+        SimClient::open(route, &sim.id, Some((bus.clone(), rt.clone())), &request).map_err(|e| {
+            TaskError::Failed(format!("opening a session on sim actor {}: {e}", sim.id))
+        })
+    };
+
+    let (mut online, mut envs, resumed_from) = match newest_checkpoint(&task.out) {
+        Some((step, dir)) => {
+            let sac =
+                Sac::load(&dir, tch::Device::Cpu).map_err(failed("loading the checkpoint"))?;
+            let buffer = ReplayBuffer::load(&dir.join(REPLAY_FILE))
+                .map_err(failed("loading the replay buffer"))?;
+            let episodes: Vec<EpisodeStat> = std::fs::read(dir.join(EPISODES_FILE))
+                .ok()
+                .and_then(|b| serde_json::from_slice(&b).ok())
+                .ok_or_else(|| {
+                    TaskError::Failed(format!("{}: unreadable {EPISODES_FILE}", dir.display()))
+                })?;
+            ctx.log(format!("resuming from {} ({step} transitions)", dir.display()));
+            // The envs restart on the sim actor: a fresh session, seeded apart from the first.
+            let (client, opened) = open(task.task_id, spec.envs, spec.seed.wrapping_add(step))?;
+            let online =
+                Online::resume(sac, buffer, episodes, opened.observations, obs_dim, act_dim);
+            (online, client, Some(step))
+        }
+        None => {
+            tch::manual_seed(spec.seed as i64);
+            let rng = ChaCha8Rng::seed_from_u64(spec.seed);
+            let sac =
+                Sac::new(spec.sac.clone(), obs_dim as i64, act_dim as i64, tch::Device::Cpu, rng)
+                    .map_err(failed("building the learner"))?;
+            let (client, opened) = open(task.task_id, spec.envs, spec.seed)?;
+            (Online::new(sac, opened.observations, obs_dim, act_dim), client, None)
+        }
+    };
+    let online = &mut online;
+    let scores = spec.env.ref_scores();
+    let evaluation = |online: &mut Online, at: u64| -> Result<f64, TaskError> {
+        let eval_session = task.task_id ^ (1 << 63);
+        let (mut client, opened) = open(eval_session, spec.eval_episodes, spec.seed ^ 0x5eed_e7a1)?;
+        let returns = evaluate(&mut online.sac, &mut client, opened.observations)
+            .map_err(failed("evaluating"))?;
+        let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+        ctx.metric(at, "eval_return", mean);
+        ctx.metric(at, "eval_normalized", scores.normalize(mean));
+        Ok(mean)
+    };
+
+    let started = Instant::now();
+    let mut reported_episodes = online.episodes.len();
+    while online.transitions() < spec.transitions {
+        if ctx.cancelled() {
+            save_checkpoint(&task.out, ctx, online).map_err(TaskError::failed)?;
+            return Err(TaskError::Cancelled);
+        }
+        let before = online.transitions();
+        let losses = online.step(&mut envs, spec.warmup).map_err(failed("collecting"))?;
+        let now = online.transitions();
+        for e in &online.episodes[reported_episodes..] {
+            ctx.metric(now, "train_return", e.ret);
+        }
+        reported_episodes = online.episodes.len();
+        let crossed = |every: u64| every > 0 && before / every != now / every;
+        if let Some(l) = losses.filter(|_| crossed(1000)) {
+            ctx.metric(now, "critic_loss", l.critic);
+            ctx.metric(now, "actor_loss", l.actor);
+            ctx.metric(now, "alpha", l.alpha);
+            let rate = now as f64 / started.elapsed().as_secs_f64().max(1e-9);
+            ctx.progress(
+                now as f64,
+                spec.transitions as f64,
+                &format!("sac {} ({rate:.0} transitions/s)", spec.env),
+            );
+        }
+        if crossed(spec.eval_every) && now < spec.transitions {
+            evaluation(online, now)?;
+        }
+        if crossed(spec.checkpoint_every) {
+            save_checkpoint(&task.out, ctx, online).map_err(TaskError::failed)?;
+        }
+    }
+    let final_return = evaluation(online, online.transitions())?;
+    save_checkpoint(&task.out, ctx, online).map_err(TaskError::failed)?;
+    Ok(SacSummary {
+        env: spec.env,
+        transitions: online.transitions(),
+        updates: online.sac.updates(),
+        episodes: online.episodes.len(),
+        eval_return: final_return,
+        eval_normalized: scores.normalize(final_return),
+        resumed_from,
+    })
+}
+
+fn step_dir(out: &Path, transitions: u64) -> PathBuf {
+    out.join(CHECKPOINTS).join(format!("step-{transitions:09}"))
+}
+
+/// Writes a checkpoint of `online` (staged, then renamed into place) and announces it.
+fn save_checkpoint(out: &Path, ctx: &TaskContext, online: &Online) -> std::io::Result<()> {
+    let transitions = online.transitions();
+    let dir = step_dir(out, transitions);
+    std::fs::create_dir_all(out.join(CHECKPOINTS))?;
+    let staging = hdmi_shared::fs::Staging::new(dir.with_extension("tmp"));
+    let tmp = staging.path();
+    std::fs::create_dir_all(tmp)?;
+    let other = |e: crate::Error| std::io::Error::other(e.to_string());
+    online.sac.save(tmp).map_err(other)?;
+    online.buffer.save(&tmp.join(REPLAY_FILE)).map_err(other)?;
+    std::fs::write(tmp.join(EPISODES_FILE), serde_json::to_vec(&online.episodes)?)?;
+    let mut files = Vec::new();
+    for name in [super::STATE_TENSORS, super::STATE_MANIFEST, REPLAY_FILE, EPISODES_FILE] {
+        files.push((name.to_owned(), hdmi_shared::fs::file_sha256(&tmp.join(name))?));
+    }
+    let manifest = serde_json::to_vec_pretty(&Manifest { transitions, files })?;
+    std::fs::write(tmp.join(MANIFEST_FILE), manifest)?;
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir)?;
+    }
+    staging.commit(&dir)?;
+    crate::task_io::announce_checkpoint(ctx, out, &dir, transitions);
+    Ok(())
+}
+
+/// The newest checkpoint whose files all match its manifest; broken ones are set aside as
+/// `corrupt-step-N` so that a retry does not trip on them again.
+fn newest_checkpoint(out: &Path) -> Option<(u64, PathBuf)> {
+    let mut steps: Vec<(u64, PathBuf)> = std::fs::read_dir(out.join(CHECKPOINTS))
+        .ok()?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let step = name.strip_prefix("step-")?.parse().ok()?;
+            Some((step, e.path()))
+        })
+        .collect();
+    steps.sort();
+    while let Some((step, dir)) = steps.pop() {
+        if whole(&dir) {
+            return Some((step, dir));
+        }
+        let _ = std::fs::rename(&dir, dir.with_file_name(format!("corrupt-step-{step}")));
+    }
+    None
+}
+
+/// Whether every file the checkpoint's manifest lists has the sha256 it records.
+fn whole(dir: &Path) -> bool {
+    let Some(m) = std::fs::read(dir.join(MANIFEST_FILE))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Manifest>(&b).ok())
+    else {
+        return false;
+    };
+    m.files
+        .iter()
+        .all(|(name, sha)| hdmi_shared::fs::file_sha256(&dir.join(name)).is_ok_and(|s| &s == sha))
+}
