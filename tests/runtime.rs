@@ -119,6 +119,42 @@ fn a_worker_killed_mid_training_is_replaced_and_the_shard_resumes_from_its_check
     assert_eq!(summary(&db, id)["step"], 1200);
 }
 
+/// A worker SIGKILLed while SAC learns: the retry, on the other worker, resumes from the newest
+/// checkpoint (the learner, its optimizers and its replay buffer) and finishes the run.
+#[test]
+fn a_worker_killed_mid_sac_is_replaced_and_the_learner_resumes_from_its_checkpoint() {
+    let _serial = serial();
+    let mut c = Cluster::new(None);
+    c.worker("t2s-worker-a");
+    c.worker("t2s-worker-b");
+    c.sim_actor("t2s-sim");
+    let config = "name = \"killsac\"\n[sac]\nenv = \"hopper\"\ntransitions = 8000\nenvs = 2\n\
+                  warmup = 500\ncheckpoint_every = 500\neval_episodes = 2\n\
+                  [sac.sac]\nhidden = 32\nbatch_size = 64\nbuffer_size = 20000\n";
+    let job = c.submit(config);
+    let s = c.wait_until(job, "SAC past 2000 transitions", Duration::from_secs(300), |s| {
+        let t = Cluster::task(s, "sac");
+        t["state"] == "running" && t["progress"][0].as_f64().unwrap_or(0.0) >= 2000.0
+    });
+    let victim = Cluster::task(&s, "sac")["worker"].as_str().unwrap().to_owned();
+    c.agents.get_mut(&victim).unwrap().kill9();
+    let s = c.wait_done(job, Duration::from_secs(300));
+    let id = Cluster::task(&s, "sac")["id"].as_u64().unwrap();
+    let db = c.journal();
+    let a = attempts(&db, id);
+    assert_eq!(a.len(), 2, "{a:?}");
+    assert_eq!((a[0].1.as_str(), a[0].2.as_str()), (victim.as_str(), "lost"));
+    assert_ne!(a[1].1, victim, "the retry ran on the surviving worker");
+    let summary = summary(&db, id);
+    let resumed = summary["resumed_from"].as_u64().unwrap();
+    assert!(resumed >= 2000 && resumed % 500 == 0, "resumed from {resumed}");
+    // The buffer and the counters came back: as many updates as an uninterrupted run makes.
+    assert_eq!(
+        (summary["transitions"].as_u64(), summary["updates"].as_u64()),
+        (Some(8000), Some(7502))
+    );
+}
+
 #[test]
 fn a_coordinator_killed_mid_job_resumes_from_its_journal_without_rerunning_finished_tasks() {
     let _serial = serial();

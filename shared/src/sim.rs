@@ -72,6 +72,13 @@ pub fn sim_topic(agent: &str) -> Result<Topic> {
     Topic::new(SIM)?.join(agent)
 }
 
+/// The session a task's attempt opens for `purpose` (0, 1, …: an evaluation's episodes, a
+/// learner's envs and its evaluations): a retry opens sessions of its own, so it never waits for
+/// the dead attempt's to be given up.
+pub fn task_session(task_id: u64, attempt: u32, purpose: u8) -> u64 {
+    (task_id << 24) ^ (u64::from(attempt) << 8) ^ u64::from(purpose)
+}
+
 /// At most this many sessions live at once on one sim actor.
 pub const MAX_SESSIONS: usize = 64;
 

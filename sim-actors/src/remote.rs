@@ -162,6 +162,11 @@ impl Sessions {
             return answer_error(&why);
         }
         if self.envs.len() >= MAX_SESSIONS && !self.envs.contains_key(&open.session) {
+            // Sessions their clients gave up on (a killed attempt's) make room first.
+            let abandoned_after = self.abandoned_after;
+            self.envs.retain(|_, (_, used, _)| used.elapsed() < abandoned_after);
+        }
+        if self.envs.len() >= MAX_SESSIONS && !self.envs.contains_key(&open.session) {
             return answer_error(&format!("this sim actor already holds {MAX_SESSIONS} sessions"));
         }
         let (batch, out) = match Batch::open(open) {

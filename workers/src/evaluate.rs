@@ -319,7 +319,7 @@ fn run_episodes(
     let route = Route::for_peer(&sim.host);
     let (bus, rt) = ctx.bus();
     let open = OpenRequest {
-        session: task.task_id,
+        session: hdmi_shared::sim::task_session(task.task_id, task.attempt, 0),
         key: rand::random(),
         env: spec.env.clone(),
         batch: spec.episodes,

@@ -15,7 +15,7 @@ use std::time::Instant;
 use hdmi_shared::agent::TaskContext;
 use hdmi_shared::body::Body;
 use hdmi_shared::runtime::Assignment;
-use hdmi_shared::sim::{OpenRequest, SimClient};
+use hdmi_shared::sim::{OpenRequest, SimClient, task_session};
 use hdmi_shared::task::TaskError;
 use hdmi_shared::transport::Route;
 use rand::SeedableRng;
@@ -175,7 +175,8 @@ pub fn run(task: &Assignment, ctx: &TaskContext, spec: &SacSpec) -> Result<SacSu
                 })?;
             ctx.log(format!("resuming from {} ({step} transitions)", dir.display()));
             // The envs restart on the sim actor: a fresh session, seeded apart from the first.
-            let (client, opened) = open(task.task_id, spec.envs, spec.seed.wrapping_add(step))?;
+            let session = task_session(task.task_id, task.attempt, 0);
+            let (client, opened) = open(session, spec.envs, spec.seed.wrapping_add(step))?;
             let online =
                 Online::resume(sac, buffer, episodes, opened.observations, obs_dim, act_dim);
             (online, client, Some(step))
@@ -186,14 +187,15 @@ pub fn run(task: &Assignment, ctx: &TaskContext, spec: &SacSpec) -> Result<SacSu
             let sac =
                 Sac::new(spec.sac.clone(), obs_dim as i64, act_dim as i64, tch::Device::Cpu, rng)
                     .map_err(failed("building the learner"))?;
-            let (client, opened) = open(task.task_id, spec.envs, spec.seed)?;
+            let (client, opened) =
+                open(task_session(task.task_id, task.attempt, 0), spec.envs, spec.seed)?;
             (Online::new(sac, opened.observations, obs_dim, act_dim), client, None)
         }
     };
     let online = &mut online;
     let scores = spec.env.ref_scores();
     let evaluation = |online: &mut Online, at: u64| -> Result<f64, TaskError> {
-        let eval_session = task.task_id ^ (1 << 63);
+        let eval_session = task_session(task.task_id, task.attempt, 1);
         let (mut client, opened) = open(eval_session, spec.eval_episodes, spec.seed ^ 0x5eed_e7a1)?;
         let returns = evaluate(&mut online.sac, &mut client, opened.observations)
             .map_err(failed("evaluating"))?;
