@@ -147,7 +147,7 @@ fn a_worker_killed_mid_sac_is_replaced_and_the_learner_resumes_from_its_checkpoi
     assert_ne!(a[1].1, victim, "the retry ran on the surviving worker");
     let summary = summary(&db, id);
     let resumed = summary["resumed_from"].as_u64().unwrap();
-    assert!(resumed >= 2000 && resumed % 500 == 0, "resumed from {resumed}");
+    assert!(resumed >= 2000 && resumed.is_multiple_of(500), "resumed from {resumed}");
     // The buffer and the counters came back: as many updates as an uninterrupted run makes.
     assert_eq!(
         (summary["transitions"].as_u64(), summary["updates"].as_u64()),
