@@ -10,8 +10,12 @@ repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 source "${HDMI_DEPS:-$repo/.deps}/env.sh"
 cd "$repo"
 
-rust_json=$(cargo bench -q --locked --workspace --bench locomotion_steps 2>/dev/null | tee /dev/stderr | sed -n 's/^BENCH_JSON //p')
-py_json=$("$HDMI_PYTHON" ops/bench/gymnasium_locomotion.py | tee /dev/stderr | sed -n 's/^BENCH_JSON //p')
+rust_out=$(cargo bench -q --locked --workspace --bench locomotion_steps 2>/dev/null)
+printf '%s\n' "$rust_out"
+py_out=$("$HDMI_PYTHON" ops/bench/gymnasium_locomotion.py 2>/dev/null)
+printf '%s\n' "$py_out"
+rust_json=$(printf '%s\n' "$rust_out" | sed -n 's/^BENCH_JSON //p')
+py_json=$(printf '%s\n' "$py_out" | sed -n 's/^BENCH_JSON //p')
 
 python3 - "$rust_json" "$py_json" <<'PY'
 import json, sys

@@ -121,7 +121,7 @@ fn measure(body: Body, steps: usize) -> Rates {
 }
 
 fn main() {
-    let steps = 100_000;
+    let steps = 30_000;
     let mut json = Vec::new();
     println!("median of {REPEATS} runs, env steps/s (one env step = frame_skip MuJoCo steps)");
     for body in Body::ALL {
