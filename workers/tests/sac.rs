@@ -25,8 +25,7 @@ fn small() -> SacConfig {
 }
 
 fn learner(seed: u64) -> Sac {
-    tch::manual_seed(seed as i64);
-    Sac::new(small(), OBS, ACT, Device::Cpu, ChaCha8Rng::seed_from_u64(seed)).unwrap()
+    Sac::new(small(), OBS, ACT, Device::Cpu, seed).unwrap()
 }
 
 /// A buffer of random transitions, some terminal.
@@ -146,10 +145,10 @@ fn repeated_updates_fit_the_critics_to_a_fixed_batch() {
 #[test]
 fn bad_settings_and_shapes_are_named() {
     let bad = SacConfig { gamma: 1.0, ..small() };
-    let e = Sac::new(bad, OBS, ACT, Device::Cpu, ChaCha8Rng::seed_from_u64(0)).err().unwrap();
+    let e = Sac::new(bad, OBS, ACT, Device::Cpu, 0).err().unwrap();
     assert!(e.to_string().contains("sac.gamma"), "{e}");
     let bad = SacConfig { batch_size: 2000, ..small() };
-    let e = Sac::new(bad, OBS, ACT, Device::Cpu, ChaCha8Rng::seed_from_u64(0)).err().unwrap();
+    let e = Sac::new(bad, OBS, ACT, Device::Cpu, 0).err().unwrap();
     assert!(e.to_string().contains("sac.batch_size"), "{e}");
     let mut sac = learner(0);
     assert!(sac.act(&[0.0; 7], false).is_err());
@@ -193,10 +192,9 @@ fn sac_learns_to_hop() {
     hdmi_workers::set_threads(1);
     let body = CompiledBody::load(Body::Hopper).unwrap();
     let (o, a) = (Body::Hopper.obs_dim(), Body::Hopper.act_dim());
-    tch::manual_seed(0);
     let cfg =
         SacConfig { hidden: 64, batch_size: 128, buffer_size: 100_000, ..SacConfig::default() };
-    let sac = Sac::new(cfg, o as i64, a as i64, Device::Cpu, ChaCha8Rng::seed_from_u64(0)).unwrap();
+    let sac = Sac::new(cfg, o as i64, a as i64, Device::Cpu, 0).unwrap();
     let mut envs = InProcess(hdmi_sim::VecEnv::locomotion(&body, 4, 0, 1));
     let mut online = Online::new(sac, envs.0.observations.clone(), o, a);
     let score = |sac: &mut Sac| {

@@ -56,6 +56,29 @@ struct StateManifest {
     rng_word_pos: String,
 }
 
+/// rlkit starts the last layers' weights in ±3e-3 (the others as PyTorch's `nn.Linear`).
+const LAST_LAYER_BOUND: f64 = 3e-3;
+
+/// Draws every layer `PREFIX.lK` of `vs` from `rng`: weights U(±1/√fan_in) (the last layer's
+/// U(±`last_bound`)), biases U(±1/√fan_in), as [`EnsembleMlp::new`] lays them out.
+fn initialize(vs: &VarStore, prefix: &str, rng: &mut ChaCha8Rng, last_bound: f64) {
+    let vars = vs.variables();
+    let layers = (0..).take_while(|k| vars.contains_key(&format!("{prefix}.l{k}.weight"))).count();
+    let mut fill = |t: &Tensor, bound: f64| {
+        let values: Vec<f32> =
+            (0..t.numel()).map(|_| rng.random_range(-bound..bound) as f32).collect();
+        let mut t = t.shallow_clone();
+        tch::no_grad(|| t.copy_(&Tensor::from_slice(&values).view(t.size().as_slice())));
+    };
+    for k in 0..layers {
+        let (w, b) =
+            (&vars[&format!("{prefix}.l{k}.weight")], &vars[&format!("{prefix}.l{k}.bias")]);
+        let bound = 1.0 / (w.size()[1] as f64).sqrt();
+        fill(w, if k + 1 == layers { last_bound } else { bound });
+        fill(b, bound);
+    }
+}
+
 /// log σ is clamped to this range (rlkit's `LOG_SIG_MIN`, `LOG_SIG_MAX`).
 pub const LOG_STD_RANGE: (f64, f64) = (-20.0, 2.0);
 
@@ -190,10 +213,34 @@ pub struct Sac {
 }
 
 impl Sac {
-    /// A fresh learner for `obs_dim` observations and `act_dim` actions on `device`, its
-    /// networks initialized by libtorch's generator (seeded by the caller) and its noise drawn
-    /// from `rng`.
+    /// A fresh learner for `obs_dim` observations and `act_dim` actions on `device`: its networks
+    /// initialized from `seed` (stream 1: PyTorch's `nn.Linear` bounds, the last layers ±3e-3 as
+    /// rlkit's), its noise and replay indices drawn from `seed` too (stream 0). libtorch's global
+    /// generator is not used, so other threads' draws cannot change a run.
     pub fn new(
+        cfg: SacConfig,
+        obs_dim: i64,
+        act_dim: i64,
+        device: Device,
+        seed: u64,
+    ) -> Result<Self> {
+        let mut init = ChaCha8Rng::seed_from_u64(seed);
+        init.set_stream(1);
+        let mut sac = Self::build(cfg, obs_dim, act_dim, device, ChaCha8Rng::seed_from_u64(seed))?;
+        for (vs, prefix) in [(&sac.actor_vs, "actor"), (&sac.critic_vs, "critic")] {
+            initialize(vs, prefix, &mut init, LAST_LAYER_BOUND);
+        }
+        tch::no_grad(|| {
+            sac.target_vs.variables().iter().for_each(|(name, t)| {
+                let mut t = t.shallow_clone();
+                t.copy_(&sac.critic_vs.variables()[name]);
+            })
+        });
+        Ok(sac)
+    }
+
+    /// The networks (as libtorch initializes them), optimizers and α, with `rng` for the noise.
+    fn build(
         cfg: SacConfig,
         obs_dim: i64,
         act_dim: i64,
@@ -268,7 +315,7 @@ impl Sac {
         out
     }
 
-    /// (B, S) noise-free standard normals from the learner's stream, as a tensor of `shape`.
+    /// Standard normals from the learner's stream, as a tensor of `shape`.
     fn normals(&mut self, shape: [i64; 2]) -> Tensor {
         let n = (shape[0] * shape[1]) as usize;
         let values: Vec<f32> = (0..n).map(|_| StandardNormal.sample(&mut self.rng)).collect();
@@ -311,14 +358,13 @@ impl Sac {
             )));
         }
         let obs = Tensor::from_slice(obs).view([n, self.obs_dim]).to_device(self.actor_vs.device());
-        let eps = self.normals([n, self.act_dim]);
-        let actions = tch::no_grad(|| {
-            if deterministic {
-                self.gaussian(&obs).0.tanh()
-            } else {
-                self.sample_with(&obs, &eps).0
-            }
-        });
+        // Only sampling draws noise: evaluations leave the learner's stream where it was.
+        let actions = if deterministic {
+            tch::no_grad(|| self.gaussian(&obs).0.tanh())
+        } else {
+            let eps = self.normals([n, self.act_dim]);
+            tch::no_grad(|| self.sample_with(&obs, &eps).0)
+        };
         Ok(Vec::<f32>::try_from(actions.to_device(Device::Cpu).flatten(0, -1))?)
     }
 
@@ -331,7 +377,7 @@ impl Sac {
     }
 
     /// The losses of one update on `batch` with the noise `eps` at s and `eps_next` at s', before
-    /// any step: (α's loss, actor's loss, critics' loss, α, mean log π, mean Q).
+    /// any step: α's, the actor's and the critics' (to back-propagate), and what they measure.
     fn losses(
         &self,
         batch: &Batch,
@@ -456,7 +502,7 @@ impl Sac {
         let mut rng = ChaCha8Rng::from_seed(seed);
         rng.set_stream(m.rng_stream);
         rng.set_word_pos(word_pos);
-        let mut sac = Self::new(m.config, m.obs_dim, m.act_dim, device, rng)?;
+        let mut sac = Self::build(m.config, m.obs_dim, m.act_dim, device, rng)?;
         let tensors = Tensor::read_safetensors(dir.join(STATE_TENSORS))
             .map_err(|e| corrupt(format!("{STATE_TENSORS}: {e}")))?;
         let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t);

@@ -18,8 +18,6 @@ use hdmi_shared::runtime::Assignment;
 use hdmi_shared::sim::{OpenRequest, SimClient, task_session};
 use hdmi_shared::task::TaskError;
 use hdmi_shared::transport::Route;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::online::{EpisodeStat, Online, evaluate};
@@ -182,11 +180,14 @@ pub fn run(task: &Assignment, ctx: &TaskContext, spec: &SacSpec) -> Result<SacSu
             (online, client, Some(step))
         }
         None => {
-            tch::manual_seed(spec.seed as i64);
-            let rng = ChaCha8Rng::seed_from_u64(spec.seed);
-            let sac =
-                Sac::new(spec.sac.clone(), obs_dim as i64, act_dim as i64, tch::Device::Cpu, rng)
-                    .map_err(failed("building the learner"))?;
+            let sac = Sac::new(
+                spec.sac.clone(),
+                obs_dim as i64,
+                act_dim as i64,
+                tch::Device::Cpu,
+                spec.seed,
+            )
+            .map_err(failed("building the learner"))?;
             let (client, opened) =
                 open(task_session(task.task_id, task.attempt, 0), spec.envs, spec.seed)?;
             (Online::new(sac, opened.observations, obs_dim, act_dim), client, None)
