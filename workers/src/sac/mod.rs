@@ -226,7 +226,7 @@ impl Sac {
     ) -> Result<Self> {
         let mut init = ChaCha8Rng::seed_from_u64(seed);
         init.set_stream(1);
-        let mut sac = Self::build(cfg, obs_dim, act_dim, device, ChaCha8Rng::seed_from_u64(seed))?;
+        let sac = Self::build(cfg, obs_dim, act_dim, device, ChaCha8Rng::seed_from_u64(seed))?;
         for (vs, prefix) in [(&sac.actor_vs, "actor"), (&sac.critic_vs, "critic")] {
             initialize(vs, prefix, &mut init, LAST_LAYER_BOUND);
         }
