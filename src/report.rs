@@ -30,22 +30,35 @@ use serde_json::{Value, json};
 
 use crate::figures::{CurveFigure, MazeFigure};
 
-/// The published Maze2D numbers the table quotes: (protocol, map, Diffuser, Decision Diffuser,
-/// HDMI), mean ± standard error.
+/// The published numbers the table quotes: (protocol, Maze2D map or D4RL dataset, Diffuser,
+/// Decision Diffuser, HDMI), mean ± standard error (NaN where the paper gives none).
 type Published = (&'static str, &'static str, [(f64, f64); 3]);
 
-/// See [`Published`].
-const PUBLISHED: [Published; 6] = [
+/// See [`Published`]. Table 3's Diffuser column has no standard errors (reference/locomotion.md
+/// §1: it is Diffuser's numbers as the Decision Diffuser paper re-quotes them).
+const PUBLISHED: [Published; 15] = [
     ("single_task", "maze2d-umaze", [(113.9, 3.1), (116.2, 2.7), (120.1, 2.5)]),
     ("single_task", "maze2d-medium", [(121.5, 2.7), (122.3, 2.1), (121.8, 1.6)]),
     ("single_task", "maze2d-large", [(123.0, 6.4), (125.9, 1.6), (128.6, 2.9)]),
     ("multi2d", "maze2d-umaze", [(128.9, 1.8), (128.2, 2.1), (131.3, 1.8)]),
     ("multi2d", "maze2d-medium", [(127.2, 3.4), (129.7, 2.7), (131.6, 1.9)]),
     ("multi2d", "maze2d-large", [(132.1, 5.8), (130.5, 4.2), (135.4, 2.5)]),
+    ("reward", "halfcheetah-medium-expert-v2", [(79.8, NAN), (90.6, 1.3), (92.1, 1.4)]),
+    ("reward", "hopper-medium-expert-v2", [(107.2, NAN), (111.8, 1.8), (113.5, 0.9)]),
+    ("reward", "walker2d-medium-expert-v2", [(108.4, NAN), (108.8, 1.7), (107.9, 1.2)]),
+    ("reward", "halfcheetah-medium-v2", [(44.2, NAN), (49.1, 1.0), (48.0, 0.9)]),
+    ("reward", "hopper-medium-v2", [(58.5, NAN), (79.3, 3.6), (76.4, 2.6)]),
+    ("reward", "walker2d-medium-v2", [(79.7, NAN), (82.5, 1.4), (79.9, 1.8)]),
+    ("reward", "halfcheetah-medium-replay-v2", [(42.2, NAN), (39.3, 4.1), (44.9, 2.0)]),
+    ("reward", "hopper-medium-replay-v2", [(96.8, NAN), (100.0, 0.7), (99.6, 1.5)]),
+    ("reward", "walker2d-medium-replay-v2", [(61.2, NAN), (75.0, 4.3), (80.7, 2.1)]),
 ];
 
+const NAN: f64 = f64::NAN;
+
 /// Where [`PUBLISHED`] comes from.
-const PUBLISHED_SOURCE: &str = "HDMI paper (ICML 2023), Table 5: Diffuser, DD and HDMI columns";
+const PUBLISHED_SOURCE: &str = "HDMI paper (ICML 2023), Table 5 (Maze2D) and Table 3 (D4RL \
+                                locomotion, on D4RL's own files): Diffuser, DD and HDMI columns";
 
 /// The name of the report in its task folder.
 pub const REPORT_MD: &str = "report.md";
@@ -152,6 +165,9 @@ fn read_jsonl(path: &Path) -> Vec<Value> {
 }
 
 fn fmt_score(mean: f64, stderr: f64) -> String {
+    if stderr.is_nan() && !mean.is_nan() {
+        return format!("{mean:.1}");
+    }
     format!("{mean:.1} ± {stderr:.1}")
 }
 
@@ -218,7 +234,9 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
             let scores: Vec<f64> = by_seed.values().flatten().copied().collect();
             let seed_means = by_seed.values().map(|s| mean_stderr(s).0).collect();
             let (mean, stderr) = mean_stderr(&scores);
-            let (split, reached, episodes) = (Some(split), Some(reached), scores.len());
+            // The reward protocol has no goal to reach.
+            let reached = (protocol != "reward").then_some(reached);
+            let (split, episodes) = (Some(split), scores.len());
             Row { label, protocol, split, mean, stderr, episodes, seed_means, reached, aims }
         })
         .collect();
@@ -255,6 +273,35 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
             env = s.get("env").and_then(Value::as_str).unwrap_or_default().to_owned();
         }
     }
+    // A locomotion job's reference row: its dataset's own episodes (the `d4rl-*` task that made
+    // it), whose D4RL name the published rows are looked up by.
+    let dataset_sha = task.inputs.get(names::DATASET).and_then(|d| d.summary.get("sha256"));
+    let made = task.inputs.iter().find(|(n, a)| {
+        n.starts_with(names::D4RL_PREFIX)
+            && dataset_sha.is_some()
+            && a.summary.get("sha256") == dataset_sha
+    });
+    if let Some((_, art)) = made {
+        let s = &art.summary;
+        if let Some(name) = s.get("env").and_then(Value::as_str) {
+            env = name.to_owned();
+        }
+        let normalized = &s["returns"]["normalized"];
+        let episodes = s["returns"]["episodes"].as_u64().unwrap_or(0) as usize;
+        if let (Some(mean), Some(std)) = (normalized["mean"].as_f64(), normalized["std"].as_f64()) {
+            rows.push(Row {
+                label: "Dataset (its episodes)".into(),
+                protocol: "reward".into(),
+                split: None,
+                mean,
+                stderr: std / (episodes.max(1) as f64).sqrt(),
+                episodes,
+                seed_means: Vec::new(),
+                reached: None,
+                aims: AimCounts::default(),
+            });
+        }
+    }
     // Scores during training.
     let progress: Vec<Value> = task
         .inputs
@@ -274,6 +321,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
         names::TRAIN_INVERSE,
         names::TRAIN,
         names::TRAIN_DIFFUSER,
+        names::TRAIN_BC,
         names::CRITIC,
     ];
     for (colour, name) in order.iter().enumerate() {
@@ -443,14 +491,19 @@ fn score_table(env: &str, rows: &[&Row], published: bool) -> String {
     }
     if published {
         for (protocol, _, v) in PUBLISHED.iter().filter(|p| p.1 == env) {
-            for (name, (m, e)) in [
-                "Diffuser (published; plans once, tracking rule)",
-                "DD (published; inverse dynamics)",
-                "HDMI (published; Alg. 5, inverse dynamics)",
-            ]
-            .iter()
-            .zip(v)
-            {
+            let names = match *protocol {
+                "reward" => [
+                    "Diffuser (published, as the paper quotes it; D4RL's own file)",
+                    "DD (published; inverse dynamics; D4RL's own file)",
+                    "HDMI (published; Alg. 3, inverse dynamics; D4RL's own file)",
+                ],
+                _ => [
+                    "Diffuser (published; plans once, tracking rule)",
+                    "DD (published; inverse dynamics)",
+                    "HDMI (published; Alg. 5, inverse dynamics)",
+                ],
+            };
+            for (name, (m, e)) in names.iter().zip(v) {
                 let score = fmt_score(*m, *e);
                 let _ = writeln!(s, "| {protocol} | {name} | {score} | — | — | — | — | — |");
             }
@@ -480,9 +533,10 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
         "## Scores: test split\n\n100 × D4RL-normalized return on the test episodes, which \
          nothing is tuned on. Each row's action rule is in its name or in the config. With \
          several planning seeds: the mean ± standard error over the seeds' means (the paper's \
-         measure), and beside it over all their episodes pooled.{published} Reference rows (the \
-         random policy, D4RL's controller recipe, the re-planning expert) are measured on this \
-         env over their own episodes. \"Aimed at the plan's end\": the share of a row's \
+         measure), and beside it over all their episodes pooled.{published} Reference rows \
+         (Maze2D: the random policy, D4RL's controller recipe, the re-planning expert; \
+         locomotion: the dataset's own episodes) are measured on this env over their own \
+         episodes. \"Aimed at the plan's end\": the share of a row's \
          plan-following steps whose aim point was its plan's inpainted end (the subgoal, or for \
          the flat rows the goal) rather than a state its model planned.\n"
     );

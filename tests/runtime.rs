@@ -1191,3 +1191,79 @@ fn log_events_are_json_lines_when_asked_and_a_bad_filter_falls_back_to_the_defau
     assert_eq!(event["target"], "hdmi_coordinator::server", "{event}");
     assert!(event["fields"]["message"].as_str().unwrap().starts_with("gRPC on http://127.0.0.1:"));
 }
+
+/// Issue 25, end to end at toy scale: SAC makes a hopper-medium dataset, HDMI's levels train on
+/// its subgoals (the goal level conditioned on return, with no goal), and HDMI, the
+/// Decision-Diffuser-style baseline and BC each plan real MuJoCo hopper episodes on a sim actor
+/// under the reward protocol; the report sets them beside the dataset's own return and the
+/// paper's Table 3 row for hopper-medium.
+#[test]
+fn hdmi_run_plans_reward_maximizing_hopper_episodes_beside_its_baselines() {
+    use hdmi_shared::D4rlDataset;
+    use hdmi_shared::body::Body;
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/smoke-hdmi-hopper.toml");
+    let out = Command::new(env!("CARGO_BIN_EXE_hdmi"))
+        .args(["run", config.to_str().unwrap(), "--root"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let tasks = dir.path().join("jobs/0001-smoke-hdmi-hopper/tasks");
+    let report: Value =
+        serde_json::from_slice(&std::fs::read(tasks.join("report/report.json")).unwrap()).unwrap();
+    assert_eq!(report["env"], "hopper-medium-v2");
+    let refs = Body::Hopper.ref_scores();
+    let row = |label: &str| {
+        report["scores"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["row"] == label)
+            .unwrap_or_else(|| panic!("no row {label}: {}", report["scores"]))
+            .clone()
+    };
+    for (label, slug) in [("HDMI", "hdmi"), ("DD-style", "flat"), ("BC", "bc")] {
+        let r = row(label);
+        assert_eq!((r["protocol"].as_str(), r["split"].as_str()), (Some("reward"), Some("test")));
+        assert_eq!(r["episodes"], 2, "{label}");
+        // Each episode is a real hopper episode: at most 1,000 steps, no goal, its score D4RL's
+        // normalization of its return.
+        let file = tasks.join(format!("evaluate-{slug}-reward-0/episodes.jsonl"));
+        let episodes: Vec<Value> = std::fs::read_to_string(&file)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(episodes.len(), 2, "{label}");
+        let mut scores = Vec::new();
+        for e in &episodes {
+            let steps = e["steps"].as_u64().unwrap();
+            assert!((1..=1000).contains(&steps), "{label}: {steps} steps");
+            assert!(e.get("goal").is_none(), "{label}: {e}");
+            let (ret, score) =
+                (e["episode_return"].as_f64().unwrap(), e["score"].as_f64().unwrap());
+            assert!((score - refs.normalize(ret)).abs() < 1e-9, "{label}: {e}");
+            assert_eq!(e["start"].as_array().unwrap().len(), 11, "{label}: a hopper observation");
+            scores.push(score);
+        }
+        let mean = scores.iter().sum::<f64>() / 2.0;
+        assert!((r["mean"].as_f64().unwrap() - mean).abs() < 1e-9, "{label}: {r}");
+    }
+    // The reference row: the dataset's own episodes, normalized as D4RL does.
+    let data = D4rlDataset::read_hdf5(&tasks.join("d4rl-medium/hopper-medium-v2.hdf5")).unwrap();
+    let own = data.episode_returns(refs).unwrap();
+    let dataset_row = row("Dataset (its episodes)");
+    assert!((dataset_row["mean"].as_f64().unwrap() - own.normalized.mean).abs() < 1e-9);
+    assert_eq!(dataset_row["episodes"].as_u64(), Some(own.episodes as u64));
+    // The paper's row for this dataset, quoted with its source.
+    let published = &report["published"];
+    assert!(published["source"].as_str().unwrap().contains("Table 3"));
+    let rows = published["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 1, "{published}");
+    assert_eq!(rows[0]["hdmi"], serde_json::json!([76.4, 2.6]));
+    let md = std::fs::read_to_string(tasks.join("report/report.md")).unwrap();
+    assert!(md.contains("| reward | HDMI |") && md.contains("| reward | BC |"), "{md}");
+}

@@ -82,6 +82,8 @@ pub mod names {
     pub const TRAIN: &str = "train";
     /// The Diffuser-style baseline's trainer.
     pub const TRAIN_DIFFUSER: &str = "train-diffuser";
+    /// Behaviour cloning (the locomotion table's reference policy).
+    pub const TRAIN_BC: &str = "train-bc";
     /// HDMI's goal diffuser.
     pub const TRAIN_GOAL: &str = "train-goal";
     /// HDMI's trajectory diffuser.
@@ -104,6 +106,11 @@ pub mod names {
     /// Subgoal-search shard `i`.
     pub fn subgoals(i: u32) -> String {
         format!("{SUBGOALS_PREFIX}{i}")
+    }
+
+    /// The task that makes `recipe`'s D4RL dataset (`d4rl-medium`, …).
+    pub fn d4rl(recipe: crate::body::Recipe) -> String {
+        format!("{D4RL_PREFIX}-{recipe}")
     }
 }
 

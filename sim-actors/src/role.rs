@@ -12,7 +12,7 @@ use std::path::PathBuf;
 
 use hdmi_shared::agent::{Executor, TaskContext};
 use hdmi_shared::runtime::Assignment;
-use hdmi_shared::task::{DatasetSummary, TaskError, TaskKind};
+use hdmi_shared::task::{DatasetSummary, TaskError, TaskKind, names};
 use serde::{Deserialize, Serialize};
 
 use crate::ref_scores::ReturnStats;
@@ -89,6 +89,11 @@ pub enum DatasetSpec {
         /// Action noise standard deviation.
         action_noise: f64,
     },
+    /// The D4RL locomotion dataset that the job's `d4rl-RECIPE` task made from its SAC run.
+    D4rl {
+        /// Which of the job's datasets.
+        recipe: hdmi_shared::body::Recipe,
+    },
     /// Use an existing D4RL-layout file.
     Load {
         /// The file.
@@ -147,6 +152,19 @@ fn dataset(task: &Assignment, ctx: &TaskContext) -> Result<DatasetSummary, TaskE
                 env: Some(env),
                 seconds: started.elapsed().as_secs_f64(),
             })
+        }
+        DatasetSpec::D4rl { recipe } => {
+            let made: DatasetSummary = task.input_summary(&names::d4rl(recipe))?;
+            let actual =
+                hdmi_shared::fs::file_sha256(&made.path).map_err(TaskError::io(&made.path))?;
+            if actual != made.sha256 {
+                return Err(TaskError::Failed(format!(
+                    "{} has sha256 {actual}, but its task recorded {}: it changed on disk",
+                    made.path.display(),
+                    made.sha256
+                )));
+            }
+            Ok(DatasetSummary { seconds: started.elapsed().as_secs_f64(), ..made })
         }
         DatasetSpec::Load { path, sha256 } => {
             let actual = hdmi_shared::fs::file_sha256(&path).map_err(TaskError::io(&path))?;

@@ -293,7 +293,7 @@ fn generate_locomotion(
     let origin = format!("hdmi dataset generate --env {name}");
     eprintln!("{origin}: a SAC run of {sac_transitions} transitions on {}, then {name}", name.body);
     let job = super::run::run_job(&text, &origin, root, None)?;
-    let task = hdmi_workers::d4rl::task_name(name.recipe);
+    let task = hdmi_shared::task::names::d4rl(name.recipe);
     let made = Path::new(&job.out).join("tasks").join(task).join(format!("{name}.hdf5"));
     let tmp = sidecar(out).with_extension("tmp");
     std::fs::copy(&made, &tmp)

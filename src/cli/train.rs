@@ -34,8 +34,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let data = D4rlDataset::read_hdf5(&cfg.data.path)?;
     let sha = file_sha256(&cfg.data.path)
         .with_context(|| format!("cannot read {}", cfg.data.path.display()))?;
-    let (h, cut) = (cfg.data.horizon as usize, cfg.data.segmentation.to_shared());
-    let windows = WindowDataset::new(&data, h, cut, cfg.data.normalizer, sha)?;
+    let windows = WindowDataset::for_config(&data, &cfg, sha)?;
     eprintln!(
         "{}: {} rows, {} training windows of {}",
         cfg.data.path.display(),

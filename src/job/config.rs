@@ -34,6 +34,10 @@ pub struct JobConfig {
     /// horizon as long as the task.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub diffuser: Option<toml::Table>,
+    /// Behaviour cloning, the reference policy of the locomotion table (a `hdmi_workers::train::bc`
+    /// config without `run.out` and `data.path`): task `train-bc`, row `BC`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bc: Option<toml::Table>,
     /// HDMI's three training shards (`[hdmi.goal]`, `[hdmi.trajectory]`, `[hdmi.inverse_dynamics]`:
     /// `hdmi-workers` level configs without `run.out`, `data.path` and `level`).
     #[serde(default)]
@@ -282,6 +286,11 @@ pub struct DatasetConfig {
     /// An existing D4RL-layout file instead.
     #[serde(default)]
     pub path: Option<PathBuf>,
+    /// Or one of the D4RL locomotion datasets this job makes from its SAC run (`[d4rl]`):
+    /// `"medium"`, `"medium-replay"`, `"medium-expert"`, … (a job that repeats the `[sac]` and
+    /// `[d4rl]` sections of an earlier one gets them from the cache).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub d4rl: Option<hdmi_shared::body::Recipe>,
 }
 
 fn half() -> f64 {

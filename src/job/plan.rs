@@ -1,15 +1,14 @@
 //! A validated job's task DAG, and the [`JobPlanner`] the coordinator plans submissions with.
 
 use hdmi_coordinator::{ConfigError, JobPlan, Planner, TaskSpec};
-use hdmi_shared::body::Recipe;
+use hdmi_shared::body::{Body, Recipe, TIME_LIMIT};
 use hdmi_shared::task::{TaskKind, names};
 use hdmi_sim::role::{Dataset, DatasetSpec, Reference, ReferenceSpec};
-use hdmi_workers::d4rl;
-use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Protocol, Split, model_inputs};
+use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Split, model_inputs};
 use hdmi_workers::hierarchy::{ExtractConfig, Extractor, store};
 use hdmi_workers::kinds::{
-    Assemble, Cluster, Critic, D4rl, Evaluate, ExtractSpec, LevelSpec, OnlineSac, ShardSpec, Sleep,
-    SleepSpec, Subgoals, Train, TrainLevel, TrainSpec,
+    Assemble, BcSpec, Cluster, Critic, D4rl, Evaluate, ExtractSpec, LevelSpec, OnlineSac,
+    ShardSpec, Sleep, SleepSpec, Subgoals, Train, TrainBc, TrainLevel, TrainSpec,
 };
 use hdmi_workers::planner::Levels;
 use hdmi_workers::train::Level;
@@ -66,15 +65,16 @@ pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
     let cfg = &job.config;
     let mut tasks = Vec::new();
     if let Some(d) = &cfg.dataset {
-        let spec = match (&d.env, d.steps, &d.path) {
-            (Some(env), Some(steps), _) => DatasetSpec::Generate {
+        let spec = match (d.d4rl, &d.env, d.steps, &d.path) {
+            (Some(recipe), ..) => DatasetSpec::D4rl { recipe },
+            (None, Some(env), Some(steps), _) => DatasetSpec::Generate {
                 env: env.clone(),
                 map_revision: map_revision(env)?,
                 steps,
                 seed: d.seed,
                 action_noise: d.action_noise,
             },
-            (_, _, Some(path)) => {
+            (None, _, _, Some(path)) => {
                 let path = std::fs::canonicalize(path)
                     .map_err(|e| field("dataset.path", format!("{}: {e}", path.display())))?;
                 let sha256 = dataset_sha256(&path).map_err(|e| field("dataset.path", e))?;
@@ -82,7 +82,8 @@ pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
             }
             _ => return Err(field("dataset", "give either env and steps or path")),
         };
-        tasks.push(TaskSpec::new::<Dataset>(names::DATASET, &spec, &[])?);
+        let deps: Vec<String> = d.d4rl.map(names::d4rl).into_iter().collect();
+        tasks.push(TaskSpec::new::<Dataset>(names::DATASET, &spec, &deps)?);
     }
     let dataset = [names::DATASET.to_owned()];
     if let Some(ex) = &job.extract {
@@ -123,14 +124,14 @@ pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
         let spec = TrainSpec { train: model.config.clone(), warm_start: None };
         tasks.push(TaskSpec::new::<Train>(model.task(), &spec, &dataset)?);
     }
+    if let Some(bc) = &job.bc {
+        let spec = BcSpec { bc: bc.clone() };
+        tasks.push(TaskSpec::new::<TrainBc>(names::TRAIN_BC, &spec, &dataset)?);
+    }
     for (level, config) in &job.levels {
         let spec = LevelSpec { level: config.clone(), warm_start: None };
         let deps = [names::ASSEMBLE.to_owned()];
         tasks.push(TaskSpec::new::<TrainLevel>(level_task(*level), &spec, &deps)?);
-    }
-    let resolved = serde_json::to_value(cfg).map_err(|e| field("", e.to_string()))?;
-    if let Some(e) = &cfg.evaluate {
-        plan_evaluation(job, e, &resolved, &mut tasks)?;
     }
     if let Some(sac) = &cfg.sac {
         tasks.push(TaskSpec::new::<OnlineSac>(names::SAC, sac, &[])?);
@@ -138,13 +139,17 @@ pub fn plan(job: &Job) -> Result<JobPlan, ConfigError> {
             let (d, recipe) = recipe;
             let deps = match recipe {
                 Recipe::MediumExpert => {
-                    vec![d4rl::task_name(Recipe::Medium), d4rl::task_name(Recipe::Expert)]
+                    vec![names::d4rl(Recipe::Medium), names::d4rl(Recipe::Expert)]
                 }
                 _ => vec![names::SAC.to_owned()],
             };
             let spec = d4rl_spec(sac, d, recipe);
-            tasks.push(TaskSpec::new::<D4rl>(d4rl::task_name(recipe), &spec, &deps)?);
+            tasks.push(TaskSpec::new::<D4rl>(names::d4rl(recipe), &spec, &deps)?);
         }
+    }
+    let resolved = serde_json::to_value(cfg).map_err(|e| field("", e.to_string()))?;
+    if let Some(e) = &cfg.evaluate {
+        plan_evaluation(job, e, &resolved, &mut tasks)?;
     }
     if let Some(s) = &cfg.sleep {
         for index in 0..s.tasks {
@@ -224,12 +229,20 @@ fn plan_evaluation(
 ) -> Result<(), ConfigError> {
     let cfg = &job.config;
     let env = job.eval_env().ok_or_else(|| field("dataset.env", "evaluation needs the map"))?;
-    let refs = hdmi_sim::ref_scores::normalizing(&env)
-        .ok_or_else(|| field("dataset.env", format!("{env} has no reference scores")))?;
-    let maze = hdmi_sim::Maze::by_name(&env).map_err(|e| field("dataset.env", e.to_string()))?;
-    let time_limit = maze.time_limit;
-    // The grid the oracle rows search (no other row reads it).
-    let grid: Vec<String> = maze.grid.to_text().lines().map(str::to_owned).collect();
+    // A D4RL locomotion body (reward maximizing) or a Maze2D map (goal reaching): its reference
+    // returns, time limit, grid (what the oracle rows search; no other row reads it) and revision.
+    let locomotion = Body::by_name(&env).is_some();
+    let (refs, time_limit, grid, map_revision) = match Body::by_name(&env) {
+        Some(body) => (body.ref_scores(), TIME_LIMIT, Vec::new(), 0),
+        None => {
+            let refs = hdmi_sim::ref_scores::normalizing(&env)
+                .ok_or_else(|| field("dataset.env", format!("{env} has no reference scores")))?;
+            let maze =
+                hdmi_sim::Maze::by_name(&env).map_err(|e| field("dataset.env", e.to_string()))?;
+            let grid: Vec<String> = maze.grid.to_text().lines().map(str::to_owned).collect();
+            (refs, maze.time_limit, grid, maze.spec.revision)
+        }
+    };
     let maze_of = |planner: &PlannerSpec| match planner {
         PlannerSpec::Hdmi(p) if p.levels == Levels::Oracle => grid.clone(),
         _ => Vec::new(),
@@ -239,8 +252,11 @@ fn plan_evaluation(
     let row = |planner: &PlannerSpec, variant: Option<&str>| {
         let (label, slug) = match planner {
             PlannerSpec::Hdmi(_) => ("HDMI", "hdmi"),
+            // On a locomotion body the flat model is the Decision-Diffuser-style baseline.
+            PlannerSpec::Flat(_) if locomotion => ("DD-style", "flat"),
             PlannerSpec::Flat(_) => ("Flat diffuser", "flat"),
             PlannerSpec::Diffuser(_) => ("Diffuser-style", "diffuser"),
+            PlannerSpec::Bc(_) => ("BC", "bc"),
         };
         // The trainers whose checkpoints the evaluation loads.
         let deps: Vec<String> = model_inputs(planner).iter().map(|&n| n.to_owned()).collect();
@@ -259,6 +275,9 @@ fn plan_evaluation(
     }
     if cfg.diffuser.is_some() {
         rows.push(row(&PlannerSpec::Diffuser(e.diffuser_planner.clone()), None));
+    }
+    if cfg.bc.is_some() {
+        rows.push(row(&PlannerSpec::Bc(Default::default()), None));
     }
     for (_, name, planner) in e.variants.all() {
         rows.push(row(&planner, Some(name)));
@@ -281,7 +300,7 @@ fn plan_evaluation(
                 record_paths: 0,
                 planner: planner.clone(),
                 maze: maze_of(&planner),
-                map_revision: maze.spec.revision,
+                map_revision,
                 every: Some(p.every),
             };
             let name = format!("{}{slug}", names::PROGRESS_PREFIX);
@@ -301,10 +320,7 @@ fn plan_evaluation(
         }
         for (split, prefix, per_seed, planning_seeds, shards) in splits {
             for protocol in &e.protocols {
-                let p = match protocol {
-                    Protocol::SingleTask => "single",
-                    Protocol::Multi2d => "multi2d",
-                };
+                let p = protocol.slug();
                 // Task `{prefix}{slug}-{p}-{i}` runs shard i % shards of planning seed
                 // i / shards; episode indices run on over the seeds, so every episode has its
                 // own seed.
@@ -325,10 +341,11 @@ fn plan_evaluation(
                             ref_min: refs.min,
                             ref_max: refs.max,
                             time_limit: Some(time_limit),
-                            record_paths: if i == 0 { e.record_paths } else { 0 },
+                            // A locomotion body's first two values are no position.
+                            record_paths: if i == 0 && !locomotion { e.record_paths } else { 0 },
                             planner: planner.clone(),
                             maze: maze_of(&planner),
-                            map_revision: maze.spec.revision,
+                            map_revision,
                             every: None,
                         };
                         first += episodes;
@@ -340,11 +357,14 @@ fn plan_evaluation(
             }
         }
     }
-    let map_revision = maze.spec.revision;
-    let reference =
-        ReferenceSpec { env, map_revision, episodes: e.reference_episodes, seed: e.seed };
-    tasks.push(TaskSpec::new::<Reference>(names::REFERENCE, &reference, &[])?);
-    report_deps.push(names::REFERENCE.into());
+    // The reference policies are the Maze2D controller's (a locomotion job's reference rows are
+    // its datasets' returns, which the report reads from the `d4rl-*` tasks).
+    if !locomotion {
+        let reference =
+            ReferenceSpec { env, map_revision, episodes: e.reference_episodes, seed: e.seed };
+        tasks.push(TaskSpec::new::<Reference>(names::REFERENCE, &reference, &[])?);
+        report_deps.push(names::REFERENCE.into());
+    }
     let report = ReportSpec {
         name: cfg.name.clone(),
         config: Some(resolved.clone()),

@@ -514,3 +514,75 @@ fn a_dataset_path_must_be_a_regular_file_and_is_hashed_once_per_version() {
     std::fs::write(&file, b"second, longer").unwrap();
     assert_ne!(sha(&text), first, "a changed file kept its old hash");
 }
+
+/// A locomotion job: SAC, the D4RL dataset it makes, and the rows planned on it.
+fn hopper_job(extra: &str) -> String {
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/smoke-hdmi-hopper.toml"),
+    )
+    .unwrap();
+    format!("{text}{extra}")
+}
+
+#[test]
+fn a_locomotion_job_trains_on_its_d4rl_dataset_and_plans_reward_episodes() {
+    let p = plan(&parse(&hopper_job(""), "t").unwrap()).unwrap();
+    let task = |name: &str| p.tasks.iter().find(|t| t.name == name).unwrap();
+    // The dataset task forwards the d4rl task's file, which reuses the SAC run.
+    assert_eq!(task("dataset").deps, ["d4rl-medium"]);
+    assert_eq!(task("dataset").spec, json!({ "d4rl": { "recipe": "medium" } }));
+    assert_eq!(task("d4rl-medium").deps, ["sac"]);
+    assert_eq!(task("train-bc").deps, ["dataset"]);
+    // One reward-protocol evaluation per row; no Maze2D reference policies.
+    let evaluations: Vec<(&str, EvalSpec)> = p
+        .tasks
+        .iter()
+        .filter(|t| t.name.starts_with("evaluate-"))
+        .map(|t| (t.name.as_str(), serde_json::from_value(t.spec.clone()).unwrap()))
+        .collect();
+    let rows: Vec<(&str, &str)> = evaluations.iter().map(|(n, s)| (*n, s.label.as_str())).collect();
+    assert_eq!(
+        rows,
+        [
+            ("evaluate-hdmi-reward-0", "HDMI"),
+            ("evaluate-flat-reward-0", "DD-style"),
+            ("evaluate-bc-reward-0", "BC")
+        ]
+    );
+    for (name, spec) in &evaluations {
+        assert_eq!(spec.protocol, Protocol::Reward, "{name}");
+        assert_eq!((spec.env.as_str(), spec.time_limit), ("hopper", Some(1000)), "{name}");
+        // D4RL's hopper reference returns (d4rl/infos.py).
+        assert_eq!((spec.ref_min, spec.ref_max), (-20.272305, 3234.3), "{name}");
+    }
+    assert!(p.tasks.iter().all(|t| t.name != "reference"));
+    assert!(task("report").deps.iter().any(|d| d == "d4rl-medium"));
+}
+
+#[test]
+fn a_locomotion_job_refuses_what_has_no_meaning_without_a_goal() {
+    // The dataset must be one the job makes, named alone.
+    let text = hopper_job("").replace("recipes = [\"medium\"]", "recipes = [\"expert\"]");
+    let e = err(&text);
+    assert_eq!(e.field, "dataset.d4rl", "{e}");
+    assert!(e.message.contains("d4rl.recipes"), "{e}");
+    let text = hopper_job("").replace("d4rl = \"medium\"", "d4rl = \"medium\"\nsteps = 10");
+    assert_eq!(err(&text).field, "dataset.d4rl");
+    let e = err("name = \"j\"\n[dataset]\nd4rl = \"medium\"\n");
+    assert!(e.field == "dataset.d4rl" && e.message.contains("[sac]"), "{e}");
+    // Goal protocols on a body, the reward protocol on a map.
+    let text = hopper_job("").replace("protocols = [\"reward\"]", "protocols = [\"single_task\"]");
+    let e = err(&text);
+    assert!(e.field == "evaluate.protocols" && e.message.contains("reward"), "{e}");
+    let maze = umaze_laptop()
+        .replace("protocols = [\"single_task\", \"multi2d\"]", "protocols = [\"reward\"]");
+    assert_eq!(err(&maze).field, "evaluate.protocols");
+    // Models that learned to end at a goal.
+    let text = hopper_job("").replace("goal = false", "goal = true");
+    assert_eq!(err(&text).field, "hdmi.goal.condition.goal");
+    let text = hopper_job("").replace("inpaint_last = false", "inpaint_last = true");
+    assert_eq!(err(&text).field, "train.data.inpaint_last");
+    // A bad BC field is named.
+    let text = hopper_job("").replace("[bc]\nhidden = 64", "[bc]\nhidden = 0");
+    assert_eq!(err(&text).field, "bc.hidden");
+}

@@ -5,7 +5,7 @@ use hdmi_coordinator::ConfigError;
 use hdmi_shared::task::names;
 use hdmi_workers::evaluate::PlannerSpec;
 use hdmi_workers::hierarchy::ExtractConfig;
-use hdmi_workers::train::{Level, LevelConfig, SegmentationConfig, TrainConfig};
+use hdmi_workers::train::{BcConfig, Level, LevelConfig, SegmentationConfig, TrainConfig};
 
 use super::config::{HdmiSection, JobConfig};
 
@@ -125,6 +125,8 @@ pub struct Job {
     pub flat_models: Vec<FlatModel>,
     /// HDMI's three levels (`[hdmi.*]`): goal, trajectory, inverse dynamics.
     pub levels: Vec<(Level, LevelConfig)>,
+    /// Behaviour cloning (`[bc]`).
+    pub bc: Option<BcConfig>,
 }
 
 /// A flat model a job trains.
@@ -177,6 +179,7 @@ pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
     }
     if let Some(d) = &cfg.dataset {
         match (&d.env, d.steps, &d.path) {
+            _ if d.d4rl.is_some() => check_d4rl_dataset(&cfg, d)?,
             (Some(env), Some(steps), None) => {
                 hdmi_sim::Maze::by_name(env).map_err(|e| field("dataset.env", e.to_string()))?;
                 if steps == 0 {
@@ -196,7 +199,8 @@ pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
             _ => {
                 return Err(field(
                     "dataset",
-                    "give either env and steps (generate) or path (load)",
+                    "give either env and steps (generate), path (load) or d4rl (a dataset of \
+                     [d4rl])",
                 ));
             }
         }
@@ -205,10 +209,10 @@ pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
         return Err(field("hdmi", "trains on the hierarchical dataset: add [subgoals]"));
     }
     if let Some(e) = &cfg.evaluate {
-        if cfg.hdmi.is_none() && cfg.train.is_none() && cfg.diffuser.is_none() {
+        if cfg.hdmi.is_none() && cfg.train.is_none() && cfg.diffuser.is_none() && cfg.bc.is_none() {
             return Err(field(
                 "evaluate",
-                "has nothing to evaluate: add [hdmi], [train] and/or [diffuser]",
+                "has nothing to evaluate: add [hdmi], [train], [diffuser] and/or [bc]",
             ));
         }
         if e.episodes == 0 {
@@ -276,6 +280,7 @@ pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
                 PlannerSpec::Hdmi(p) => (cfg.hdmi.is_some(), p.validate()),
                 PlannerSpec::Flat(p) => (cfg.train.is_some(), p.validate()),
                 PlannerSpec::Diffuser(p) => (cfg.diffuser.is_some(), p.validate()),
+                PlannerSpec::Bc(_) => (cfg.bc.is_some(), Ok(())),
             };
             if !trained {
                 let why =
@@ -284,14 +289,24 @@ pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
             }
             checked.map_err(|err| workers_error(&section, err))?;
         }
-        if eval_env(&cfg).is_none() {
+        let Some(env) = eval_env(&cfg) else {
             return Err(field("dataset.env", "evaluation needs the map: give dataset.env"));
+        };
+        // Goals on a Maze2D map, return on a locomotion body.
+        let locomotion = hdmi_shared::body::Body::by_name(&env).is_some();
+        if let Some(p) = e.protocols.iter().find(|p| p.has_goal() == locomotion) {
+            let want = if locomotion { "\"reward\"" } else { "\"single_task\" and/or \"multi2d\"" };
+            let why = format!("`{}` does not apply to {env}: give {want}", p.name());
+            return Err(field("evaluate.protocols", why));
         }
     }
     if cfg.dataset.is_none()
-        && (cfg.subgoals.is_some() || cfg.train.is_some() || cfg.diffuser.is_some())
+        && (cfg.subgoals.is_some()
+            || cfg.train.is_some()
+            || cfg.diffuser.is_some()
+            || cfg.bc.is_some())
     {
-        return Err(field("dataset", "is needed by [subgoals], [train] and [diffuser]"));
+        return Err(field("dataset", "is needed by [subgoals], [train], [diffuser] and [bc]"));
     }
     if let Some(sac) = &cfg.sac {
         sac.validate().map_err(|e| field("sac", e.to_string()))?;
@@ -349,11 +364,31 @@ pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
         }
         flat_models.push(FlatModel { section, config: tc });
     }
-    let levels = match &cfg.hdmi {
+    let levels: Vec<(Level, LevelConfig)> = match &cfg.hdmi {
         Some(h) => h.levels().into_iter().map(|(l, t)| Ok((l, level_config(l, t)?))).collect(),
         None => Ok(Vec::new()),
     }?;
-    Ok(Job { config: cfg, extract, flat_models, levels })
+    // Reward maximizing gives the planners no goal: their models must not have learned to end at
+    // one.
+    if cfg.evaluate.is_some()
+        && eval_env(&cfg).is_some_and(|e| hdmi_shared::body::Body::by_name(&e).is_some())
+    {
+        for (level, c) in &levels {
+            if *level == Level::Goal && c.condition.goal {
+                let why = "a locomotion task has no goal to end the subgoal sequence at: set \
+                           it to false";
+                return Err(field("hdmi.goal.condition.goal", why));
+            }
+        }
+        for m in &flat_models {
+            if m.config.data.inpaint_last {
+                let why = "a locomotion task has no goal to inpaint: set it to false";
+                return Err(field(&format!("{}.data.inpaint_last", m.section), why));
+            }
+        }
+    }
+    let bc = cfg.bc.as_ref().map(bc_config).transpose()?;
+    Ok(Job { config: cfg, extract, flat_models, levels, bc })
 }
 
 impl HdmiSection {
@@ -374,9 +409,32 @@ fn level_config(level: Level, t: &toml::Table) -> Result<LevelConfig, ConfigErro
     Ok(cfg)
 }
 
-/// The map episodes run on: the dataset's.
+/// The env episodes run on: the dataset's map, or the body of a D4RL locomotion dataset.
 fn eval_env(cfg: &JobConfig) -> Option<String> {
-    cfg.dataset.as_ref().and_then(|d| d.env.clone())
+    let d = cfg.dataset.as_ref()?;
+    match (&d.d4rl, &cfg.sac) {
+        (Some(_), Some(sac)) => Some(sac.env.name().to_owned()),
+        _ => d.env.clone(),
+    }
+}
+
+/// `[dataset] d4rl = RECIPE`: alone in `[dataset]`, and one of the datasets `[d4rl]` makes.
+fn check_d4rl_dataset(
+    cfg: &JobConfig,
+    d: &super::config::DatasetConfig,
+) -> Result<(), ConfigError> {
+    if d.env.is_some() || d.steps.is_some() || d.path.is_some() {
+        let why = "names one of the job's D4RL datasets: leave out env, steps and path";
+        return Err(field("dataset.d4rl", why));
+    }
+    let Some(recipe) = d.d4rl else { return Ok(()) };
+    match &cfg.d4rl {
+        Some(made) if made.recipes.contains(&recipe) => Ok(()),
+        Some(_) => {
+            Err(field("dataset.d4rl", format!("{recipe} is not among d4rl.recipes: add it there")))
+        }
+        None => Err(field("dataset.d4rl", "is made by the job's [sac] and [d4rl]: add them")),
+    }
 }
 
 fn extract_config(t: &toml::Table) -> Result<ExtractConfig, ConfigError> {
@@ -390,6 +448,12 @@ fn flat_sections(cfg: &JobConfig) -> impl Iterator<Item = (&'static str, &toml::
     [("train", &cfg.train), ("diffuser", &cfg.diffuser)]
         .into_iter()
         .filter_map(|(section, t)| Some((section, t.as_ref()?)))
+}
+
+fn bc_config(t: &toml::Table) -> Result<BcConfig, ConfigError> {
+    let cfg: BcConfig = typed(with_job_fields(t.clone(), "bc")?, "bc")?;
+    cfg.validate().map_err(|e| workers_error("bc", e))?;
+    Ok(cfg)
 }
 
 fn train_config(t: &toml::Table, section: &str) -> Result<TrainConfig, ConfigError> {

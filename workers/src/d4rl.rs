@@ -81,11 +81,6 @@ impl D4rlSpec {
     }
 }
 
-/// The task that makes `recipe`'s dataset (`d4rl-medium`, …).
-pub fn task_name(recipe: Recipe) -> String {
-    format!("{}-{recipe}", names::D4RL_PREFIX)
-}
-
 /// The `d4rl` task's summary: a dataset task's (its file, sha256, rows, name), and what the
 /// file holds.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -376,7 +371,7 @@ fn replay_prefix(
 /// Medium's rows, then expert's, from their tasks' files.
 fn medium_expert(task: &Assignment, name: D4rlName) -> Result<D4rlDataset, TaskError> {
     let part = |recipe: Recipe| -> Result<D4rlDataset, TaskError> {
-        let summary: D4rlSummary = task.input_summary(&task_name(recipe))?;
+        let summary: D4rlSummary = task.input_summary(&names::d4rl(recipe))?;
         let d = &summary.dataset;
         let actual = hdmi_shared::fs::file_sha256(&d.path).map_err(TaskError::io(&d.path))?;
         if actual != d.sha256 {

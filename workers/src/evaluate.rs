@@ -4,10 +4,12 @@
 //!    the agent that wrote it (iceoryx2 on the same host, zenoh otherwise), each file's sha256
 //!    checked, into this task's folder; the planner loads the fetched copies.
 //! 2. A sim actor is chosen among the live ones (by task id) and a session of `episodes` envs
-//!    opened on it (iceoryx2 on the same host): single-task (the map's fixed goal) or Multi2D
-//!    (a random target per episode), as Diffuser evaluates (reference/maze2d.md §6.4).
-//! 3. Every env runs one whole episode (the map's time limit), the planner advancing all of them
-//!    per call. Returns are normalized with the D4RL reference scores the spec carries.
+//!    opened on it (iceoryx2 on the same host): on a Maze2D map single-task (the map's fixed
+//!    goal) or Multi2D (a random target per episode), as Diffuser evaluates
+//!    (reference/maze2d.md §6.4); on a D4RL locomotion body the reward protocol (no goal).
+//! 3. Every env runs one whole episode (the map's time limit; a locomotion episode ends at 1,000
+//!    steps or where the body falls), the planner advancing all of them per call. Returns are
+//!    normalized with the D4RL reference scores the spec carries.
 //!
 //! Output: `episodes.jsonl` (start, goal, return, score, steps to goal, subgoals used, the first
 //! subgoal plan and, for the first few episodes, the executed positions) and the summary.
@@ -23,7 +25,7 @@ use std::time::{Duration, Instant};
 
 use hdmi_shared::agent::TaskContext;
 use hdmi_shared::runtime::{AGENTS, AgentInfo, Assignment, Role, topic};
-use hdmi_shared::sim::{OBS_DIM, OpenRequest, SimClient};
+use hdmi_shared::sim::{OpenRequest, SimClient};
 use hdmi_shared::task::{TaskError, names};
 use hdmi_shared::transport::Route;
 use serde::{Deserialize, Serialize};
@@ -31,11 +33,13 @@ use serde::{Deserialize, Serialize};
 use crate::kinds::{CurvePoint, EvalSummary, Evaluate, ScoreMetric, TrainSummary};
 use crate::oracle::{MazeCells, OraclePlanner};
 use crate::planner::{
-    ActionRule, AimCounts, FlatPlanner, FlatPlannerConfig, HdmiPlanner, HdmiPlannerConfig, Levels,
-    Policy, Weights,
+    ActionRule, AimCounts, BcPolicy, FlatPlanner, FlatPlannerConfig, HdmiPlanner,
+    HdmiPlannerConfig, Levels, Policy, Weights,
 };
 use crate::task_io::Pin;
-use crate::train::{Flat, InverseLearner, Learner, LevelDiffuser, Loaded, load_ema, load_initial};
+use crate::train::{
+    Bc, Flat, InverseLearner, Learner, LevelDiffuser, Loaded, load_ema, load_initial,
+};
 
 /// Goal protocol.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -45,6 +49,34 @@ pub enum Protocol {
     SingleTask,
     /// A random target per episode.
     Multi2d,
+    /// Reward maximizing on a D4RL locomotion body (Alg. 3): no goal, the return is the score.
+    Reward,
+}
+
+impl Protocol {
+    /// Whether the protocol sends the agent to a goal (the Maze2D ones) rather than asking for
+    /// return.
+    pub fn has_goal(self) -> bool {
+        self != Self::Reward
+    }
+
+    /// The name in configs and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::SingleTask => "single_task",
+            Self::Multi2d => "multi2d",
+            Self::Reward => "reward",
+        }
+    }
+
+    /// The name evaluation tasks carry (`evaluate-hdmi-single-0`, …).
+    pub fn slug(self) -> &'static str {
+        match self {
+            Self::SingleTask => "single",
+            Self::Multi2d => "multi2d",
+            Self::Reward => "reward",
+        }
+    }
 }
 
 /// Which episodes an evaluation draws. **Validation** episodes are what progress evaluations,
@@ -100,6 +132,17 @@ pub enum PlannerSpec {
     /// The Diffuser-style baseline (one diffuser over a horizon as long as the task, planned once
     /// by default): input `train-diffuser`, a flat model like `train`'s.
     Diffuser(FlatPlannerConfig),
+    /// Behaviour cloning (the reward protocol's reference policy): input `train-bc`.
+    Bc(BcPolicyConfig),
+}
+
+/// The cloned policy's knobs.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BcPolicyConfig {
+    /// As [`HdmiPlannerConfig::weights`].
+    #[serde(skip_serializing_if = "Weights::is_trained")]
+    pub weights: Weights,
 }
 
 /// An `evaluate` task's spec.
@@ -182,8 +225,12 @@ pub struct EpisodeRecord {
     pub episode: usize,
     /// Start observation.
     pub start: Vec<f32>,
-    /// Goal position.
-    pub goal: [f32; 2],
+    /// Goal position (none in the reward protocol).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal: Option<[f32; 2]>,
+    /// Env steps the episode ran (the time limit, or fewer where a locomotion body fell).
+    #[serde(default)]
+    pub steps: usize,
     /// Sum of rewards.
     pub episode_return: f64,
     /// 100 × normalized return.
@@ -212,6 +259,7 @@ pub fn model_inputs(planner: &PlannerSpec) -> &'static [&'static str] {
         PlannerSpec::Hdmi(_) => &names::HDMI_TRAINERS,
         PlannerSpec::Flat(_) => &[names::TRAIN],
         PlannerSpec::Diffuser(_) => &[names::TRAIN_DIFFUSER],
+        PlannerSpec::Bc(_) => &[names::TRAIN_BC],
     }
 }
 
@@ -252,6 +300,7 @@ fn load_policy(spec: &EvalSpec, dirs: &[PathBuf], seed: u64) -> Result<Box<dyn P
             let model = load::<Flat>(model, cfg.weights)?;
             Box::new(FlatPlanner::new(cfg.clone(), model, seed).map_err(err)?)
         }
+        (PlannerSpec::Bc(cfg), [model]) => Box::new(BcPolicy::new(load::<Bc>(model, cfg.weights)?)),
         _ => {
             let n = dirs.len();
             return Err(TaskError::Failed(format!(
@@ -331,40 +380,53 @@ fn run_episodes(
         SimClient::open(route, &sim.id, Some((bus.clone(), rt.clone())), &open)
             .map_err(|e| err(format!("opening a session on sim actor {}: {e}", sim.id)))?;
     let b = spec.episodes;
+    let obs_dim = client.dims().obs;
     policy.reset(&opened.observations, &opened.targets).map_err(err)?;
     let mut obs = opened.observations.clone();
     let mut returns = vec![0f64; b];
     let mut first_reward: Vec<Option<usize>> = vec![None; b];
+    // Each env's episode length, once it has ended: the sim actor resets an env whose episode
+    // ends, and the steps after that belong to no episode of this evaluation.
+    let mut ended: Vec<Option<usize>> = vec![None; b];
     let mut paths: Vec<Vec<[f32; 2]>> = vec![Vec::new(); b.min(spec.record_paths)];
     let started = Instant::now();
     let mut t = 0usize;
     loop {
-        for (i, p) in paths.iter_mut().enumerate() {
-            p.push([obs[i * OBS_DIM], obs[i * OBS_DIM + 1]]);
+        for (i, p) in paths.iter_mut().enumerate().filter(|(i, _)| ended[*i].is_none()) {
+            p.push([obs[i * obs_dim], obs[i * obs_dim + 1]]);
         }
         let actions = policy.act(&obs).map_err(err)?;
         let step =
             client.step(&actions).map_err(|e| err(format!("stepping on {}: {e}", sim.id)))?;
+        t += 1;
         for i in 0..b {
+            if ended[i].is_some() {
+                continue;
+            }
             returns[i] += f64::from(step.rewards[i]);
-            if step.rewards[i] > 0.0 && first_reward[i].is_none() {
-                first_reward[i] = Some(t + 1);
+            if spec.protocol.has_goal() && step.rewards[i] > 0.0 && first_reward[i].is_none() {
+                first_reward[i] = Some(t);
+            }
+            if step.dones[i] {
+                ended[i] = Some(t);
             }
         }
-        t += 1;
+        let running = ended.iter().filter(|e| e.is_none()).count();
         match spec.time_limit {
             Some(limit) => {
-                ctx.progress(t as f64, limit as f64, &format!("{stage}{} steps", spec.label));
+                let what =
+                    format!("{stage}{} steps, {running} of {b} episodes running", spec.label);
+                ctx.progress(t as f64, limit as f64, &what);
             }
             None => {
                 ctx.progress(t as f64, t as f64 + 1.0, &format!("{stage}{} step {t}", spec.label));
             }
         }
-        // Every env started together and the maps' time limits are fixed: they end together.
-        if step.dones.iter().all(|&d| d) {
+        if running == 0 {
             break;
         }
-        if step.dones.iter().any(|&d| d) {
+        // Maze2D episodes all end at the map's time limit; only a locomotion body ends early.
+        if running < b && spec.protocol.has_goal() {
             return Err(err(format!("envs of one session ended at different steps (step {t})")));
         }
         if ctx.cancelled() {
@@ -383,8 +445,9 @@ fn run_episodes(
             aims.at_end += trace.aims.at_end;
             EpisodeRecord {
                 episode: spec.first_episode + i,
-                start: opened.observations[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
-                goal: [opened.targets[2 * i], opened.targets[2 * i + 1]],
+                start: opened.observations[i * obs_dim..(i + 1) * obs_dim].to_vec(),
+                goal: opened.targets.get(2 * i..2 * i + 2).map(|g| [g[0], g[1]]),
+                steps: ended[i].unwrap_or(t),
                 episode_return: returns[i],
                 score: score(returns[i]),
                 steps_to_goal: first_reward[i],

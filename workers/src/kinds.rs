@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::evaluate::{EvalSpec, Protocol, Split};
 use crate::hierarchy::ExtractConfig;
 use crate::planner::AimCounts;
-use crate::train::{LevelConfig, TrainConfig};
+use crate::train::{BcConfig, LevelConfig, TrainConfig};
 
 hdmi_shared::task_kinds! {
     /// `cluster`: the dataset's trajectories clustered by their endpoints (input `dataset`).
@@ -30,6 +30,8 @@ hdmi_shared::task_kinds! {
     Assemble = "assemble" { version: 1, spec: ExtractSpec, summary: AssembleSummary }
     /// `train`: a flat model (input `dataset`); resumes.
     Train = "train" { version: 0, spec: TrainSpec, summary: TrainSummary }
+    /// `train-bc`: behaviour cloning (input `dataset`); resumes.
+    TrainBc = "train-bc" { version: 0, spec: BcSpec, summary: TrainSummary }
     /// `train-level`: one of HDMI's levels (input `assemble`); resumes.
     /// Version 1: the trajectory diffuser plans each segment's stride.
     TrainLevel = "train-level" { version: 1, spec: LevelSpec, summary: TrainSummary }
@@ -47,12 +49,13 @@ hdmi_shared::task_kinds! {
 }
 
 /// Task kinds of [`crate::role::WorkerExecutor`].
-pub const KINDS: [&str; 10] = [
+pub const KINDS: [&str; 11] = [
     Cluster::KIND,
     Critic::KIND,
     Subgoals::KIND,
     Assemble::KIND,
     Train::KIND,
+    TrainBc::KIND,
     TrainLevel::KIND,
     Evaluate::KIND,
     OnlineSac::KIND,
@@ -95,6 +98,14 @@ pub struct TrainSpec {
     /// PBT's exploit step: start from another trial's checkpoint.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub warm_start: Option<WarmStart>,
+}
+
+/// A `train-bc` task's spec.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BcSpec {
+    /// The run's config.
+    pub bc: BcConfig,
 }
 
 /// A `train-level` task's spec.
@@ -428,7 +439,7 @@ mod tests {
             (Some("walker2d"), Some("medium-replay"))
         );
         assert_eq!(spec.name().to_string(), "walker2d-medium-replay-v2");
-        assert_eq!(crate::d4rl::task_name(Recipe::MediumExpert), "d4rl-medium-expert");
+        assert_eq!(hdmi_shared::task::names::d4rl(Recipe::MediumExpert), "d4rl-medium-expert");
         let dataset = DatasetSummary {
             path: "/d/walker2d-medium-replay-v2.hdf5".into(),
             sha256: "ab".into(),

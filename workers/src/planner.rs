@@ -1,11 +1,11 @@
 //! Planners that turn observations into actions for a batch of environments at once, each env with
 //! its own goal, history and plans.
 //!
-//! - [`HdmiPlanner`]: Alg. 5 (goal reaching) and Alg. 3's return-conditioned goal level (reward
-//!   maximizing: classifier-free guidance with y = `return_target` when the goal diffuser was
-//!   trained with returns). The goal diffuser samples the subgoal sequence with the start and the
-//!   reached subgoals inpainted as a prefix (receding-horizon control: each replan after a subgoal
-//!   is reached has one free position fewer) and the goal inpainted last; the trajectory diffuser
+//! - [`HdmiPlanner`]: Alg. 5 (goal reaching) and Alg. 3 (reward maximizing: classifier-free
+//!   guidance with y = `return_target` when the goal diffuser was trained with returns). The goal
+//!   diffuser samples the subgoal sequence with the start and the reached subgoals inpainted as a
+//!   prefix (receding-horizon control: each replan after a subgoal is reached has one free
+//!   position fewer) and, when reaching a goal, the goal inpainted last; the trajectory diffuser
 //!   samples the states to the next subgoal with the recent state history inpainted as a prefix and
 //!   the subgoal last (with its stride channel, the plan is read back in env time: one state per
 //!   env step, so its second state is ŝ_{t+1}; see [`in_env_steps`]); the action comes from the
@@ -13,8 +13,19 @@
 //!   writes it), from Diffuser's tracking rule (`action = "track"`) or from D4RL's waypoint controller toward the
 //!   planned position (`"waypoint"`). Once at the goal it holds it at rest (`hold_goal`), as
 //!   Diffuser does after its plan has run out.
+//!
+//!   Reward maximizing (a reset with no goals: the locomotion protocol) leaves the sequence's end
+//!   free and needs a goal diffuser trained that way (`condition.goal = false`). A subgoal there
+//!   is a body state, not a place to be within a radius of: it counts as reached once the env has
+//!   run the env steps that the first state plan toward it spanned (its stride times its length;
+//!   a goal-level replan starts that count again), and the state reached joins the prefix. Once
+//!   every position of the sequence is fixed, the goal level plans a new one from the current
+//!   state (the paper's `while not done`).
 //! - [`FlatPlanner`]: one diffuser over the whole horizon, start and goal inpainted (Diffuser's
 //!   protocol: plan once, track the planned states; `replan_every` re-plans from the current state).
+//!   Reward maximizing (no goals) inpaints the start alone and guides a return-conditioned model
+//!   toward y = `return_target`, re-planning at least when the plan runs out: Decision Diffuser's
+//!   planner, with its inverse dynamics for the action.
 //!
 //! Goals are positions; a goal state has zero velocity, as in Diffuser (or, with `goal_dims`,
 //! only its position is inpainted). Noise comes from one
@@ -32,7 +43,7 @@ use crate::error::{Result, invalid};
 use crate::models::{Dit, InverseDynamics};
 use crate::normalizer::Normalizer;
 use crate::train::hierarchical::{DiffuserMeta, InverseMeta, Level, LevelDiffuser};
-use crate::train::{Flat, InverseLearner, Loaded};
+use crate::train::{Bc, Flat, InverseLearner, Loaded};
 
 /// How actions follow the planned next state.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -97,7 +108,7 @@ pub enum Weights {
 }
 
 impl Weights {
-    fn is_trained(&self) -> bool {
+    pub(crate) fn is_trained(&self) -> bool {
         *self == Self::Trained
     }
 }
@@ -362,6 +373,7 @@ fn row(t: &Tensor, j: i64) -> Vec<f32> {
 /// Per-env state of the hierarchical planner (normalized units).
 #[derive(Clone, Default)]
 struct EnvState {
+    /// The goal state; empty when reward maximizing.
     goal: Vec<f32>,
     /// h_g: the start, then every reached subgoal.
     reached: Vec<Vec<f32>>,
@@ -381,6 +393,11 @@ struct EnvState {
     replan_goal: bool,
     /// At the goal and holding it (`hold_goal`).
     holding: bool,
+    /// Env steps since the episode began.
+    clock: usize,
+    /// Reward maximizing: the step at which the next subgoal counts as reached (set by the first
+    /// state plan toward it).
+    subgoal_due: Option<usize>,
     trace: Trace,
 }
 
@@ -396,6 +413,10 @@ pub struct HdmiPlanner {
     stride: Option<Normalizer>,
     /// The env steps the inverse dynamics reaches: its target is the plan's state that far on.
     inverse_gap: usize,
+    /// Whether the goal diffuser's sequences end at a goal (`condition.goal`).
+    goal_inpainted: bool,
+    /// Reward maximizing: the envs were reset with no goals.
+    reward: bool,
     device: Device,
     s: i64,
     seed: u64,
@@ -445,6 +466,7 @@ impl HdmiPlanner {
             return Err(invalid("goal_dims", why));
         }
         let device = goal.model.vs.device();
+        let goal_inpainted = goal.config.condition.goal;
         let level = |l: Loaded<LevelDiffuser>| {
             let m = l.meta.dit.clone();
             Diffuser::new(l.model.nets.diffuser, l.config.diffusion.steps, m.horizon, m.cond_dim)
@@ -458,6 +480,8 @@ impl HdmiPlanner {
             actions: action_normalizer,
             stride,
             inverse_gap: gap.max(1),
+            goal_inpainted,
+            reward: false,
             device,
             s,
             seed,
@@ -492,17 +516,24 @@ impl HdmiPlanner {
         let n = self.goal.length as usize;
         let s = self.s as usize;
         let i = e.reached.len();
-        if i >= n - 1 || e.goal_plan.is_empty() {
+        if (!self.reward && i >= n - 1) || e.goal_plan.is_empty() {
             e.goal.clone()
         } else {
-            e.goal_plan[i * s..(i + 1) * s].to_vec()
+            e.goal_plan[i.min(n - 1) * s..(i.min(n - 1) + 1) * s].to_vec()
         }
+    }
+
+    /// How many subgoals of a sequence its prefix may fix before the goal level stops planning:
+    /// all but the goal when reaching one, all when reward maximizing (which then starts anew).
+    fn prefix_limit(&self) -> usize {
+        self.goal.length as usize - usize::from(!self.reward)
     }
 
     fn plan_goals(&mut self, rows: &[usize]) {
         let (n, s) = (self.goal.length, self.s as usize);
+        let limit = self.prefix_limit();
         let rows: Vec<usize> =
-            rows.iter().copied().filter(|&r| self.envs[r].reached.len() < n as usize - 1).collect();
+            rows.iter().copied().filter(|&r| self.envs[r].reached.len() < limit).collect();
         if rows.is_empty() {
             return;
         }
@@ -512,7 +543,9 @@ impl HdmiPlanner {
                 let e = &self.envs[r];
                 let mut c: Vec<(i64, Vec<f32>)> =
                     e.reached.iter().enumerate().map(|(i, g)| (i as i64, g.clone())).collect();
-                c.push((n - 1, self.goal_entries(e.goal.clone())));
+                if !self.reward {
+                    c.push((n - 1, self.goal_entries(e.goal.clone())));
+                }
                 c
             })
             .collect();
@@ -537,6 +570,7 @@ impl HdmiPlanner {
             }
             e.goal_plan = plan;
             e.goal_age = 0;
+            e.subgoal_due = None;
             e.trace.plans[0] += 1;
         }
     }
@@ -605,9 +639,12 @@ impl HdmiPlanner {
                 None => sample.clone(),
             };
             let e = &mut self.envs[r];
+            let prefix = constraints[j].len() - 1;
+            let span = (plan.len() / self.s as usize).saturating_sub(prefix).max(1);
+            e.subgoal_due.get_or_insert(e.clock + span);
             e.traj_sample = sample;
             e.traj_plan = plan;
-            e.traj_prefix = constraints[j].len() - 1;
+            e.traj_prefix = prefix;
             e.traj_age = 0;
             e.trace.plans[1] += 1;
         }
@@ -726,15 +763,29 @@ impl Policy for HdmiPlanner {
     fn reset(&mut self, observations: &[f32], goals: &[f32]) -> Result<()> {
         let s = self.s as usize;
         let b = observations.len() / s;
-        if goals.len() != 2 * b {
+        self.reward = goals.is_empty();
+        if !self.reward && goals.len() != 2 * b {
             return Err(invalid("goals", format!("{} values for {b} envs", goals.len())));
         }
+        if self.reward == self.goal_inpainted {
+            let why = if self.reward {
+                "was trained to end its sequences at a goal (condition.goal = true); reward \
+                 maximizing gives none: train it with condition.goal = false"
+            } else {
+                "was trained with no goal (condition.goal = false); goal reaching needs one"
+            };
+            return Err(invalid("goal checkpoint", why));
+        }
         self.noise = EnvNoise::new(self.seed, observations, s);
+        let goal = |i: usize| match self.reward {
+            true => Vec::new(),
+            false => self.normalized(&goal_state(&goals[2 * i..2 * i + 2], s)),
+        };
         self.envs = (0..b)
             .map(|i| {
                 let obs = self.normalized(&observations[i * s..(i + 1) * s]);
                 EnvState {
-                    goal: self.normalized(&goal_state(&goals[2 * i..2 * i + 2], s)),
+                    goal: goal(i),
                     reached: vec![obs],
                     replan_goal: true,
                     ..EnvState::default()
@@ -759,25 +810,38 @@ impl Policy for HdmiPlanner {
         let near = |p: [f32; 2], q: [f32; 2]| {
             ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() < radius
         };
-        if self.cfg.hold_goal {
+        if self.cfg.hold_goal && !self.reward {
             for (i, o) in obs.iter().enumerate() {
                 let at_goal = near(self.position(o), self.position(&self.envs[i].goal));
                 self.envs[i].holding |= at_goal;
             }
         }
-        // Subgoals reached: RHC keeps them as the goal plan's prefix.
-        let n = self.goal.length as usize;
+        // Subgoals reached: RHC keeps them as the goal plan's prefix (reward maximizing: the
+        // state reached, and a new sequence once the prefix fills this one).
+        let limit = self.prefix_limit();
         for (i, o) in obs.iter().enumerate() {
             let e = &self.envs[i];
-            if e.holding || e.goal_plan.is_empty() || e.reached.len() >= n - 1 {
+            if e.holding || e.goal_plan.is_empty() || (!self.reward && e.reached.len() >= limit) {
                 continue;
             }
             let sub = self.next_subgoal(e);
             let (p, q) = (self.position(o), self.position(&sub));
-            if near(p, q) {
+            let reached = match self.reward {
+                true => e.subgoal_due.is_some_and(|due| e.clock >= due),
+                false => near(p, q),
+            };
+            if reached {
                 let e = &mut self.envs[i];
                 e.trace.reached.push(q);
-                e.reached.push(sub);
+                if self.reward {
+                    if e.reached.len() + 1 >= limit {
+                        e.reached.clear();
+                    }
+                    e.reached.push(o.clone());
+                    e.subgoal_due = None;
+                } else {
+                    e.reached.push(sub);
+                }
                 e.history.clear();
                 e.traj_plan.clear();
                 e.traj_sample.clear();
@@ -840,6 +904,9 @@ impl Policy for HdmiPlanner {
         for (e, at_end) in following.zip(aims_at_end) {
             e.traj_age += 1;
             e.trace.aims.count(at_end);
+        }
+        for e in &mut self.envs {
+            e.clock += 1;
         }
         let now: Vec<f32> = obs.concat();
         match self.cfg.action {
@@ -912,6 +979,18 @@ pub struct FlatPlannerConfig {
     /// As [`HdmiPlannerConfig::weights`].
     #[serde(default, skip_serializing_if = "Weights::is_trained")]
     pub weights: Weights,
+    /// The return condition y of a return-conditioned model (Decision Diffuser: the best return
+    /// in the data, 1 on our [0, 1] labels).
+    #[serde(default = "one_f32", skip_serializing_if = "is_one_f32")]
+    pub return_target: f32,
+}
+
+fn one_f32() -> f32 {
+    1.0
+}
+
+fn is_one_f32(x: &f32) -> bool {
+    *x == 1.0
 }
 
 impl Default for FlatPlannerConfig {
@@ -921,6 +1000,7 @@ impl Default for FlatPlannerConfig {
             action: ActionRule::Track,
             lookahead: 0.0,
             weights: Weights::Trained,
+            return_target: 1.0,
         }
     }
 }
@@ -944,6 +1024,10 @@ pub struct FlatPlanner {
     seed: u64,
     noise: EnvNoise,
     goals: Vec<Vec<f32>>,
+    /// Whether the model's windows ended at an inpainted goal (`data.inpaint_last`).
+    goal_inpainted: bool,
+    /// Reward maximizing: the envs were reset with no goals.
+    reward: bool,
     plans: Vec<Vec<f32>>,
     ages: Vec<usize>,
     traces: Vec<Trace>,
@@ -956,10 +1040,11 @@ impl FlatPlanner {
         let meta = model.meta.clone();
         let device = model.model.vs.device();
         let steps = model.config.diffusion.steps;
+        let goal_inpainted = model.config.data.inpaint_last;
         let nets = model.model.nets;
         Ok(Self {
             cfg,
-            diffuser: Diffuser::new(nets.diffuser, steps, meta.dit.horizon, 0),
+            diffuser: Diffuser::new(nets.diffuser, steps, meta.dit.horizon, meta.dit.cond_dim),
             inverse: nets.inverse_dynamics,
             states: meta.state_normalizer,
             actions: meta.action_normalizer,
@@ -968,6 +1053,8 @@ impl FlatPlanner {
             seed,
             noise: EnvNoise(Vec::new()),
             goals: Vec::new(),
+            goal_inpainted,
+            reward: false,
             plans: Vec::new(),
             ages: Vec::new(),
             traces: Vec::new(),
@@ -979,12 +1066,21 @@ impl Policy for FlatPlanner {
     fn reset(&mut self, observations: &[f32], goals: &[f32]) -> Result<()> {
         let s = self.s as usize;
         let b = observations.len() / s;
-        if goals.len() != 2 * b {
+        self.reward = goals.is_empty();
+        if !self.reward && goals.len() != 2 * b {
             return Err(invalid("goals", format!("{} values for {b} envs", goals.len())));
+        }
+        if self.reward && self.goal_inpainted {
+            let why = "was trained with each window's last state inpainted (data.inpaint_last = \
+                       true); reward maximizing gives no goal: train it with inpaint_last = false";
+            return Err(invalid("flat checkpoint", why));
         }
         self.noise = EnvNoise::new(self.seed, observations, s);
         self.goals = (0..b)
             .map(|i| {
+                if self.reward {
+                    return Vec::new();
+                }
                 let mut g = goal_state(&goals[2 * i..2 * i + 2], s);
                 self.states.normalize(&mut g);
                 g
@@ -1004,8 +1100,14 @@ impl Policy for FlatPlanner {
         }
         let h = self.diffuser.length as usize;
         let every = self.cfg.plan.replan_every;
+        // Reward maximizing has no goal to hold past the plan's end: it plans again there.
+        let ran_out = |age: usize| self.reward && age + 1 >= h;
         let rows: Vec<usize> = (0..b)
-            .filter(|&i| self.plans[i].is_empty() || (every > 0 && self.ages[i] >= every))
+            .filter(|&i| {
+                self.plans[i].is_empty()
+                    || (every > 0 && self.ages[i] >= every)
+                    || ran_out(self.ages[i])
+            })
             .collect();
         if !rows.is_empty() {
             let constraints: Vec<Vec<(i64, Vec<f32>)>> = rows
@@ -1013,14 +1115,17 @@ impl Policy for FlatPlanner {
                 .map(|&i| {
                     let mut o = observations[i * s..(i + 1) * s].to_vec();
                     self.states.normalize(&mut o);
-                    vec![(0, o), (h as i64 - 1, self.goals[i].clone())]
+                    match self.reward {
+                        true => vec![(0, o)],
+                        false => vec![(0, o), (h as i64 - 1, self.goals[i].clone())],
+                    }
                 })
                 .collect();
             let plans = self.diffuser.plan(
                 &rows,
                 &constraints,
                 &self.cfg.plan,
-                None,
+                Some(self.cfg.return_target),
                 None,
                 &mut self.noise,
                 self.s,
@@ -1079,5 +1184,48 @@ impl Policy for FlatPlanner {
 
     fn trace(&self, i: usize) -> Trace {
         self.traces[i].clone()
+    }
+}
+
+/// The behaviour-cloned policy as a [`Policy`]: the locomotion table's BC row. It plans nothing
+/// and takes no goal.
+pub struct BcPolicy {
+    model: Loaded<Bc>,
+    device: Device,
+    b: usize,
+}
+
+impl BcPolicy {
+    /// The policy of a loaded BC checkpoint.
+    pub fn new(model: Loaded<Bc>) -> Self {
+        let device = model.model.vs.device();
+        Self { model, device, b: 0 }
+    }
+}
+
+impl Policy for BcPolicy {
+    fn reset(&mut self, observations: &[f32], goals: &[f32]) -> Result<()> {
+        if !goals.is_empty() {
+            return Err(invalid("goals", "a cloned policy reaches no goal (the reward protocol)"));
+        }
+        self.b = observations.len() / self.model.meta.state_dim.max(1) as usize;
+        Ok(())
+    }
+
+    fn act(&mut self, observations: &[f32]) -> Result<Vec<f32>> {
+        let s = self.model.meta.state_dim as usize;
+        if observations.len() != self.b * s {
+            return Err(invalid("observations", format!("{} values", observations.len())));
+        }
+        Ok(crate::train::bc::act(
+            &self.model.model.nets,
+            &self.model.meta,
+            observations,
+            self.device,
+        ))
+    }
+
+    fn trace(&self, _: usize) -> Trace {
+        Trace::default()
     }
 }

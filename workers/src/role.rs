@@ -10,8 +10,11 @@
 //! | `subgoals` | `dataset`, `cluster`, `critic` (SoRB) | one shard's part ([`extract::subgoal_stage`]) |
 //! | `assemble` | `dataset`, `subgoals-*` | the hierarchical dataset ([`extract::assemble`]) |
 //! | `train` | `dataset` | the flat model's run: metrics, checkpoints; resumes |
+//! | `train-bc` | `dataset` | behaviour cloning's run ([`crate::train::bc`]); resumes |
 //! | `train-level` | `assemble` | one HDMI level's run (goal, trajectory, inverse dynamics); resumes |
 //! | `evaluate` | the model's training tasks | episodes on a sim actor ([`crate::evaluate`]) |
+//! | `sac` | — | online SAC on a locomotion body, its envs on a sim actor ([`crate::sac`]); resumes |
+//! | `d4rl` | `sac` (medium-expert: `d4rl-medium`, `d4rl-expert`) | one D4RL dataset by its recipe ([`crate::d4rl`]) |
 //! | `sleep` | — | nothing (or a checkpoint of one file, `checkpoint_mib`): a trivial task, for scheduler benchmarks and tests |
 //!
 //! A dataset input's summary is a [`hdmi_shared::task::DatasetSummary`] (the sim actor's
@@ -30,13 +33,14 @@ use crate::critic::DistanceCritic;
 use crate::hierarchy::extract::{self, Progress, Shard};
 use crate::hierarchy::{ExtractConfig, store};
 use crate::kinds::{
-    Assemble, AssembleSummary, Cluster, ClusterSummary, Critic, CriticSummary, D4rl, Evaluate,
-    ExtractSpec, KINDS, LevelSpec, OnlineSac, Sleep, SleepMetrics, SleepSummary, Subgoals,
-    SubgoalsSummary, Timed, Train, TrainLevel, TrainSpec, TrainSummary, WarmStartedFrom,
+    Assemble, AssembleSummary, BcSpec, Cluster, ClusterSummary, Critic, CriticSummary, D4rl,
+    Evaluate, ExtractSpec, KINDS, LevelSpec, OnlineSac, Sleep, SleepMetrics, SleepSummary,
+    Subgoals, SubgoalsSummary, Timed, Train, TrainBc, TrainLevel, TrainSpec, TrainSummary,
+    WarmStartedFrom,
 };
 use crate::task_io::{Pin, StageProgress, announce_checkpoint, dataset, fetch_checkpoint_of};
 use crate::train::{
-    Flat, InverseLearner, Learner, Level, LevelDiffuser, Trainer, TrainerConfig, WindowDataset,
+    Bc, Flat, InverseLearner, Learner, Level, LevelDiffuser, Trainer, TrainerConfig, WindowDataset,
     checkpoint,
 };
 
@@ -177,6 +181,7 @@ impl WorkerExecutor {
                 )
             }
             Train::KIND => timed(started, self.train(task, ctx)?),
+            TrainBc::KIND => timed(started, self.train_bc(task, ctx)?),
             TrainLevel::KIND => timed(started, self.train_level(task, ctx)?),
             Evaluate::KIND => timed(started, crate::evaluate::run(task, ctx)?),
             OnlineSac::KIND => {
@@ -198,9 +203,21 @@ impl WorkerExecutor {
         cfg.run.threads = self.threads;
         cfg.data.path = d.path.clone();
         cfg.validate()?;
-        let (h, cut) = (cfg.data.horizon as usize, cfg.data.segmentation.to_shared());
-        let windows = WindowDataset::new(&data, h, cut, cfg.data.normalizer, d.sha256)?;
+        let windows = WindowDataset::for_config(&data, &cfg, d.sha256)?;
         run_trainer(task, ctx, Flat::new(cfg, windows)?, warm_start.as_ref())
+    }
+
+    fn train_bc(&self, task: &Assignment, ctx: &TaskContext) -> Result<TrainSummary, TaskError> {
+        let (data, d) = dataset(task)?;
+        let BcSpec { bc: mut cfg } = task.spec_of::<TrainBc>()?;
+        cfg.run.out = task.out.clone();
+        cfg.run.threads = self.threads;
+        cfg.data.path = d.path.clone();
+        cfg.validate()?;
+        // One row per window: the transitions.
+        let cut = hdmi_shared::Segmentation::Flags;
+        let rows = WindowDataset::new(&data, 1, cut, cfg.data.normalizer, d.sha256)?;
+        run_trainer(task, ctx, Bc::new(cfg, rows)?, None)
     }
 
     fn train_level(&self, task: &Assignment, ctx: &TaskContext) -> Result<TrainSummary, TaskError> {

@@ -446,6 +446,79 @@ fn a_return_conditioned_goal_level_plans_the_route_its_return_target_asks_for() 
 }
 
 #[test]
+fn reward_maximizing_plans_from_the_start_toward_the_return_it_asks_for_with_no_goal() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    // Alg. 2/3 with no goal: two routes leave the same start, along the bottom with return 1 and
+    // up the left side with return 0. Only the start is inpainted (`condition.goal = false`), so
+    // where a plan heads is the return condition's to say.
+    let dir = tempfile::tempdir().unwrap();
+    let routes = [(vec![[0.0, 0.0], [2.7, 0.0]], 1.0), (vec![[0.0, 0.0], [0.0, 2.7]], 0.0)];
+    dataset_of(&dir.path().join("hierarchy"), &routes);
+    let mut goal_level = level(dir.path(), Level::Goal);
+    goal_level.condition.returns = true;
+    goal_level.condition.goal = false;
+    goal_level.train.steps = 1500;
+    goal_level.train.batch_size = 8;
+    goal_level.train.adam.lr = 1e-3;
+    goal_level.train.checkpoint_every = 1500;
+    train_levels(dir.path(), goal_level);
+    let guided = |return_target: f32| HdmiPlannerConfig {
+        goal: LevelSampling {
+            sampler: SamplerConfig {
+                method: Method::Ddim { steps: 10, eta: 0.0 },
+                guidance: 1.5,
+                ..Default::default()
+            },
+            replan_every: 0,
+            warm_start: 0.0,
+        },
+        trajectory: LevelSampling { replan_every: 0, ..ddim() },
+        return_target,
+        ..Default::default()
+    };
+    let start = [0.0, 0.0, 0.1, -0.1];
+    let mut ends = Vec::new();
+    for target in [1.0, 0.0] {
+        let mut p = planner(dir.path(), guided(target));
+        // No goals: the reward protocol.
+        p.reset(&start, &[]).unwrap();
+        p.act(&start).unwrap();
+        let (goal_plan, traj_plan, fixed) = p.plans(0);
+        assert_eq!(fixed, 1, "only the start is fixed");
+        assert!(close(&goal_plan[..S], &start, 1e-4), "the plan starts at the start");
+        let n = goal_plan.len() / S;
+        ends.push([goal_plan[(n - 1) * S], goal_plan[(n - 1) * S + 1]]);
+        // The state plan ends at the first free subgoal.
+        let m = traj_plan.len() / S;
+        assert!(close(&traj_plan[(m - 1) * S..], &goal_plan[S..2 * S], 1e-4));
+        // Receding horizon: once the env has run the steps that state plan spans, the subgoal
+        // counts as reached, the state reached joins the prefix and the goal level plans again.
+        let mut obs = start.to_vec();
+        for _ in 1..m - 1 {
+            obs = traj_plan[..S].to_vec();
+            p.act(&obs).unwrap();
+            assert_eq!(p.plans(0).2, 1, "reached before the plan's span");
+        }
+        p.act(&obs).unwrap();
+        let (replanned, _, fixed) = p.plans(0);
+        assert_eq!(fixed, 2, "the state reached joined the prefix");
+        assert!(close(&replanned[S..2 * S], &obs, 1e-4), "the prefix holds the state reached");
+    }
+    // y = 1 heads right along the bottom, y = 0 up the left side.
+    let [high, low] = [ends[0], ends[1]];
+    assert!(high[0] - high[1] > 1.0, "y = 1: {high:?}");
+    assert!(low[1] - low[0] > 1.0, "y = 0: {low:?}");
+    // A goal diffuser trained to end at a goal refuses to plan without one, and the other way.
+    let trained_for_goals = trained();
+    let mut p = planner(trained_for_goals.path(), guided(1.0));
+    let e = p.reset(&start, &[]).unwrap_err().to_string();
+    assert!(e.contains("condition.goal"), "{e}");
+    let mut p = planner(dir.path(), guided(1.0));
+    let e = p.reset(&start, &[2.7, 2.7]).unwrap_err().to_string();
+    assert!(e.contains("condition.goal"), "{e}");
+}
+
+#[test]
 fn a_stride_plan_is_read_back_one_env_step_per_state() {
     use hdmi_workers::normalizer::{Normalizer, NormalizerKind};
     // Two state values per plan row plus the stride channel, whose normalizer maps strides of

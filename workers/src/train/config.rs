@@ -29,6 +29,27 @@ pub struct TrainConfig {
     /// The optimization loop.
     #[serde(default)]
     pub train: LoopConfig,
+    /// Condition the diffuser on each window's return, dropped for classifier-free guidance
+    /// (Decision Diffuser's reward maximizing); unset, the model is unconditional.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub condition: Option<ReturnCondition>,
+}
+
+/// A flat model's return condition: each window's label is its discounted return-to-go,
+/// min-max normalized into [0, 1] ([`super::data::WindowDataset::label_returns`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReturnCondition {
+    /// γ of the return-to-go (Decision Diffuser: 0.99).
+    pub discount: f64,
+    /// p_u: the probability of dropping the label in training (0.25, as HDMI's goal level).
+    pub drop_prob: f64,
+}
+
+impl Default for ReturnCondition {
+    fn default() -> Self {
+        Self { discount: 0.99, drop_prob: 0.25 }
+    }
 }
 
 /// Run folder, seed and device.
@@ -336,6 +357,14 @@ impl TrainConfig {
         }
         if self.diffusion.steps < 2 {
             return Err(invalid("diffusion.steps", "must be at least 2"));
+        }
+        if let Some(c) = &self.condition {
+            if !(0.0..=1.0).contains(&c.discount) {
+                return Err(invalid("condition.discount", "must be in [0, 1]"));
+            }
+            if !(0.0..=1.0).contains(&c.drop_prob) {
+                return Err(invalid("condition.drop_prob", "must be in [0, 1]"));
+            }
         }
         self.train.validate()
     }

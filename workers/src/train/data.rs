@@ -7,6 +7,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
+use super::config::TrainConfig;
 use crate::error::{Error, Result};
 use crate::normalizer::{Normalizer, NormalizerKind};
 
@@ -16,6 +17,8 @@ pub struct Batch {
     pub states: Tensor,
     /// (B, H, A) normalized actions.
     pub actions: Tensor,
+    /// (B, 1) return labels in [0, 1], where the windows carry them.
+    pub returns: Option<Tensor>,
 }
 
 /// Something that yields training batches, reproducibly from an RNG.
@@ -33,6 +36,8 @@ pub struct WindowDataset {
     states: Vec<f32>,
     actions: Vec<f32>,
     starts: Vec<usize>,
+    /// Each window's return label (see [`WindowDataset::label_returns`]), where conditioned.
+    returns: Option<Vec<f32>>,
     horizon: usize,
     state_dim: usize,
     action_dim: usize,
@@ -79,6 +84,7 @@ impl WindowDataset {
             states,
             actions,
             starts,
+            returns: None,
             horizon,
             state_dim: s,
             action_dim: a,
@@ -86,6 +92,40 @@ impl WindowDataset {
             action_normalizer,
             sha256,
         })
+    }
+
+    /// The windows a flat model's config asks for: its horizon, segmentation and normalizer,
+    /// and return labels when it is conditioned on them.
+    pub fn for_config(data: &D4rlDataset, cfg: &TrainConfig, sha256: String) -> Result<Self> {
+        let d = &cfg.data;
+        let cut = d.segmentation.to_shared();
+        let windows = Self::new(data, d.horizon as usize, cut, d.normalizer, sha256)?;
+        Ok(match &cfg.condition {
+            Some(c) => windows.label_returns(data, cut, c.discount),
+            None => windows,
+        })
+    }
+
+    /// Labels each window with its return (Decision Diffuser's condition): the discounted
+    /// return-to-go from its first row to its episode's end, Σ_k γ^k r_{t+k}, min-max
+    /// normalized over the windows into [0, 1], so that y = 1 asks for the best return in the
+    /// data.
+    pub fn label_returns(mut self, data: &D4rlDataset, cut: Segmentation, discount: f64) -> Self {
+        let mut to_go = vec![0f64; data.len()];
+        for e in data.episodes(cut) {
+            let mut g = 0.0;
+            for t in (e.start..e.end).rev() {
+                g = f64::from(data.rewards[t]) + discount * g;
+                to_go[t] = g;
+            }
+        }
+        let labels: Vec<f64> = self.starts.iter().map(|&t| to_go[t]).collect();
+        let (lo, hi) = labels
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+        let span = (hi - lo).max(1e-12);
+        self.returns = Some(labels.iter().map(|&x| ((x - lo) / span) as f32).collect());
+        self
     }
 
     /// Number of distinct windows.
@@ -99,10 +139,15 @@ impl Dataset for WindowDataset {
         let (h, s, a) = (self.horizon, self.state_dim, self.action_dim);
         let mut states = Vec::with_capacity(size as usize * h * s);
         let mut actions = Vec::with_capacity(size as usize * h * a);
+        let mut returns = Vec::with_capacity(size as usize);
         for _ in 0..size {
-            let start = self.starts[rng.random_range(0..self.starts.len())];
+            let w = rng.random_range(0..self.starts.len());
+            let start = self.starts[w];
             states.extend_from_slice(&self.states[start * s..(start + h) * s]);
             actions.extend_from_slice(&self.actions[start * a..(start + h) * a]);
+            if let Some(labels) = &self.returns {
+                returns.push(labels[w]);
+            }
         }
         let shape = |d: usize| [size, h as i64, d as i64];
         Batch {
@@ -114,6 +159,10 @@ impl Dataset for WindowDataset {
                 .view(shape(a))
                 .to_kind(Kind::Float)
                 .to_device(device),
+            returns: self
+                .returns
+                .is_some()
+                .then(|| Tensor::from_slice(&returns).view([size, 1]).to_device(device)),
         }
     }
 

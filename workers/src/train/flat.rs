@@ -72,10 +72,11 @@ pub fn model_configs(
     action_dim: i64,
 ) -> (DitConfig, InverseDynamicsConfig) {
     let m = &cfg.model;
+    let cond = i64::from(cfg.condition.is_some());
     let base = if m.preset == "paper" {
-        DitConfig::paper(state_dim, 0, cfg.data.horizon)
+        DitConfig::paper(state_dim, cond, cfg.data.horizon)
     } else {
-        DitConfig::laptop(state_dim, 0, cfg.data.horizon)
+        DitConfig::laptop(state_dim, cond, cfg.data.horizon)
     };
     let dit = DitConfig {
         width: m.width.unwrap_or(base.width),
@@ -134,12 +135,13 @@ impl Learner for Flat {
         let horizon = self.cfg.data.horizon;
         let batch = self.data.sample(self.cfg.train.batch_size, rng, device);
         let inpaint = self.inpaint(&batch.states, device);
+        let drop_prob = self.cfg.condition.as_ref().map_or(1.0, |c| c.drop_prob);
         let diff = training_loss(
             &live.diffuser,
             &self.schedule,
             &batch.states,
-            None,
-            1.0,
+            batch.returns.as_ref(),
+            drop_prob,
             None,
             Some(&inpaint),
         );

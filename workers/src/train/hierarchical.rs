@@ -131,12 +131,21 @@ pub struct ConditionConfig {
     pub returns: bool,
     /// p_u: the probability of dropping y in training (classifier-free guidance).
     pub drop_prob: f64,
+    /// Whether a subgoal sequence ends at a goal the planner is given: its last state is inpainted
+    /// in training as in planning (goal reaching, Alg. 4/5). Reward maximizing (Alg. 2/3) has no
+    /// goal: false inpaints only the first state, and the sequence's end is the diffuser's.
+    #[serde(skip_serializing_if = "is_true")]
+    pub goal: bool,
 }
 
 impl Default for ConditionConfig {
     fn default() -> Self {
-        Self { returns: false, drop_prob: 0.25 }
+        Self { returns: false, drop_prob: 0.25, goal: true }
     }
+}
+
+fn is_true(b: &bool) -> bool {
+    *b
 }
 
 /// One level's training run.
@@ -198,6 +207,11 @@ impl LevelConfig {
         }
         if self.condition.returns && self.level != Level::Goal {
             return Err(invalid("condition.returns", "only the goal diffuser is conditioned"));
+        }
+        if !self.condition.goal && self.level != Level::Goal {
+            let why = "only the goal diffuser's sequences may end free (a trajectory segment \
+                       ends at its subgoal)";
+            return Err(invalid("condition.goal", why));
         }
         self.train.validate()
     }
@@ -522,11 +536,14 @@ impl Learner for LevelDiffuser {
         let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..d.count)).collect();
         let (l, w, s) = (d.length as i64, d.width as i64, d.state_dim as i64);
         let x0 = d.rows(&picks, &d.values, d.length * d.width, device).view([b, l, w]);
-        // The ends' state values; the stride channel is left to the model, as in planning.
-        let inpaint = Inpaint::none([b, l, w])
+        // The ends' state values (the last one's only where the plan ends at a goal); the stride
+        // channel is left to the model, as in planning.
+        let mut inpaint = Inpaint::none([b, l, w])
             .to_device(device)
-            .fix_leading(0, &x0.select(1, 0).narrow(1, 0, s))
-            .fix_leading(l - 1, &x0.select(1, l - 1).narrow(1, 0, s));
+            .fix_leading(0, &x0.select(1, 0).narrow(1, 0, s));
+        if self.cfg.condition.goal {
+            inpaint = inpaint.fix_leading(l - 1, &x0.select(1, l - 1).narrow(1, 0, s));
+        }
         let y =
             self.cfg.condition.returns.then(|| d.rows(&picks, &d.returns, 1, device).view([b, 1]));
         let parts = training_loss(

@@ -8,8 +8,10 @@
 //! - [`config`]: the config sections every learner shares, and the flat model's config;
 //! - [`data`]: the window dataset over D4RL episodes;
 //! - [`flat`]: the flat model's learner;
-//! - [`hierarchical`]: HDMI's goal, trajectory and inverse-dynamics learners.
+//! - [`hierarchical`]: HDMI's goal, trajectory and inverse-dynamics learners;
+//! - [`bc`]: behaviour cloning, the locomotion table's reference policy.
 
+pub mod bc;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
@@ -18,6 +20,7 @@ pub mod hierarchical;
 pub mod learner;
 pub mod trainer;
 
+pub use bc::{Bc, BcConfig};
 pub use config::{LoopConfig, RunConfig, SegmentationConfig, TrainConfig, TrainerConfig};
 pub use data::{Batch, Dataset, WindowDataset};
 pub use flat::{Flat, FlatMeta, FlatNets};
