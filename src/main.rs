@@ -14,6 +14,7 @@
 //! - `cli::sweep`: `hdmi sweep submit | list | status | best | cancel` (hyperparameter sweeps);
 //! - `cli::top`: `hdmi top` (a terminal view of a coordinator);
 //! - `cli::checkpoint`: `hdmi checkpoint fetch` (a task's checkpoint, verified);
+//! - `cli::table`: `hdmi report table` (Table 3's layout over locomotion jobs' reports);
 //! - `job`: job configs (`job::config`), their validation into a typed job (`job::validate`) and
 //!   the planner that turns them into task DAGs (`job::plan`);
 //! - `report`: the `report` task kind (report.md, report.json, figures), run by workers;
@@ -74,11 +75,20 @@ enum Command {
     /// Checkpoints of running jobs: fetch one from the agent that wrote it, verified.
     #[command(subcommand)]
     Checkpoint(CheckpointCommand),
+    /// Reports across jobs: the paper's Table 3 layout over the locomotion jobs' reports.
+    #[command(subcommand)]
+    Report(ReportCommand),
     /// Make a CA and a node certificate for a cluster's TLS (zenoh links, API, dashboard).
     Certs(cli::certs::CertsArgs),
     /// Start workers and sim actors on a cluster (Slurm script, Kubernetes manifests).
     #[command(subcommand)]
     Launch(cli::launch::LaunchCommand),
+}
+
+#[derive(Subcommand)]
+enum ReportCommand {
+    /// Table 3's layout (D4RL locomotion, nine tasks) from report.json files or run roots.
+    Table(cli::table::TableArgs),
 }
 
 #[derive(Subcommand)]
@@ -109,6 +119,7 @@ fn main() -> ExitCode {
         Command::Launch(cmd) => cli::launch::launch(cmd),
         Command::Certs(args) => cli::certs::run(args),
         Command::Checkpoint(CheckpointCommand::Fetch(args)) => cli::checkpoint::fetch(args),
+        Command::Report(ReportCommand::Table(args)) => cli::table::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -312,6 +312,14 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
             json!({ "task": name, "label": s["label"], "protocol": s["protocol"], "episodes": s["episodes"], "curve": s["curve"] })
         })
         .collect();
+    // What the extraction made: per cluster, its trajectories, subgoals, the env steps between
+    // them, its return label and the returns of the trajectories that share its sequence.
+    let subgoals: Vec<Value> = task
+        .inputs
+        .get(names::ASSEMBLE)
+        .and_then(|a| hdmi_workers::hierarchy::store::read_manifest(&a.out).ok())
+        .map(|m| m.clusters.iter().filter_map(|c| serde_json::to_value(c).ok()).collect())
+        .unwrap_or_default();
     // Learning curves.
     let mut curves = Vec::new();
     let mut figure = CurveFigure::new(&format!("{spec_name}: training losses"), "loss (log scale)");
@@ -406,8 +414,10 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
         "published": { "source": PUBLISHED_SOURCE, "rows": published },
         "reference": reference,
         "planner_speed": speed,
+        "chosen_on_validation": chosen_on_validation(&rows),
         "progress": progress,
         "learning_curves": curves,
+        "subgoals": subgoals,
         "figures": {
             "learning_curves": have_curves.then_some(&curves_png),
             "episodes": (drawn > 0).then_some(&episodes_png),
@@ -430,6 +440,53 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
         })
         .collect();
     Ok(ReportSummary { report: out.join(REPORT_MD), scores: table, metrics })
+}
+
+/// Each row family's choice on the validation split: a main row and its guidance variants (those
+/// named `w` and digits: `HDMI`, `HDMI (w12)`, `HDMI (w16)`, …) are one family per protocol, and
+/// the member with the best validation mean is the one whose test score is quoted (the paper
+/// picks its guidance scale per task; we pick on validation episodes only, never on the test
+/// ones). Other variants are rows of their own; families with no validation rows choose nothing.
+fn chosen_on_validation(rows: &[Row]) -> Vec<Value> {
+    let family = |label: &str| -> Option<String> {
+        let Some((base, variant)) = label.split_once(" (") else { return Some(label.to_owned()) };
+        let name = variant.strip_suffix(')')?;
+        let guidance = name.len() > 1
+            && name.starts_with('w')
+            && name[1..].chars().all(|c| c.is_ascii_digit());
+        guidance.then(|| base.to_owned())
+    };
+    let mut best: BTreeMap<(String, String), &Row> = BTreeMap::new();
+    for r in rows.iter().filter(|r| r.split == Some(Split::Validation) && !r.mean.is_nan()) {
+        let Some(family) = family(&r.label) else { continue };
+        let key = (family, r.protocol.clone());
+        match best.get(&key) {
+            Some(b) if b.mean >= r.mean => {}
+            _ => {
+                best.insert(key, r);
+            }
+        }
+    }
+    best.into_iter()
+        .filter_map(|((family, protocol), v)| {
+            // A choice with no test row of its own has no score to quote.
+            let test = rows.iter().find(|r| {
+                r.split == Some(Split::Test) && r.label == v.label && r.protocol == protocol
+            })?;
+            let (test_mean, test_stderr) = match test.seed_means.len() {
+                0 | 1 => (test.mean, test.stderr),
+                _ => mean_stderr(&test.seed_means),
+            };
+            Some(json!({
+                "family": family,
+                "protocol": protocol,
+                "row": v.label,
+                "validation_mean": v.mean,
+                "test_mean": test_mean,
+                "test_stderr": test_stderr,
+            }))
+        })
+        .collect()
 }
 
 /// How a report metric of a test-split row begins (`test/HDMI/single_task`): sweeps refuse to
@@ -542,6 +599,27 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
     );
     let test: Vec<&Row> = rows.iter().filter(|r| r.split != Some(Split::Validation)).collect();
     s.push_str(&score_table(env, &test, true));
+    let chosen = report["chosen_on_validation"].as_array().map(Vec::as_slice).unwrap_or_default();
+    if !chosen.is_empty() {
+        let _ = writeln!(
+            s,
+            "\nChosen on the validation split (the family member with the best validation mean; \
+             its test score over planning seeds):\n\n| Protocol | Family | Chosen row | \
+             Validation | Test |\n|---|---|---|---|---|"
+        );
+        for c in chosen {
+            let f = |k: &str| c[k].as_f64().unwrap_or(f64::NAN);
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {:.1} | {} |",
+                c["protocol"].as_str().unwrap_or("?"),
+                c["family"].as_str().unwrap_or("?"),
+                c["row"].as_str().unwrap_or("?"),
+                f("validation_mean"),
+                fmt_score(f("test_mean"), f("test_stderr"))
+            );
+        }
+    }
     let validation: Vec<&Row> =
         rows.iter().filter(|r| r.split == Some(Split::Validation)).collect();
     if !validation.is_empty() {
@@ -579,6 +657,41 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
                     point["stderr"].as_f64().unwrap_or(f64::NAN)
                 ),
                 checkpoints.join(", ")
+            );
+        }
+    }
+    let clusters = report["subgoals"].as_array().map(Vec::as_slice).unwrap_or_default();
+    if !clusters.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n## Subgoals\n\nPer cluster of the extraction: its trajectories, the subgoals of \
+             its sequence, the env steps between consecutive subgoals along its trajectories \
+             (min / mean / max), its return label y (the best normalized return among them) and \
+             the normalized returns of the trajectories that share the sequence (min / mean / \
+             max; returns min-max normalized over the dataset's episodes).\n\n\
+             | Cluster | Trajectories | Subgoals | Env steps between subgoals | y | Trajectories' returns |\n\
+             |---|---|---|---|---|---|"
+        );
+        for c in clusters {
+            let triple = |v: &Value, digits: usize| match v.as_array() {
+                Some(a) if a.len() == 3 => {
+                    let x: Vec<String> = a
+                        .iter()
+                        .map(|x| format!("{:.digits$}", x.as_f64().unwrap_or(f64::NAN)))
+                        .collect();
+                    x.join(" / ")
+                }
+                _ => "—".to_owned(),
+            };
+            let _ = writeln!(
+                s,
+                "| {} | {} | {:.1} | {} | {:.2} | {} |",
+                c["cluster"],
+                c["trajectories"],
+                c["subgoals"].as_f64().unwrap_or(f64::NAN),
+                triple(&c["segment_steps"], 0),
+                c["return_label"].as_f64().unwrap_or(f64::NAN),
+                triple(&c["member_returns"], 2)
             );
         }
     }
@@ -705,5 +818,50 @@ mod tests {
         assert!(!test.contains("Flat diffuser"), "{md}");
         assert!(validation.contains("| single_task | HDMI | — | — | 7.0 ± "), "{md}");
         assert!(validation.contains("| single_task | Flat diffuser |"), "{md}");
+    }
+
+    #[test]
+    fn a_family_quotes_the_test_score_of_its_member_best_on_validation() {
+        let dir = tempfile::tempdir().unwrap();
+        let eval = |label: &str, split: &str, seed: u64, scores: &[f64]| {
+            let mut a = evaluation(label, Some(seed), split, scores);
+            a.summary["protocol"] = json!("reward");
+            a
+        };
+        let inputs = BTreeMap::from([
+            // HDMI at w = 1.4 (the row) and w = 1.6: 1.6 wins on validation, though the row wins
+            // on test; the y = 0.5 variant is a row of its own, whatever it scores.
+            ("validate-hdmi-reward-0".to_owned(), eval("HDMI", "validation", 0, &[40.0])),
+            ("validate-hdmi-w16-reward-0".to_owned(), eval("HDMI (w16)", "validation", 0, &[50.0])),
+            ("validate-hdmi-y05-reward-0".to_owned(), eval("HDMI (y05)", "validation", 0, &[90.0])),
+            ("evaluate-hdmi-reward-0".to_owned(), eval("HDMI", "test", 0, &[80.0])),
+            ("evaluate-hdmi-w16-reward-0".to_owned(), eval("HDMI (w16)", "test", 0, &[60.0])),
+            ("evaluate-hdmi-w16-reward-1".to_owned(), eval("HDMI (w16)", "test", 1, &[70.0])),
+            ("evaluate-hdmi-y05-reward-0".to_owned(), eval("HDMI (y05)", "test", 0, &[99.0])),
+            // No validation rows: nothing chosen.
+            ("evaluate-bc-reward-0".to_owned(), eval("BC", "test", 0, &[20.0])),
+        ]);
+        let task = Assignment {
+            task_id: 2,
+            attempt: 1,
+            job_id: 1,
+            name: "report".into(),
+            kind: "report".into(),
+            spec: json!({ "name": "j" }),
+            inputs,
+            out: dir.path().to_owned(),
+        };
+        write(&task).unwrap();
+        let report: Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join("report.json")).unwrap())
+                .unwrap();
+        // Over its two planning seeds: mean 65, standard error 5.
+        assert_eq!(
+            report["chosen_on_validation"],
+            json!([{ "family": "HDMI", "protocol": "reward", "row": "HDMI (w16)",
+                     "validation_mean": 50.0, "test_mean": 65.0, "test_stderr": 5.0 }])
+        );
+        let md = std::fs::read_to_string(dir.path().join(REPORT_MD)).unwrap();
+        assert!(md.contains("| reward | HDMI | HDMI (w16) | 50.0 | 65.0 ± 5.0 |"), "{md}");
     }
 }

@@ -11,6 +11,7 @@ pub mod roles;
 pub mod run;
 pub mod subgoals;
 pub mod sweep;
+pub mod table;
 pub mod top;
 pub mod train;
 

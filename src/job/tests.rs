@@ -586,3 +586,33 @@ fn a_locomotion_job_refuses_what_has_no_meaning_without_a_goal() {
     let text = hopper_job("").replace("[bc]\nhidden = 64", "[bc]\nhidden = 0");
     assert_eq!(err(&text).field, "bc.hidden");
 }
+
+#[test]
+fn each_locomotion_task_reuses_its_d4rl_configs_sac_run_and_datasets() {
+    let keys = |name: &str| -> BTreeMap<String, String> {
+        let text = std::fs::read_to_string(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs").join(name),
+        )
+        .unwrap();
+        let dag =
+            hdmi_coordinator::dag::Dag::new(&plan(&parse(&text, name).unwrap()).unwrap()).unwrap();
+        dag.tasks.iter().map(|t| t.name.clone()).zip(dag.keys).collect()
+    };
+    for body in ["hopper", "walker2d", "halfcheetah"] {
+        for (profile, source) in
+            [("laptop", format!("d4rl-{body}-laptop.toml")), ("paper", format!("d4rl-{body}.toml"))]
+        {
+            let made = keys(&source);
+            for recipe in ["medium", "medium-replay", "medium-expert"] {
+                let job = format!("{body}-{recipe}-{profile}.toml");
+                let used = keys(&job);
+                let shared: Vec<&String> =
+                    used.keys().filter(|t| *t == "sac" || t.starts_with("d4rl-")).collect();
+                assert!(shared.iter().any(|t| **t == format!("d4rl-{recipe}")), "{job}");
+                for t in shared {
+                    assert_eq!(used[t], made[t], "{job}: {t} is not {source}'s");
+                }
+            }
+        }
+    }
+}

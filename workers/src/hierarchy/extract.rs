@@ -226,6 +226,8 @@ pub fn subgoal_stage(
         }
         let episodes: Vec<Episode> = members.iter().map(|&e| clusters.episodes[e]).collect();
         let label = members.iter().map(|&e| returns[e]).fold(0.0f32, f32::max);
+        let lowest = members.iter().map(|&e| returns[e]).fold(f32::INFINITY, f32::min);
+        let mean = members.iter().map(|&e| returns[e]).sum::<f32>() / members.len() as f32;
         let mut seg_steps = Vec::new();
         let subgoal_count;
         let mut plan_stats = (0, 0, 0);
@@ -295,7 +297,7 @@ pub fn subgoal_stage(
                 arrays.transitions_next_states.extend_from_slice(data.observations.row(t + 1));
             }
         }
-        let mean = seg_steps.iter().sum::<usize>() as f64 / seg_steps.len().max(1) as f64;
+        let mean_steps = seg_steps.iter().sum::<usize>() as f64 / seg_steps.len().max(1) as f64;
         stats.push(ClusterStats {
             cluster: c,
             trajectories: members.len(),
@@ -304,9 +306,10 @@ pub fn subgoal_stage(
             edges: plan_stats.1,
             components: plan_stats.2,
             return_label: label,
+            member_returns: Some([lowest, mean, label]),
             segment_steps: [
                 seg_steps.iter().copied().min().unwrap_or(0) as f64,
-                mean,
+                mean_steps,
                 seg_steps.iter().copied().max().unwrap_or(0) as f64,
             ],
             widened_max_dist,

@@ -52,6 +52,10 @@ pub struct ClusterStats {
     pub components: usize,
     /// Return label y.
     pub return_label: f32,
+    /// The normalized returns of its trajectories, which share its sequence: min, mean, max
+    /// (absent in datasets extracted before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub member_returns: Option<[f32; 3]>,
     /// Raw segment lengths in env steps, before resampling: min, mean, max.
     pub segment_steps: [f64; 3],
     /// The MaxDist its subgoals were searched at, when the graph cut at `search.max_dist` had no
