@@ -14,13 +14,16 @@
 //! - [`sac`]: soft actor-critic as D4RL collected its locomotion data with, and its replay buffer;
 //! - [`d4rl`]: the `d4rl` task, D4RL's locomotion datasets by its recipe from a SAC run;
 //! - [`train`]: the one trainer of every learner (EMA or target networks, metrics, checkpoints,
-//!   exact resume), the flat model's learner and its window dataset;
+//!   exact resume), the flat model's learner (return-conditioned for the Decision-Diffuser-style
+//!   baseline) and its window dataset, HDMI's three learners, behaviour cloning;
 //! - [`error`]: the crate's error type.
 //!
-//! - [`planner`]: HDMI's batched hierarchical planner (Alg. 3/5) and the flat baseline planner;
+//! - [`planner`]: HDMI's batched hierarchical planner (Alg. 5 toward a goal, Alg. 3 for return),
+//!   the flat baseline planner, and the cloned policy;
 //! - [`oracle`]: the reference rows' oracle planner, the shortest path over the maze's free cells
 //!   fed to an action rule;
-//! - [`evaluate`]: the `evaluate` task (a planner on the worker, episodes on a sim actor);
+//! - [`evaluate`]: the `evaluate` task (a planner on the worker, episodes on a sim actor: Maze2D's
+//!   goal protocols, the locomotion reward protocol);
 //! - [`kinds`]: the worker's task kinds: names, specs and summaries;
 //! - `task_io`: how tasks read their inputs and publish their checkpoints;
 //! - [`role`]: the worker's executor of those kinds.
