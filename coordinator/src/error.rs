@@ -21,6 +21,12 @@ pub enum Error {
         /// The OS's message.
         reason: String,
     },
+    /// Another coordinator holds the run root.
+    #[error(
+        "run root {0} is in use by another coordinator (an `hdmi run` or `hdmi coordinator` on \
+         it): wait for it to end, or give another --root"
+    )]
+    RootInUse(PathBuf),
     /// No job with this id.
     #[error("no job {0}")]
     UnknownJob(u64),

@@ -61,5 +61,5 @@ pub mod tls;
 pub use dag::{ConfigError, JobPlan, Planner, TaskSpec};
 pub use error::{Error, Result};
 pub use journal::Durability;
-pub use scheduler::RetryPolicy;
+pub use scheduler::{RetryPolicy, RunRoot};
 pub use server::{CoordinatorOptions, serve};

@@ -113,6 +113,8 @@ pub struct Job {
 pub struct Scheduler {
     journal: Journal,
     root: PathBuf,
+    /// The root's lock, held while this scheduler owns it.
+    _root: RunRoot,
     policy: RetryPolicy,
     /// Jobs by id.
     pub jobs: BTreeMap<u64, Job>,
@@ -150,21 +152,68 @@ fn state_body(state: TaskState) -> serde_json::Value {
     json!({ "state": state as i32 })
 }
 
+/// A run root held by one coordinator: `ROOT/coordinator.lock` stays locked (an advisory lock
+/// the OS drops when its holder exits, however it ends) while this value lives. A second
+/// coordinator on the same root would resume this one's jobs and race it for their tasks and
+/// artifacts; `hdmi run` takes the root before it writes anything there (its agent key).
+pub struct RunRoot {
+    path: PathBuf,
+    _lock: std::fs::File,
+}
+
+impl RunRoot {
+    /// Creates `root` if needed and locks it, or fails with [`Error::RootInUse`].
+    pub fn lock(root: &Path) -> Result<Self> {
+        let io = |path: &Path| {
+            let path = path.to_owned();
+            move |e: std::io::Error| Error::Io { path, reason: e.to_string() }
+        };
+        std::fs::create_dir_all(root).map_err(io(root))?;
+        // Absolute, so that the journal's paths hold whatever the cwd of a later restart.
+        let path = std::fs::canonicalize(root).map_err(io(root))?;
+        let lock_file = path.join("coordinator.lock");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock_file)
+            .map_err(io(&lock_file))?;
+        match file.try_lock() {
+            Ok(()) => Ok(Self { path, _lock: file }),
+            Err(std::fs::TryLockError::WouldBlock) => Err(Error::RootInUse(path)),
+            Err(std::fs::TryLockError::Error(e)) => Err(io(&lock_file)(e)),
+        }
+    }
+
+    /// The root, absolute.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
 impl Scheduler {
     /// Opens the journal under `root` (`journal.sqlite`) and rebuilds the state: finished tasks
     /// stay finished; running ones wait [`RetryPolicy::reattach_grace`] for their agent, then are
-    /// re-queued.
+    /// re-queued. Refused ([`Error::RootInUse`]) while another scheduler holds `root`.
     pub fn open(root: &Path, policy: RetryPolicy, durability: Durability) -> Result<Self> {
+        Self::open_locked(RunRoot::lock(root)?, policy, durability)
+    }
+
+    /// [`Scheduler::open`] on a root already locked.
+    pub fn open_locked(
+        run_root: RunRoot,
+        policy: RetryPolicy,
+        durability: Durability,
+    ) -> Result<Self> {
+        let root = run_root.path();
         std::fs::create_dir_all(root.join("artifacts"))
             .map_err(|e| Error::Io { path: root.join("artifacts"), reason: e.to_string() })?;
-        // Absolute, so that the journal's paths hold whatever the cwd of a later restart.
-        let root = &std::fs::canonicalize(root)
-            .map_err(|e| Error::Io { path: root.to_owned(), reason: e.to_string() })?;
         let journal = Journal::open(&root.join("journal.sqlite"), durability)?;
         let (events, _) = broadcast::channel(4096);
         let mut s = Self {
             journal,
             root: root.to_owned(),
+            _root: run_root,
             policy,
             jobs: BTreeMap::new(),
             tasks: BTreeMap::new(),
@@ -970,6 +1019,21 @@ mod tests {
             .collect();
         // The older job does not take every slot: each start goes to the job running fewer.
         assert_eq!(order, [a, b, a, b]);
+    }
+
+    #[test]
+    fn a_run_root_has_one_scheduler_at_a_time() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let open = || Scheduler::open(dir.path(), RetryPolicy::default(), Durability::Full);
+        let first = open().unwrap_or_else(|e| panic!("{e}"));
+        let root = std::fs::canonicalize(dir.path()).unwrap_or_else(|e| panic!("{e}"));
+        match open() {
+            Err(Error::RootInUse(at)) => assert_eq!(at, root),
+            Err(e) => panic!("a second scheduler failed otherwise: {e}"),
+            Ok(_) => panic!("a second scheduler opened the root in use"),
+        }
+        drop(first);
+        open().unwrap_or_else(|e| panic!("the root stayed locked after its scheduler ended: {e}"));
     }
 
     #[test]

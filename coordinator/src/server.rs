@@ -20,16 +20,15 @@ use crate::api::{Api, check_token};
 use crate::dag::Planner;
 use crate::error::{Error, Result};
 use crate::journal::Durability;
-use crate::scheduler::{RetryPolicy, Scheduler, check_artifact};
+use crate::scheduler::{RetryPolicy, RunRoot, Scheduler, check_artifact};
 use crate::state::Shared;
 use crate::tls::ServerTls;
 use tonic::service::interceptor::InterceptedService;
 
 /// How to run a coordinator.
-#[derive(Clone)]
 pub struct CoordinatorOptions {
-    /// Run root: `journal.sqlite`, `artifacts/`, `jobs/`.
-    pub root: PathBuf,
+    /// Run root, locked: `journal.sqlite`, `artifacts/`, `jobs/`.
+    pub root: RunRoot,
     /// gRPC listen address.
     pub grpc: SocketAddr,
     /// zenoh listen endpoint for agents.
@@ -70,7 +69,8 @@ pub async fn serve(
         Some((cert, key)) => Some(ServerTls::load(cert, key)?),
         None => None,
     };
-    let scheduler = Scheduler::open(&opts.root, opts.policy, opts.durability)?;
+    let journal = opts.root.path().join("journal.sqlite");
+    let scheduler = Scheduler::open_locked(opts.root, opts.policy, opts.durability)?;
     let shared = Arc::new(Shared::new(scheduler, planner)?);
     let agent_users = match (&opts.zenoh_security.users_file, opts.zenoh_clients.is_empty()) {
         (Some(file), false) => hdmi_shared::transport::users_in(file)?
@@ -130,7 +130,7 @@ pub async fn serve(
         if tls.is_some() { "https" } else { "http" },
         listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
         opts.zenoh,
-        opts.root.join("journal.sqlite").display()
+        journal.display()
     );
     let _http = match opts.http {
         Some(addr) => {

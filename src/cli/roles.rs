@@ -7,7 +7,7 @@ use std::sync::Arc;
 use anyhow::{Result, bail};
 use clap::Args;
 use hdmi_coordinator::launcher::AgentSecurity;
-use hdmi_coordinator::{CoordinatorOptions, Durability, RetryPolicy};
+use hdmi_coordinator::{CoordinatorOptions, Durability, RetryPolicy, RunRoot};
 use hdmi_shared::agent::{AgentOptions, run_agent};
 use hdmi_shared::auth::{AGENT_KEY_FILE, Secret};
 use hdmi_shared::runtime::{AgentInfo, Role};
@@ -184,6 +184,8 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
             );
         }
     }
+    // The root first: a coordinator already on it keeps it, and its agent key, untouched.
+    let root = RunRoot::lock(&args.root)?;
     let agent_key = match (&args.agent_key_file, args.insecure) {
         (Some(file), _) => Some(Secret::load(file)?),
         (None, true) => None,
@@ -195,7 +197,7 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
         }
     };
     let opts = CoordinatorOptions {
-        root: args.root,
+        root,
         grpc: args.grpc,
         zenoh,
         zenoh_security: args.zenoh_security.link(),

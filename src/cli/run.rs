@@ -8,7 +8,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use hdmi_coordinator::launcher::{AgentFleet, AgentSecurity, LocalLauncher};
-use hdmi_coordinator::{CoordinatorOptions, Durability, RetryPolicy};
+use hdmi_coordinator::{CoordinatorOptions, Durability, RetryPolicy, RunRoot};
 use hdmi_shared::api::JobState;
 use hdmi_shared::transport::{Endpoint, LinkSecurity};
 
@@ -61,6 +61,8 @@ pub fn run_job(
     std::io::Read::read_exact(&mut std::fs::File::open("/dev/urandom")?, &mut secret)
         .context("cannot read /dev/urandom for the API token")?;
     let token = Some(hdmi_shared::fs::hex(&secret));
+    // The root first: a coordinator already on it keeps it, and its agent key, untouched.
+    let run_root = RunRoot::lock(root)?;
     // And its agents register with a one-run key.
     let agent_key_file = root.join(hdmi_shared::auth::AGENT_KEY_FILE);
     let agent_key = hdmi_shared::auth::Secret::create(&agent_key_file)?;
@@ -68,7 +70,7 @@ pub fn run_job(
     rt.block_on(async move {
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let opts = CoordinatorOptions {
-            root: root.to_owned(),
+            root: run_root,
             grpc,
             zenoh: zenoh.clone(),
             zenoh_security: LinkSecurity::default(),
