@@ -24,7 +24,7 @@ use hdmi_shared::agent::{Executor, TaskContext};
 use hdmi_shared::runtime::Assignment;
 use hdmi_shared::task::{TaskError, TaskKind, names};
 use hdmi_workers::evaluate::{EpisodeRecord, Split, mean_stderr};
-use hdmi_workers::planner::AimCounts;
+use hdmi_workers::planner::{AimCounts, Tracking};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
@@ -65,7 +65,8 @@ pub const REPORT_MD: &str = "report.md";
 
 hdmi_shared::task_kinds! {
     /// The `report` task kind: its inputs are every other task of the job.
-    Report = "report" { version: 0, spec: ReportSpec, summary: ReportSummary }
+    /// Version 1: action tracking (`next_state_miss`) and episode lengths per row.
+    Report = "report" { version: 1, spec: ReportSpec, summary: ReportSummary }
 }
 
 /// A `report` task's spec.
@@ -156,6 +157,29 @@ struct Row {
     /// Over its episodes, the steps whose action followed a plan and those that aimed at the
     /// plan's inpainted end (its subgoal or goal) rather than a planned state.
     aims: AimCounts,
+    /// Over its episodes, the next observations against the planned states aimed at.
+    tracking: Tracking,
+    /// Its episodes' lengths and subgoals reached (from their records).
+    lengths: Lengths,
+}
+
+/// One row's evaluation shards, summed.
+#[derive(Default)]
+struct Tally {
+    /// Episode scores by planning seed.
+    by_seed: BTreeMap<u64, Vec<f64>>,
+    reached: u64,
+    aims: AimCounts,
+    tracking: Tracking,
+    lengths: Lengths,
+}
+
+/// Over a row's recorded episodes: how many, their env steps and the subgoals reached.
+#[derive(Clone, Copy, Debug, Default)]
+struct Lengths {
+    episodes: u64,
+    steps: u64,
+    subgoals: u64,
 }
 
 fn read_jsonl(path: &Path) -> Vec<Value> {
@@ -190,9 +214,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     }
     // Scores: evaluation shards grouped by (split, label, protocol), then by planning seed; the
     // test split first.
-    type BySeed = BTreeMap<u64, Vec<f64>>;
-    type Group = (BySeed, u64, AimCounts);
-    let mut groups: BTreeMap<(Reverse<Split>, String, String), Group> = BTreeMap::new();
+    let mut groups: BTreeMap<(Reverse<Split>, String, String), Tally> = BTreeMap::new();
     let mut speed = Vec::new();
     let mut env = String::new();
     let evaluations = task.inputs.iter().filter(|(n, _)| {
@@ -213,13 +235,25 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
             .unwrap_or_default();
         let seed = s.get("planning_seed").and_then(Value::as_u64).unwrap_or(0);
         let group = groups.entry((Reverse(split), label, protocol)).or_default();
-        group.0.entry(seed).or_default().extend(scores);
-        group.1 += s.get("reached_goal").and_then(Value::as_u64).unwrap_or(0);
+        group.by_seed.entry(seed).or_default().extend(scores);
+        group.reached += s.get("reached_goal").and_then(Value::as_u64).unwrap_or(0);
         // Summaries written before aims were counted have none.
         let aims: AimCounts =
             s.get("aims").and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default();
-        group.2.decisions += aims.decisions;
-        group.2.at_end += aims.at_end;
+        group.aims.decisions += aims.decisions;
+        group.aims.at_end += aims.at_end;
+        let tracking: Tracking = s
+            .get("tracking")
+            .and_then(|v| serde_json::from_value(v.clone()).ok())
+            .unwrap_or_default();
+        group.tracking.merge(tracking);
+        if let Some(file) = s.get("episodes_file").and_then(Value::as_str) {
+            for e in read_jsonl(Path::new(file)) {
+                group.lengths.episodes += 1;
+                group.lengths.steps += e["steps"].as_u64().unwrap_or(0);
+                group.lengths.subgoals += e["subgoals_used"].as_u64().unwrap_or(0);
+            }
+        }
         speed.push(json!({
             "task": name,
             "env_steps_per_second": s.get("env_steps_per_second"),
@@ -230,14 +264,27 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
     }
     let mut rows: Vec<Row> = groups
         .into_iter()
-        .map(|((Reverse(split), label, protocol), (by_seed, reached, aims))| {
+        .map(|((Reverse(split), label, protocol), tally)| {
+            let Tally { by_seed, reached, aims, tracking, lengths } = tally;
             let scores: Vec<f64> = by_seed.values().flatten().copied().collect();
             let seed_means = by_seed.values().map(|s| mean_stderr(s).0).collect();
             let (mean, stderr) = mean_stderr(&scores);
             // The reward protocol has no goal to reach.
             let reached = (protocol != "reward").then_some(reached);
             let (split, episodes) = (Some(split), scores.len());
-            Row { label, protocol, split, mean, stderr, episodes, seed_means, reached, aims }
+            Row {
+                label,
+                protocol,
+                split,
+                mean,
+                stderr,
+                episodes,
+                seed_means,
+                reached,
+                aims,
+                tracking,
+                lengths,
+            }
         })
         .collect();
     let mut reference = Value::Null;
@@ -266,6 +313,8 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
                     seed_means: Vec::new(),
                     reached: None,
                     aims: AimCounts::default(),
+                    tracking: Tracking::default(),
+                    lengths: Lengths::default(),
                 });
             }
         }
@@ -299,6 +348,8 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
                 seed_means: Vec::new(),
                 reached: None,
                 aims: AimCounts::default(),
+                tracking: Tracking::default(),
+                lengths: Lengths::default(),
             });
         }
     }
@@ -389,6 +440,14 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
             }
             if r.aims.decisions > 0 {
                 row["aims"] = json!(r.aims);
+            }
+            if let Some(miss) = r.tracking.rms_miss() {
+                row["next_state_miss"] = json!(miss);
+            }
+            if r.lengths.episodes > 0 {
+                let per = |n: u64| n as f64 / r.lengths.episodes as f64;
+                row["mean_episode_steps"] = json!(per(r.lengths.steps));
+                row["subgoals_per_episode"] = json!(per(r.lengths.subgoals));
             }
             if r.seed_means.len() > 1 {
                 let (mean, stderr) = mean_stderr(&r.seed_means);
@@ -521,9 +580,9 @@ fn score_table(env: &str, rows: &[&Row], published: bool) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "| Protocol | Row | Over planning seeds | Seeds' means | Episodes pooled | Episodes | Reached the goal | Aimed at the plan's end |"
+        "| Protocol | Row | Over planning seeds | Seeds' means | Episodes pooled | Episodes | Reached the goal | Aimed at the plan's end | Next-state miss |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
     for r in rows {
         let (over_seeds, means) = if r.seed_means.len() > 1 {
             let (mean, stderr) = mean_stderr(&r.seed_means);
@@ -540,9 +599,10 @@ fn score_table(env: &str, rows: &[&Row], published: bool) -> String {
                 format!("{:.0} %", 100.0 * at_end as f64 / decisions as f64)
             }
         };
+        let miss = r.tracking.rms_miss().map_or("—".to_owned(), |m| format!("{m:.3}"));
         let _ = writeln!(
             s,
-            "| {} | {} | {over_seeds} | {means} | {pooled} | {} | {reached} | {aims} |",
+            "| {} | {} | {over_seeds} | {means} | {pooled} | {} | {reached} | {aims} | {miss} |",
             r.protocol, r.label, r.episodes
         );
     }
@@ -562,7 +622,7 @@ fn score_table(env: &str, rows: &[&Row], published: bool) -> String {
             };
             for (name, (m, e)) in names.iter().zip(v) {
                 let score = fmt_score(*m, *e);
-                let _ = writeln!(s, "| {protocol} | {name} | {score} | — | — | — | — | — |");
+                let _ = writeln!(s, "| {protocol} | {name} | {score} | — | — | — | — | — | — |");
             }
         }
     }
@@ -595,7 +655,11 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
          locomotion: the dataset's own episodes) are measured on this env over their own \
          episodes. \"Aimed at the plan's end\": the share of a row's \
          plan-following steps whose aim point was its plan's inpainted end (the subgoal, or for \
-         the flat rows the goal) rather than a state its model planned.\n"
+         the flat rows the goal) rather than a state its model planned. \"Next-state miss\": \
+         action tracking, the root mean square over its steps of the distance from the state \
+         reached to the planned state its action aimed at one env step on (raw observation \
+         units; rows whose action rule aims elsewhere, and policies that plan no states, \
+         have none).\n"
     );
     let test: Vec<&Row> = rows.iter().filter(|r| r.split != Some(Split::Validation)).collect();
     s.push_str(&score_table(env, &test, true));
@@ -617,6 +681,31 @@ fn markdown(name: &str, env: &str, report: &Value, rows: &[Row]) -> String {
                 c["row"].as_str().unwrap_or("?"),
                 f("validation_mean"),
                 fmt_score(f("test_mean"), f("test_stderr"))
+            );
+        }
+    }
+    // Locomotion episodes end where the body falls: how long each row's last.
+    let ending: Vec<&&Row> =
+        test.iter().filter(|r| r.protocol == "reward" && r.lengths.episodes > 0).collect();
+    if !ending.is_empty() {
+        let _ = writeln!(
+            s,
+            "\nEpisode lengths on the test split (an episode ends at the body's fall or at 1,000 \
+             steps):\n\n| Row | Mean env steps | Subgoals reached per episode | Env steps per \
+             subgoal |\n|---|---|---|---|"
+        );
+        for r in ending {
+            let l = r.lengths;
+            let per_subgoal = match l.subgoals {
+                0 => "—".to_owned(),
+                n => format!("{:.1}", l.steps as f64 / n as f64),
+            };
+            let _ = writeln!(
+                s,
+                "| {} | {:.1} | {:.1} | {per_subgoal} |",
+                r.label,
+                l.steps as f64 / l.episodes as f64,
+                l.subgoals as f64 / l.episodes as f64
             );
         }
     }

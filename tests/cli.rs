@@ -124,6 +124,7 @@ fn d4rl_locomotion_files_from_h5py_are_read_checked_and_summarized() {
             .unwrap();
     assert_eq!(info["body"], "hopper");
     assert_eq!(info["returns"]["episodes"], numpy["episodes"]);
+    assert_eq!(info["ends"], numpy["ends"]);
     for scale in ["raw", "normalized"] {
         for stat in ["mean", "std", "min", "p25", "median", "p75", "max"] {
             let (ours, theirs) = (&info["returns"][scale][stat], &numpy[scale][stat]);

@@ -1239,6 +1239,11 @@ fn hdmi_run_plans_reward_maximizing_hopper_episodes_beside_its_baselines() {
             .collect();
         assert_eq!(episodes.len(), 2, "{label}");
         let mut scores = Vec::new();
+        let mean_of = |key: &str| {
+            episodes.iter().map(|e| e[key].as_f64().unwrap()).sum::<f64>() / episodes.len() as f64
+        };
+        assert_eq!(r["mean_episode_steps"].as_f64(), Some(mean_of("steps")), "{label}: {r}");
+        assert_eq!(r["subgoals_per_episode"].as_f64(), Some(mean_of("subgoals_used")), "{r}");
         for e in &episodes {
             let steps = e["steps"].as_u64().unwrap();
             assert!((1..=1000).contains(&steps), "{label}: {steps} steps");
@@ -1251,6 +1256,13 @@ fn hdmi_run_plans_reward_maximizing_hopper_episodes_beside_its_baselines() {
         }
         let mean = scores.iter().sum::<f64>() / 2.0;
         assert!((r["mean"].as_f64().unwrap() - mean).abs() < 1e-9, "{label}: {r}");
+        // Action tracking: the planners' actions aim at planned states one env step on, and the
+        // states reached miss them by some distance; BC plans no states.
+        let miss = r["next_state_miss"].as_f64();
+        match label {
+            "BC" => assert_eq!(miss, None, "{r}"),
+            _ => assert!(miss.is_some_and(|m| m > 0.0 && m.is_finite()), "{label}: {r}"),
+        }
     }
     // The reference row: the dataset's own episodes, normalized as D4RL does.
     let data = D4rlDataset::read_hdf5(&tasks.join("d4rl-medium/hopper-medium-v2.hdf5")).unwrap();
@@ -1266,4 +1278,38 @@ fn hdmi_run_plans_reward_maximizing_hopper_episodes_beside_its_baselines() {
     assert_eq!(rows[0]["hdmi"], serde_json::json!([76.4, 2.6]));
     let md = std::fs::read_to_string(tasks.join("report/report.md")).unwrap();
     assert!(md.contains("| reward | HDMI |") && md.contains("| reward | BC |"), "{md}");
+}
+
+/// Two coordinators on one run root would each resume the other's jobs and race for their tasks
+/// and artifacts: a second `hdmi run` or `hdmi coordinator` on a root in use is refused, naming
+/// the root, before it writes a job, and the first coordinator's job runs on to its end.
+#[test]
+fn a_run_root_in_use_by_a_coordinator_refuses_a_second_one() {
+    let _serial = serial();
+    let mut c = Cluster::new(None);
+    c.worker("w");
+    let job = c.submit("name = \"owner\"\n[sleep]\ntasks = 2\nms = 500\n");
+    let config = c.root.join("second.toml");
+    std::fs::write(&config, "name = \"second\"\n[sleep]\ntasks = 1\nms = 1\n").unwrap();
+    let key = c.agent_key.to_str().unwrap().to_owned();
+    let root = c.root.to_str().unwrap().to_owned();
+    let runs: [Vec<&str>; 2] = [
+        vec!["run", config.to_str().unwrap(), "--root", &root],
+        vec!["coordinator", "--root", &root, "--agent-key-file", &key],
+    ];
+    for args in runs {
+        let out = hdmi_command(None).args(&args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} ran beside the coordinator: {stderr}");
+        let root = std::fs::canonicalize(&c.root).unwrap();
+        assert!(
+            stderr.contains("is in use by another coordinator")
+                && stderr.contains(&root.display().to_string()),
+            "{args:?}: {stderr}"
+        );
+    }
+    let s = c.wait_done(job, Duration::from_secs(60));
+    assert_eq!(s["state"], "done", "{s:#}");
+    let jobs = c.ok(&["job", "list", "--json"]);
+    assert!(!jobs.contains("second"), "the refused run's job reached the journal: {jobs}");
 }

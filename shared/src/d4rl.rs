@@ -146,6 +146,32 @@ pub enum EpisodeEnd {
     EndOfData,
 }
 
+/// How a file's episodes end: the counts of each [`EpisodeEnd`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct EpisodeEnds {
+    /// At a terminal state.
+    pub terminal: usize,
+    /// At a timeout.
+    pub timeout: usize,
+    /// Cut by the end of the data.
+    pub end_of_data: usize,
+}
+
+impl EpisodeEnds {
+    /// Counts the ends of `episodes`.
+    pub fn count(episodes: &[Episode]) -> Self {
+        let mut ends = Self::default();
+        for e in episodes {
+            *match e.ended_by {
+                EpisodeEnd::Terminal => &mut ends.terminal,
+                EpisodeEnd::Timeout => &mut ends.timeout,
+                EpisodeEnd::EndOfData => &mut ends.end_of_data,
+            } += 1;
+        }
+        ends
+    }
+}
+
 /// A run of consecutive rows `start..end` forming one episode.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Episode {
@@ -669,6 +695,9 @@ pub struct Summary {
     pub min_episode_len: usize,
     /// Longest episode.
     pub max_episode_len: usize,
+    /// Episodes ended by a terminal state (a fall, for Hopper and Walker2d), by a timeout, and
+    /// cut by the end of the data.
+    pub ends: EpisodeEnds,
     /// Fraction of flag-ended episodes whose last row is within `reach_radius` of its `infos/goal`
     /// (`None` without `infos/goal`).
     pub goal_reach_rate: Option<f64>,
@@ -721,6 +750,7 @@ impl D4rlDataset {
             mean_episode_len: lens.iter().sum::<usize>() as f64 / lens.len().max(1) as f64,
             min_episode_len: lens.iter().copied().min().unwrap_or(0),
             max_episode_len: lens.iter().copied().max().unwrap_or(0),
+            ends: EpisodeEnds::count(&episodes),
             goal_reach_rate,
             reach_radius,
             reward_sum: self.rewards.iter().map(|&r| f64::from(r)).sum(),

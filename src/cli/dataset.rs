@@ -347,6 +347,10 @@ fn print_summary(path: &Path, info: &Info) -> Result<()> {
         "  episodes: {}  mean length {:.1} (min {}, max {})",
         s.episodes, s.mean_episode_len, s.min_episode_len, s.max_episode_len
     );
+    println!(
+        "  episode ends: {} at a terminal state, {} at a timeout, {} cut by the end of the data",
+        s.ends.terminal, s.ends.timeout, s.ends.end_of_data
+    );
     if let Some(rate) = s.goal_reach_rate {
         println!(
             "  goal-reach rate: {:.1}% of episodes end within {} of their goal",

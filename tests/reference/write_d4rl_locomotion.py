@@ -87,7 +87,10 @@ def main():
     stats = lambda v: {"mean": float(v.mean()), "std": float(v.std(ddof=1)), "min": float(v.min()),
                        "p25": float(np.percentile(v, 25)), "median": float(np.median(v)),
                        "p75": float(np.percentile(v, 75)), "max": float(v.max())}
-    print(json.dumps({"episodes": len(ends), "raw": stats(returns), "normalized": stats(norm)}))
+    flag_ends = {"terminal": int(terminals.sum()), "timeout": int(timeouts.sum()),
+                 "end_of_data": int(t < n)}
+    print(json.dumps({"episodes": len(ends), "raw": stats(returns), "normalized": stats(norm),
+                      "ends": flag_ends}))
 
 
 if __name__ == "__main__":

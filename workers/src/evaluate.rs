@@ -34,7 +34,7 @@ use crate::kinds::{CurvePoint, EvalSummary, Evaluate, ScoreMetric, TrainSummary}
 use crate::oracle::{MazeCells, OraclePlanner};
 use crate::planner::{
     ActionRule, AimCounts, BcPolicy, FlatPlanner, FlatPlannerConfig, HdmiPlanner,
-    HdmiPlannerConfig, Levels, Policy, Weights,
+    HdmiPlannerConfig, Levels, Policy, Tracking, Weights,
 };
 use crate::task_io::Pin;
 use crate::train::{
@@ -351,6 +351,7 @@ struct Episodes {
     seconds: f64,
     reached_goal: usize,
     aims: AimCounts,
+    tracking: Tracking,
     sim_actor: String,
     route: Route,
 }
@@ -389,6 +390,7 @@ fn run_episodes(
     // ends, and the steps after that belong to no episode of this evaluation.
     let mut ended: Vec<Option<usize>> = vec![None; b];
     let mut paths: Vec<Vec<[f32; 2]>> = vec![Vec::new(); b.min(spec.record_paths)];
+    let mut tracking = Tracking::default();
     let started = Instant::now();
     let mut t = 0usize;
     loop {
@@ -402,6 +404,9 @@ fn run_episodes(
         for i in 0..b {
             if ended[i].is_some() {
                 continue;
+            }
+            if let Some(aimed) = policy.aimed(i).filter(|_| !step.dones[i]) {
+                tracking.add(&step.observations[i * obs_dim..(i + 1) * obs_dim], aimed);
             }
             returns[i] += f64::from(step.rewards[i]);
             if spec.protocol.has_goal() && step.rewards[i] > 0.0 && first_reward[i].is_none() {
@@ -458,7 +463,16 @@ fn run_episodes(
         })
         .collect();
     let reached_goal = first_reward.iter().filter(|r| r.is_some()).count();
-    Ok(Episodes { records, steps: t, seconds, reached_goal, aims, sim_actor: sim.id, route })
+    Ok(Episodes {
+        records,
+        steps: t,
+        seconds,
+        reached_goal,
+        aims,
+        tracking,
+        sim_actor: sim.id,
+        route,
+    })
 }
 
 /// Writes `episodes.jsonl` and returns the task's summary of `run`.
@@ -481,6 +495,7 @@ fn summarize(task: &Assignment, spec: &EvalSpec, run: &Episodes) -> Result<EvalS
         scores,
         reached_goal: run.reached_goal,
         aims: run.aims,
+        tracking: run.tracking,
         sim_actor: run.sim_actor.clone(),
         route: if run.route == Route::SharedMemory { "iceoryx2" } else { "zenoh" }.to_owned(),
         env_steps_per_second: (t * spec.episodes) as f64 / seconds,

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::evaluate::{EvalSpec, Protocol, Split};
 use crate::hierarchy::ExtractConfig;
-use crate::planner::AimCounts;
+use crate::planner::{AimCounts, Tracking};
 use crate::train::{BcConfig, LevelConfig, TrainConfig};
 
 hdmi_shared::task_kinds! {
@@ -37,7 +37,8 @@ hdmi_shared::task_kinds! {
     TrainLevel = "train-level" { version: 1, spec: LevelSpec, summary: TrainSummary }
     /// `evaluate`: episodes of a planner on a sim actor (inputs: the planner's trainers).
     /// Version 1: the summary counts the steps that aimed at the plan's inpainted end (`aims`).
-    Evaluate = "evaluate" { version: 1, spec: EvalSpec, summary: EvalSummary }
+    /// Version 2: and the next observations against the planned states aimed at (`tracking`).
+    Evaluate = "evaluate" { version: 2, spec: EvalSpec, summary: EvalSummary }
     /// `sac`: online SAC on a locomotion body, its envs on a sim actor (no inputs); resumes.
     /// Version 1: evaluates the initial policy too and keeps every evaluated policy.
     OnlineSac = "sac" { version: 1, spec: crate::sac::task::SacSpec, summary: crate::sac::task::SacSummary }
@@ -256,6 +257,10 @@ pub struct EvalSummary {
     /// plan's inpainted end (unset in summaries written before it was counted).
     #[serde(default)]
     pub aims: AimCounts,
+    /// Over its episodes: the next observations against the planned states the actions aimed
+    /// at (unset for policies that plan no states, and in summaries written before it was).
+    #[serde(default, skip_serializing_if = "is_untracked")]
+    pub tracking: Tracking,
     /// The sim actor that stepped them.
     pub sim_actor: String,
     /// `iceoryx2` or `zenoh`.
@@ -272,6 +277,10 @@ pub struct EvalSummary {
     /// Follow mode: the objective sweeps read (`metrics.score`, the last evaluation's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub metrics: Option<ScoreMetric>,
+}
+
+fn is_untracked(t: &Tracking) -> bool {
+    t.steps == 0
 }
 
 /// One evaluation of a follower.
@@ -401,6 +410,7 @@ mod tests {
             scores: vec![45.0, 55.0],
             reached_goal: 2,
             aims: AimCounts { decisions: 30, at_end: 3 },
+            tracking: Tracking { steps: 27, squared_miss: 0.5 },
             sim_actor: "sim-a".into(),
             route: "iceoryx2".into(),
             env_steps_per_second: 1e4,

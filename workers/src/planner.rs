@@ -256,6 +256,37 @@ impl AimCounts {
     }
 }
 
+/// Action tracking: how far the states an env reached were from the planned states its actions
+/// aimed at one env step on ([`Policy::aimed`]), in raw observation units.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Tracking {
+    /// Steps compared (a step that ended its episode is not: the sim actor has reset that env).
+    pub steps: usize,
+    /// Σ over those steps of |s_{t+1} − ŝ_{t+1}|², summed over the state's values.
+    pub squared_miss: f64,
+}
+
+impl Tracking {
+    /// Counts one step: the observation reached against the state aimed at.
+    pub fn add(&mut self, reached: &[f32], aimed: &[f32]) {
+        self.steps += 1;
+        self.squared_miss +=
+            reached.iter().zip(aimed).map(|(a, b)| f64::from(a - b).powi(2)).sum::<f64>();
+    }
+
+    /// Adds another count.
+    pub fn merge(&mut self, other: Tracking) {
+        self.steps += other.steps;
+        self.squared_miss += other.squared_miss;
+    }
+
+    /// The root mean over steps of the squared miss (a distance in state space), if any step
+    /// was compared.
+    pub fn rms_miss(&self) -> Option<f64> {
+        (self.steps > 0).then(|| (self.squared_miss / self.steps as f64).sqrt())
+    }
+}
+
 /// A batched policy: one call advances every env.
 pub trait Policy {
     /// Starts one episode per env: observations (B, S) and goal positions (B, 2).
@@ -264,6 +295,13 @@ pub trait Policy {
     fn act(&mut self, observations: &[f32]) -> Result<Vec<f32>>;
     /// What it did for env `i`.
     fn trace(&self, i: usize) -> Trace;
+    /// The state (raw observation values) that env `i`'s last action was chosen to reach at the
+    /// next env step, where the action rule aimed at a planned state one step on: what the
+    /// evaluation compares the next observation with (action tracking). `None` for policies
+    /// that plan no states.
+    fn aimed(&self, _i: usize) -> Option<&[f32]> {
+        None
+    }
 }
 
 /// One generator per env, for noise that does not depend on the batch.
@@ -398,6 +436,8 @@ struct EnvState {
     /// Reward maximizing: the step at which the next subgoal counts as reached (set by the first
     /// state plan toward it).
     subgoal_due: Option<usize>,
+    /// The planned state the last action aimed at, one env step on (raw; see [`Policy::aimed`]).
+    aimed: Option<Vec<f32>>,
     trace: Trace,
 }
 
@@ -880,25 +920,38 @@ impl Policy for HdmiPlanner {
         self.plan_trajectories(&traj_rows);
         // The planned next state of each env, then the action toward it.
         let mut next = Vec::with_capacity(b * s);
-        // For each env following its plan (not holding), whether it aims at the plan's end.
+        // For each env following its plan (not holding), whether it aims at the plan's end, and
+        // the state it aims at where that is the plan's next env step.
         let mut aims_at_end = Vec::with_capacity(b);
+        let mut aimed = Vec::with_capacity(b);
         let lookahead = self.cfg.lookahead;
         for (i, e) in self.envs.iter().enumerate() {
             if e.holding {
                 next.extend_from_slice(&e.goal);
+                aimed.push(None);
                 continue;
             }
             let reach =
                 if self.cfg.action == ActionRule::InverseDynamics { self.inverse_gap } else { 1 };
             let end = e.traj_plan.len() / s - 1;
-            let mut at = (e.traj_prefix + e.traj_age + reach - 1).min(end);
+            let step_on = e.traj_prefix + e.traj_age + reach - 1;
+            let mut at = step_on.min(end);
             if lookahead > 0.0 {
                 let p = [observations[i * s], observations[i * s + 1]];
                 let position = |x: &[f32]| self.position(x);
                 at = lookahead_index(&e.traj_plan, s, at, p, lookahead, position);
             }
-            next.extend_from_slice(&e.traj_plan[at * s..(at + 1) * s]);
+            let target = &e.traj_plan[at * s..(at + 1) * s];
+            next.extend_from_slice(target);
             aims_at_end.push(at == end);
+            aimed.push((reach == 1 && at == step_on).then(|| {
+                let mut raw = target.to_vec();
+                self.states.unnormalize(&mut raw);
+                raw
+            }));
+        }
+        for (e, a) in self.envs.iter_mut().zip(aimed) {
+            e.aimed = a;
         }
         let following = self.envs.iter_mut().filter(|e| !e.holding);
         for (e, at_end) in following.zip(aims_at_end) {
@@ -930,6 +983,10 @@ impl Policy for HdmiPlanner {
 
     fn trace(&self, i: usize) -> Trace {
         self.envs[i].trace.clone()
+    }
+
+    fn aimed(&self, i: usize) -> Option<&[f32]> {
+        self.envs.get(i)?.aimed.as_deref()
     }
 }
 
@@ -1030,6 +1087,8 @@ pub struct FlatPlanner {
     reward: bool,
     plans: Vec<Vec<f32>>,
     ages: Vec<usize>,
+    /// The planned state each env's last action aimed at, one env step on (see [`Policy::aimed`]).
+    aimed: Vec<Option<Vec<f32>>>,
     traces: Vec<Trace>,
 }
 
@@ -1057,6 +1116,7 @@ impl FlatPlanner {
             reward: false,
             plans: Vec::new(),
             ages: Vec::new(),
+            aimed: Vec::new(),
             traces: Vec::new(),
         })
     }
@@ -1088,6 +1148,7 @@ impl Policy for FlatPlanner {
             .collect();
         self.plans = vec![Vec::new(); b];
         self.ages = vec![0; b];
+        self.aimed = vec![None; b];
         self.traces = vec![Trace::default(); b];
         Ok(())
     }
@@ -1153,6 +1214,8 @@ impl Policy for FlatPlanner {
                 t = lookahead_index(p, s, t, at, self.cfg.lookahead, |x| [x[0], x[1]]);
             }
             self.traces[i].aims.count(t >= h - 1);
+            let step_on = self.ages[i] + 1;
+            self.aimed[i] = (t == step_on && t < h).then(|| p[t * s..(t + 1) * s].to_vec());
             if t < h {
                 targets.extend_from_slice(&p[t * s..(t + 1) * s]);
             } else {
@@ -1184,6 +1247,10 @@ impl Policy for FlatPlanner {
 
     fn trace(&self, i: usize) -> Trace {
         self.traces[i].clone()
+    }
+
+    fn aimed(&self, i: usize) -> Option<&[f32]> {
+        self.aimed.get(i)?.as_deref()
     }
 }
 
@@ -1227,5 +1294,22 @@ impl Policy for BcPolicy {
 
     fn trace(&self, _: usize) -> Trace {
         Trace::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Tracking;
+
+    #[test]
+    fn tracking_is_the_root_mean_square_miss_over_the_steps_compared() {
+        let mut t = Tracking::default();
+        assert_eq!(t.rms_miss(), None);
+        // Misses of length 5 (3-4-0) and 0, then a merged count of one miss of length 1.
+        t.add(&[3.0, 4.0, 1.0], &[0.0, 0.0, 1.0]);
+        t.add(&[1.0, 1.0, 1.0], &[1.0, 1.0, 1.0]);
+        t.merge(Tracking { steps: 1, squared_miss: 1.0 });
+        assert_eq!(t.steps, 3);
+        assert!((t.rms_miss().unwrap() - (26.0f64 / 3.0).sqrt()).abs() < 1e-12);
     }
 }
