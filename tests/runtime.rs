@@ -1313,3 +1313,26 @@ fn a_run_root_in_use_by_a_coordinator_refuses_a_second_one() {
     let jobs = c.ok(&["job", "list", "--json"]);
     assert!(!jobs.contains("second"), "the refused run's job reached the journal: {jobs}");
 }
+
+/// An embedded coordinator that cannot start (here its dashboard's address is taken) ends
+/// `hdmi run` with the coordinator's own reason, not with a client that gave up waiting for it.
+#[test]
+fn hdmi_run_says_why_its_coordinator_could_not_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = taken.local_addr().unwrap().to_string();
+    let config = dir.path().join("sleep.toml");
+    std::fs::write(&config, "name = \"blocked\"\n[sleep]\ntasks = 1\nms = 1\n").unwrap();
+    let out = hdmi_command(None)
+        .args(["run", config.to_str().unwrap(), "--root"])
+        .arg(dir.path().join("runs"))
+        .args(["--http", &addr])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("could not start") && stderr.contains(&format!("cannot listen on {addr}")),
+        "{stderr}"
+    );
+}

@@ -6,6 +6,7 @@
 //! - [`dag`]: plans, their checking and ordering (petgraph), content addresses;
 //! - [`journal`]: the SQLite (WAL) journal, and its readers for long reads outside the lock;
 //! - [`scheduler`]: the state machine of jobs, tasks, attempts and agents; retries; the cache;
+//!   the run root's lock ([`RunRoot`]: one coordinator per root);
 //! - [`api`]: the gRPC service (auth, validation, streaming);
 //! - [`state`]: the state the API, the dashboard and the control services share;
 //! - [`server`]: the coordinator process (gRPC + zenoh control services);

@@ -88,7 +88,7 @@ pub fn run_job(
         if let (Some(addr), Some(t)) = (http, &token) {
             eprintln!("dashboard: http://{addr}/?token={t}");
         }
-        let server =
+        let mut server =
             tokio::spawn(hdmi_coordinator::serve(opts, Arc::new(crate::job::JobPlanner), async {
                 let _ = stop_rx.await;
             }));
@@ -121,9 +121,22 @@ pub fn run_job(
                 }
             })
         };
+        let mut server_ended = false;
         let outcome = async {
             let api = ApiArgs { api: format!("http://{grpc}"), token: token.clone(), api_ca: None };
-            let mut client = Client::connect(&api, Duration::from_secs(30)).await?;
+            // A coordinator that cannot start (an address in use, say) ends its task: say why
+            // at once rather than after the client's patience runs out.
+            let mut client = tokio::select! {
+                client = Client::connect(&api, Duration::from_secs(30)) => client?,
+                ended = &mut server => {
+                    server_ended = true;
+                    match ended {
+                        Ok(Err(e)) => bail!("the embedded coordinator could not start: {e}"),
+                        Ok(Ok(())) => bail!("the embedded coordinator stopped before the job"),
+                        Err(e) => bail!("the embedded coordinator failed: {e}"),
+                    }
+                }
+            };
             let job = client.submit(text, origin).await?;
             let id = job.id;
             let mut watcher = Client::connect(&api, Duration::from_secs(5)).await?;
@@ -141,7 +154,9 @@ pub fn run_job(
         supervisor.abort();
         launcher.lock().unwrap_or_else(|p| p.into_inner()).stop(Duration::from_secs(3));
         let _ = stop_tx.send(());
-        let _ = server.await;
+        if !server_ended {
+            let _ = server.await;
+        }
         let job = outcome?;
         if job.state != JobState::Done as i32 {
             bail!("job {} {}: {}", job.id, JobState::name_of(job.state), job.error);
