@@ -438,3 +438,56 @@ fn an_intruder_on_the_bus_is_refused_everywhere_and_the_job_runs_on() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("--agent-key-file"), "{err}");
 }
+
+/// Issue 26, item 1: a liveliness token that an intruder declares under an agent's name does not
+/// keep the agent alive once it dies. The victim is killed while the intruder's token stands in
+/// for it; hearing no heartbeat within the lease, the coordinator retries the victim's task on
+/// another worker.
+#[test]
+fn a_forged_liveliness_token_does_not_keep_a_dead_agent_alive() {
+    use hdmi_shared::runtime::{ALIVE, topic};
+
+    let _one = serial();
+    let mut c = Cluster::new(None);
+    c.coordinator = None;
+    c.coordinator_args = vec!["--agent-lease".into(), "6".into()];
+    c.start_coordinator();
+    c.worker("w-victim");
+    let job = c.submit("name = \"forged-liveliness\"\n[sleep]\ntasks = 1\nms = 5000\n");
+    let task = |s: &serde_json::Value| s["tasks"][0].clone();
+    c.wait_until(job, "the victim running", Duration::from_secs(60), |s| {
+        task(s)["state"] == "running"
+    });
+    let rt =
+        tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    let ep = Endpoint::parse(&c.zenoh_listen).unwrap();
+    let (bus, _token) = rt.block_on(async {
+        let bus = Bus::open(&BusOptions::client(ep, LinkSecurity::default(), None)).await.unwrap();
+        let token = bus.create_liveliness(&topic(ALIVE).join("w-victim").unwrap()).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        (bus, token)
+    });
+    c.agents.get_mut("w-victim").unwrap().kill9();
+    c.worker("w-rescuer");
+    let s = c.wait_done(job, Duration::from_secs(90));
+    assert_eq!(task(&s)["worker"], "w-rescuer", "{s:#}");
+    let task_id = task(&s)["id"].as_u64().unwrap();
+    let db = c.journal();
+    let attempts: Vec<(String, String, String)> = db
+        .prepare("SELECT worker, outcome, error FROM attempts WHERE task_id = ?1 ORDER BY attempt")
+        .unwrap()
+        .query_map([task_id as i64], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))
+        .unwrap()
+        .map(Result::unwrap)
+        .collect();
+    assert_eq!(attempts.len(), 2, "{attempts:?}");
+    let (worker, outcome, error) = &attempts[0];
+    assert_eq!((worker.as_str(), outcome.as_str()), ("w-victim", "lost"), "{attempts:?}");
+    assert!(error.contains("w-victim was not heard from for 6 s"), "{error}");
+    assert_eq!((attempts[1].0.as_str(), attempts[1].1.as_str()), ("w-rescuer", "done"));
+    // The lease is bounded below: a heartbeat comes every 2 s.
+    let out = hdmi_command(None).args(["coordinator", "--agent-lease", "3"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--agent-lease"), "{err}");
+    rt.block_on(bus.close()).ok();
+}

@@ -40,6 +40,10 @@ pub struct RetryPolicy {
     /// How long an assignment may go unacknowledged by its agent before it counts as lost (its
     /// reply never reached the agent) and the task returns to the queue.
     pub ack_lease: Duration,
+    /// How long an agent may go unheard (no heartbeat nor any other sealed request) before it
+    /// counts as dead and its tasks are retried. Its liveliness token does not count: anyone on
+    /// the bus can declare one under its name.
+    pub agent_lease: Duration,
 }
 
 impl Default for RetryPolicy {
@@ -50,6 +54,7 @@ impl Default for RetryPolicy {
             max_backoff: Duration::from_secs(30),
             reattach_grace: Duration::from_secs(8),
             ack_lease: Duration::from_secs(30),
+            agent_lease: Duration::from_secs(30),
         }
     }
 }
@@ -390,24 +395,47 @@ impl Scheduler {
         Ok(cancel)
     }
 
-    /// An agent's liveliness changed. A dead agent's tasks are lost: they are retried.
-    pub fn set_alive(&mut self, agent: &str, alive: bool) -> Result<()> {
-        let Some(a) = self.agents.get_mut(agent) else { return Ok(()) };
-        a.alive = alive;
+    /// An authenticated request of `agent` came in: it is alive. False for an agent this
+    /// coordinator does not know (it should register again).
+    pub fn heard_from(&mut self, agent: &str) -> bool {
+        let Some(a) = self.agents.get_mut(agent) else { return false };
+        a.alive = true;
         a.last_seen = now();
-        if alive {
-            return Ok(());
-        }
+        true
+    }
+
+    /// `agent` is dead (`why` says how we know): its tasks are lost and retried. It is alive
+    /// again once it is heard from.
+    pub fn agent_died(&mut self, agent: &str, why: &str) -> Result<()> {
+        let Some(a) = self.agents.get_mut(agent) else { return Ok(()) };
+        a.alive = false;
         let lost: Vec<u64> = std::mem::take(&mut a.running).into_iter().collect();
         for id in lost {
-            self.attempt_ended(id, "lost", &format!("agent {agent} died"))?;
+            self.attempt_ended(id, "lost", &format!("agent {agent} {why}"))?;
         }
         Ok(())
     }
 
+    /// Declares dead every live agent not heard from within [`RetryPolicy::agent_lease`] (a
+    /// heartbeat comes every [`hdmi_shared::runtime::HEARTBEAT_EVERY`]); returns their ids.
+    pub fn expire_silent_agents(&mut self) -> Result<Vec<String>> {
+        let lease = self.policy.agent_lease.as_secs_f64();
+        let t = now();
+        let silent: Vec<String> = self
+            .agents
+            .iter()
+            .filter(|(_, a)| a.alive && t - a.last_seen > lease)
+            .map(|(id, _)| id.clone())
+            .collect();
+        for id in &silent {
+            self.agent_died(id, &format!("was not heard from for {lease:.0} s"))?;
+        }
+        Ok(silent)
+    }
+
     /// Hands a ready task to `agent`, or returns `None`. Also resolves cache hits on the way.
     pub fn next(&mut self, agent: &str) -> Result<Option<Assignment>> {
-        if !self.agents.contains_key(agent) {
+        if !self.heard_from(agent) {
             return Err(Error::UnknownAgent(agent.to_owned()));
         }
         // First free the slots of lost assignments (this agent's among them).
@@ -552,12 +580,8 @@ impl Scheduler {
 
     /// Applies one report. Stale attempts (an older attempt of a retried task) are told to stop.
     pub fn report(&mut self, report: Report) -> Result<ReportAck> {
-        if !self.agents.contains_key(&report.agent) {
+        if !self.heard_from(&report.agent) {
             return Ok(ReportAck { cancel: false, unknown_agent: true });
-        }
-        if let Some(a) = self.agents.get_mut(&report.agent) {
-            a.last_seen = now();
-            a.alive = true;
         }
         let Some(task) = self.tasks.get(&report.task_id) else {
             return Ok(ReportAck { cancel: true, unknown_agent: false });
@@ -1225,7 +1249,7 @@ mod tests {
         assert_eq!(next(&mut s, "w3"), None);
         // Its input's agent dies: the input is queued again and the follower waits for it,
         // freeing its slot; the follower's agent is told to stop at its next report.
-        s.set_alive("w2", false).unwrap_or_else(|e| panic!("{e}"));
+        s.agent_died("w2", "died").unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(
             (state_of(&s, input), state_of(&s, follower)),
             (TaskState::Ready, TaskState::Waiting)
@@ -1247,6 +1271,43 @@ mod tests {
         let attempts = s.journal.attempts(follower).unwrap_or_else(|e| panic!("{e}"));
         let outcomes: Vec<&str> = attempts.iter().map(|a| a.outcome.as_str()).collect();
         assert_eq!(outcomes, ["requeued", "done"]);
+    }
+
+    #[test]
+    fn an_agent_unheard_past_its_lease_is_dead_and_its_task_retried() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let policy = RetryPolicy { backoff: Duration::ZERO, ..RetryPolicy::default() };
+        let mut s =
+            Scheduler::open(dir.path(), policy, Durability::Full).unwrap_or_else(|e| panic!("{e}"));
+        s.submit("", &sleeps("j", 2)).unwrap_or_else(|_| panic!("submit"));
+        for w in ["silent", "talking"] {
+            let info = AgentInfo::current(Some(w.into()), Role::Worker, vec!["sleep".into()], 1);
+            s.register(info, &[]).unwrap_or_else(|e| panic!("{e}"));
+        }
+        let next = |s: &mut Scheduler, w: &str| {
+            s.next(w).unwrap_or_else(|e| panic!("{e}")).unwrap_or_else(|| panic!("no task"))
+        };
+        let (lost, kept) = (next(&mut s, "silent").task_id, next(&mut s, "talking").task_id);
+        // Both were last heard from just beyond the lease ago; one then sends a heartbeat.
+        let lease = policy.agent_lease.as_secs_f64();
+        for a in s.agents.values_mut() {
+            a.last_seen -= lease + 1.0;
+        }
+        assert!(s.heard_from("talking"));
+        assert!(!s.heard_from("never-registered"));
+        assert_eq!(s.expire_silent_agents().unwrap_or_else(|e| panic!("{e}")), ["silent"]);
+        assert!(!s.agents["silent"].alive && s.agents["talking"].alive);
+        assert_eq!(
+            (state_of(&s, lost), state_of(&s, kept)),
+            (TaskState::Ready, TaskState::Running)
+        );
+        let attempts = s.journal.attempts(lost).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(attempts[0].outcome, "lost");
+        assert!(attempts[0].error.contains("was not heard from for 30 s"), "{:?}", attempts[0]);
+        // Dead ones are not expired again; one heard from again is alive and takes work.
+        assert!(s.expire_silent_agents().unwrap_or_else(|e| panic!("{e}")).is_empty());
+        assert_eq!(next(&mut s, "silent").task_id, lost);
+        assert!(s.agents["silent"].alive);
     }
 
     #[test]
@@ -1275,7 +1336,7 @@ mod tests {
         for attempt in 1..=2 {
             assert_eq!(next(&mut s, "input"), Some(("sleep-0".into(), attempt)));
             assert_eq!(next(&mut s, "follower"), Some(("sleep-1".into(), attempt)));
-            s.set_alive("input", false).unwrap_or_else(|e| panic!("{e}"));
+            s.agent_died("input", "died").unwrap_or_else(|e| panic!("{e}"));
             register(&mut s, "input");
         }
         assert_eq!(next(&mut s, "input"), Some(("sleep-0".into(), 3)));

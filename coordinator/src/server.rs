@@ -10,8 +10,8 @@ use hdmi_shared::api::coordinator_server::CoordinatorServer;
 use hdmi_shared::auth::{Audience, AuthError, Gate, Secret, Verified};
 use hdmi_shared::exchange::FILES;
 use hdmi_shared::runtime::{
-    AGENTS, ALIVE, CHECKPOINT, CheckpointLocation, NEXT, NextRequest, REGISTER, REPORT, Registered,
-    Registration, Report, ReportAck, topic,
+    AGENTS, ALIVE, CHECKPOINT, CheckpointLocation, HEARTBEAT, Heartbeat, HeartbeatAck, NEXT,
+    NextRequest, REGISTER, REPORT, Registered, Registration, Report, ReportAck, topic,
 };
 use hdmi_shared::sim::SIM;
 use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity, PeerRights};
@@ -90,7 +90,7 @@ pub async fn serve(
             clients: opts.zenoh_clients.clone(),
             agents: agent_users,
             // Clients may ask where a checkpoint is and fetch it, nothing an agent asks.
-            agents_only: [REGISTER, NEXT, REPORT, AGENTS]
+            agents_only: [REGISTER, NEXT, REPORT, HEARTBEAT, AGENTS]
                 .into_iter()
                 .map(str::to_owned)
                 .chain([format!("{SIM}/**")])
@@ -263,6 +263,26 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>, gate: Arc<Gate>) -> Re
         })
         .await?;
     let (s, g) = (shared.clone(), gate.clone());
+    let heartbeat = bus
+        .create_bytes_service(&topic(HEARTBEAT), move |bytes| {
+            let (s, g) = (s.clone(), g.clone());
+            async move {
+                let beat = match g.open::<Heartbeat>(&topic(HEARTBEAT), Audience::Agents, &bytes) {
+                    Ok((who, beat)) => {
+                        signed_by(&who, &beat.agent)?;
+                        beat
+                    }
+                    Err(AuthError::UnknownSession(_)) => {
+                        return json(&HeartbeatAck { unknown_agent: true });
+                    }
+                    Err(e) => return Err(e.to_string()),
+                };
+                let known = s.lock().scheduler.heard_from(&beat.agent);
+                json(&HeartbeatAck { unknown_agent: !known })
+            }
+        })
+        .await?;
+    let (s, g) = (shared.clone(), gate.clone());
     let checkpoint = bus
         .create_bytes_service(&topic(CHECKPOINT), move |bytes| {
             let (s, g) = (s.clone(), g.clone());
@@ -323,37 +343,49 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>, gate: Arc<Gate>) -> Re
             }
         }
     });
-    // Sweeps also advance on a clock: after a restart, or when a trial ends without a report.
+    // On a clock: sweeps advance (after a restart, or when a trial ends without a report), and
+    // agents not heard from within their lease are declared dead.
     let s = shared.clone();
-    let sweeps = tokio::spawn(async move {
+    let clock = tokio::spawn(async move {
         loop {
             tokio::time::sleep(Duration::from_secs(1)).await;
             let mut sched = s.lock();
             if let Err(e) = sched.advance_sweeps(s.planner.as_ref()) {
                 tracing::error!("sweeps: {e}");
             }
+            match sched.scheduler.expire_silent_agents() {
+                Ok(silent) => {
+                    for agent in silent {
+                        tracing::warn!("agent {agent} went silent: its tasks are retried");
+                    }
+                }
+                Err(e) => tracing::error!("{e}"),
+            }
             drop(sched);
             s.work.notify_waiters();
         }
     });
+    // A vanished liveliness token tells of a death at once. A token's appearance says nothing
+    // (anyone may declare one under an agent's name): only a sealed request revives an agent.
     let watch = bus.open_liveliness(&format!("{ALIVE}/*")).await?;
     let s = shared;
     let liveliness = tokio::spawn(async move {
         while let Some((key, alive)) = watch.recv().await {
-            let agent = key.rsplit('/').next().unwrap_or_default().to_owned();
-            if !alive {
-                tracing::info!("agent {agent} is gone");
+            if alive {
+                continue;
             }
-            if let Err(e) = s.lock().scheduler.set_alive(&agent, alive) {
+            let agent = key.rsplit('/').next().unwrap_or_default().to_owned();
+            tracing::info!("agent {agent} is gone");
+            if let Err(e) = s.lock().scheduler.agent_died(&agent, "died") {
                 tracing::error!("{e}");
             }
             s.work.notify_waiters();
         }
     });
     Ok((
-        (register, next, report, checkpoint, agents),
+        (register, next, report, heartbeat, checkpoint, agents),
         AbortOnDrop(liveliness),
-        AbortOnDrop(sweeps),
+        AbortOnDrop(clock),
         AbortOnDrop(checker),
     ))
 }

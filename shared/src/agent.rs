@@ -12,8 +12,9 @@ use tokio::sync::mpsc;
 
 use crate::auth::{AgentSession, Identity, Secret};
 use crate::runtime::{
-    ALIVE, AgentInfo, Assignment, NEXT, NextRequest, REGISTER, REPORT, Registered, Registration,
-    Report, ReportAck, RunningAttempt, TaskEvent, topic,
+    ALIVE, AgentInfo, Assignment, HEARTBEAT, HEARTBEAT_EVERY, Heartbeat, HeartbeatAck, NEXT,
+    NextRequest, REGISTER, REPORT, Registered, Registration, Report, ReportAck, RunningAttempt,
+    TaskEvent, topic,
 };
 use crate::task::TaskError;
 use crate::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Result, Topic, TransportError};
@@ -189,6 +190,8 @@ pub async fn run_agent(
         cancels.clone(),
         session.clone(),
     ));
+    let heartbeats =
+        tokio::spawn(send_heartbeats(bus.clone(), info.clone(), cancels.clone(), session.clone()));
     let busy = Arc::new(AtomicU32::new(0));
     // Woken by a task thread when its slot frees.
     let slot_freed = Arc::new(tokio::sync::Notify::new());
@@ -284,6 +287,7 @@ pub async fn run_agent(
         () = stop => Ok(()),
     };
     forwarder.abort();
+    heartbeats.abort();
     bus.close().await.ok();
     outcome
 }
@@ -410,6 +414,27 @@ async fn forward_reports(
                 }
                 Err(_) => tokio::time::sleep(Duration::from_millis(300)).await,
             }
+        }
+    }
+}
+
+/// Tells the coordinator every [`HEARTBEAT_EVERY`] that this agent lives, however long its tasks
+/// stay quiet (one not heard from within its lease counts as dead), and registers again when the
+/// coordinator does not know us.
+async fn send_heartbeats(bus: Bus, info: AgentInfo, cancels: Cancels, session: Arc<AgentSession>) {
+    let (heartbeat, identity) = (topic(HEARTBEAT), Identity::Agent(session.clone()));
+    let beat = Heartbeat { agent: info.id.clone() };
+    loop {
+        tokio::time::sleep(HEARTBEAT_EVERY).await;
+        match identity.request::<_, HeartbeatAck>(&bus, &heartbeat, &beat, HEARTBEAT_EVERY).await {
+            Ok(ack) if ack.unknown_agent => {
+                if let Err(e) = register(&bus, &info, &cancels, &session).await {
+                    tracing::error!("{e}");
+                    return;
+                }
+            }
+            Ok(_) => {}
+            Err(e) => tracing::debug!("heartbeat: {e}"),
         }
     }
 }

@@ -7,11 +7,17 @@
 //! | [`NEXT`] | coordinator | [`NextRequest`] → `Option<`[`Assignment`]`>` (a long poll) |
 //! | [`REPORT`] | coordinator | [`Report`] → [`ReportAck`], sent after the journal write |
 //! | [`CHECKPOINT`] | coordinator | task id (`u64`) → `Option<`[`CheckpointLocation`]`>` |
+//! | [`HEARTBEAT`] | coordinator | [`Heartbeat`] → [`HeartbeatAck`], every [`HEARTBEAT_EVERY`] |
 //! | `hdmi/files/<agent>` | each agent | a file of its task folders ([`crate::exchange`]) |
 //! | `hdmi/alive/<agent>` | agent's liveliness token | vanishes when the agent dies |
 //!
 //! Agents pull work: a free slot asks [`NEXT`]; the coordinator answers with a task whose kind the
 //! agent runs, or with nothing after `wait_ms`.
+//!
+//! An agent is alive while it is heard from: its sealed requests (a heartbeat at least every
+//! [`HEARTBEAT_EVERY`]), which nobody without its session can forge or replay. Its liveliness
+//! token only hurries the news of its death: anyone on the bus may declare a token under its
+//! name, so a token never keeps an agent alive.
 //!
 //! Every request to a `hdmi/coord/*` service travels sealed ([`crate::auth::Sealed`]): a
 //! registration signed with the run's agent key, every later request with the session it made,
@@ -36,6 +42,10 @@ pub const CHECKPOINT: &str = "hdmi/coord/checkpoint";
 pub const AGENTS: &str = "hdmi/coord/agents";
 /// Parent of the agents' liveliness tokens.
 pub const ALIVE: &str = "hdmi/alive";
+/// Agents say that they are alive here.
+pub const HEARTBEAT: &str = "hdmi/coord/heartbeat";
+/// How often an agent sends its [`Heartbeat`].
+pub const HEARTBEAT_EVERY: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// A topic constant as a [`Topic`].
 pub fn topic(name: &str) -> Topic {
@@ -194,6 +204,21 @@ pub struct NextRequest {
     pub agent: String,
     /// How long the coordinator may hold the request waiting for a task, ms.
     pub wait_ms: u64,
+}
+
+/// An agent is alive (sent every [`HEARTBEAT_EVERY`], whatever its tasks do).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Heartbeat {
+    /// The agent.
+    pub agent: String,
+}
+
+/// The coordinator's answer to a [`Heartbeat`].
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct HeartbeatAck {
+    /// The coordinator does not know this agent (it restarted, or declared the agent dead and
+    /// forgot it): register again.
+    pub unknown_agent: bool,
 }
 
 /// A finished task's output, as an input of another.

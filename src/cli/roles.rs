@@ -3,6 +3,7 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::{Result, bail};
 use clap::Args;
@@ -33,6 +34,10 @@ pub struct CoordinatorArgs {
     /// Attempts per task before its job fails.
     #[arg(long, default_value_t = 3)]
     max_attempts: u32,
+    /// Seconds an agent may go unheard (it sends a heartbeat every 2 s) before it counts as dead
+    /// and its tasks are retried.
+    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u64).range(6..))]
+    agent_lease: u64,
     /// How journal writes reach the disk: `full` (each transition on disk before it is
     /// acknowledged) or `normal` (fewer fsyncs; a power loss may undo the last transitions).
     #[arg(long, default_value = "full")]
@@ -206,7 +211,11 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
         token: args.token,
         agent_key,
         http: args.http,
-        policy: RetryPolicy { max_attempts: args.max_attempts.max(1), ..RetryPolicy::default() },
+        policy: RetryPolicy {
+            max_attempts: args.max_attempts.max(1),
+            agent_lease: Duration::from_secs(args.agent_lease),
+            ..RetryPolicy::default()
+        },
         durability: args.journal_sync,
     };
     runtime()?.block_on(hdmi_coordinator::serve(

@@ -59,6 +59,8 @@ pub struct Cluster {
     pub secure: Option<Secure>,
     /// The agent key the coordinator and its agents are given.
     pub agent_key: PathBuf,
+    /// More arguments for `hdmi coordinator` (set them, then `restart_coordinator`).
+    pub coordinator_args: Vec<String>,
 }
 
 /// A secured cluster's files: `hdmi certs` output in `dir`, the agents' zenoh user, and a
@@ -159,6 +161,7 @@ impl Cluster {
             agents: BTreeMap::new(),
             netns: netns.map(str::to_owned),
             secure,
+            coordinator_args: Vec::new(),
         };
         c.start_coordinator();
         c
@@ -186,7 +189,7 @@ impl Cluster {
         if let Some(t) = &self.token {
             cmd.args(["--token", t]);
         }
-        cmd.arg("--agent-key-file").arg(&self.agent_key);
+        cmd.arg("--agent-key-file").arg(&self.agent_key).args(&self.coordinator_args);
         if self.netns.is_some() && self.secure.is_none() {
             // The cross-namespace test's zenoh listens on a veth address, in the clear.
             cmd.arg("--insecure");
