@@ -388,9 +388,10 @@ fn main() {
     // 2. Batched env steps.
     let batch = 64;
     let steps = 2000;
+    // The coordinator runs `--insecure`: no tickets, nothing checked.
     let open = OpenRequest {
         session: 1,
-        key: 0x5eed,
+        client: "bench-client".into(),
         env: "maze2d-umaze".into(),
         batch,
         seed: 0,
@@ -415,6 +416,7 @@ fn main() {
                 "bench-sim",
                 Some((bus.clone(), rt.handle().clone())),
                 &open,
+                "",
             ) {
                 Ok(x) => break x,
                 Err(e) => {

@@ -633,9 +633,12 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
             Some(Duration::from_secs(30)),
         )))
         .unwrap();
+    // Sessions need a ticket, which the coordinator gives registered agents.
+    let me = rt.block_on(common::join_as_agent(&bus, &c.agent_key, "t6-client"));
+    let ticket = rt.block_on(common::sim_ticket(&bus, &me, "t6-sim"));
     let open = OpenRequest {
         session: 1,
-        key: 0x5eed,
+        client: "t6-client".into(),
         env: "maze2d-umaze".into(),
         batch: 8,
         seed: 3,
@@ -649,8 +652,8 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
         // The service comes up shortly after the process starts.
         let deadline = Instant::now() + Duration::from_secs(20);
         let (mut client, first) = loop {
-            match SimClient::open(route, "t6-sim", Some((bus.clone(), rt.handle().clone())), &open)
-            {
+            let link = Some((bus.clone(), rt.handle().clone()));
+            match SimClient::open(route, "t6-sim", link, &open, &ticket) {
                 Ok(x) => break x,
                 Err(e) => {
                     assert!(Instant::now() < deadline, "{route:?}: {e}{}", c.logs());
@@ -677,9 +680,14 @@ fn a_sim_actor_steps_batches_over_iceoryx2_and_zenoh_exactly_like_in_process_env
     let actions: Vec<Vec<f32>> =
         (0..120).map(|t| (0..24).map(|i| (((t * 24 + i) as f32) * 0.61).sin()).collect()).collect();
     for route in [Route::SharedMemory, Route::Network] {
-        let (mut client, first) =
-            SimClient::open(route, "t6-sim", Some((bus.clone(), rt.handle().clone())), &hopper)
-                .unwrap();
+        let (mut client, first) = SimClient::open(
+            route,
+            "t6-sim",
+            Some((bus.clone(), rt.handle().clone())),
+            &hopper,
+            &ticket,
+        )
+        .unwrap();
         assert_eq!((client.dims().obs, client.dims().act, first.targets.len()), (11, 3, 0));
         let mut local = hdmi_sim::VecEnv::locomotion(&body, 8, 3, 1);
         assert_eq!(first.observations, local.observations, "{route:?}: reset observations");

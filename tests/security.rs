@@ -491,3 +491,103 @@ fn a_forged_liveliness_token_does_not_keep_a_dead_agent_alive() {
     assert!(!out.status.success() && err.contains("--agent-lease"), "{err}");
     rt.block_on(bus.close()).ok();
 }
+
+/// Issue 26, item 1: a process that answers a sim actor's topic beside it (agents may declare
+/// services under `hdmi/sim/*`, so zenoh's access control cannot keep it off) can neither pass
+/// its observations off as the sim actor's nor use what it hears: the requests carry no ticket,
+/// and replayed to the sim actor they are refused.
+#[test]
+fn an_impostor_sim_service_is_ignored_and_what_it_hears_is_useless() {
+    use hdmi_shared::sim::{
+        Op, OpenRequest, Request, SimClient, answer, answer_ok, checked_answer, session_key,
+        sim_topic,
+    };
+    use hdmi_shared::transport::Route;
+    use hdmi_shared::transport::bulk::encode_f32;
+    use std::sync::{Arc, Mutex};
+
+    let _one = serial();
+    let mut c = Cluster::new(None);
+    c.sim_actor("s-real");
+    let rt =
+        tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    // (Route::Network only: this process's iceoryx2 scope is the other tests'.)
+    let ep = Endpoint::parse(&c.zenoh_listen).unwrap();
+    let topic = sim_topic("s-real").unwrap();
+    let heard: Arc<Mutex<Vec<Vec<u8>>>> = Arc::default();
+    let (bus, impostor, fake, ticket) = rt.block_on(async {
+        let options = BusOptions::client(ep.clone(), LinkSecurity::default(), None);
+        let (bus, impostor) =
+            (Bus::open(&options).await.unwrap(), Bus::open(&options).await.unwrap());
+        let me = common::join_as_agent(&bus, &c.agent_key, "t-client").await;
+        let ticket = common::sim_ticket(&bus, &me, "s-real").await;
+        // Every request it hears, it records and answers "ok" with made-up observations.
+        let (h, t) = (heard.clone(), topic.clone());
+        let fake = impostor
+            .create_bytes_service(&topic, move |request| {
+                h.lock().unwrap().push(request);
+                let made_up = answer_ok(encode_f32(&[8, 11], &[7.0; 88]));
+                let reply = answer(None, &t, 0, 0, made_up);
+                async move { Ok::<_, String>(reply) }
+            })
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        (bus, impostor, fake, ticket)
+    });
+    let open = OpenRequest {
+        session: 1,
+        client: "t-client".into(),
+        env: "maze2d-umaze".into(),
+        batch: 8,
+        seed: 3,
+        threads: 1,
+        random_targets: false,
+    };
+    let link = || Some((bus.clone(), rt.handle().clone()));
+    let (mut client, first) =
+        SimClient::open(Route::Network, "s-real", link(), &open, &ticket).unwrap();
+    let compiled = hdmi_sim::CompiledMaze::by_name("maze2d-umaze").unwrap();
+    let mut local = hdmi_sim::VecEnv::with_threads(&compiled, 8, 3, 1);
+    assert_eq!(first.observations, local.observations, "the sim actor's first observations");
+    for t in 0..5 {
+        let a: Vec<f32> = (0..16).map(|i| (((t * 16 + i) as f32) * 0.37).sin()).collect();
+        let remote = client.step(&a).unwrap();
+        local.actions.copy_from_slice(&a);
+        local.step();
+        assert_eq!(remote.observations, local.observations, "step {t}: the sim actor's");
+    }
+    let heard: Vec<Vec<u8>> = heard.lock().unwrap().clone();
+    assert!(heard.len() >= 6, "the impostor heard the open and the steps: {}", heard.len());
+    let secret = session_key(&ticket).unwrap().unwrap();
+    for request in &heard {
+        assert!(!String::from_utf8_lossy(request).contains(&ticket), "a request holds the ticket");
+    }
+    // Replayed to the sim actor, a step it heard is refused as a replay; an open of its own with
+    // a made-up ticket is refused too.
+    let is_step = |r: &&Vec<u8>| Request::parse(r).is_some_and(|q| q.op == Op::Step);
+    let replay = heard.iter().rev().find(is_step).unwrap();
+    let seq = Request::parse(replay).unwrap().seq;
+    let genuine = |a: &[u8]| checked_answer(Some(&secret), &topic, 1, seq, a).is_ok();
+    let timeout = Duration::from_secs(5);
+    let answer = rt.block_on(bus.request_bytes_genuine(&topic, replay.clone(), timeout, genuine));
+    let answer = answer.unwrap();
+    let status = checked_answer(Some(&secret), &topic, 1, seq, &answer).unwrap();
+    assert!(String::from_utf8_lossy(status).contains("seen before (a replay)"));
+    // (The impostor gone, so that the sim actor's refusal is the answer that comes back.)
+    rt.block_on(async {
+        drop(fake);
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    });
+    let forged = hdmi_shared::auth::Secret::random().unwrap();
+    let own = OpenRequest { session: 2, ..open.clone() };
+    let Err(e) = SimClient::open(Route::Network, "s-real", link(), &own, &forged.hex()) else {
+        panic!("a made-up ticket opened a session")
+    };
+    assert!(e.to_string().contains("no valid ticket for the sim sessions of t-client"), "{e}");
+    drop(client);
+    rt.block_on(async {
+        impostor.close().await.ok();
+        bus.close().await.ok();
+    });
+}

@@ -7,11 +7,11 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use hdmi_shared::api::coordinator_server::CoordinatorServer;
-use hdmi_shared::auth::{Audience, AuthError, Gate, Secret, Verified};
+use hdmi_shared::auth::{Audience, AuthError, Gate, Secret, TicketScope, Verified};
 use hdmi_shared::exchange::FILES;
 use hdmi_shared::runtime::{
-    AGENTS, ALIVE, CHECKPOINT, CheckpointLocation, HEARTBEAT, Heartbeat, HeartbeatAck, NEXT,
-    NextRequest, REGISTER, REPORT, Registered, Registration, Report, ReportAck, topic,
+    AGENTS, ALIVE, CHECKPOINT, CheckpointLocation, HEARTBEAT, Heartbeat, HeartbeatAck, LiveAgent,
+    NEXT, NextRequest, REGISTER, REPORT, Registered, Registration, Report, ReportAck, Role, topic,
 };
 use hdmi_shared::sim::SIM;
 use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity, PeerRights};
@@ -299,7 +299,7 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>, gate: Arc<Gate>) -> Re
                 // The ticket opens the task's whole folder: a consumer pinned to an earlier
                 // checkpoint of it fetches that one.
                 json(&location.zip(out).map(|(loc, out)| CheckpointLocation {
-                    ticket: g.ticket(&loc.agent, &out),
+                    ticket: g.ticket(&loc.agent, TicketScope::Files(&out)),
                     ..loc
                 }))
             }
@@ -310,18 +310,24 @@ async fn control_services(bus: &Bus, shared: Arc<Shared>, gate: Arc<Gate>) -> Re
         .create_bytes_service(&topic(AGENTS), move |bytes| {
             let (s, g) = (s.clone(), g.clone());
             async move {
-                let _: (_, ()) =
+                let (who, ()) =
                     g.open(&topic(AGENTS), Audience::Agents, &bytes).map_err(|e| e.to_string())?;
+                let asker = match &who {
+                    Verified::Agent(Some(agent)) => Some(agent.as_str()),
+                    _ => None,
+                };
                 let driver = s.lock();
-                json(
-                    &driver
-                        .scheduler
-                        .agents
-                        .values()
-                        .filter(|a| a.alive)
-                        .map(|a| a.info.clone())
-                        .collect::<Vec<_>>(),
-                )
+                let live = driver.scheduler.agents.values().filter(|a| a.alive).map(|a| {
+                    // The asker's ticket for its sessions on each sim actor.
+                    let ticket = match (a.info.role, asker) {
+                        (Role::SimActor, Some(asker)) => {
+                            g.ticket(&a.info.id, TicketScope::SimSessions(asker))
+                        }
+                        _ => String::new(),
+                    };
+                    LiveAgent { info: a.info.clone(), ticket }
+                });
+                json(&live.collect::<Vec<_>>())
             }
         })
         .await?;

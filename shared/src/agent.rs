@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::mpsc;
 
-use crate::auth::{AgentSession, Identity, Secret};
+use crate::auth::{AgentSession, Identity};
 use crate::runtime::{
     ALIVE, AgentInfo, Assignment, HEARTBEAT, HEARTBEAT_EVERY, Heartbeat, HeartbeatAck, NEXT,
     NextRequest, REGISTER, REPORT, Registered, Registration, Report, ReportAck, RunningAttempt,
@@ -128,6 +128,11 @@ impl TaskContext {
         (&self.bus, &self.runtime)
     }
 
+    /// The agent running the task.
+    pub fn agent(&self) -> &str {
+        &self.agent
+    }
+
     /// Who this task's requests to the coordinator come from: its agent's session.
     pub fn identity(&self) -> Identity {
         Identity::Agent(self.session.clone())
@@ -148,8 +153,9 @@ pub struct AgentOptions {
     pub security: LinkSecurity,
     /// Who we are.
     pub info: AgentInfo,
-    /// The key to register with (`None`: only an `--insecure` coordinator admits us).
-    pub agent_key: Option<Secret>,
+    /// Our session with the coordinator, made with the key we register with (without one,
+    /// only an `--insecure` coordinator admits us); a sim actor's step service shares it.
+    pub session: Arc<AgentSession>,
 }
 
 /// Runs the agent until `stop` resolves (Ctrl-C, SIGTERM). Running tasks are abandoned on stop:
@@ -169,7 +175,7 @@ pub async fn run_agent(
         .await?;
     let info = opts.info.clone();
     let _alive = bus.create_liveliness(&topic(ALIVE).join(&info.id)?).await?;
-    let session = AgentSession::new(&info.id, opts.agent_key.clone());
+    let session = opts.session.clone();
     let files = crate::exchange::serve_files(&bus, session.clone()).await?;
     let cancels: Cancels = Arc::default();
     register(&bus, &info, &cancels, &session).await?;

@@ -14,10 +14,19 @@
 //!   and an HMAC under the session key over the topic, the number and the request's bytes. The
 //!   coordinator checks that the body's agent is the signer, so a report is bound to
 //!   (session, task, attempt): the scheduler takes it only for the attempt it gave that agent.
-//! - **Files** an agent serves ([`exchange`](crate::exchange)) are handed out only against a
-//!   **ticket** for their task's folder: `HMAC(server's session key, folder)`, which the coordinator puts
-//!   into the [`CheckpointLocation`](crate::runtime::CheckpointLocation) it gives an agent
-//!   session or an API-token holder (`hdmi checkpoint fetch`).
+//! - **Tickets** open what one agent serves to others: `HMAC(serving agent's session key,
+//!   scope)` ([`TicketScope`]). Only the coordinator and that agent can make one.
+//!   - **Files** of a task folder ([`exchange`](crate::exchange)): the coordinator puts the
+//!     folder's ticket into the [`CheckpointLocation`](crate::runtime::CheckpointLocation) it
+//!     gives an agent session or an API-token holder (`hdmi checkpoint fetch`). A request carries
+//!     a [`TicketProof`], never the ticket, and the serving agent takes each proof once.
+//!   - **Sim sessions** of one client agent ([`sim`](crate::sim)): the coordinator lists each
+//!     sim actor with the asking agent's ticket for its sessions there. Every request and answer
+//!     of the session is tagged with it.
+//!
+//!   A process that answers an agent's topic beside it (agents may declare those services, so
+//!   zenoh's access control cannot keep it off) thus hears nothing it could use, and its answers
+//!   to a sim client are not taken.
 //!
 //! Every request travels as a [`Sealed`] envelope: the caller and the request's JSON text, so the
 //! MAC covers the exact bytes the receiver parses.
@@ -172,9 +181,36 @@ impl Secret {
     }
 
     fn derive(&self, parts: &[&[u8]]) -> Self {
-        let mut bytes = [0u8; 32];
-        bytes.copy_from_slice(&self.mac(parts).finalize().into_bytes());
-        Self(bytes)
+        Self(self.tag(parts))
+    }
+
+    /// The HMAC of `parts`, as bytes (a binary frame's tag).
+    pub fn tag(&self, parts: &[&[u8]]) -> [u8; 32] {
+        self.mac(parts).finalize().into_bytes().into()
+    }
+
+    /// Whether `tag` is the HMAC of `parts`, compared in constant time.
+    pub fn check_tag(&self, parts: &[&[u8]], tag: &[u8]) -> bool {
+        self.mac(parts).verify_slice(tag).is_ok()
+    }
+}
+
+/// What a ticket opens on the agent that serves it; the coordinator makes tickets with that
+/// agent's session key, so the agent recomputes them and nobody else can.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TicketScope<'a> {
+    /// The files of one task folder ([`crate::exchange`]).
+    Files(&'a Path),
+    /// The sim sessions of one client agent, by its id ([`crate::sim`]).
+    SimSessions(&'a str),
+}
+
+impl TicketScope<'_> {
+    fn parts(&self) -> [&[u8]; 2] {
+        match self {
+            Self::Files(dir) => [b"files", dir.as_os_str().as_encoded_bytes()],
+            Self::SimSessions(client) => [b"sim", client.as_bytes()],
+        }
     }
 }
 
@@ -239,6 +275,15 @@ pub struct AgentSession {
     agent_key: Option<Secret>,
     key: Mutex<Option<Secret>>,
     seq: AtomicU64,
+    /// The nonces of the ticket proofs taken.
+    proofs: NonceWindow,
+}
+
+impl std::fmt::Debug for AgentSession {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Its keys stay out of logs.
+        f.debug_struct("AgentSession").field("agent", &self.agent).finish_non_exhaustive()
+    }
 }
 
 /// A registration's proof, kept until its reply comes back.
@@ -254,6 +299,7 @@ impl AgentSession {
             agent_key,
             key: Mutex::new(None),
             seq: AtomicU64::new(1),
+            proofs: NonceWindow::default(),
         })
     }
 
@@ -310,19 +356,112 @@ impl AgentSession {
         seal(caller, body)
     }
 
-    /// Whether `ticket` lets a peer fetch the files of `dir` from this agent. Without a session
-    /// key (an insecure coordinator, which issues no tickets) every request is let through, as
-    /// before; an agent serves no folder before it has registered and run a task.
-    pub fn admits_files(&self, dir: &Path, ticket: &str) -> bool {
-        match &*self.key.lock().unwrap_or_else(|p| p.into_inner()) {
-            Some(key) => key.verify(&ticket_parts(dir), ticket),
-            None => true,
+    /// The ticket the coordinator gives for `scope` on this agent, as a key (none without a
+    /// session key: an insecure coordinator issues no tickets).
+    pub fn ticket_key(&self, scope: TicketScope) -> Option<Secret> {
+        self.key
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .as_ref()
+            .map(|k| k.derive(&scope.parts()))
+    }
+
+    /// Checks that `proof` shows the sender of `request` on `topic` to hold the ticket for the
+    /// files of `dir` that the coordinator made with this agent's current session, that it is
+    /// fresh, and that it was not taken before. Without a session key (an insecure coordinator,
+    /// which issues no tickets) every request is let through, as before; an agent serves no
+    /// folder before it has registered and run a task.
+    pub fn admits_files(
+        &self,
+        dir: &Path,
+        topic: &Topic,
+        request: &[u8],
+        proof: &TicketProof,
+    ) -> Result<(), String> {
+        let Some(ticket) = self.ticket_key(TicketScope::Files(dir)) else {
+            return Ok(());
+        };
+        if !ticket.verify(&proof.parts(topic, request).all(), &proof.mac) {
+            return Err(format!("no valid ticket for {}", dir.display()));
         }
+        if now_ms().abs_diff(proof.issued_ms) > PROOF_WINDOW_MS {
+            return Err("the ticket's proof is more than a minute old (or ahead): is the clock \
+                        right?"
+                .into());
+        }
+        if !self.proofs.take(&proof.nonce, proof.issued_ms, PROOF_WINDOW_MS) {
+            return Err("this request was seen before (a replay)".into());
+        }
+        Ok(())
     }
 }
 
-fn ticket_parts(dir: &Path) -> [&[u8]; 2] {
-    [b"files", dir.as_os_str().as_encoded_bytes()]
+/// Proofs of a ticket older (or further ahead) than this are refused.
+const PROOF_WINDOW_MS: u64 = 60 * 1000;
+
+/// What a request to an agent's file service carries instead of the ticket itself: that its
+/// sender holds the coordinator's ticket for the folder, shown by an HMAC under the ticket. A
+/// process that answers the same topic learns nothing it could use (a ticket sent as such would
+/// open the folder to it), and the serving agent takes each proof once.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TicketProof {
+    /// When it was made, Unix ms.
+    pub issued_ms: u64,
+    /// Used once.
+    pub nonce: String,
+    /// HMAC under the ticket over the topic, `issued_ms`, the nonce and the request's bytes.
+    pub mac: String,
+}
+
+impl TicketProof {
+    /// The proof for `request` on `topic` with `ticket` (hex, as the coordinator issued it; the
+    /// empty ticket of an insecure coordinator makes an empty proof).
+    pub fn new(ticket: &str, topic: &Topic, request: &[u8]) -> Self {
+        let mut proof = Self { issued_ms: now_ms(), nonce: nonce(), mac: String::new() };
+        if let Some(ticket) = Secret::from_hex(ticket) {
+            proof.mac = ticket.sign(&proof.parts(topic, request).all());
+        }
+        proof
+    }
+
+    fn parts<'a>(&'a self, topic: &'a Topic, request: &'a [u8]) -> ProofParts<'a> {
+        ProofParts { topic, issued: self.issued_ms.to_le_bytes(), nonce: &self.nonce, request }
+    }
+}
+
+/// What a [`TicketProof`]'s HMAC covers.
+struct ProofParts<'a> {
+    topic: &'a Topic,
+    issued: [u8; 8],
+    nonce: &'a str,
+    request: &'a [u8],
+}
+
+impl<'a> ProofParts<'a> {
+    fn all(&'a self) -> [&'a [u8]; 5] {
+        [
+            b"proof",
+            self.topic.as_str().as_bytes(),
+            &self.issued,
+            self.nonce.as_bytes(),
+            self.request,
+        ]
+    }
+}
+
+/// Nonces seen within a window of their issue time, each taken once.
+#[derive(Default)]
+struct NonceWindow(Mutex<HashMap<String, u64>>);
+
+impl NonceWindow {
+    /// Takes `nonce`, issued at `issued_ms`: false if it was taken before. Forgets the nonces
+    /// issued more than `window_ms` from now (older requests are refused by their age).
+    fn take(&self, nonce: &str, issued_ms: u64, window_ms: u64) -> bool {
+        let now = now_ms();
+        let mut seen = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        seen.retain(|_, issued| now.abs_diff(*issued) <= window_ms);
+        seen.insert(nonce.to_owned(), issued_ms).is_none()
+    }
 }
 
 fn session_key(agent_key: &Secret, agent: &str, ours: &str, theirs: &str) -> Secret {
@@ -407,15 +546,15 @@ pub struct Gate {
     agent_key: Option<Secret>,
     api_token: Option<String>,
     sessions: Mutex<HashMap<String, CoordinatorSession>>,
-    /// Registration nonces seen, with when they were issued.
-    nonces: Mutex<HashMap<String, u64>>,
+    /// Registration nonces seen.
+    nonces: NonceWindow,
 }
 
 impl Gate {
     /// A gate that admits agents holding `agent_key` (`None`: an insecure coordinator, which
     /// admits anybody) and clients holding `api_token` (`None`: any client, as the API does).
     pub fn new(agent_key: Option<Secret>, api_token: Option<String>) -> Self {
-        Self { agent_key, api_token, sessions: Mutex::default(), nonces: Mutex::default() }
+        Self { agent_key, api_token, sessions: Mutex::default(), nonces: NonceWindow::default() }
     }
 
     fn refused(topic: &Topic, reason: impl Into<String>) -> AuthError {
@@ -473,9 +612,7 @@ impl Gate {
                         "the registration is more than 10 minutes old (or ahead): is the clock right?",
                     ));
                 }
-                let mut nonces = self.nonces.lock().unwrap_or_else(|p| p.into_inner());
-                nonces.retain(|_, issued| now.abs_diff(*issued) <= REGISTRATION_WINDOW_MS);
-                if nonces.insert(nonce.clone(), *issued_ms).is_some() {
+                if !self.nonces.take(nonce, *issued_ms, REGISTRATION_WINDOW_MS) {
                     return Err(Self::refused(
                         topic,
                         "this registration was seen before (a replay)",
@@ -549,14 +686,14 @@ impl Gate {
         Some(theirs)
     }
 
-    /// The ticket that lets its holder fetch the files of `dir` from `agent` (empty when `agent`
-    /// has no session, or on an insecure coordinator).
-    pub fn ticket(&self, agent: &str, dir: &Path) -> String {
+    /// The ticket that opens `scope` on `agent` to its holder (empty when `agent` has no
+    /// session, or on an insecure coordinator).
+    pub fn ticket(&self, agent: &str, scope: TicketScope) -> String {
         self.sessions
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .get(agent)
-            .map(|s| s.key.sign(&ticket_parts(dir)))
+            .map(|s| s.key.sign(&scope.parts()))
             .unwrap_or_default()
     }
 }
@@ -683,19 +820,44 @@ mod tests {
         let (gate, session, next) = pair();
         register(&gate, &session);
         let dir = Path::new("/runs/artifacts/train-1/checkpoints/step-000000100");
-        let ticket = gate.ticket("w1", dir);
-        assert!(session.admits_files(dir, &ticket));
-        assert!(!session.admits_files(Path::new("/etc"), &ticket), "a ticket names one folder");
-        assert!(!session.admits_files(dir, ""));
-        assert_eq!(gate.ticket("nobody", dir), "");
+        let files = Topic::new("hdmi/files/w1").unwrap();
+        let ticket = gate.ticket("w1", TicketScope::Files(dir));
+        let ask = br#"{"path":"/runs/artifacts/train-1/checkpoints/step-000000100/model.pt"}"#;
+        let admits = |dir: &Path, proof: &TicketProof| {
+            session.admits_files(dir, &files, ask, proof).map_err(|e| e.to_string())
+        };
+        let proof = TicketProof::new(&ticket, &files, ask);
+        assert!(!serde_json::to_string(&proof).unwrap().contains(&ticket), "the ticket stays home");
+        assert_eq!(admits(dir, &proof), Ok(()));
+        assert!(admits(dir, &proof).unwrap_err().contains("replay"), "a proof is taken once");
+        let e = admits(Path::new("/etc"), &TicketProof::new(&ticket, &files, ask)).unwrap_err();
+        assert!(e.contains("no valid ticket for /etc"), "a ticket names one folder: {e}");
+        let other_request = TicketProof::new(&ticket, &files, b"{}");
+        assert!(admits(dir, &other_request).is_err(), "a proof covers its request");
+        let other_topic = TicketProof::new(&ticket, &Topic::new("hdmi/files/w2").unwrap(), ask);
+        assert!(admits(dir, &other_topic).is_err(), "a proof covers its topic");
+        assert!(admits(dir, &TicketProof::new("", &files, ask)).is_err());
+        // A proof signed long ago (an old capture, re-signed by no one) is refused by its age.
+        let mut old = TicketProof::new(&ticket, &files, ask);
+        old.issued_ms -= 2 * PROOF_WINDOW_MS;
+        old.mac = Secret::from_hex(&ticket).unwrap().sign(&old.parts(&files, ask).all());
+        assert!(admits(dir, &old).unwrap_err().contains("a minute old"));
+        assert_eq!(gate.ticket("nobody", TicketScope::Files(dir)), "");
         let old = session.seal(&next, &"a");
         register(&gate, &session);
         assert!(matches!(
             gate.open::<String>(&next, Audience::Agents, &old),
             Err(AuthError::UnknownSession(_))
         ));
-        assert!(!session.admits_files(dir, &ticket), "the old session's tickets are void");
-        assert!(session.admits_files(dir, &gate.ticket("w1", dir)));
+        let stale = TicketProof::new(&ticket, &files, ask);
+        assert!(admits(dir, &stale).is_err(), "the old session's tickets are void");
+        assert_eq!(
+            admits(
+                dir,
+                &TicketProof::new(&gate.ticket("w1", TicketScope::Files(dir)), &files, ask)
+            ),
+            Ok(())
+        );
     }
 
     #[test]
@@ -706,13 +868,15 @@ mod tests {
         let (who, _) =
             gate.open::<String>(&next, Audience::Agents, &keyless.seal(&next, &"a")).unwrap();
         assert_eq!(who, Verified::Anonymous);
-        assert!(keyless.admits_files(Path::new("/x"), ""));
+        let files = Topic::new("hdmi/files/w1").unwrap();
+        let anyone = TicketProof::new("", &files, b"{}");
+        assert_eq!(keyless.admits_files(Path::new("/x"), &files, b"{}", &anyone), Ok(()));
         // An agent with a key, told no session by an insecure coordinator (which issues no
         // tickets), serves as a keyless one does.
         let keyed = AgentSession::new("w1", Some(Secret::random().unwrap()));
         let (_, pending) = keyed.seal_registration(&next, &"a");
         keyed.establish(pending, None);
-        assert!(keyed.admits_files(Path::new("/x"), ""));
+        assert_eq!(keyed.admits_files(Path::new("/x"), &files, b"{}", &anyone), Ok(()));
     }
 
     #[test]

@@ -9,9 +9,11 @@
 //! A consumer picks the route by the producer's [`HostId`] ([`Route::for_peer`]) and checks every
 //! file's sha256 against what the producer announced before using it.
 //!
-//! A request names the file and carries the ticket the coordinator issued for its task's folder
-//! ([`crate::auth`]): an agent hands out a file only from the folder of a task it ran, and only
-//! against a ticket for that folder made with its current session.
+//! A request names the file and proves that its sender holds the ticket the coordinator issued
+//! for its task's folder ([`crate::auth::TicketProof`]; the ticket itself never crosses the wire,
+//! so a process that answers the same topic cannot reuse it): an agent hands out a file only from
+//! the folder of a task it ran, only against a ticket for that folder made with its current
+//! session, and each proof once.
 //!
 //! Replies start with one status byte: 0 and the file's bytes, or 1 and an error message.
 
@@ -22,7 +24,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use crate::auth::{AgentSession, Identity};
+use crate::auth::{AgentSession, Identity, TicketProof};
 use crate::transport::shm::{Reply, ShmClient, ShmServer};
 use crate::transport::{Bus, HostId, Result, Route, Service, Topic, TransportError};
 
@@ -34,15 +36,30 @@ pub fn files_topic(agent: &str) -> Result<Topic> {
     Topic::new(FILES)?.join(agent)
 }
 
+/// A file request: what it asks (JSON text, the exact bytes its proof covers) and the proof.
 #[derive(Serialize, Deserialize)]
 struct FileRequest {
-    path: PathBuf,
-    /// The ticket for the file's folder.
+    ask: String,
     #[serde(default)]
-    ticket: String,
+    proof: TicketProof,
+}
+
+/// What a file request asks for.
+#[derive(Serialize, Deserialize)]
+struct FileAsk {
+    path: PathBuf,
     /// Where the piece asked for starts (zenoh replies carry at most [`CHUNK`] bytes).
     #[serde(default)]
     offset: u64,
+}
+
+impl FileRequest {
+    /// `ask`, proven with `ticket` for `topic`.
+    fn encode(topic: &Topic, ticket: &str, ask: &FileAsk) -> Vec<u8> {
+        let ask = serde_json::to_string(ask).unwrap_or_default();
+        let proof = TicketProof::new(ticket, topic, ask.as_bytes());
+        serde_json::to_vec(&Self { ask, proof }).unwrap_or_default()
+    }
 }
 
 /// The most bytes of a file one zenoh reply carries: a consumer asks piece by piece, so that
@@ -70,6 +87,7 @@ fn read_piece(path: &Path, offset: u64) -> std::io::Result<(u64, Vec<u8>)> {
 pub struct Served {
     dirs: Arc<Mutex<Vec<PathBuf>>>,
     session: Arc<AgentSession>,
+    topic: Topic,
 }
 
 impl Served {
@@ -81,8 +99,12 @@ impl Served {
         }
     }
 
-    fn check(&self, req: &FileRequest) -> std::result::Result<(), String> {
-        let path = &req.path;
+    /// What `request` asks for, if this agent serves it to this sender.
+    fn check(&self, request: &[u8]) -> std::result::Result<FileAsk, String> {
+        let malformed = |e: serde_json::Error| format!("malformed request: {e}");
+        let req: FileRequest = serde_json::from_slice(request).map_err(malformed)?;
+        let ask: FileAsk = serde_json::from_str(&req.ask).map_err(malformed)?;
+        let path = &ask.path;
         let clean = path
             .components()
             .all(|c| matches!(c, std::path::Component::Normal(_) | std::path::Component::RootDir));
@@ -91,14 +113,12 @@ impl Served {
         let Some(folder) = folder else {
             return Err(format!("{} is not in a task folder this agent serves", path.display()));
         };
-        if !self.session.admits_files(folder, &req.ticket) {
-            return Err(format!(
-                "{}: no valid ticket for {} (ask the coordinator where the checkpoint is)",
-                path.display(),
-                folder.display()
-            ));
-        }
-        Ok(())
+        self.session.admits_files(folder, &self.topic, req.ask.as_bytes(), &req.proof).map_err(
+            |why| {
+                format!("{}: {why} (ask the coordinator where the checkpoint is)", path.display())
+            },
+        )?;
+        Ok(ask)
     }
 }
 
@@ -119,20 +139,18 @@ fn frame_error(message: &str) -> Vec<u8> {
 /// Serves this agent's task folders, against tickets of `session`.
 pub async fn serve_files(bus: &Bus, session: Arc<AgentSession>) -> Result<FileServer> {
     let topic = files_topic(session.agent())?;
-    let served = Served { dirs: Arc::default(), session };
+    let served = Served { dirs: Arc::default(), session, topic: topic.clone() };
     let s = served.clone();
     let reads = Arc::new(tokio::sync::Semaphore::new(CONCURRENT_READS));
     let zenoh = bus
         .create_bytes_service(&topic, move |bytes| {
             let (s, reads) = (s.clone(), reads.clone());
             async move {
-                let req: FileRequest = serde_json::from_slice(&bytes)
-                    .map_err(|e| format!("malformed request: {e}"))?;
                 let _turn = reads.acquire_owned().await.map_err(|e| e.to_string())?;
                 Ok(tokio::task::spawn_blocking(move || {
-                    match s.check(&req).and_then(|()| {
-                        read_piece(&req.path, req.offset)
-                            .map_err(|e| format!("{}: {e}", req.path.display()))
+                    match s.check(&bytes).and_then(|ask| {
+                        read_piece(&ask.path, ask.offset)
+                            .map_err(|e| format!("{}: {e}", ask.path.display()))
                     }) {
                         Ok((len, piece)) => {
                             let mut v = Vec::with_capacity(piece.len() + 9);
@@ -151,12 +169,10 @@ pub async fn serve_files(bus: &Bus, session: Arc<AgentSession>) -> Result<FileSe
         .await?;
     let s = served.clone();
     let shm = match ShmServer::create(&topic, 1 << 20, move |req| {
-        let req: FileRequest =
-            serde_json::from_slice(req).map_err(|e| format!("malformed request: {e}"))?;
-        let opened = s.check(&req).and_then(|()| {
-            std::fs::File::open(&req.path)
+        let opened = s.check(req).and_then(|ask| {
+            std::fs::File::open(&ask.path)
                 .and_then(|f| f.metadata().map(|m| (f, m.len() as usize)))
-                .map_err(|e| format!("{}: {e}", req.path.display()))
+                .map_err(|e| format!("{}: {e}", ask.path.display()))
         });
         Ok(match opened {
             Ok((mut file, len)) => Reply {
@@ -223,15 +239,11 @@ pub async fn fetch_file_via(
     timeout: Duration,
 ) -> Result<Vec<u8>> {
     let topic = files_topic(source.agent)?;
+    // A fresh proof for every piece: the agent takes each proof once.
     let ask = |offset: u64| {
-        serde_json::to_vec(&FileRequest {
-            path: path.to_owned(),
-            ticket: source.ticket.to_owned(),
-            offset,
-        })
-        .map_err(|e| TransportError::Backend { topic: topic.to_string(), reason: e.to_string() })
+        FileRequest::encode(&topic, source.ticket, &FileAsk { path: path.to_owned(), offset })
     };
-    let request = ask(0)?;
+    let request = ask(0);
     match route {
         Route::SharedMemory => {
             let t = topic.clone();
@@ -251,7 +263,7 @@ pub async fn fetch_file_via(
             // Piece by piece: each reply is the file's length and the next piece.
             let mut data = Vec::new();
             loop {
-                let reply = bus.request_bytes(&topic, ask(data.len() as u64)?, timeout).await?;
+                let reply = bus.request_bytes(&topic, ask(data.len() as u64), timeout).await?;
                 let framed = unframe(&topic, &reply)?;
                 let short = || TransportError::Decode {
                     topic: topic.to_string(),
@@ -407,7 +419,7 @@ pub async fn fetch_checkpoint(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::auth::{Audience, Gate, Secret};
+    use crate::auth::{Audience, Gate, Secret, TicketScope};
     use crate::transport::{BusOptions, Endpoint};
 
     /// A file of several pieces crosses zenoh whole, only against a ticket of the serving
@@ -439,7 +451,7 @@ mod tests {
         let path = folder.join("weights.bin");
         std::fs::write(&path, &data).unwrap();
         server.served.allow(&folder);
-        let ticket = gate.ticket("exchange-test-agent", &folder);
+        let ticket = gate.ticket("exchange-test-agent", TicketScope::Files(&folder));
         let host = HostId("another-host/net".into());
         let source = FileSource { agent: "exchange-test-agent", host: &host, ticket: &ticket };
         let timeout = Duration::from_secs(10);
@@ -468,5 +480,16 @@ mod tests {
                 fetch_file_via(&client, Route::Network, source, &file, timeout).await.unwrap_err();
             assert!(e.to_string().contains(why), "{file:?}: {e}");
         }
+        // A request as a process answering this topic beside the agent would hear it: no ticket
+        // in it, and its replay is refused.
+        let topic = files_topic("exchange-test-agent").unwrap();
+        let heard =
+            FileRequest::encode(&topic, &ticket, &FileAsk { path: empty.clone(), offset: 0 });
+        assert!(!String::from_utf8_lossy(&heard).contains(&ticket));
+        let first = client.request_bytes(&topic, heard.clone(), timeout).await.unwrap();
+        assert_eq!(unframe(&topic, &first).unwrap().len(), 8, "the empty file's length, no bytes");
+        let replayed = client.request_bytes(&topic, heard, timeout).await.unwrap();
+        let e = unframe(&topic, &replayed).unwrap_err();
+        assert!(e.to_string().contains("seen before (a replay)"), "{e}");
     }
 }

@@ -7,6 +7,7 @@
 //! | [`NEXT`] | coordinator | [`NextRequest`] → `Option<`[`Assignment`]`>` (a long poll) |
 //! | [`REPORT`] | coordinator | [`Report`] → [`ReportAck`], sent after the journal write |
 //! | [`CHECKPOINT`] | coordinator | task id (`u64`) → `Option<`[`CheckpointLocation`]`>` |
+//! | [`AGENTS`] | coordinator | `()` → the live agents, `Vec<`[`LiveAgent`]`>` |
 //! | [`HEARTBEAT`] | coordinator | [`Heartbeat`] → [`HeartbeatAck`], every [`HEARTBEAT_EVERY`] |
 //! | `hdmi/files/<agent>` | each agent | a file of its task folders ([`crate::exchange`]) |
 //! | `hdmi/alive/<agent>` | agent's liveliness token | vanishes when the agent dies |
@@ -204,6 +205,19 @@ pub struct NextRequest {
     pub agent: String,
     /// How long the coordinator may hold the request waiting for a task, ms.
     pub wait_ms: u64,
+}
+
+/// A live agent, as the coordinator lists them to an agent ([`AGENTS`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LiveAgent {
+    /// What it said about itself.
+    #[serde(flatten)]
+    pub info: AgentInfo,
+    /// For a sim actor: the asking agent's ticket for its sessions there
+    /// ([`crate::auth::TicketScope::SimSessions`]); empty otherwise, and from an insecure
+    /// coordinator.
+    #[serde(default)]
+    pub ticket: String,
 }
 
 /// An agent is alive (sent every [`HEARTBEAT_EVERY`], whatever its tasks do).

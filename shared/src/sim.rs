@@ -2,35 +2,41 @@
 //! which owns the MuJoCo envs). Clients hold sessions, each a vector env named by a client-chosen
 //! u64 (an evaluation task uses its task id), so several clients can share one sim actor. On
 //! `hdmi/sim/<agent>`, over iceoryx2 to clients on the same host and zenoh to the others (the same
-//! bytes either way), requests start with an op byte ([`Op`]):
+//! bytes either way), a request is an op byte ([`Op`]), the session (u64 LE), a request number
+//! (u64 LE), a 32-byte tag and a body:
 //! - [`Op::Open`] + JSON [`OpenRequest`] (re)creates a session and answers a bulk f32 array
 //!   (B, obs + target): each env's first observation and its target (Maze2D's goal position; none
 //!   for the locomotion bodies); the sizes are the env's [`EnvDims`];
-//! - [`Op::Step`] + the session (u64 LE) + its key (u64 LE) + a bulk f32 array of actions (B, act)
-//!   steps it and answers a bulk f32 array (B, 2·obs + 3): observation, reward, done (the episode
-//!   ended and the env was reset: the observation is the new episode's first), terminal (it ended
-//!   in a terminal state, not at the time limit), and the ended episode's last observation (zeros
-//!   where it did not end);
-//! - [`Op::State`] + the session (u64 LE) + its key (u64 LE) answers a bulk f32 array
-//!   (B, nq + nv): each locomotion env's simulator state, qpos (x included) then qvel, at its
-//!   current observation (D4RL's `infos/qpos` and `infos/qvel`); Maze2D sessions refuse it;
-//! - [`Op::Snapshot`] + the session (u64 LE) + its key (u64 LE) answers JSON: each locomotion
-//!   env's whole state between steps ([`EnvSnapshot`]);
-//! - [`Op::Restore`] + the session (u64 LE) + its key (u64 LE) + JSON snapshots puts each env of
-//!   the session back in its snapshot's state and answers a bulk f32 array (B, obs): their
-//!   observations. A learner's checkpoint holds its envs' snapshots, so that a resumed run steps
-//!   on exactly as the interrupted one would have;
-//! - [`Op::Close`] + the session (u64 LE) + its key (u64 LE) closes it.
+//! - [`Op::Step`] + a bulk f32 array of actions (B, act) steps it and answers a bulk f32 array
+//!   (B, 2·obs + 3): observation, reward, done (the episode ended and the env was reset: the
+//!   observation is the new episode's first), terminal (it ended in a terminal state, not at the
+//!   time limit), and the ended episode's last observation (zeros where it did not end);
+//! - [`Op::State`] answers a bulk f32 array (B, nq + nv): each locomotion env's simulator state,
+//!   qpos (x included) then qvel, at its current observation (D4RL's `infos/qpos` and
+//!   `infos/qvel`); Maze2D sessions refuse it;
+//! - [`Op::Snapshot`] answers JSON: each locomotion env's whole state between steps
+//!   ([`EnvSnapshot`]);
+//! - [`Op::Restore`] + JSON snapshots puts each env of the session back in its snapshot's state
+//!   and answers a bulk f32 array (B, obs): their observations. A learner's checkpoint holds its
+//!   envs' snapshots, so that a resumed run steps on exactly as the interrupted one would have;
+//! - [`Op::Close`] closes it.
 //!
-//! The key is a secret the opening client draws ([`OpenRequest::key`]): a session answers only
-//! requests that carry it, so no other client can step, close or replace it by guessing its id.
+//! An answer is a 32-byte tag, a status byte (0 ok, 1 error + message) and the payload.
 //!
-//! Answers start with a status byte (0 ok, 1 error + message).
+//! **Who may step a session, and whose answers count.** The tags are HMACs under the client's
+//! ticket for its sessions on that sim actor ([`crate::auth::TicketScope::SimSessions`]), which the
+//! coordinator hands to registered agents with the list of sim actors and which never crosses the
+//! wire. So a session answers only the client that opened it, each request once (its number
+//! grows; an open's is the client's clock in ms, so an old open is refused too), and the client
+//! takes only answers made with the same ticket: a process that answers the sim actor's topic
+//! beside it cannot pass its own observations off as the sim actor's. Where the coordinator issues
+//! no tickets (`--insecure`), tags are zeros and nothing is checked.
 
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+use crate::auth::Secret;
 use crate::body::Body;
 use crate::transport::bulk::{decode_f32, encode_f32};
 use crate::transport::shm::ShmClient;
@@ -101,10 +107,11 @@ pub const MAX_SESSIONS: usize = 64;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OpenRequest {
-    /// The session's name (replaces a session of the same name and key).
+    /// The session's name (an open by the same client replaces it).
     pub session: u64,
-    /// The session's secret, drawn at random by the client: steps and closes must carry it.
-    pub key: u64,
+    /// The opening agent's id: its ticket, the key of every request and answer of the session,
+    /// is for this id's sessions.
+    pub client: String,
     /// Env name: a Maze2D map or a locomotion body.
     pub env: String,
     /// Envs in the batch.
@@ -159,16 +166,37 @@ pub enum Op {
     Restore = 5,
 }
 
+/// Bytes of a request before its body: op, session, request number, tag.
+const REQUEST_HEAD: usize = 1 + 8 + 8 + 32;
+/// Bytes of an answer's tag.
+const TAG: usize = 32;
+/// Opens whose request number (the client's clock, ms) is further than this from ours are
+/// refused.
+pub const OPEN_WINDOW_MS: u64 = 60 * 1000;
+
 impl Op {
-    /// A request of this op: its byte, then `body`.
-    pub fn request(self, body: impl IntoIterator<Item = u8>) -> Vec<u8> {
-        std::iter::once(self as u8).chain(body).collect()
+    /// The request of this op on `session`, number `seq`, with `body`, tagged with `key`.
+    pub fn request(
+        self,
+        key: Option<&Secret>,
+        topic: &Topic,
+        session: u64,
+        seq: u64,
+        body: &[u8],
+    ) -> Vec<u8> {
+        let (session, seq) = (session.to_le_bytes(), seq.to_le_bytes());
+        let tag = request_tag(key, topic, self as u8, &session, &seq, body);
+        let mut v = Vec::with_capacity(REQUEST_HEAD + body.len());
+        v.push(self as u8);
+        v.extend_from_slice(&session);
+        v.extend_from_slice(&seq);
+        v.extend_from_slice(&tag);
+        v.extend_from_slice(body);
+        v
     }
 
-    /// Splits a request into its op and its body (`None` for an unknown op or an empty request).
-    pub fn parse(request: &[u8]) -> Option<(Self, &[u8])> {
-        let (&op, body) = request.split_first()?;
-        let op = match op {
+    fn from_byte(op: u8) -> Option<Self> {
+        Some(match op {
             0 => Self::Open,
             1 => Self::Step,
             2 => Self::Close,
@@ -176,8 +204,113 @@ impl Op {
             4 => Self::Snapshot,
             5 => Self::Restore,
             _ => return None,
-        };
-        Some((op, body))
+        })
+    }
+}
+
+fn request_tag(
+    key: Option<&Secret>,
+    topic: &Topic,
+    op: u8,
+    session: &[u8],
+    seq: &[u8],
+    body: &[u8],
+) -> [u8; 32] {
+    key.map_or([0; 32], |k| {
+        k.tag(&[b"sim-request", topic.as_str().as_bytes(), &[op], session, seq, body])
+    })
+}
+
+/// A request as the sim actor reads it.
+#[derive(Debug)]
+pub struct Request<'a> {
+    /// What it asks.
+    pub op: Op,
+    /// The session.
+    pub session: u64,
+    /// Its number: higher than the session's last one.
+    pub seq: u64,
+    tag: &'a [u8],
+    /// The op's body.
+    pub body: &'a [u8],
+}
+
+impl<'a> Request<'a> {
+    /// Reads a request; `None` for a short one or an unknown op.
+    pub fn parse(bytes: &'a [u8]) -> Option<Self> {
+        let (head, body) = bytes.split_at_checked(REQUEST_HEAD)?;
+        let op = Op::from_byte(head[0])?;
+        let number = |b: &[u8]| u64::from_le_bytes(b.try_into().unwrap_or_default());
+        let (session, seq) = (number(&head[1..9]), number(&head[9..17]));
+        Some(Self { op, session, seq, tag: &head[17..], body })
+    }
+
+    /// Whether its tag is `key`'s (any tag, without a key).
+    pub fn signed_with(&self, key: Option<&Secret>, topic: &Topic) -> bool {
+        let Some(key) = key else { return true };
+        let (session, seq) = (self.session.to_le_bytes(), self.seq.to_le_bytes());
+        let parts: [&[u8]; 6] = [
+            b"sim-request",
+            topic.as_str().as_bytes(),
+            &[self.op as u8],
+            &session,
+            &seq,
+            self.body,
+        ];
+        key.check_tag(&parts, self.tag)
+    }
+}
+
+fn answer_parts<'a>(topic: &'a Topic, numbers: &'a [u8; 16], status: &'a [u8]) -> [&'a [u8]; 4] {
+    [b"sim-answer", topic.as_str().as_bytes(), numbers, status]
+}
+
+fn numbers(session: u64, seq: u64) -> [u8; 16] {
+    let mut v = [0u8; 16];
+    v[..8].copy_from_slice(&session.to_le_bytes());
+    v[8..].copy_from_slice(&seq.to_le_bytes());
+    v
+}
+
+/// The answer to request `seq` of `session`: `status` ([`answer_ok`] or [`answer_error`]) tagged
+/// with `key`.
+pub fn answer(
+    key: Option<&Secret>,
+    topic: &Topic,
+    session: u64,
+    seq: u64,
+    status: Vec<u8>,
+) -> Vec<u8> {
+    let n = numbers(session, seq);
+    let tag = key.map_or([0; 32], |k| k.tag(&answer_parts(topic, &n, &status)));
+    let mut v = Vec::with_capacity(TAG + status.len());
+    v.extend_from_slice(&tag);
+    v.extend_from_slice(&status);
+    v
+}
+
+/// An answer's status and payload if `key` tagged it for request `seq` of `session` (any tag,
+/// without a key); else `Err` with what it says.
+pub fn checked_answer<'a>(
+    key: Option<&Secret>,
+    topic: &Topic,
+    session: u64,
+    seq: u64,
+    bytes: &'a [u8],
+) -> std::result::Result<&'a [u8], String> {
+    let Some((tag, status)) = bytes.split_at_checked(TAG) else {
+        return Err("an answer shorter than its tag".into());
+    };
+    match key {
+        Some(k) if !k.check_tag(&answer_parts(topic, &numbers(session, seq), status), tag) => {
+            let says = match status.split_first() {
+                Some((0, _)) => "ok".to_owned(),
+                Some((_, msg)) => String::from_utf8_lossy(msg).into_owned(),
+                None => "nothing".to_owned(),
+            };
+            Err(format!("an answer not made with this session's ticket, saying: {says}"))
+        }
+        _ => Ok(status),
     }
 }
 
@@ -196,10 +329,17 @@ pub fn answer_ok(payload: Vec<u8>) -> Vec<u8> {
     v
 }
 
-/// Splits a request body into its session id and the rest.
-pub fn session_id(bytes: &[u8]) -> Option<(u64, &[u8])> {
-    let (id, rest) = bytes.split_at_checked(8)?;
-    Some((u64::from_le_bytes(id.try_into().ok()?), rest))
+/// The key of `client`'s sessions on a sim actor: its ticket (hex, from the coordinator's list of
+/// sim actors), `None` for the empty ticket of an insecure coordinator.
+pub fn session_key(ticket: &str) -> Result<Option<Secret>> {
+    if ticket.is_empty() {
+        return Ok(None);
+    }
+    Secret::from_hex(ticket).map(Some).ok_or_else(|| TransportError::Invalid {
+        what: "sim ticket",
+        value: format!("{} characters", ticket.len()),
+        reason: "not 64 hex digits".into(),
+    })
 }
 
 /// How a [`SimClient`] reaches its sim actor.
@@ -221,7 +361,10 @@ pub struct SimClient {
     link: SimLink,
     topic: Topic,
     session: u64,
-    key: u64,
+    /// The session's key: the client's ticket for its sessions there.
+    key: Option<Secret>,
+    /// The last request's number.
+    seq: std::cell::Cell<u64>,
     batch: usize,
     dims: EnvDims,
     timeout: Duration,
@@ -251,11 +394,10 @@ pub struct StepBatch {
     pub final_observations: Vec<f32>,
 }
 
-/// An answer's payload, or its error.
-pub fn unframe(topic: &Topic, bytes: &[u8]) -> Result<Vec<f32>> {
-    match bytes.split_first() {
-        Some((0, [])) => Ok(Vec::new()),
-        Some((0, bulk)) => Ok(decode_f32(bulk)?.1),
+/// An answer's payload (after its status byte), or its error.
+fn payload<'a>(topic: &Topic, status: &'a [u8]) -> Result<&'a [u8]> {
+    match status.split_first() {
+        Some((0, payload)) => Ok(payload),
         Some((_, msg)) => Err(TransportError::Remote {
             topic: topic.to_string(),
             message: String::from_utf8_lossy(msg).into_owned(),
@@ -266,13 +408,24 @@ pub fn unframe(topic: &Topic, bytes: &[u8]) -> Result<Vec<f32>> {
     }
 }
 
+/// An answer's payload as a bulk f32 array.
+fn values(payload: &[u8]) -> Result<Vec<f32>> {
+    if payload.is_empty() {
+        return Ok(Vec::new());
+    }
+    Ok(decode_f32(payload)?.1)
+}
+
 impl SimClient {
-    /// Connects to `agent`'s step service by `route` and opens the session `open` names.
+    /// Connects to `agent`'s step service by `route` and opens the session `open` names, with
+    /// `ticket`: the coordinator's for `open.client`'s sessions there (empty from an insecure
+    /// coordinator).
     pub fn open(
         route: Route,
         agent: &str,
         bus: Option<(Bus, tokio::runtime::Handle)>,
         open: &OpenRequest,
+        ticket: &str,
     ) -> Result<(Self, Opened)> {
         let topic = sim_topic(agent)?;
         let link = match (route, bus) {
@@ -286,16 +439,21 @@ impl SimClient {
             }
         };
         let dims = EnvDims::of(&open.env);
+        // An open's number is our clock: the sim actor refuses old ones.
+        let now_ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as u64);
         let c = Self {
             link,
             topic,
             session: open.session,
-            key: open.key,
+            key: session_key(ticket)?,
+            seq: std::cell::Cell::new(now_ms.saturating_sub(1)),
             batch: open.batch,
             dims,
             timeout: Duration::from_secs(10),
         };
-        let values = c.call(&Op::Open.request(serde_json::to_vec(open).unwrap_or_default()))?;
+        let values = c.call(Op::Open, &serde_json::to_vec(open).unwrap_or_default())?;
         c.check_len(&values, dims.open_width())?;
         let mut opened = Opened {
             observations: Vec::with_capacity(open.batch * dims.obs),
@@ -323,39 +481,42 @@ impl SimClient {
         })
     }
 
-    /// A request's answer, as a bulk f32 array (read in place from shared memory).
-    fn call(&self, request: &[u8]) -> Result<Vec<f32>> {
+    /// Sends the next request of `op` and hands `read` its answer's payload (in place, from
+    /// shared memory), once the answer is found to be the sim actor's.
+    fn exchange<T>(&self, op: Op, body: &[u8], read: impl FnOnce(&[u8]) -> Result<T>) -> Result<T> {
+        let seq = self.seq.get() + 1;
+        self.seq.set(seq);
+        let (key, topic, session) = (self.key.as_ref(), &self.topic, self.session);
+        let request = op.request(key, topic, session, seq, body);
+        let checked = |bytes: &[u8]| -> Result<T> {
+            let status = checked_answer(key, topic, session, seq, bytes)
+                .map_err(|reason| TransportError::Decode { topic: topic.to_string(), reason })?;
+            read(payload(topic, status)?)
+        };
         match &self.link {
-            SimLink::Shm(client) => {
-                let answer =
-                    client.request(request.len(), |b| b.copy_from_slice(request), self.timeout)?;
-                unframe(&self.topic, &answer)
-            }
+            SimLink::Shm(client) => checked(&client.request(
+                request.len(),
+                |b| b.copy_from_slice(&request),
+                self.timeout,
+            )?),
             SimLink::Zenoh { bus, runtime } => {
-                let answer = runtime.block_on(bus.request_bytes(
-                    &self.topic,
-                    request.to_vec(),
+                // Whoever else answers this topic, the answer taken is the one made with our key.
+                let genuine =
+                    |bytes: &[u8]| checked_answer(key, topic, session, seq, bytes).is_ok();
+                let answer = runtime.block_on(bus.request_bytes_genuine(
+                    topic,
+                    request,
                     self.timeout,
+                    genuine,
                 ))?;
-                unframe(&self.topic, &answer)
+                checked(&answer)
             }
         }
     }
 
-    /// A request's answer, as the bytes of its payload (JSON answers).
-    fn call_bytes(&self, request: &[u8]) -> Result<Vec<u8>> {
-        let answer = match &self.link {
-            SimLink::Shm(client) => client
-                .request(request.len(), |b| b.copy_from_slice(request), self.timeout)?
-                .to_vec(),
-            SimLink::Zenoh { bus, runtime } => {
-                runtime.block_on(bus.request_bytes(&self.topic, request.to_vec(), self.timeout))?
-            }
-        };
-        match answer.split_first() {
-            Some((0, payload)) => Ok(payload.to_vec()),
-            _ => unframe(&self.topic, &answer).map(|_| Vec::new()),
-        }
+    /// A request's answer, as a bulk f32 array.
+    fn call(&self, op: Op, body: &[u8]) -> Result<Vec<f32>> {
+        self.exchange(op, body, values)
     }
 
     /// Envs in the session.
@@ -371,16 +532,14 @@ impl SimClient {
     /// Each env's simulator state at its current observation, (B, nq + nv): qpos (x included),
     /// then qvel (locomotion sessions only).
     pub fn states(&self) -> Result<Vec<f32>> {
-        let head = self.session.to_le_bytes().into_iter().chain(self.key.to_le_bytes());
-        let values = self.call(&Op::State.request(head))?;
+        let values = self.call(Op::State, &[])?;
         self.check_len(&values, self.dims.state)?;
         Ok(values)
     }
 
     /// Each env's [`EnvSnapshot`] (locomotion sessions only).
     pub fn snapshot(&self) -> Result<Vec<EnvSnapshot>> {
-        let head = self.session.to_le_bytes().into_iter().chain(self.key.to_le_bytes());
-        let bytes = self.call_bytes(&Op::Snapshot.request(head))?;
+        let bytes = self.exchange(Op::Snapshot, &[], |payload| Ok(payload.to_vec()))?;
         let snapshots: Vec<EnvSnapshot> = serde_json::from_slice(&bytes).map_err(|e| {
             TransportError::Decode { topic: self.topic.to_string(), reason: e.to_string() }
         })?;
@@ -395,9 +554,8 @@ impl SimClient {
 
     /// Puts each env back in its snapshot's state; returns their observations (B, obs).
     pub fn restore(&mut self, snapshots: &[EnvSnapshot]) -> Result<Vec<f32>> {
-        let head = self.session.to_le_bytes().into_iter().chain(self.key.to_le_bytes());
         let json = serde_json::to_vec(snapshots).unwrap_or_default();
-        let values = self.call(&Op::Restore.request(head.chain(json)))?;
+        let values = self.call(Op::Restore, &json)?;
         self.check_len(&values, self.dims.obs)?;
         Ok(values)
     }
@@ -406,9 +564,7 @@ impl SimClient {
     pub fn step(&mut self, actions: &[f32]) -> Result<StepBatch> {
         let (n, obs) = (self.batch, self.dims.obs);
         let actions = encode_f32(&[n as u64, self.dims.act as u64], actions);
-        let head = self.session.to_le_bytes().into_iter().chain(self.key.to_le_bytes());
-        let request = Op::Step.request(head.chain(actions));
-        let values = self.call(&request)?;
+        let values = self.call(Op::Step, &actions)?;
         self.check_len(&values, self.dims.step_width())?;
         let mut b = StepBatch {
             observations: Vec::with_capacity(n * obs),
@@ -430,7 +586,6 @@ impl SimClient {
 
 impl Drop for SimClient {
     fn drop(&mut self) {
-        let head = self.session.to_le_bytes().into_iter().chain(self.key.to_le_bytes());
-        let _ = self.call(&Op::Close.request(head));
+        let _ = self.call(Op::Close, &[]);
     }
 }

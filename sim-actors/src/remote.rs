@@ -6,12 +6,13 @@
 //! copied once into the loaned response: 1.5 KiB for 64 envs), and zenoh requests reach the same
 //! thread through a channel it drains between shared-memory requests.
 
-use std::sync::mpsc;
+use std::sync::{Arc, mpsc};
 use std::time::{Duration, Instant};
 
+use hdmi_shared::auth::{AgentSession, Secret, TicketScope};
 use hdmi_shared::transport::bulk::{decode_f32, encode_f32};
 use hdmi_shared::transport::shm::{Reply, ShmHandler, ShmServer};
-use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Service};
+use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity, Service, Topic};
 
 pub use hdmi_shared::sim::*;
 
@@ -144,73 +145,120 @@ fn step_answer<E: Steppable>(
     Ok(out)
 }
 
+/// A session's client, the key of its requests and answers, its last request, when it was last
+/// used, and its envs.
+struct Held {
+    client: String,
+    key: Option<Secret>,
+    seq: u64,
+    used: Instant,
+    batch: Batch,
+}
+
 /// The sessions and the requests they answer.
 struct Sessions {
-    /// Each session's key, when it was last used, and its envs.
-    envs: std::collections::BTreeMap<u64, (u64, Instant, Batch)>,
-    /// How long a session must go unused before another key may replace it (its client is
+    envs: std::collections::BTreeMap<u64, Held>,
+    /// How long a session must go unused before another client may replace it (its client is
     /// presumed gone: a retried evaluation reopens its task's session).
     abandoned_after: Duration,
     /// Requests from the zenoh side.
     jobs: mpsc::Receiver<Job>,
+    /// This sim actor's session with the coordinator, which makes the clients' tickets.
+    agent: Arc<AgentSession>,
+    /// The step service's topic (in every tag).
+    topic: Topic,
 }
 
 impl Sessions {
     fn answer(&mut self, request: &[u8]) -> Vec<u8> {
-        match Op::parse(request) {
-            Some((Op::Open, json)) => match serde_json::from_slice::<OpenRequest>(json) {
-                Ok(open) => self.open(&open),
-                Err(e) => answer_error(&format!("malformed open request: {e}")),
-            },
-            Some((Op::Step, rest)) => match self.held(rest) {
-                Ok((id, bulk)) => self.step(id, bulk),
-                Err(e) => answer_error(&e),
-            },
-            Some((Op::State, rest)) => match self.held(rest) {
-                Ok((id, _)) => self.with_session(id, Batch::states),
-                Err(e) => answer_error(&e),
-            },
-            Some((Op::Snapshot, rest)) => match self.held(rest) {
-                Ok((id, _)) => self.with_session(id, Batch::snapshot),
-                Err(e) => answer_error(&e),
-            },
-            Some((Op::Restore, rest)) => match self.held(rest) {
-                Ok((id, json)) => self.with_session(id, |b| b.restore(json)),
-                Err(e) => answer_error(&e),
-            },
-            Some((Op::Close, rest)) => match self.held(rest) {
-                Ok((id, _)) => {
-                    self.envs.remove(&id);
-                    answer_ok(Vec::new())
-                }
-                Err(e) => answer_error(&e),
-            },
-            _ => answer_error("unknown op"),
+        let Some(req) = Request::parse(request) else {
+            return answer(None, &self.topic, 0, 0, answer_error("unknown op or short request"));
+        };
+        match req.op {
+            Op::Open => self.open(&req),
+            _ => self.on_session(&req),
         }
     }
 
-    /// The session a step or close request names, if it carries that session's key, and the
-    /// rest of the request. The same answer for an unknown session and a wrong key: a guesser
-    /// learns nothing of which ids are open.
-    fn held<'a>(&self, request: &'a [u8]) -> Result<(u64, &'a [u8]), String> {
-        let Some((id, rest)) = session_id(request) else {
-            return Err("the request needs a session id and its key".into());
+    /// Answers a request of an open session, if its client made it, and only once.
+    fn on_session(&mut self, req: &Request) -> Vec<u8> {
+        let (id, topic) = (req.session, &self.topic);
+        let unknown = || {
+            let why = format!("no session {id} with this key: open it first");
+            answer(None, topic, id, req.seq, answer_error(&why))
         };
-        let Some((key, rest)) = session_id(rest) else {
-            return Err("the request needs a session id and its key".into());
-        };
-        match self.envs.get(&id) {
-            Some((held, _, _)) if *held == key => Ok((id, rest)),
-            _ => Err(format!("no session {id} with this key: open it first")),
+        // The same answer for an unknown session and a wrong key: a guesser learns nothing of
+        // which ids are open.
+        let Some(held) = self.envs.get_mut(&id) else { return unknown() };
+        if !req.signed_with(held.key.as_ref(), topic) {
+            return unknown();
         }
+        let reply = |status| answer(held.key.as_ref(), topic, id, req.seq, status);
+        if req.seq <= held.seq {
+            return reply(answer_error("this request was seen before (a replay)"));
+        }
+        held.seq = req.seq;
+        held.used = Instant::now();
+        let status = match req.op {
+            Op::Step => step(&mut held.batch, req.body),
+            Op::State => ok_or_error(held.batch.states()),
+            Op::Snapshot => ok_or_error(held.batch.snapshot()),
+            Op::Restore => ok_or_error(held.batch.restore(req.body)),
+            Op::Close | Op::Open => answer_ok(Vec::new()),
+        };
+        let answered = answer(held.key.as_ref(), topic, id, req.seq, status);
+        if req.op == Op::Close {
+            self.envs.remove(&id);
+        }
+        answered
     }
 
-    fn open(&mut self, open: &OpenRequest) -> Vec<u8> {
-        let held = |(key, used, _): &(u64, Instant, Batch)| {
-            *key != open.key && used.elapsed() < self.abandoned_after
+    fn open(&mut self, req: &Request) -> Vec<u8> {
+        let topic = &self.topic;
+        let open = match serde_json::from_slice::<OpenRequest>(req.body) {
+            Ok(open) if open.session == req.session => open,
+            Ok(_) => {
+                let why = "the open request names another session than its frame";
+                return answer(None, topic, req.session, req.seq, answer_error(why));
+            }
+            Err(e) => {
+                let why = format!("malformed open request: {e}");
+                return answer(None, topic, req.session, req.seq, answer_error(&why));
+            }
         };
-        if self.envs.get(&open.session).is_some_and(held) {
-            return answer_error(&format!("session {} is held by another client", open.session));
+        let key = self.agent.ticket_key(TicketScope::SimSessions(&open.client));
+        if !req.signed_with(key.as_ref(), topic) {
+            let why = format!(
+                "no valid ticket for the sim sessions of {} (ask the coordinator for the sim \
+                 actors)",
+                open.client
+            );
+            return answer(None, topic, req.session, req.seq, answer_error(&why));
+        }
+        let status = self.create(&open, req.seq, key.clone());
+        answer(key.as_ref(), &self.topic, req.session, req.seq, status)
+    }
+
+    /// Opens `open`'s envs (its request number `seq`, its key `key`); the answer's status.
+    fn create(&mut self, open: &OpenRequest, seq: u64, key: Option<Secret>) -> Vec<u8> {
+        let now_ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as u64);
+        if now_ms.abs_diff(seq) > OPEN_WINDOW_MS {
+            return answer_error(
+                "the open is more than a minute old (or ahead): a replay, or is the clock right?",
+            );
+        }
+        if let Some(held) = self.envs.get(&open.session) {
+            if held.client != open.client && held.used.elapsed() < self.abandoned_after {
+                return answer_error(&format!(
+                    "session {} is held by another client",
+                    open.session
+                ));
+            }
+            if held.client == open.client && seq <= held.seq {
+                return answer_error("this request was seen before (a replay)");
+            }
         }
         if open.batch == 0 || open.batch > MAX_BATCH {
             return answer_error(&format!("batch {} is not in 1..={MAX_BATCH}", open.batch));
@@ -223,7 +271,7 @@ impl Sessions {
         if self.envs.len() >= MAX_SESSIONS && !self.envs.contains_key(&open.session) {
             // Sessions their clients gave up on (a killed attempt's) make room first.
             let abandoned_after = self.abandoned_after;
-            self.envs.retain(|_, (_, used, _)| used.elapsed() < abandoned_after);
+            self.envs.retain(|_, held| held.used.elapsed() < abandoned_after);
         }
         if self.envs.len() >= MAX_SESSIONS && !self.envs.contains_key(&open.session) {
             return answer_error(&format!("this sim actor already holds {MAX_SESSIONS} sessions"));
@@ -233,42 +281,9 @@ impl Sessions {
             Err(e) => return answer_error(&e),
         };
         let width = out.len() / open.batch;
-        self.envs.insert(open.session, (open.key, Instant::now(), batch));
+        let client = open.client.clone();
+        self.envs.insert(open.session, Held { client, key, seq, used: Instant::now(), batch });
         answer_ok(encode_f32(&[open.batch as u64, width as u64], &out))
-    }
-
-    /// Answers with `f`'s payload on session `id` (held: checked by the caller), marking it used.
-    fn with_session(
-        &mut self,
-        id: u64,
-        f: impl FnOnce(&mut Batch) -> Result<Vec<u8>, String>,
-    ) -> Vec<u8> {
-        let Some((_, used, env)) = self.envs.get_mut(&id) else {
-            return answer_error(&format!("no session {id} with this key: open it first"));
-        };
-        *used = Instant::now();
-        match f(env) {
-            Ok(payload) => answer_ok(payload),
-            Err(e) => answer_error(&e),
-        }
-    }
-
-    fn step(&mut self, id: u64, bulk: &[u8]) -> Vec<u8> {
-        let Some((_, used, env)) = self.envs.get_mut(&id) else {
-            return answer_error(&format!("no session {id} with this key: open it first"));
-        };
-        *used = Instant::now();
-        let (shape, actions) = match decode_f32(bulk) {
-            Ok(v) => v,
-            Err(e) => return answer_error(&e.to_string()),
-        };
-        match env.step(&shape, &actions) {
-            Ok(out) => {
-                let n = shape[0];
-                answer_ok(encode_f32(&[n, out.len() as u64 / n.max(1)], &out))
-            }
-            Err(e) => answer_error(&e),
-        }
     }
 
     /// Answers the zenoh requests waiting (until the channel is empty or closed); returns how
@@ -281,6 +296,28 @@ impl Sessions {
             answered += 1;
         }
         answered
+    }
+}
+
+fn ok_or_error(payload: Result<Vec<u8>, String>) -> Vec<u8> {
+    match payload {
+        Ok(payload) => answer_ok(payload),
+        Err(e) => answer_error(&e),
+    }
+}
+
+/// Steps `batch` with the bulk actions `bulk`; the answer's status.
+fn step(batch: &mut Batch, bulk: &[u8]) -> Vec<u8> {
+    let (shape, actions) = match decode_f32(bulk) {
+        Ok(v) => v,
+        Err(e) => return answer_error(&e.to_string()),
+    };
+    match batch.step(&shape, &actions) {
+        Ok(out) => {
+            let n = shape[0];
+            answer_ok(encode_f32(&[n, out.len() as u64 / n.max(1)], &out))
+        }
+        Err(e) => answer_error(&e),
     }
 }
 
@@ -301,19 +338,23 @@ pub struct StepServer {
     _bus: Bus,
 }
 
-/// Serves batched steps for `agent`, connected to the coordinator at `coordinator`.
+/// Serves batched steps for the agent of `session`, connected to the coordinator at
+/// `coordinator`: to the clients that hold tickets of that session.
 pub async fn serve_steps(
     coordinator: &Endpoint,
     security: &LinkSecurity,
-    agent: &str,
+    session: Arc<AgentSession>,
 ) -> hdmi_shared::transport::Result<StepServer> {
-    let topic = sim_topic(agent)?;
+    let topic = sim_topic(session.agent())?;
     let (tx, rx) = mpsc::channel::<Job>();
     let bus = Bus::open(&BusOptions::client(coordinator.clone(), security.clone(), None)).await?;
+    let service = topic.clone();
     let shm = ShmServer::create_with(&topic, 4096, move || Sessions {
         envs: Default::default(),
         abandoned_after: ABANDONED_AFTER,
         jobs: rx,
+        agent: session,
+        topic: service,
     })?;
     let ztx = std::sync::Mutex::new(tx);
     let zenoh = bus
@@ -336,82 +377,142 @@ pub async fn serve_steps(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hdmi_shared::auth::{Audience, Gate};
 
-    #[test]
-    fn sessions_open_step_close_and_name_bad_requests() {
-        let (tx, rx) = mpsc::channel::<Job>();
-        let abandoned_after = Duration::from_secs(3600);
-        let mut sessions = Sessions { envs: Default::default(), abandoned_after, jobs: rx };
-        let topic = hdmi_shared::transport::Topic::new("t").unwrap();
-        // Sessions 7 and 8 hold keys 70 and 80.
-        let step_with = |id: u64, key: u64, shape: [u64; 2], actions: &[f32]| {
-            let mut r = vec![1u8];
-            r.extend(id.to_le_bytes());
-            r.extend(key.to_le_bytes());
-            r.extend(encode_f32(&shape, actions));
-            r
-        };
-        let step =
-            |id: u64, shape: [u64; 2], actions: &[f32]| step_with(id, id * 10, shape, actions);
-        let e = unframe(&topic, &sessions.answer(&step(7, [2, 2], &[0.0; 4]))).unwrap_err();
-        assert!(e.to_string().contains("no session 7"), "{e}");
-        let open = |session: u64, random_targets: bool| {
-            let o = OpenRequest {
-                session,
-                key: session * 10,
-                env: "maze2d-umaze".into(),
+    /// One client's requests of one session, tagged with its ticket as [`SimClient`] tags them.
+    struct Asker {
+        key: Option<Secret>,
+        client: String,
+        session: u64,
+        seq: u64,
+    }
+
+    impl Asker {
+        fn new(gate: &Gate, client: &str, session: u64) -> Self {
+            let ticket = gate.ticket("sim-t", TicketScope::SimSessions(client));
+            let key = hdmi_shared::sim::session_key(&ticket).unwrap();
+            let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap();
+            Self { key, client: client.into(), session, seq: now.as_millis() as u64 }
+        }
+
+        fn open_request(&self, env: &str, random_targets: bool) -> OpenRequest {
+            OpenRequest {
+                session: self.session,
+                client: self.client.clone(),
+                env: env.into(),
                 batch: 2,
                 seed: 1,
                 threads: 1,
                 random_targets,
-            };
-            let mut req = vec![0u8];
-            req.extend(serde_json::to_vec(&o).unwrap());
-            req
-        };
+            }
+        }
+
+        /// The next request of `op` with `body`.
+        fn request(&mut self, op: Op, body: &[u8]) -> Vec<u8> {
+            self.seq += 1;
+            op.request(self.key.as_ref(), &topic(), self.session, self.seq, body)
+        }
+
+        /// Its answer's payload, checked to be made with our ticket, or the error it says.
+        fn read(&self, answer: &[u8]) -> Result<Vec<u8>, String> {
+            let status = hdmi_shared::sim::checked_answer(
+                self.key.as_ref(),
+                &topic(),
+                self.session,
+                self.seq,
+                answer,
+            )?;
+            match status.split_first() {
+                Some((0, payload)) => Ok(payload.to_vec()),
+                Some((_, msg)) => Err(String::from_utf8_lossy(msg).into_owned()),
+                None => Err("empty".into()),
+            }
+        }
+
+        fn ask(&mut self, s: &mut Sessions, op: Op, body: &[u8]) -> Result<Vec<u8>, String> {
+            let request = self.request(op, body);
+            self.read(&s.answer(&request))
+        }
+
+        fn values(&mut self, s: &mut Sessions, op: Op, body: &[u8]) -> Result<Vec<f32>, String> {
+            let payload = self.ask(s, op, body)?;
+            Ok(if payload.is_empty() { Vec::new() } else { decode_f32(&payload).unwrap().1 })
+        }
+
+        fn open(&mut self, s: &mut Sessions, env: &str, random: bool) -> Result<Vec<f32>, String> {
+            let o = serde_json::to_vec(&self.open_request(env, random)).unwrap();
+            self.values(s, Op::Open, &o)
+        }
+
+        fn step(
+            &mut self,
+            s: &mut Sessions,
+            shape: [u64; 2],
+            a: &[f32],
+        ) -> Result<Vec<f32>, String> {
+            self.values(s, Op::Step, &encode_f32(&shape, a))
+        }
+    }
+
+    fn topic() -> Topic {
+        sim_topic("sim-t").unwrap()
+    }
+
+    /// A sim actor's sessions, its agent session registered with `gate` as the coordinator does.
+    fn sessions(gate: &Gate, key: Secret) -> (Sessions, mpsc::Sender<Job>) {
+        let agent = AgentSession::new("sim-t", Some(key));
+        let register = Topic::new("hdmi/coord/register").unwrap();
+        let (sealed, pending) = agent.seal_registration(&register, &());
+        gate.open::<()>(&register, Audience::Registering, &sealed).unwrap();
+        agent.establish(pending, gate.register("sim-t", &sealed).as_deref());
+        let (tx, rx) = mpsc::channel::<Job>();
+        let abandoned_after = Duration::from_secs(3600);
+        let s =
+            Sessions { envs: Default::default(), abandoned_after, jobs: rx, agent, topic: topic() };
+        (s, tx)
+    }
+
+    #[test]
+    fn sessions_open_step_close_and_name_bad_requests() {
+        let key = Secret::random().unwrap();
+        let gate = Gate::new(Some(key.clone()), None);
+        let (mut sessions, tx) = sessions(&gate, key);
+        let s = &mut sessions;
+        let (mut c7, mut c8) = (Asker::new(&gate, "c1", 7), Asker::new(&gate, "c1", 8));
+        let e = c7.step(s, [2, 2], &[0.0; 4]).unwrap_err();
+        assert!(e.contains("no session 7"), "{e}");
         let maze = EnvDims::of("maze2d-umaze");
-        let fixed = unframe(&topic, &sessions.answer(&open(7, false))).unwrap();
+        let fixed = c7.open(s, "maze2d-umaze", false).unwrap();
         assert_eq!(fixed.len(), 2 * maze.open_width());
         // umaze's fixed goal is cell (1, 1); the first observation is where the env was reset.
         let goal = CompiledMaze::by_name("maze2d-umaze").unwrap().maze.goal_xy();
         assert_eq!(&fixed[4..6], &[goal[0] as f32, goal[1] as f32]);
         let first = VecEnv::new(&CompiledMaze::by_name("maze2d-umaze").unwrap(), 2, 1).observations;
         assert_eq!(&fixed[..4], &first[..4]);
-        let random = unframe(&topic, &sessions.answer(&open(8, true))).unwrap();
+        let random = c8.open(s, "maze2d-umaze", true).unwrap();
         assert_ne!(&random[4..6], &fixed[4..6], "a random target differs from the fixed goal");
-        let out = unframe(&topic, &sessions.answer(&step(7, [2, 2], &[0.5, 0.0, 0.0, -0.5])));
-        assert_eq!(out.unwrap().len(), 2 * maze.step_width());
-        let e = unframe(&topic, &sessions.answer(&step(7, [3, 2], &[0.0; 6]))).unwrap_err();
-        assert!(e.to_string().contains("the session needs [2, 2]"), "{e}");
+        let out = c7.step(s, [2, 2], &[0.5, 0.0, 0.0, -0.5]).unwrap();
+        assert_eq!(out.len(), 2 * maze.step_width());
+        let e = c7.step(s, [3, 2], &[0.0; 6]).unwrap_err();
+        assert!(e.contains("the session needs [2, 2]"), "{e}");
         // A locomotion body: its own sizes, no target, and terminations flagged.
-        let hopper = OpenRequest {
-            env: "hopper".into(),
-            ..serde_json::from_slice(&open(6, false)[1..]).unwrap()
-        };
-        let req = |o: &OpenRequest| Op::Open.request(serde_json::to_vec(o).unwrap());
+        let mut c6 = Asker::new(&gate, "c1", 6);
         let dims = EnvDims::of("hopper");
-        let first = unframe(&topic, &sessions.answer(&req(&hopper))).unwrap();
+        let first = c6.open(s, "hopper", false).unwrap();
         assert_eq!((first.len(), dims.target), (2 * 11, 0));
         // The state op: each env's qpos (x included) and qvel, those of a local env of the seed.
-        let state_of = |id: u64| {
-            [vec![3u8], id.to_le_bytes().to_vec(), (id * 10).to_le_bytes().to_vec()].concat()
-        };
-        let states = unframe(&topic, &sessions.answer(&state_of(6))).unwrap();
+        let states = c6.values(s, Op::State, &[]).unwrap();
         assert_eq!(states.len(), 2 * dims.state);
         let local = VecEnv::locomotion(&CompiledBody::load(Body::Hopper).unwrap(), 2, 1, 1);
         let e0 = &local.envs()[0];
         let expected: Vec<f32> = e0.qpos().iter().chain(e0.qvel()).map(|&v| v as f32).collect();
         assert_eq!(&states[..dims.state], &expected[..]);
         assert_eq!(&states[1..6], &first[..5], "qpos without x is the observation's head");
-        let e = unframe(&topic, &sessions.answer(&state_of(7))).unwrap_err();
-        assert!(e.to_string().contains("the state op is for locomotion sessions"), "{e}");
+        let e = c7.values(s, Op::State, &[]).unwrap_err();
+        assert!(e.contains("the state op is for locomotion sessions"), "{e}");
         let mut ended = false;
         for _ in 0..200 {
-            let out = unframe(
-                &topic,
-                &sessions.answer(&step(6, [2, 3], &[1.0, -1.0, 1.0, 1.0, -1.0, 1.0])),
-            )
-            .unwrap();
+            let out = c6.step(s, [2, 3], &[1.0, -1.0, 1.0, 1.0, -1.0, 1.0]).unwrap();
             assert_eq!(out.len(), 2 * dims.step_width());
             let row = &out[..dims.step_width()];
             if row[12] == 1.0 {
@@ -424,103 +525,107 @@ mod tests {
         assert!(ended, "the hopper falls within 200 steps of bang-bang actions");
         // Snapshot and restore: the restored envs step on exactly as from the snapshot, resets
         // (their noise) included.
-        let op = |op: u8, id: u64, body: &[u8]| {
-            [vec![op], id.to_le_bytes().to_vec(), (id * 10).to_le_bytes().to_vec(), body.to_vec()]
-                .concat()
-        };
-        let snap = sessions.answer(&op(4, 6, &[]));
-        assert_eq!(snap[0], 0, "{}", String::from_utf8_lossy(&snap));
-        let snapshots: Vec<EnvSnapshot> = serde_json::from_slice(&snap[1..]).unwrap();
+        let snap = c6.ask(s, Op::Snapshot, &[]).unwrap();
+        let snapshots: Vec<EnvSnapshot> = serde_json::from_slice(&snap).unwrap();
         assert_eq!(snapshots.len(), 2);
-        let play = |sessions: &mut Sessions| {
+        let play = |c6: &mut Asker, s: &mut Sessions| {
             (0..120)
                 .map(|t| {
                     let a: Vec<f32> =
                         (0..6).map(|k| (((t * 7 + k) % 5) as f32) / 2.0 - 1.0).collect();
-                    unframe(&topic, &sessions.answer(&step(6, [2, 3], &a))).unwrap()
+                    c6.step(s, [2, 3], &a).unwrap()
                 })
                 .collect::<Vec<_>>()
         };
-        let first = play(&mut sessions);
+        let first = play(&mut c6, s);
         assert!(
             first.iter().any(|row| row[12] == 1.0),
             "an episode ends (and resets) in the replay"
         );
-        let restored = unframe(&topic, &sessions.answer(&op(5, 6, &snap[1..]))).unwrap();
+        let restored = c6.values(s, Op::Restore, &snap).unwrap();
         assert_eq!(restored.len(), 2 * 11);
-        assert_eq!(play(&mut sessions), first, "the restored envs step as from the snapshot");
-        let e = unframe(&topic, &sessions.answer(&op(5, 6, b"[]"))).unwrap_err();
-        assert!(e.to_string().contains("0 snapshots for a session of 2 envs"), "{e}");
-        let e = unframe(&topic, &sessions.answer(&op(5, 6, b"{"))).unwrap_err();
-        assert!(e.to_string().contains("malformed snapshots"), "{e}");
-        let e = unframe(&topic, &sessions.answer(&op(4, 7, &[]))).unwrap_err();
-        assert!(e.to_string().contains("the snapshot op is for locomotion sessions"), "{e}");
-        let e = unframe(&topic, &sessions.answer(&step(6, [2, 2], &[0.0; 4]))).unwrap_err();
-        assert!(e.to_string().contains("the session needs [2, 3]"), "{e}");
-        let targets = OpenRequest { random_targets: true, ..hopper.clone() };
-        let e = unframe(&topic, &sessions.answer(&req(&targets))).unwrap_err();
-        assert!(e.to_string().contains("random_targets is for Maze2D maps"), "{e}");
-        let close6 =
-            [vec![2u8], 6u64.to_le_bytes().to_vec(), 60u64.to_le_bytes().to_vec()].concat();
-        assert!(unframe(&topic, &sessions.answer(&close6)).is_ok());
+        assert_eq!(play(&mut c6, s), first, "the restored envs step as from the snapshot");
+        let e = c6.values(s, Op::Restore, b"[]").unwrap_err();
+        assert!(e.contains("0 snapshots for a session of 2 envs"), "{e}");
+        let e = c6.values(s, Op::Restore, b"{").unwrap_err();
+        assert!(e.contains("malformed snapshots"), "{e}");
+        let e = c7.ask(s, Op::Snapshot, &[]).unwrap_err();
+        assert!(e.contains("the snapshot op is for locomotion sessions"), "{e}");
+        let e = c6.step(s, [2, 2], &[0.0; 4]).unwrap_err();
+        assert!(e.contains("the session needs [2, 3]"), "{e}");
+        let mut c5 = Asker::new(&gate, "c1", 5);
+        let e = c5.open(s, "hopper", true).unwrap_err();
+        assert!(e.contains("random_targets is for Maze2D maps"), "{e}");
+        assert!(c6.ask(s, Op::Close, &[]).is_ok());
         // A batch or a thread count past what a host can hold is refused, naming the bound.
-        let huge = OpenRequest {
-            batch: MAX_BATCH + 1,
-            ..serde_json::from_slice(&open(9, false)[1..]).unwrap()
-        };
-        let e = unframe(
-            &topic,
-            &sessions.answer(&Op::Open.request(serde_json::to_vec(&huge).unwrap())),
-        );
-        assert!(e.unwrap_err().to_string().contains("is not in 1..=4096"));
+        let mut c9 = Asker::new(&gate, "c1", 9);
+        let huge = OpenRequest { batch: MAX_BATCH + 1, ..c9.open_request("maze2d-umaze", false) };
+        let e = c9.values(s, Op::Open, &serde_json::to_vec(&huge).unwrap()).unwrap_err();
+        assert!(e.contains("is not in 1..=4096"), "{e}");
         let busy = OpenRequest { batch: 1, threads: 100_000, ..huge };
-        let e = unframe(
-            &topic,
-            &sessions.answer(&Op::Open.request(serde_json::to_vec(&busy).unwrap())),
-        );
-        assert!(e.unwrap_err().to_string().contains("threads 100000 is more than"));
-        // Another client, without the key: it cannot step, replace or close the session, and it
-        // learns nothing from the error that an unknown id would not tell it.
-        let e = unframe(&topic, &sessions.answer(&step_with(7, 71, [2, 2], &[0.0; 4])));
-        assert_eq!(
-            e.unwrap_err().to_string(),
-            unframe(&topic, &sessions.answer(&step(5, [2, 2], &[0.0; 4])))
-                .unwrap_err()
-                .to_string()
-                .replace("session 5", "session 7")
-        );
-        let intruder =
-            OpenRequest { key: 1, ..serde_json::from_slice(&open(7, false)[1..]).unwrap() };
-        let e = unframe(
-            &topic,
-            &sessions.answer(&Op::Open.request(serde_json::to_vec(&intruder).unwrap())),
-        );
-        assert!(e.unwrap_err().to_string().contains("session 7 is held by another client"));
-        // Once unused for long enough, its client is presumed gone: a retry may take it over.
-        sessions.abandoned_after = Duration::ZERO;
-        let retry = OpenRequest { key: 70, ..intruder.clone() };
-        assert!(unframe(&topic, &sessions.answer(&req(&intruder))).is_ok());
-        assert!(unframe(&topic, &sessions.answer(&req(&retry))).is_ok());
-        sessions.abandoned_after = Duration::from_secs(3600);
-        let mut close = vec![2u8];
-        close.extend(7u64.to_le_bytes());
-        close.extend(71u64.to_le_bytes());
-        assert!(unframe(&topic, &sessions.answer(&close)).is_err());
-        assert_eq!(sessions.envs.len(), 2);
-        let mut close = vec![2u8];
-        close.extend(7u64.to_le_bytes());
-        close.extend(70u64.to_le_bytes());
-        assert!(unframe(&topic, &sessions.answer(&close)).unwrap().is_empty());
-        assert_eq!(sessions.envs.keys().copied().collect::<Vec<_>>(), [8]);
+        let e = c9.values(s, Op::Open, &serde_json::to_vec(&busy).unwrap()).unwrap_err();
+        assert!(e.contains("threads 100000 is more than"), "{e}");
+
+        // Another client, with its own ticket or none: it cannot step, replace or close the
+        // session, and learns nothing from the error that an unknown id would not tell it.
+        let mut other = Asker::new(&gate, "c2", 7);
+        let e = other.step(s, [2, 2], &[0.0; 4]).unwrap_err();
+        assert!(e.contains("not made with this session's ticket"), "{e}");
+        assert!(e.contains("no session 7 with this key"), "{e}");
+        let e = other.open(s, "maze2d-umaze", false).unwrap_err();
+        assert!(e.contains("session 7 is held by another client"), "{e}");
+        let mut forger =
+            Asker { key: Some(Secret::random().unwrap()), ..Asker::new(&gate, "c1", 7) };
+        let e = forger.open(s, "maze2d-umaze", false).unwrap_err();
+        assert!(e.contains("no valid ticket for the sim sessions of c1"), "{e}");
+        let mut keyless = Asker { key: None, ..Asker::new(&gate, "c1", 7) };
+        assert!(keyless.step(s, [2, 2], &[0.0; 4]).unwrap_err().contains("no session 7"));
+        // A request taken once: its replay (by whoever saw it go by) is refused, and an answer
+        // is taken only for the request it answers.
+        let replayed = c7.request(Op::Step, &encode_f32(&[2, 2], &[0.0; 4]));
+        assert!(c7.read(&s.answer(&replayed)).is_ok());
+        let e = c7.read(&s.answer(&replayed)).unwrap_err();
+        assert!(e.contains("seen before (a replay)"), "{e}");
+        let stale_answer = s.answer(&c7.request(Op::Step, &encode_f32(&[2, 2], &[0.0; 4])));
+        c7.seq += 1;
+        let e = c7.read(&stale_answer).unwrap_err();
+        assert!(e.contains("not made with this session's ticket"), "{e}");
+        // An open made long ago (or far ahead) is refused.
+        let mut late = Asker::new(&gate, "c1", 11);
+        late.seq -= 2 * OPEN_WINDOW_MS;
+        assert!(late.open(s, "maze2d-umaze", false).unwrap_err().contains("a minute old"));
+        // Once unused for long enough, its client is presumed gone: another may take it over.
+        s.abandoned_after = Duration::ZERO;
+        assert!(other.open(s, "maze2d-umaze", false).is_ok());
+        s.abandoned_after = Duration::from_secs(3600);
+        assert!(c7.ask(s, Op::Close, &[]).is_err(), "the session is the other client's now");
+        assert_eq!(s.envs.len(), 2);
+        assert!(other.ask(s, Op::Close, &[]).unwrap().is_empty());
+        assert_eq!(s.envs.keys().copied().collect::<Vec<_>>(), [8]);
         // Zenoh-side requests are answered when the server thread is idle.
         let (rtx, rrx) = mpsc::channel();
         tx.send((vec![9], rtx)).unwrap();
-        assert_eq!(sessions.drain(), 1);
-        assert!(
-            unframe(&topic, &rrx.recv().unwrap()).unwrap_err().to_string().contains("unknown op")
-        );
-        assert_eq!(sessions.drain(), 0);
+        assert_eq!(s.drain(), 1);
+        let e = c8.read(&rrx.recv().unwrap()).unwrap_err();
+        assert!(e.contains("unknown op"), "{e}");
+        assert_eq!(s.drain(), 0);
         drop(tx);
-        assert_eq!(sessions.drain(), 0);
+        assert_eq!(s.drain(), 0);
+    }
+
+    /// Without tickets (an insecure coordinator), every client's requests are taken.
+    #[test]
+    fn an_agent_without_a_session_key_serves_keyless_clients() {
+        let (tx, rx) = mpsc::channel::<Job>();
+        drop(tx);
+        let agent = AgentSession::new("sim-t", None);
+        let abandoned_after = Duration::from_secs(3600);
+        let mut s =
+            Sessions { envs: Default::default(), abandoned_after, jobs: rx, agent, topic: topic() };
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap();
+        let mut c =
+            Asker { key: None, client: "bench".into(), session: 1, seq: now.as_millis() as u64 };
+        assert_eq!(c.open(&mut s, "maze2d-umaze", false).unwrap().len(), 2 * 6);
+        assert_eq!(c.step(&mut s, [2, 2], &[0.0; 4]).unwrap().len(), 2 * 11);
     }
 }

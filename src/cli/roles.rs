@@ -10,7 +10,7 @@ use clap::Args;
 use hdmi_coordinator::launcher::AgentSecurity;
 use hdmi_coordinator::{CoordinatorOptions, Durability, RetryPolicy, RunRoot};
 use hdmi_shared::agent::{AgentOptions, run_agent};
-use hdmi_shared::auth::{AGENT_KEY_FILE, Secret};
+use hdmi_shared::auth::{AGENT_KEY_FILE, AgentSession, Secret};
 use hdmi_shared::runtime::{AgentInfo, Role};
 use hdmi_shared::transport::{Endpoint, LinkSecurity};
 
@@ -247,15 +247,17 @@ pub fn agent(role: Role, args: AgentArgs) -> Result<()> {
     };
     let info = AgentInfo::current(args.id, role, executor.kinds(), args.slots);
     let agent_key = args.agent_key_file.as_deref().map(Secret::load).transpose()?;
+    let session = AgentSession::new(&info.id, agent_key);
     runtime()?.block_on(async move {
-        // A sim actor also serves batched env steps (iceoryx2 on this host, zenoh elsewhere).
+        // A sim actor also serves batched env steps (iceoryx2 on this host, zenoh elsewhere) to
+        // the holders of its session's tickets.
         let _steps = match role {
             Role::SimActor => {
-                Some(hdmi_sim::remote::serve_steps(&coordinator, &security, &info.id).await?)
+                Some(hdmi_sim::remote::serve_steps(&coordinator, &security, session.clone()).await?)
             }
             Role::Worker => None,
         };
-        let opts = AgentOptions { coordinator, security, info, agent_key };
+        let opts = AgentOptions { coordinator, security, info, session };
         run_agent(opts, executor, shutdown_signal()).await
     })?;
     Ok(())

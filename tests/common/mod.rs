@@ -395,3 +395,44 @@ pub fn http_get(addr: &str, path: &str, token: Option<&str>) -> (u16, String) {
     let body = text.split_once("\r\n\r\n").map(|(_, b)| b.to_owned()).unwrap_or_default();
     (code, body)
 }
+
+/// This process registered as agent `id` of the coordinator at `bus`'s other end, with the
+/// cluster's agent key, as `hdmi worker` registers (it runs nothing).
+pub async fn join_as_agent(
+    bus: &hdmi_shared::transport::Bus,
+    agent_key: &Path,
+    id: &str,
+) -> std::sync::Arc<hdmi_shared::auth::AgentSession> {
+    use hdmi_shared::runtime::{AgentInfo, REGISTER, Registered, Registration, Role, topic};
+    let key = hdmi_shared::auth::Secret::load(agent_key).unwrap();
+    let session = hdmi_shared::auth::AgentSession::new(id, Some(key));
+    let info = AgentInfo::current(Some(id.into()), Role::Worker, vec!["nothing".into()], 1);
+    let (sealed, pending) =
+        session.seal_registration(&topic(REGISTER), &Registration { info, running: vec![] });
+    let reply = bus.request_bytes(&topic(REGISTER), sealed, Duration::from_secs(10)).await.unwrap();
+    let registered: Registered = serde_json::from_slice(&reply).unwrap();
+    session.establish(pending, registered.session.as_deref());
+    session
+}
+
+/// Our ticket for sessions on the sim actor `sim`, from the coordinator's list of live agents
+/// (waiting up to 20 s for the sim actor to be listed).
+pub async fn sim_ticket(
+    bus: &hdmi_shared::transport::Bus,
+    session: &std::sync::Arc<hdmi_shared::auth::AgentSession>,
+    sim: &str,
+) -> String {
+    use hdmi_shared::runtime::{AGENTS, LiveAgent, topic};
+    let me = hdmi_shared::auth::Identity::Agent(session.clone());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let live: Vec<LiveAgent> =
+            me.request(bus, &topic(AGENTS), &(), Duration::from_secs(5)).await.unwrap();
+        if let Some(a) = live.iter().find(|a| a.info.id == sim) {
+            assert!(!a.ticket.is_empty(), "no ticket for {sim}'s sessions");
+            return a.ticket.clone();
+        }
+        assert!(Instant::now() < deadline, "{sim} is not listed: {live:?}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}

@@ -35,9 +35,8 @@ use hdmi_shared::task::{DatasetSummary, TaskError, names};
 use serde::{Deserialize, Serialize};
 
 use crate::error::invalid;
-use crate::sac::task::{
-    EVALUATIONS_FILE, Evaluation, OpenAt, SacSummary, open_session, policy_dir,
-};
+use crate::evaluate::{OpenAt, open_session};
+use crate::sac::task::{EVALUATIONS_FILE, Evaluation, SacSummary, policy_dir};
 use crate::sac::{ReplayBuffer, Sac};
 
 /// The `d4rl` task's spec (a job's `[d4rl]` section, one task per recipe).
@@ -253,7 +252,7 @@ fn collect(
         batch: spec.envs,
         seed: spec.seed,
     };
-    let (mut envs, opened) = open_session(ctx, &sim, spec.env, at)?;
+    let (mut envs, opened) = open_session(ctx, &sim, spec.env.name(), at, false)?;
     let (body, n, target) = (spec.env, spec.envs, spec.transitions as usize);
     let (o, a) = (body.obs_dim(), body.act_dim());
     let (nq, _, _) = body.model_dims();

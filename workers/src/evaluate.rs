@@ -24,8 +24,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use hdmi_shared::agent::TaskContext;
-use hdmi_shared::runtime::{AGENTS, AgentInfo, Assignment, Role, topic};
-use hdmi_shared::sim::{OpenRequest, SimClient};
+use hdmi_shared::runtime::{AGENTS, Assignment, LiveAgent, Role, topic};
+use hdmi_shared::sim::{OpenRequest, Opened, SimClient};
 use hdmi_shared::task::{TaskError, names};
 use hdmi_shared::transport::Route;
 use serde::{Deserialize, Serialize};
@@ -321,18 +321,18 @@ fn load<L: Learner>(dir: &Path, weights: Weights) -> Result<Loaded<L>, TaskError
 }
 
 /// A live sim actor for `task` (its id picks one of several), waiting up to 30 s for one.
-pub(crate) fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInfo, TaskError> {
+pub(crate) fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<LiveAgent, TaskError> {
     let (bus, rt) = ctx.bus();
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
-        let agents: Vec<AgentInfo> = rt
+        let agents: Vec<LiveAgent> = rt
             .block_on(ctx.identity().request(bus, &topic(AGENTS), &(), Duration::from_secs(5)))
             .map_err(|e| {
                 TaskError::Failed(format!("asking the coordinator for sim actors: {e}"))
             })?;
-        let mut sims: Vec<AgentInfo> =
-            agents.into_iter().filter(|a| a.role == Role::SimActor).collect();
-        sims.sort_by(|a, b| a.id.cmp(&b.id));
+        let mut sims: Vec<LiveAgent> =
+            agents.into_iter().filter(|a| a.info.role == Role::SimActor).collect();
+        sims.sort_by(|a, b| a.info.id.cmp(&b.info.id));
         if !sims.is_empty() {
             let i = (task.task_id as usize) % sims.len();
             return Ok(sims.swap_remove(i));
@@ -342,6 +342,39 @@ pub(crate) fn sim_actor(task: &Assignment, ctx: &TaskContext) -> Result<AgentInf
         }
         std::thread::sleep(Duration::from_millis(500));
     }
+}
+
+/// A session on a sim actor: its name, envs and seed.
+pub(crate) struct OpenAt {
+    pub session: u64,
+    pub batch: usize,
+    pub seed: u64,
+}
+
+/// Opens a session of `at.batch` envs of `env` on `sim`'s step service (iceoryx2 when it runs on
+/// this host, zenoh otherwise), with this agent's ticket for its sessions there.
+pub(crate) fn open_session(
+    ctx: &TaskContext,
+    sim: &LiveAgent,
+    env: &str,
+    at: OpenAt,
+    random_targets: bool,
+) -> Result<(SimClient, Opened), TaskError> {
+    let (bus, rt) = ctx.bus();
+    let request = OpenRequest {
+        session: at.session,
+        client: ctx.agent().to_owned(),
+        env: env.to_owned(),
+        batch: at.batch,
+        seed: at.seed,
+        threads: 1,
+        random_targets,
+    };
+    let route = Route::for_peer(&sim.info.host);
+    SimClient::open(route, &sim.info.id, Some((bus.clone(), rt.clone())), &request, &sim.ticket)
+        .map_err(|e| {
+            TaskError::Failed(format!("opening a session on sim actor {}: {e}", sim.info.id))
+        })
 }
 
 /// One batch of whole episodes and how it ran.
@@ -365,21 +398,16 @@ fn run_episodes(
     seed: u64,
     stage: &str,
 ) -> Result<Episodes, TaskError> {
-    let sim = sim_actor(task, ctx)?;
-    let route = Route::for_peer(&sim.host);
-    let (bus, rt) = ctx.bus();
-    let open = OpenRequest {
+    let live = sim_actor(task, ctx)?;
+    let at = OpenAt {
         session: hdmi_shared::sim::task_session(task.task_id, task.attempt, 0),
-        key: rand::random(),
-        env: spec.env.clone(),
         batch: spec.episodes,
         seed,
-        threads: 1,
-        random_targets: spec.protocol == Protocol::Multi2d,
     };
-    let (mut client, opened) =
-        SimClient::open(route, &sim.id, Some((bus.clone(), rt.clone())), &open)
-            .map_err(|e| err(format!("opening a session on sim actor {}: {e}", sim.id)))?;
+    let random_targets = spec.protocol == Protocol::Multi2d;
+    let (mut client, opened) = open_session(ctx, &live, &spec.env, at, random_targets)?;
+    let sim = &live.info;
+    let route = Route::for_peer(&sim.host);
     let b = spec.episodes;
     let obs_dim = client.dims().obs;
     policy.reset(&opened.observations, &opened.targets).map_err(err)?;
@@ -470,7 +498,7 @@ fn run_episodes(
         reached_goal,
         aims,
         tracking,
-        sim_actor: sim.id,
+        sim_actor: sim.id.clone(),
         route,
     })
 }

@@ -560,6 +560,50 @@ impl Bus {
         }
     }
 
+    /// [`Bus::request_bytes`] to a service that anyone allowed to serve its topic could answer
+    /// too (an agent's own): the query goes to every queryable of `topic`, and the first reply
+    /// that `genuine` accepts is the answer. Without one, the first reply (its error, most
+    /// likely) or [`TransportError::NoReply`].
+    pub async fn request_bytes_genuine(
+        &self,
+        topic: &Topic,
+        payload: Vec<u8>,
+        timeout: Duration,
+        genuine: impl Fn(&[u8]) -> bool,
+    ) -> Result<Vec<u8>> {
+        count(&SENT, payload.len());
+        let replies = self
+            .session
+            .get(topic.as_str())
+            .payload(payload)
+            .target(zenoh::query::QueryTarget::All)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(timeout)
+            .await
+            .map_err(|e| backend(topic, e))?;
+        let mut first = None;
+        while let Ok(reply) = replies.recv_async().await {
+            let answer = match reply.result() {
+                Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+                Err(e) => Err(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
+            };
+            if let Ok(bytes) = &answer {
+                count(&RECEIVED, bytes.len());
+                if genuine(bytes) {
+                    return Ok(bytes.clone());
+                }
+            }
+            first.get_or_insert(answer);
+        }
+        match first {
+            Some(Ok(bytes)) => Ok(bytes),
+            Some(Err(message)) if !message.contains("Timeout") => {
+                Err(TransportError::Remote { topic: topic.to_string(), message })
+            }
+            _ => Err(TransportError::NoReply { topic: topic.to_string(), timeout }),
+        }
+    }
+
     /// Serves requests on `topic` with `handler` until the returned [`Service`] is dropped. The
     /// handler's `Err(message)` reaches the requester as [`TransportError::Remote`]; requests
     /// that do not decode are answered with an error naming the problem.

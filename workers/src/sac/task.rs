@@ -21,14 +21,14 @@ use std::time::Instant;
 use hdmi_shared::agent::TaskContext;
 use hdmi_shared::body::Body;
 use hdmi_shared::runtime::Assignment;
-use hdmi_shared::sim::{EnvSnapshot, OpenRequest, SimClient, task_session};
+use hdmi_shared::sim::{EnvSnapshot, SimClient, task_session};
 use hdmi_shared::task::TaskError;
-use hdmi_shared::transport::Route;
 use serde::{Deserialize, Serialize};
 
 use super::online::{EpisodeStat, InFlight, Online, evaluate};
 use super::{ReplayBuffer, Sac, SacConfig};
 use crate::error::invalid;
+use crate::evaluate::{OpenAt, open_session};
 
 /// The checkpoints' folder inside the task's.
 const CHECKPOINTS: &str = "checkpoints";
@@ -185,7 +185,7 @@ pub fn run(task: &Assignment, ctx: &TaskContext, spec: &SacSpec) -> Result<SacSu
     let (obs_dim, act_dim) = (spec.env.obs_dim(), spec.env.act_dim());
     let sim = crate::evaluate::sim_actor(task, ctx)?;
     let open = |session: u64, batch: usize, seed: u64| {
-        open_session(ctx, &sim, spec.env, OpenAt { session, batch, seed })
+        open_session(ctx, &sim, spec.env.name(), OpenAt { session, batch, seed }, false)
     };
 
     let (mut online, mut envs, resumed_from, mut evaluations) = match newest_checkpoint(&task.out) {
@@ -203,7 +203,10 @@ pub fn run(task: &Assignment, ctx: &TaskContext, spec: &SacSpec) -> Result<SacSu
             let in_flight = if dir.join(ENVS_FILE).exists() {
                 let envs: EnvsFile = read_json(&dir, ENVS_FILE)?;
                 let restored = client.restore(&envs.snapshots).map_err(|e| {
-                    TaskError::Failed(format!("restoring the envs on sim actor {}: {e}", sim.id))
+                    TaskError::Failed(format!(
+                        "restoring the envs on sim actor {}: {e}",
+                        sim.info.id
+                    ))
                 })?;
                 if restored != envs.in_flight.obs {
                     return Err(TaskError::Failed(format!(
@@ -317,36 +320,6 @@ pub fn run(task: &Assignment, ctx: &TaskContext, spec: &SacSpec) -> Result<SacSu
         resumed_from,
         evaluations,
     })
-}
-
-/// A session on a sim actor: its name, envs and seed.
-pub(crate) struct OpenAt {
-    pub session: u64,
-    pub batch: usize,
-    pub seed: u64,
-}
-
-/// Opens a session of `body` envs on `sim`'s step service (iceoryx2 when it runs on this host,
-/// zenoh otherwise), with a fresh key.
-pub(crate) fn open_session(
-    ctx: &TaskContext,
-    sim: &hdmi_shared::runtime::AgentInfo,
-    body: Body,
-    at: OpenAt,
-) -> Result<(SimClient, hdmi_shared::sim::Opened), TaskError> {
-    let (bus, rt) = ctx.bus();
-    let request = OpenRequest {
-        session: at.session,
-        key: rand::random(),
-        env: body.name().to_owned(),
-        batch: at.batch,
-        seed: at.seed,
-        threads: 1,
-        random_targets: false,
-    };
-    let route = Route::for_peer(&sim.host);
-    SimClient::open(route, &sim.id, Some((bus.clone(), rt.clone())), &request)
-        .map_err(|e| TaskError::Failed(format!("opening a session on sim actor {}: {e}", sim.id)))
 }
 
 /// A JSON file of a checkpoint.
