@@ -441,5 +441,27 @@ fn main() {
             rate / in_process
         );
     }
+    // This coordinator issues no tickets, so its sessions carry zero tags. What a ticketed
+    // session adds to each step: its request and its answer each tagged by one side and checked
+    // by the other (four HMAC-SHA256s over the step's bytes), against the round trip above.
+    let key = hdmi_shared::auth::Secret::random().unwrap();
+    let topic = hdmi_shared::sim::sim_topic("bench-sim").unwrap();
+    let body = hdmi_shared::transport::bulk::encode_f32(&[batch as u64, 2], &actions);
+    let reply = hdmi_shared::sim::answer_ok(vec![0u8; batch * 11 * 4 + 24]);
+    let mut tags = Vec::with_capacity(steps);
+    for seq in 0..steps as u64 {
+        use hdmi_shared::sim::{Op, Request, answer, checked_answer};
+        let t = Instant::now();
+        let request = Op::Step.request(Some(&key), &topic, 1, seq, &body);
+        assert!(Request::parse(&request).unwrap().signed_with(Some(&key), &topic));
+        let answered = answer(Some(&key), &topic, 1, seq, reply.clone());
+        assert!(checked_answer(Some(&key), &topic, 1, seq, &answered).is_ok());
+        tags.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    let tags = median(tags);
+    println!(
+        "sim step tags, 64 envs: {tags:.1} µs per step, {:.3} of the iceoryx2 round trip",
+        tags / lines[0].1
+    );
     rt.block_on(bus.close()).ok();
 }

@@ -499,8 +499,8 @@ fn a_forged_liveliness_token_does_not_keep_a_dead_agent_alive() {
 #[test]
 fn an_impostor_sim_service_is_ignored_and_what_it_hears_is_useless() {
     use hdmi_shared::sim::{
-        Op, OpenRequest, Request, SimClient, answer, answer_ok, checked_answer, session_key,
-        sim_topic,
+        Op, OpenRequest, Request, SimClient, answer, answer_ok, checked_answer, sim_topic,
+        ticket_key,
     };
     use hdmi_shared::transport::Route;
     use hdmi_shared::transport::bulk::encode_f32;
@@ -559,7 +559,7 @@ fn an_impostor_sim_service_is_ignored_and_what_it_hears_is_useless() {
     }
     let heard: Vec<Vec<u8>> = heard.lock().unwrap().clone();
     assert!(heard.len() >= 6, "the impostor heard the open and the steps: {}", heard.len());
-    let secret = session_key(&ticket).unwrap().unwrap();
+    let secret = ticket_key(&ticket).unwrap().unwrap();
     for request in &heard {
         assert!(!String::from_utf8_lossy(request).contains(&ticket), "a request holds the ticket");
     }

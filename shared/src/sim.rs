@@ -329,9 +329,9 @@ pub fn answer_ok(payload: Vec<u8>) -> Vec<u8> {
     v
 }
 
-/// The key of `client`'s sessions on a sim actor: its ticket (hex, from the coordinator's list of
-/// sim actors), `None` for the empty ticket of an insecure coordinator.
-pub fn session_key(ticket: &str) -> Result<Option<Secret>> {
+/// The key of a client's sessions on a sim actor: its ticket (hex, from the coordinator's list of
+/// sim actors) as a key; `None` for the empty ticket of an insecure coordinator.
+pub fn ticket_key(ticket: &str) -> Result<Option<Secret>> {
     if ticket.is_empty() {
         return Ok(None);
     }
@@ -447,7 +447,7 @@ impl SimClient {
             link,
             topic,
             session: open.session,
-            key: session_key(ticket)?,
+            key: ticket_key(ticket)?,
             seq: std::cell::Cell::new(now_ms.saturating_sub(1)),
             batch: open.batch,
             dims,

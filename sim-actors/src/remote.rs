@@ -390,7 +390,7 @@ mod tests {
     impl Asker {
         fn new(gate: &Gate, client: &str, session: u64) -> Self {
             let ticket = gate.ticket("sim-t", TicketScope::SimSessions(client));
-            let key = hdmi_shared::sim::session_key(&ticket).unwrap();
+            let key = hdmi_shared::sim::ticket_key(&ticket).unwrap();
             let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap();
             Self { key, client: client.into(), session, seq: now.as_millis() as u64 }
         }
