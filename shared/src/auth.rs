@@ -255,7 +255,8 @@ pub struct Sealed {
     pub body: String,
 }
 
-fn now_ms() -> u64 {
+/// Unix time in ms: the clock that registrations, ticket proofs and sim opens are dated by.
+pub fn now_ms() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis() as u64)

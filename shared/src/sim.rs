@@ -184,12 +184,11 @@ impl Op {
         seq: u64,
         body: &[u8],
     ) -> Vec<u8> {
-        let (session, seq) = (session.to_le_bytes(), seq.to_le_bytes());
-        let tag = request_tag(key, topic, self as u8, &session, &seq, body);
+        let (op, n) = ([self as u8], numbers(session, seq));
+        let tag = key.map_or([0; 32], |k| k.tag(&request_parts(topic, &op, &n, body)));
         let mut v = Vec::with_capacity(REQUEST_HEAD + body.len());
         v.push(self as u8);
-        v.extend_from_slice(&session);
-        v.extend_from_slice(&seq);
+        v.extend_from_slice(&n);
         v.extend_from_slice(&tag);
         v.extend_from_slice(body);
         v
@@ -208,17 +207,14 @@ impl Op {
     }
 }
 
-fn request_tag(
-    key: Option<&Secret>,
-    topic: &Topic,
-    op: u8,
-    session: &[u8],
-    seq: &[u8],
-    body: &[u8],
-) -> [u8; 32] {
-    key.map_or([0; 32], |k| {
-        k.tag(&[b"sim-request", topic.as_str().as_bytes(), &[op], session, seq, body])
-    })
+/// What a request's tag covers.
+fn request_parts<'a>(
+    topic: &'a Topic,
+    op: &'a [u8; 1],
+    numbers: &'a [u8; 16],
+    body: &'a [u8],
+) -> [&'a [u8]; 5] {
+    [b"sim-request", topic.as_str().as_bytes(), op, numbers, body]
 }
 
 /// A request as the sim actor reads it.
@@ -248,16 +244,8 @@ impl<'a> Request<'a> {
     /// Whether its tag is `key`'s (any tag, without a key).
     pub fn signed_with(&self, key: Option<&Secret>, topic: &Topic) -> bool {
         let Some(key) = key else { return true };
-        let (session, seq) = (self.session.to_le_bytes(), self.seq.to_le_bytes());
-        let parts: [&[u8]; 6] = [
-            b"sim-request",
-            topic.as_str().as_bytes(),
-            &[self.op as u8],
-            &session,
-            &seq,
-            self.body,
-        ];
-        key.check_tag(&parts, self.tag)
+        let (op, n) = ([self.op as u8], numbers(self.session, self.seq));
+        key.check_tag(&request_parts(topic, &op, &n, self.body), self.tag)
     }
 }
 
@@ -265,6 +253,7 @@ fn answer_parts<'a>(topic: &'a Topic, numbers: &'a [u8; 16], status: &'a [u8]) -
     [b"sim-answer", topic.as_str().as_bytes(), numbers, status]
 }
 
+/// A session and a request number as they travel (LE).
 fn numbers(session: u64, seq: u64) -> [u8; 16] {
     let mut v = [0u8; 16];
     v[..8].copy_from_slice(&session.to_le_bytes());
@@ -440,15 +429,12 @@ impl SimClient {
         };
         let dims = EnvDims::of(&open.env);
         // An open's number is our clock: the sim actor refuses old ones.
-        let now_ms = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_millis() as u64);
         let c = Self {
             link,
             topic,
             session: open.session,
             key: ticket_key(ticket)?,
-            seq: std::cell::Cell::new(now_ms.saturating_sub(1)),
+            seq: std::cell::Cell::new(crate::auth::now_ms().saturating_sub(1)),
             batch: open.batch,
             dims,
             timeout: Duration::from_secs(10),

@@ -241,10 +241,7 @@ impl Sessions {
 
     /// Opens `open`'s envs (its request number `seq`, its key `key`); the answer's status.
     fn create(&mut self, open: &OpenRequest, seq: u64, key: Option<Secret>) -> Vec<u8> {
-        let now_ms = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_millis() as u64);
-        if now_ms.abs_diff(seq) > OPEN_WINDOW_MS {
+        if hdmi_shared::auth::now_ms().abs_diff(seq) > OPEN_WINDOW_MS {
             return answer_error(
                 "the open is more than a minute old (or ahead): a replay, or is the clock right?",
             );
@@ -391,8 +388,7 @@ mod tests {
         fn new(gate: &Gate, client: &str, session: u64) -> Self {
             let ticket = gate.ticket("sim-t", TicketScope::SimSessions(client));
             let key = hdmi_shared::sim::ticket_key(&ticket).unwrap();
-            let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap();
-            Self { key, client: client.into(), session, seq: now.as_millis() as u64 }
+            Self { key, client: client.into(), session, seq: hdmi_shared::auth::now_ms() }
         }
 
         fn open_request(&self, env: &str, random_targets: bool) -> OpenRequest {
@@ -458,6 +454,11 @@ mod tests {
         sim_topic("sim-t").unwrap()
     }
 
+    fn sessions_of(agent: Arc<AgentSession>, jobs: mpsc::Receiver<Job>) -> Sessions {
+        let abandoned_after = Duration::from_secs(3600);
+        Sessions { envs: Default::default(), abandoned_after, jobs, agent, topic: topic() }
+    }
+
     /// A sim actor's sessions, its agent session registered with `gate` as the coordinator does.
     fn sessions(gate: &Gate, key: Secret) -> (Sessions, mpsc::Sender<Job>) {
         let agent = AgentSession::new("sim-t", Some(key));
@@ -466,10 +467,7 @@ mod tests {
         gate.open::<()>(&register, Audience::Registering, &sealed).unwrap();
         agent.establish(pending, gate.register("sim-t", &sealed).as_deref());
         let (tx, rx) = mpsc::channel::<Job>();
-        let abandoned_after = Duration::from_secs(3600);
-        let s =
-            Sessions { envs: Default::default(), abandoned_after, jobs: rx, agent, topic: topic() };
-        (s, tx)
+        (sessions_of(agent, rx), tx)
     }
 
     #[test]
@@ -618,13 +616,9 @@ mod tests {
     fn an_agent_without_a_session_key_serves_keyless_clients() {
         let (tx, rx) = mpsc::channel::<Job>();
         drop(tx);
-        let agent = AgentSession::new("sim-t", None);
-        let abandoned_after = Duration::from_secs(3600);
-        let mut s =
-            Sessions { envs: Default::default(), abandoned_after, jobs: rx, agent, topic: topic() };
-        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap();
-        let mut c =
-            Asker { key: None, client: "bench".into(), session: 1, seq: now.as_millis() as u64 };
+        let mut s = sessions_of(AgentSession::new("sim-t", None), rx);
+        let seq = hdmi_shared::auth::now_ms();
+        let mut c = Asker { key: None, client: "bench".into(), session: 1, seq };
         assert_eq!(c.open(&mut s, "maze2d-umaze", false).unwrap().len(), 2 * 6);
         assert_eq!(c.step(&mut s, [2, 2], &[0.0; 4]).unwrap().len(), 2 * 11);
     }
