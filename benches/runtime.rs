@@ -92,6 +92,8 @@ fn serve_blob(zenoh: &str) {
     use hdmi_shared::transport::shm::{Reply, ShmServer};
     let rt =
         tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    // In the scope of the benchmark's coordinator, as the benchmark process is.
+    hdmi_shared::transport::shm::scope_to(&Endpoint::parse(zenoh).unwrap());
     let topic = Topic::new("hdmi/bench/blob").unwrap();
     let blob: std::sync::Arc<Vec<u8>> = std::sync::Arc::new(pattern(BLOB));
     let b = blob.clone();
@@ -149,6 +151,9 @@ fn main() {
     let grpc = format!("127.0.0.1:{}", free_port());
     let zenoh = format!("tcp/127.0.0.1:{}", free_port());
     let url = format!("http://{grpc}");
+    // This process talks to this coordinator's agents over iceoryx2 as they do (their services
+    // are scoped to their coordinator).
+    hdmi_shared::transport::shm::scope_to(&Endpoint::parse(&zenoh).unwrap());
     let _coordinator = spawn(
         // The file-transfer figures below fetch from a worker without a coordinator's ticket.
         &[

@@ -525,14 +525,41 @@ impl Bus {
             .map_err(|e| TransportError::Decode { topic: topic.to_string(), reason: e.to_string() })
     }
 
-    /// [`Bus::request`] with raw bytes both ways: the first reply.
+    /// [`Bus::request`] with raw bytes both ways: the first reply, routed and consolidated as
+    /// zenoh chooses. (Not [`Bus::request_bytes_genuine`] taking any reply: with every queryable
+    /// asked and no consolidation, a single 64 MiB reply timed out in the runtime benchmark.)
     pub async fn request_bytes(
         &self,
         topic: &Topic,
         payload: Vec<u8>,
         timeout: Duration,
     ) -> Result<Vec<u8>> {
-        self.request_bytes_genuine(topic, payload, timeout, |_| true).await
+        count(&SENT, payload.len());
+        let replies = self
+            .session
+            .get(topic.as_str())
+            .payload(payload)
+            .timeout(timeout)
+            .await
+            .map_err(|e| backend(topic, e))?;
+        let Ok(reply) = replies.recv_async().await else {
+            return Err(TransportError::NoReply { topic: topic.to_string(), timeout });
+        };
+        match reply.result() {
+            Ok(sample) => {
+                let bytes = sample.payload().to_bytes().into_owned();
+                count(&RECEIVED, bytes.len());
+                Ok(bytes)
+            }
+            Err(e) => {
+                let message = String::from_utf8_lossy(&e.payload().to_bytes()).into_owned();
+                if message.contains("Timeout") {
+                    Err(TransportError::NoReply { topic: topic.to_string(), timeout })
+                } else {
+                    Err(TransportError::Remote { topic: topic.to_string(), message })
+                }
+            }
+        }
     }
 
     /// [`Bus::request_bytes`] to a service that anyone allowed to serve its topic could answer
