@@ -4,7 +4,7 @@ use hdmi_coordinator::{ConfigError, JobPlan, Planner, TaskSpec};
 use hdmi_shared::body::{Body, Recipe, TIME_LIMIT};
 use hdmi_shared::task::{TaskKind, names};
 use hdmi_sim::role::{Dataset, DatasetSpec, Reference, ReferenceSpec};
-use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Split, model_inputs};
+use hdmi_workers::evaluate::{EvalSpec, PlannerSpec, Split, data_inputs, model_inputs};
 use hdmi_workers::hierarchy::{ExtractConfig, Extractor, store};
 use hdmi_workers::kinds::{
     Assemble, BcSpec, Cluster, Critic, D4rl, Evaluate, ExtractSpec, LevelSpec, OnlineSac,
@@ -259,7 +259,8 @@ fn plan_evaluation(
             PlannerSpec::Bc(_) => ("BC", "bc"),
         };
         // The trainers whose checkpoints the evaluation loads.
-        let deps: Vec<String> = model_inputs(planner).iter().map(|&n| n.to_owned()).collect();
+        let reads = model_inputs(planner).iter().chain(data_inputs(planner));
+        let deps: Vec<String> = reads.map(|&n| n.to_owned()).collect();
         match variant {
             None => (label.to_owned(), slug.to_owned(), planner.clone(), deps, false),
             Some(v) => {
@@ -279,7 +280,14 @@ fn plan_evaluation(
     if cfg.bc.is_some() {
         rows.push(row(&PlannerSpec::Bc(Default::default()), None));
     }
-    for (_, name, planner) in e.variants.all() {
+    for (path, name, planner) in e.variants.all() {
+        if let PlannerSpec::Hdmi(p) = &planner
+            && p.levels == Levels::DataGoals
+            && !locomotion
+        {
+            let why = "takes the data's subgoals toward the best return: reward maximizing only";
+            return Err(field(&format!("{path}.levels"), why));
+        }
         rows.push(row(&planner, Some(name)));
     }
     let mut report_deps: Vec<String> = tasks.iter().map(|t| t.name.clone()).collect();

@@ -560,6 +560,22 @@ fn a_locomotion_job_trains_on_its_d4rl_dataset_and_plans_reward_episodes() {
 }
 
 #[test]
+fn the_data_goals_row_reads_the_hierarchical_dataset_and_only_on_a_body() {
+    use hdmi_workers::planner::Levels;
+    let variant = "\n[evaluate.variants.hdmi.data]\nlevels = \"data_goals\"\n";
+    let p = plan(&parse(&hopper_job(variant), "t").unwrap()).unwrap();
+    let task = p.tasks.iter().find(|t| t.name == "evaluate-hdmi-data-reward-0").unwrap();
+    assert_eq!(task.deps, ["train-goal", "train-trajectory", "train-inverse", "assemble"]);
+    let spec: EvalSpec = serde_json::from_value(task.spec.clone()).unwrap();
+    let PlannerSpec::Hdmi(cfg) = &spec.planner else { panic!("{:?}", spec.planner) };
+    assert_eq!(cfg.levels, Levels::DataGoals);
+    // A goal-reaching job has no best return to take a sequence for.
+    let maze = format!("{}{variant}", umaze_laptop());
+    let e = plan(&parse(&maze, "t").unwrap()).unwrap_err();
+    assert_eq!(e.field, "evaluate.variants.hdmi.data.levels", "{e}");
+}
+
+#[test]
 fn a_locomotion_job_refuses_what_has_no_meaning_without_a_goal() {
     // The dataset must be one the job makes, named alone.
     let text = hopper_job("").replace("recipes = [\"medium\"]", "recipes = [\"expert\"]");

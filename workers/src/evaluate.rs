@@ -30,6 +30,7 @@ use hdmi_shared::task::{TaskError, names};
 use hdmi_shared::transport::Route;
 use serde::{Deserialize, Serialize};
 
+use crate::hierarchy::store;
 use crate::kinds::{CurvePoint, EvalSummary, Evaluate, ScoreMetric, TrainSummary};
 use crate::oracle::{MazeCells, OraclePlanner};
 use crate::planner::{
@@ -280,7 +281,12 @@ fn fetch(
 }
 
 /// The planner over the models in `dirs` (one checkpoint folder per [`model_inputs`] entry).
-fn load_policy(spec: &EvalSpec, dirs: &[PathBuf], seed: u64) -> Result<Box<dyn Policy>, TaskError> {
+fn load_policy(
+    task: &Assignment,
+    spec: &EvalSpec,
+    dirs: &[PathBuf],
+    seed: u64,
+) -> Result<Box<dyn Policy>, TaskError> {
     Ok(match (&spec.planner, dirs) {
         (PlannerSpec::Hdmi(cfg), inverse) if cfg.levels == Levels::Oracle => {
             let maze = MazeCells::parse(&spec.maze).map_err(err)?;
@@ -294,7 +300,11 @@ fn load_policy(spec: &EvalSpec, dirs: &[PathBuf], seed: u64) -> Result<Box<dyn P
             let goal = load::<LevelDiffuser>(goal, cfg.weights)?;
             let traj = load::<LevelDiffuser>(traj, cfg.weights)?;
             let inv = load::<InverseLearner>(inv, cfg.weights)?;
-            Box::new(HdmiPlanner::new(cfg.clone(), goal, traj, inv, seed).map_err(err)?)
+            let mut planner = HdmiPlanner::new(cfg.clone(), goal, traj, inv, seed).map_err(err)?;
+            if cfg.levels == Levels::DataGoals {
+                planner.follow_data_goals(&best_goal_sequence(task)?).map_err(err)?;
+            }
+            Box::new(planner)
         }
         (PlannerSpec::Flat(cfg) | PlannerSpec::Diffuser(cfg), [model]) => {
             let model = load::<Flat>(model, cfg.weights)?;
@@ -309,6 +319,29 @@ fn load_policy(spec: &EvalSpec, dirs: &[PathBuf], seed: u64) -> Result<Box<dyn P
             )));
         }
     })
+}
+
+/// The goal sequence with the highest return label in the task's hierarchical dataset (its
+/// `assemble` input), its real length (`levels = "data_goals"`).
+fn best_goal_sequence(task: &Assignment) -> Result<Vec<f32>, TaskError> {
+    let dir = &task.input(names::ASSEMBLE)?.out;
+    let (arrays, _) = store::read(dir, None).map_err(err)?;
+    let best = (0..arrays.goals())
+        .max_by(|&a, &b| arrays.goal_returns[a].total_cmp(&arrays.goal_returns[b]))
+        .ok_or_else(|| {
+            err(format!("{}: the hierarchical dataset has no goal sequence", dir.display()))
+        })?;
+    let len = (arrays.goal_lengths[best].max(0) as usize).min(arrays.goal_len);
+    Ok(arrays.goal_sequence(best)[..len * arrays.state_dim].to_vec())
+}
+
+/// The inputs besides the models that a planner reads: the hierarchical dataset, for the row
+/// that takes its subgoals from the data.
+pub fn data_inputs(planner: &PlannerSpec) -> &'static [&'static str] {
+    match planner {
+        PlannerSpec::Hdmi(p) if p.levels == Levels::DataGoals => &[names::ASSEMBLE],
+        _ => &[],
+    }
 }
 
 /// A checkpoint's networks with the `weights` asked for.
@@ -549,7 +582,7 @@ pub fn run(task: &Assignment, ctx: &TaskContext) -> Result<EvalSummary, TaskErro
         .iter()
         .map(|name| fetch(task, ctx, name, None))
         .collect::<Result<Vec<_>, _>>()?;
-    let mut policy = load_policy(&spec, &dirs, seed)?;
+    let mut policy = load_policy(task, &spec, &dirs, seed)?;
     let run = run_episodes(task, ctx, &spec, policy.as_mut(), seed, "")?;
     summarize(task, &spec, &run)
 }
@@ -659,7 +692,7 @@ fn follow(
                 };
                 dirs.push(dir);
             }
-            let mut policy = load_policy(spec, &dirs, seed)?;
+            let mut policy = load_policy(task, spec, &dirs, seed)?;
             let stage = format!("step {clock}: ");
             let run = run_episodes(task, ctx, spec, policy.as_mut(), seed, &stage)?;
             let scores: Vec<f64> = run.records.iter().map(|r| r.score).collect();

@@ -79,6 +79,12 @@ pub enum Levels {
     /// ([`crate::oracle`]): what the action rule makes of a route that is always right. Reads
     /// only the inverse dynamics.
     Oracle,
+    /// No goal level, reward maximizing: the subgoals are a goal sequence of the hierarchical
+    /// dataset (the evaluation takes the one with the highest return label), walked in order
+    /// from its second entry whatever the start, its last entry repeated once it runs out
+    /// ([`HdmiPlanner::follow_data_goals`]). What the trajectory level and the inverse dynamics
+    /// make of subgoals that a trajectory of the data did reach.
+    DataGoals,
 }
 
 impl Levels {
@@ -457,6 +463,9 @@ pub struct HdmiPlanner {
     goal_inpainted: bool,
     /// Reward maximizing: the envs were reset with no goals.
     reward: bool,
+    /// With `levels = "data_goals"`: the goal sequence its subgoals are taken from (normalized,
+    /// L × S).
+    data_goals: Vec<f32>,
     device: Device,
     s: i64,
     seed: u64,
@@ -522,12 +531,28 @@ impl HdmiPlanner {
             inverse_gap: gap.max(1),
             goal_inpainted,
             reward: false,
+            data_goals: Vec::new(),
             device,
             s,
             seed,
             noise: EnvNoise(Vec::new()),
             envs: Vec::new(),
         })
+    }
+
+    /// With `levels = "data_goals"`: takes the subgoals from `sequence` (L × S, the dataset's
+    /// units, starting at its trajectory's initial state).
+    pub fn follow_data_goals(&mut self, sequence: &[f32]) -> Result<()> {
+        let s = self.s as usize;
+        if self.cfg.levels != Levels::DataGoals {
+            return Err(invalid("levels", "a goal sequence from the data needs \"data_goals\""));
+        }
+        if sequence.len() < 2 * s || !sequence.len().is_multiple_of(s) {
+            let why = format!("has {} values: not two or more states of {s}", sequence.len());
+            return Err(invalid("data goal sequence", why));
+        }
+        self.data_goals = self.normalized(sequence);
+        Ok(())
     }
 
     fn normalized(&self, raw: &[f32]) -> Vec<f32> {
@@ -577,6 +602,9 @@ impl HdmiPlanner {
         if rows.is_empty() {
             return;
         }
+        if self.cfg.levels == Levels::DataGoals {
+            return self.take_data_goals(&rows);
+        }
         let constraints: Vec<Vec<(i64, Vec<f32>)>> = rows
             .iter()
             .map(|&r| {
@@ -612,6 +640,31 @@ impl HdmiPlanner {
             e.goal_age = 0;
             e.subgoal_due = None;
             e.trace.plans[0] += 1;
+        }
+    }
+
+    /// `levels = "data_goals"`: each row's subgoal plan is the data's sequence aligned with its
+    /// reached prefix, whose first entry stands for the data's entry at the subgoals reached
+    /// before the prefix began, so that the plan's entry after the prefix is the data's next one.
+    fn take_data_goals(&mut self, rows: &[usize]) {
+        let (n, s) = (self.goal.length as usize, self.s as usize);
+        let last = self.data_goals.len() / s - 1;
+        for &r in rows {
+            let e = &mut self.envs[r];
+            let at = (e.trace.reached.len() + 1).saturating_sub(e.reached.len());
+            e.goal_plan = (at..at + n)
+                .flat_map(|i| {
+                    let i = i.min(last);
+                    self.data_goals[i * s..(i + 1) * s].iter().copied()
+                })
+                .collect();
+            if e.trace.first_plan.is_empty() {
+                let mut raw = e.goal_plan.clone();
+                self.states.unnormalize(&mut raw);
+                e.trace.first_plan = raw.chunks_exact(s).map(|x| [x[0], x[1]]).collect();
+            }
+            e.goal_age = 0;
+            e.subgoal_due = None;
         }
     }
 
@@ -807,7 +860,15 @@ impl Policy for HdmiPlanner {
         if !self.reward && goals.len() != 2 * b {
             return Err(invalid("goals", format!("{} values for {b} envs", goals.len())));
         }
-        if self.reward == self.goal_inpainted {
+        if self.cfg.levels == Levels::DataGoals {
+            if !self.reward {
+                return Err(invalid("levels = \"data_goals\"", "is for reward maximizing"));
+            }
+            if self.data_goals.is_empty() {
+                let why = "has no goal sequence to follow (HdmiPlanner::follow_data_goals)";
+                return Err(invalid("levels = \"data_goals\"", why));
+            }
+        } else if self.reward == self.goal_inpainted {
             let why = if self.reward {
                 "was trained to end its sequences at a goal (condition.goal = true); reward \
                  maximizing gives none: train it with condition.goal = false"

@@ -611,6 +611,62 @@ fn without_a_goal_level_the_subgoal_is_the_goal() {
 }
 
 #[test]
+fn with_data_goals_the_subgoals_are_the_datas_sequence_walked_in_order() {
+    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = trained();
+    let cfg = HdmiPlannerConfig {
+        goal: LevelSampling { replan_every: 0, ..ddim() },
+        trajectory: LevelSampling { replan_every: 0, ..ddim() },
+        levels: Levels::DataGoals,
+        ..Default::default()
+    };
+    // Eight states, more than the goal level's N = 6: the window moves along the sequence.
+    let sequence = route(&[[0.2, 0.2], [2.6, 2.6]], 8);
+    let start = [0.5, 0.3, 0.1, -0.1];
+    let mut p = planner(dir.path(), cfg.clone());
+    let e = p.reset(&start, &[]).unwrap_err().to_string();
+    assert!(e.contains("no goal sequence"), "{e}");
+    p.follow_data_goals(&sequence).unwrap();
+    let e = p.reset(&start, &[2.5, 2.5]).unwrap_err().to_string();
+    assert!(e.contains("reward maximizing"), "{e}");
+    p.reset(&start, &[]).unwrap();
+    let mut obs = start.to_vec();
+    p.act(&obs).unwrap();
+    // Where the prefix began, after `reached` subgoals: a prefix holds up to 5 of them.
+    let fixed_from = |reached: usize| reached - reached % 5;
+    for reached in 0..9 {
+        let (goal_plan, traj_plan, fixed) = p.plans(0);
+        // The plan is the sequence aligned with the reached prefix (the start and the states
+        // reached, a new prefix from the state reached once 5 fill the N = 6 entries), its last
+        // entry repeated.
+        let first = fixed_from(reached);
+        let want: Vec<f32> =
+            (first..first + 6).flat_map(|i| route_state(&sequence, i.min(7))).collect();
+        assert_eq!(fixed, reached - first + 1, "after {reached}");
+        assert!(close(&goal_plan[fixed * S..], &want[fixed * S..], 1e-4), "after {reached}");
+        // The state plan ends at the data's next subgoal.
+        let m = traj_plan.len() / S;
+        let next = route_state(&sequence, (reached + 1).min(7));
+        assert!(close(&traj_plan[(m - 1) * S..], &next, 1e-4), "after {reached}");
+        // Run out the state plan's span: the subgoal counts as reached, and the next planned.
+        for _ in 1..m {
+            obs = traj_plan[(m - 1) * S..].to_vec();
+            p.act(&obs).unwrap();
+        }
+        assert_eq!(p.trace(0).reached.len(), reached + 1, "subgoals reached");
+    }
+    assert_eq!(p.trace(0).plans[0], 0, "the goal diffuser never ran");
+    // Any other row refuses a sequence.
+    let mut both = planner(dir.path(), HdmiPlannerConfig { levels: Levels::Both, ..cfg });
+    assert!(both.follow_data_goals(&sequence).is_err());
+}
+
+/// State `i` of a sequence of states of `S` values.
+fn route_state(sequence: &[f32], i: usize) -> Vec<f32> {
+    sequence[i * S..(i + 1) * S].to_vec()
+}
+
+#[test]
 fn without_a_trajectory_level_the_plan_is_the_straight_line_to_the_subgoal() {
     let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
     let dir = trained();
