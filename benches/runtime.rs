@@ -85,16 +85,22 @@ async fn wait_done(client: &mut CoordinatorClient<tonic::transport::Channel>, id
     }
 }
 
+/// Where the blob server serves: under `hdmi/files/`, one of the prefixes the coordinator's
+/// router lets a remote session serve (it refuses a queryable anywhere else).
+fn blob_topic() -> hdmi_shared::transport::Topic {
+    let name = format!("{}/bench-blob", hdmi_shared::exchange::FILES);
+    hdmi_shared::transport::Topic::new(&name).unwrap()
+}
+
 /// The other process of the raw-transport figures: serves a 64 MiB in-memory payload on
-/// `hdmi/bench/blob` over iceoryx2 (written into the loaned slice) and zenoh, until killed.
+/// [`blob_topic`] over iceoryx2 (written into the loaned slice) and zenoh, until killed.
 fn serve_blob(zenoh: &str) {
-    use hdmi_shared::transport::Topic;
     use hdmi_shared::transport::shm::{Reply, ShmServer};
     let rt =
         tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     // In the scope of the benchmark's coordinator, as the benchmark process is.
     hdmi_shared::transport::shm::scope_to(&Endpoint::parse(zenoh).unwrap());
-    let topic = Topic::new("hdmi/bench/blob").unwrap();
+    let topic = blob_topic();
     let blob: std::sync::Arc<Vec<u8>> = std::sync::Arc::new(pattern(BLOB));
     let b = blob.clone();
     let _shm = ShmServer::create(&topic, BLOB, move |_| {
@@ -334,7 +340,7 @@ fn main() {
             .spawn()
             .unwrap(),
     );
-    let topic = hdmi_shared::transport::Topic::new("hdmi/bench/blob").unwrap();
+    let topic = blob_topic();
     let want = checksum(&blob);
     // The same work in one process: the producer writes the payload into a buffer (the server
     // writes it into the loaned slice), the consumer reads it.
