@@ -595,7 +595,7 @@ impl HdmiPlanner {
     }
 
     fn plan_goals(&mut self, rows: &[usize]) {
-        let (n, s) = (self.goal.length, self.s as usize);
+        let n = self.goal.length;
         let limit = self.prefix_limit();
         let rows: Vec<usize> =
             rows.iter().copied().filter(|&r| self.envs[r].reached.len() < limit).collect();
@@ -629,18 +629,23 @@ impl HdmiPlanner {
             self.device,
         );
         for (j, &r) in rows.iter().enumerate() {
-            let plan = row(&plans, j as i64);
-            let e = &mut self.envs[r];
-            if e.trace.first_plan.is_empty() {
-                let mut raw = plan.clone();
-                self.states.unnormalize(&mut raw);
-                e.trace.first_plan = raw.chunks_exact(s).map(|x| [x[0], x[1]]).collect();
-            }
-            e.goal_plan = plan;
-            e.goal_age = 0;
-            e.subgoal_due = None;
-            e.trace.plans[0] += 1;
+            self.set_goal_plan(r, row(&plans, j as i64));
+            self.envs[r].trace.plans[0] += 1;
         }
+    }
+
+    /// Env `r`'s new subgoal plan (normalized, N × S): the first one is traced, and the wait for
+    /// the next subgoal starts again.
+    fn set_goal_plan(&mut self, r: usize, plan: Vec<f32>) {
+        let e = &mut self.envs[r];
+        if e.trace.first_plan.is_empty() {
+            let mut raw = plan.clone();
+            self.states.unnormalize(&mut raw);
+            e.trace.first_plan = raw.chunks_exact(self.s as usize).map(|x| [x[0], x[1]]).collect();
+        }
+        e.goal_plan = plan;
+        e.goal_age = 0;
+        e.subgoal_due = None;
     }
 
     /// `levels = "data_goals"`: each row's subgoal plan is the data's sequence aligned with its
@@ -650,21 +655,15 @@ impl HdmiPlanner {
         let (n, s) = (self.goal.length as usize, self.s as usize);
         let last = self.data_goals.len() / s - 1;
         for &r in rows {
-            let e = &mut self.envs[r];
+            let e = &self.envs[r];
             let at = (e.trace.reached.len() + 1).saturating_sub(e.reached.len());
-            e.goal_plan = (at..at + n)
+            let plan = (at..at + n)
                 .flat_map(|i| {
                     let i = i.min(last);
                     self.data_goals[i * s..(i + 1) * s].iter().copied()
                 })
                 .collect();
-            if e.trace.first_plan.is_empty() {
-                let mut raw = e.goal_plan.clone();
-                self.states.unnormalize(&mut raw);
-                e.trace.first_plan = raw.chunks_exact(s).map(|x| [x[0], x[1]]).collect();
-            }
-            e.goal_age = 0;
-            e.subgoal_due = None;
+            self.set_goal_plan(r, plan);
         }
     }
 
