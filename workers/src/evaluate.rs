@@ -326,13 +326,10 @@ fn load_policy(
 fn best_goal_sequence(task: &Assignment) -> Result<Vec<f32>, TaskError> {
     let dir = &task.input(names::ASSEMBLE)?.out;
     let (arrays, _) = store::read(dir, None).map_err(err)?;
-    let best = (0..arrays.goals())
-        .max_by(|&a, &b| arrays.goal_returns[a].total_cmp(&arrays.goal_returns[b]))
-        .ok_or_else(|| {
-            err(format!("{}: the hierarchical dataset has no goal sequence", dir.display()))
-        })?;
-    let len = (arrays.goal_lengths[best].max(0) as usize).min(arrays.goal_len);
-    Ok(arrays.goal_sequence(best)[..len * arrays.state_dim].to_vec())
+    let best = arrays.best_goal_sequence().ok_or_else(|| {
+        err(format!("{}: the hierarchical dataset has no goal sequence", dir.display()))
+    })?;
+    Ok(best.to_vec())
 }
 
 /// The inputs besides the models that a planner reads: the hierarchical dataset, for the row

@@ -140,6 +140,15 @@ impl Arrays {
         &self.goal_sequences[g * w..(g + 1) * w]
     }
 
+    /// The goal sequence with the highest return label, its real length only (no padding); none
+    /// when there is no sequence.
+    pub fn best_goal_sequence(&self) -> Option<&[f32]> {
+        let best = (0..self.goals())
+            .max_by(|&a, &b| self.goal_returns[a].total_cmp(&self.goal_returns[b]))?;
+        let len = (self.goal_lengths[best].max(0) as usize).min(self.goal_len);
+        Some(&self.goal_sequence(best)[..len * self.state_dim])
+    }
+
     /// Segment `p`: (M, S) values.
     pub fn segment(&self, p: usize) -> &[f32] {
         let w = self.segment_len * self.state_dim;
@@ -285,4 +294,24 @@ pub fn read(dir: &Path, source_sha256: Option<&str>) -> Result<(Arrays, Manifest
         return Err(bad(dir, "the arrays' sizes disagree with each other".into()));
     }
     Ok((arrays, m))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_best_goal_sequence_has_the_highest_label_and_its_real_length() {
+        // Three sequences of N = 3 one-value states: lengths 3, 2, 3; labels 0.2, 0.9, 0.5.
+        let a = Arrays {
+            state_dim: 1,
+            goal_len: 3,
+            goal_sequences: vec![1.0, 2.0, 3.0, 4.0, 5.0, 5.0, 7.0, 8.0, 9.0],
+            goal_lengths: vec![3, 2, 3],
+            goal_returns: vec![0.2, 0.9, 0.5],
+            ..Arrays::default()
+        };
+        assert_eq!(a.best_goal_sequence(), Some(&[4.0, 5.0][..]));
+        assert_eq!(Arrays::default().best_goal_sequence(), None);
+    }
 }
