@@ -46,6 +46,13 @@ pub trait Planner: Send + Sync + 'static {
         let _ = (plan, task, metric);
         Ok(())
     }
+
+    /// The one-time rewrites of stored task specs that this planner's spec formats need
+    /// ([`crate::journal::SpecMigration`]), oldest first: a coordinator runs each on its journal
+    /// when it opens it. None by default.
+    fn spec_migrations(&self) -> Vec<crate::journal::SpecMigration> {
+        Vec::new()
+    }
 }
 
 /// One task of a plan.

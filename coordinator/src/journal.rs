@@ -12,6 +12,10 @@ use hdmi_shared::api::{JobState, SweepState, TaskState, TrialState};
 
 use crate::error::{Error, Result};
 
+pub mod specs;
+
+pub use specs::{MigrationOutcome, SpecMigration};
+
 /// Seconds since the epoch.
 pub fn now() -> f64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)

@@ -2,7 +2,7 @@
 //! (register, next, report, liveliness), over one [`Scheduler`].
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -19,7 +19,7 @@ use hdmi_shared::transport::{Bus, BusOptions, Endpoint, LinkSecurity, PeerRights
 use crate::api::{Api, check_token};
 use crate::dag::Planner;
 use crate::error::{Error, Result};
-use crate::journal::Durability;
+use crate::journal::{Durability, Journal};
 use crate::scheduler::{RetryPolicy, RunRoot, Scheduler, check_artifact};
 use crate::state::Shared;
 use crate::tls::ServerTls;
@@ -52,6 +52,28 @@ pub struct CoordinatorOptions {
     pub durability: Durability,
 }
 
+/// Runs the planner's spec migrations on the journal at `path` (each once per journal).
+fn migrate_specs(path: &Path, durability: Durability, planner: &dyn Planner) -> Result<()> {
+    let migrations = planner.spec_migrations();
+    if migrations.is_empty() {
+        return Ok(());
+    }
+    let mut journal = Journal::open(path, durability)?;
+    for m in &migrations {
+        if let Some(done) = journal.migrate_specs(m)? {
+            tracing::info!(
+                "journal migration `{}`: {} tasks rewritten, {} artifacts moved to their new key, \
+                 {} stale tasks left as they were",
+                m.name,
+                done.tasks,
+                done.artifacts,
+                done.stale
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Runs a coordinator until `stop` resolves.
 pub async fn serve(
     opts: CoordinatorOptions,
@@ -70,6 +92,7 @@ pub async fn serve(
         None => None,
     };
     let journal = opts.root.path().join("journal.sqlite");
+    migrate_specs(&journal, opts.durability, planner.as_ref())?;
     let scheduler = Scheduler::open_locked(opts.root, opts.policy, opts.durability)?;
     let shared = Arc::new(Shared::new(scheduler, planner)?);
     let agent_users = match (&opts.zenoh_security.users_file, opts.zenoh_clients.is_empty()) {

@@ -81,20 +81,20 @@ impl StageProgress for Stages {
 fn extract_command(args: ExtractArgs) -> Result<()> {
     let text = std::fs::read_to_string(&args.config)
         .with_context(|| format!("cannot read {}", args.config.display()))?;
-    let mut cfg = ExtractConfig::from_toml(&text, &args.config.display().to_string())?;
+    let (cfg, mut place) = ExtractConfig::from_toml(&text, &args.config.display().to_string())?;
     if let Some(out) = args.out {
-        cfg.run.out = out;
+        place.out = out;
     }
-    let out = cfg.run.out.clone();
+    let out = place.out.clone();
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let resolved = out.join("config.json");
-    std::fs::write(&resolved, serde_json::to_string_pretty(&cfg)? + "\n")
+    std::fs::write(&resolved, serde_json::to_string_pretty(&place.resolved(&cfg)?)? + "\n")
         .with_context(|| format!("cannot write {}", resolved.display()))?;
-    let data = D4rlDataset::read_hdf5(&cfg.data.path)?;
-    let sha = file_sha256(&cfg.data.path)
-        .with_context(|| format!("cannot read {}", cfg.data.path.display()))?;
+    let data = D4rlDataset::read_hdf5(&place.data)?;
+    let sha = file_sha256(&place.data)
+        .with_context(|| format!("cannot read {}", place.data.display()))?;
     let mut stages = Stages(None);
-    let summary = extract::extract(&cfg, &data, &sha, &mut stages)?;
+    let summary = extract::extract(&cfg, &place, &data, &sha, &mut stages)?;
     if let Some(p) = stages.0.take() {
         p.finish();
     }

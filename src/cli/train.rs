@@ -24,20 +24,20 @@ pub struct TrainArgs {
 pub fn train(args: TrainArgs) -> Result<()> {
     let text = std::fs::read_to_string(&args.config)
         .with_context(|| format!("cannot read {}", args.config.display()))?;
-    let cfg = TrainConfig::from_toml(&text, &args.config.display().to_string())?;
-    let out = cfg.run.out.clone();
+    let (cfg, place) = TrainConfig::from_toml(&text, &args.config.display().to_string())?;
+    let out = place.out.clone();
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let resolved = out.join("config.json");
-    std::fs::write(&resolved, serde_json::to_string_pretty(&cfg)? + "\n")
+    std::fs::write(&resolved, serde_json::to_string_pretty(&place.resolved(&cfg)?)? + "\n")
         .with_context(|| format!("cannot write {}", resolved.display()))?;
 
-    let data = D4rlDataset::read_hdf5(&cfg.data.path)?;
-    let sha = file_sha256(&cfg.data.path)
-        .with_context(|| format!("cannot read {}", cfg.data.path.display()))?;
+    let data = D4rlDataset::read_hdf5(&place.data)?;
+    let sha = file_sha256(&place.data)
+        .with_context(|| format!("cannot read {}", place.data.display()))?;
     let windows = WindowDataset::for_config(&data, &cfg, sha)?;
     eprintln!(
         "{}: {} rows, {} training windows of {}",
-        cfg.data.path.display(),
+        place.data.display(),
         data.len(),
         windows.windows(),
         cfg.data.horizon
@@ -45,11 +45,11 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let mut trainer = match &args.resume {
         Some(dir) => {
             let ckpt = checkpoint_folder(dir)?;
-            let t = Trainer::resume(Flat::new(cfg.clone(), windows)?, &ckpt)?;
+            let t = Trainer::resume(Flat::new(cfg.clone(), windows)?, &place, &ckpt)?;
             eprintln!("resuming {} at step {}", ckpt.display(), t.step());
             t
         }
-        None => Trainer::new(Flat::new(cfg.clone(), windows)?)?,
+        None => Trainer::new(Flat::new(cfg.clone(), windows)?, &place)?,
     };
     let mut progress = crate::progress::Progress::new("train", cfg.train.steps, "steps");
     progress.set(trainer.step());

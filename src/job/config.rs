@@ -24,10 +24,11 @@ pub struct JobConfig {
     /// The offline dataset.
     #[serde(default)]
     pub dataset: Option<DatasetConfig>,
-    /// Subgoal extraction (a `hdmi subgoals extract` config without `run.out` and `data.path`).
+    /// Subgoal extraction (a `hdmi subgoals extract` config without its place: `run.out`,
+    /// `run.threads`, `data.path`).
     #[serde(default)]
     pub subgoals: Option<toml::Table>,
-    /// The flat model (a `hdmi train` config without `run.out` and `data.path`).
+    /// The flat model (a `hdmi train` config without its place).
     #[serde(default)]
     pub train: Option<toml::Table>,
     /// The Diffuser-style baseline's model: a `hdmi train` config as `train`, usually with a
@@ -35,11 +36,11 @@ pub struct JobConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub diffuser: Option<toml::Table>,
     /// Behaviour cloning, the reference policy of the locomotion table (a `hdmi_workers::train::bc`
-    /// config without `run.out` and `data.path`): task `train-bc`, row `BC`.
+    /// config without its place): task `train-bc`, row `BC`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bc: Option<toml::Table>,
     /// HDMI's three training shards (`[hdmi.goal]`, `[hdmi.trajectory]`, `[hdmi.inverse_dynamics]`:
-    /// `hdmi-workers` level configs without `run.out`, `data.path` and `level`).
+    /// `hdmi-workers` level configs without their place and `level`).
     #[serde(default)]
     pub hdmi: Option<HdmiSection>,
     /// Evaluation and the report.

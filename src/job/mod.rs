@@ -11,8 +11,8 @@
 //! [dataset]                       # env + steps (generate) or path (load)
 //! env = "maze2d-umaze"
 //! steps = 20000
-//! [subgoals]                      # the sections of `hdmi subgoals extract` configs, less run.out / data.path
-//! [train]                         # the sections of `hdmi train` configs, less run.out / data.path
+//! [subgoals]                      # the sections of `hdmi subgoals extract` configs, less run.out, data.path
+//! [train]                         # the sections of `hdmi train` configs, less run.out, data.path
 //! [diffuser]                      # the same, for the Diffuser-style baseline (a long horizon)
 //! [sac]                           # online SAC on a locomotion body (the `sac` task)
 //! [d4rl]                          # D4RL's datasets from that run (the `d4rl-RECIPE` tasks)
@@ -44,9 +44,11 @@
 //!
 //! - [`config`]: the TOML schema, as written;
 //! - [`validate`]: parsing and validating it once into a typed [`Job`];
-//! - [`plan`](mod@plan): the task DAG of a job, and the coordinator's [`JobPlanner`].
+//! - [`plan`](mod@plan): the task DAG of a job, and the coordinator's [`JobPlanner`];
+//! - [`migrate`]: the journal migrations of the task specs it writes.
 
 mod config;
+mod migrate;
 mod plan;
 mod validate;
 

@@ -184,6 +184,10 @@ impl Planner for JobPlanner {
         plan(&parse(config_toml, origin)?)
     }
 
+    fn spec_migrations(&self) -> Vec<hdmi_coordinator::journal::SpecMigration> {
+        super::migrate::SPEC_MIGRATIONS.to_vec()
+    }
+
     /// A sweep never tunes on the test split: its objective may not be a test evaluation, nor a
     /// report's test row (`test/ROW/PROTOCOL`), and a report's row needs the validation split.
     fn check_objective(&self, plan: &JobPlan, task: &str, metric: &str) -> Result<(), ConfigError> {

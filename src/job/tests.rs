@@ -122,9 +122,11 @@ fn shipped_job_configs() -> Vec<(String, String)> {
 /// `tests/data/content_keys.json`: a change to how specs are built or serialized must not change
 /// what a task computes, or every user's cache would silently miss. The keys were first recorded
 /// by the code before task specs were typed (commit ccee25c); they change on purpose only when a
-/// kind's `VERSION` is bumped or a spec gains content, and are then recorded again with
+/// kind's `VERSION` is bumped, a spec gains content, or a spec's format changes together with a
+/// journal migration that moves stored tasks to their new keys (`super::migrate`, tested on a
+/// journal of the old format); they are then recorded again with
 /// `HDMI_RECORD_CONTENT_KEYS=1 cargo test -p hdmi shipped_job_configs_keep` (review the diff:
-/// only the bumped kinds' tasks and their dependents may change).
+/// only the changed kinds' tasks and their dependents may change).
 #[test]
 fn shipped_job_configs_keep_their_content_keys() {
     let path =
@@ -395,6 +397,9 @@ fn the_diffuser_style_baseline_trains_its_own_flat_model_and_plans_once() {
     assert_eq!(e.field, "diffuser.train.steps", "{e}");
     let e = err(&format!("{base}[diffuser.run]\nout = \"x\"\n"));
     assert_eq!(e.field, "diffuser.run.out", "{e}");
+    let e = err(&format!("{base}[diffuser.run]\nthreads = 4\n"));
+    assert_eq!(e.field, "diffuser.run.threads", "{e}");
+    assert!(e.message.contains("runtime.threads"), "{e}");
     let cut = |goal: &str| {
         format!("{base}[diffuser.data.segmentation]\nkind = \"diffuser\"\ngoal = {goal}\n")
     };

@@ -30,13 +30,14 @@ fn typed<T: serde::de::DeserializeOwned>(
     })
 }
 
-/// Fills the fields a job sets itself (`run.out`, `data.path`), refusing them from the user.
-fn with_job_fields(table: toml::Table, section: &str) -> Result<toml::Value, ConfigError> {
-    with_fields(table, section, &[])
+/// A stage section as its config: refuses the fields of its place, which the job sets itself
+/// (`run.out`, `run.threads`, `data.path`: the task's folder, `runtime.threads`, its input).
+fn stage_table(table: toml::Table, section: &str) -> Result<toml::Value, ConfigError> {
+    stage_table_with(table, section, &[])
 }
 
-/// [`with_job_fields`], plus top-level `extra` keys set by the job.
-fn with_fields(
+/// [`stage_table`], plus top-level `extra` keys set by the job.
+fn stage_table_with(
     mut table: toml::Table,
     section: &str,
     extra: &[(&str, &str)],
@@ -47,18 +48,16 @@ fn with_fields(
         }
         table.insert((*key).to_owned(), toml::Value::String((*value).to_owned()));
     }
-    for (sub, key) in [("run", "out"), ("data", "path")] {
-        let entry = table.entry(sub).or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        let toml::Value::Table(t) = entry else {
-            return Err(field(&format!("{section}.{sub}"), "must be a table"));
-        };
-        if t.contains_key(key) {
+    for (sub, key) in hdmi_workers::train::config::PLACE_FIELDS {
+        if let Some(toml::Value::Table(t)) = table.get(sub)
+            && t.contains_key(key)
+        {
             return Err(field(
                 &format!("{section}.{sub}.{key}"),
-                "is set by the job (the task's output folder / the job's dataset): remove it",
+                "is set by the job (the task's output folder, runtime.threads, the job's dataset): \
+                 remove it",
             ));
         }
-        t.insert(key.to_owned(), toml::Value::String(String::new()));
     }
     Ok(toml::Value::Table(table))
 }
@@ -404,7 +403,7 @@ impl HdmiSection {
 fn level_config(level: Level, t: &toml::Table) -> Result<LevelConfig, ConfigError> {
     let section = format!("hdmi.{}", level.as_str());
     let cfg: LevelConfig =
-        typed(with_fields(t.clone(), &section, &[("level", level.as_str())])?, &section)?;
+        typed(stage_table_with(t.clone(), &section, &[("level", level.as_str())])?, &section)?;
     cfg.validate().map_err(|e| workers_error(&section, e))?;
     Ok(cfg)
 }
@@ -438,7 +437,7 @@ fn check_d4rl_dataset(
 }
 
 fn extract_config(t: &toml::Table) -> Result<ExtractConfig, ConfigError> {
-    let cfg: ExtractConfig = typed(with_job_fields(t.clone(), "subgoals")?, "subgoals")?;
+    let cfg: ExtractConfig = typed(stage_table(t.clone(), "subgoals")?, "subgoals")?;
     cfg.validate().map_err(|e| workers_error("subgoals", e))?;
     Ok(cfg)
 }
@@ -451,13 +450,13 @@ fn flat_sections(cfg: &JobConfig) -> impl Iterator<Item = (&'static str, &toml::
 }
 
 fn bc_config(t: &toml::Table) -> Result<BcConfig, ConfigError> {
-    let cfg: BcConfig = typed(with_job_fields(t.clone(), "bc")?, "bc")?;
+    let cfg: BcConfig = typed(stage_table(t.clone(), "bc")?, "bc")?;
     cfg.validate().map_err(|e| workers_error("bc", e))?;
     Ok(cfg)
 }
 
 fn train_config(t: &toml::Table, section: &str) -> Result<TrainConfig, ConfigError> {
-    let cfg: TrainConfig = typed(with_job_fields(t.clone(), section)?, section)?;
+    let cfg: TrainConfig = typed(stage_table(t.clone(), section)?, section)?;
     cfg.validate().map_err(|e| workers_error(section, e))?;
     Ok(cfg)
 }

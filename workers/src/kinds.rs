@@ -1,9 +1,9 @@
 //! The worker's task kinds ([`TaskKind`]s): each kind's name, spec and summary, as the job
 //! planner writes them and [`crate::role::WorkerExecutor`] reads them.
 //!
-//! The stage configs inside specs (`ExtractConfig`, `TrainConfig`, `LevelConfig`) carry
-//! `run.out`, `run.threads` and `data.path` as the planner left them; the worker sets them from
-//! the assignment (its output folder, its threads, its dataset input) before use.
+//! The stage configs inside specs (`ExtractConfig`, `TrainConfig`, `BcConfig`, `LevelConfig`)
+//! say what a task computes, never where: the worker gives each its
+//! [`Place`](crate::train::Place) from the assignment (its output folder, its input, its threads).
 
 use std::path::PathBuf;
 
@@ -333,10 +333,8 @@ mod tests {
 
     #[test]
     fn extraction_specs_round_trip_and_leave_unset_fields_out_of_their_json() {
-        let extract: ExtractConfig = serde_json::from_value(json!({
-            "run": { "out": "" }, "data": { "path": "", "goal_dims": 2 }
-        }))
-        .unwrap();
+        let extract: ExtractConfig =
+            serde_json::from_value(json!({ "data": { "goal_dims": 2 } })).unwrap();
         let cluster = ExtractSpec { extract: extract.clone(), shard: None, format: None };
         let json = round_trip(&cluster);
         assert_eq!(json.as_object().unwrap().keys().collect::<Vec<_>>(), ["extract"]);
@@ -352,11 +350,13 @@ mod tests {
 
     #[test]
     fn trainer_specs_round_trip_with_and_without_a_warm_start() {
-        let train: TrainConfig =
-            serde_json::from_value(json!({ "run": { "out": "" }, "data": { "path": "" } }))
-                .unwrap();
+        let train: TrainConfig = serde_json::from_value(json!({})).unwrap();
         let spec = TrainSpec { train, warm_start: None };
-        assert!(round_trip(&spec).get("warm_start").is_none());
+        let json = round_trip(&spec);
+        assert!(json.get("warm_start").is_none());
+        // A spec says what the task computes, not where it runs.
+        assert_eq!(json["train"]["run"], json!({ "seed": 0, "device": "cpu" }));
+        assert!(json["train"]["data"].get("path").is_none());
         let warm = WarmStart {
             task: 4,
             out: "/runs/a".into(),
@@ -366,11 +366,13 @@ mod tests {
         };
         let spec = TrainSpec { warm_start: Some(warm), ..spec };
         assert_eq!(round_trip(&spec)["warm_start"]["step"], json!(10));
-        let level: LevelConfig = serde_json::from_value(json!({
-            "level": "goal", "run": { "out": "" }, "data": { "path": "" }
-        }))
-        .unwrap();
+        let level: LevelConfig = serde_json::from_value(json!({ "level": "goal" })).unwrap();
         round_trip(&LevelSpec { level, warm_start: None });
+        let bc: BcConfig = serde_json::from_value(json!({})).unwrap();
+        round_trip(&BcSpec { bc });
+        let old = json!({ "level": "goal", "run": { "out": "" } });
+        let e = serde_json::from_value::<LevelConfig>(old).unwrap_err().to_string();
+        assert!(e.contains("unknown field `out`"), "{e}");
         let sleep = SleepSpec { ms: 5, index: 2, value: 1.5, steps: 3, checkpoint_mib: 0 };
         // Without a checkpoint the spec is what it was before `checkpoint_mib` (same content key).
         assert_eq!(round_trip(&sleep), json!({ "ms": 5, "index": 2, "value": 1.5, "steps": 3 }));

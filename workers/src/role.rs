@@ -18,9 +18,9 @@
 //! | `sleep` | — | nothing (or a checkpoint of one file, `checkpoint_mib`): a trivial task, for scheduler benchmarks and tests |
 //!
 //! A dataset input's summary is a [`hdmi_shared::task::DatasetSummary`] (the sim actor's
-//! `dataset` task). Specs carry the stage's config with `run.out` and `data.path` left empty: the
-//! worker fills them in from the assignment, so that a task's content address depends on what it
-//! computes, not on where.
+//! `dataset` task). Specs carry the stage's config, which says what the task computes; the
+//! worker gives it its [`Place`] from the assignment (the task's output folder, its input, its
+//! threads), so that a task's content address does not depend on where it runs.
 
 use std::collections::BTreeMap;
 
@@ -40,8 +40,8 @@ use crate::kinds::{
 };
 use crate::task_io::{Pin, StageProgress, announce_checkpoint, dataset, fetch_checkpoint_of};
 use crate::train::{
-    Bc, Flat, InverseLearner, Learner, Level, LevelDiffuser, Trainer, TrainerConfig, WindowDataset,
-    checkpoint,
+    Bc, Flat, InverseLearner, Learner, Level, LevelDiffuser, Place, Trainer, TrainerConfig,
+    WindowDataset, checkpoint,
 };
 
 /// Runs the worker's task kinds with `threads` libtorch threads each.
@@ -51,11 +51,14 @@ pub struct WorkerExecutor {
 }
 
 impl WorkerExecutor {
-    /// The extraction config of an extraction task of kind `K`, set to run here.
+    /// Where `task` runs here, reading `data`.
+    fn place(&self, task: &Assignment, data: &std::path::Path) -> Place {
+        Place { out: task.out.clone(), data: data.to_owned(), threads: self.threads }
+    }
+
+    /// The extraction config of an extraction task of kind `K`.
     fn extract_config<K: TaskKind<Spec = ExtractSpec>>(
-        &self,
         task: &Assignment,
-        data_path: &std::path::Path,
     ) -> Result<(ExtractConfig, Option<Shard>), TaskError> {
         let s = task.spec_of::<K>()?;
         if let Some(f) = s.format
@@ -66,10 +69,7 @@ impl WorkerExecutor {
                 store::FORMAT
             )));
         }
-        let mut cfg = s.extract;
-        cfg.run.out = task.out.clone();
-        cfg.run.threads = self.threads;
-        cfg.data.path = data_path.to_owned();
+        let cfg = s.extract;
         cfg.validate()?;
         Ok((cfg, s.shard.map(|s| Shard { index: s.index, count: s.count })))
     }
@@ -100,8 +100,8 @@ impl WorkerExecutor {
                 timed(started, SleepSummary { metrics: SleepMetrics { value: s.value } })
             }
             Cluster::KIND => {
-                let (data, d) = dataset(task)?;
-                let (cfg, _) = self.extract_config::<Cluster>(task, &d.path)?;
+                let (data, _) = dataset(task)?;
+                let (cfg, _) = Self::extract_config::<Cluster>(task)?;
                 progress.stage("cluster", 1);
                 let clusters = extract::cluster_stage(&cfg, &data)?;
                 extract::save_clusters(&task.out, &clusters)?;
@@ -113,18 +113,19 @@ impl WorkerExecutor {
             }
             Critic::KIND => {
                 let (data, d) = dataset(task)?;
-                let (cfg, _) = self.extract_config::<Critic>(task, &d.path)?;
+                let (cfg, _) = Self::extract_config::<Critic>(task)?;
                 let resumed_from = checkpoint::latest_intact(&task.out)
                     .and_then(|c| checkpoint::read_manifest(&c).ok())
                     .map_or(0, |m| m.step);
-                extract::critic_stage(&cfg, &data, &d.sha256, &task.out, &mut progress)?;
+                let place = self.place(task, &d.path);
+                extract::critic_stage(&cfg, &data, &d.sha256, &place, &mut progress)?;
                 let checkpoint = checkpoint::latest(&task.out)
                     .ok_or_else(|| TaskError::failed("the critic wrote no checkpoint"))?;
                 timed(started, CriticSummary { checkpoint, resumed_from })
             }
             Subgoals::KIND => {
                 let (data, d) = dataset(task)?;
-                let (cfg, shard) = self.extract_config::<Subgoals>(task, &d.path)?;
+                let (cfg, shard) = Self::extract_config::<Subgoals>(task)?;
                 let clusters = extract::load_clusters(&task.input(names::CLUSTER)?.out, &data)?;
                 let critic = match task.inputs.get(names::CRITIC) {
                     Some(c) => {
@@ -144,7 +145,7 @@ impl WorkerExecutor {
                     shard,
                     &mut progress,
                 )?;
-                extract::save_part(&cfg, &d.sha256, &part, &task.out)?;
+                extract::save_part(&cfg, &self.place(task, &d.path), &d.sha256, &part)?;
                 timed(
                     started,
                     SubgoalsSummary {
@@ -156,7 +157,7 @@ impl WorkerExecutor {
             }
             Assemble::KIND => {
                 let (_, d) = dataset(task)?;
-                let (cfg, _) = self.extract_config::<Assemble>(task, &d.path)?;
+                let (cfg, _) = Self::extract_config::<Assemble>(task)?;
                 let mut parts = Vec::new();
                 let mut times = BTreeMap::new();
                 for (name, art) in &task.inputs {
@@ -168,8 +169,9 @@ impl WorkerExecutor {
                         parts.push(extract::load_part(&art.out, &d.sha256)?);
                     }
                 }
+                let place = self.place(task, &d.path);
                 let summary =
-                    extract::assemble(&cfg, &d.sha256, parts, times, &task.out, &mut progress)?;
+                    extract::assemble(&cfg, &place, &d.sha256, parts, times, &mut progress)?;
                 timed(
                     started,
                     AssembleSummary {
@@ -198,38 +200,35 @@ impl WorkerExecutor {
 
     fn train(&self, task: &Assignment, ctx: &TaskContext) -> Result<TrainSummary, TaskError> {
         let (data, d) = dataset(task)?;
-        let TrainSpec { train: mut cfg, warm_start } = task.spec_of::<Train>()?;
-        cfg.run.out = task.out.clone();
-        cfg.run.threads = self.threads;
-        cfg.data.path = d.path.clone();
+        let TrainSpec { train: cfg, warm_start } = task.spec_of::<Train>()?;
         cfg.validate()?;
+        let place = self.place(task, &d.path);
         let windows = WindowDataset::for_config(&data, &cfg, d.sha256)?;
-        run_trainer(task, ctx, Flat::new(cfg, windows)?, warm_start.as_ref())
+        run_trainer(ctx, &place, Flat::new(cfg, windows)?, warm_start.as_ref())
     }
 
     fn train_bc(&self, task: &Assignment, ctx: &TaskContext) -> Result<TrainSummary, TaskError> {
         let (data, d) = dataset(task)?;
-        let BcSpec { bc: mut cfg } = task.spec_of::<TrainBc>()?;
-        cfg.run.out = task.out.clone();
-        cfg.run.threads = self.threads;
-        cfg.data.path = d.path.clone();
+        let BcSpec { bc: cfg } = task.spec_of::<TrainBc>()?;
         cfg.validate()?;
+        let place = self.place(task, &d.path);
         // One row per window: the transitions.
         let cut = hdmi_shared::Segmentation::Flags;
         let rows = WindowDataset::new(&data, 1, cut, cfg.data.normalizer, d.sha256)?;
-        run_trainer(task, ctx, Bc::new(cfg, rows)?, None)
+        run_trainer(ctx, &place, Bc::new(cfg, rows)?, None)
     }
 
     fn train_level(&self, task: &Assignment, ctx: &TaskContext) -> Result<TrainSummary, TaskError> {
-        let LevelSpec { level: mut cfg, warm_start } = task.spec_of::<TrainLevel>()?;
+        let LevelSpec { level: cfg, warm_start } = task.spec_of::<TrainLevel>()?;
         let warm = warm_start.as_ref();
-        cfg.run.out = task.out.clone();
-        cfg.run.threads = self.threads;
-        cfg.data.path = task.input(names::ASSEMBLE)?.out.clone();
         cfg.validate()?;
+        let place = self.place(task, &task.input(names::ASSEMBLE)?.out);
         match cfg.level {
-            Level::InverseDynamics => run_trainer(task, ctx, InverseLearner::new(cfg)?, warm),
-            _ => run_trainer(task, ctx, LevelDiffuser::new(cfg)?, warm),
+            Level::InverseDynamics => {
+                let learner = InverseLearner::new(cfg, &place.data)?;
+                run_trainer(ctx, &place, learner, warm)
+            }
+            _ => run_trainer(ctx, &place, LevelDiffuser::new(cfg, &place.data)?, warm),
         }
     }
 }
@@ -243,42 +242,43 @@ fn timed<S: Serialize>(
     serde_json::to_value(Timed { summary, seconds }).map_err(TaskError::failed)
 }
 
-/// Trains `learner` in the task's folder: writes the resolved config first, resumes from the
-/// latest checkpoint there, streams progress and metrics, announces every checkpoint, and stops
-/// at a checkpoint when the task is cancelled.
+/// Trains `learner` in `place` (the task's folder): writes the resolved config first, resumes
+/// from the latest checkpoint there, streams progress and metrics, announces every checkpoint,
+/// and stops at a checkpoint when the task is cancelled.
 fn run_trainer<L: Learner>(
-    task: &Assignment,
     ctx: &TaskContext,
+    place: &Place,
     learner: L,
     warm_start: Option<&WarmStart>,
 ) -> Result<TrainSummary, TaskError> {
-    std::fs::create_dir_all(&task.out).map_err(TaskError::io(&task.out))?;
-    let resolved = serde_json::to_string_pretty(learner.config()).map_err(TaskError::failed)?;
-    let config = task.out.join("config.json");
+    std::fs::create_dir_all(&place.out).map_err(TaskError::io(&place.out))?;
+    let resolved = serde_json::to_string_pretty(&place.resolved(learner.config())?)
+        .map_err(TaskError::failed)?;
+    let config = place.out.join("config.json");
     hdmi_shared::fs::write_atomic(&config, resolved.as_bytes()).map_err(TaskError::io(&config))?;
     let train = learner.config().train();
     // The task's own newest whole checkpoint first (a retry), then the warm start, else from
     // scratch.
     let warm_started_from = warm_start.map(|w| WarmStartedFrom { task: w.task, step: w.step });
-    let (mut trainer, resumed_from) = match (checkpoint::latest_intact(&task.out), warm_start) {
+    let (mut trainer, resumed_from) = match (checkpoint::latest_intact(&place.out), warm_start) {
         (Some(dir), _) => {
-            let t = Trainer::resume(learner, &dir)?;
+            let t = Trainer::resume(learner, place, &dir)?;
             ctx.log(format!("resuming from the checkpoint at step {}", t.step()));
             let step = t.step();
             (t, step)
         }
         (None, Some(w)) => {
-            let into = task.out.join("warm-start");
+            let into = place.out.join("warm-start");
             let pin = Pin { path: &w.path, step: w.step, sha256: &w.sha256 };
             let dir = fetch_checkpoint_of(ctx, w.task, &w.out, Some(pin), &into, "warm start")?;
-            let t = Trainer::warm_start(learner, &dir)
+            let t = Trainer::warm_start(learner, place, &dir)
                 .map_err(|e| TaskError::Failed(format!("warm start from task {}: {e}", w.task)))?;
             ctx.log(format!("warm-started from task {} at step {}", w.task, t.step()));
             // The cloned weights' own reading, so that the trial has a value from its start.
             ctx.metric(t.step(), "loss", t.current_loss());
             (t, 0)
         }
-        (None, None) => (Trainer::new(learner)?, 0),
+        (None, None) => (Trainer::new(learner, place)?, 0),
     };
     trainer.stop_when(ctx.cancel_flag());
     let checkpoint = trainer.run(|l| {
@@ -290,13 +290,13 @@ fn run_trainer<L: Learner>(
             }
         }
         if (l.step.is_multiple_of(train.checkpoint_every) || l.step == train.steps)
-            && let Some(dir) = checkpoint::latest(&task.out)
+            && let Some(dir) = checkpoint::latest(&place.out)
         {
-            announce_checkpoint(ctx, &task.out, &dir, l.step);
+            announce_checkpoint(ctx, &place.out, &dir, l.step);
         }
     })?;
-    if let Some(dir) = checkpoint::latest(&task.out) {
-        announce_checkpoint(ctx, &task.out, &dir, trainer.step());
+    if let Some(dir) = checkpoint::latest(&place.out) {
+        announce_checkpoint(ctx, &place.out, &dir, trainer.step());
     }
     Ok(TrainSummary { checkpoint, step: trainer.step(), resumed_from, warm_started_from })
 }

@@ -10,7 +10,7 @@ use std::path::Path;
 use hdmi_shared::{D4rlDataset, Rows, Segmentation};
 use hdmi_workers::critic::d4pg::project;
 use hdmi_workers::critic::{Critic, CriticConfig, DistanceCritic, GoalSampling, GoalTransitions};
-use hdmi_workers::train::Trainer;
+use hdmi_workers::train::{Place, Trainer};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
@@ -230,7 +230,7 @@ fn spearman(a: &[f64], b: &[f64]) -> f64 {
     cov / (var(&ra, ma) * var(&rb, mb)).sqrt()
 }
 
-fn config(out: &Path, extra: &str) -> CriticConfig {
+fn config(out: &Path, extra: &str) -> (CriticConfig, Place) {
     let text = format!(
         r#"
 [run]
@@ -264,7 +264,7 @@ checkpoint_every = 3000
 /// Trains a critic on `data` and returns Spearman's ρ between its distances and BFS's over the
 /// held-out pairs (positions jittered within their cells for continuous data).
 fn trained_rank_correlation(
-    cfg: CriticConfig,
+    (cfg, place): (CriticConfig, Place),
     data: &D4rlDataset,
     discrete: bool,
     held: &[Trip],
@@ -278,7 +278,7 @@ fn trained_rank_correlation(
     let transitions =
         GoalTransitions::new(data, Segmentation::Flags, 2, discrete, sampling, "synthetic".into())
             .unwrap();
-    let mut trainer = Trainer::new(Critic::new(cfg, transitions).unwrap()).unwrap();
+    let mut trainer = Trainer::new(Critic::new(cfg, transitions).unwrap(), &place).unwrap();
     let ckpt = trainer.run(|_| {}).unwrap();
     let critic = DistanceCritic::load(&ckpt, None).unwrap();
     let jitter = |rng: &mut ChaCha8Rng| if discrete { 0.0 } else { rng.random_range(-0.25..0.25) };
@@ -302,10 +302,10 @@ fn d4pg_distances_rank_like_bfs_on_held_out_pairs() {
     let data = continuous_data(&mut rng, &held);
     let dir = tempfile::tempdir().unwrap();
     // Table 7's learning rates are for 1e5+ updates; this short run learns faster.
-    let mut cfg = config(dir.path(), "");
+    let (mut cfg, place) = config(dir.path(), "");
     cfg.train.critic_lr = 1e-3;
     cfg.train.actor_lr = 1e-3;
-    let rho = trained_rank_correlation(cfg, &data, false, &held, &mut rng);
+    let rho = trained_rank_correlation((cfg, place), &data, false, &held, &mut rng);
     assert!(rho >= 0.9, "Spearman {rho} over {} held-out pairs", held.len());
 }
 
@@ -316,12 +316,12 @@ fn iqn_distances_rank_like_bfs_on_held_out_pairs() {
     let held = held_out(&mut rng);
     let data = discrete_data(&mut rng, &held);
     let dir = tempfile::tempdir().unwrap();
-    let mut cfg = config(dir.path(), "algorithm = \"iqn\"\nactions = 4");
+    let (mut cfg, place) = config(dir.path(), "algorithm = \"iqn\"\nactions = 4");
     cfg.train.critic_lr = 1e-3; // Table 7's 3e-4 is for long runs, as above
     cfg.train.batch_size = 128;
     cfg.train.steps = 2000;
     cfg.train.checkpoint_every = 2000;
-    let rho = trained_rank_correlation(cfg, &data, true, &held, &mut rng);
+    let rho = trained_rank_correlation((cfg, place), &data, true, &held, &mut rng);
     assert!(rho >= 0.9, "Spearman {rho} over {} held-out pairs", held.len());
 }
 

@@ -14,7 +14,7 @@ use hdmi_workers::hierarchy::store::{self, Arrays, Manifest};
 use hdmi_workers::planner::{
     ActionRule, HdmiPlanner, HdmiPlannerConfig, LevelSampling, Levels, Policy,
 };
-use hdmi_workers::train::config::{LoopConfig, RunConfig};
+use hdmi_workers::train::config::{LoopConfig, Place, RunConfig};
 use hdmi_workers::train::hierarchical::{Level, LevelDataConfig};
 use hdmi_workers::train::{
     InverseLearner, LevelConfig, LevelDiffuser, Trainer, checkpoint, load_ema,
@@ -97,11 +97,15 @@ fn dataset_of(dir: &Path, routes: &[(Vec<[f32; 2]>, f32)]) {
     store::write(dir, &a, manifest).unwrap();
 }
 
-fn level(dir: &Path, level: Level) -> LevelConfig {
+/// Where [`level`]'s run lives in `dir`: `dir/LEVEL`, reading `dir/hierarchy`.
+fn place(dir: &Path, level: Level) -> Place {
+    Place { out: dir.join(level.as_str()), data: dir.join("hierarchy"), threads: 1 }
+}
+
+fn level(level: Level) -> LevelConfig {
     LevelConfig {
-        run: RunConfig { out: dir.join(level.as_str()), seed: 1, device: "cpu".into(), threads: 1 },
+        run: RunConfig { seed: 1, device: "cpu".into() },
         data: LevelDataConfig {
-            path: dir.join("hierarchy"),
             normalizer: hdmi_workers::normalizer::NormalizerKind::Limits,
             inverse_pairs: Default::default(),
             inverse_gap: 1,
@@ -140,18 +144,21 @@ fn planner(dir: &Path, cfg: HdmiPlannerConfig) -> HdmiPlanner {
 fn trained() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
     dataset(&dir.path().join("hierarchy"));
-    train_levels(dir.path(), level(dir.path(), Level::Goal));
+    train_levels(dir.path(), level(Level::Goal));
     dir
 }
 
 /// Trains the goal level as `goal` says, and the trajectory level and the inverse dynamics for
 /// the few steps of [`level`].
 fn train_levels(dir: &Path, goal: LevelConfig) {
-    for config in [goal, level(dir, Level::Trajectory)] {
-        Trainer::new(LevelDiffuser::new(config).unwrap()).unwrap().run(|_| {}).unwrap();
+    for config in [goal, level(Level::Trajectory)] {
+        let place = place(dir, config.level);
+        let learner = LevelDiffuser::new(config, &place.data).unwrap();
+        Trainer::new(learner, &place).unwrap().run(|_| {}).unwrap();
     }
-    let inv = InverseLearner::new(level(dir, Level::InverseDynamics)).unwrap();
-    Trainer::new(inv).unwrap().run(|_| {}).unwrap();
+    let place = place(dir, Level::InverseDynamics);
+    let inv = InverseLearner::new(level(Level::InverseDynamics), &place.data).unwrap();
+    Trainer::new(inv, &place).unwrap().run(|_| {}).unwrap();
 }
 
 fn ddim() -> LevelSampling {
@@ -397,7 +404,7 @@ fn a_return_conditioned_goal_level_plans_the_route_its_return_target_asks_for() 
         (vec![[0.0, 0.0], [0.0, 2.7], [2.7, 2.7]], 0.0),
     ];
     dataset_of(&dir.path().join("hierarchy"), &routes);
-    let mut goal_level = level(dir.path(), Level::Goal);
+    let mut goal_level = level(Level::Goal);
     goal_level.condition.returns = true;
     goal_level.train.steps = 2000;
     goal_level.train.batch_size = 8;
@@ -454,7 +461,7 @@ fn reward_maximizing_plans_from_the_start_toward_the_return_it_asks_for_with_no_
     let dir = tempfile::tempdir().unwrap();
     let routes = [(vec![[0.0, 0.0], [2.7, 0.0]], 1.0), (vec![[0.0, 0.0], [0.0, 2.7]], 0.0)];
     dataset_of(&dir.path().join("hierarchy"), &routes);
-    let mut goal_level = level(dir.path(), Level::Goal);
+    let mut goal_level = level(Level::Goal);
     goal_level.condition.returns = true;
     goal_level.condition.goal = false;
     goal_level.train.steps = 1500;

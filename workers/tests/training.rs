@@ -7,7 +7,7 @@ use std::path::Path;
 use hdmi_shared::{D4rlDataset, Rows, Segmentation};
 use hdmi_workers::normalizer::NormalizerKind;
 use hdmi_workers::train::checkpoint::{self, MANIFEST_FILE, MODEL_FILE};
-use hdmi_workers::train::{Flat, StepLosses, TrainConfig, Trainer, WindowDataset};
+use hdmi_workers::train::{Flat, Place, StepLosses, TrainConfig, Trainer, WindowDataset};
 
 /// libtorch's random generator is global to the process, and a trainer reseeds it every update:
 /// tests that train hold this lock so that parallel tests do not interleave their draws.
@@ -39,7 +39,7 @@ fn synthetic(n: usize) -> D4rlDataset {
     d
 }
 
-fn config(out: &Path, steps: u64) -> TrainConfig {
+fn config(out: &Path, steps: u64) -> (TrainConfig, Place) {
     let text = format!(
         r#"
 [run]
@@ -86,8 +86,27 @@ fn data() -> WindowDataset {
     .unwrap()
 }
 
-fn trainer(cfg: TrainConfig, data: WindowDataset) -> hdmi_workers::Result<Trainer<Flat>> {
-    Trainer::new(Flat::new(cfg, data)?)
+fn trainer(
+    (cfg, place): (TrainConfig, Place),
+    data: WindowDataset,
+) -> hdmi_workers::Result<Trainer<Flat>> {
+    Trainer::new(Flat::new(cfg, data)?, &place)
+}
+
+fn resume(
+    (cfg, place): (TrainConfig, Place),
+    data: WindowDataset,
+    ckpt: &Path,
+) -> hdmi_workers::Result<Trainer<Flat>> {
+    Trainer::resume(Flat::new(cfg, data)?, &place, ckpt)
+}
+
+fn warm_start(
+    (cfg, place): (TrainConfig, Place),
+    data: WindowDataset,
+    ckpt: &Path,
+) -> hdmi_workers::Result<Trainer<Flat>> {
+    Trainer::warm_start(Flat::new(cfg, data)?, &place, ckpt)
 }
 
 fn losses(t: &mut Trainer<Flat>, until: u64) -> Vec<StepLosses> {
@@ -105,9 +124,7 @@ fn a_resumed_run_computes_the_uninterrupted_losses_bit_for_bit() {
     let ckpt = first.run(|_| {}).unwrap();
     assert_eq!(first.step(), 6);
     assert!(ckpt.ends_with("step-000000006"), "{}", ckpt.display());
-    let mut resumed =
-        Trainer::resume(Flat::new(config(&dir.path().join("b"), 12), data()).unwrap(), &ckpt)
-            .unwrap();
+    let mut resumed = resume(config(&dir.path().join("b"), 12), data(), &ckpt).unwrap();
     assert_eq!(resumed.step(), 6);
     // A reading without an update (what a warm start reports) changes none of what follows.
     assert!(resumed.current_loss().is_finite());
@@ -130,10 +147,10 @@ fn training_writes_metrics_and_checkpoints_and_the_loss_falls() {
     let _rng = exclusive();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    let mut cfg = config(&out, 60);
+    let (mut cfg, place) = config(&out, 60);
     cfg.train.adam.lr = 2e-3;
     cfg.train.checkpoint_every = 30;
-    let mut t = trainer(cfg, data()).unwrap();
+    let mut t = trainer((cfg, place), data()).unwrap();
     let mut seen = Vec::new();
     let last = t.run(|l| seen.push(l.loss)).unwrap();
     assert_eq!(seen.len(), 60);
@@ -164,15 +181,18 @@ fn a_warm_start_takes_another_runs_state_under_its_own_loop_settings() {
     let ckpt = source.run(|_| {}).unwrap();
 
     // PBT's explore step changes the loop: a resume refuses that, a warm start takes it.
-    let mut explored = config(&dir.path().join("explored"), 12);
-    explored.train.adam.lr *= 0.5;
-    explored.train.batch_size = 4;
-    let e = match Trainer::resume(Flat::new(explored.clone(), data()).unwrap(), &ckpt) {
+    let explored = {
+        let (mut cfg, place) = config(&dir.path().join("explored"), 12);
+        cfg.train.adam.lr *= 0.5;
+        cfg.train.batch_size = 4;
+        (cfg, place)
+    };
+    let e = match resume(explored.clone(), data(), &ckpt) {
         Ok(_) => panic!("a resume accepted another learning rate"),
         Err(e) => e.to_string(),
     };
     assert!(e.contains("train.adam.lr") || e.contains("train.batch_size"), "{e}");
-    let mut warm = Trainer::warm_start(Flat::new(explored, data()).unwrap(), &ckpt).unwrap();
+    let mut warm = warm_start(explored, data(), &ckpt).unwrap();
     assert_eq!(warm.step(), 6);
     // Its reading before any update is a real loss, and it leaves training's draws alone.
     let before = warm.current_loss();
@@ -190,11 +210,11 @@ fn a_warm_start_takes_another_runs_state_under_its_own_loop_settings() {
 
     // The networks, the diffusion and the data must still be the source's.
     let mut wide = config(&dir.path().join("wide"), 12);
-    wide.model.width = Some(48);
-    assert!(Trainer::warm_start(Flat::new(wide, data()).unwrap(), &ckpt).is_err());
+    wide.0.model.width = Some(48);
+    assert!(warm_start(wide, data(), &ckpt).is_err());
     let mut longer = config(&dir.path().join("longer"), 12);
-    longer.diffusion.steps = 40;
-    let e = match Trainer::warm_start(Flat::new(longer, data()).unwrap(), &ckpt) {
+    longer.0.diffusion.steps = 40;
+    let e = match warm_start(longer, data(), &ckpt) {
         Ok(_) => panic!("a warm start accepted other diffusion steps"),
         Err(e) => e.to_string(),
     };
@@ -206,8 +226,8 @@ fn checkpoint_in(dir: &Path) -> std::path::PathBuf {
     trainer(config(dir, 6), data()).unwrap().run(|_| {}).unwrap()
 }
 
-fn resume_error(cfg: TrainConfig, data: WindowDataset, ckpt: &Path) -> String {
-    match Trainer::resume(Flat::new(cfg, data).unwrap(), ckpt) {
+fn resume_error(run: (TrainConfig, Place), data: WindowDataset, ckpt: &Path) -> String {
+    match resume(run, data, ckpt) {
         Ok(_) => panic!("resuming from {} should fail", ckpt.display()),
         Err(e) => e.to_string(),
     }
@@ -232,7 +252,7 @@ fn corrupt_or_mismatched_checkpoints_say_what_is_wrong() {
 
     // Another model size.
     let mut wide = cfg();
-    wide.model.width = Some(48);
+    wide.0.model.width = Some(48);
     let err = resume_error(wide, data(), &ckpt);
     assert!(err.contains("different model"), "{err}");
 
@@ -272,6 +292,37 @@ fn corrupt_or_mismatched_checkpoints_say_what_is_wrong() {
     assert!(resume_error(cfg(), data(), &copy).contains("manifest.json:"));
 }
 
+/// Checkpoints written before the place left the config (manifest format 2: `run.out`,
+/// `run.threads` and `data.path` in its config) still resume and load, their place ignored.
+#[test]
+fn a_format_2_checkpoint_with_its_place_in_the_config_still_resumes() {
+    let _rng = exclusive();
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = checkpoint_in(&dir.path().join("run"));
+    let path = ckpt.join(MANIFEST_FILE);
+    let mut manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert_eq!(manifest["format"], 3);
+    assert!(manifest["config"]["run"].get("out").is_none(), "{manifest}");
+    manifest["format"] = 2.into();
+    manifest["config"]["run"]["out"] = "/elsewhere/run".into();
+    manifest["config"]["run"]["threads"] = 7.into();
+    manifest["config"]["data"]["path"] = "/elsewhere/data.hdf5".into();
+    std::fs::write(&path, manifest.to_string()).unwrap();
+
+    let read = checkpoint::read_manifest(&ckpt).unwrap();
+    assert_eq!(read.format, 3);
+    assert!(read.config["run"].get("out").is_none() && read.config["data"].get("path").is_none());
+    let resumed = resume(config(&dir.path().join("run"), 12), data(), &ckpt).unwrap();
+    assert_eq!(resumed.step(), 6);
+    hdmi_workers::train::load_ema::<Flat>(&ckpt, None).unwrap();
+
+    manifest["format"] = 1.into();
+    std::fs::write(&path, manifest.to_string()).unwrap();
+    let err = checkpoint::read_manifest(&ckpt).err().unwrap().to_string();
+    assert!(err.contains("manifest format 1 (this hdmi reads 2 to 3)"), "{err}");
+}
+
 #[test]
 fn a_corrupt_newest_checkpoint_is_set_aside_and_the_one_before_resumes() {
     let _rng = exclusive();
@@ -291,7 +342,7 @@ fn a_corrupt_newest_checkpoint_is_set_aside_and_the_one_before_resumes() {
     // Set aside, not deleted.
     let aside = run.join("checkpoints").join("corrupt-step-000000012");
     assert_eq!(std::fs::read(aside.join(MODEL_FILE)).unwrap(), cut);
-    let resumed = Trainer::resume(Flat::new(config(&run, 12), data()).unwrap(), &good).unwrap();
+    let resumed = resume(config(&run, 12), data(), &good).unwrap();
     assert_eq!(resumed.step(), 6);
 
     // With no whole checkpoint left, there is nothing to resume from.
@@ -327,14 +378,14 @@ fn copy_dir(from: &Path, to: &Path) {
 #[test]
 fn an_unusable_device_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
-    let mut cfg = config(dir.path(), 1);
-    cfg.run.device = if tch::Cuda::is_available() { "cuda:99".into() } else { "cuda".into() };
-    let err = match trainer(cfg, data()) {
+    let mut run = config(dir.path(), 1);
+    run.0.run.device = if tch::Cuda::is_available() { "cuda:99".into() } else { "cuda".into() };
+    let err = match trainer(run, data()) {
         Ok(_) => panic!("a missing CUDA device must not train"),
         Err(e) => e.to_string(),
     };
     assert!(err.contains("is not available") && err.contains("CUDA device"), "{err}");
-    cfg = config(dir.path(), 1);
+    let (mut cfg, _) = config(dir.path(), 1);
     cfg.run.device = "tpu".into();
     assert!(cfg.validate().unwrap_err().to_string().contains("run.device"));
 }
@@ -402,13 +453,13 @@ fn diffuser_segmentation_gives_windows_longer_than_the_flagged_episodes() {
 #[test]
 fn the_segmentation_is_configured_by_kind_and_left_out_of_configs_that_keep_the_flags() {
     let dir = tempfile::tempdir().unwrap();
-    let base = config(dir.path(), 1);
+    let (base, _) = config(dir.path(), 1);
     let json = serde_json::to_value(&base).unwrap();
     assert!(json["data"].get("segmentation").is_none(), "{json}");
     let text = |extra: &str| {
         format!("[run]\nout = \"x\"\n[data]\npath = \"d.hdf5\"\n{extra}\n[train]\nsteps = 1\n")
     };
-    let cfg = TrainConfig::from_toml(
+    let (cfg, _) = TrainConfig::from_toml(
         &text("segmentation = { kind = \"diffuser\", goal = [1.0, 1.0] }"),
         "t.toml",
     )

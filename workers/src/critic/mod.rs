@@ -20,8 +20,6 @@ pub mod goals;
 pub mod iqn;
 pub mod nets;
 
-use std::path::PathBuf;
-
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn};
@@ -29,8 +27,7 @@ use tch::{Device, Kind, Tensor, nn};
 use crate::error::{Result, invalid};
 use crate::normalizer::Normalizer;
 use crate::optim::AdamConfig;
-use crate::train::config::parse_toml;
-use crate::train::{LoopConfig, Loss, RunConfig, TrainerConfig};
+use crate::train::{LoopConfig, Loss, Place, RunConfig, TrainerConfig};
 pub use goals::{GoalBatch, GoalSampling, GoalTransitions};
 use nets::EnsembleMlp;
 
@@ -44,11 +41,12 @@ pub enum Algorithm {
     Iqn,
 }
 
-/// A critic training run (`hdmi critic train`, and the first stage of `hdmi subgoals extract`).
+/// A critic training run (the first stage of `hdmi subgoals extract`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CriticConfig {
-    /// Run folder, seed, device, threads.
+    /// Seed and device.
+    #[serde(default)]
     pub run: RunConfig,
     /// The dataset and the goal relabelling.
     pub data: CriticDataConfig,
@@ -64,8 +62,6 @@ pub struct CriticConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CriticDataConfig {
-    /// The D4RL-layout HDF5 file (episodes by its terminal and timeout flags).
-    pub path: PathBuf,
     /// Env steps per distance unit.
     #[serde(default = "default_stride")]
     pub stride: usize,
@@ -184,11 +180,12 @@ impl TrainerConfig for CriticConfig {
 }
 
 impl CriticConfig {
-    /// Parses TOML text; `origin` names the file in errors.
-    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let cfg: Self = parse_toml(text, origin)?;
+    /// Parses a `hdmi critic train` config file into the config and its place; `origin` names
+    /// the file in errors.
+    pub fn from_toml(text: &str, origin: &str) -> Result<(Self, Place)> {
+        let (cfg, place): (Self, Place) = Place::split_toml(text, origin)?;
         cfg.validate()?;
-        Ok(cfg)
+        Ok((cfg, place))
     }
 
     /// Checks every field; errors name the field path.

@@ -12,13 +12,13 @@ use rand::seq::index::sample;
 use rand_chacha::ChaCha8Rng;
 
 use super::store::{self, Arrays, ClusterStats, Manifest};
-use super::{ExtractConfig, Extractor, baselines};
+use super::{ExtractConfig, Extractor, baselines, critic_place};
 use crate::cluster::{EpisodeClusters, cluster_episodes};
 use crate::critic::{Critic, DistanceCritic, GoalSampling, GoalTransitions};
 use crate::error::{Error, Result, invalid};
 use crate::graph::segments::{ShortSegments, anchor_subgoals, segment_positions, segments};
 use crate::graph::subgoals::{Widened, widening_search};
-use crate::train::{Trainer, checkpoint};
+use crate::train::{Place, Trainer, checkpoint};
 
 /// Reports progress: a stage starts with a number of units, units get done.
 pub trait Progress {
@@ -59,17 +59,19 @@ pub struct ClusterPlan {
 /// How many times a cluster's search doubles MaxDist before it gives up (see [`plan_cluster`]).
 const WIDENINGS: usize = 4;
 
-/// Runs the whole extraction of `cfg` on `data` (whose file has sha256 `sha256`) in this process,
-/// writing the hierarchical dataset into `cfg.run.out`: the stages below, one after the other,
-/// exactly as the distributed job runs them as separate tasks.
+/// Runs the whole extraction of `cfg` on `data` (the file `place.data`, whose sha256 is
+/// `sha256`) in this process, writing the hierarchical dataset into `place.out`: the stages
+/// below, one after the other, exactly as the distributed job runs them as separate tasks.
 pub fn extract(
     cfg: &ExtractConfig,
+    place: &Place,
     data: &D4rlDataset,
     sha256: &str,
     progress: &mut dyn Progress,
 ) -> Result<Summary> {
     cfg.validate()?;
-    crate::set_threads(cfg.run.threads);
+    place.validate()?;
+    crate::set_threads(place.threads);
     let mut times = BTreeMap::new();
 
     let clock = Instant::now();
@@ -80,7 +82,7 @@ pub fn extract(
 
     let critic = if cfg.extractor == Extractor::Sorb {
         let clock = Instant::now();
-        let critic = critic_stage(cfg, data, sha256, &cfg.critic_config().run.out, progress)?;
+        let critic = critic_stage(cfg, data, sha256, &critic_place(place), progress)?;
         times.insert("critic".to_owned(), clock.elapsed().as_secs_f64());
         Some(critic)
     } else {
@@ -90,7 +92,7 @@ pub fn extract(
     let clock = Instant::now();
     let part = subgoal_stage(cfg, data, &clusters, critic.as_ref(), Shard::ALL, progress)?;
     times.insert("subgoals".to_owned(), clock.elapsed().as_secs_f64());
-    assemble(cfg, sha256, vec![part], times, &cfg.run.out, progress)
+    assemble(cfg, place, sha256, vec![part], times, progress)
 }
 
 /// Stage 1: clusters the episodes (deterministic given the config's seed).
@@ -129,17 +131,16 @@ pub fn load_clusters(dir: &Path, data: &D4rlDataset) -> Result<EpisodeClusters> 
     Ok(c)
 }
 
-/// Stage 2 (SoRB only): trains the distance critic in `out`, or resumes it there (a finished one
-/// is reused).
+/// Stage 2 (SoRB only): trains the distance critic in `place`, or resumes it there (a finished
+/// one is reused).
 pub fn critic_stage(
     cfg: &ExtractConfig,
     data: &D4rlDataset,
     sha256: &str,
-    out: &Path,
+    place: &Place,
     progress: &mut dyn Progress,
 ) -> Result<DistanceCritic> {
-    let mut ccfg = cfg.critic_config();
-    ccfg.run.out = out.to_owned();
+    let ccfg = cfg.critic_config();
     let sampling = GoalSampling {
         stride: ccfg.data.stride,
         bins: ccfg.critic.bins as usize,
@@ -156,9 +157,9 @@ pub fn critic_stage(
     )?;
     let steps = ccfg.train.steps;
     let learner = Critic::new(ccfg, transitions)?;
-    let mut trainer = match checkpoint::latest_intact(out) {
-        Some(dir) => Trainer::resume(learner, &dir)?,
-        None => Trainer::new(learner)?,
+    let mut trainer = match checkpoint::latest_intact(&place.out) {
+        Some(dir) => Trainer::resume(learner, place, &dir)?,
+        None => Trainer::new(learner, place)?,
     };
     progress.stage("critic", steps);
     progress.advance(trainer.step());
@@ -344,12 +345,13 @@ fn push_goal_sequence(arrays: &mut Arrays, seq: &[f32], label: f32, source: i64)
 /// the longest, segment indices shifted), with the merged statistics and stage times.
 pub fn assemble(
     cfg: &ExtractConfig,
+    place: &Place,
     sha256: &str,
     parts: Vec<Part>,
     times: BTreeMap<String, f64>,
-    out: &Path,
     progress: &mut dyn Progress,
 ) -> Result<Summary> {
+    let out = &place.out;
     let clock = Instant::now();
     progress.stage("write", 1);
     let first = parts.first().ok_or_else(|| invalid("assemble", "no part to assemble"))?;
@@ -394,7 +396,7 @@ pub fn assemble(
     stats.sort_by_key(|c| c.cluster);
     let manifest = Manifest {
         format: store::FORMAT,
-        source: cfg.data.path.clone(),
+        source: place.data.clone(),
         source_sha256: sha256.to_owned(),
         config: serde_json::to_value(cfg).map_err(|e| invalid("config", e.to_string()))?,
         seed: cfg.run.seed,
@@ -413,11 +415,12 @@ pub fn assemble(
     })
 }
 
-/// Writes a part into `dir` (a hierarchical dataset of its own clusters).
-pub fn save_part(cfg: &ExtractConfig, sha256: &str, part: &Part, dir: &Path) -> Result<()> {
+/// Writes a part into `place.out` (a hierarchical dataset of its own clusters, from the file
+/// `place.data`).
+pub fn save_part(cfg: &ExtractConfig, place: &Place, sha256: &str, part: &Part) -> Result<()> {
     let manifest = Manifest {
         format: store::FORMAT,
-        source: cfg.data.path.clone(),
+        source: place.data.clone(),
         source_sha256: sha256.to_owned(),
         config: serde_json::to_value(cfg).map_err(|e| invalid("config", e.to_string()))?,
         seed: cfg.run.seed,
@@ -425,7 +428,7 @@ pub fn save_part(cfg: &ExtractConfig, sha256: &str, part: &Part, dir: &Path) -> 
         stage_seconds: BTreeMap::new(),
         arrays_sha256: String::new(),
     };
-    store::write(dir, &part.arrays, manifest)
+    store::write(&place.out, &part.arrays, manifest)
 }
 
 /// Reads a part written by [`save_part`], verifying its hashes.

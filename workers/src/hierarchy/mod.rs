@@ -25,14 +25,11 @@ pub mod baselines;
 pub mod extract;
 pub mod store;
 
-use std::path::PathBuf;
-
 use serde::{Deserialize, Serialize};
 
 use crate::critic::{CriticConfig, CriticDataConfig, CriticLoopConfig, CriticModelConfig};
 use crate::error::{Result, invalid};
-use crate::train::RunConfig;
-use crate::train::config::parse_toml;
+use crate::train::{Place, RunConfig};
 
 /// Which extractor makes the subgoals.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -52,7 +49,8 @@ pub enum Extractor {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ExtractConfig {
-    /// Output folder (`run.out`), seed, device, threads.
+    /// Seed and device.
+    #[serde(default)]
     pub run: RunConfig,
     /// The dataset, and the critic's distance unit and goal relabelling.
     pub data: CriticDataConfig,
@@ -144,11 +142,12 @@ impl Default for SegmentConfig {
 }
 
 impl ExtractConfig {
-    /// Parses TOML text; `origin` names the file in errors.
-    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let cfg: Self = parse_toml(text, origin)?;
+    /// Parses a `hdmi subgoals extract` config file into the config and its place (the output
+    /// folder, the dataset); `origin` names the file in errors.
+    pub fn from_toml(text: &str, origin: &str) -> Result<(Self, Place)> {
+        let (cfg, place): (Self, Place) = Place::split_toml(text, origin)?;
         cfg.validate()?;
-        Ok(cfg)
+        Ok((cfg, place))
     }
 
     /// Checks every field; errors name the field path.
@@ -186,18 +185,18 @@ impl ExtractConfig {
         Ok(())
     }
 
-    /// The critic's own run: in `run.out/critic`.
+    /// The critic's own run (in `critic/` of the extraction's folder: [`critic_place`]).
     pub fn critic_config(&self) -> CriticConfig {
         CriticConfig {
-            run: RunConfig { out: self.run.out.join("critic"), ..self.run.clone() },
+            run: self.run.clone(),
             data: self.data.clone(),
             critic: self.critic.clone(),
             train: self.critic_train.clone(),
         }
     }
+}
 
-    /// Where the hierarchical dataset goes.
-    pub fn out(&self) -> &PathBuf {
-        &self.run.out
-    }
+/// Where a whole extraction in `place` trains its critic: `critic/` of its folder.
+pub fn critic_place(place: &Place) -> Place {
+    place.with_out(place.out.join("critic"))
 }

@@ -2,8 +2,6 @@
 //! beside its methods): an MLP policy a = π(s), two hidden ReLU layers and a tanh output, fitted
 //! to the dataset's transitions by mean squared error on actions normalized into [−1, 1].
 
-use std::path::PathBuf;
-
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
@@ -19,9 +17,11 @@ use crate::normalizer::{Normalizer, NormalizerKind};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BcConfig {
-    /// Where the run lives and how it is seeded.
+    /// Seed and device.
+    #[serde(default)]
     pub run: RunConfig,
-    /// The dataset.
+    /// How the dataset is read.
+    #[serde(default)]
     pub data: BcDataConfig,
     /// Width of the policy's two hidden layers.
     #[serde(default = "default_hidden")]
@@ -31,15 +31,19 @@ pub struct BcConfig {
     pub train: LoopConfig,
 }
 
-/// The dataset a policy is cloned from.
+/// How the dataset a policy is cloned from is read.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BcDataConfig {
-    /// The D4RL-layout HDF5 file.
-    pub path: PathBuf,
     /// How states and actions are normalized.
     #[serde(default = "default_normalizer")]
     pub normalizer: NormalizerKind,
+}
+
+impl Default for BcDataConfig {
+    fn default() -> Self {
+        Self { normalizer: default_normalizer() }
+    }
 }
 
 fn default_hidden() -> i64 {

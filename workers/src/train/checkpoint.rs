@@ -27,18 +27,17 @@ pub const EMA_FILE: &str = "ema.safetensors";
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 /// The manifest.
 pub const MANIFEST_FILE: &str = "manifest.json";
-/// The manifest format this code writes and reads.
-pub const FORMAT: u32 = 2;
+/// The manifest format this code writes and reads. Format 3 dropped the run's place
+/// (`run.out`, `run.threads`, `data.path`) from the config; a format-2 manifest is read with
+/// those fields taken out ([`read_manifest`]).
+pub const FORMAT: u32 = 3;
 
-/// Settings a resumed run may change: where it runs, how long, and how often it reports.
-pub const RESUMABLE_CHANGES: &[&str] = &[
-    "run.out",
-    "run.device",
-    "run.threads",
-    "train.steps",
-    "train.log_every",
-    "train.checkpoint_every",
-];
+/// The oldest manifest format this code reads.
+const OLDEST_FORMAT: u32 = 2;
+
+/// Settings a resumed run may change: its device, how long it runs, and how often it reports.
+pub const RESUMABLE_CHANGES: &[&str] =
+    &["run.device", "train.steps", "train.log_every", "train.checkpoint_every"];
 
 /// What `manifest.json` holds.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -205,18 +204,26 @@ fn set_aside(dir: &Path, problem: &Error) {
     }
 }
 
-/// Reads and parses `dir/manifest.json`.
+/// Reads and parses `dir/manifest.json`, upgraded to [`FORMAT`].
 pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     let path = dir.join(MANIFEST_FILE);
     let text = std::fs::read_to_string(&path)
         .map_err(|e| corrupt(dir, &format!("cannot read {MANIFEST_FILE}: {e}")))?;
-    let m: Manifest =
+    let mut m: Manifest =
         serde_json::from_str(&text).map_err(|e| corrupt(dir, &format!("{MANIFEST_FILE}: {e}")))?;
-    if m.format != FORMAT {
+    if !(OLDEST_FORMAT..=FORMAT).contains(&m.format) {
         return Err(corrupt(
             dir,
-            &format!("manifest format {} (this hdmi reads {FORMAT})", m.format),
+            &format!("manifest format {} (this hdmi reads {OLDEST_FORMAT} to {FORMAT})", m.format),
         ));
+    }
+    if m.format == 2 {
+        for (section, key) in crate::train::config::PLACE_FIELDS {
+            if let Some(Value::Object(t)) = m.config.get_mut(section) {
+                t.remove(key);
+            }
+        }
+        m.format = FORMAT;
     }
     Ok(m)
 }

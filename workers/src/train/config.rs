@@ -1,7 +1,12 @@
 //! Training configs: the `[run]` and `[train]` sections every learner shares ([`RunConfig`],
-//! [`LoopConfig`], behind [`TrainerConfig`]), and the flat model's whole config
-//! (`hdmi train --config FILE.toml`). Configs are parsed strictly (unknown fields are errors that
-//! name them), then validated field by field.
+//! [`LoopConfig`], behind [`TrainerConfig`]), the flat model's whole config
+//! (`hdmi train --config FILE.toml`), and where a run lives ([`Place`]). Configs are parsed
+//! strictly (unknown fields are errors that name them), then validated field by field.
+//!
+//! A config says what a run computes; its [`Place`] (output folder, input, threads) says where,
+//! and is never part of the config. So a task's spec, which carries its config, has a content
+//! address that does not depend on the folder it runs in. A command's config file still names
+//! its place (`run.out`, `run.threads`, `data.path`); [`Place::split_toml`] takes it out.
 
 use std::path::PathBuf;
 
@@ -16,9 +21,11 @@ use crate::optim::AdamConfig;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Where the run lives and how it is seeded.
+    /// How the run is seeded and where it computes.
+    #[serde(default)]
     pub run: RunConfig,
-    /// The dataset and how it is cut into training windows.
+    /// How the dataset is cut into training windows.
+    #[serde(default)]
     pub data: DataConfig,
     /// The noise model.
     #[serde(default)]
@@ -52,37 +59,121 @@ impl Default for ReturnCondition {
     }
 }
 
-/// Run folder, seed and device.
+/// Seed and device.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunConfig {
-    /// The run folder (resolved config, metrics, checkpoints).
-    pub out: PathBuf,
     /// Seed of every random draw of the run.
     #[serde(default)]
     pub seed: u64,
     /// `cpu`, `cuda` or `cuda:N`.
     #[serde(default = "default_device")]
     pub device: String,
-    /// libtorch intra-op threads (the laptop has 2 cores).
-    #[serde(default = "default_threads")]
-    pub threads: i32,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self { seed: 0, device: default_device() }
+    }
 }
 
 fn default_device() -> String {
     "cpu".into()
 }
 
-fn default_threads() -> i32 {
-    2
+/// Where a run lives and what it reads: given by whoever runs it (a command, from its config
+/// file's `run.out`, `run.threads` and `data.path`; a worker, from its assignment), never part
+/// of the run's config.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Place {
+    /// The run folder (resolved config, metrics, checkpoints, outputs).
+    pub out: PathBuf,
+    /// The input: a D4RL-layout HDF5 file, or a hierarchical dataset's folder.
+    pub data: PathBuf,
+    /// libtorch intra-op threads.
+    pub threads: i32,
 }
 
-/// The D4RL-layout dataset and the windows drawn from it.
+/// The threads of a place whose file does not name them (the laptop has 2 cores).
+pub const DEFAULT_THREADS: i32 = 2;
+
+/// The fields of a command's config file that make its [`Place`], as (section, key).
+pub const PLACE_FIELDS: [(&str, &str); 3] = [("run", "out"), ("run", "threads"), ("data", "path")];
+
+impl Place {
+    /// Checks the threads; errors name the file's field.
+    pub fn validate(&self) -> Result<()> {
+        if self.threads < 1 {
+            return Err(invalid("run.threads", "must be at least 1"));
+        }
+        Ok(())
+    }
+
+    /// `config` as a run writes it into its folder before it starts: the config with this place
+    /// in its fields of a command's file (`run.out`, `run.threads`, `data.path`), so that the
+    /// file names everything the run read.
+    pub fn resolved<C: Serialize>(&self, config: &C) -> Result<serde_json::Value> {
+        let mut json = serde_json::to_value(config)
+            .map_err(|e| invalid("config", format!("cannot be written as JSON: {e}")))?;
+        let values = [
+            serde_json::json!(self.out),
+            serde_json::json!(self.threads),
+            serde_json::json!(self.data),
+        ];
+        for ((section, key), value) in PLACE_FIELDS.into_iter().zip(values) {
+            if let Some(serde_json::Value::Object(t)) = json.get_mut(section) {
+                t.insert(key.to_owned(), value);
+            }
+        }
+        Ok(json)
+    }
+
+    /// The same place with its output in `out`.
+    pub fn with_out(&self, out: PathBuf) -> Self {
+        Self { out, ..self.clone() }
+    }
+
+    /// Parses a command's config file: its `run.out` and `data.path` (both required) and
+    /// `run.threads` (default [`DEFAULT_THREADS`]) make the place, the rest is parsed strictly
+    /// as `T`. `origin` names the file in errors.
+    pub fn split_toml<T: DeserializeOwned>(text: &str, origin: &str) -> Result<(T, Self)> {
+        let mut table: toml::Table = parse_toml(text, origin)?;
+        let mut take = |section: &str, key: &str| -> Result<Option<toml::Value>> {
+            match table.get_mut(section) {
+                None => Ok(None),
+                Some(toml::Value::Table(t)) => Ok(t.remove(key)),
+                Some(_) => Err(invalid(section, "must be a table")),
+            }
+        };
+        let path = |field: &str, v: Option<toml::Value>| match v {
+            Some(toml::Value::String(s)) if !s.is_empty() => Ok(PathBuf::from(s)),
+            Some(_) => Err(invalid(field, "must be a path")),
+            None => Err(invalid(field, "is missing")),
+        };
+        let out = path("run.out", take("run", "out")?)?;
+        let data = path("data.path", take("data", "path")?)?;
+        let threads = match take("run", "threads")? {
+            None => DEFAULT_THREADS,
+            Some(toml::Value::Integer(n)) => {
+                i32::try_from(n).map_err(|_| invalid("run.threads", "is too large"))?
+            }
+            Some(_) => return Err(invalid("run.threads", "must be an integer")),
+        };
+        let place = Self { out, data, threads };
+        place.validate()?;
+        let config =
+            T::deserialize(toml::Value::Table(table)).map_err(|e| Error::InvalidConfig {
+                field: origin.to_owned(),
+                problem: e.to_string().trim_end().replace('\n', " "),
+            })?;
+        Ok((config, place))
+    }
+}
+
+/// The windows drawn from a D4RL-layout dataset.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DataConfig {
-    /// The HDF5 file.
-    pub path: PathBuf,
     /// States per training window (the planning horizon H; paper: 20 on Maze2D).
     #[serde(default = "default_horizon")]
     pub horizon: i64,
@@ -98,6 +189,18 @@ pub struct DataConfig {
     /// How the rows are cut into the episodes that windows lie inside.
     #[serde(default, skip_serializing_if = "SegmentationConfig::is_flags")]
     pub segmentation: SegmentationConfig,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            horizon: default_horizon(),
+            normalizer: default_normalizer(),
+            inpaint_first: true,
+            inpaint_last: true,
+            segmentation: SegmentationConfig::default(),
+        }
+    }
 }
 
 /// How a dataset's rows are cut into episodes, for training windows (`data.segmentation`).
@@ -255,7 +358,7 @@ impl Default for LoopConfig {
 
 /// The sections the [`Trainer`](super::Trainer) reads from any learner's config.
 pub trait TrainerConfig {
-    /// Run folder, seed, device and threads.
+    /// Seed and device.
     fn run(&self) -> &RunConfig;
     /// The optimization loop.
     fn train(&self) -> LoopConfig;
@@ -282,9 +385,6 @@ pub fn parse_toml<T: DeserializeOwned>(text: &str, origin: &str) -> Result<T> {
 impl RunConfig {
     /// Checks the section; errors name the field path.
     pub fn validate(&self) -> Result<()> {
-        if self.threads < 1 {
-            return Err(invalid("run.threads", "must be at least 1"));
-        }
         crate::parse_device(&self.device).map_err(|_| {
             invalid("run.device", format!("`{}` is not cpu, cuda or cuda:N", self.device))
         })?;
@@ -325,11 +425,12 @@ impl LoopConfig {
 }
 
 impl TrainConfig {
-    /// Parses TOML text; `origin` names the file in errors.
-    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let cfg: Self = parse_toml(text, origin)?;
+    /// Parses a `hdmi train` config file into the config and its place; `origin` names the file
+    /// in errors.
+    pub fn from_toml(text: &str, origin: &str) -> Result<(Self, Place)> {
+        let (cfg, place): (Self, Place) = Place::split_toml(text, origin)?;
         cfg.validate()?;
-        Ok(cfg)
+        Ok((cfg, place))
     }
 
     /// Checks every field's range; errors name the field path.
@@ -367,5 +468,39 @@ impl TrainConfig {
             }
         }
         self.train.validate()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_command_file_is_split_into_its_config_and_its_place() {
+        let text = "[run]\nout = \"runs/a\"\nseed = 4\nthreads = 3\n[data]\npath = \"d.hdf5\"\n";
+        let (cfg, place) = TrainConfig::from_toml(text, "t.toml").unwrap();
+        assert_eq!(place, Place { out: "runs/a".into(), data: "d.hdf5".into(), threads: 3 });
+        assert_eq!(cfg.run.seed, 4);
+        let json = serde_json::to_value(&cfg).unwrap();
+        assert_eq!(json["run"], serde_json::json!({ "seed": 4, "device": "cpu" }));
+        assert!(json["data"].get("path").is_none());
+        // What the run writes into its folder names its place again.
+        let resolved = place.resolved(&cfg).unwrap();
+        assert_eq!(resolved["run"]["out"], "runs/a");
+        assert_eq!(resolved["run"]["threads"], 3);
+        assert_eq!(resolved["data"]["path"], "d.hdf5");
+        assert_eq!(resolved["data"]["horizon"], json["data"]["horizon"]);
+
+        let text = "[run]\nout = \"a\"\n[data]\npath = \"d\"\n";
+        let threads = Place::split_toml::<TrainConfig>(text, "t.toml");
+        assert_eq!(threads.unwrap().1.threads, DEFAULT_THREADS);
+        let err = |text: &str| TrainConfig::from_toml(text, "t.toml").unwrap_err().to_string();
+        assert!(err("[data]\npath = \"d\"\n").contains("run.out"));
+        assert!(err("[run]\nout = \"a\"\n").contains("data.path"));
+        assert!(
+            err("[run]\nout = \"a\"\nthreads = 0\n[data]\npath = \"d\"\n").contains("run.threads")
+        );
+        assert!(err("[run]\nout = 3\n[data]\npath = \"d\"\n").contains("run.out"));
+        assert!(err("run = 1\n[data]\npath = \"d\"\n").contains("run"));
     }
 }

@@ -42,7 +42,7 @@
 //! All three normalize states and actions with normalizers fitted on the dataset's transitions,
 //! so their checkpoints agree on units.
 
-use std::path::PathBuf;
+use std::path::Path;
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -84,8 +84,6 @@ impl Level {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LevelDataConfig {
-    /// The folder holding `hierarchy.safetensors` and `manifest.json`.
-    pub path: PathBuf,
     /// How states and actions are normalized.
     #[serde(default = "default_normalizer")]
     pub normalizer: NormalizerKind,
@@ -96,6 +94,16 @@ pub struct LevelDataConfig {
     /// (1: the next env step, as Alg. 5 writes it; the other levels ignore it).
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub inverse_gap: usize,
+}
+
+impl Default for LevelDataConfig {
+    fn default() -> Self {
+        Self {
+            normalizer: default_normalizer(),
+            inverse_pairs: InversePairs::default(),
+            inverse_gap: 1,
+        }
+    }
 }
 
 fn one() -> usize {
@@ -152,9 +160,11 @@ fn is_true(b: &bool) -> bool {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LevelConfig {
-    /// Where the run lives and how it is seeded.
+    /// Seed and device.
+    #[serde(default)]
     pub run: RunConfig,
-    /// The hierarchical dataset.
+    /// How the hierarchical dataset is read.
+    #[serde(default)]
     pub data: LevelDataConfig,
     /// Which learner.
     pub level: Level,
@@ -383,9 +393,9 @@ fn inverse_examples(
 }
 
 impl LevelData {
-    /// Reads the hierarchical dataset of `cfg` and builds its level's examples.
-    pub fn load(cfg: &LevelConfig) -> Result<Self> {
-        let (a, manifest) = store::read(&cfg.data.path, None)?;
+    /// Reads the hierarchical dataset in folder `path` and builds the examples of `cfg`'s level.
+    pub fn load(cfg: &LevelConfig, path: &Path) -> Result<Self> {
+        let (a, manifest) = store::read(path, None)?;
         let (s, act) = (a.state_dim, a.action_dim);
         let kind = cfg.data.normalizer;
         let state_normalizer = Normalizer::fit(kind, &a.transitions_states, s);
@@ -407,7 +417,7 @@ impl LevelData {
         if count == 0 {
             return Err(Error::Shape(format!(
                 "{}: the hierarchical dataset has no examples for the {} level",
-                cfg.data.path.display(),
+                path.display(),
                 cfg.level.as_str()
             )));
         }
@@ -486,13 +496,14 @@ pub struct LevelDiffuser {
 }
 
 impl LevelDiffuser {
-    /// Validates `cfg` (a goal or trajectory level) and loads its data.
-    pub fn new(cfg: LevelConfig) -> Result<Self> {
+    /// Validates `cfg` (a goal or trajectory level) and loads its data from the hierarchical
+    /// dataset in folder `data`.
+    pub fn new(cfg: LevelConfig, data: &Path) -> Result<Self> {
         cfg.validate()?;
         if cfg.level == Level::InverseDynamics {
             return Err(invalid("level", "the inverse dynamics is not a diffuser"));
         }
-        let data = LevelData::load(&cfg)?;
+        let data = LevelData::load(&cfg, data)?;
         Ok(Self { schedule: Schedule::cosine(cfg.diffusion.steps), cfg, data })
     }
 }
@@ -588,13 +599,14 @@ pub struct InverseLearner {
 }
 
 impl InverseLearner {
-    /// Validates `cfg` (the inverse-dynamics level) and loads its data.
-    pub fn new(cfg: LevelConfig) -> Result<Self> {
+    /// Validates `cfg` (the inverse-dynamics level) and loads its data from the hierarchical
+    /// dataset in folder `data`.
+    pub fn new(cfg: LevelConfig, data: &Path) -> Result<Self> {
         cfg.validate()?;
         if cfg.level != Level::InverseDynamics {
             return Err(invalid("level", "must be inverse_dynamics"));
         }
-        let data = LevelData::load(&cfg)?;
+        let data = LevelData::load(&cfg, data)?;
         Ok(Self { cfg, data })
     }
 }

@@ -21,7 +21,7 @@ pub mod learner;
 pub mod trainer;
 
 pub use bc::{Bc, BcConfig};
-pub use config::{LoopConfig, RunConfig, SegmentationConfig, TrainConfig, TrainerConfig};
+pub use config::{LoopConfig, Place, RunConfig, SegmentationConfig, TrainConfig, TrainerConfig};
 pub use data::{Batch, Dataset, WindowDataset};
 pub use flat::{Flat, FlatMeta, FlatNets};
 pub use hierarchical::{InverseLearner, Level, LevelConfig, LevelDiffuser};

@@ -24,7 +24,7 @@ use serde::Serialize;
 use tch::{Device, nn};
 
 use super::checkpoint::{self, Manifest};
-use super::config::TrainerConfig;
+use super::config::{Place, TrainerConfig};
 use super::learner::Learner;
 use crate::error::{Error, Result};
 use crate::optim::Adam;
@@ -73,16 +73,20 @@ pub struct Trainer<L: Learner> {
     opt: Adam,
     step: u64,
     stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+    /// The run folder: metrics and checkpoints.
+    out: PathBuf,
 }
 
 impl<L: Learner> Trainer<L> {
-    /// A fresh run of `learner`.
-    pub fn new(learner: L) -> Result<Self> {
+    /// A fresh run of `learner` in `place` (its folder and threads; the learner has read the
+    /// data already).
+    pub fn new(learner: L, place: &Place) -> Result<Self> {
         let run = learner.config().run();
         run.validate()?;
+        place.validate()?;
         learner.config().train().validate()?;
         let device = crate::open_device(&run.device)?;
-        crate::set_threads(run.threads);
+        crate::set_threads(place.threads);
         tch::manual_seed(step_seed(run.seed, 0));
         let meta = learner.meta();
         let live = Copy::new::<L>(&meta, device)?;
@@ -90,24 +94,25 @@ impl<L: Learner> Trainer<L> {
         ema.vs.copy(&live.vs)?;
         let opt =
             Adam::new(&live.vs, learner.config().train().adam, |name| learner.learning_rate(name));
-        Ok(Self { learner, device, meta, live, ema, opt, step: 0, stop: None })
+        let out = place.out.clone();
+        Ok(Self { learner, device, meta, live, ema, opt, step: 0, stop: None, out })
     }
 
     /// Continues the run saved in checkpoint `dir`: weights, EMA, optimizer state and step. Fails,
     /// naming what differs, if the checkpoint is corrupt or belongs to another config or dataset.
-    pub fn resume(learner: L, dir: &Path) -> Result<Self> {
-        Self::load(learner, dir, checkpoint::RESUMABLE_CHANGES)
+    pub fn resume(learner: L, place: &Place, dir: &Path) -> Result<Self> {
+        Self::load(learner, place, dir, checkpoint::RESUMABLE_CHANGES)
     }
 
     /// Starts from another run's checkpoint `dir` (PBT's exploit step): its weights, EMA,
     /// optimizer state and step, trained on under this run's own loop settings (learning rate,
     /// batch, EMA, steps). The networks and the dataset must be the same.
-    pub fn warm_start(learner: L, dir: &Path) -> Result<Self> {
-        Self::load(learner, dir, checkpoint::WARM_START_CHANGES)
+    pub fn warm_start(learner: L, place: &Place, dir: &Path) -> Result<Self> {
+        Self::load(learner, place, dir, checkpoint::WARM_START_CHANGES)
     }
 
-    fn load(learner: L, dir: &Path, may_differ: &[&str]) -> Result<Self> {
-        let mut t = Self::new(learner)?;
+    fn load(learner: L, place: &Place, dir: &Path, may_differ: &[&str]) -> Result<Self> {
+        let mut t = Self::new(learner, place)?;
         let manifest = checkpoint::read_manifest(dir)?;
         checkpoint::check_compatible::<L>(
             &manifest,
@@ -227,7 +232,7 @@ impl<L: Learner> Trainer<L> {
     /// Trains to `train.steps`, writing metrics and checkpoints under the run folder and calling
     /// `progress` after every update. Returns the last checkpoint's folder.
     pub fn run(&mut self, mut progress: impl FnMut(&StepLosses)) -> Result<PathBuf> {
-        let out = self.learner.config().run().out.clone();
+        let out = self.out.clone();
         let io = |e: std::io::Error| Error::Io { path: out.clone(), reason: e.to_string() };
         std::fs::create_dir_all(&out).map_err(io)?;
         let mut metrics = std::fs::OpenOptions::new()
@@ -268,11 +273,12 @@ impl<L: Learner> Trainer<L> {
         }
     }
 
-    /// Writes a checkpoint of the current step under `run.out/checkpoints/` and returns its folder.
+    /// Writes a checkpoint of the current step under the run folder's `checkpoints/` and returns
+    /// its folder.
     pub fn save_checkpoint(&self) -> Result<PathBuf> {
         let (opt_tensors, opt_steps) = self.opt.state();
         checkpoint::write::<L>(
-            &self.learner.config().run().out.join("checkpoints"),
+            &self.out.join("checkpoints"),
             checkpoint::Contents {
                 step: self.step,
                 config: self.learner.config(),
