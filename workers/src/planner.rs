@@ -93,6 +93,29 @@ impl Levels {
     }
 }
 
+/// Reward maximizing with a trajectory diffuser that plans its stride: how each state plan's
+/// stride (the env steps between its states) is set.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StrideRule {
+    /// Sampled with every plan. The first plan toward a subgoal sets when it counts as reached
+    /// (its span); each re-plan toward it spans what its own sampled stride says, from the
+    /// current state, however much of that time has gone.
+    #[default]
+    Sampled,
+    /// Sampled by the first plan toward a subgoal, which sets when it is due; every re-plan toward
+    /// it has its stride inpainted so that it spans the env steps left until then (within the
+    /// data's strides): the remaining horizon shrinks as time passes, so the next planned state
+    /// is one env step along a way that arrives on time.
+    Remaining,
+}
+
+impl StrideRule {
+    fn is_sampled(&self) -> bool {
+        *self == Self::Sampled
+    }
+}
+
 fn oracle_speed() -> f32 {
     3.0
 }
@@ -179,6 +202,10 @@ pub struct HdmiPlannerConfig {
     /// ahead; toward the next planned state, one env step ahead, it brakes to a crawl.
     #[serde(default, skip_serializing_if = "is_zero_f32")]
     pub lookahead: f32,
+    /// Reward maximizing, with a trajectory diffuser that plans its stride: how a state plan's
+    /// stride is set.
+    #[serde(default, skip_serializing_if = "StrideRule::is_sampled")]
+    pub stride: StrideRule,
     /// Once within `subgoal_radius` of the goal, stop planning and hold the goal at rest: the
     /// action rule steers toward (goal position, zero velocity), as Diffuser's protocol does once
     /// its plan has run out (reference/maze2d.md §6.4). Without it an agent that reached the goal
@@ -201,6 +228,7 @@ impl Default for HdmiPlannerConfig {
             weights: Weights::Trained,
             goal_dims: 0,
             lookahead: 0.0,
+            stride: StrideRule::Sampled,
             hold_goal: true,
         }
     }
@@ -505,6 +533,10 @@ impl HdmiPlanner {
             let why = format!("has {width} values per state, the goal diffuser {s}");
             return Err(invalid("trajectory checkpoint", why));
         }
+        if stride.is_none() && cfg.stride == StrideRule::Remaining {
+            let why = "needs a trajectory diffuser that plans its stride (this one does not)";
+            return Err(invalid("stride = \"remaining\"", why));
+        }
         if stride.is_some() && cfg.history != 1 {
             // A history is one env step apart; the plan's states are a stride apart.
             let why = "must be 1 with a trajectory diffuser that plans its stride";
@@ -699,6 +731,14 @@ impl HdmiPlanner {
             let mut c: Vec<(i64, Vec<f32>)> =
                 h.iter().enumerate().map(|(i, x)| (i as i64, x.clone())).collect();
             c.push((m - 1, self.goal_entries(self.next_subgoal(e))));
+            if let (StrideRule::Remaining, true, Some(stride), Some(due)) =
+                (self.cfg.stride, self.reward, &self.stride, e.subgoal_due)
+            {
+                let value = stride_channel(due.saturating_sub(e.clock), m as usize, stride);
+                let mut entry = vec![f32::NAN; self.s as usize];
+                entry.push(value);
+                c.extend((0..m).map(|p| (p, entry.clone())));
+            }
             constraints.push(c);
         }
         let width = self.s + i64::from(self.stride.is_some());
@@ -731,7 +771,7 @@ impl HdmiPlanner {
                 None => sample.clone(),
             };
             let e = &mut self.envs[r];
-            let prefix = constraints[j].len() - 1;
+            let prefix = keep.min(e.history.len());
             let span = (plan.len() / self.s as usize).saturating_sub(prefix).max(1);
             e.subgoal_due.get_or_insert(e.clock + span);
             e.traj_sample = sample;
@@ -840,6 +880,18 @@ pub fn in_env_steps(sample: &[f32], s: usize, stride: &Normalizer) -> Vec<f32> {
     plan
 }
 
+/// The stride channel's value (normalized) for a plan of `m` states that spans `steps` env steps
+/// from its first state to its last (at least 1); under min-max limits, held within the data's
+/// strides.
+pub fn stride_channel(steps: usize, m: usize, stride: &Normalizer) -> f32 {
+    let mut v = [(steps.max(1) as f32 / m.saturating_sub(1).max(1) as f32).ln()];
+    stride.normalize(&mut v);
+    match stride {
+        Normalizer::Limits { .. } => v[0].clamp(-1.0, 1.0),
+        Normalizer::ZScore { .. } => v[0],
+    }
+}
+
 /// The most env steps a plan read back by [`in_env_steps`] spans (a model's stride far out of
 /// its data must not make a plan of millions of states).
 pub const MAX_PLAN_STEPS: usize = 2000;
@@ -858,6 +910,10 @@ impl Policy for HdmiPlanner {
         self.reward = goals.is_empty();
         if !self.reward && goals.len() != 2 * b {
             return Err(invalid("goals", format!("{} values for {b} envs", goals.len())));
+        }
+        if !self.reward && self.cfg.stride == StrideRule::Remaining {
+            let why = "is for reward maximizing (a goal-reaching subgoal is reached where it is)";
+            return Err(invalid("stride = \"remaining\"", why));
         }
         if self.cfg.levels == Levels::DataGoals {
             if !self.reward {

@@ -12,7 +12,7 @@ use std::path::Path;
 use hdmi_workers::diffusion::{Method, SamplerConfig};
 use hdmi_workers::hierarchy::store::{self, Arrays, Manifest};
 use hdmi_workers::planner::{
-    ActionRule, HdmiPlanner, HdmiPlannerConfig, LevelSampling, Levels, Policy,
+    ActionRule, HdmiPlanner, HdmiPlannerConfig, LevelSampling, Levels, Policy, StrideRule,
 };
 use hdmi_workers::train::config::{LoopConfig, Place, RunConfig};
 use hdmi_workers::train::hierarchical::{Level, LevelDataConfig};
@@ -511,6 +511,40 @@ fn reward_maximizing_plans_from_the_start_toward_the_return_it_asks_for_with_no_
         assert_eq!(fixed, 2, "the state reached joined the prefix");
         assert!(close(&replanned[S..2 * S], &obs, 1e-4), "the prefix holds the state reached");
     }
+    // With `stride = "remaining"` the first plan toward a subgoal sets when it is due, and each
+    // re-plan toward it spans the env steps left until then.
+    let cfg = HdmiPlannerConfig {
+        stride: StrideRule::Remaining,
+        trajectory: LevelSampling { replan_every: 1, ..ddim() },
+        ..guided(1.0)
+    };
+    let traj = checkpoint::latest(&dir.path().join(Level::Trajectory.as_str())).unwrap();
+    let normalizer = load_ema::<LevelDiffuser>(&traj, None).unwrap().meta.stride_normalizer;
+    let normalizer = normalizer.expect("the trajectory diffuser plans its stride");
+    let m = 8;
+    let span_for = |left: usize| {
+        let v = hdmi_workers::planner::stride_channel(left, m, &normalizer);
+        let sample: Vec<f32> = (0..m).flat_map(|_| [0.0; S].into_iter().chain([v])).collect();
+        hdmi_workers::planner::in_env_steps(&sample, S, &normalizer).len() / S - 1
+    };
+    let mut p = planner(dir.path(), cfg.clone());
+    p.reset(&start, &[]).unwrap();
+    p.act(&start).unwrap();
+    let first = p.plans(0).1.len() / S - 1;
+    let mut sampled = planner(dir.path(), HdmiPlannerConfig { stride: StrideRule::Sampled, ..cfg });
+    sampled.reset(&start, &[]).unwrap();
+    sampled.act(&start).unwrap();
+    assert_eq!(sampled.plans(0).1.len() / S - 1, first, "the first plan is the same");
+    for j in 1..first.min(4) {
+        let obs = p.plans(0).1[S..2 * S].to_vec();
+        p.act(&obs).unwrap();
+        assert_eq!(p.plans(0).2, 1, "not yet due");
+        assert_eq!(p.plans(0).1.len() / S - 1, span_for(first - j), "step {j} of {first}");
+    }
+    let mut p =
+        planner(dir.path(), HdmiPlannerConfig { stride: StrideRule::Remaining, ..guided(1.0) });
+    let e = p.reset(&start, &[1.0, 1.0]).unwrap_err().to_string();
+    assert!(e.contains("stride = \"remaining\"") && e.contains("reward maximizing"), "{e}");
     // y = 1 heads right along the bottom, y = 0 up the left side.
     let [high, low] = [ends[0], ends[1]];
     assert!(high[0] - high[1] > 1.0, "y = 1: {high:?}");
@@ -544,6 +578,20 @@ fn a_stride_plan_is_read_back_one_env_step_per_state() {
     let short = [0.0, 10.0, ln_quarter[0], 2.0, 12.0, ln_quarter[0], 6.0, 20.0, ln_quarter[0]];
     let plan = hdmi_workers::planner::in_env_steps(&short, 2, &stride);
     assert!(close(&plan, &[0.0, 10.0, 6.0, 20.0], 1e-4), "{plan:?}");
+}
+
+#[test]
+fn a_stride_channel_for_the_steps_left_spans_them_within_the_data_strides() {
+    use hdmi_workers::normalizer::{Normalizer, NormalizerKind};
+    use hdmi_workers::planner::{in_env_steps, stride_channel};
+    // Strides of 1/4 to 4 env steps in the data; M = 3 plan states (2 intervals) span 1/2 to 8.
+    let stride = Normalizer::fit(NormalizerKind::Limits, &[0.25f32.ln(), 4f32.ln()], 1);
+    for (steps, span) in [(4, 4), (6, 6), (1, 1), (0, 1), (100, 8)] {
+        let v = stride_channel(steps, 3, &stride);
+        let sample = [0.0, 10.0, v, 2.0, 12.0, v, 6.0, 20.0, v];
+        let plan = in_env_steps(&sample, 2, &stride);
+        assert_eq!(plan.len() / 2 - 1, span, "{steps} steps left");
+    }
 }
 
 #[test]
