@@ -1199,6 +1199,8 @@ pub struct FlatPlanner {
     goals: Vec<Vec<f32>>,
     /// Whether the model's windows ended at an inpainted goal (`data.inpaint_last`).
     goal_inpainted: bool,
+    /// How many env steps on the inverse dynamics reaches (`data.inverse_gap`).
+    inverse_gap: usize,
     /// Reward maximizing: the envs were reset with no goals.
     reward: bool,
     plans: Vec<Vec<f32>>,
@@ -1216,6 +1218,7 @@ impl FlatPlanner {
         let device = model.model.vs.device();
         let steps = model.config.diffusion.steps;
         let goal_inpainted = model.config.data.inpaint_last;
+        let inverse_gap = model.config.data.inverse_gap.max(1);
         let nets = model.model.nets;
         Ok(Self {
             cfg,
@@ -1229,6 +1232,7 @@ impl FlatPlanner {
             noise: EnvNoise(Vec::new()),
             goals: Vec::new(),
             goal_inpainted,
+            inverse_gap,
             reward: false,
             plans: Vec::new(),
             ages: Vec::new(),
@@ -1277,8 +1281,11 @@ impl Policy for FlatPlanner {
         }
         let h = self.diffuser.length as usize;
         let every = self.cfg.plan.replan_every;
+        // How many states along its plan an env aims: the inverse dynamics' reach, else one.
+        let reach =
+            if self.cfg.action == ActionRule::InverseDynamics { self.inverse_gap } else { 1 };
         // Reward maximizing has no goal to hold past the plan's end: it plans again there.
-        let ran_out = |age: usize| self.reward && age + 1 >= h;
+        let ran_out = |age: usize| self.reward && age + reach >= h;
         let rows: Vec<usize> = (0..b)
             .filter(|&i| {
                 self.plans[i].is_empty()
@@ -1319,19 +1326,20 @@ impl Policy for FlatPlanner {
                 self.traces[i].plans[1] += 1;
             }
         }
-        // Diffuser's rule: track ŝ_{t+1} (or the lookahead state); past the plan's end, its last
-        // position at rest.
+        // Diffuser's rule: track ŝ_{t+1} (or the lookahead state); the inverse dynamics aims as
+        // far along the plan as it reaches; past the plan's end, its last position at rest.
         let mut targets = Vec::with_capacity(b * s);
         for i in 0..b {
-            let mut t = self.ages[i] + 1;
+            let step_on = self.ages[i] + reach;
+            let mut t = step_on;
             let p = &self.plans[i];
             if t < h && self.cfg.lookahead > 0.0 {
                 let at = [observations[i * s], observations[i * s + 1]];
                 t = lookahead_index(p, s, t, at, self.cfg.lookahead, |x| [x[0], x[1]]);
             }
             self.traces[i].aims.count(t >= h - 1);
-            let step_on = self.ages[i] + 1;
-            self.aimed[i] = (t == step_on && t < h).then(|| p[t * s..(t + 1) * s].to_vec());
+            let one_step_on = reach == 1 && t == step_on && t < h;
+            self.aimed[i] = one_step_on.then(|| p[t * s..(t + 1) * s].to_vec());
             if t < h {
                 targets.extend_from_slice(&p[t * s..(t + 1) * s]);
             } else {

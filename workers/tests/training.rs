@@ -405,6 +405,14 @@ fn config_errors_name_the_field() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("model.preset"), "{err}");
+    // The inverse dynamics reaches at most the last state of a window.
+    for gap in [0, 8] {
+        let text = format!("{base}horizon = 8\ninverse_gap = {gap}\n");
+        let err = TrainConfig::from_toml(&text, "f.toml").unwrap_err().to_string();
+        assert!(err.contains("data.inverse_gap") && err.contains(&format!("{gap} is")), "{err}");
+    }
+    let text = format!("{base}horizon = 8\ninverse_gap = 7\n");
+    assert_eq!(TrainConfig::from_toml(&text, "f.toml").unwrap().0.data.inverse_gap, 7);
     let err = TrainConfig::from_toml("[run]\nout = \"x\"\n", "f.toml").unwrap_err().to_string();
     assert!(err.contains("data"), "{err}");
     let err =

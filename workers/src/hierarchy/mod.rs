@@ -29,6 +29,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::critic::{CriticConfig, CriticDataConfig, CriticLoopConfig, CriticModelConfig};
 use crate::error::{Result, invalid};
+use crate::train::config::is_one;
 use crate::train::{Place, RunConfig};
 
 /// Which extractor makes the subgoals.
@@ -92,10 +93,6 @@ pub struct ClusterConfig {
     pub splice: usize,
     /// Trajectories shorter than this are left out.
     pub min_episode_len: usize,
-}
-
-fn is_one(n: &usize) -> bool {
-    *n == 1
 }
 
 impl Default for ClusterConfig {

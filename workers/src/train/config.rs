@@ -189,6 +189,11 @@ pub struct DataConfig {
     /// How the rows are cut into the episodes that windows lie inside.
     #[serde(default, skip_serializing_if = "SegmentationConfig::is_flags")]
     pub segmentation: SegmentationConfig,
+    /// The inverse dynamics' reach: F(s_t, s_{t+gap}) → a_t over each window's states (1: the
+    /// next env step, as Decision Diffuser writes it); the planner then aims `gap` states along
+    /// its plan, as HDMI's does with its own inverse dynamics' gap.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub inverse_gap: usize,
 }
 
 impl Default for DataConfig {
@@ -199,6 +204,7 @@ impl Default for DataConfig {
             inpaint_first: true,
             inpaint_last: true,
             segmentation: SegmentationConfig::default(),
+            inverse_gap: 1,
         }
     }
 }
@@ -254,6 +260,14 @@ fn default_normalizer() -> NormalizerKind {
 
 fn yes() -> bool {
     true
+}
+
+pub(crate) fn one() -> usize {
+    1
+}
+
+pub(crate) fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 /// Which DiT, by preset with optional overrides.
@@ -438,6 +452,13 @@ impl TrainConfig {
         self.run.validate()?;
         if self.data.horizon < 2 {
             return Err(invalid("data.horizon", "must be at least 2"));
+        }
+        if self.data.inverse_gap == 0 || self.data.inverse_gap as i64 >= self.data.horizon {
+            let why = format!(
+                "{} is not between 1 env step and the horizon's {} states less one",
+                self.data.inverse_gap, self.data.horizon
+            );
+            return Err(invalid("data.inverse_gap", why));
         }
         if let SegmentationConfig::Diffuser { goal, threshold } = self.data.segmentation {
             if !(threshold > 0.0 && threshold.is_finite()) {

@@ -1,6 +1,6 @@
 //! The flat (Decision-Diffuser-style) model as a [`Learner`]: a DiT over state windows with the
-//! first and last states inpainted, and the inverse dynamics on the same windows, optimized
-//! together; and sampling plans from its checkpoints.
+//! first and last states inpainted, and the inverse dynamics on the same windows (reaching
+//! `data.inverse_gap` env steps), optimized together; and sampling plans from its checkpoints.
 
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -132,7 +132,6 @@ impl Learner for Flat {
     }
 
     fn loss(&self, live: &FlatNets, _ema: &FlatNets, rng: &mut ChaCha8Rng, device: Device) -> Loss {
-        let horizon = self.cfg.data.horizon;
         let batch = self.data.sample(self.cfg.train.batch_size, rng, device);
         let inpaint = self.inpaint(&batch.states, device);
         let drop_prob = self.cfg.condition.as_ref().map_or(1.0, |c| c.drop_prob);
@@ -145,11 +144,9 @@ impl Learner for Flat {
             None,
             Some(&inpaint),
         );
-        let (s, s_next) =
-            (batch.states.narrow(1, 0, horizon - 1), batch.states.narrow(1, 1, horizon - 1));
-        let a = batch.actions.narrow(1, 0, horizon - 1);
-        let flat = |t: &Tensor| t.reshape([-1, t.size()[2]]);
-        let inv = live.inverse_dynamics.loss(&flat(&s), &flat(&s_next), &flat(&a));
+        let (s, s_on, a) =
+            inverse_pairs(&batch.states, &batch.actions, self.cfg.data.inverse_gap as i64);
+        let inv = live.inverse_dynamics.loss(&s, &s_on, &a);
         let vb = diff.vb.unwrap_or_else(|| Tensor::zeros([], (Kind::Float, device)));
         Loss {
             total: &diff.total + &inv,
@@ -160,6 +157,18 @@ impl Learner for Flat {
             ],
         }
     }
+}
+
+/// The inverse dynamics' examples in (B, H, ·) windows of states and actions: every t with a
+/// state `gap` steps on gives (s_t, s_{t+gap}) → a_t, as (B·(H − gap), ·) rows.
+fn inverse_pairs(states: &Tensor, actions: &Tensor, gap: i64) -> (Tensor, Tensor, Tensor) {
+    let pairs = states.size()[1] - gap;
+    let rows = |t: Tensor| t.reshape([-1, t.size()[2]]);
+    (
+        rows(states.narrow(1, 0, pairs)),
+        rows(states.narrow(1, gap, pairs)),
+        rows(actions.narrow(1, 0, pairs)),
+    )
 }
 
 /// A (B, H, S) tensor of f32 values, for callers outside tch.
@@ -222,4 +231,28 @@ pub fn sample_plans(
     let mut values = to_vec(&x);
     norm.unnormalize(&mut values);
     Ok(values)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_inverse_dynamics_pairs_each_state_with_the_one_gap_steps_on_and_its_own_action() {
+        // Two windows of 5 states: state value 10·b + t, action value −(10·b + t).
+        let states =
+            Tensor::from_slice(&(0..10).map(|i| (10 * (i / 5) + i % 5) as f32).collect::<Vec<_>>())
+                .view([2, 5, 1]);
+        let actions = -&states;
+        let values =
+            |t: &Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).unwrap_or_default();
+        let (s, s_on, a) = inverse_pairs(&states, &actions, 3);
+        assert_eq!(values(&s), [0.0, 1.0, 10.0, 11.0]);
+        assert_eq!(values(&s_on), [3.0, 4.0, 13.0, 14.0]);
+        assert_eq!(values(&a), [-0.0, -1.0, -10.0, -11.0]);
+        // A gap of one is Decision Diffuser's (s_t, s_{t+1}).
+        let (s, s_on, _) = inverse_pairs(&states, &actions, 1);
+        assert_eq!(values(&s).len(), 8);
+        assert_eq!(values(&s_on)[..4], [1.0, 2.0, 3.0, 4.0]);
+    }
 }

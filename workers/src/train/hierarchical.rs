@@ -49,7 +49,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn};
 
-use super::config::{DiffusionConfig, LoopConfig, ModelConfig, RunConfig, TrainerConfig};
+use super::config::{
+    DiffusionConfig, LoopConfig, ModelConfig, RunConfig, TrainerConfig, is_one, one,
+};
 use super::learner::{Learner, Loss};
 use crate::diffusion::{Inpaint, Schedule, training_loss};
 use crate::error::{Error, Result, invalid};
@@ -104,14 +106,6 @@ impl Default for LevelDataConfig {
             inverse_gap: 1,
         }
     }
-}
-
-fn one() -> usize {
-    1
-}
-
-fn is_one(n: &usize) -> bool {
-    *n == 1
 }
 
 /// Which state pairs the inverse dynamics learns its actions from.
