@@ -63,10 +63,11 @@ fn migrate_specs(path: &Path, durability: Durability, planner: &dyn Planner) -> 
         if let Some(done) = journal.migrate_specs(m)? {
             tracing::info!(
                 "journal migration `{}`: {} tasks rewritten, {} artifacts moved to their new key, \
-                 {} stale tasks left as they were",
+                 {} unfinished tasks' folders renamed after it, {} stale tasks left as they were",
                 m.name,
                 done.tasks,
                 done.artifacts,
+                done.folders,
                 done.stale
             );
         }

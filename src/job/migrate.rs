@@ -90,7 +90,7 @@ mod tests {
         let changed = before.len() - kept.len();
         assert_eq!(
             outcome,
-            Some(MigrationOutcome { tasks: changed, artifacts: changed, stale: 0 })
+            Some(MigrationOutcome { tasks: changed, artifacts: changed, stale: 0, folders: 0 })
         );
         for t in journal.tasks().unwrap() {
             let (key, spec) = today[t.name.as_str()];
@@ -102,6 +102,69 @@ mod tests {
         assert!(stored["tasks"] == serde_json::to_value(&plan.tasks).unwrap(), "the stored plan");
         // It runs once.
         assert_eq!(journal.migrate_specs(&SPEC_MIGRATIONS[0]).unwrap(), None);
+    }
+
+    /// An unfinished task's folder (partial checkpoints, no artifact) takes its new key's name, so
+    /// that a new job of the same config resumes from it; a finished task's folder keeps its name.
+    #[test]
+    fn an_unfinished_tasks_folder_is_renamed_after_its_new_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = fixture_copy(dir.path());
+        let artifacts = dir.path().join("artifacts");
+        let conn = rusqlite::Connection::open(&path).unwrap();
+        let row = |name: &str| -> (String, String) {
+            conn.query_row("SELECT kind, key FROM tasks WHERE name = ?1", [name], |r| {
+                Ok((r.get(0)?, r.get(1)?))
+            })
+            .unwrap()
+        };
+        let folder =
+            |(kind, key): &(String, String)| artifacts.join(format!("{kind}-{}", &key[..16]));
+        // train-goal was cancelled part way, train-trajectory finished; both folders as the
+        // scheduler names them.
+        let (unfinished, finished) = (row("train-goal"), row("train-trajectory"));
+        let (partial, made) = (folder(&unfinished), folder(&finished));
+        for (dir, file) in [(&partial, "checkpoints/step-2/weights"), (&made, "done")] {
+            std::fs::create_dir_all(dir.join(file).parent().unwrap()).unwrap();
+            std::fs::write(dir.join(file), file).unwrap();
+        }
+        let cancelled = hdmi_shared::api::TaskState::Cancelled as i32;
+        conn.execute(
+            "UPDATE tasks SET out = ?1, state = ?2 WHERE name = 'train-goal'",
+            rusqlite::params![partial.to_string_lossy(), cancelled],
+        )
+        .unwrap();
+        conn.execute("DELETE FROM artifacts WHERE key = ?1", [&unfinished.1]).unwrap();
+        let made_at = made.to_string_lossy();
+        conn.execute("UPDATE tasks SET out = ?1 WHERE name = 'train-trajectory'", [&made_at])
+            .unwrap();
+        conn.execute(
+            "UPDATE artifacts SET out = ?1 WHERE key = ?2",
+            rusqlite::params![made_at, finished.1],
+        )
+        .unwrap();
+        drop(conn);
+
+        let mut journal = Journal::open(&path, Durability::Full).unwrap();
+        let outcome = journal.migrate_specs(&SPEC_MIGRATIONS[0]).unwrap().unwrap();
+        assert_eq!(outcome.folders, 1);
+        let tasks = journal.tasks().unwrap();
+        let task = |name: &str| tasks.iter().find(|t| t.name == name).unwrap();
+        let goal = task("train-goal");
+        assert_ne!(goal.key, unfinished.1);
+        let renamed = folder(&(unfinished.0.clone(), goal.key.clone()));
+        assert_eq!(goal.out, renamed);
+        assert!(!partial.exists());
+        assert_eq!(
+            std::fs::read_to_string(renamed.join("checkpoints/step-2/weights")).unwrap(),
+            "checkpoints/step-2/weights"
+        );
+        let trajectory = task("train-trajectory");
+        assert_ne!(trajectory.key, finished.1);
+        assert_eq!(trajectory.out, made);
+        assert!(made.join("done").exists());
+        let (_, out, _) = journal.artifact(&trajectory.key).unwrap().unwrap();
+        assert_eq!(out, made);
     }
 
     /// A task whose stored key is not the key of its stored spec (made by another version of its

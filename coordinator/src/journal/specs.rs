@@ -8,10 +8,14 @@
 //! the content key of its stored spec and inputs under the kind version its job's plan records:
 //! that proves the key was made by the format the migration reads. Its spec is rewritten, its
 //! key recomputed over the new spec and its inputs' new keys, and the artifact stored under the
-//! old key moves to the new one (its output folder keeps the name it was made under). A task
-//! whose key does not check (made by an older kind version: stale already) is left as it is.
+//! old key moves to the new one (its output folder keeps the name it was made under). An
+//! unfinished task's folder (no artifact names it: partial checkpoints a later job resumes from)
+//! is renamed after its new key, as the scheduler names the folder of a task it plans, once the
+//! transaction has committed. A task whose key does not check (made by an older kind version:
+//! stale already) is left as it is.
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 
 use rusqlite::params;
 use serde_json::Value;
@@ -38,6 +42,8 @@ pub struct MigrationOutcome {
     pub artifacts: usize,
     /// Tasks left alone because their stored key does not check.
     pub stale: usize,
+    /// Output folders of unfinished tasks renamed after their task's new key.
+    pub folders: usize,
 }
 
 /// A task row, as the migration reads it.
@@ -48,11 +54,19 @@ struct Row {
     spec: Value,
     deps: Vec<String>,
     key: String,
+    out: PathBuf,
+}
+
+/// An unfinished task's output folder, to be renamed after its task's new key.
+struct FolderMove {
+    from: PathBuf,
+    to: PathBuf,
 }
 
 impl Journal {
     /// Runs `migration` unless this journal has run it; returns what it changed (`None`: it had
-    /// run before).
+    /// run before). A folder that cannot be renamed (its new name taken, say) stays where it is
+    /// and its task starts afresh under the new name: nothing is deleted.
     pub fn migrate_specs(&mut self, migration: &SpecMigration) -> Result<Option<MigrationOutcome>> {
         self.conn
             .execute_batch(
@@ -60,7 +74,7 @@ impl Journal {
                     name TEXT PRIMARY KEY, unix REAL NOT NULL, outcome TEXT NOT NULL)",
             )
             .map_err(sql(&self.path))?;
-        self.transaction(|j| {
+        let migrated = self.transaction(|j| {
             let done: bool = j
                 .conn
                 .query_row(
@@ -73,8 +87,9 @@ impl Journal {
                 return Ok(None);
             }
             let mut outcome = MigrationOutcome::default();
+            let mut moves = Vec::new();
             for job in j.job_ids()? {
-                j.migrate_job(job, migration, &mut outcome)?;
+                j.migrate_job(job, migration, &mut outcome, &mut moves)?;
             }
             let text = serde_json::to_string(&outcome).unwrap_or_default();
             j.conn
@@ -83,8 +98,23 @@ impl Journal {
                     params![migration.name, now(), text],
                 )
                 .map_err(sql(&j.path))?;
-            Ok(Some(outcome))
-        })
+            Ok(Some((outcome, moves)))
+        })?;
+        let Some((mut outcome, moves)) = migrated else {
+            return Ok(None);
+        };
+        outcome.folders = moves.iter().filter(|m| rename_folder(m)).count();
+        if outcome.folders > 0 {
+            let text = serde_json::to_string(&outcome).unwrap_or_default();
+            let recorded = self.conn.execute(
+                "UPDATE migrations SET outcome = ?1 WHERE name = ?2",
+                params![text, migration.name],
+            );
+            if let Err(e) = recorded {
+                tracing::warn!("journal migration `{}`: outcome not recorded: {e}", migration.name);
+            }
+        }
+        Ok(Some(outcome))
     }
 
     fn job_ids(&self) -> Result<Vec<i64>> {
@@ -99,6 +129,7 @@ impl Journal {
         job: i64,
         migration: &SpecMigration,
         outcome: &mut MigrationOutcome,
+        moves: &mut Vec<FolderMove>,
     ) -> Result<()> {
         let path = &self.path;
         let plan_text: String = self
@@ -118,7 +149,7 @@ impl Journal {
             .collect();
         let mut q = self
             .conn
-            .prepare("SELECT id, name, kind, spec, deps, key FROM tasks WHERE job_id = ?1")
+            .prepare("SELECT id, name, kind, spec, deps, key, out FROM tasks WHERE job_id = ?1")
             .map_err(sql(path))?;
         let rows: Vec<Row> = q
             .query_map([job], |r| {
@@ -129,6 +160,7 @@ impl Journal {
                     spec: parse(&r.get::<_, String>(3)?),
                     deps: serde_json::from_str(&r.get::<_, String>(4)?).unwrap_or_default(),
                     key: r.get(5)?,
+                    out: PathBuf::from(r.get::<_, String>(6)?),
                 })
             })
             .map_err(sql(path))?
@@ -189,10 +221,19 @@ impl Journal {
             }
             changed = true;
             let spec = serde_json::to_string(spec.unwrap_or(&t.spec)).unwrap_or_default();
+            let out = match self.unfinished_folder(t, old, new)? {
+                Some(to) => {
+                    if !moves.iter().any(|m| m.from == t.out) {
+                        moves.push(FolderMove { from: t.out.clone(), to: to.clone() });
+                    }
+                    to
+                }
+                None => t.out.clone(),
+            };
             self.conn
                 .execute(
-                    "UPDATE tasks SET spec = ?1, key = ?2 WHERE id = ?3",
-                    params![spec, new, t.id],
+                    "UPDATE tasks SET spec = ?1, key = ?2, out = ?3 WHERE id = ?4",
+                    params![spec, new, out.to_string_lossy(), t.id],
                 )
                 .map_err(sql(path))?;
             if old != new {
@@ -219,5 +260,43 @@ impl Journal {
                 .map_err(sql(path))?;
         }
         Ok(())
+    }
+
+    /// The new name of `t`'s output folder if it is an unfinished task's, named as the scheduler
+    /// names a planned task's (`KIND-` and its key's first 16 digits) under its old key, and no
+    /// artifact names it.
+    fn unfinished_folder(&self, t: &Row, old: &str, new: &str) -> Result<Option<PathBuf>> {
+        let short = |key: &str| format!("{}-{}", t.kind, key.get(..16).unwrap_or(key));
+        if old == new || t.out.file_name() != Some(short(old).as_ref()) {
+            return Ok(None);
+        }
+        let made: bool = self
+            .conn
+            .query_row(
+                "SELECT COUNT(*) > 0 FROM artifacts WHERE out = ?1",
+                [t.out.to_string_lossy()],
+                |r| r.get(0),
+            )
+            .map_err(sql(&self.path))?;
+        Ok((!made).then(|| t.out.with_file_name(short(new))))
+    }
+}
+
+/// Renames an unfinished task's folder to its new name unless that name is taken; whether it
+/// did. A folder never made (the task had not started) needs no move.
+fn rename_folder(m: &FolderMove) -> bool {
+    if !m.from.exists() || m.to.exists() {
+        return false;
+    }
+    match std::fs::rename(&m.from, &m.to) {
+        Ok(()) => true,
+        Err(e) => {
+            tracing::warn!(
+                "journal migration: {} stays where it is ({e}); its task starts afresh in {}",
+                m.from.display(),
+                m.to.display()
+            );
+            false
+        }
     }
 }
