@@ -314,6 +314,17 @@ impl Default for ModelConfig {
     }
 }
 
+impl ModelConfig {
+    /// Checks the preset's name.
+    pub fn validate(&self) -> Result<()> {
+        if !["paper", "laptop"].contains(&self.preset.as_str()) {
+            let why = format!("`{}` is not paper or laptop", self.preset);
+            return Err(invalid("model.preset", why));
+        }
+        Ok(())
+    }
+}
+
 /// The diffusion process.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -327,6 +338,16 @@ pub struct DiffusionConfig {
 impl Default for DiffusionConfig {
     fn default() -> Self {
         Self { steps: 100, learn_sigma: false }
+    }
+}
+
+impl DiffusionConfig {
+    /// Checks the number of steps.
+    pub fn validate(&self) -> Result<()> {
+        if self.steps < 2 {
+            return Err(invalid("diffusion.steps", "must be at least 2"));
+        }
+        Ok(())
     }
 }
 
@@ -471,15 +492,8 @@ impl TrainConfig {
                 return Err(invalid("data.segmentation.goal", "must be finite"));
             }
         }
-        if !["paper", "laptop"].contains(&self.model.preset.as_str()) {
-            return Err(invalid(
-                "model.preset",
-                format!("`{}` is not paper or laptop", self.model.preset),
-            ));
-        }
-        if self.diffusion.steps < 2 {
-            return Err(invalid("diffusion.steps", "must be at least 2"));
-        }
+        self.model.validate()?;
+        self.diffusion.validate()?;
         if let Some(c) = &self.condition {
             if !(0.0..=1.0).contains(&c.discount) {
                 return Err(invalid("condition.discount", "must be in [0, 1]"));

@@ -190,15 +190,8 @@ impl LevelConfig {
     /// Checks every field; errors name the field path.
     pub fn validate(&self) -> Result<()> {
         self.run.validate()?;
-        if !["paper", "laptop"].contains(&self.model.preset.as_str()) {
-            return Err(invalid(
-                "model.preset",
-                format!("`{}` is not paper or laptop", self.model.preset),
-            ));
-        }
-        if self.diffusion.steps < 2 {
-            return Err(invalid("diffusion.steps", "must be at least 2"));
-        }
+        self.model.validate()?;
+        self.diffusion.validate()?;
         if !(0.0..=1.0).contains(&self.condition.drop_prob) {
             return Err(invalid("condition.drop_prob", "must be in [0, 1]"));
         }
