@@ -1240,6 +1240,11 @@ impl FlatPlanner {
             traces: Vec::new(),
         })
     }
+
+    /// The plan env `i` follows, in raw state units (H × S values; empty before its first).
+    pub fn plan(&self, i: usize) -> &[f32] {
+        self.plans.get(i).map_or(&[], Vec::as_slice)
+    }
 }
 
 impl Policy for FlatPlanner {

@@ -6,8 +6,10 @@ use std::path::Path;
 
 use hdmi_shared::{D4rlDataset, Rows, Segmentation};
 use hdmi_workers::normalizer::NormalizerKind;
+use hdmi_workers::planner::{ActionRule, FlatPlanner, FlatPlannerConfig, LevelSampling, Policy};
 use hdmi_workers::train::checkpoint::{self, MANIFEST_FILE, MODEL_FILE};
-use hdmi_workers::train::{Flat, Place, StepLosses, TrainConfig, Trainer, WindowDataset};
+use hdmi_workers::train::{Flat, Place, StepLosses, TrainConfig, Trainer, WindowDataset, load_ema};
+use tch::{Kind, Tensor};
 
 /// libtorch's random generator is global to the process, and a trainer reseeds it every update:
 /// tests that train hold this lock so that parallel tests do not interleave their draws.
@@ -504,4 +506,46 @@ fn the_initial_weights_of_a_checkpoint_are_its_trainers_step_zero() {
         assert!(t.equal(&at0[name]), "{name}: not the trainer's step-0 weights");
     }
     assert!(initial.iter().any(|(n, t)| !t.equal(&at6[n])), "the trained weights moved");
+}
+
+/// The flat planner acts by its inverse dynamics toward its plan's state `data.inverse_gap` env
+/// steps on, F(s_t, ŝ_{t+gap}); the action is recomputed here from the planner's own plan.
+#[test]
+fn the_flat_planners_inverse_dynamics_aims_as_far_along_its_plan_as_it_was_trained_to_reach() {
+    let _g = exclusive();
+    for gap in [1, 3] {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut cfg, place) = config(dir.path(), 4);
+        cfg.data.inverse_gap = gap;
+        let ckpt = trainer((cfg, place), data()).unwrap().run(|_| {}).unwrap();
+        let load = || load_ema::<Flat>(&ckpt, None).unwrap();
+        let planner_cfg = FlatPlannerConfig {
+            action: ActionRule::InverseDynamics,
+            plan: LevelSampling { replan_every: 1, ..LevelSampling::default() },
+            ..FlatPlannerConfig::default()
+        };
+        let mut planner = FlatPlanner::new(planner_cfg, load(), 5).unwrap();
+        let now = [0.1f32, -0.2, 0.3, 0.0];
+        planner.reset(&now, &[0.5, 0.5]).unwrap();
+        let action = planner.act(&now).unwrap();
+        let plan = planner.plan(0).to_vec();
+        assert_eq!(plan.len(), 8 * 4, "one plan of H = 8 states");
+
+        let model = load();
+        let (meta, inverse) = (&model.meta, &model.model.nets.inverse_dynamics);
+        let act_toward = |k: usize| {
+            let (mut s, mut aim) = (now.to_vec(), plan[k * 4..(k + 1) * 4].to_vec());
+            meta.state_normalizer.normalize(&mut s);
+            meta.state_normalizer.normalize(&mut aim);
+            let row = |v: &[f32]| Tensor::from_slice(v).view([1, 4]);
+            let a = inverse.act(&row(&s), &row(&aim)).to_kind(Kind::Float).contiguous().view([-1]);
+            let mut a = Vec::<f32>::try_from(a).unwrap();
+            meta.action_normalizer.unnormalize(&mut a);
+            a
+        };
+        assert_eq!(action, act_toward(gap), "gap {gap}");
+        if gap > 1 {
+            assert_ne!(action, act_toward(1), "aiming one step on acts otherwise");
+        }
+    }
 }
