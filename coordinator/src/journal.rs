@@ -258,6 +258,20 @@ fn migrate(conn: &Connection) -> rusqlite::Result<()> {
     Ok(())
 }
 
+/// A task's checkpoints with the agent that wrote each, read by [`checkpoint_row`].
+const CHECKPOINTS: &str = "SELECT c.attempt, c.step, c.path, c.sha256, a.worker FROM checkpoints c
+     JOIN attempts a ON a.task_id = c.task_id AND a.attempt = c.attempt WHERE c.task_id = ?1";
+
+fn checkpoint_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<CheckpointRecord> {
+    Ok(CheckpointRecord {
+        attempt: r.get(0)?,
+        step: r.get::<_, i64>(1)? as u64,
+        path: r.get(2)?,
+        sha256: r.get(3)?,
+        agent: r.get(4)?,
+    })
+}
+
 fn parse(text: &str) -> serde_json::Value {
     serde_json::from_str(text).unwrap_or(serde_json::Value::Null)
 }
@@ -372,6 +386,18 @@ impl Journal {
                 Err(e)
             }
         }
+    }
+
+    /// The rows of `query` with `params`, each read by `row`.
+    fn select<T, P: rusqlite::Params>(
+        &self,
+        query: &str,
+        params: P,
+        row: impl FnMut(&rusqlite::Row<'_>) -> rusqlite::Result<T>,
+    ) -> Result<Vec<T>> {
+        let mut stmt = self.conn.prepare(query).map_err(sql(&self.path))?;
+        let rows = stmt.query_map(params, row).map_err(sql(&self.path))?;
+        rows.collect::<rusqlite::Result<_>>().map_err(sql(&self.path))
     }
 
     /// Inserts a job and returns its id.
@@ -546,27 +572,11 @@ impl Journal {
     /// A task's best checkpoint for a score reported at `step`: the latest at or before it, else
     /// its first (a score reported before any checkpoint).
     pub fn checkpoint_for_step(&self, task_id: u64, step: u64) -> Result<Option<CheckpointRecord>> {
-        let mut stmt = self
-            .conn
-            .prepare(
-                "SELECT c.attempt, c.step, c.path, c.sha256, a.worker FROM checkpoints c
-                 JOIN attempts a ON a.task_id = c.task_id AND a.attempt = c.attempt
-                 WHERE c.task_id = ?1 ORDER BY c.step, c.rowid",
-            )
-            .map_err(sql(&self.path))?;
-        let all = stmt
-            .query_map(params![task_id as i64], |r| {
-                Ok(CheckpointRecord {
-                    attempt: r.get(0)?,
-                    step: r.get::<_, i64>(1)? as u64,
-                    path: r.get(2)?,
-                    sha256: r.get(3)?,
-                    agent: r.get(4)?,
-                })
-            })
-            .map_err(sql(&self.path))?
-            .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(sql(&self.path))?;
+        let all = self.select(
+            &format!("{CHECKPOINTS} ORDER BY c.step, c.rowid"),
+            params![task_id as i64],
+            checkpoint_row,
+        )?;
         let first = all.first().cloned();
         Ok(all.into_iter().rev().find(|c| c.step <= step).or(first))
     }
@@ -575,19 +585,9 @@ impl Journal {
     pub fn latest_checkpoint(&self, task_id: u64) -> Result<Option<CheckpointRecord>> {
         self.conn
             .query_row(
-                "SELECT c.attempt, c.step, c.path, c.sha256, a.worker FROM checkpoints c
-                 JOIN attempts a ON a.task_id = c.task_id AND a.attempt = c.attempt
-                 WHERE c.task_id = ?1 ORDER BY c.step DESC, c.rowid DESC LIMIT 1",
+                &format!("{CHECKPOINTS} ORDER BY c.step DESC, c.rowid DESC LIMIT 1"),
                 params![task_id as i64],
-                |r| {
-                    Ok(CheckpointRecord {
-                        attempt: r.get(0)?,
-                        step: r.get::<_, i64>(1)? as u64,
-                        path: r.get(2)?,
-                        sha256: r.get(3)?,
-                        agent: r.get(4)?,
-                    })
-                },
+                checkpoint_row,
             )
             .optional()
             .map_err(sql(&self.path))
@@ -632,16 +632,12 @@ impl Journal {
 
     /// How many attempts of each task ended `requeued` (an input went back to the queue).
     pub fn requeued_attempts(&self) -> Result<BTreeMap<u64, u32>> {
-        let mut stmt = self
-            .conn
-            .prepare(
-                "SELECT task_id, COUNT(*) FROM attempts WHERE outcome = 'requeued' GROUP BY task_id",
-            )
-            .map_err(sql(&self.path))?;
-        let rows = stmt
-            .query_map([], |r| Ok((r.get::<_, i64>(0)? as u64, r.get::<_, i64>(1)? as u32)))
-            .map_err(sql(&self.path))?;
-        rows.collect::<rusqlite::Result<_>>().map_err(sql(&self.path))
+        let rows = self.select(
+            "SELECT task_id, COUNT(*) FROM attempts WHERE outcome = 'requeued' GROUP BY task_id",
+            [],
+            |r| Ok((r.get::<_, i64>(0)? as u64, r.get::<_, i64>(1)? as u32)),
+        )?;
+        Ok(rows.into_iter().collect())
     }
 
     /// The artifact with content address `key`: (producing task, out folder, summary).
@@ -686,35 +682,29 @@ impl Journal {
         after_seq: u64,
         limit: usize,
     ) -> Result<Vec<(u64, f64, String, serde_json::Value)>> {
-        let mut stmt = self
-            .conn
-            .prepare(
-                "SELECT seq, unix, task, body FROM events WHERE job_id = ?1 AND seq > ?2
-                 ORDER BY seq LIMIT ?3",
-            )
-            .map_err(sql(&self.path))?;
         let limit = i64::try_from(limit).unwrap_or(i64::MAX);
-        let rows = stmt
-            .query_map(params![job_id as i64, after_seq as i64, limit], |r| {
+        self.select(
+            "SELECT seq, unix, task, body FROM events WHERE job_id = ?1 AND seq > ?2
+             ORDER BY seq LIMIT ?3",
+            params![job_id as i64, after_seq as i64, limit],
+            |r| {
                 Ok((
                     r.get::<_, i64>(0)? as u64,
                     r.get::<_, f64>(1)?,
                     r.get::<_, String>(2)?,
                     parse(&r.get::<_, String>(3)?),
                 ))
-            })
-            .map_err(sql(&self.path))?;
-        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+            },
+        )
     }
 
     /// Every job.
     pub fn jobs(&self) -> Result<Vec<JobRecord>> {
-        let mut stmt = self
-            .conn
-            .prepare("SELECT id, name, config, plan, out, state, error, created, finished FROM jobs ORDER BY id")
-            .map_err(sql(&self.path))?;
-        let rows = stmt
-            .query_map([], |r| {
+        self.select(
+            "SELECT id, name, config, plan, out, state, error, created, finished FROM jobs
+             ORDER BY id",
+            [],
+            |r| {
                 Ok(JobRecord {
                     id: r.get::<_, i64>(0)? as u64,
                     name: r.get(1)?,
@@ -726,22 +716,17 @@ impl Journal {
                     created: r.get(7)?,
                     finished: r.get(8)?,
                 })
-            })
-            .map_err(sql(&self.path))?;
-        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+            },
+        )
     }
 
     /// Every task.
     pub fn tasks(&self) -> Result<Vec<TaskRecord>> {
-        let mut stmt = self
-            .conn
-            .prepare(
-                "SELECT id, job_id, name, kind, spec, deps, key, out, state, attempts, worker,
-                    cached, error, not_before, summary, follows FROM tasks ORDER BY id",
-            )
-            .map_err(sql(&self.path))?;
-        let rows = stmt
-            .query_map([], |r| {
+        self.select(
+            "SELECT id, job_id, name, kind, spec, deps, key, out, state, attempts, worker,
+                cached, error, not_before, summary, follows FROM tasks ORDER BY id",
+            [],
+            |r| {
                 Ok(TaskRecord {
                     id: r.get::<_, i64>(0)? as u64,
                     job_id: r.get::<_, i64>(1)? as u64,
@@ -760,22 +745,17 @@ impl Journal {
                     summary: parse(&r.get::<_, String>(14)?),
                     follows: serde_json::from_str(&r.get::<_, String>(15)?).unwrap_or_default(),
                 })
-            })
-            .map_err(sql(&self.path))?;
-        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+            },
+        )
     }
 
     /// Every attempt of a task, in order.
     pub fn attempts(&self, task_id: u64) -> Result<Vec<AttemptRecord>> {
-        let mut stmt = self
-            .conn
-            .prepare(
-                "SELECT task_id, attempt, worker, started, ended, outcome, error FROM attempts
-                 WHERE task_id = ?1 ORDER BY attempt",
-            )
-            .map_err(sql(&self.path))?;
-        let rows = stmt
-            .query_map(params![task_id as i64], |r| {
+        self.select(
+            "SELECT task_id, attempt, worker, started, ended, outcome, error FROM attempts
+             WHERE task_id = ?1 ORDER BY attempt",
+            params![task_id as i64],
+            |r| {
                 Ok(AttemptRecord {
                     task_id: r.get::<_, i64>(0)? as u64,
                     attempt: r.get(1)?,
@@ -785,9 +765,8 @@ impl Journal {
                     outcome: r.get(5)?,
                     error: r.get(6)?,
                 })
-            })
-            .map_err(sql(&self.path))?;
-        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+            },
+        )
     }
 
     /// Inserts a sweep and returns its id.
@@ -815,14 +794,10 @@ impl Journal {
 
     /// Every sweep.
     pub fn sweeps(&self) -> Result<Vec<SweepRecord>> {
-        let mut stmt = self
-            .conn
-            .prepare(
-                "SELECT id, name, sweep, state, error, created, finished FROM sweeps ORDER BY id",
-            )
-            .map_err(sql(&self.path))?;
-        let rows = stmt
-            .query_map([], |r| {
+        self.select(
+            "SELECT id, name, sweep, state, error, created, finished FROM sweeps ORDER BY id",
+            [],
+            |r| {
                 Ok(SweepRecord {
                     id: r.get::<_, i64>(0)? as u64,
                     name: r.get(1)?,
@@ -832,9 +807,8 @@ impl Journal {
                     created: r.get(5)?,
                     finished: r.get(6)?,
                 })
-            })
-            .map_err(sql(&self.path))?;
-        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+            },
+        )
     }
 
     /// Inserts or replaces a trial.
@@ -881,15 +855,11 @@ impl Journal {
 
     /// A sweep's exploit steps, in order.
     pub fn exploits(&self, sweep_id: u64) -> Result<Vec<ExploitRecord>> {
-        let mut stmt = self
-            .conn
-            .prepare(
-                "SELECT trial, step, source, source_task, source_step, point, job FROM exploits
-                 WHERE sweep_id = ?1 ORDER BY rowid",
-            )
-            .map_err(sql(&self.path))?;
-        let rows = stmt
-            .query_map(params![sweep_id as i64], |r| {
+        self.select(
+            "SELECT trial, step, source, source_task, source_step, point, job FROM exploits
+             WHERE sweep_id = ?1 ORDER BY rowid",
+            params![sweep_id as i64],
+            |r| {
                 Ok(ExploitRecord {
                     sweep_id,
                     trial: r.get::<_, i64>(0)? as u64,
@@ -900,22 +870,17 @@ impl Journal {
                     point: parse(&r.get::<_, String>(5)?),
                     job: r.get::<_, i64>(6)? as u64,
                 })
-            })
-            .map_err(sql(&self.path))?;
-        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+            },
+        )
     }
 
     /// Every trial of every sweep, by sweep and index.
     pub fn trials(&self) -> Result<Vec<TrialRecord>> {
-        let mut stmt = self
-            .conn
-            .prepare(
-                "SELECT sweep_id, idx, point, jobs, state, value, error FROM trials
-                 ORDER BY sweep_id, idx",
-            )
-            .map_err(sql(&self.path))?;
-        let rows = stmt
-            .query_map([], |r| {
+        self.select(
+            "SELECT sweep_id, idx, point, jobs, state, value, error FROM trials
+             ORDER BY sweep_id, idx",
+            [],
+            |r| {
                 Ok(TrialRecord {
                     sweep_id: r.get::<_, i64>(0)? as u64,
                     index: r.get::<_, i64>(1)? as u64,
@@ -925,9 +890,8 @@ impl Journal {
                     value: r.get(5)?,
                     error: r.get(6)?,
                 })
-            })
-            .map_err(sql(&self.path))?;
-        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+            },
+        )
     }
 
     /// The metric `name` of the tasks `task_ids`, in the order they were journaled:
@@ -985,16 +949,11 @@ impl Journal {
 
     /// A task's metrics: (step, name, value).
     pub fn metrics(&self, task_id: u64) -> Result<Vec<(u64, String, f64)>> {
-        let mut stmt = self
-            .conn
-            .prepare("SELECT step, name, value FROM metrics WHERE task_id = ?1 ORDER BY rowid")
-            .map_err(sql(&self.path))?;
-        let rows = stmt
-            .query_map(params![task_id as i64], |r| {
-                Ok((r.get::<_, i64>(0)? as u64, r.get(1)?, r.get(2)?))
-            })
-            .map_err(sql(&self.path))?;
-        rows.collect::<std::result::Result<_, _>>().map_err(sql(&self.path))
+        self.select(
+            "SELECT step, name, value FROM metrics WHERE task_id = ?1 ORDER BY rowid",
+            params![task_id as i64],
+            |r| Ok((r.get::<_, i64>(0)? as u64, r.get(1)?, r.get(2)?)),
+        )
     }
 }
 
