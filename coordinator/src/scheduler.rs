@@ -10,6 +10,7 @@
 //! for it. A lost or failed attempt is retried up to [`RetryPolicy::max_attempts`] with exponential
 //! backoff; the retry reuses the task's output folder, where its last checkpoint is.
 
+use std::cmp::Reverse;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -101,6 +102,9 @@ pub struct Task {
     /// Attempts that ended because an input went back to the queue: they do not count against
     /// [`RetryPolicy::max_attempts`].
     pub requeued: u32,
+    /// How many of its job's tasks depend on it, directly or through others: among ready tasks
+    /// otherwise equal, the one more work waits on starts first.
+    pub dependents: usize,
 }
 
 /// A job in memory.
@@ -250,8 +254,13 @@ impl Scheduler {
                     orphaned_until,
                     unacked_until: None,
                     requeued,
+                    dependents: 0,
                 },
             );
+        }
+        let jobs: Vec<u64> = s.jobs.keys().copied().collect();
+        for job in jobs {
+            s.count_dependents(job);
         }
         Ok(s)
     }
@@ -354,10 +363,12 @@ impl Scheduler {
                     orphaned_until: None,
                     unacked_until: None,
                     requeued: 0,
+                    dependents: 0,
                 },
             );
         }
         self.jobs.insert(job_id, Job { record: job, tasks: ids, priority: plan.priority });
+        self.count_dependents(job_id);
         self.emit(job_id, "", json!({ "job_state": JobState::Running as i32 }))
             .map_err(SubmitError::Internal)?;
         Ok(job_id)
@@ -462,7 +473,8 @@ impl Scheduler {
             .map(|task| task.record.id)
             .collect();
         // The highest priority first. Among equal priorities, fair sharing: the job (or, for a
-        // sweep's trials, the sweep) with the fewest running tasks goes first; among equals, the
+        // sweep's trials, the sweep) with the fewest running tasks goes first; within it, the task
+        // with the most dependents (the head of a long chain before a leaf); among equals, the
         // oldest task.
         let group = |job: u64| self.share_groups.get(&job).map_or((0u8, job), |g| (1u8, *g));
         let mut running: BTreeMap<(u8, u64), usize> = BTreeMap::new();
@@ -472,7 +484,8 @@ impl Scheduler {
         candidates.sort_by_key(|id| {
             let job = self.tasks[id].record.job_id;
             let priority = self.jobs.get(&job).map_or(0, |j| j.priority);
-            (std::cmp::Reverse(priority), running.get(&group(job)).copied().unwrap_or(0), *id)
+            let share = running.get(&group(job)).copied().unwrap_or(0);
+            (Reverse(priority), share, Reverse(self.tasks[id].dependents), *id)
         });
         for id in candidates {
             let record = self.tasks[&id].record.clone();
@@ -493,6 +506,20 @@ impl Scheduler {
             return self.start(id, agent).map(Some);
         }
         Ok(None)
+    }
+
+    /// Sets [`Task::dependents`] for the tasks of `job_id`.
+    fn count_dependents(&mut self, job_id: u64) {
+        let Some(job) = self.jobs.get(&job_id) else { return };
+        let records: Vec<&TaskRecord> =
+            job.tasks.iter().filter_map(|id| self.tasks.get(id)).map(|t| &t.record).collect();
+        let counts: Vec<(u64, usize)> =
+            records.iter().map(|r| r.id).zip(dependent_counts(&records)).collect();
+        for (id, n) in counts {
+            if let Some(task) = self.tasks.get_mut(&id) {
+                task.dependents = n;
+            }
+        }
     }
 
     /// The artifacts ready tasks wait to reuse, to check against their seals (off the lock).
@@ -981,6 +1008,27 @@ pub enum SubmitError {
     Internal(Error),
 }
 
+/// For one job's tasks in topological order (each after the tasks it depends on): how many of
+/// them depend on each, directly or through others.
+fn dependent_counts(tasks: &[&TaskRecord]) -> Vec<usize> {
+    let index: BTreeMap<&str, usize> =
+        tasks.iter().enumerate().map(|(i, t)| (t.name.as_str(), i)).collect();
+    let mut below: Vec<BTreeSet<usize>> = vec![BTreeSet::new(); tasks.len()];
+    // In reverse order every dependent of a task has added itself, and its own, before the task
+    // passes them on to its deps.
+    for i in (0..tasks.len()).rev() {
+        let mine = std::mem::take(&mut below[i]);
+        for dep in &tasks[i].deps {
+            if let Some(&j) = index.get(dep.as_str()) {
+                below[j].insert(i);
+                below[j].extend(&mine);
+            }
+        }
+        below[i] = mine;
+    }
+    below.iter().map(BTreeSet::len).collect()
+}
+
 fn write_run_folder(out: &Path, resolved: &serde_json::Value, config: &str) -> Result<()> {
     let io = |e: std::io::Error| Error::Io { path: out.to_owned(), reason: e.to_string() };
     std::fs::create_dir_all(out).map_err(io)?;
@@ -1082,6 +1130,72 @@ mod tests {
             .map(|_| s.next("w").unwrap_or_else(|e| panic!("{e}")).map_or(0, |t| t.job_id))
             .collect();
         assert_eq!(order, [high, high, low, low, low]);
+    }
+
+    #[test]
+    fn the_head_of_a_long_chain_starts_before_older_leaves() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let open = || {
+            Scheduler::open(dir.path(), RetryPolicy::default(), Durability::Full)
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        // Three leaves, and a chain head → middle → two tails: as a job's flat-model evaluations
+        // beside its subgoal extraction, on which all training waits.
+        let sleep = |name: &str, deps: &[&str]| TaskSpec {
+            name: name.into(),
+            kind: "sleep".into(),
+            version: 0,
+            spec: json!({ "ms": 0, "name": name }),
+            deps: deps.iter().map(|d| d.to_string()).collect(),
+            follows: Vec::new(),
+        };
+        let mut plan = sleeps("chain", 0);
+        plan.tasks.push(sleep("head", &[]));
+        plan.tasks.push(sleep("middle", &["head"]));
+        plan.tasks.push(sleep("tail-0", &["middle"]));
+        plan.tasks.push(sleep("tail-1", &["middle", "head"]));
+        plan.tasks.extend(sleeps("chain", 3).tasks);
+        let mut s = open();
+        s.submit("", &plan).unwrap_or_else(|_| panic!("submit"));
+        let counts = |s: &Scheduler| -> BTreeMap<String, usize> {
+            s.tasks.values().map(|t| (t.record.name.clone(), t.dependents)).collect()
+        };
+        let expected: BTreeMap<String, usize> = [
+            ("sleep-0", 0),
+            ("sleep-1", 0),
+            ("sleep-2", 0),
+            ("head", 3),
+            ("middle", 2),
+            ("tail-0", 0),
+            ("tail-1", 0),
+        ]
+        .into_iter()
+        .map(|(n, c)| (n.to_string(), c))
+        .collect();
+        assert_eq!(counts(&s), expected);
+        let id = |s: &Scheduler, name: &str| {
+            s.tasks.values().find(|t| t.record.name == name).map_or(0, |t| t.record.id)
+        };
+        assert!(
+            id(&s, "sleep-0").min(id(&s, "sleep-2")) < id(&s, "head"),
+            "the plan's order puts the head before every leaf, so the test shows nothing"
+        );
+        // A restarted coordinator counts them again from the journal.
+        drop(s);
+        let mut s = open();
+        assert_eq!(counts(&s), expected);
+        s.register(
+            AgentInfo::current(Some("w".into()), Role::Worker, vec!["sleep".into()], 2),
+            &[],
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let name =
+            |s: &mut Scheduler| s.next("w").unwrap_or_else(|e| panic!("{e}")).map(|a| a.name);
+        // The head first, though a leaf is older; then a leaf (the middle
+        // waits on the head).
+        assert_eq!(name(&mut s).as_deref(), Some("head"));
+        let second = name(&mut s).unwrap_or_default();
+        assert!(second.starts_with("sleep-"), "started {second} second");
     }
 
     fn state_of(s: &Scheduler, id: u64) -> TaskState {
