@@ -1154,6 +1154,53 @@ fn ctrl_c_cancels_hdmi_run_stops_its_processes_and_leaves_the_journal_consistent
     assert_eq!(open_attempts, 0);
 }
 
+/// `hdmi run` killed before its job ended (SIGKILL, so it cancelled nothing) left the job
+/// running in the journal: the same command again resumes that job rather than submitting a
+/// second one, and the tasks finished before the kill do not run again.
+#[test]
+fn hdmi_run_again_resumes_its_unfinished_job_rather_than_submitting_another() {
+    use std::os::unix::process::CommandExt;
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("sleep.toml");
+    std::fs::write(&config, "name = \"again\"\n[sleep]\ntasks = 4\nms = 1500\n").unwrap();
+    let run = || {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_hdmi"));
+        c.args(["run", config.to_str().unwrap(), "--root"]).arg(dir.path());
+        c
+    };
+    // Its own process group, so that one kill takes its local agents with it.
+    let mut first =
+        Proc(run().process_group(0).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap());
+    let journal = dir.path().join("journal.sqlite");
+    // Read only: opening it to write would make the file before `hdmi run` does.
+    let count = |sql: &str| {
+        rusqlite::Connection::open_with_flags(&journal, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+            .and_then(|db| db.query_row(sql, [], |r| r.get::<_, i64>(0)))
+            .unwrap_or(0)
+    };
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while count("SELECT COUNT(*) FROM tasks WHERE state = 4") == 0 {
+        assert!(Instant::now() < deadline, "no task finished");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // SAFETY: kill(2) on our own child's process group.
+    unsafe { libc::kill(-(first.0.id() as i32), libc::SIGKILL) };
+    first.0.wait().unwrap();
+    let done_before = count("SELECT COUNT(*) FROM tasks WHERE state = 4");
+    assert!(done_before < 4, "the job ended before the kill");
+    let out = run().output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("resuming job 1"), "{stderr}");
+    assert_eq!(count("SELECT COUNT(*) FROM jobs"), 1, "a second job was submitted");
+    assert_eq!(count("SELECT state FROM jobs"), 2, "the job is done");
+    assert_eq!(count("SELECT COUNT(*) FROM tasks WHERE state = 4"), 4);
+    let reruns = "SELECT COUNT(*) FROM attempts WHERE outcome = 'done' GROUP BY task_id \
+                  ORDER BY COUNT(*) DESC LIMIT 1";
+    assert_eq!(count(reruns), 1, "a finished task ran twice");
+}
+
 /// With `HDMI_LOG_FORMAT=json` the coordinator's log events are JSON lines (level, target,
 /// message), and a bad `HDMI_LOG` filter is reported once and replaced by the default rather than
 /// stopping the process or silencing it.

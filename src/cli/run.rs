@@ -63,6 +63,7 @@ pub fn run_job(
     let token = Some(hdmi_shared::fs::hex(&secret));
     // The root first: a coordinator already on it keeps it, and its agent key, untouched.
     let run_root = RunRoot::lock(root)?;
+    let unfinished = unfinished_job(root, text)?;
     // And its agents register with a one-run key.
     let agent_key_file = root.join(hdmi_shared::auth::AGENT_KEY_FILE);
     let agent_key = hdmi_shared::auth::Secret::create(&agent_key_file)?;
@@ -137,8 +138,13 @@ pub fn run_job(
                     }
                 }
             };
-            let job = client.submit(text, origin).await?;
-            let id = job.id;
+            let id = match unfinished {
+                Some(id) => {
+                    eprintln!("resuming job {id}: this root's journal has it unfinished, from the same config");
+                    id
+                }
+                None => client.submit(text, origin).await?.id,
+            };
             let mut watcher = Client::connect(&api, Duration::from_secs(5)).await?;
             tokio::select! {
                 job = watch(&mut watcher, id, false) => job,
@@ -163,4 +169,18 @@ pub fn run_job(
         }
         Ok(job)
     })
+}
+
+/// The newest job in `root`'s journal that is still running and was submitted with the config
+/// `text`: an `hdmi run` that ended before its job did (killed, or its machine gone) left it
+/// there, and running the same config again resumes it rather than submitting a second job.
+fn unfinished_job(root: &std::path::Path, text: &str) -> Result<Option<u64>> {
+    let path = root.join("journal.sqlite");
+    if !path.exists() {
+        return Ok(None);
+    }
+    let journal = hdmi_coordinator::journal::Journal::reader(&path)?;
+    let jobs = journal.jobs()?;
+    let running = jobs.iter().rev().find(|j| j.state == JobState::Running && j.config == text);
+    Ok(running.map(|j| j.id))
 }
