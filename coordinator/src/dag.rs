@@ -6,6 +6,7 @@
 //! started. A follower (an evaluation of a model while it trains) reads what they publish as
 //! they go (their checkpoints) and ends after they do.
 
+use hdmi_shared::serde_defaults::is_zero;
 use std::collections::BTreeMap;
 
 use petgraph::algo::toposort;
@@ -99,10 +100,6 @@ impl TaskSpec {
     }
 }
 
-fn is_zero(v: &u32) -> bool {
-    *v == 0
-}
-
 /// A planned job.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct JobPlan {
@@ -113,12 +110,8 @@ pub struct JobPlan {
     /// Its tasks, in any order.
     pub tasks: Vec<TaskSpec>,
     /// Scheduling priority: a higher one's ready tasks start first.
-    #[serde(default, skip_serializing_if = "is_zero_priority")]
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub priority: i32,
-}
-
-fn is_zero_priority(v: &i32) -> bool {
-    *v == 0
 }
 
 /// A checked plan: tasks in a topological order, with their content addresses.

@@ -400,104 +400,101 @@ impl Journal {
         rows.collect::<rusqlite::Result<_>>().map_err(sql(&self.path))
     }
 
+    /// Runs one statement.
+    fn exec<P: rusqlite::Params>(&self, statement: &str, params: P) -> Result<()> {
+        self.conn.execute(statement, params).map_err(sql(&self.path))?;
+        Ok(())
+    }
+
+    /// Runs one INSERT and returns the new row's id.
+    fn insert<P: rusqlite::Params>(&self, statement: &str, params: P) -> Result<u64> {
+        self.exec(statement, params)?;
+        Ok(self.conn.last_insert_rowid() as u64)
+    }
+
     /// Inserts a job and returns its id.
     pub fn insert_job(&self, job: &JobRecord) -> Result<u64> {
-        self.conn
-            .execute(
-                "INSERT INTO jobs (name, config, plan, out, state, error, created, finished)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
-                params![
-                    job.name,
-                    job.config,
-                    json(&job.plan),
-                    job.out.to_string_lossy(),
-                    job.state as i32,
-                    job.error,
-                    job.created,
-                    job.finished
-                ],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(self.conn.last_insert_rowid() as u64)
+        self.insert(
+            "INSERT INTO jobs (name, config, plan, out, state, error, created, finished)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+            params![
+                job.name,
+                job.config,
+                json(&job.plan),
+                job.out.to_string_lossy(),
+                job.state as i32,
+                job.error,
+                job.created,
+                job.finished
+            ],
+        )
     }
 
     /// Updates a job's out folder, state, error and end time.
     pub fn update_job(&self, job: &JobRecord) -> Result<()> {
-        self.conn
-            .execute(
-                "UPDATE jobs SET out = ?2, state = ?3, error = ?4, finished = ?5 WHERE id = ?1",
-                params![
-                    job.id as i64,
-                    job.out.to_string_lossy(),
-                    job.state as i32,
-                    job.error,
-                    job.finished
-                ],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(())
+        self.exec(
+            "UPDATE jobs SET out = ?2, state = ?3, error = ?4, finished = ?5 WHERE id = ?1",
+            params![
+                job.id as i64,
+                job.out.to_string_lossy(),
+                job.state as i32,
+                job.error,
+                job.finished
+            ],
+        )
     }
 
     /// Inserts a task and returns its id.
     pub fn insert_task(&self, t: &TaskRecord) -> Result<u64> {
-        self.conn
-            .execute(
-                "INSERT INTO tasks (job_id, name, kind, spec, deps, key, out, state, attempts,
-                    worker, cached, error, not_before, summary, follows)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15)",
-                params![
-                    t.job_id as i64,
-                    t.name,
-                    t.kind,
-                    json(&t.spec),
-                    json(&t.deps),
-                    t.key,
-                    t.out.to_string_lossy(),
-                    t.state as i32,
-                    t.attempts,
-                    t.worker,
-                    t.cached,
-                    t.error,
-                    t.not_before,
-                    json(&t.summary),
-                    json(&t.follows)
-                ],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(self.conn.last_insert_rowid() as u64)
+        self.insert(
+            "INSERT INTO tasks (job_id, name, kind, spec, deps, key, out, state, attempts,
+                worker, cached, error, not_before, summary, follows)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15)",
+            params![
+                t.job_id as i64,
+                t.name,
+                t.kind,
+                json(&t.spec),
+                json(&t.deps),
+                t.key,
+                t.out.to_string_lossy(),
+                t.state as i32,
+                t.attempts,
+                t.worker,
+                t.cached,
+                t.error,
+                t.not_before,
+                json(&t.summary),
+                json(&t.follows)
+            ],
+        )
     }
 
     /// Updates a task's mutable fields.
     pub fn update_task(&self, t: &TaskRecord) -> Result<()> {
-        self.conn
-            .execute(
-                "UPDATE tasks SET state = ?2, attempts = ?3, worker = ?4, cached = ?5, error = ?6,
-                    not_before = ?7, summary = ?8 WHERE id = ?1",
-                params![
-                    t.id as i64,
-                    t.state as i32,
-                    t.attempts,
-                    t.worker,
-                    t.cached,
-                    t.error,
-                    t.not_before,
-                    json(&t.summary)
-                ],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(())
+        self.exec(
+            "UPDATE tasks SET state = ?2, attempts = ?3, worker = ?4, cached = ?5, error = ?6,
+                not_before = ?7, summary = ?8 WHERE id = ?1",
+            params![
+                t.id as i64,
+                t.state as i32,
+                t.attempts,
+                t.worker,
+                t.cached,
+                t.error,
+                t.not_before,
+                json(&t.summary)
+            ],
+        )
     }
 
     /// Records the start of an attempt.
     pub fn start_attempt(&self, task_id: u64, attempt: u32, worker: &str, now: f64) -> Result<()> {
-        self.conn
-            .execute(
-                "INSERT OR REPLACE INTO attempts (task_id, attempt, worker, started)
-                 VALUES (?1, ?2, ?3, ?4)",
-                params![task_id as i64, attempt, worker, now],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(())
+        self.exec(
+            "INSERT OR REPLACE INTO attempts (task_id, attempt, worker, started)
+             VALUES (?1, ?2, ?3, ?4)",
+            params![task_id as i64, attempt, worker, now],
+        )
     }
 
     /// Records the end of an attempt.
@@ -509,26 +506,20 @@ impl Journal {
         error: &str,
         now: f64,
     ) -> Result<()> {
-        self.conn
-            .execute(
-                "UPDATE attempts SET ended = ?3, outcome = ?4, error = ?5
-                 WHERE task_id = ?1 AND attempt = ?2",
-                params![task_id as i64, attempt, now, outcome, error],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(())
+        self.exec(
+            "UPDATE attempts SET ended = ?3, outcome = ?4, error = ?5
+             WHERE task_id = ?1 AND attempt = ?2",
+            params![task_id as i64, attempt, now, outcome, error],
+        )
     }
 
     /// Records (or refreshes) an agent.
     pub fn upsert_agent(&self, id: &str, info: &serde_json::Value, now: f64) -> Result<()> {
-        self.conn
-            .execute(
-                "INSERT INTO agents (id, info, registered, last_seen) VALUES (?1, ?2, ?3, ?3)
-                 ON CONFLICT(id) DO UPDATE SET info = ?2, last_seen = ?3",
-                params![id, json(info), now],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(())
+        self.exec(
+            "INSERT INTO agents (id, info, registered, last_seen) VALUES (?1, ?2, ?3, ?3)
+             ON CONFLICT(id) DO UPDATE SET info = ?2, last_seen = ?3",
+            params![id, json(info), now],
+        )
     }
 
     /// Records a metric.
@@ -540,13 +531,10 @@ impl Journal {
         value: f64,
         now: f64,
     ) -> Result<()> {
-        self.conn
-            .execute(
-                "INSERT INTO metrics (task_id, step, name, value, unix) VALUES (?1, ?2, ?3, ?4, ?5)",
-                params![task_id as i64, step as i64, name, value, now],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(())
+        self.exec(
+            "INSERT INTO metrics (task_id, step, name, value, unix) VALUES (?1, ?2, ?3, ?4, ?5)",
+            params![task_id as i64, step as i64, name, value, now],
+        )
     }
 
     /// Records a checkpoint.
@@ -559,14 +547,11 @@ impl Journal {
         sha256: &str,
         now: f64,
     ) -> Result<()> {
-        self.conn
-            .execute(
-                "INSERT INTO checkpoints (task_id, attempt, step, path, sha256, unix)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
-                params![task_id as i64, attempt, step as i64, path, sha256, now],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(())
+        self.exec(
+            "INSERT INTO checkpoints (task_id, attempt, step, path, sha256, unix)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            params![task_id as i64, attempt, step as i64, path, sha256, now],
+        )
     }
 
     /// A task's best checkpoint for a score reported at `step`: the latest at or before it, else
@@ -611,23 +596,18 @@ impl Journal {
         {
             return Ok(false);
         }
-        self.conn
-            .execute(
-                "INSERT INTO artifacts (key, task_id, out, summary, created)
-                 VALUES (?1, ?2, ?3, ?4, ?5)
-                 ON CONFLICT (key) DO UPDATE SET task_id = ?2, out = ?3, summary = ?4, created = ?5",
-                params![key, task_id as i64, out.to_string_lossy(), json(summary), now],
-            )
-            .map_err(sql(&self.path))?;
+        self.exec(
+            "INSERT INTO artifacts (key, task_id, out, summary, created)
+             VALUES (?1, ?2, ?3, ?4, ?5)
+             ON CONFLICT (key) DO UPDATE SET task_id = ?2, out = ?3, summary = ?4, created = ?5",
+            params![key, task_id as i64, out.to_string_lossy(), json(summary), now],
+        )?;
         Ok(true)
     }
 
     /// Drops artifact `key` from the cache (its folder failed its check).
     pub fn delete_artifact(&self, key: &str) -> Result<()> {
-        self.conn
-            .execute("DELETE FROM artifacts WHERE key = ?1", params![key])
-            .map_err(sql(&self.path))?;
-        Ok(())
+        self.exec("DELETE FROM artifacts WHERE key = ?1", params![key])
     }
 
     /// How many attempts of each task ended `requeued` (an input went back to the queue).
@@ -666,13 +646,10 @@ impl Journal {
         body: &serde_json::Value,
         now: f64,
     ) -> Result<u64> {
-        self.conn
-            .execute(
-                "INSERT INTO events (job_id, unix, task, body) VALUES (?1, ?2, ?3, ?4)",
-                params![job_id as i64, now, task, json(body)],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(self.conn.last_insert_rowid() as u64)
+        self.insert(
+            "INSERT INTO events (job_id, unix, task, body) VALUES (?1, ?2, ?3, ?4)",
+            params![job_id as i64, now, task, json(body)],
+        )
     }
 
     /// A job's events after `after_seq`, at most `limit` of them: (seq, unix, task, body).
@@ -771,25 +748,19 @@ impl Journal {
 
     /// Inserts a sweep and returns its id.
     pub fn insert_sweep(&self, r: &SweepRecord) -> Result<u64> {
-        self.conn
-            .execute(
-                "INSERT INTO sweeps (name, sweep, state, error, created, finished)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
-                params![r.name, r.sweep, r.state as i32, r.error, r.created, r.finished],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(self.conn.last_insert_rowid() as u64)
+        self.insert(
+            "INSERT INTO sweeps (name, sweep, state, error, created, finished)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            params![r.name, r.sweep, r.state as i32, r.error, r.created, r.finished],
+        )
     }
 
     /// Updates a sweep's state, error and end time.
     pub fn update_sweep(&self, r: &SweepRecord) -> Result<()> {
-        self.conn
-            .execute(
-                "UPDATE sweeps SET state = ?2, error = ?3, finished = ?4 WHERE id = ?1",
-                params![r.id as i64, r.state as i32, r.error, r.finished],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(())
+        self.exec(
+            "UPDATE sweeps SET state = ?2, error = ?3, finished = ?4 WHERE id = ?1",
+            params![r.id as i64, r.state as i32, r.error, r.finished],
+        )
     }
 
     /// Every sweep.
@@ -813,44 +784,38 @@ impl Journal {
 
     /// Inserts or replaces a trial.
     pub fn upsert_trial(&self, t: &TrialRecord) -> Result<()> {
-        self.conn
-            .execute(
-                "INSERT OR REPLACE INTO trials (sweep_id, idx, point, jobs, state, value, error)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
-                params![
-                    t.sweep_id as i64,
-                    t.index as i64,
-                    json(&t.point),
-                    json(&t.jobs),
-                    t.state as i32,
-                    t.value,
-                    t.error
-                ],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(())
+        self.exec(
+            "INSERT OR REPLACE INTO trials (sweep_id, idx, point, jobs, state, value, error)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+            params![
+                t.sweep_id as i64,
+                t.index as i64,
+                json(&t.point),
+                json(&t.jobs),
+                t.state as i32,
+                t.value,
+                t.error
+            ],
+        )
     }
 
     /// Records a PBT exploit step.
     pub fn insert_exploit(&self, e: &ExploitRecord) -> Result<()> {
-        self.conn
-            .execute(
-                "INSERT INTO exploits (sweep_id, trial, step, source, source_task, source_step,
-                 point, job, unix) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
-                params![
-                    e.sweep_id as i64,
-                    e.trial as i64,
-                    e.step as i64,
-                    e.source as i64,
-                    e.source_task as i64,
-                    e.source_step as i64,
-                    json(&e.point),
-                    e.job as i64,
-                    now()
-                ],
-            )
-            .map_err(sql(&self.path))?;
-        Ok(())
+        self.exec(
+            "INSERT INTO exploits (sweep_id, trial, step, source, source_task, source_step,
+             point, job, unix) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+            params![
+                e.sweep_id as i64,
+                e.trial as i64,
+                e.step as i64,
+                e.source as i64,
+                e.source_task as i64,
+                e.source_step as i64,
+                json(&e.point),
+                e.job as i64,
+                now()
+            ],
+        )
     }
 
     /// A sweep's exploit steps, in order.

@@ -113,11 +113,6 @@ impl LocalLauncher {
         Ok(())
     }
 
-    /// Process ids of the agents, by agent id.
-    pub fn pids(&self) -> Vec<(String, u32)> {
-        self.children.iter().map(|(id, _, c)| (id.clone(), c.id())).collect()
-    }
-
     /// Restarts agents that exited; returns the ids restarted.
     pub fn supervise(&mut self) -> std::io::Result<Vec<String>> {
         let mut dead = Vec::new();

@@ -990,11 +990,6 @@ impl Scheduler {
             ticket: String::new(),
         }))
     }
-
-    /// True when some task is ready to hand out.
-    pub fn has_ready(&self) -> bool {
-        self.tasks.values().any(|t| t.record.state == TaskState::Ready)
-    }
 }
 
 /// Why a submission was refused.

@@ -21,6 +21,7 @@
 //! - [`fs`]: file hashes, and writes that are atomic and durable (temporary, sync, rename, sync
 //!   the folder), leaving nothing behind when they fail.
 //! - [`score`]: D4RL's normalized score ([`score::RefScores`]).
+//! - [`serde_defaults`]: the generic defaults and skip tests of config and spec fields.
 //! - [`task`]: task contracts: kinds with typed specs and summaries, the names tasks find each
 //!   other by, the task error.
 
@@ -35,6 +36,7 @@ pub mod exchange;
 pub mod fs;
 pub mod runtime;
 pub mod score;
+pub mod serde_defaults;
 pub mod sim;
 pub mod task;
 pub mod transport;

@@ -98,11 +98,6 @@ impl Maze {
     pub fn normalizing_scores(&self) -> Option<RefScores> {
         normalizing(&self.name)
     }
-
-    /// D4RL's normalized score of `ret` ([`RefScores::normalize`]), or `None` when the map has no reference scores yet.
-    pub fn normalized_score(&self, ret: f64) -> Option<f64> {
-        self.normalizing_scores().map(|s| s.normalize(ret))
-    }
 }
 
 /// The reference returns that normalize a map's scores: D4RL's published values where they apply

@@ -8,6 +8,7 @@
 //! A loaded dataset is not copied: its summary points at the file, whose sha256 the planner took
 //! at submission and the worker checks again before use.
 
+use hdmi_shared::serde_defaults::is_zero;
 use std::path::PathBuf;
 
 use hdmi_shared::agent::{Executor, TaskContext};
@@ -198,10 +199,6 @@ fn compiled_at(env: &str, revision: u32) -> Result<CompiledMaze, TaskError> {
         )));
     }
     CompiledMaze::new(maze).map_err(TaskError::failed)
-}
-
-fn is_zero(n: &u32) -> bool {
-    *n == 0
 }
 
 fn reference(task: &Assignment, ctx: &TaskContext) -> Result<ReferenceSummary, TaskError> {

@@ -1,6 +1,7 @@
 //! The job config's TOML schema, as written: sections that `hdmi-workers` types (`[subgoals]`,
 //! `[train]`, `[diffuser]`, `[hdmi.*]`) are kept as tables here and typed by [`super::validate`].
 
+use hdmi_shared::serde_defaults::{half, is_one, is_zero, one, ten};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -83,7 +84,7 @@ pub struct EvaluateConfig {
     pub episodes: usize,
     /// Evaluation tasks per row, protocol and planning seed (the episodes split across them and
     /// the sim actors).
-    #[serde(default = "one_usize")]
+    #[serde(default = "one")]
     pub shards: usize,
     /// Seed of the evaluation envs and planners.
     #[serde(default)]
@@ -93,7 +94,7 @@ pub struct EvaluateConfig {
     /// (seed j's are the evaluation's episodes j·`episodes` to (j + 1)·`episodes` − 1). The
     /// report gives the mean ± standard error over all of them and, beside it, over the seeds'
     /// means.
-    #[serde(default = "one_usize", skip_serializing_if = "is_one")]
+    #[serde(default = "one", skip_serializing_if = "is_one")]
     pub planning_seeds: usize,
     /// `single_task` and/or `multi2d`.
     #[serde(default = "single_task")]
@@ -172,7 +173,7 @@ pub struct ValidationConfig {
     /// Validation episodes per row, protocol and planning seed.
     pub episodes: usize,
     /// Planning seeds.
-    #[serde(default = "one_usize")]
+    #[serde(default = "one")]
     pub planning_seeds: usize,
     /// Evaluation tasks per row, protocol and planning seed (default: `[evaluate]`'s).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -194,19 +195,10 @@ pub struct ProgressConfig {
     pub protocol: Protocol,
 }
 
-fn ten() -> usize {
-    10
-}
 fn single() -> Protocol {
     Protocol::SingleTask
 }
 
-fn is_one(n: &usize) -> bool {
-    *n == 1
-}
-fn one_usize() -> usize {
-    1
-}
 fn hundred() -> usize {
     100
 }
@@ -217,42 +209,22 @@ fn single_task() -> Vec<Protocol> {
     vec![Protocol::SingleTask]
 }
 
-/// What `hdmi run` starts on this machine.
+/// What `hdmi run` starts on this machine (a field left out keeps its [`Default`] value).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct RuntimeConfig {
     /// Worker processes.
-    #[serde(default = "two")]
     pub workers: u32,
     /// Sim-actor processes.
-    #[serde(default = "one")]
     pub sim_actors: u32,
     /// Threads per agent.
-    #[serde(default = "one")]
     pub threads: u32,
     /// Tasks per worker at once.
-    #[serde(default = "one")]
     pub worker_slots: u32,
     /// Subgoal tasks (each plans clusters `c` with `c % n == i`).
-    #[serde(default = "two")]
     pub subgoal_shards: u32,
     /// Attempts per task before the job fails.
-    #[serde(default = "three")]
     pub max_attempts: u32,
-}
-
-fn is_zero(v: &i32) -> bool {
-    *v == 0
-}
-
-fn one() -> u32 {
-    1
-}
-fn two() -> u32 {
-    2
-}
-fn three() -> u32 {
-    3
 }
 
 impl Default for RuntimeConfig {
@@ -292,10 +264,6 @@ pub struct DatasetConfig {
     /// `[d4rl]` sections of an earlier one gets them from the cache).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub d4rl: Option<hdmi_shared::body::Recipe>,
-}
-
-fn half() -> f64 {
-    0.5
 }
 
 /// D4RL's datasets from the job's SAC run: one `d4rl-RECIPE` task each (reference/locomotion.md §3).
@@ -344,14 +312,10 @@ pub struct SleepConfig {
     #[serde(default)]
     pub value: f64,
     /// Steps of the sleep (at least 1).
-    #[serde(default = "one_step")]
+    #[serde(default = "one")]
     pub steps: u64,
     /// Each writes and announces a checkpoint of one file this large, MiB (0: none): what the
     /// checkpoint-exchange benchmarks fetch.
     #[serde(default)]
     pub checkpoint_mib: u32,
-}
-
-fn one_step() -> u64 {
-    1
 }

@@ -82,16 +82,6 @@ fn valid_name(name: &str) -> bool {
 /// nested tables key by key, so that a variant names only the knobs it changes. Anything that is
 /// not a table is left for the typed parse to refuse.
 fn overlay_variants(table: &mut toml::Table) {
-    fn merge(base: &mut toml::Table, over: toml::Table) {
-        for (key, value) in over {
-            match (base.get_mut(&key), value) {
-                (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
-                (_, value) => {
-                    base.insert(key, value);
-                }
-            }
-        }
-    }
     let Some(toml::Value::Table(evaluate)) = table.get_mut("evaluate") else { return };
     for (kind, planner) in
         [("hdmi", "planner"), ("flat", "flat_planner"), ("diffuser", "diffuser_planner")]
@@ -105,7 +95,7 @@ fn overlay_variants(table: &mut toml::Table) {
         for (_, variant) in named.iter_mut() {
             if let toml::Value::Table(over) = variant {
                 let mut merged = base.clone();
-                merge(&mut merged, std::mem::take(over));
+                hdmi_coordinator::sweep::merge(&mut merged, std::mem::take(over));
                 *over = merged;
             }
         }

@@ -18,6 +18,7 @@
 //! and repeats steps 1–3 at their checkpoints as they appear: metric `score` over training
 //! steps, the curve in the summary, the last evaluation's episodes in `episodes.jsonl`.
 
+use hdmi_shared::serde_defaults::is_zero;
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -191,7 +192,7 @@ pub struct EvalSpec {
     pub maze: Vec<String>,
     /// The revision of the map's definition the task was planned for (`hdmi_sim`'s
     /// `MapSpec::revision`): its content key changes with the map.
-    #[serde(default, skip_serializing_if = "is_zero_u32")]
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub map_revision: u32,
     /// Follow mode: evaluate the models while they train, every `every` training steps (the
     /// job's DAG must let the task follow its model inputs: start while they run); unset,
@@ -205,14 +206,6 @@ impl EvalSpec {
     pub fn ref_scores(&self) -> hdmi_shared::score::RefScores {
         hdmi_shared::score::RefScores { min: self.ref_min, max: self.ref_max }
     }
-}
-
-fn is_zero(n: &usize) -> bool {
-    *n == 0
-}
-
-fn is_zero_u32(n: &u32) -> bool {
-    *n == 0
 }
 
 fn default_recorded() -> usize {

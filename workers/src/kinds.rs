@@ -5,6 +5,7 @@
 //! say what a task computes, never where: the worker gives each its
 //! [`Place`](crate::train::Place) from the assignment (its output folder, its input, its threads).
 
+use hdmi_shared::serde_defaults::{is_zero, one};
 use std::path::PathBuf;
 
 use hdmi_shared::task::{TaskKind, WarmStart};
@@ -134,20 +135,12 @@ pub struct SleepSpec {
     #[serde(default)]
     pub value: f64,
     /// Steps of the sleep.
-    #[serde(default = "one_step")]
+    #[serde(default = "one")]
     pub steps: u64,
     /// A checkpoint of one file this large to write and announce, MiB (0: none; left out of
     /// the spec then, so that older sleep tasks keep their content keys).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub checkpoint_mib: u32,
-}
-
-fn is_zero(n: &u32) -> bool {
-    *n == 0
-}
-
-fn one_step() -> u64 {
-    1
 }
 
 /// A worker task's summary: its kind's, with the seconds it took.

@@ -24,10 +24,11 @@ pub enum Normalizer {
 }
 
 /// Which normalizer to fit.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum NormalizerKind {
-    /// [`Normalizer::Limits`].
+    /// [`Normalizer::Limits`] (the default).
+    #[default]
     Limits,
     /// [`Normalizer::ZScore`].
     ZScore,

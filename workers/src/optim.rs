@@ -56,11 +56,6 @@ impl Adam {
         &self.cfg
     }
 
-    /// Updates taken so far.
-    pub fn steps_taken(&self) -> i64 {
-        self.step
-    }
-
     /// Clears every parameter's gradient.
     pub fn zero_grad(&mut self) {
         for (_, p) in &mut self.params {

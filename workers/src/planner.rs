@@ -32,6 +32,7 @@
 //! generator per env, seeded from the planner seed and the env's start observation, so planning
 //! a batch draws for each env what planning it alone would.
 
+use hdmi_shared::serde_defaults::{is_one, is_zero, one};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -200,7 +201,7 @@ pub struct HdmiPlannerConfig {
     /// on, whose position is at least this far from the agent's (the plan's last state if none is);
     /// 0 = the next planned state. D4RL's controller steers toward cell centres, about a cell
     /// ahead; toward the next planned state, one env step ahead, it brakes to a crawl.
-    #[serde(default, skip_serializing_if = "is_zero_f32")]
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub lookahead: f32,
     /// Reward maximizing, with a trajectory diffuser that plans its stride: how a state plan's
     /// stride is set.
@@ -817,14 +818,6 @@ impl HdmiPlanner {
     }
 }
 
-fn is_zero(n: &usize) -> bool {
-    *n == 0
-}
-
-fn is_zero_f32(x: &f32) -> bool {
-    *x == 0.0
-}
-
 /// `lookahead` is a distance, read only by the waypoint rule.
 fn validate_lookahead(action: ActionRule, lookahead: f32) -> Result<()> {
     if lookahead.is_nan() || lookahead < 0.0 {
@@ -1147,23 +1140,15 @@ pub struct FlatPlannerConfig {
     /// How the action follows the plan (Diffuser's published numbers: `track`).
     pub action: ActionRule,
     /// As [`HdmiPlannerConfig::lookahead`].
-    #[serde(default, skip_serializing_if = "is_zero_f32")]
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub lookahead: f32,
     /// As [`HdmiPlannerConfig::weights`].
     #[serde(default, skip_serializing_if = "Weights::is_trained")]
     pub weights: Weights,
     /// The return condition y of a return-conditioned model (Decision Diffuser: the best return
     /// in the data, 1 on our [0, 1] labels).
-    #[serde(default = "one_f32", skip_serializing_if = "is_one_f32")]
+    #[serde(default = "one", skip_serializing_if = "is_one")]
     pub return_target: f32,
-}
-
-fn one_f32() -> f32 {
-    1.0
-}
-
-fn is_one_f32(x: &f32) -> bool {
-    *x == 1.0
 }
 
 impl Default for FlatPlannerConfig {

@@ -632,11 +632,6 @@ impl SweepDriver {
         Ok(out)
     }
 
-    /// A sweep's PBT exploit steps.
-    pub fn sweep_exploits(&self, id: u64) -> Result<Vec<ExploitRecord>> {
-        self.scheduler.journal().exploits(id)
-    }
-
     /// Tasks of the sweep's jobs done from the cache and done by running: (cached, executed).
     pub fn sweep_task_counts(&self, id: u64) -> (usize, usize) {
         let Some(run) = self.sweeps.get(&id) else { return (0, 0) };

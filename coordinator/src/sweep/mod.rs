@@ -44,6 +44,7 @@ pub mod driver;
 pub mod search;
 pub mod stopping;
 
+use hdmi_shared::serde_defaults::one;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -184,10 +185,6 @@ fn default_objective_task() -> String {
     hdmi_shared::task::names::REPORT.into()
 }
 
-fn one() -> i64 {
-    1
-}
-
 fn default_seed_paths() -> Vec<String> {
     vec!["evaluate.seed".into()]
 }
@@ -216,8 +213,9 @@ struct SweepFile {
 }
 
 /// Sets every field of `changes` in `base`, tables field by field (so that `[base.evaluate.x]`
-/// adds `x` and keeps the rest of `[evaluate]`), other values replaced whole.
-fn merge(base: &mut toml::Table, changes: toml::Table) {
+/// adds `x` and keeps the rest of `[evaluate]`), other values replaced whole. Job configs overlay
+/// their variant tables the same way.
+pub fn merge(base: &mut toml::Table, changes: toml::Table) {
     for (key, value) in changes {
         match (base.get_mut(&key), value) {
             (Some(toml::Value::Table(b)), toml::Value::Table(c)) => merge(b, c),

@@ -24,7 +24,6 @@ use std::time::Duration;
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;
-use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
@@ -695,11 +694,6 @@ impl Bus {
     /// Closes the session (undeclaring everything), waiting for it.
     pub async fn close(&self) -> Result<()> {
         self.session.close().await.map_err(|e| backend(&"session", e))
-    }
-
-    /// Closes from synchronous code.
-    pub fn close_blocking(&self) {
-        let _ = self.session.close().wait();
     }
 }
 

@@ -25,11 +25,11 @@ pub mod baselines;
 pub mod extract;
 pub mod store;
 
+use hdmi_shared::serde_defaults::is_one;
 use serde::{Deserialize, Serialize};
 
 use crate::critic::{CriticConfig, CriticDataConfig, CriticLoopConfig, CriticModelConfig};
 use crate::error::{Result, invalid};
-use crate::train::config::is_one;
 use crate::train::{Place, RunConfig};
 
 /// Which extractor makes the subgoals.

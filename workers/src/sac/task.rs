@@ -15,6 +15,7 @@
 //! and the list of evaluations is written at the end (`evaluations.json`): the D4RL datasets'
 //! policies are chosen from them ([`crate::d4rl`]).
 
+use hdmi_shared::serde_defaults::{one, ten};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -96,12 +97,6 @@ pub struct SacSpec {
     pub sac: SacConfig,
 }
 
-fn one() -> usize {
-    1
-}
-fn ten() -> usize {
-    10
-}
 fn thousand() -> usize {
     1000
 }

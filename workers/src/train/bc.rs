@@ -32,26 +32,16 @@ pub struct BcConfig {
 }
 
 /// How the dataset a policy is cloned from is read.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BcDataConfig {
     /// How states and actions are normalized.
-    #[serde(default = "default_normalizer")]
+    #[serde(default)]
     pub normalizer: NormalizerKind,
-}
-
-impl Default for BcDataConfig {
-    fn default() -> Self {
-        Self { normalizer: default_normalizer() }
-    }
 }
 
 fn default_hidden() -> i64 {
     256
-}
-
-fn default_normalizer() -> NormalizerKind {
-    NormalizerKind::Limits
 }
 
 impl TrainerConfig for BcConfig {

@@ -8,6 +8,7 @@
 //! address that does not depend on the folder it runs in. A command's config file still names
 //! its place (`run.out`, `run.threads`, `data.path`); [`Place::split_toml`] takes it out.
 
+use hdmi_shared::serde_defaults::{half, is_one, one};
 use std::path::PathBuf;
 
 use serde::de::DeserializeOwned;
@@ -178,7 +179,7 @@ pub struct DataConfig {
     #[serde(default = "default_horizon")]
     pub horizon: i64,
     /// How states and actions are normalized.
-    #[serde(default = "default_normalizer")]
+    #[serde(default)]
     pub normalizer: NormalizerKind,
     /// Inpaint (and exclude from the loss) each window's first state.
     #[serde(default = "yes")]
@@ -200,7 +201,7 @@ impl Default for DataConfig {
     fn default() -> Self {
         Self {
             horizon: default_horizon(),
-            normalizer: default_normalizer(),
+            normalizer: NormalizerKind::default(),
             inpaint_first: true,
             inpaint_last: true,
             segmentation: SegmentationConfig::default(),
@@ -246,28 +247,12 @@ impl SegmentationConfig {
     }
 }
 
-fn half() -> f32 {
-    0.5
-}
-
 fn default_horizon() -> i64 {
     20
 }
 
-fn default_normalizer() -> NormalizerKind {
-    NormalizerKind::Limits
-}
-
 fn yes() -> bool {
     true
-}
-
-pub(crate) fn one() -> usize {
-    1
-}
-
-pub(crate) fn is_one(n: &usize) -> bool {
-    *n == 1
 }
 
 /// Which DiT, by preset with optional overrides.

@@ -42,6 +42,7 @@
 //! All three normalize states and actions with normalizers fitted on the dataset's transitions,
 //! so their checkpoints agree on units.
 
+use hdmi_shared::serde_defaults::{is_one, one};
 use std::path::Path;
 
 use rand::Rng;
@@ -49,9 +50,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn};
 
-use super::config::{
-    DiffusionConfig, LoopConfig, ModelConfig, RunConfig, TrainerConfig, is_one, one,
-};
+use super::config::{DiffusionConfig, LoopConfig, ModelConfig, RunConfig, TrainerConfig};
 use super::learner::{Learner, Loss};
 use crate::diffusion::{Inpaint, Schedule, training_loss};
 use crate::error::{Error, Result, invalid};
@@ -87,7 +86,7 @@ impl Level {
 #[serde(deny_unknown_fields)]
 pub struct LevelDataConfig {
     /// How states and actions are normalized.
-    #[serde(default = "default_normalizer")]
+    #[serde(default)]
     pub normalizer: NormalizerKind,
     /// The inverse dynamics' (s, s′) → a pairs (the other levels ignore it).
     #[serde(default)]
@@ -101,7 +100,7 @@ pub struct LevelDataConfig {
 impl Default for LevelDataConfig {
     fn default() -> Self {
         Self {
-            normalizer: default_normalizer(),
+            normalizer: NormalizerKind::default(),
             inverse_pairs: InversePairs::default(),
             inverse_gap: 1,
         }
@@ -119,10 +118,6 @@ pub enum InversePairs {
     /// applies F to consecutive states of τ_{s,0}), with the action at the raw state each was
     /// interpolated from.
     Segments,
-}
-
-fn default_normalizer() -> NormalizerKind {
-    NormalizerKind::Limits
 }
 
 /// The goal diffuser's condition.
