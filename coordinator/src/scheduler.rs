@@ -596,7 +596,8 @@ impl Scheduler {
         })
     }
 
-    fn task_by_name(&self, job_id: u64, name: &str) -> Option<&Task> {
+    /// Job `job_id`'s task called `name`.
+    pub(crate) fn task_by_name(&self, job_id: u64, name: &str) -> Option<&Task> {
         self.jobs
             .get(&job_id)?
             .tasks
@@ -900,6 +901,14 @@ impl Scheduler {
             }
         }
         self.emit(job_id, "", json!({ "job_state": state as i32, "error": error }))
+    }
+
+    /// Cancels job `job_id` if it is still running (a sweep's trial whose job may have ended).
+    pub(crate) fn cancel_if_running(&mut self, job_id: u64) -> Result<()> {
+        if self.jobs.get(&job_id).is_some_and(|j| j.record.state == JobState::Running) {
+            self.cancel(job_id)?;
+        }
+        Ok(())
     }
 
     /// Cancels a running job.

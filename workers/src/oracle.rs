@@ -14,13 +14,14 @@
 
 use std::collections::VecDeque;
 
-use tch::{Device, Kind, Tensor};
+use tch::Device;
 
 use crate::error::{Result, invalid};
 use crate::models::InverseDynamics;
 use crate::normalizer::Normalizer;
 use crate::planner::{
-    ActionRule, HdmiPlannerConfig, MAX_PLAN_STEPS, Policy, Trace, follow, lookahead_index,
+    ActionRule, HdmiPlannerConfig, MAX_PLAN_STEPS, Policy, Trace, follow, inverse_actions,
+    lookahead_index,
 };
 use crate::train::{InverseLearner, Loaded};
 
@@ -273,16 +274,10 @@ impl Policy for OraclePlanner {
         }
         Ok(match &self.inverse {
             Some(inv) => {
-                let t = |raw: &[f32]| {
-                    let mut v = raw.to_vec();
-                    inv.states.normalize(&mut v);
-                    Tensor::from_slice(&v).view([b as i64, 4]).to_device(inv.device)
-                };
-                let a = inv.net.act(&t(observations), &t(&targets));
-                let mut a = Vec::<f32>::try_from(a.to_kind(Kind::Float).contiguous().view([-1]))
-                    .unwrap_or_default();
-                inv.actions.unnormalize(&mut a);
-                a
+                let (mut now, mut next) = (observations.to_vec(), targets);
+                inv.states.normalize(&mut now);
+                inv.states.normalize(&mut next);
+                inverse_actions(&inv.net, &inv.actions, &now, &next, 4, inv.device)
             }
             None => follow(self.cfg.action, observations, &targets, 4),
         })

@@ -1073,14 +1073,7 @@ impl Policy for HdmiPlanner {
         let now: Vec<f32> = obs.concat();
         match self.cfg.action {
             ActionRule::InverseDynamics => {
-                let t = |v: &[f32]| {
-                    Tensor::from_slice(v).view([b as i64, self.s]).to_device(self.device)
-                };
-                let a = self.inverse.act(&t(&now), &t(&next));
-                let mut a = Vec::<f32>::try_from(a.to_kind(Kind::Float).contiguous().view([-1]))
-                    .unwrap_or_default();
-                self.actions.unnormalize(&mut a);
-                Ok(a)
+                Ok(inverse_actions(&self.inverse, &self.actions, &now, &next, self.s, self.device))
             }
             rule => {
                 let mut target = next;
@@ -1097,6 +1090,24 @@ impl Policy for HdmiPlanner {
     fn aimed(&self, i: usize) -> Option<&[f32]> {
         self.envs.get(i)?.aimed.as_deref()
     }
+}
+
+/// The inverse dynamics' actions, unnormalized, for normalized states `now` and planned states
+/// `next` (B × `s` each).
+pub(crate) fn inverse_actions(
+    net: &InverseDynamics,
+    actions: &Normalizer,
+    now: &[f32],
+    next: &[f32],
+    s: i64,
+    device: Device,
+) -> Vec<f32> {
+    let t = |v: &[f32]| Tensor::from_slice(v).view([-1, s]).to_device(device);
+    let a = net.act(&t(now), &t(next));
+    let mut a =
+        Vec::<f32>::try_from(a.to_kind(Kind::Float).contiguous().view([-1])).unwrap_or_default();
+    actions.unnormalize(&mut a);
+    a
 }
 
 /// Diffuser's Maze2D controller toward `targets` (B, S): a = (p̂ − p) + (v̂ − v), per env.
@@ -1347,14 +1358,7 @@ impl Policy for FlatPlanner {
                 let (mut now, mut next) = (observations.to_vec(), targets);
                 self.states.normalize(&mut now);
                 self.states.normalize(&mut next);
-                let t = |v: &[f32]| {
-                    Tensor::from_slice(v).view([b as i64, self.s]).to_device(self.device)
-                };
-                let a = self.inverse.act(&t(&now), &t(&next));
-                let mut a = Vec::<f32>::try_from(a.to_kind(Kind::Float).contiguous().view([-1]))
-                    .unwrap_or_default();
-                self.actions.unnormalize(&mut a);
-                Ok(a)
+                Ok(inverse_actions(&self.inverse, &self.actions, &now, &next, self.s, self.device))
             }
         }
     }

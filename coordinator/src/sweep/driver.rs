@@ -186,14 +186,7 @@ impl SweepDriver {
         let result = (|| {
             for t in run.trials.iter_mut().filter(|t| t.state == TrialState::Running) {
                 for &job in &t.jobs {
-                    if self
-                        .scheduler
-                        .jobs
-                        .get(&job)
-                        .is_some_and(|j| j.record.state == JobState::Running)
-                    {
-                        self.scheduler.cancel(job)?;
-                    }
+                    self.scheduler.cancel_if_running(job)?;
                 }
                 t.state = TrialState::Cancelled;
                 self.scheduler.journal().upsert_trial(t)?;
@@ -249,7 +242,7 @@ impl SweepDriver {
     /// last value it reported under that name.
     fn objective_of(&self, job: u64, sweep: &Sweep) -> Result<Option<f64>> {
         let o = &sweep.settings.objective;
-        let Some(task) = self.task_named(job, &o.task) else { return Ok(None) };
+        let Some(task) = self.scheduler.task_by_name(job, &o.task) else { return Ok(None) };
         if let Some(v) = task
             .record
             .summary
@@ -265,16 +258,6 @@ impl SweepDriver {
             .metric_series(&[task.record.id], &o.metric)?
             .last()
             .map(|r| r.3))
-    }
-
-    fn task_named(&self, job: u64, name: &str) -> Option<&crate::scheduler::Task> {
-        self.scheduler
-            .jobs
-            .get(&job)?
-            .tasks
-            .iter()
-            .filter_map(|id| self.scheduler.tasks.get(id))
-            .find(|t| t.record.name == name)
     }
 
     fn settle_trials(&mut self, run: &mut SweepRun) -> Result<()> {
@@ -348,7 +331,7 @@ impl SweepDriver {
         for t in &run.trials {
             let jobs = if lineage { &t.jobs[..] } else { &t.jobs[..t.jobs.len().min(1)] };
             for &j in jobs {
-                if let Some(task) = self.task_named(j, &o.task) {
+                if let Some(task) = self.scheduler.task_by_name(j, &o.task) {
                     task_trial.insert(task.record.id, t.index as usize);
                     current_task.insert(t.index as usize, task.record.id);
                 }
@@ -388,14 +371,7 @@ impl SweepDriver {
             if d == Decision::Stop {
                 let mut t = t.clone();
                 for &job in &t.jobs {
-                    if self
-                        .scheduler
-                        .jobs
-                        .get(&job)
-                        .is_some_and(|j| j.record.state == JobState::Running)
-                    {
-                        self.scheduler.cancel(job)?;
-                    }
+                    self.scheduler.cancel_if_running(job)?;
                 }
                 let best = reports[..=k]
                     .iter()
@@ -420,7 +396,7 @@ impl SweepDriver {
             {
                 points.insert(r.trial, point);
                 // The trial's reports now come from its new job's task.
-                if let Some(task) = self.task_named(job, &o.task) {
+                if let Some(task) = self.scheduler.task_by_name(job, &o.task) {
                     task_trial.insert(task.record.id, r.trial);
                     current_task.insert(r.trial, task.record.id);
                 }
@@ -447,7 +423,8 @@ impl SweepDriver {
         planner: &dyn Planner,
     ) -> Result<Option<u64>> {
         let o = sweep.settings.objective.clone();
-        let Some(src) = trials[source].jobs.last().and_then(|&j| self.task_named(j, &o.task))
+        let Some(src) =
+            trials[source].jobs.last().and_then(|&j| self.scheduler.task_by_name(j, &o.task))
         else {
             return Ok(None);
         };
@@ -459,10 +436,8 @@ impl SweepDriver {
             return Ok(None);
         };
         let mut t = trials[r.trial].clone();
-        if let Some(&old) = t.jobs.last()
-            && self.scheduler.jobs.get(&old).is_some_and(|j| j.record.state == JobState::Running)
-        {
-            self.scheduler.cancel(old)?;
+        if let Some(&old) = t.jobs.last() {
+            self.scheduler.cancel_if_running(old)?;
         }
         let name = format!("{}-x{}", job_name(&sweep.settings.name, t.index, None), t.jobs.len());
         let warm = WarmStart {
@@ -610,7 +585,7 @@ impl SweepDriver {
             return Ok(out);
         }
         for &job in current_jobs(t, run.sweep.settings.seeds as usize) {
-            let Some(task) = self.task_named(job, &o.task) else { continue };
+            let Some(task) = self.scheduler.task_by_name(job, &o.task) else { continue };
             let series = self.scheduler.journal().metric_series(&[task.record.id], &o.metric)?;
             let best = series
                 .iter()
