@@ -140,6 +140,7 @@ impl Executor for ReportExecutor {
 }
 
 /// One row of the score table.
+#[derive(Default)]
 struct Row {
     label: String,
     protocol: String,
@@ -180,6 +181,12 @@ struct Lengths {
     episodes: u64,
     steps: u64,
     subgoals: u64,
+}
+
+/// A summary's field `key` as `T`, or `T`'s default where the summary (one written by older
+/// code) has none.
+fn field_or_default<T: serde::de::DeserializeOwned + Default>(summary: &Value, key: &str) -> T {
+    summary.get(key).and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default()
 }
 
 fn read_jsonl(path: &Path) -> Vec<Value> {
@@ -225,8 +232,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
         let label = s.get("label").and_then(Value::as_str).unwrap_or(name).to_owned();
         let protocol = s.get("protocol").and_then(Value::as_str).unwrap_or("?").to_owned();
         // Summaries written before splits existed are validation episodes.
-        let split: Split =
-            s.get("split").and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default();
+        let split: Split = field_or_default(s, "split");
         env = s.get("env").and_then(Value::as_str).unwrap_or_default().to_owned();
         let scores: Vec<f64> = s
             .get("scores")
@@ -238,14 +244,10 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
         group.by_seed.entry(seed).or_default().extend(scores);
         group.reached += s.get("reached_goal").and_then(Value::as_u64).unwrap_or(0);
         // Summaries written before aims were counted have none.
-        let aims: AimCounts =
-            s.get("aims").and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default();
+        let aims: AimCounts = field_or_default(s, "aims");
         group.aims.decisions += aims.decisions;
         group.aims.at_end += aims.at_end;
-        let tracking: Tracking = s
-            .get("tracking")
-            .and_then(|v| serde_json::from_value(v.clone()).ok())
-            .unwrap_or_default();
+        let tracking: Tracking = field_or_default(s, "tracking");
         group.tracking.merge(tracking);
         if let Some(file) = s.get("episodes_file").and_then(Value::as_str) {
             for e in read_jsonl(Path::new(file)) {
@@ -310,11 +312,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
                     mean: refs.normalize(mean),
                     stderr: refs.normalize_spread(se),
                     episodes: st.get("episodes").and_then(Value::as_u64).unwrap_or(0) as usize,
-                    seed_means: Vec::new(),
-                    reached: None,
-                    aims: AimCounts::default(),
-                    tracking: Tracking::default(),
-                    lengths: Lengths::default(),
+                    ..Row::default()
                 });
             }
         }
@@ -345,11 +343,7 @@ pub fn write(task: &Assignment) -> anyhow::Result<ReportSummary> {
                 mean,
                 stderr: std / (episodes.max(1) as f64).sqrt(),
                 episodes,
-                seed_means: Vec::new(),
-                reached: None,
-                aims: AimCounts::default(),
-                tracking: Tracking::default(),
-                lengths: Lengths::default(),
+                ..Row::default()
             });
         }
     }

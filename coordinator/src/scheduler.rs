@@ -131,7 +131,6 @@ pub struct Scheduler {
     pub tasks: BTreeMap<u64, Task>,
     /// Agents by id.
     pub agents: BTreeMap<String, Agent>,
-    /// Sweeps by id.
     /// Jobs that share their fair share with others, by job: the group (a sweep) they count in.
     share_groups: BTreeMap<u64, u64>,
     /// Artifact keys whose folders this coordinator checked, or saw made.

@@ -454,7 +454,8 @@ impl D4rlDataset {
         } else {
             None
         };
-        let write_rows = |key: &str, rows: &Rows| -> Result<()> {
+        // A float array of `shape` under its key (`infos/...` in the infos group).
+        let write = |key: &str, shape: Vec<usize>, values: &[f32]| -> Result<()> {
             let (group, name) = match key.strip_prefix("infos/") {
                 Some(name) => {
                     (infos.as_ref().expect("infos group exists when an infos key is set"), name)
@@ -463,27 +464,15 @@ impl D4rlDataset {
             };
             let ds = group
                 .new_dataset::<f32>()
-                .shape([rows.len(), rows.width])
-                .deflate(4)
-                .create(name)
-                .map_err(h5(Some(key)))?;
-            ds.write_raw(rows.data.as_slice()).map_err(h5(Some(key)))
-        };
-        let write_vec = |key: &str, values: &[f32]| -> Result<()> {
-            let (group, name) = match key.strip_prefix("infos/") {
-                Some(name) => {
-                    (infos.as_ref().expect("infos group exists when an infos key is set"), name)
-                }
-                None => (&*file, key),
-            };
-            let ds = group
-                .new_dataset::<f32>()
-                .shape([values.len()])
+                .shape(shape)
                 .deflate(4)
                 .create(name)
                 .map_err(h5(Some(key)))?;
             ds.write_raw(values).map_err(h5(Some(key)))
         };
+        let write_rows =
+            |key: &str, rows: &Rows| write(key, vec![rows.len(), rows.width], &rows.data);
+        let write_vec = |key: &str, values: &[f32]| write(key, vec![values.len()], values);
         let write_flags = |key: &str, values: &[bool]| -> Result<()> {
             let ds = file
                 .new_dataset::<bool>()

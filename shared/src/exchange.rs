@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::auth::{AgentSession, Identity, TicketProof};
 use crate::transport::shm::{Reply, ShmClient, ShmServer};
-use crate::transport::{Bus, HostId, Result, Route, Service, Topic, TransportError};
+use crate::transport::{Bus, HostId, Result, Route, Service, Topic, TransportError, unframe};
 
 /// Parent topic of the file services.
 pub const FILES: &str = "hdmi/files";
@@ -194,19 +194,6 @@ pub async fn serve_files(bus: &Bus, session: Arc<AgentSession>) -> Result<FileSe
     Ok(FileServer { _zenoh: zenoh, _shm: shm, served })
 }
 
-fn unframe(topic: &Topic, bytes: &[u8]) -> Result<Vec<u8>> {
-    match bytes.split_first() {
-        Some((0, data)) => Ok(data.to_vec()),
-        Some((_, msg)) => Err(TransportError::Remote {
-            topic: topic.to_string(),
-            message: String::from_utf8_lossy(msg).into_owned(),
-        }),
-        None => {
-            Err(TransportError::Remote { topic: topic.to_string(), message: "empty reply".into() })
-        }
-    }
-}
-
 /// Where a file is: the agent that serves it, its host, and the ticket for its folder.
 #[derive(Clone, Copy)]
 pub struct FileSource<'a> {
@@ -251,7 +238,7 @@ pub async fn fetch_file_via(
                 let client = ShmClient::open(&t, request.len())?;
                 let response =
                     client.request(request.len(), |b| b.copy_from_slice(&request), timeout)?;
-                unframe(&t, &response)
+                unframe(&t, &response).map(<[u8]>::to_vec)
             })
             .await
             .map_err(|e| TransportError::Backend {

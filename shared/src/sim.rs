@@ -40,7 +40,7 @@ use crate::auth::Secret;
 use crate::body::Body;
 use crate::transport::bulk::{decode_f32, encode_f32};
 use crate::transport::shm::ShmClient;
-use crate::transport::{Bus, Result, Route, Topic, TransportError};
+use crate::transport::{Bus, Result, Route, Topic, TransportError, unframe};
 
 /// Maze2D observation size: position and velocity.
 pub const OBS_DIM: usize = 4;
@@ -383,20 +383,6 @@ pub struct StepBatch {
     pub final_observations: Vec<f32>,
 }
 
-/// An answer's payload (after its status byte), or its error.
-fn payload<'a>(topic: &Topic, status: &'a [u8]) -> Result<&'a [u8]> {
-    match status.split_first() {
-        Some((0, payload)) => Ok(payload),
-        Some((_, msg)) => Err(TransportError::Remote {
-            topic: topic.to_string(),
-            message: String::from_utf8_lossy(msg).into_owned(),
-        }),
-        None => {
-            Err(TransportError::Remote { topic: topic.to_string(), message: "empty answer".into() })
-        }
-    }
-}
-
 /// An answer's payload as a bulk f32 array.
 fn values(payload: &[u8]) -> Result<Vec<f32>> {
     if payload.is_empty() {
@@ -477,7 +463,7 @@ impl SimClient {
         let checked = |bytes: &[u8]| -> Result<T> {
             let status = checked_answer(key, topic, session, seq, bytes)
                 .map_err(|reason| TransportError::Decode { topic: topic.to_string(), reason })?;
-            read(payload(topic, status)?)
+            read(unframe(topic, status)?)
         };
         match &self.link {
             SimLink::Shm(client) => checked(&client.request(

@@ -30,18 +30,16 @@ fn typed<T: serde::de::DeserializeOwned>(
     })
 }
 
-/// A stage section as its config: refuses the fields of its place, which the job sets itself
-/// (`run.out`, `run.threads`, `data.path`: the task's folder, `runtime.threads`, its input).
-fn stage_table(table: toml::Table, section: &str) -> Result<toml::Value, ConfigError> {
-    stage_table_with(table, section, &[])
-}
-
-/// [`stage_table`], plus top-level `extra` keys set by the job.
-fn stage_table_with(
-    mut table: toml::Table,
+/// A stage section as its typed config, checked by `validate`. It refuses the fields of its
+/// place, which the job sets itself (`run.out`, `run.threads`, `data.path`: the task's folder,
+/// `runtime.threads`, its input), and sets the top-level `extra` keys.
+fn stage_config<T: serde::de::DeserializeOwned>(
+    table: &toml::Table,
     section: &str,
     extra: &[(&str, &str)],
-) -> Result<toml::Value, ConfigError> {
+    validate: impl FnOnce(&T) -> hdmi_workers::Result<()>,
+) -> Result<T, ConfigError> {
+    let mut table = table.clone();
     for (key, value) in extra {
         if table.contains_key(*key) {
             return Err(field(&format!("{section}.{key}"), "is set by the job: remove it"));
@@ -59,7 +57,9 @@ fn stage_table_with(
             ));
         }
     }
-    Ok(toml::Value::Table(table))
+    let cfg: T = typed(toml::Value::Table(table), section)?;
+    validate(&cfg).map_err(|e| workers_error(section, e))?;
+    Ok(cfg)
 }
 
 fn workers_error(section: &str, e: hdmi_workers::Error) -> ConfigError {
@@ -333,10 +333,14 @@ pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
             "the job has nothing to do: add [dataset] (and stages), [sac] or [sleep]",
         ));
     }
-    let extract = cfg.subgoals.as_ref().map(extract_config).transpose()?;
+    let extract = cfg
+        .subgoals
+        .as_ref()
+        .map(|t| stage_config(t, "subgoals", &[], ExtractConfig::validate))
+        .transpose()?;
     let mut flat_models = Vec::new();
     for (section, t) in flat_sections(&cfg) {
-        let tc = train_config(t, section)?;
+        let tc: TrainConfig = stage_config(t, section, &[], TrainConfig::validate)?;
         // Diffuser's cut is at the map's fixed goal: refuse any other point.
         if let (SegmentationConfig::Diffuser { goal, .. }, Some(env)) =
             (tc.data.segmentation, eval_env(&cfg))
@@ -354,7 +358,15 @@ pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
         flat_models.push(FlatModel { section, config: tc });
     }
     let levels: Vec<(Level, LevelConfig)> = match &cfg.hdmi {
-        Some(h) => h.levels().into_iter().map(|(l, t)| Ok((l, level_config(l, t)?))).collect(),
+        Some(h) => h
+            .levels()
+            .into_iter()
+            .map(|(l, t)| {
+                let section = format!("hdmi.{}", l.as_str());
+                let extra = [("level", l.as_str())];
+                Ok((l, stage_config(t, &section, &extra, LevelConfig::validate)?))
+            })
+            .collect(),
         None => Ok(Vec::new()),
     }?;
     // Reward maximizing gives the planners no goal: their models must not have learned to end at
@@ -376,7 +388,7 @@ pub fn parse(text: &str, origin: &str) -> Result<Job, ConfigError> {
             }
         }
     }
-    let bc = cfg.bc.as_ref().map(bc_config).transpose()?;
+    let bc = cfg.bc.as_ref().map(|t| stage_config(t, "bc", &[], BcConfig::validate)).transpose()?;
     Ok(Job { config: cfg, extract, flat_models, levels, bc })
 }
 
@@ -388,14 +400,6 @@ impl HdmiSection {
             (Level::InverseDynamics, &self.inverse_dynamics),
         ]
     }
-}
-
-fn level_config(level: Level, t: &toml::Table) -> Result<LevelConfig, ConfigError> {
-    let section = format!("hdmi.{}", level.as_str());
-    let cfg: LevelConfig =
-        typed(stage_table_with(t.clone(), &section, &[("level", level.as_str())])?, &section)?;
-    cfg.validate().map_err(|e| workers_error(&section, e))?;
-    Ok(cfg)
 }
 
 /// The env episodes run on: the dataset's map, or the body of a D4RL locomotion dataset.
@@ -426,29 +430,11 @@ fn check_d4rl_dataset(
     }
 }
 
-fn extract_config(t: &toml::Table) -> Result<ExtractConfig, ConfigError> {
-    let cfg: ExtractConfig = typed(stage_table(t.clone(), "subgoals")?, "subgoals")?;
-    cfg.validate().map_err(|e| workers_error("subgoals", e))?;
-    Ok(cfg)
-}
-
 /// The flat models' config sections, as (section, table).
 fn flat_sections(cfg: &JobConfig) -> impl Iterator<Item = (&'static str, &toml::Table)> {
     [("train", &cfg.train), ("diffuser", &cfg.diffuser)]
         .into_iter()
         .filter_map(|(section, t)| Some((section, t.as_ref()?)))
-}
-
-fn bc_config(t: &toml::Table) -> Result<BcConfig, ConfigError> {
-    let cfg: BcConfig = typed(stage_table(t.clone(), "bc")?, "bc")?;
-    cfg.validate().map_err(|e| workers_error("bc", e))?;
-    Ok(cfg)
-}
-
-fn train_config(t: &toml::Table, section: &str) -> Result<TrainConfig, ConfigError> {
-    let cfg: TrainConfig = typed(stage_table(t.clone(), section)?, section)?;
-    cfg.validate().map_err(|e| workers_error(section, e))?;
-    Ok(cfg)
 }
 
 /// The `d4rl` task spec of `recipe` in a job with `[sac]` and `[d4rl]`.

@@ -85,6 +85,17 @@ pub enum TransportError {
 /// Transport results.
 pub type Result<T> = std::result::Result<T, TransportError>;
 
+/// A reply's payload after its status byte (0: ok), or the error message a non-zero status
+/// carries (the framing of the file exchange's and the sim step service's replies).
+pub(crate) fn unframe<'a>(topic: &Topic, reply: &'a [u8]) -> Result<&'a [u8]> {
+    let remote = |message: String| TransportError::Remote { topic: topic.to_string(), message };
+    match reply.split_first() {
+        Some((0, payload)) => Ok(payload),
+        Some((_, message)) => Err(remote(String::from_utf8_lossy(message).into_owned())),
+        None => Err(remote("empty reply".into())),
+    }
+}
+
 fn backend(topic: &impl fmt::Display, e: impl fmt::Display) -> TransportError {
     TransportError::Backend { topic: topic.to_string(), reason: e.to_string() }
 }
