@@ -422,7 +422,7 @@ fn the_api_requires_its_token_names_bad_fields_streams_events_in_order_and_serve
     assert!(err.contains("`dataset.path`") && err.contains("not a regular file"), "{err}");
 
     c.worker("t4-worker");
-    let job = c.submit("name = \"sleepy\"\n[sleep]\ntasks = 3\nms = 50\n");
+    let job = c.submit("name = \"sleepy\"\n[sleep]\ntasks = 3\nms = 50\ncheckpoint_mib = 1\n");
     let out = c.ok(&["job", "watch", &job.to_string(), "--json"]);
     let events: Vec<Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let seqs: Vec<u64> = events.iter().map(|e| e["seq"].as_u64().unwrap()).collect();
@@ -438,9 +438,46 @@ fn the_api_requires_its_token_names_bad_fields_streams_events_in_order_and_serve
     assert_eq!(events.last().unwrap()["job_state"], "done");
     assert_eq!(events.first().unwrap()["job_state"], "running");
 
+    // GetArtifact streams a finished task's file with its sha256 and size, and refuses a path
+    // out of the task's folder.
+    let status = c.status(job);
+    let task_id = Cluster::task(&status, "sleep-0")["id"].as_u64().unwrap();
+    let task_out = PathBuf::from(Cluster::task(&status, "sleep-0")["out"].as_str().unwrap());
+    let blob = "checkpoints/step-000000001/blob.bin";
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let fetch = |path: &str| {
+        rt.block_on(async {
+            let mut client = hdmi_shared::api::coordinator_client::CoordinatorClient::connect(
+                format!("http://{}", c.grpc),
+            )
+            .await
+            .unwrap();
+            let mut req = tonic::Request::new(hdmi_shared::api::GetArtifactRequest {
+                task_id,
+                path: path.into(),
+            });
+            req.metadata_mut().insert("authorization", "Bearer s3cret".parse().unwrap());
+            let mut stream = client.get_artifact(req).await?.into_inner();
+            let mut chunks = Vec::new();
+            while let Some(chunk) = stream.message().await? {
+                chunks.push(chunk);
+            }
+            Ok::<_, tonic::Status>(chunks)
+        })
+    };
+    let chunks = fetch(blob).unwrap();
+    let data: Vec<u8> = chunks.iter().flat_map(|ch| ch.data.iter().copied()).collect();
+    let on_disk = std::fs::read(task_out.join(blob));
+    assert_eq!(Some(&data), on_disk.as_ref().ok(), "the streamed bytes are the file's");
+    assert_eq!((data.len(), chunks[0].size), (1 << 20, 1 << 20));
+    let sha256sum = Command::new("sha256sum").arg(task_out.join(blob)).output().unwrap();
+    let sha = String::from_utf8_lossy(&sha256sum.stdout).split(' ').next().unwrap().to_owned();
+    assert_eq!(chunks[0].sha256, sha);
+    let refused = fetch("../sleep-1/checkpoints/step-000000001/blob.bin").unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::InvalidArgument, "{refused:?}");
+
     // Server reflection lists the service, to clients of either version (Python's
     // grpcio-reflection speaks only v1alpha), behind the API's token.
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let channel = rt.block_on(async {
         let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{}", c.grpc));
         tokio::time::timeout(Duration::from_secs(10), endpoint.unwrap().connect())

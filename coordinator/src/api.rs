@@ -8,7 +8,6 @@ use std::sync::Arc;
 
 use hdmi_shared::api::coordinator_server::Coordinator;
 use hdmi_shared::api::{self, JobState, TaskState, job_event};
-use sha2::{Digest, Sha256};
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
@@ -34,7 +33,7 @@ pub fn check_token(token: &Option<String>, req: Request<()>) -> Result<Request<(
     }
 }
 
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+pub(crate) fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
@@ -321,10 +320,7 @@ impl Coordinator for Api {
         let sha = tokio::task::spawn_blocking({
             let file = file.clone();
             move || -> std::io::Result<(String, u64)> {
-                let mut f = std::fs::File::open(&file)?;
-                let mut h = Sha256::new();
-                let n = std::io::copy(&mut f, &mut h)?;
-                Ok((h.finalize().iter().map(|b| format!("{b:02x}")).collect(), n))
+                Ok((hdmi_shared::fs::file_sha256(&file)?, std::fs::metadata(&file)?.len()))
             }
         })
         .await

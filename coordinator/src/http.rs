@@ -56,11 +56,7 @@ fn authorize(
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer "));
     let given = bearer.or(params.get("token").map(String::as_str));
-    let ok = given.is_some_and(|g| {
-        g.len() == token.len()
-            && g.bytes().zip(token.bytes()).fold(0u8, |a, (x, y)| a | (x ^ y)) == 0
-    });
-    if ok {
+    if given.is_some_and(|g| crate::api::constant_time_eq(g.as_bytes(), token.as_bytes())) {
         Ok(())
     } else {
         Err((
@@ -236,24 +232,17 @@ pub fn prometheus_text(driver: &SweepDriver) -> (String, Vec<(u64, String)>) {
         "Tasks ready and waiting for a worker.",
         vec![(String::new(), ready)],
     );
-    let mut jobs: BTreeMap<&str, f64> = BTreeMap::new();
-    for j in s.jobs.values() {
-        *jobs.entry(j.record.state.name()).or_default() += 1.0;
-    }
-    gauge(
-        "hdmi_jobs",
-        "Jobs by state.",
-        jobs.into_iter().map(|(k, v)| (format!("{{state=\"{k}\"}}"), v)).collect(),
-    );
-    let mut sweeps: BTreeMap<&str, f64> = BTreeMap::new();
-    for r in driver.sweeps.values() {
-        *sweeps.entry(r.record.state.name()).or_default() += 1.0;
-    }
-    gauge(
-        "hdmi_sweeps",
-        "Sweeps by state.",
-        sweeps.into_iter().map(|(k, v)| (format!("{{state=\"{k}\"}}"), v)).collect(),
-    );
+    let by_state = |states: Vec<&str>| {
+        let mut counts: BTreeMap<&str, f64> = BTreeMap::new();
+        for state in states {
+            *counts.entry(state).or_default() += 1.0;
+        }
+        counts.into_iter().map(|(k, v)| (format!("{{state=\"{k}\"}}"), v)).collect()
+    };
+    let jobs = s.jobs.values().map(|j| j.record.state.name()).collect();
+    gauge("hdmi_jobs", "Jobs by state.", by_state(jobs));
+    let sweeps = driver.sweeps.values().map(|r| r.record.state.name()).collect();
+    gauge("hdmi_sweeps", "Sweeps by state.", by_state(sweeps));
     let running = s
         .tasks
         .values()

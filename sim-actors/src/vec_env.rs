@@ -172,25 +172,23 @@ impl<E: Steppable> VecEnv<E> {
     fn from_envs(envs: Vec<E>, obs_dim: usize, act_dim: usize, threads: usize) -> Self {
         assert!(act_dim <= MAX_ACT_DIM, "{act_dim} actions per env, at most {MAX_ACT_DIM}");
         let n = envs.len();
-        let mut observations = vec![0.0; n * obs_dim];
-        for (env, row) in envs.iter().zip(observations.chunks_exact_mut(obs_dim)) {
-            env.write_obs(row);
-        }
         let blocks = threads.clamp(1, n.max(1));
         let block_starts: Vec<usize> = (0..=blocks).map(|k| k * n / blocks).collect();
-        Self {
+        let mut vec_env = Self {
             envs,
             obs_dim,
             act_dim,
             helpers: (1..blocks).map(|_| Helper::spawn()).collect(),
             block_starts,
             final_observations: vec![0.0; n * obs_dim],
-            observations,
+            observations: vec![0.0; n * obs_dim],
             actions: vec![0.0; n * act_dim],
             rewards: vec![0.0; n],
             dones: vec![0; n],
             terminals: vec![0; n],
-        }
+        };
+        vec_env.refresh_observations();
+        vec_env
     }
 }
 

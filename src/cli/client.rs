@@ -28,6 +28,13 @@ pub struct ApiArgs {
     pub(crate) api_ca: Option<PathBuf>,
 }
 
+impl ApiArgs {
+    /// A client of this API, retrying for up to 3 s (a command's patience for its coordinator).
+    pub async fn connect(&self) -> Result<Client> {
+        Client::connect(self, Duration::from_secs(3)).await
+    }
+}
+
 /// An API client that adds the bearer token to each call.
 pub struct Client {
     pub(crate) inner: CoordinatorClient<Channel>,

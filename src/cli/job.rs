@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
@@ -261,15 +261,11 @@ fn job_json(job: &api::Job) -> serde_json::Value {
 /// `hdmi job ...`.
 pub fn job(cmd: JobCommand) -> Result<()> {
     runtime()?.block_on(async move {
-        let connect = |a: &ApiArgs| {
-            let a = a.clone();
-            async move { Client::connect(&a, Duration::from_secs(3)).await }
-        };
         match cmd {
             JobCommand::Submit { config, watch, api } => {
                 let text = std::fs::read_to_string(&config)
                     .with_context(|| format!("cannot read {}", config.display()))?;
-                let mut c = connect(&api).await?;
+                let mut c = api.connect().await?;
                 let job = c.submit(&text, &config.display().to_string()).await?;
                 println!("{}", job.id);
                 if watch {
@@ -280,7 +276,7 @@ pub fn job(cmd: JobCommand) -> Result<()> {
                 }
             }
             JobCommand::List { json, api } => {
-                let mut c = connect(&api).await?;
+                let mut c = api.connect().await?;
                 let r = c.req(api::ListJobsRequest {});
                 let jobs = c.inner.list_jobs(r).await.map_err(status)?.into_inner().jobs;
                 if json {
@@ -306,7 +302,7 @@ pub fn job(cmd: JobCommand) -> Result<()> {
                 }
             }
             JobCommand::Status { id, json, api } => {
-                let job = connect(&api).await?.job(id).await?;
+                let job = api.connect().await?.job(id).await?;
                 if json {
                     println!("{}", serde_json::to_string_pretty(&job_json(&job))?);
                 } else {
@@ -314,17 +310,17 @@ pub fn job(cmd: JobCommand) -> Result<()> {
                 }
             }
             JobCommand::Watch { id, json, api } => {
-                let job = watch(&mut connect(&api).await?, id, json).await?;
+                let job = watch(&mut api.connect().await?, id, json).await?;
                 if job.state != JobState::Done as i32 {
                     bail!("job {id} {}: {}", JobState::name_of(job.state), job.error);
                 }
             }
             JobCommand::Cancel { id, api } => {
-                let job = connect(&api).await?.cancel(id).await?;
+                let job = api.connect().await?.cancel(id).await?;
                 println!("job {id} {}", JobState::name_of(job.state));
             }
             JobCommand::Workers { json, api } => {
-                let mut c = connect(&api).await?;
+                let mut c = api.connect().await?;
                 let r = c.req(api::ListWorkersRequest {});
                 let workers = c.inner.list_workers(r).await.map_err(status)?.into_inner().workers;
                 if json {

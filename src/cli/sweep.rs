@@ -1,7 +1,6 @@
 //! `hdmi sweep ...`: hyperparameter sweeps on a running coordinator (the gRPC API's client).
 
 use std::path::PathBuf;
-use std::time::Duration;
 
 use anyhow::{Result, anyhow, bail};
 use clap::Subcommand;
@@ -132,15 +131,11 @@ impl Client {
 /// `hdmi sweep ...`.
 pub fn run(cmd: SweepCommand) -> Result<()> {
     runtime()?.block_on(async move {
-        let connect = |a: &ApiArgs| {
-            let a = a.clone();
-            async move { Client::connect(&a, Duration::from_secs(3)).await }
-        };
         match cmd {
             SweepCommand::Submit { file, watch, api } => {
                 let text = Sweep::inline_file(&file)
                     .map_err(|e| anyhow!("sweep file {}: {e}", file.display()))?;
-                let mut c = connect(&api).await?;
+                let mut c = api.connect().await?;
                 let r = c.req(api::SubmitSweepRequest {
                     sweep_toml: text,
                     origin: file.display().to_string(),
@@ -173,7 +168,7 @@ pub fn run(cmd: SweepCommand) -> Result<()> {
                 }
             }
             SweepCommand::List { api } => {
-                let mut c = connect(&api).await?;
+                let mut c = api.connect().await?;
                 let r = c.req(api::ListSweepsRequest {});
                 let sweeps = c.inner.list_sweeps(r).await.map_err(status)?.into_inner().sweeps;
                 println!("{:>4}  {:<24} {:<10} {:>7}  best", "id", "name", "state", "trials");
@@ -194,7 +189,7 @@ pub fn run(cmd: SweepCommand) -> Result<()> {
                 }
             }
             SweepCommand::Status { id, json, api } => {
-                let s = connect(&api).await?.sweep(id).await?;
+                let s = api.connect().await?.sweep(id).await?;
                 if json {
                     println!("{}", serde_json::to_string_pretty(&sweep_json(&s))?);
                 } else {
@@ -202,7 +197,7 @@ pub fn run(cmd: SweepCommand) -> Result<()> {
                 }
             }
             SweepCommand::Best { id, json, api } => {
-                let s = connect(&api).await?.sweep(id).await?;
+                let s = api.connect().await?.sweep(id).await?;
                 let Some(best) = ranked(&s).into_iter().find(|t| t.has_value) else {
                     bail!("sweep {id} has no finished trial yet");
                 };
@@ -219,7 +214,7 @@ pub fn run(cmd: SweepCommand) -> Result<()> {
                 }
             }
             SweepCommand::Cancel { id, api } => {
-                let mut c = connect(&api).await?;
+                let mut c = api.connect().await?;
                 let r = c.req(api::CancelSweepRequest { sweep_id: id });
                 let s = c.inner.cancel_sweep(r).await.map_err(status)?.into_inner();
                 println!("sweep {id} {}", SweepState::name_of(s.state));

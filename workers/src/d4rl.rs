@@ -105,10 +105,7 @@ pub fn run(
 ) -> Result<D4rlSummary, TaskError> {
     spec.validate()?;
     let started = Instant::now();
-    std::fs::create_dir_all(&task.out).map_err(TaskError::io(&task.out))?;
-    let resolved = serde_json::to_string_pretty(spec).map_err(TaskError::failed)?;
-    let config = task.out.join("config.json");
-    hdmi_shared::fs::write_atomic(&config, resolved.as_bytes()).map_err(TaskError::io(&config))?;
+    crate::task_io::write_resolved_config(&task.out, spec)?;
     let name = spec.name();
     let (mut data, policy) = match spec.recipe {
         Recipe::MediumExpert => (medium_expert(task, name)?, None),

@@ -251,11 +251,7 @@ fn run_trainer<L: Learner>(
     learner: L,
     warm_start: Option<&WarmStart>,
 ) -> Result<TrainSummary, TaskError> {
-    std::fs::create_dir_all(&place.out).map_err(TaskError::io(&place.out))?;
-    let resolved = serde_json::to_string_pretty(&place.resolved(learner.config())?)
-        .map_err(TaskError::failed)?;
-    let config = place.out.join("config.json");
-    hdmi_shared::fs::write_atomic(&config, resolved.as_bytes()).map_err(TaskError::io(&config))?;
+    crate::task_io::write_resolved_config(&place.out, &place.resolved(learner.config())?)?;
     let train = learner.config().train();
     // The task's own newest whole checkpoint first (a retry), then the warm start, else from
     // scratch.

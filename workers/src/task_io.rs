@@ -1,6 +1,6 @@
-//! How worker tasks read their inputs and publish their checkpoints: the dataset input (its
-//! sha256 checked), checkpoints fetched from the agent that wrote them, checkpoint
-//! announcements, and extraction stages as task progress.
+//! How worker tasks write their resolved config, read their inputs and publish their
+//! checkpoints: the dataset input (its sha256 checked), checkpoints fetched from the agent that
+//! wrote them, checkpoint announcements, and extraction stages as task progress.
 
 use std::path::{Path, PathBuf};
 
@@ -13,6 +13,17 @@ use crate::hierarchy::extract::Progress;
 use crate::train::checkpoint;
 
 /// The task's dataset input, read and checked against the sha256 its task recorded.
+/// Writes a task's resolved config, `out/config.json`, before it runs (creating `out`).
+pub(crate) fn write_resolved_config(
+    out: &Path,
+    config: &impl serde::Serialize,
+) -> Result<(), TaskError> {
+    std::fs::create_dir_all(out).map_err(TaskError::io(out))?;
+    let resolved = serde_json::to_string_pretty(config).map_err(TaskError::failed)?;
+    let file = out.join("config.json");
+    hdmi_shared::fs::write_atomic(&file, resolved.as_bytes()).map_err(TaskError::io(&file))
+}
+
 pub(crate) fn dataset(task: &Assignment) -> Result<(D4rlDataset, DatasetSummary), TaskError> {
     let d: DatasetSummary = task.input_summary(names::DATASET)?;
     let data = D4rlDataset::read_hdf5(&d.path)?;

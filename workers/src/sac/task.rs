@@ -173,10 +173,7 @@ fn failed(what: &str) -> impl Fn(crate::Error) -> TaskError + '_ {
 /// `transitions`, evaluates every `eval_every`, checkpoints every `checkpoint_every`.
 pub fn run(task: &Assignment, ctx: &TaskContext, spec: &SacSpec) -> Result<SacSummary, TaskError> {
     spec.validate()?;
-    std::fs::create_dir_all(&task.out).map_err(TaskError::io(&task.out))?;
-    let resolved = serde_json::to_string_pretty(spec).map_err(TaskError::failed)?;
-    let config = task.out.join("config.json");
-    hdmi_shared::fs::write_atomic(&config, resolved.as_bytes()).map_err(TaskError::io(&config))?;
+    crate::task_io::write_resolved_config(&task.out, spec)?;
     let (obs_dim, act_dim) = (spec.env.obs_dim(), spec.env.act_dim());
     let sim = crate::evaluate::sim_actor(task, ctx)?;
     let open = |session: u64, batch: usize, seed: u64| {
@@ -328,15 +325,21 @@ fn read_json<T: serde::de::DeserializeOwned>(dir: &Path, name: &str) -> Result<T
 /// Keeps the learner as evaluated after `transitions` transitions (staged, then renamed into
 /// place; a re-run of the same step after a resume replaces it).
 fn save_policy(out: &Path, online: &Online, transitions: u64) -> std::io::Result<()> {
-    let dir = policy_dir(out, transitions);
-    std::fs::create_dir_all(out.join(POLICIES))?;
+    write_dir(&policy_dir(out, transitions), |tmp| {
+        online.sac.save(tmp).map_err(|e| std::io::Error::other(e.to_string()))
+    })
+}
+
+/// Writes the folder `dir` whole or not at all: `write` fills a staged folder beside it, which
+/// then replaces `dir`.
+fn write_dir(dir: &Path, write: impl FnOnce(&Path) -> std::io::Result<()>) -> std::io::Result<()> {
     let staging = hdmi_shared::fs::Staging::new(dir.with_extension("tmp"));
     std::fs::create_dir_all(staging.path())?;
-    online.sac.save(staging.path()).map_err(|e| std::io::Error::other(e.to_string()))?;
+    write(staging.path())?;
     if dir.exists() {
-        std::fs::remove_dir_all(&dir)?;
+        std::fs::remove_dir_all(dir)?;
     }
-    staging.commit(&dir)
+    staging.commit(dir)
 }
 
 /// The checkpoint of a `sac` task's folder `out` after `transitions` transitions.
@@ -357,34 +360,28 @@ fn save_checkpoint(
     let envs = EnvsFile { snapshots, in_flight: online.in_flight() };
     let transitions = online.transitions();
     let dir = checkpoint_dir(out, transitions);
-    std::fs::create_dir_all(out.join(CHECKPOINTS))?;
-    let staging = hdmi_shared::fs::Staging::new(dir.with_extension("tmp"));
-    let tmp = staging.path();
-    std::fs::create_dir_all(tmp)?;
-    let other = |e: crate::Error| std::io::Error::other(e.to_string());
-    online.sac.save(tmp).map_err(other)?;
-    online.buffer.save(&tmp.join(REPLAY_FILE)).map_err(other)?;
-    std::fs::write(tmp.join(EPISODES_FILE), serde_json::to_vec(&online.episodes)?)?;
-    std::fs::write(tmp.join(EVALUATIONS_FILE), serde_json::to_vec(evaluations)?)?;
-    std::fs::write(tmp.join(ENVS_FILE), serde_json::to_vec(&envs)?)?;
-    let mut files = Vec::new();
-    let names = [
-        super::STATE_TENSORS,
-        super::STATE_MANIFEST,
-        REPLAY_FILE,
-        EPISODES_FILE,
-        EVALUATIONS_FILE,
-        ENVS_FILE,
-    ];
-    for name in names {
-        files.push((name.to_owned(), hdmi_shared::fs::file_sha256(&tmp.join(name))?));
-    }
-    let manifest = serde_json::to_vec_pretty(&Manifest { transitions, files })?;
-    std::fs::write(tmp.join(MANIFEST_FILE), manifest)?;
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir)?;
-    }
-    staging.commit(&dir)?;
+    write_dir(&dir, |tmp| {
+        let other = |e: crate::Error| std::io::Error::other(e.to_string());
+        online.sac.save(tmp).map_err(other)?;
+        online.buffer.save(&tmp.join(REPLAY_FILE)).map_err(other)?;
+        std::fs::write(tmp.join(EPISODES_FILE), serde_json::to_vec(&online.episodes)?)?;
+        std::fs::write(tmp.join(EVALUATIONS_FILE), serde_json::to_vec(evaluations)?)?;
+        std::fs::write(tmp.join(ENVS_FILE), serde_json::to_vec(&envs)?)?;
+        let mut files = Vec::new();
+        let names = [
+            super::STATE_TENSORS,
+            super::STATE_MANIFEST,
+            REPLAY_FILE,
+            EPISODES_FILE,
+            EVALUATIONS_FILE,
+            ENVS_FILE,
+        ];
+        for name in names {
+            files.push((name.to_owned(), hdmi_shared::fs::file_sha256(&tmp.join(name))?));
+        }
+        let manifest = serde_json::to_vec_pretty(&Manifest { transitions, files })?;
+        std::fs::write(tmp.join(MANIFEST_FILE), manifest)
+    })?;
     crate::task_io::announce_checkpoint(ctx, out, &dir, transitions);
     Ok(())
 }
