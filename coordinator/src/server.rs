@@ -201,160 +201,128 @@ pub async fn serve(
 /// through `gate` ([`hdmi_shared::auth`]): a registration needs the agent key, everything after it
 /// the session it made, and the body's agent must be the one that signed.
 async fn control_services(bus: &Bus, shared: Arc<Shared>, gate: Arc<Gate>) -> Result<impl Send> {
-    let (s, g) = (shared.clone(), gate.clone());
-    let register = bus
-        .create_bytes_service(&topic(REGISTER), move |bytes| {
-            let (s, g) = (s.clone(), g.clone());
-            async move {
-                let (_, r): (_, Registration) = g
-                    .open(&topic(REGISTER), Audience::Registering, &bytes)
-                    .map_err(|e| e.to_string())?;
-                r.info.validate()?;
-                let id = r.info.id.clone();
-                let cancel =
-                    s.lock().scheduler.register(r.info, &r.running).map_err(|e| e.to_string())?;
-                let session = g.register(&id, &bytes);
-                tracing::info!(
-                    "agent {id} registered{}",
-                    if session.is_some() { "" } else { " (unauthenticated)" }
-                );
-                s.work.notify_waiters();
-                json(&Registered { coordinator: s.instance.clone(), cancel, session })
+    // Each service holds its own handles on the shared state and the gate, and each call its own.
+    macro_rules! service {
+        ($name:expr, |$s:ident, $g:ident, $bytes:ident| $body:block) => {{
+            let (s, g) = (shared.clone(), gate.clone());
+            bus.create_bytes_service(&topic($name), move |$bytes| {
+                let ($s, $g) = (s.clone(), g.clone());
+                async move $body
+            })
+            .await?
+        }};
+    }
+    let register = service!(REGISTER, |s, g, bytes| {
+        let (_, r): (_, Registration) =
+            g.open(&topic(REGISTER), Audience::Registering, &bytes).map_err(|e| e.to_string())?;
+        r.info.validate()?;
+        let id = r.info.id.clone();
+        let cancel = s.lock().scheduler.register(r.info, &r.running).map_err(|e| e.to_string())?;
+        let session = g.register(&id, &bytes);
+        tracing::info!(
+            "agent {id} registered{}",
+            if session.is_some() { "" } else { " (unauthenticated)" }
+        );
+        s.work.notify_waiters();
+        json(&Registered { coordinator: s.instance.clone(), cancel, session })
+    });
+    let next = service!(NEXT, |s, g, bytes| {
+        let (who, req): (_, NextRequest) =
+            g.open(&topic(NEXT), Audience::Agents, &bytes).map_err(|e| e.to_string())?;
+        signed_by(&who, &req.agent)?;
+        let deadline = Instant::now() + Duration::from_millis(req.wait_ms.min(5000));
+        loop {
+            let notified = s.work.notified();
+            if let Some(task) = s.lock().scheduler.next(&req.agent).map_err(|e| e.to_string())? {
+                return json(&Some(task));
             }
-        })
-        .await?;
-    let (s, g) = (shared.clone(), gate.clone());
-    let next = bus
-        .create_bytes_service(&topic(NEXT), move |bytes| {
-            let (s, g) = (s.clone(), g.clone());
-            async move {
-                let (who, req): (_, NextRequest) =
-                    g.open(&topic(NEXT), Audience::Agents, &bytes).map_err(|e| e.to_string())?;
-                signed_by(&who, &req.agent)?;
-                let deadline = Instant::now() + Duration::from_millis(req.wait_ms.min(5000));
-                loop {
-                    let notified = s.work.notified();
-                    if let Some(task) =
-                        s.lock().scheduler.next(&req.agent).map_err(|e| e.to_string())?
-                    {
-                        return json(&Some(task));
-                    }
-                    let left = deadline.saturating_duration_since(Instant::now());
-                    if left.is_zero() {
-                        return json(&None::<()>);
-                    }
-                    let _ =
-                        tokio::time::timeout(left.min(Duration::from_millis(200)), notified).await;
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return json(&None::<()>);
+            }
+            let _ = tokio::time::timeout(left.min(Duration::from_millis(200)), notified).await;
+        }
+    });
+    let report = service!(REPORT, |s, g, bytes| {
+        let report = match g.open::<Report>(&topic(REPORT), Audience::Agents, &bytes) {
+            Ok((who, report)) => {
+                signed_by(&who, &report.agent)?;
+                report
+            }
+            // A restarted coordinator knows no sessions: the agent registers again and
+            // resends.
+            Err(AuthError::UnknownSession(_)) => {
+                return json(&ReportAck { cancel: false, unknown_agent: true });
+            }
+            Err(e) => return Err(e.to_string()),
+        };
+        let ends = matches!(
+            report.event,
+            hdmi_shared::runtime::TaskEvent::Done(_) | hdmi_shared::runtime::TaskEvent::Failed(_)
+        );
+        let ack = {
+            let mut driver = s.lock();
+            let ack = driver.scheduler.report(report).map_err(|e| e.to_string())?;
+            if let Err(e) = driver.advance_sweeps(s.planner.as_ref()) {
+                tracing::error!("sweeps: {e}");
+            }
+            ack
+        };
+        if ends {
+            s.work.notify_waiters();
+        }
+        json(&ack)
+    });
+    let heartbeat = service!(HEARTBEAT, |s, g, bytes| {
+        let beat = match g.open::<Heartbeat>(&topic(HEARTBEAT), Audience::Agents, &bytes) {
+            Ok((who, beat)) => {
+                signed_by(&who, &beat.agent)?;
+                beat
+            }
+            Err(AuthError::UnknownSession(_)) => {
+                return json(&HeartbeatAck { unknown_agent: true });
+            }
+            Err(e) => return Err(e.to_string()),
+        };
+        let known = s.lock().scheduler.heard_from(&beat.agent);
+        json(&HeartbeatAck { unknown_agent: !known })
+    });
+    let checkpoint = service!(CHECKPOINT, |s, g, bytes| {
+        let (_, task_id): (_, u64) = g
+            .open(&topic(CHECKPOINT), Audience::AgentsAndClients, &bytes)
+            .map_err(|e| e.to_string())?;
+        let (location, out) = {
+            let driver = s.lock();
+            let location = driver.scheduler.checkpoint(task_id).map_err(|e| e.to_string())?;
+            (location, driver.scheduler.tasks.get(&task_id).map(|t| t.record.out.clone()))
+        };
+        // The ticket opens the task's whole folder: a consumer pinned to an earlier
+        // checkpoint of it fetches that one.
+        json(&location.zip(out).map(|(loc, out)| CheckpointLocation {
+            ticket: g.ticket(&loc.agent, TicketScope::Files(&out)),
+            ..loc
+        }))
+    });
+    let agents = service!(AGENTS, |s, g, bytes| {
+        let (who, ()) =
+            g.open(&topic(AGENTS), Audience::Agents, &bytes).map_err(|e| e.to_string())?;
+        let asker = match &who {
+            Verified::Agent(Some(agent)) => Some(agent.as_str()),
+            _ => None,
+        };
+        let driver = s.lock();
+        let live = driver.scheduler.agents.values().filter(|a| a.alive).map(|a| {
+            // The asker's ticket for its sessions on each sim actor.
+            let ticket = match (a.info.role, asker) {
+                (Role::SimActor, Some(asker)) => {
+                    g.ticket(&a.info.id, TicketScope::SimSessions(asker))
                 }
-            }
-        })
-        .await?;
-    let (s, g) = (shared.clone(), gate.clone());
-    let report = bus
-        .create_bytes_service(&topic(REPORT), move |bytes| {
-            let (s, g) = (s.clone(), g.clone());
-            async move {
-                let report = match g.open::<Report>(&topic(REPORT), Audience::Agents, &bytes) {
-                    Ok((who, report)) => {
-                        signed_by(&who, &report.agent)?;
-                        report
-                    }
-                    // A restarted coordinator knows no sessions: the agent registers again and
-                    // resends.
-                    Err(AuthError::UnknownSession(_)) => {
-                        return json(&ReportAck { cancel: false, unknown_agent: true });
-                    }
-                    Err(e) => return Err(e.to_string()),
-                };
-                let ends = matches!(
-                    report.event,
-                    hdmi_shared::runtime::TaskEvent::Done(_)
-                        | hdmi_shared::runtime::TaskEvent::Failed(_)
-                );
-                let ack = {
-                    let mut driver = s.lock();
-                    let ack = driver.scheduler.report(report).map_err(|e| e.to_string())?;
-                    if let Err(e) = driver.advance_sweeps(s.planner.as_ref()) {
-                        tracing::error!("sweeps: {e}");
-                    }
-                    ack
-                };
-                if ends {
-                    s.work.notify_waiters();
-                }
-                json(&ack)
-            }
-        })
-        .await?;
-    let (s, g) = (shared.clone(), gate.clone());
-    let heartbeat = bus
-        .create_bytes_service(&topic(HEARTBEAT), move |bytes| {
-            let (s, g) = (s.clone(), g.clone());
-            async move {
-                let beat = match g.open::<Heartbeat>(&topic(HEARTBEAT), Audience::Agents, &bytes) {
-                    Ok((who, beat)) => {
-                        signed_by(&who, &beat.agent)?;
-                        beat
-                    }
-                    Err(AuthError::UnknownSession(_)) => {
-                        return json(&HeartbeatAck { unknown_agent: true });
-                    }
-                    Err(e) => return Err(e.to_string()),
-                };
-                let known = s.lock().scheduler.heard_from(&beat.agent);
-                json(&HeartbeatAck { unknown_agent: !known })
-            }
-        })
-        .await?;
-    let (s, g) = (shared.clone(), gate.clone());
-    let checkpoint = bus
-        .create_bytes_service(&topic(CHECKPOINT), move |bytes| {
-            let (s, g) = (s.clone(), g.clone());
-            async move {
-                let (_, task_id): (_, u64) = g
-                    .open(&topic(CHECKPOINT), Audience::AgentsAndClients, &bytes)
-                    .map_err(|e| e.to_string())?;
-                let (location, out) = {
-                    let driver = s.lock();
-                    let location =
-                        driver.scheduler.checkpoint(task_id).map_err(|e| e.to_string())?;
-                    (location, driver.scheduler.tasks.get(&task_id).map(|t| t.record.out.clone()))
-                };
-                // The ticket opens the task's whole folder: a consumer pinned to an earlier
-                // checkpoint of it fetches that one.
-                json(&location.zip(out).map(|(loc, out)| CheckpointLocation {
-                    ticket: g.ticket(&loc.agent, TicketScope::Files(&out)),
-                    ..loc
-                }))
-            }
-        })
-        .await?;
-    let (s, g) = (shared.clone(), gate);
-    let agents = bus
-        .create_bytes_service(&topic(AGENTS), move |bytes| {
-            let (s, g) = (s.clone(), g.clone());
-            async move {
-                let (who, ()) =
-                    g.open(&topic(AGENTS), Audience::Agents, &bytes).map_err(|e| e.to_string())?;
-                let asker = match &who {
-                    Verified::Agent(Some(agent)) => Some(agent.as_str()),
-                    _ => None,
-                };
-                let driver = s.lock();
-                let live = driver.scheduler.agents.values().filter(|a| a.alive).map(|a| {
-                    // The asker's ticket for its sessions on each sim actor.
-                    let ticket = match (a.info.role, asker) {
-                        (Role::SimActor, Some(asker)) => {
-                            g.ticket(&a.info.id, TicketScope::SimSessions(asker))
-                        }
-                        _ => String::new(),
-                    };
-                    LiveAgent { info: a.info.clone(), ticket }
-                });
-                json(&live.collect::<Vec<_>>())
-            }
-        })
-        .await?;
+                _ => String::new(),
+            };
+            LiveAgent { info: a.info.clone(), ticket }
+        });
+        json(&live.collect::<Vec<_>>())
+    });
     // Cached artifacts are checked against their seals before any task reuses them, off the
     // lock (a large dataset takes a while to hash).
     let s = shared.clone();
