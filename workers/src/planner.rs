@@ -144,6 +144,10 @@ impl Weights {
 }
 
 /// How one level samples and how often it re-plans.
+///
+/// Each goal re-plan starts the trajectory level's state plan afresh, so with the goal level
+/// re-planning every step (`goal.replan_every = 1`) the trajectory level's `replan_every` and
+/// `warm_start` change nothing.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LevelSampling {
