@@ -16,7 +16,9 @@ use super::{ExtractConfig, Extractor, baselines, critic_place};
 use crate::cluster::{EpisodeClusters, cluster_episodes};
 use crate::critic::{Critic, DistanceCritic, GoalSampling, GoalTransitions};
 use crate::error::{Error, Result, invalid};
-use crate::graph::segments::{ShortSegments, anchor_subgoals, segment_positions, segments};
+use crate::graph::segments::{
+    Anchoring, ShortSegments, anchor_subgoals, segment_positions, segments,
+};
 use crate::graph::subgoals::{Widened, widening_search};
 use crate::train::{Place, Trainer, checkpoint};
 
@@ -257,7 +259,7 @@ pub fn subgoal_stage(
                     data,
                     e,
                     &plan.subgoals,
-                    (g, cfg.segments.short),
+                    (g, cfg.segments.short, cfg.anchoring(s)),
                     &mut seg_steps,
                 );
             }
@@ -285,7 +287,7 @@ pub fn subgoal_stage(
                     data,
                     e,
                     &subgoals,
-                    (g, cfg.segments.short),
+                    (g, cfg.segments.short, cfg.anchoring(s)),
                     &mut seg_steps,
                 );
             }
@@ -517,24 +519,37 @@ pub fn plan_cluster(
     Ok(ClusterPlan { subgoals, nodes: n, edges: graph.edge_count(), components, max_dist })
 }
 
-/// Adds episode `e`'s segments toward `subgoals` and then its own last state, for goal sequence
-/// `g`, recording each raw segment length in env steps. A segment of no steps (a subgoal that
-/// anchors where the previous one did, because the trajectory never passes near it) is left out:
-/// resampled, it would be M copies of one state. Each segment's M − 1 actions are the dataset's
-/// actions at the raw rows its states 0..M−1 were interpolated from.
+/// Adds episode `e`'s segments toward `subgoals` (those `how` takes) and then its own last state,
+/// for goal sequence `g`, recording each raw segment length in env steps. A segment's index is
+/// its subgoal's 1-based position in the sequence, so a subgoal not taken leaves a gap. A segment
+/// of no steps (a subgoal that anchors where the previous one did, because the trajectory never
+/// passes near it) is left out: resampled, it would be M copies of one state. Each segment's
+/// M − 1 actions are the dataset's actions at the raw rows its states 0..M−1 were interpolated
+/// from.
 fn add_segments(
     arrays: &mut Arrays,
     data: &D4rlDataset,
     e: &Episode,
     subgoals: &[f32],
-    (g, short): (i64, ShortSegments),
+    (g, short, how): (i64, ShortSegments, Anchoring),
     raw_steps: &mut Vec<usize>,
 ) {
     let s = data.observations.width;
     let traj = &data.observations.data[e.start * s..e.end * s];
     let mut targets = subgoals.to_vec();
     targets.extend_from_slice(&traj[traj.len() - s..]);
-    let anchors = anchor_subgoals(traj, &targets, s);
+    let mut taken = Vec::new();
+    let mut anchors = Vec::new();
+    for (i, a) in anchor_subgoals(traj, &targets, s, how).into_iter().enumerate() {
+        // The last target is the trajectory's own last state: always taken.
+        let a = a.or((i == targets.len() / s - 1).then_some(traj.len() / s - 1));
+        if let Some(a) = a {
+            taken.push(i);
+            anchors.push(a);
+        }
+    }
+    let taken_targets: Vec<f32> =
+        taken.iter().flat_map(|&i| targets[i * s..(i + 1) * s].to_vec()).collect();
     let mut prev = 0;
     let steps: Vec<usize> = anchors
         .iter()
@@ -545,15 +560,16 @@ fn add_segments(
         })
         .collect();
     let m = arrays.segment_len;
-    for (i, seg) in segments(traj, &targets, s, m, short).into_iter().enumerate() {
-        if steps[i] == 0 {
+    let segs = segments(traj, &taken_targets, &anchors, s, m, short);
+    for (k, seg) in segs.into_iter().enumerate() {
+        if steps[k] == 0 {
             continue;
         }
-        raw_steps.push(steps[i]);
-        let first = if i == 0 { 0 } else { anchors[i - 1] };
-        let positions = segment_positions(steps[i] + 1, m, short);
+        raw_steps.push(steps[k]);
+        let first = if k == 0 { 0 } else { anchors[k - 1] };
+        let positions = segment_positions(steps[k] + 1, m, short);
         for &(lo, _) in &positions[..m.saturating_sub(1)] {
-            if lo < steps[i] {
+            if lo < steps[k] {
                 arrays.segment_actions.extend_from_slice(data.actions.row(e.start + first + lo));
             } else {
                 // Holding the subgoal (a padded segment): no push.
@@ -562,8 +578,8 @@ fn add_segments(
         }
         arrays.segments.extend_from_slice(&seg);
         arrays.segment_goal.push(g);
-        arrays.segment_index.push(i as i64 + 1);
-        arrays.segment_steps.push(steps[i] as i64);
+        arrays.segment_index.push(taken[k] as i64 + 1);
+        arrays.segment_steps.push(steps[k] as i64);
     }
 }
 
@@ -597,7 +613,7 @@ mod tests {
             &data,
             &e,
             &[10.0, 0.5, 25.0, 0.5],
-            (0, ShortSegments::Stretch),
+            (0, ShortSegments::Stretch, Anchoring::every(2)),
             &mut steps,
         );
         assert_eq!(steps, [10, 15, 5]);
@@ -623,10 +639,48 @@ mod tests {
         // Padded: a 3-row stretch keeps its two steps' actions, then holds (no push).
         let mut padded =
             Arrays { state_dim: 2, action_dim: 2, segment_len: m, ..Arrays::default() };
-        add_segments(&mut padded, &data, &e, &[2.0, 0.5], (0, ShortSegments::Pad), &mut steps);
+        add_segments(
+            &mut padded,
+            &data,
+            &e,
+            &[2.0, 0.5],
+            (0, ShortSegments::Pad, Anchoring::every(2)),
+            &mut steps,
+        );
         assert_eq!(
             padded.segment_actions_of(0),
             [0.0, -1.0, 1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
         );
+    }
+
+    #[test]
+    fn a_subgoal_the_trajectory_does_not_pass_within_the_radius_is_run_past() {
+        let (data, e) = walk(31);
+        let m = 6;
+        // Subgoals beside rows 10 and 20, and one 3 units off the walk beside row 15.
+        let subgoals = [10.0, 0.2, 15.0, 3.0, 20.0, 0.2];
+        let build = |how| {
+            let mut arrays =
+                Arrays { state_dim: 2, action_dim: 2, segment_len: m, ..Arrays::default() };
+            add_segments(
+                &mut arrays,
+                &data,
+                &e,
+                &subgoals,
+                (0, ShortSegments::Stretch, how),
+                &mut Vec::new(),
+            );
+            arrays
+        };
+        let within = build(Anchoring::within(2, 0.5));
+        // Rows 0..=10, 10..=20 (past the far subgoal), 20..=30; indices keep their positions.
+        assert_eq!(within.segment_steps, [10, 10, 10]);
+        assert_eq!(within.segment_index, [1, 3, 4]);
+        let ys: Vec<f32> = within.segment(1).chunks_exact(2).map(|s| s[1]).collect();
+        assert!(ys[1..m - 1].iter().all(|&y| y == 0.0), "the walk's own states: {ys:?}");
+        // The paper's rule puts the far subgoal in, and the segments jump 3 units to it.
+        let every = build(Anchoring::every(2));
+        assert_eq!(every.segment_index, [1, 2, 3, 4]);
+        assert_eq!(&every.segment(1)[(m - 1) * 2..], &[15.0, 3.0]);
     }
 }

@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::critic::{CriticConfig, CriticDataConfig, CriticLoopConfig, CriticModelConfig};
 use crate::error::{Result, invalid};
+use crate::graph::segments::Anchoring;
 use crate::train::{Place, RunConfig};
 
 /// Which extractor makes the subgoals.
@@ -130,11 +131,18 @@ pub struct SegmentConfig {
     /// before this option keep their content addresses (and their cached artifacts).
     #[serde(skip_serializing_if = "crate::graph::segments::ShortSegments::is_default")]
     pub short: crate::graph::segments::ShortSegments,
+    /// Which of its cluster's subgoals a trajectory takes (the paper is silent on one it never
+    /// passes near; [`crate::graph::segments`]). Unset: every one, its closest state over the
+    /// whole state replaced by it, as the paper writes. A radius: only those whose closest state,
+    /// over the goal dims (`data.goal_dims`), lies within it; the trajectory's own path runs past
+    /// the others. Left out of the serialized config when unset (content addresses as before).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub anchor_radius: Option<f32>,
 }
 
 impl Default for SegmentConfig {
     fn default() -> Self {
-        Self { states: 20, short: Default::default() }
+        Self { states: 20, short: Default::default(), anchor_radius: None }
     }
 }
 
@@ -179,7 +187,19 @@ impl ExtractConfig {
         if self.segments.states < 2 {
             return Err(invalid("segments.states", "must be at least 2"));
         }
+        if self.segments.anchor_radius.is_some_and(|r| !(r > 0.0 && r.is_finite())) {
+            return Err(invalid("segments.anchor_radius", "must be a positive distance"));
+        }
         Ok(())
+    }
+
+    /// How a trajectory's states are matched to its cluster's subgoals (`segments.anchor_radius`),
+    /// for states of `dim` values.
+    pub fn anchoring(&self, dim: usize) -> Anchoring {
+        match self.segments.anchor_radius {
+            Some(r) => Anchoring::within(self.data.goal_dims.min(dim), r),
+            None => Anchoring::every(dim),
+        }
     }
 
     /// The critic's own run (in `critic/` of the extraction's folder: [`critic_place`]).
