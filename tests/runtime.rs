@@ -1193,7 +1193,8 @@ fn ctrl_c_cancels_hdmi_run_stops_its_processes_and_leaves_the_journal_consistent
 
 /// `hdmi run` killed before its job ended (SIGKILL, so it cancelled nothing) left the job
 /// running in the journal: the same command again resumes that job rather than submitting a
-/// second one, and the tasks finished before the kill do not run again.
+/// second one, and the tasks finished before the kill do not run again. An edit of the config's
+/// comments and layout in between leaves it the same config.
 #[test]
 fn hdmi_run_again_resumes_its_unfinished_job_rather_than_submitting_another() {
     use std::os::unix::process::CommandExt;
@@ -1226,6 +1227,8 @@ fn hdmi_run_again_resumes_its_unfinished_job_rather_than_submitting_another() {
     first.0.wait().unwrap();
     let done_before = count("SELECT COUNT(*) FROM tasks WHERE state = 4");
     assert!(done_before < 4, "the job ended before the kill");
+    let edited = "# resumed\nname = \"again\"\n\n[sleep]\ntasks = 4   # four\nms = 1500\n";
+    std::fs::write(&config, edited).unwrap();
     let out = run().output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");

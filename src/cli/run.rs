@@ -15,6 +15,7 @@ use hdmi_shared::transport::{Endpoint, LinkSecurity};
 use super::client::{ApiArgs, Client};
 use super::job::{print_job, print_report, watch};
 use super::{runtime, shutdown_signal};
+use crate::job::JobConfig;
 
 /// `hdmi run`.
 #[derive(Args)]
@@ -63,7 +64,7 @@ pub fn run_job(
     let token = Some(hdmi_shared::fs::hex(&secret));
     // The root first: a coordinator already on it keeps it, and its agent key, untouched.
     let run_root = RunRoot::lock(root)?;
-    let unfinished = unfinished_job(root, text)?;
+    let unfinished = unfinished_job(root, &cfg)?;
     // And its agents register with a one-run key.
     let agent_key_file = root.join(hdmi_shared::auth::AGENT_KEY_FILE);
     let agent_key = hdmi_shared::auth::Secret::create(&agent_key_file)?;
@@ -172,15 +173,18 @@ pub fn run_job(
 }
 
 /// The newest job in `root`'s journal that is still running and was submitted with the config
-/// `text`: an `hdmi run` that ended before its job did (killed, or its machine gone) left it
-/// there, and running the same config again resumes it rather than submitting a second job.
-fn unfinished_job(root: &std::path::Path, text: &str) -> Result<Option<u64>> {
+/// `cfg` (compared parsed, so an edit of its comments or layout is the same config): an
+/// `hdmi run` that ended before its job did (killed, or its machine gone) left it there, and
+/// running the same config again resumes it rather than submitting a second job.
+fn unfinished_job(root: &std::path::Path, cfg: &JobConfig) -> Result<Option<u64>> {
     let path = root.join("journal.sqlite");
     if !path.exists() {
         return Ok(None);
     }
     let journal = hdmi_coordinator::journal::Journal::reader(&path)?;
     let jobs = journal.jobs()?;
-    let running = jobs.iter().rev().find(|j| j.state == JobState::Running && j.config == text);
+    // A config this code no longer parses is not this one.
+    let same = |text: &str| crate::job::parse(text, "the journal").is_ok_and(|j| j.config == *cfg);
+    let running = jobs.iter().rev().find(|j| j.state == JobState::Running && same(&j.config));
     Ok(running.map(|j| j.id))
 }

@@ -55,5 +55,6 @@ mod validate;
 #[cfg(test)]
 mod tests;
 
+pub use config::JobConfig;
 pub use plan::JobPlanner;
 pub use validate::parse;
