@@ -95,6 +95,12 @@ pub struct LevelDataConfig {
     /// (1: the next env step, as Alg. 5 writes it; the other levels ignore it).
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub inverse_gap: usize,
+    /// The goal diffuser's horizon N and examples (the other levels ignore it): absent, N is the
+    /// longest subgoal sequence and the examples are the windows of [`goal_examples`]; `n`, every
+    /// run of n consecutive entries of each sequence, one from each entry, shorter (padded) only
+    /// where it meets the sequence's real end (see [`GoalExamples::Sliding`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal_window: Option<usize>,
 }
 
 impl Default for LevelDataConfig {
@@ -103,6 +109,7 @@ impl Default for LevelDataConfig {
             normalizer: NormalizerKind::default(),
             inverse_pairs: InversePairs::default(),
             inverse_gap: 1,
+            goal_window: None,
         }
     }
 }
@@ -197,6 +204,17 @@ impl LevelConfig {
             let why = "reaches over transitions only (data.inverse_pairs = \"transitions\")";
             return Err(invalid("data.inverse_gap", why));
         }
+        if let Some(n) = self.data.goal_window {
+            if self.level != Level::Goal {
+                return Err(invalid("data.goal_window", "only the goal diffuser has one"));
+            }
+            if n < 2 {
+                return Err(invalid(
+                    "data.goal_window",
+                    "must be at least 2 (a start and a subgoal)",
+                ));
+            }
+        }
         if self.condition.returns && self.level != Level::Goal {
             return Err(invalid("condition.returns", "only the goal diffuser is conditioned"));
         }
@@ -271,10 +289,41 @@ fn with_stride_channel(
     (out, normalizer)
 }
 
-/// The goal diffuser's examples from the arrays (see the module docs): (values, returns, count),
-/// each padded to the arrays' goal length by repeating its last state.
-pub fn goal_examples(a: &store::Arrays) -> (Vec<f32>, Vec<f32>, usize) {
-    let (n, s) = (a.goal_len, a.state_dim);
+/// Which windows of the subgoal sequences the goal diffuser learns from. The sequences are the
+/// shared ones and each trajectory's own (its first state, the subgoals its segments end at, its
+/// last state; see the module docs), each example labelled with its sequence's return label.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GoalExamples {
+    /// Goal reaching's: every window of a shared sequence, and every window of a trajectory's
+    /// that keeps its first or last state, each padded to the longest sequence's length by
+    /// repeating its last state (a goal held).
+    Windows,
+    /// Every run of `n` consecutive entries, starting at each entry but the last, shorter only
+    /// where it meets the sequence's end (then padded with that end, which is real). A plan
+    /// from any state then reads the next n − 1 subgoals the data went through from such a state,
+    /// and its repeated entries stand only for an end the data reached: with no goal to hold
+    /// (reward maximizing), a padded window's repeats otherwise teach a body to stop at a state it
+    /// passed in motion.
+    Sliding {
+        /// The goal diffuser's horizon N.
+        n: usize,
+    },
+}
+
+impl GoalExamples {
+    /// The examples' length N, given the longest subgoal sequence's.
+    pub fn length(self, longest: usize) -> usize {
+        match self {
+            Self::Windows => longest,
+            Self::Sliding { n } => n,
+        }
+    }
+}
+
+/// The goal diffuser's examples from the arrays: (values, returns, count), each of
+/// `which.length(a.goal_len)` states.
+pub fn goal_examples(a: &store::Arrays, which: GoalExamples) -> (Vec<f32>, Vec<f32>, usize) {
+    let (n, s) = (which.length(a.goal_len), a.state_dim);
     let mut values = Vec::new();
     let mut returns = Vec::new();
     let mut push = |states: &[&[f32]], label: f32| {
@@ -283,26 +332,29 @@ pub fn goal_examples(a: &store::Arrays) -> (Vec<f32>, Vec<f32>, usize) {
         }
         returns.push(label);
     };
+    // Each sequence's (i, j) windows, given its last index.
+    let windows = |last: usize, is_trajectory: bool| -> Vec<(usize, usize)> {
+        match which {
+            GoalExamples::Windows => (0..last)
+                .flat_map(|i| (i + 1..=last).map(move |j| (i, j)))
+                .filter(|&(i, j)| !is_trajectory || i == 0 || j == last)
+                .collect(),
+            GoalExamples::Sliding { n } => (0..last).map(|i| (i, (i + n - 1).min(last))).collect(),
+        }
+    };
     for g in 0..a.goals() {
-        let len = (a.goal_lengths[g] as usize).clamp(1, n);
+        let len = (a.goal_lengths[g] as usize).clamp(1, a.goal_len);
         let seq: Vec<&[f32]> = a.goal_sequence(g).chunks_exact(s).take(len).collect();
-        for i in 0..len {
-            for j in i + 1..len {
-                push(&seq[i..=j], a.goal_returns[g]);
-            }
+        for (i, j) in windows(len - 1, false) {
+            push(&seq[i..=j], a.goal_returns[g]);
         }
     }
     for run in trajectory_runs(a) {
         let g = a.segment_goal[run.start] as usize;
         let mut seq: Vec<&[f32]> = vec![&a.segment(run.start)[..s]];
         seq.extend(run.clone().map(|p| &a.segment(p)[(a.segment_len - 1) * s..]));
-        let last = seq.len() - 1;
-        for i in 0..last {
-            for j in i + 1..=last {
-                if i == 0 || j == last {
-                    push(&seq[i..=j], a.goal_returns[g]);
-                }
-            }
+        for (i, j) in windows(seq.len() - 1, true) {
+            push(&seq[i..=j], a.goal_returns[g]);
         }
     }
     let count = returns.len();
@@ -385,8 +437,12 @@ impl LevelData {
         let (mut next_states, mut actions) = (Vec::new(), Vec::new());
         let (mut values, returns, count, length) = match cfg.level {
             Level::Goal => {
-                let (v, r, c) = goal_examples(&a);
-                (v, r, c, a.goal_len)
+                let which = match cfg.data.goal_window {
+                    Some(n) => GoalExamples::Sliding { n },
+                    None => GoalExamples::Windows,
+                };
+                let (v, r, c) = goal_examples(&a, which);
+                (v, r, c, which.length(a.goal_len))
             }
             Level::Trajectory => (a.segments.clone(), Vec::new(), a.segment_count(), a.segment_len),
             Level::InverseDynamics => {
@@ -682,7 +738,7 @@ mod tests {
 
     #[test]
     fn goal_examples_are_windows_keeping_a_real_start_or_end() {
-        let (values, returns, count) = goal_examples(&arrays());
+        let (values, returns, count) = goal_examples(&arrays(), GoalExamples::Windows);
         let expected = [
             // Every window of the shared sequence.
             [1.0, 2.0, 2.0, 2.0],
@@ -698,6 +754,46 @@ mod tests {
         assert_eq!(count, expected.len());
         assert_eq!(examples(&values), expected.map(|e| e.to_vec()));
         assert_eq!(returns, vec![0.5; expected.len()], "every window keeps its cluster's label");
+    }
+
+    #[test]
+    fn sliding_goal_examples_start_at_every_entry_and_pad_only_at_a_real_end() {
+        let (values, returns, count) = goal_examples(&arrays(), GoalExamples::Sliding { n: 2 });
+        // Runs of two: A → B → C gives (A, B) and (B, C); S1 → B → E1 gives (S1, B) and (B, E1).
+        let expected = [[1.0, 2.0], [2.0, 3.0], [10.0, 2.0], [2.0, 13.0], [20.0, 23.0]];
+        assert_eq!(count, expected.len());
+        assert_eq!(values.chunks_exact(2).collect::<Vec<_>>(), expected.map(|e| e.to_vec()));
+        assert_eq!(returns, vec![0.5; expected.len()]);
+        // Runs of three: a run meeting a sequence's end is padded with that end, and no run
+        // stops short of n where the sequence goes on.
+        let (values, _, count) = goal_examples(&arrays(), GoalExamples::Sliding { n: 3 });
+        let expected = [
+            [1.0, 2.0, 3.0],
+            [2.0, 3.0, 3.0],
+            [10.0, 2.0, 13.0],
+            [2.0, 13.0, 13.0],
+            [20.0, 23.0, 23.0],
+        ];
+        assert_eq!(count, expected.len());
+        assert_eq!(values.chunks_exact(3).collect::<Vec<_>>(), expected.map(|e| e.to_vec()));
+    }
+
+    #[test]
+    fn a_goal_window_is_the_goal_levels_and_at_least_two() {
+        let cfg = |level, n| LevelConfig {
+            run: RunConfig::default(),
+            data: LevelDataConfig { goal_window: Some(n), ..LevelDataConfig::default() },
+            level,
+            model: ModelConfig::default(),
+            diffusion: DiffusionConfig::default(),
+            condition: ConditionConfig::default(),
+            train: LoopConfig::default(),
+        };
+        assert!(cfg(Level::Goal, 2).validate().is_ok());
+        for bad in [cfg(Level::Goal, 1), cfg(Level::Trajectory, 4)] {
+            let e = bad.validate().unwrap_err().to_string();
+            assert!(e.contains("data.goal_window"), "{e}");
+        }
     }
 
     #[test]
