@@ -22,7 +22,10 @@
 //!   shortest path, so every window of such a sequence that keeps the trajectory's first or last
 //!   state is an example too, as is every window of the shared sequences (where the inner windows
 //!   of a cluster's trajectories would all repeat). A window of j states is padded to N with its
-//!   last one, as the shared sequences are.
+//!   last one, as the shared sequences are. With `data.goal_window = n` the examples are instead
+//!   the runs of n consecutive entries from every entry of each sequence, padded only where a
+//!   sequence ends ([`GoalExamples::Sliding`]): a held goal means something in a maze, while a
+//!   body cannot hold a state it passes in motion.
 //! - How a plan's states relate to env steps. The paper writes a segment as M consecutive states
 //!   ending at its subgoal (g_i ≡ s_{i·M}, §3.1), so that Alg. 5 can read the next env state
 //!   ŝ_{t+1} off the plan and F(s_t, ŝ_{t+1}) can be the one-step inverse dynamics. The extracted
