@@ -109,6 +109,7 @@ fn level(level: Level) -> LevelConfig {
             normalizer: hdmi_workers::normalizer::NormalizerKind::Limits,
             inverse_pairs: Default::default(),
             inverse_gap: 1,
+            goal_window: None,
         },
         level,
         model: Default::default(),
