@@ -120,7 +120,8 @@ fn a_worker_killed_mid_training_is_replaced_and_the_shard_resumes_from_its_check
 }
 
 /// A worker SIGKILLed while SAC learns: the retry, on the other worker, resumes from the newest
-/// checkpoint (the learner, its optimizers and its replay buffer) and finishes the run.
+/// checkpoint (the learner, its optimizers and its replay buffer) and finishes the run, bit for
+/// bit as an uninterrupted run on a worker with another thread count does.
 #[test]
 fn a_worker_killed_mid_sac_is_replaced_and_the_learner_resumes_from_its_checkpoint() {
     let _serial = serial();
@@ -164,8 +165,11 @@ fn a_worker_killed_mid_sac_is_replaced_and_the_learner_resumes_from_its_checkpoi
     let killed: Vec<String> = files.iter().map(|f| sha256(&out(&db, id).join(f))).collect();
     drop(db);
     drop(c);
+    // The fresh run's worker has two libtorch threads where the first run's had one: SAC runs its
+    // learner on one whatever the worker's count, so its key names one run.
     let mut fresh = Cluster::new(None);
-    fresh.worker("t2s-worker-c");
+    let endpoint = fresh.zenoh_listen.clone();
+    fresh.agent_with_threads("worker", "t2s-worker-c", &endpoint, None, 2);
     fresh.sim_actor("t2s-sim-2");
     let job = fresh.submit(config);
     let s = fresh.wait_done(job, Duration::from_secs(300));

@@ -212,8 +212,21 @@ impl Cluster {
     }
 
     pub fn agent(&mut self, role: &str, id: &str, endpoint: &str, netns: Option<&str>) {
+        self.agent_with_threads(role, id, endpoint, netns, 1);
+    }
+
+    /// An agent whose libtorch runs `threads` intra-op threads.
+    pub fn agent_with_threads(
+        &mut self,
+        role: &str,
+        id: &str,
+        endpoint: &str,
+        netns: Option<&str>,
+        threads: usize,
+    ) {
         let mut cmd = hdmi_command(netns);
-        cmd.args([role, "--coordinator", endpoint, "--id", id, "--threads", "1"]);
+        let threads = threads.to_string();
+        cmd.args([role, "--coordinator", endpoint, "--id", id, "--threads", &threads]);
         cmd.arg("--agent-key-file").arg(&self.agent_key);
         if let Some(s) = &self.secure {
             cmd.args(s.agent_args());

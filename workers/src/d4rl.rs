@@ -104,6 +104,7 @@ pub fn run(
     spec: &D4rlSpec,
 ) -> Result<D4rlSummary, TaskError> {
     spec.validate()?;
+    crate::set_threads(crate::ONLINE_THREADS);
     let started = Instant::now();
     crate::task_io::write_resolved_config(&task.out, spec)?;
     let name = spec.name();

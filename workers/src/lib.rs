@@ -59,6 +59,14 @@ pub fn set_threads(intra_op: i32) {
     tch::set_num_threads(intra_op);
 }
 
+/// libtorch's intra-op threads in the tasks whose policy makes its own data (`sac`, and `d4rl`'s
+/// collection), whatever the worker's count. A matmul on two threads rounds otherwise than on
+/// one, and where a policy's actions choose the states it learns from, that difference grows
+/// into another run: hopper's 300k-transition SAC at two threads and at one evaluate 94.4 and
+/// 99.8 at the end, and their medium datasets score 49.3 and 73.0. Their content keys hold no
+/// thread count, so one key must name one run: these tasks run on one thread.
+pub const ONLINE_THREADS: i32 = 1;
+
 /// Parses `cpu`, `cuda` or `cuda:N` (syntax only; [`open_device`] also checks availability).
 pub fn parse_device(name: &str) -> Result<tch::Device> {
     match name {

@@ -14,6 +14,9 @@
 //! transitions and at the end; each evaluated policy is kept (`policies/step-N/`, N transitions),
 //! and the list of evaluations is written at the end (`evaluations.json`): the D4RL datasets'
 //! policies are chosen from them ([`crate::d4rl`]).
+//!
+//! The learner runs on [`crate::ONLINE_THREADS`] libtorch threads whatever the worker's count, so
+//! that a run is the same bit for bit on any worker (the content key holds no thread count).
 
 use hdmi_shared::serde_defaults::{one, ten};
 use std::path::{Path, PathBuf};
@@ -173,6 +176,7 @@ fn failed(what: &str) -> impl Fn(crate::Error) -> TaskError + '_ {
 /// `transitions`, evaluates every `eval_every`, checkpoints every `checkpoint_every`.
 pub fn run(task: &Assignment, ctx: &TaskContext, spec: &SacSpec) -> Result<SacSummary, TaskError> {
     spec.validate()?;
+    crate::set_threads(crate::ONLINE_THREADS);
     crate::task_io::write_resolved_config(&task.out, spec)?;
     let (obs_dim, act_dim) = (spec.env.obs_dim(), spec.env.act_dim());
     let sim = crate::evaluate::sim_actor(task, ctx)?;
