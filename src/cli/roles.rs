@@ -156,7 +156,8 @@ pub struct AgentArgs {
     /// Tasks run at once.
     #[arg(long, default_value_t = 1)]
     slots: u32,
-    /// Threads per task (libtorch intra-op, rayon).
+    /// Threads per task (libtorch intra-op, rayon); `sac` and `d4rl` run libtorch on one whatever
+    /// this says (`hdmi_workers::ONLINE_THREADS`).
     #[arg(long, default_value_t = 1)]
     threads: u32,
     #[command(flatten)]

@@ -44,7 +44,8 @@ use crate::train::{
     WindowDataset, checkpoint,
 };
 
-/// Runs the worker's task kinds with `threads` libtorch threads each.
+/// Runs the worker's task kinds with `threads` libtorch threads each (`sac` and `d4rl`: with
+/// [`crate::ONLINE_THREADS`]).
 pub struct WorkerExecutor {
     /// libtorch intra-op threads per task.
     pub threads: i32,
